@@ -1,0 +1,295 @@
+//! splat-core: a tile-based CPU rasterizer of 3D Gaussians carrying any number of feature
+//! channels, with exact gradients. Pure Rust (rayon, glam); no Python.
+//!
+//! The contract (shared/DESIGN.md, "The renderer contract"): EWA projection with `eps2d`
+//! (paper eq. 2-3), opacity-aware tile culling that equals the 1/255 rule, depth-sorted
+//! front-to-back blending (paper eq. 4) of C channels, alpha and expected depth outputs,
+//! a background, and the 1e-4 transmittance stop.
+//!
+//! Work is split over (image, tile row) with rayon. Gradients are written per (tile, Gaussian)
+//! pair and summed per Gaussian in ascending tile order, so they are bit-identical across runs
+//! and thread counts.
+
+pub mod blend;
+pub mod camera;
+pub mod project;
+pub mod real;
+pub mod synthetic;
+pub mod tiles;
+
+pub use blend::{Splat, ALPHA_MAX, T_MIN};
+pub use camera::Camera;
+pub use project::{ProjectionGrad, ALPHA_MIN};
+pub use real::Real;
+pub use tiles::TILE;
+
+use blend::{BandGrad, BandOut, FrameView, PAIR_HEAD};
+use glam::{DVec3, DVec4};
+use rayon::prelude::*;
+use tiles::TileBins;
+
+/// B scenes of N Gaussians each, row-major, activated (scales > 0, opacities in [0, 1]).
+#[derive(Clone, Copy, Debug)]
+pub struct Gaussians<'a, T> {
+    pub means: &'a [T],
+    /// Quaternions (w, x, y, z), not necessarily normalised.
+    pub quats: &'a [T],
+    pub scales: &'a [T],
+    pub opacities: &'a [T],
+    pub features: &'a [T],
+    pub batch: usize,
+    pub count: usize,
+    pub channels: usize,
+}
+
+impl<'a, T: Real> Gaussians<'a, T> {
+    fn mean(&self, b: usize, g: usize) -> DVec3 {
+        let i = (b * self.count + g) * 3;
+        DVec3::new(self.means[i].to64(), self.means[i + 1].to64(), self.means[i + 2].to64())
+    }
+    fn quat(&self, b: usize, g: usize) -> DVec4 {
+        let i = (b * self.count + g) * 4;
+        let q = &self.quats[i..i + 4];
+        DVec4::new(q[0].to64(), q[1].to64(), q[2].to64(), q[3].to64())
+    }
+    fn scale(&self, b: usize, g: usize) -> DVec3 {
+        let i = (b * self.count + g) * 3;
+        DVec3::new(self.scales[i].to64(), self.scales[i + 1].to64(), self.scales[i + 2].to64())
+    }
+    fn frame_features(&self, b: usize) -> &'a [T] {
+        let n = self.count * self.channels;
+        &self.features[b * n..(b + 1) * n]
+    }
+}
+
+/// Image size and projection settings shared by all images of a batch.
+#[derive(Clone, Debug)]
+pub struct Settings<T> {
+    pub width: usize,
+    pub height: usize,
+    /// Gaussians whose camera-space depth is below `near` are skipped.
+    pub near: f64,
+    /// Added to the diagonal of every screen-space covariance.
+    pub eps2d: f64,
+    /// One value per channel, blended as `(1 - alpha) * background`.
+    pub background: Vec<T>,
+}
+
+/// Rendered images, row-major: features (B, H, W, C), alpha and depth (B, H, W).
+#[derive(Clone, Debug)]
+pub struct Rendered<T> {
+    pub features: Vec<T>,
+    pub alpha: Vec<T>,
+    pub depth: Vec<T>,
+}
+
+/// What the backward pass needs from the forward pass of one image.
+#[derive(Clone, Debug)]
+pub struct FrameState<T> {
+    pub splats: Vec<Splat<T>>,
+    pub bins: TileBins,
+    pub transmittance: Vec<T>,
+    pub stop: Vec<u32>,
+}
+
+/// What the backward pass needs from the forward pass.
+#[derive(Clone, Debug)]
+pub struct ForwardState<T> {
+    pub frames: Vec<FrameState<T>>,
+}
+
+impl<T> ForwardState<T> {
+    /// Number of (tile, Gaussian) pairs over all images: the work the blending loops see.
+    pub fn pairs(&self) -> usize {
+        self.frames.iter().map(|f| f.bins.entries.len()).sum()
+    }
+}
+
+/// Gradients with respect to the inputs, shaped as the inputs.
+#[derive(Clone, Debug)]
+pub struct Gradients<T> {
+    pub means: Vec<T>,
+    pub quats: Vec<T>,
+    pub scales: Vec<T>,
+    pub opacities: Vec<T>,
+    pub features: Vec<T>,
+}
+
+fn project_frame<T: Real>(gs: &Gaussians<T>, b: usize, cam: &Camera, s: &Settings<T>) -> FrameState<T> {
+    let projections: Vec<_> = (0..gs.count)
+        .into_par_iter()
+        .map(|g| {
+            let o = gs.opacities[b * gs.count + g].to64();
+            project::project(gs.mean(b, g), gs.quat(b, g), gs.scale(b, g), o, cam, s.eps2d, s.near)
+        })
+        .collect();
+    let bins = tiles::bin(&projections, s.width, s.height);
+    let splats = projections
+        .iter()
+        .enumerate()
+        .map(|(g, p)| match p {
+            Some(p) => Splat {
+                u: T::of(p.u),
+                v: T::of(p.v),
+                conic: p.conic.map(T::of),
+                opacity: gs.opacities[b * gs.count + g],
+                sigma_max: T::of(p.sigma_max * (1.0 + 1e-5) + 1e-6),
+                z: T::of(p.z),
+            },
+            None => Splat::default(),
+        })
+        .collect();
+    let hw = s.width * s.height;
+    FrameState { splats, bins, transmittance: vec![T::one(); hw], stop: vec![0; hw] }
+}
+
+fn frame_view<'a, T: Real>(gs: &Gaussians<'a, T>, b: usize, st: &'a FrameState<T>, s: &'a Settings<T>) -> FrameView<'a, T> {
+    FrameView {
+        splats: &st.splats,
+        bins: &st.bins,
+        features: gs.frame_features(b),
+        channels: gs.channels,
+        background: &s.background,
+        width: s.width,
+        height: s.height,
+    }
+}
+
+/// Renders B images; `cameras[b]` views scene `b`. Inputs must be validated by the caller
+/// (lengths consistent with `batch`, `count`, `channels`; `background.len() == channels`).
+///
+/// # Panics
+/// If `channels`, `width` or `height` is 0.
+pub fn forward<T: Real>(gs: &Gaussians<T>, cameras: &[Camera], s: &Settings<T>) -> (Rendered<T>, ForwardState<T>) {
+    let (w, h, c) = (s.width, s.height, gs.channels);
+    assert!(c > 0 && w > 0 && h > 0, "channels, width and height must be positive");
+    let mut frames: Vec<FrameState<T>> =
+        (0..gs.batch).into_par_iter().map(|b| project_frame(gs, b, &cameras[b], s)).collect();
+    let mut out = Rendered {
+        features: vec![T::zero(); gs.batch * h * w * c],
+        alpha: vec![T::zero(); gs.batch * h * w],
+        depth: vec![T::zero(); gs.batch * h * w],
+    };
+    let band = TILE * w;
+    out.features
+        .par_chunks_mut(h * w * c)
+        .zip(out.alpha.par_chunks_mut(h * w))
+        .zip(out.depth.par_chunks_mut(h * w))
+        .zip(frames.par_iter_mut())
+        .enumerate()
+        .for_each(|(b, (((feat, alpha), depth), st))| {
+            let FrameState { splats, bins, transmittance, stop } = st;
+            let view = FrameView {
+                splats,
+                bins,
+                features: gs.frame_features(b),
+                channels: c,
+                background: &s.background,
+                width: w,
+                height: h,
+            };
+            feat.par_chunks_mut(band * c)
+                .zip(alpha.par_chunks_mut(band))
+                .zip(depth.par_chunks_mut(band))
+                .zip(transmittance.par_chunks_mut(band))
+                .zip(stop.par_chunks_mut(band))
+                .enumerate()
+                .for_each(|(ty, ((((features, alpha), depth), transmittance), stop))| {
+                    blend::forward_band(&view, ty, BandOut { features, alpha, depth, transmittance, stop });
+                });
+        });
+    (out, ForwardState { frames })
+}
+
+/// Gradients of a loss with respect to the inputs of [`forward`], given its gradients with
+/// respect to the three outputs (same layouts as [`Rendered`]).
+pub fn backward<T: Real>(
+    gs: &Gaussians<T>,
+    cameras: &[Camera],
+    s: &Settings<T>,
+    state: &ForwardState<T>,
+    grad: &Rendered<T>,
+) -> Gradients<T> {
+    let (w, h, c, n) = (s.width, s.height, gs.channels, gs.count);
+    let stride = PAIR_HEAD + c;
+    let mut grads = Gradients {
+        means: vec![T::zero(); gs.batch * n * 3],
+        quats: vec![T::zero(); gs.batch * n * 4],
+        scales: vec![T::zero(); gs.batch * n * 3],
+        opacities: vec![T::zero(); gs.batch * n],
+        features: vec![T::zero(); gs.batch * n * c],
+    };
+    let per_frame: Vec<_> = state
+        .frames
+        .par_iter()
+        .enumerate()
+        .map(|(b, st)| {
+            let view = frame_view(gs, b, st, s);
+            let bins = &st.bins;
+            let mut partials = vec![T::zero(); bins.entries.len() * stride];
+            // Split the pair buffer at band boundaries: band ty owns its tiles' pairs.
+            let mut chunks = Vec::with_capacity(bins.tiles_y);
+            let mut rest = partials.as_mut_slice();
+            for ty in 0..bins.tiles_y {
+                let len = bins.offsets[(ty + 1) * bins.tiles_x] - bins.offsets[ty * bins.tiles_x];
+                let (head, tail) = rest.split_at_mut(len * stride);
+                chunks.push(head);
+                rest = tail;
+            }
+            let px = |ty: usize, k: usize| (ty * TILE * w * k)..(((ty + 1) * TILE).min(h) * w * k);
+            let off = b * h * w;
+            chunks.into_par_iter().enumerate().for_each(|(ty, chunk)| {
+                let rows = px(ty, 1);
+                let frows = px(ty, c);
+                let g = BandGrad {
+                    features: &grad.features[off * c..][frows],
+                    alpha: &grad.alpha[off..][rows.clone()],
+                    depth: &grad.depth[off..][rows.clone()],
+                    transmittance: &st.transmittance[rows.clone()],
+                    stop: &st.stop[rows],
+                };
+                blend::backward_band(&view, ty, g, chunk);
+            });
+            partials
+        })
+        .collect();
+
+    let cams = cameras;
+    grads
+        .means
+        .par_chunks_mut(3)
+        .zip(grads.quats.par_chunks_mut(4))
+        .zip(grads.scales.par_chunks_mut(3))
+        .zip(grads.opacities.par_iter_mut())
+        .zip(grads.features.par_chunks_mut(c))
+        .enumerate()
+        .for_each(|(i, ((((g_mean, g_quat), g_scale), g_op), g_feat))| {
+            let (b, g) = (i / n, i % n);
+            let bins = &state.frames[b].bins;
+            let partials = &per_frame[b];
+            let mut sum = vec![0.0f64; stride];
+            for &slot in &bins.slots[bins.slot_offsets[g]..bins.slot_offsets[g + 1]] {
+                let p = &partials[slot as usize * stride..(slot as usize + 1) * stride];
+                for (acc, v) in sum.iter_mut().zip(p) {
+                    *acc += v.to64();
+                }
+            }
+            if bins.slot_offsets[g] == bins.slot_offsets[g + 1] {
+                return;
+            }
+            *g_op = T::of(sum[5]);
+            for (o, v) in g_feat.iter_mut().zip(&sum[PAIR_HEAD..]) {
+                *o = T::of(*v);
+            }
+            let pg = ProjectionGrad { u: sum[0], v: sum[1], conic: [sum[2], sum[3], sum[4]], z: sum[6] };
+            let gg = project::project_backward(gs.mean(b, g), gs.quat(b, g), gs.scale(b, g), &cams[b], s.eps2d, s.near, &pg);
+            for k in 0..3 {
+                g_mean[k] = T::of(gg.mean[k]);
+                g_scale[k] = T::of(gg.scale[k]);
+            }
+            for k in 0..4 {
+                g_quat[k] = T::of(gg.quat[k]);
+            }
+        });
+    grads
+}

@@ -1,0 +1,199 @@
+//! Tile binning: which Gaussians can touch which 16x16 tile, in front-to-back order.
+//!
+//! Gaussians are sorted once per image by (camera-space depth, index) and then appended to
+//! every tile their opacity-aware bounding box overlaps, so each tile's list comes out
+//! depth-sorted. The same pass records, for every Gaussian, the positions of its entries
+//! (tile-major), which the backward pass uses to reduce per-tile gradients in a fixed order.
+
+use crate::project::Projection;
+use rayon::prelude::*;
+
+/// Side of a square tile, in pixels.
+pub const TILE: usize = 16;
+
+/// Pixel rectangle `[x0, x1) x [y0, y1)`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Rect {
+    pub x0: usize,
+    pub x1: usize,
+    pub y0: usize,
+    pub y1: usize,
+}
+
+impl Rect {
+    pub fn intersect(&self, other: &Rect) -> Rect {
+        Rect {
+            x0: self.x0.max(other.x0),
+            x1: self.x1.min(other.x1),
+            y0: self.y0.max(other.y0),
+            y1: self.y1.min(other.y1),
+        }
+    }
+    pub fn is_empty(&self) -> bool {
+        self.x0 >= self.x1 || self.y0 >= self.y1
+    }
+}
+
+/// The pixels whose centres lie inside the projection's bounding box, clipped to the image.
+pub fn pixel_rect(p: &Projection, width: usize, height: usize) -> Rect {
+    // Pixel i has centre i + 0.5: keep i with |i + 0.5 - u| <= r.
+    let span = |centre: f64, r: f64, n: usize| -> (usize, usize) {
+        let lo = (centre - r - 0.5).ceil().max(0.0);
+        let hi = (centre + r - 0.5).floor() + 1.0;
+        let hi = hi.min(n as f64);
+        if hi <= lo {
+            (0, 0)
+        } else {
+            (lo as usize, hi as usize)
+        }
+    };
+    let (x0, x1) = span(p.u, p.radius[0], width);
+    let (y0, y1) = span(p.v, p.radius[1], height);
+    Rect { x0, x1, y0, y1 }
+}
+
+/// The tile lists of one image.
+#[derive(Clone, Debug, Default)]
+pub struct TileBins {
+    pub tiles_x: usize,
+    pub tiles_y: usize,
+    /// `offsets[t]..offsets[t + 1]` indexes `entries` for tile `t = ty * tiles_x + tx`.
+    pub offsets: Vec<usize>,
+    /// Gaussian index of each (tile, Gaussian) pair, depth-sorted within each tile.
+    pub entries: Vec<u32>,
+    /// Pixel rectangle of every Gaussian (empty when it cannot reach the image).
+    pub rects: Vec<Rect>,
+    /// `slot_offsets[g]..slot_offsets[g + 1]` indexes `slots`: the positions in `entries` of
+    /// Gaussian `g`'s pairs, in ascending tile order.
+    pub slot_offsets: Vec<usize>,
+    pub slots: Vec<u32>,
+}
+
+impl TileBins {
+    pub fn tile_rect(&self, tile: usize, width: usize, height: usize) -> Rect {
+        let (tx, ty) = (tile % self.tiles_x, tile / self.tiles_x);
+        Rect {
+            x0: tx * TILE,
+            x1: ((tx + 1) * TILE).min(width),
+            y0: ty * TILE,
+            y1: ((ty + 1) * TILE).min(height),
+        }
+    }
+}
+
+/// Bins the Gaussians of one image. `projections[g]` is `None` for Gaussians that cannot
+/// contribute.
+pub fn bin(projections: &[Option<Projection>], width: usize, height: usize) -> TileBins {
+    let tiles_x = width.div_ceil(TILE);
+    let tiles_y = height.div_ceil(TILE);
+    let n_tiles = tiles_x * tiles_y;
+    let rects: Vec<Rect> = projections
+        .par_iter()
+        .map(|p| match p {
+            Some(p) => pixel_rect(p, width, height),
+            None => Rect { x0: 0, x1: 0, y0: 0, y1: 0 },
+        })
+        .collect();
+    let tile_span = |r: &Rect| (r.x0 / TILE, (r.x1 - 1) / TILE + 1, r.y0 / TILE, (r.y1 - 1) / TILE + 1);
+
+    let mut order: Vec<u32> = (0..projections.len() as u32)
+        .filter(|&g| !rects[g as usize].is_empty())
+        .collect();
+    // (depth, index) is a total order, so the unstable sort is deterministic.
+    order.par_sort_unstable_by(|&i, &j| {
+        let (zi, zj) = (projections[i as usize].unwrap().z, projections[j as usize].unwrap().z);
+        zi.total_cmp(&zj).then(i.cmp(&j))
+    });
+
+    let mut counts = vec![0usize; n_tiles + 1];
+    for &g in &order {
+        let (tx0, tx1, ty0, ty1) = tile_span(&rects[g as usize]);
+        for ty in ty0..ty1 {
+            for tx in tx0..tx1 {
+                counts[ty * tiles_x + tx + 1] += 1;
+            }
+        }
+    }
+    for t in 0..n_tiles {
+        counts[t + 1] += counts[t];
+    }
+    let offsets = counts;
+    let n_pairs = offsets[n_tiles];
+
+    let mut fill = offsets.clone();
+    let mut entries = vec![0u32; n_pairs];
+    let mut slot_offsets = vec![0usize; projections.len() + 1];
+    for (g, r) in rects.iter().enumerate() {
+        let n = if r.is_empty() {
+            0
+        } else {
+            let (tx0, tx1, ty0, ty1) = tile_span(r);
+            (tx1 - tx0) * (ty1 - ty0)
+        };
+        slot_offsets[g + 1] = slot_offsets[g] + n;
+    }
+    let mut slots = vec![0u32; n_pairs];
+    for &g in &order {
+        let (tx0, tx1, ty0, ty1) = tile_span(&rects[g as usize]);
+        let mut s = slot_offsets[g as usize];
+        for ty in ty0..ty1 {
+            for tx in tx0..tx1 {
+                let t = ty * tiles_x + tx;
+                entries[fill[t]] = g;
+                slots[s] = fill[t] as u32;
+                fill[t] += 1;
+                s += 1;
+            }
+        }
+    }
+    TileBins { tiles_x, tiles_y, offsets, entries, rects, slot_offsets, slots }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn splat(u: f64, v: f64, r: f64, z: f64) -> Option<Projection> {
+        Some(Projection { u, v, conic: [1.0, 0.0, 1.0], z, radius: [r, r], sigma_max: 1.0 })
+    }
+
+    #[test]
+    fn pixel_rect_keeps_exactly_the_centres_inside() {
+        // Centre 10.0, radius 2.0: centres 8.5 .. 11.5 are pixels 8..=11.
+        let r = pixel_rect(&splat(10.0, 10.0, 2.0, 1.0).unwrap(), 100, 100);
+        assert_eq!((r.x0, r.x1, r.y0, r.y1), (8, 12, 8, 12));
+        // Clipped at the image border; entirely outside gives an empty rect.
+        let r = pixel_rect(&splat(1.0, 99.0, 3.0, 1.0).unwrap(), 100, 100);
+        assert_eq!((r.x0, r.x1, r.y0, r.y1), (0, 4, 96, 100));
+        assert!(pixel_rect(&splat(-10.0, 50.0, 3.0, 1.0).unwrap(), 100, 100).is_empty());
+    }
+
+    #[test]
+    fn lists_are_depth_sorted_and_slots_point_back() {
+        let projections = vec![
+            splat(8.0, 8.0, 3.0, 3.0),      // tile 0 only
+            splat(16.0, 16.0, 2.0, 1.0),    // tiles 0, 1, 3, 4 (3x2 grid of 16px tiles)
+            None,                           // skipped
+            splat(40.0, 20.0, 1.0, 2.0),    // tile 5
+            splat(20.0, 8.0, 1.0, 1.0),     // tile 1, same depth as 1: tie by index
+            splat(-50.0, 8.0, 1.0, 0.5),    // outside
+        ];
+        let bins = bin(&projections, 48, 32);
+        assert_eq!((bins.tiles_x, bins.tiles_y), (3, 2));
+        let list = |t: usize| bins.entries[bins.offsets[t]..bins.offsets[t + 1]].to_vec();
+        assert_eq!(list(0), vec![1, 0]);
+        assert_eq!(list(1), vec![1, 4]);
+        assert_eq!(list(2), Vec::<u32>::new());
+        assert_eq!(list(3), vec![1]);
+        assert_eq!(list(4), vec![1]);
+        assert_eq!(list(5), vec![3]);
+        for g in 0..projections.len() {
+            for &slot in &bins.slots[bins.slot_offsets[g]..bins.slot_offsets[g + 1]] {
+                assert_eq!(bins.entries[slot as usize] as usize, g);
+            }
+        }
+        assert_eq!(bins.slot_offsets[2], bins.slot_offsets[3]);
+        assert_eq!(bins.slot_offsets[5], bins.slot_offsets[6]);
+        assert_eq!(bins.slots.len(), bins.entries.len());
+    }
+}
