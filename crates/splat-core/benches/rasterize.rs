@@ -29,7 +29,7 @@ fn bench(cr: &mut Criterion) {
                 group.bench_function(BenchmarkId::new("forward_backward", &id), |bch| {
                     bch.iter(|| {
                         let (_, state) = forward(&gs, &cams, &st);
-                        backward(&gs, &cams, &st, &state, &up)
+                        backward(&gs, &cams, &st, &state, &up.view())
                     })
                 });
             }

@@ -83,6 +83,20 @@ pub struct Rendered<T> {
     pub depth: Vec<T>,
 }
 
+/// Gradients of the loss with respect to the three outputs, laid out as [`Rendered`].
+#[derive(Clone, Copy, Debug)]
+pub struct Upstream<'a, T> {
+    pub features: &'a [T],
+    pub alpha: &'a [T],
+    pub depth: &'a [T],
+}
+
+impl<T> Rendered<T> {
+    pub fn view(&self) -> Upstream<'_, T> {
+        Upstream { features: &self.features, alpha: &self.alpha, depth: &self.depth }
+    }
+}
+
 /// What the backward pass needs from the forward pass of one image.
 #[derive(Clone, Debug)]
 pub struct FrameState<T> {
@@ -202,13 +216,13 @@ pub fn forward<T: Real>(gs: &Gaussians<T>, cameras: &[Camera], s: &Settings<T>) 
 }
 
 /// Gradients of a loss with respect to the inputs of [`forward`], given its gradients with
-/// respect to the three outputs (same layouts as [`Rendered`]).
+/// respect to the three outputs.
 pub fn backward<T: Real>(
     gs: &Gaussians<T>,
     cameras: &[Camera],
     s: &Settings<T>,
     state: &ForwardState<T>,
-    grad: &Rendered<T>,
+    grad: &Upstream<T>,
 ) -> Gradients<T> {
     let (w, h, c, n) = (s.width, s.height, gs.channels, gs.count);
     let stride = PAIR_HEAD + c;

@@ -81,7 +81,7 @@ fn gradients_match_central_differences() {
         let st = settings(cs.w, cs.h, cs.c);
         let gs = gaussians(&cs.scene, cs.n, cs.c);
         let (_, state) = forward(&gs, &cams, &st);
-        let g = backward(&gs, &cams, &st, &state, &wts);
+        let g = backward(&gs, &cams, &st, &state, &wts.view());
         let h = 1e-6;
         let fields: [(&str, fn(&mut synthetic::Scene) -> &mut Vec<f64>, &Vec<f64>); 5] = [
             ("means", |s| &mut s.means, &g.means),
@@ -124,7 +124,7 @@ fn gradients_are_identical_across_thread_counts() {
         let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
         pool.install(|| {
             let (img, state) = forward(&gs, &cams, &st);
-            (img.features, backward(&gs, &cams, &st, &state, &up))
+            (img.features, backward(&gs, &cams, &st, &state, &up.view()))
         })
     };
     let (img1, g1) = run(1);
