@@ -2,7 +2,7 @@
 //! its exact reverse pass.
 //!
 //! Each tile walks its depth-sorted list once, Gaussian by Gaussian, and visits only the
-//! pixels of the Gaussian's bounding box inside the tile; every pixel keeps its own
+//! pixels of the Gaussian's ellipse inside the tile, row by row; every pixel keeps its own
 //! transmittance, so the result equals the per-pixel definition of the renderer contract:
 //! `a = min(o exp(-sigma), 0.99)` used iff `o exp(-sigma) >= 1/255`; stop before a Gaussian
 //! if `T (1 - a) < 1e-4`; `C = sum a_i T_i f_i + T_final bg`, `alpha = 1 - T_final`,
@@ -11,9 +11,13 @@
 //! The reverse pass walks the same lists back to front, rebuilding `T_i = T_{i+1} / (1 - a_i)`
 //! (well conditioned: `1 - a >= 0.01`), and writes one partial gradient per (tile, Gaussian)
 //! pair; [`crate::backward`] reduces them per Gaussian in a fixed order.
+//!
+//! The Gaussians of each tile list are stored packed, one [`Splat`] and one feature row per
+//! (tile, Gaussian) pair in list order, so the loops stream through memory instead of
+//! waiting on a cache miss per pair.
 
 use crate::project::ALPHA_MIN;
-use crate::real::Real;
+use crate::real::{MulAdd, Real, Separate};
 use crate::tiles::{Rect, TileBins, TILE};
 
 /// Blending stops before a Gaussian that would take the transmittance below this.
@@ -28,9 +32,14 @@ pub struct Splat<T> {
     pub v: T,
     pub conic: [T; 3],
     pub opacity: T,
-    /// Prefilter: pixels with `sigma > sigma_max` cannot reach 1/255 (checked exactly after).
+    /// Pixels with `sigma > sigma_max` cannot reach 1/255: the row spans come from it, and
+    /// the exact alpha test decides inside them.
     pub sigma_max: T,
     pub z: T,
+    /// `1 / conic[0]`, for the row spans.
+    pub inv_conic_a: T,
+    /// Pixel rectangle `[x0, x1) x [y0, y1)` of the bounding box, clipped to the image.
+    pub rect: Rect,
 }
 
 /// Per-pair partial gradient layout: u, v, conic (3), opacity, z, then the C channels.
@@ -38,10 +47,11 @@ pub const PAIR_HEAD: usize = 7;
 
 /// What one image's blending reads.
 pub struct FrameView<'a, T> {
-    pub splats: &'a [Splat<T>],
     pub bins: &'a TileBins,
-    /// (N, C) row-major features of this image's Gaussians.
-    pub features: &'a [T],
+    /// One splat per (tile, Gaussian) pair, in `bins.entries` order.
+    pub pairs: &'a [Splat<T>],
+    /// (pairs, C) row-major features, in the same order.
+    pub pair_features: &'a [T],
     pub channels: usize,
     pub background: &'a [T],
     pub width: usize,
@@ -59,19 +69,154 @@ pub struct BandOut<'a, T> {
     pub stop: &'a mut [u32],
 }
 
+/// The columns of row `py` (within `r`) whose pixel centres can satisfy
+/// `sigma <= sigma_max`: the exact chord of the ellipse, widened by a small margin so that
+/// every pixel the exact alpha test accepts in precision `T` is visited.
 #[inline(always)]
-fn sigma_at<T: Real>(s: &Splat<T>, dx: T, dy: T) -> T {
+fn row_span<T: Real>(s: &Splat<T>, r: &Rect, py: usize) -> (usize, usize) {
+    let (a, b, c, tau) = (s.conic[0].to64(), s.conic[1].to64(), s.conic[2].to64(), s.sigma_max.to64());
+    let dy = py as f64 + 0.5 - s.v.to64();
+    // 0.5 a dx^2 + (b dy) dx + (0.5 c dy^2 - tau) <= 0.
+    let disc = (b * dy) * (b * dy) - a * (c * dy * dy - 2.0 * tau);
+    if disc < 0.0 {
+        return (0, 0);
+    }
+    let inv_a = s.inv_conic_a.to64();
+    let root = disc.sqrt() * inv_a;
+    let margin = 1e-3 + 1e-5 * root;
+    let centre = s.u.to64() - b * dy * inv_a - 0.5;
+    // Columns px with lo <= px <= hi, clipped to r; `as` truncates toward zero, so shift
+    // by the rect origin (>= 0 after clipping) before converting.
+    let lo = (centre - root - margin).max(r.x0 as f64);
+    let hi = (centre + root + margin).min(r.x1 as f64 - 0.5);
+    if hi < lo {
+        return (0, 0);
+    }
+    let x0 = lo as usize + usize::from(lo.fract() > 0.0);
+    let x1 = hi as usize + 1;
+    (x0, x1.max(x0))
+}
+
+/// One row of a Gaussian's footprint in a tile: local pixel indices `lo..hi`, the offset
+/// `dx` of the first pixel centre from the mean, and `sigma(dx) = (ha dx + bdy) dx + cdy`.
+struct Row<T> {
+    lo: usize,
+    hi: usize,
+    dx: T,
+    ha: T,
+    bdy: T,
+    cdy: T,
+    dy: T,
+}
+
+#[inline(always)]
+fn row<T: Real>(s: &Splat<T>, r: &Rect, tile: &Rect, py: usize) -> Option<Row<T>> {
+    let (x0, x1) = row_span(s, r, py);
+    if x0 >= x1 {
+        return None;
+    }
     let half = T::of(0.5);
-    half * (s.conic[0] * dx * dx + s.conic[2] * dy * dy) + s.conic[1] * dx * dy
+    let dy = T::of(py as f64 + 0.5) - s.v;
+    let base = (py - tile.y0) * TILE - tile.x0;
+    Some(Row {
+        lo: base + x0,
+        hi: base + x1,
+        dx: T::of(x0 as f64 + 0.5) - s.u,
+        ha: half * s.conic[0],
+        bdy: s.conic[1] * dy,
+        cdy: half * s.conic[2] * dy * dy,
+        dy,
+    })
+}
+
+/// Channel count known at compile time for the common cases (so the per-pixel channel
+/// loops unroll), at run time otherwise.
+trait Channels: Copy {
+    fn n(self) -> usize;
+}
+#[derive(Clone, Copy)]
+struct Fixed<const N: usize>;
+impl<const N: usize> Channels for Fixed<N> {
+    #[inline(always)]
+    fn n(self) -> usize {
+        N
+    }
+}
+#[derive(Clone, Copy)]
+struct Dynamic(usize);
+impl Channels for Dynamic {
+    #[inline(always)]
+    fn n(self) -> usize {
+        self.0
+    }
+}
+
+macro_rules! dispatch_channels {
+    ($c:expr, $f:ident($($arg:expr),*)) => {
+        match $c {
+            1 => $f($($arg,)* Fixed::<1>),
+            2 => $f($($arg,)* Fixed::<2>),
+            3 => $f($($arg,)* Fixed::<3>),
+            4 => $f($($arg,)* Fixed::<4>),
+            6 => $f($($arg,)* Fixed::<6>),
+            8 => $f($($arg,)* Fixed::<8>),
+            16 => $f($($arg,)* Fixed::<16>),
+            c => $f($($arg,)* Dynamic(c)),
+        }
+    };
 }
 
 fn tile_pixels(rect: &Rect) -> usize {
     (rect.x1 - rect.x0) * (rect.y1 - rect.y0)
 }
 
+/// True when the FMA builds of the loops can run on this CPU.
+fn has_fma() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::is_x86_feature_detected!("fma") && std::is_x86_feature_detected!("avx2")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
 /// Blends the tiles of band `ty`.
 pub fn forward_band<T: Real>(frame: &FrameView<T>, ty: usize, out: BandOut<T>) {
-    let c = frame.channels;
+    #[cfg(target_arch = "x86_64")]
+    if has_fma() {
+        // SAFETY: the CPU supports AVX2 and FMA, checked just above.
+        return unsafe { fma::forward_band(frame, ty, out) };
+    }
+    forward_band_m(frame, ty, out, Separate)
+}
+
+/// The loops compiled with AVX2 and FMA enabled (everything below is inlined into them).
+#[cfg(target_arch = "x86_64")]
+mod fma {
+    use super::*;
+    use crate::real::Fused;
+
+    #[target_feature(enable = "avx2,fma")]
+    pub fn forward_band<T: Real>(frame: &FrameView<T>, ty: usize, out: BandOut<T>) {
+        forward_band_m(frame, ty, out, Fused)
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    pub fn backward_band<T: Real>(frame: &FrameView<T>, ty: usize, grad: BandGrad<T>, partials: &mut [T]) {
+        backward_band_m(frame, ty, grad, partials, Fused)
+    }
+}
+
+#[inline(always)]
+fn forward_band_m<T: Real, M: MulAdd>(frame: &FrameView<T>, ty: usize, out: BandOut<T>, m: M) {
+    dispatch_channels!(frame.channels, forward_band_c(frame, ty, out, m))
+}
+
+#[inline(always)]
+fn forward_band_c<T: Real, M: MulAdd, C: Channels>(frame: &FrameView<T>, ty: usize, out: BandOut<T>, m: M, ch: C) {
+    let c = ch.n();
     let bins = frame.bins;
     let (alpha_min, alpha_max, t_min) = (T::of(ALPHA_MIN), T::of(ALPHA_MAX), T::of(T_MIN));
     let mut trans = [T::one(); TILE * TILE];
@@ -81,49 +226,49 @@ pub fn forward_band<T: Real>(frame: &FrameView<T>, ty: usize, out: BandOut<T>) {
     for tx in 0..bins.tiles_x {
         let tile = ty * bins.tiles_x + tx;
         let rect = bins.tile_rect(tile, frame.width, frame.height);
-        let list = &bins.entries[bins.offsets[tile]..bins.offsets[tile + 1]];
-        let list_len = list.len() as u32;
+        let (first, end) = (bins.offsets[tile], bins.offsets[tile + 1]);
+        let list_len = (end - first) as u32;
         trans.fill(T::one());
         depth.fill(T::zero());
         stop.fill(list_len);
         acc.fill(T::zero());
         let mut active = tile_pixels(&rect);
-        for (k, &g) in list.iter().enumerate() {
-            let g = g as usize;
-            let s = &frame.splats[g];
-            let r = frame.bins.rects[g].intersect(&rect);
-            let f = &frame.features[g * c..(g + 1) * c];
+        let splats = &frame.pairs[first..end];
+        let features = frame.pair_features[first * c..end * c].chunks_exact(c);
+        for (k, (s, f)) in splats.iter().zip(features).enumerate() {
+            let r = s.rect.intersect(&rect);
             for py in r.y0..r.y1 {
-                let dy = T::of(py as f64 + 0.5) - s.v;
-                let row = (py - rect.y0) * TILE;
-                for px in r.x0..r.x1 {
-                    let p = row + px - rect.x0;
-                    if stop[p] != list_len {
+                let Some(rw) = row(s, &r, &rect, py) else { continue };
+                let mut dx = rw.dx;
+                let pixels = trans[rw.lo..rw.hi]
+                    .iter_mut()
+                    .zip(&mut stop[rw.lo..rw.hi])
+                    .zip(&mut depth[rw.lo..rw.hi])
+                    .zip(acc[rw.lo * c..rw.hi * c].chunks_exact_mut(c));
+                for (((t, st), d), a_px) in pixels {
+                    let x = dx;
+                    dx += T::one();
+                    if *st != list_len {
                         continue;
                     }
-                    let dx = T::of(px as f64 + 0.5) - s.u;
-                    let sigma = sigma_at(s, dx, dy);
-                    if sigma > s.sigma_max {
-                        continue;
-                    }
-                    let a_raw = s.opacity * (-sigma).exp();
+                    let sigma = m.madd(m.madd(rw.ha, x, rw.bdy), x, rw.cdy);
+                    let a_raw = s.opacity * (-sigma).exp_blend(m);
                     if a_raw < alpha_min {
                         continue;
                     }
                     let a = a_raw.min(alpha_max);
-                    let t = trans[p];
-                    let t_next = t * (T::one() - a);
+                    let t_next = *t * (T::one() - a);
                     if t_next < t_min {
-                        stop[p] = k as u32;
+                        *st = k as u32;
                         active -= 1;
                         continue;
                     }
-                    let w = a * t;
-                    for (o, &fi) in acc[p * c..(p + 1) * c].iter_mut().zip(f) {
-                        *o += w * fi;
+                    let w = a * *t;
+                    for (o, &fi) in a_px.iter_mut().zip(f) {
+                        *o = m.madd(w, fi, *o);
                     }
-                    depth[p] += w * s.z;
-                    trans[p] = t_next;
+                    *d = m.madd(w, s.z, *d);
+                    *t = t_next;
                 }
             }
             if active == 0 {
@@ -160,7 +305,29 @@ pub struct BandGrad<'a, T> {
 /// Reverse pass of band `ty`; `partials` holds `(PAIR_HEAD + C)` values for every pair of
 /// the band's tiles, starting at the band's first pair, and must come in zeroed.
 pub fn backward_band<T: Real>(frame: &FrameView<T>, ty: usize, grad: BandGrad<T>, partials: &mut [T]) {
-    let c = frame.channels;
+    #[cfg(target_arch = "x86_64")]
+    if has_fma() {
+        // SAFETY: the CPU supports AVX2 and FMA, checked just above.
+        return unsafe { fma::backward_band(frame, ty, grad, partials) };
+    }
+    backward_band_m(frame, ty, grad, partials, Separate)
+}
+
+#[inline(always)]
+fn backward_band_m<T: Real, M: MulAdd>(frame: &FrameView<T>, ty: usize, grad: BandGrad<T>, partials: &mut [T], m: M) {
+    dispatch_channels!(frame.channels, backward_band_c(frame, ty, grad, partials, m))
+}
+
+#[inline(always)]
+fn backward_band_c<T: Real, M: MulAdd, C: Channels>(
+    frame: &FrameView<T>,
+    ty: usize,
+    grad: BandGrad<T>,
+    partials: &mut [T],
+    m: M,
+    ch: C,
+) {
+    let c = ch.n();
     let stride = PAIR_HEAD + c;
     let bins = frame.bins;
     let (alpha_min, alpha_max) = (T::of(ALPHA_MIN), T::of(ALPHA_MAX));
@@ -177,7 +344,6 @@ pub fn backward_band<T: Real>(frame: &FrameView<T>, ty: usize, grad: BandGrad<T>
         let tile = ty * bins.tiles_x + tx;
         let rect = bins.tile_rect(tile, frame.width, frame.height);
         let first = bins.offsets[tile];
-        let list = &bins.entries[first..bins.offsets[tile + 1]];
         let mut last = 0u32;
         for py in rect.y0..rect.y1 {
             for px in rect.x0..rect.x1 {
@@ -199,54 +365,56 @@ pub fn backward_band<T: Real>(frame: &FrameView<T>, ty: usize, grad: BandGrad<T>
             }
         }
         for k in (0..last as usize).rev() {
-            let g = list[k] as usize;
-            let s = &frame.splats[g];
-            let r = frame.bins.rects[g].intersect(&rect);
-            let f = &frame.features[g * c..(g + 1) * c];
+            let s = &frame.pairs[first + k];
+            let r = s.rect.intersect(&rect);
+            let f = &frame.pair_features[(first + k) * c..(first + k + 1) * c];
             let (mut gu, mut gv, mut ga, mut gb, mut gc, mut gop, mut gz) =
                 (T::zero(), T::zero(), T::zero(), T::zero(), T::zero(), T::zero(), T::zero());
             g_feat.fill(T::zero());
             for py in r.y0..r.y1 {
-                let dy = T::of(py as f64 + 0.5) - s.v;
-                let row = (py - rect.y0) * TILE;
-                for px in r.x0..r.x1 {
-                    let p = row + px - rect.x0;
-                    if k as u32 >= stop[p] {
+                let Some(rw) = row(s, &r, &rect, py) else { continue };
+                let dy = rw.dy;
+                let mut dx = rw.dx;
+                let pixels = trans[rw.lo..rw.hi]
+                    .iter_mut()
+                    .zip(&mut suffix[rw.lo..rw.hi])
+                    .zip(&stop[rw.lo..rw.hi])
+                    .zip(&g_depth[rw.lo..rw.hi])
+                    .zip(g_out[rw.lo * c..rw.hi * c].chunks_exact(c));
+                for ((((t_px, suf), &st), &gd), go) in pixels {
+                    let x = dx;
+                    dx += T::one();
+                    if k as u32 >= st {
                         continue;
                     }
-                    let dx = T::of(px as f64 + 0.5) - s.u;
-                    let sigma = sigma_at(s, dx, dy);
-                    if sigma > s.sigma_max {
-                        continue;
-                    }
-                    let e = (-sigma).exp();
+                    let sigma = m.madd(m.madd(rw.ha, x, rw.bdy), x, rw.cdy);
+                    let e = (-sigma).exp_blend(m);
                     let a_raw = s.opacity * e;
                     if a_raw < alpha_min {
                         continue;
                     }
                     let a = a_raw.min(alpha_max);
                     let one_minus = T::one() - a;
-                    let t = trans[p] / one_minus;
+                    let t = *t_px / one_minus;
                     let w = a * t;
-                    let gop_pix = &g_out[p * c..(p + 1) * c];
-                    let mut dot = g_depth[p] * s.z;
-                    for ch in 0..c {
-                        dot += gop_pix[ch] * f[ch];
-                        g_feat[ch] += w * gop_pix[ch];
+                    let mut dot = gd * s.z;
+                    for ((gf, &go_c), &f_c) in g_feat.iter_mut().zip(go).zip(f) {
+                        dot = m.madd(go_c, f_c, dot);
+                        *gf = m.madd(w, go_c, *gf);
                     }
-                    gz += w * g_depth[p];
-                    let g_alpha = t * dot - suffix[p] / one_minus;
-                    suffix[p] += w * dot;
-                    trans[p] = t;
+                    gz += w * gd;
+                    let g_alpha = t * dot - *suf / one_minus;
+                    *suf += w * dot;
+                    *t_px = t;
                     if a_raw <= alpha_max {
                         gop += g_alpha * e;
                         let g_sigma = -g_alpha * a_raw;
-                        ga += g_sigma * half * dx * dx;
+                        ga += g_sigma * half * x * x;
                         gc += g_sigma * half * dy * dy;
-                        gb += g_sigma * dx * dy;
+                        gb += g_sigma * x * dy;
                         // d sigma / d u = -(A dx + B dy), d sigma / d v = -(B dx + C dy).
-                        gu -= g_sigma * (s.conic[0] * dx + s.conic[1] * dy);
-                        gv -= g_sigma * (s.conic[1] * dx + s.conic[2] * dy);
+                        gu -= g_sigma * (s.conic[0] * x + s.conic[1] * dy);
+                        gv -= g_sigma * (s.conic[1] * x + s.conic[2] * dy);
                     }
                 }
             }

@@ -100,8 +100,10 @@ impl<T> Rendered<T> {
 /// What the backward pass needs from the forward pass of one image.
 #[derive(Clone, Debug)]
 pub struct FrameState<T> {
-    pub splats: Vec<Splat<T>>,
     pub bins: TileBins,
+    /// Splat and feature row of every (tile, Gaussian) pair, in `bins.entries` order.
+    pub pairs: Vec<Splat<T>>,
+    pub pair_features: Vec<T>,
     pub transmittance: Vec<T>,
     pub stop: Vec<u32>,
 }
@@ -138,31 +140,40 @@ fn project_frame<T: Real>(gs: &Gaussians<T>, b: usize, cam: &Camera, s: &Setting
         })
         .collect();
     let bins = tiles::bin(&projections, s.width, s.height);
-    let splats = projections
-        .iter()
-        .enumerate()
-        .map(|(g, p)| match p {
-            Some(p) => Splat {
+    let features = gs.frame_features(b);
+    let c = gs.channels;
+    let pairs = bins
+        .entries
+        .par_iter()
+        .map(|&g| {
+            let g = g as usize;
+            let p = projections[g].as_ref().expect("binned Gaussians are projected");
+            Splat {
                 u: T::of(p.u),
                 v: T::of(p.v),
                 conic: p.conic.map(T::of),
                 opacity: gs.opacities[b * gs.count + g],
                 sigma_max: T::of(p.sigma_max * (1.0 + 1e-5) + 1e-6),
                 z: T::of(p.z),
-            },
-            None => Splat::default(),
+                inv_conic_a: T::of(1.0 / p.conic[0]),
+                rect: bins.rects[g],
+            }
         })
         .collect();
+    let mut pair_features = vec![T::zero(); bins.entries.len() * c];
+    pair_features.par_chunks_mut(c).zip(bins.entries.par_iter()).for_each(|(dst, &g)| {
+        dst.copy_from_slice(&features[g as usize * c..(g as usize + 1) * c]);
+    });
     let hw = s.width * s.height;
-    FrameState { splats, bins, transmittance: vec![T::one(); hw], stop: vec![0; hw] }
+    FrameState { bins, pairs, pair_features, transmittance: vec![T::one(); hw], stop: vec![0; hw] }
 }
 
-fn frame_view<'a, T: Real>(gs: &Gaussians<'a, T>, b: usize, st: &'a FrameState<T>, s: &'a Settings<T>) -> FrameView<'a, T> {
+fn frame_view<'a, T: Real>(st: &'a FrameState<T>, channels: usize, s: &'a Settings<T>) -> FrameView<'a, T> {
     FrameView {
-        splats: &st.splats,
         bins: &st.bins,
-        features: gs.frame_features(b),
-        channels: gs.channels,
+        pairs: &st.pairs,
+        pair_features: &st.pair_features,
+        channels,
         background: &s.background,
         width: s.width,
         height: s.height,
@@ -190,18 +201,9 @@ pub fn forward<T: Real>(gs: &Gaussians<T>, cameras: &[Camera], s: &Settings<T>) 
         .zip(out.alpha.par_chunks_mut(h * w))
         .zip(out.depth.par_chunks_mut(h * w))
         .zip(frames.par_iter_mut())
-        .enumerate()
-        .for_each(|(b, (((feat, alpha), depth), st))| {
-            let FrameState { splats, bins, transmittance, stop } = st;
-            let view = FrameView {
-                splats,
-                bins,
-                features: gs.frame_features(b),
-                channels: c,
-                background: &s.background,
-                width: w,
-                height: h,
-            };
+        .for_each(|(((feat, alpha), depth), st)| {
+            let FrameState { bins, pairs, pair_features, transmittance, stop } = st;
+            let view = FrameView { bins, pairs, pair_features, channels: c, background: &s.background, width: w, height: h };
             feat.par_chunks_mut(band * c)
                 .zip(alpha.par_chunks_mut(band))
                 .zip(depth.par_chunks_mut(band))
@@ -238,7 +240,7 @@ pub fn backward<T: Real>(
         .par_iter()
         .enumerate()
         .map(|(b, st)| {
-            let view = frame_view(gs, b, st, s);
+            let view = frame_view(st, c, s);
             let bins = &st.bins;
             let mut partials = vec![T::zero(); bins.entries.len() * stride];
             // Split the pair buffer at band boundaries: band ty owns its tiles' pairs.
@@ -277,11 +279,11 @@ pub fn backward<T: Real>(
         .zip(grads.opacities.par_iter_mut())
         .zip(grads.features.par_chunks_mut(c))
         .enumerate()
-        .for_each(|(i, ((((g_mean, g_quat), g_scale), g_op), g_feat))| {
+        .for_each_init(|| vec![0.0f64; stride], |sum, (i, ((((g_mean, g_quat), g_scale), g_op), g_feat))| {
             let (b, g) = (i / n, i % n);
             let bins = &state.frames[b].bins;
             let partials = &per_frame[b];
-            let mut sum = vec![0.0f64; stride];
+            sum.fill(0.0);
             for &slot in &bins.slots[bins.slot_offsets[g]..bins.slot_offsets[g + 1]] {
                 let p = &partials[slot as usize * stride..(slot as usize + 1) * stride];
                 for (acc, v) in sum.iter_mut().zip(p) {

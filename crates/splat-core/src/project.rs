@@ -82,15 +82,20 @@ fn rotation_backward(q: DVec4, g: DMat3) -> DVec4 {
 }
 
 /// Intermediates shared by the forward and backward passes.
+///
+/// With `M = R S` and the rows `j0, j1` of `J`, the screen covariance is `P P^T + eps2d I`
+/// where the rows of `P = J W M` are `p0 = M^T W^T j0` and `p1 = M^T W^T j1`: the same
+/// `J W Sigma W^T J^T` as eq. 3 in a third of the arithmetic.
 struct Geometry {
     p: DVec3,
     q_unit: DVec4,
     q_norm: f64,
     rot: DMat3,
     m: DMat3,
-    cov_cam: DMat3,
-    j0: DVec3,
-    j1: DVec3,
+    jw0: DVec3,
+    jw1: DVec3,
+    p0: DVec3,
+    p1: DVec3,
     cov2d: [f64; 3],
     det: f64,
 }
@@ -108,19 +113,21 @@ fn geometry(mean: DVec3, quat: DVec4, scale: DVec3, cam: &Camera, eps2d: f64, ne
     let q_unit = quat / q_norm;
     let rot = rotation(q_unit);
     let m = DMat3::from_cols(rot.x_axis * scale.x, rot.y_axis * scale.y, rot.z_axis * scale.z);
-    let cov_world = m * m.transpose();
-    let cov_cam = cam.rotation * cov_world * cam.rotation.transpose();
     let (iz, iz2) = (1.0 / p.z, 1.0 / (p.z * p.z));
     let j0 = DVec3::new(cam.fx * iz, 0.0, -cam.fx * p.x * iz2);
     let j1 = DVec3::new(0.0, cam.fy * iz, -cam.fy * p.y * iz2);
-    let a = j0.dot(cov_cam * j0) + eps2d;
-    let b = j0.dot(cov_cam * j1);
-    let c = j1.dot(cov_cam * j1) + eps2d;
+    let wt = cam.rotation.transpose();
+    let (jw0, jw1) = (wt * j0, wt * j1);
+    let mt = m.transpose();
+    let (p0, p1) = (mt * jw0, mt * jw1);
+    let a = p0.dot(p0) + eps2d;
+    let b = p0.dot(p1);
+    let c = p1.dot(p1) + eps2d;
     let det = a * c - b * b;
     if !(det > 0.0) {
         return None;
     }
-    Some(Geometry { p, q_unit, q_norm, rot, m, cov_cam, j0, j1, cov2d: [a, b, c], det })
+    Some(Geometry { p, q_unit, q_norm, rot, m, jw0, jw1, p0, p1, cov2d: [a, b, c], det })
 }
 
 /// Projects one Gaussian; `None` if it cannot reach any pixel (behind `near`, degenerate
@@ -179,12 +186,13 @@ pub fn project_backward(
     let g_b = (2.0 * ga_c * b * c - gb_c * (a * c + b * b) + 2.0 * gc_c * a * b) / d2;
     let g_c = (-ga_c * b * b + gb_c * a * b - gc_c * a * a) / d2;
 
-    // a = j0^T S j0 + eps, b = j0^T S j1, c = j1^T S j1 + eps, S = cov_cam (symmetric).
-    let (j0, j1, s) = (g.j0, g.j1, g.cov_cam);
+    // a = p0.p0 + eps, b = p0.p1, c = p1.p1 + eps; p_i = M^T jw_i; jw_i = W^T j_i.
+    let g_p0 = g.p0 * (2.0 * g_a) + g.p1 * g_b;
+    let g_p1 = g.p0 * g_b + g.p1 * (2.0 * g_c);
     let outer = |x: DVec3, y: DVec3| DMat3::from_cols(x * y.x, x * y.y, x * y.z);
-    let g_cov_cam = outer(j0, j0) * g_a + outer(j0, j1) * g_b + outer(j1, j1) * g_c;
-    let g_j0 = s * j0 * (2.0 * g_a) + s * j1 * g_b;
-    let g_j1 = s * j0 * g_b + s * j1 * (2.0 * g_c);
+    let g_m = outer(g.jw0, g_p0) + outer(g.jw1, g_p1);
+    let g_j0 = cam.rotation * (g.m * g_p0);
+    let g_j1 = cam.rotation * (g.m * g_p1);
 
     let p = g.p;
     let (iz, iz2, iz3) = (1.0 / p.z, 1.0 / (p.z * p.z), 1.0 / (p.z * p.z * p.z));
@@ -199,9 +207,7 @@ pub fn project_backward(
     );
     let g_mean = cam.rotation.transpose() * g_p;
 
-    // cov_cam = W cov W^T, cov = M M^T, M = R diag(s).
-    let g_cov = cam.rotation.transpose() * g_cov_cam * cam.rotation;
-    let g_m = (g_cov + g_cov.transpose()) * g.m;
+    // M = R diag(s).
     let g_rot = DMat3::from_cols(g_m.x_axis * scale.x, g_m.y_axis * scale.y, g_m.z_axis * scale.z);
     let g_scale = DVec3::new(
         g_m.x_axis.dot(g.rot.x_axis),

@@ -12,7 +12,7 @@ use rayon::prelude::*;
 pub const TILE: usize = 16;
 
 /// Pixel rectangle `[x0, x1) x [y0, y1)`.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct Rect {
     pub x0: usize,
     pub x1: usize,
@@ -81,6 +81,34 @@ impl TileBins {
     }
 }
 
+/// Sorts `(depth bits, index)` pairs, given in ascending index order, by depth and then
+/// index. Depths are positive (>= near), so their IEEE bit patterns order like the numbers;
+/// a stable LSD radix sort over the bytes keeps equal depths in index order.
+fn sort_by_depth(mut items: Vec<(u64, u32)>) -> Vec<u32> {
+    let mut scratch = vec![(0u64, 0u32); items.len()];
+    for byte in 0..8 {
+        let shift = 8 * byte;
+        let mut count = [0usize; 256];
+        for &(k, _) in &items {
+            count[((k >> shift) & 0xff) as usize] += 1;
+        }
+        if count.iter().any(|&c| c == items.len()) {
+            continue; // every key has the same byte here
+        }
+        let mut start = [0usize; 256];
+        for d in 1..256 {
+            start[d] = start[d - 1] + count[d - 1];
+        }
+        for &item in &items {
+            let d = ((item.0 >> shift) & 0xff) as usize;
+            scratch[start[d]] = item;
+            start[d] += 1;
+        }
+        std::mem::swap(&mut items, &mut scratch);
+    }
+    items.into_iter().map(|(_, g)| g).collect()
+}
+
 /// Bins the Gaussians of one image. `projections[g]` is `None` for Gaussians that cannot
 /// contribute.
 pub fn bin(projections: &[Option<Projection>], width: usize, height: usize) -> TileBins {
@@ -96,14 +124,16 @@ pub fn bin(projections: &[Option<Projection>], width: usize, height: usize) -> T
         .collect();
     let tile_span = |r: &Rect| (r.x0 / TILE, (r.x1 - 1) / TILE + 1, r.y0 / TILE, (r.y1 - 1) / TILE + 1);
 
-    let mut order: Vec<u32> = (0..projections.len() as u32)
-        .filter(|&g| !rects[g as usize].is_empty())
+    let keyed: Vec<(u64, u32)> = projections
+        .iter()
+        .zip(&rects)
+        .enumerate()
+        .filter_map(|(g, (p, r))| match p {
+            Some(p) if !r.is_empty() => Some((p.z.to_bits(), g as u32)),
+            _ => None,
+        })
         .collect();
-    // (depth, index) is a total order, so the unstable sort is deterministic.
-    order.par_sort_unstable_by(|&i, &j| {
-        let (zi, zj) = (projections[i as usize].unwrap().z, projections[j as usize].unwrap().z);
-        zi.total_cmp(&zj).then(i.cmp(&j))
-    });
+    let order = sort_by_depth(keyed);
 
     let mut counts = vec![0usize; n_tiles + 1];
     for &g in &order {
@@ -155,6 +185,15 @@ mod tests {
 
     fn splat(u: f64, v: f64, r: f64, z: f64) -> Option<Projection> {
         Some(Projection { u, v, conic: [1.0, 0.0, 1.0], z, radius: [r, r], sigma_max: 1.0 })
+    }
+
+    #[test]
+    fn radix_sort_orders_by_depth_then_index() {
+        let depths = [3.5, 0.25, 3.5, 1e-2, 7.0, 0.25, 1e6, 3.5000001];
+        let items: Vec<(u64, u32)> = depths.iter().enumerate().map(|(i, z)| (f64::to_bits(*z), i as u32)).collect();
+        let mut expected: Vec<u32> = (0..depths.len() as u32).collect();
+        expected.sort_by(|&a, &b| depths[a as usize].total_cmp(&depths[b as usize]).then(a.cmp(&b)));
+        assert_eq!(sort_by_depth(items), expected);
     }
 
     #[test]
