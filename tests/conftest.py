@@ -5,22 +5,9 @@ from pathlib import Path
 import pytest
 import torch
 
+from qsgf.geometry import look_at
+
 sys.path.insert(0, str(Path(__file__).parent))
-
-
-def look_at(eye, target, up=(0.0, -1.0, 0.0), dtype=torch.float64):
-    """World->camera 4x4 (OpenCV axes) of a camera at `eye` looking at `target`."""
-    eye, target, up = (torch.tensor(v, dtype=dtype) for v in (eye, target, up))
-    fwd = target - eye
-    fwd = fwd / fwd.norm()
-    right = torch.linalg.cross(fwd, up)
-    right = right / right.norm()
-    down = torch.linalg.cross(fwd, right)
-    R = torch.stack([right, down, fwd])
-    V = torch.eye(4, dtype=dtype)
-    V[:3, :3] = R
-    V[:3, 3] = -R @ eye
-    return V
 
 
 def random_scene(B, N, C, width, height, dtype=torch.float64, seed=0, edge_cases=True):
@@ -37,7 +24,7 @@ def random_scene(B, N, C, width, height, dtype=torch.float64, seed=0, edge_cases
     viewmats, Ks = [], []
     for b in range(B):
         ang = 0.7 * b + 0.3
-        viewmats.append(look_at((2.5 * math.sin(ang), -0.4, -2.5 * math.cos(ang)), (0.0, 0.0, 0.0)))
+        viewmats.append(look_at((2.5 * math.sin(ang), -0.4, -2.5 * math.cos(ang)), (0.0, 0.0, 0.0), up=(0.0, -1.0, 0.0)))
         f = 0.9 * width
         Ks.append(torch.tensor([[f, 0.0, width / 2 + 0.3], [0.0, 0.95 * f, height / 2 - 0.2], [0.0, 0.0, 1.0]], dtype=torch.float64))
     viewmats, Ks = torch.stack(viewmats), torch.stack(Ks)

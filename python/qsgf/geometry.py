@@ -1,0 +1,52 @@
+"""Camera conventions shared by the package: OpenCV axes (x right, y down, z forward),
+`viewmat` = world->camera 4x4, `K` = 3x3 pinhole intrinsics in pixels (shared/DESIGN.md)."""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import torch
+
+
+def look_at(
+    eye: Sequence[float],
+    target: Sequence[float],
+    up: Sequence[float] = (0.0, 0.0, 1.0),
+    dtype: torch.dtype = torch.float64,
+) -> torch.Tensor:
+    """World->camera 4x4 of a camera at `eye` whose optical axis (+z) points at `target`;
+    image-up is as close to world `up` as possible (so camera +y, down, is against it)."""
+    eye_t, target_t, up_t = (torch.as_tensor(v, dtype=dtype) for v in (eye, target, up))
+    forward = target_t - eye_t
+    if forward.norm() == 0:
+        raise ValueError("look_at: eye and target must differ")
+    forward = forward / forward.norm()
+    right = torch.linalg.cross(forward, up_t)
+    if right.norm() < 1e-9:
+        raise ValueError("look_at: up must not be parallel to the viewing direction")
+    right = right / right.norm()
+    down = torch.linalg.cross(forward, right)
+    rotation = torch.stack([right, down, forward])
+    viewmat = torch.eye(4, dtype=dtype)
+    viewmat[:3, :3] = rotation
+    viewmat[:3, 3] = -rotation @ eye_t
+    return viewmat
+
+
+def intrinsics(width: int, height: int, fov_y_degrees: float, dtype: torch.dtype = torch.float64) -> torch.Tensor:
+    """Pinhole K with square pixels, principal point at the image centre."""
+    f = 0.5 * height / math.tan(math.radians(fov_y_degrees) / 2)
+    return torch.tensor([[f, 0.0, width / 2], [0.0, f, height / 2], [0.0, 0.0, 1.0]], dtype=dtype)
+
+
+def ring_cameras(
+    count: int, radius: float, height: float, target: Sequence[float] = (0.0, 0.0, 0.0), dtype: torch.dtype = torch.float64
+) -> torch.Tensor:
+    """(count, 4, 4) viewmats on a horizontal circle around `target`, all looking at it."""
+    views = []
+    for i in range(count):
+        angle = 2 * math.pi * i / count
+        eye = (target[0] + radius * math.cos(angle), target[1] + radius * math.sin(angle), target[2] + height)
+        views.append(look_at(eye, target, dtype=dtype))
+    return torch.stack(views)

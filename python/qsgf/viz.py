@@ -1,0 +1,67 @@
+"""Pictures a person would rather look at than read: image grids, depth and feature maps
+as PNG."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+from PIL import Image
+
+
+def to_uint8(image: torch.Tensor | np.ndarray) -> np.ndarray:
+    """(H, W) or (H, W, 3) floats in [0, 1] -> uint8 (H, W, 3)."""
+    a = image.detach().cpu().numpy() if isinstance(image, torch.Tensor) else np.asarray(image)
+    if a.ndim == 2:
+        a = np.repeat(a[..., None], 3, axis=-1)
+    return (np.clip(a, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+
+
+def depth_to_gray(depth: torch.Tensor, alpha: torch.Tensor | None = None) -> torch.Tensor:
+    """Expected depth -> [0, 1], near bright; normalised by alpha where given, empty pixels 0."""
+    d = depth / alpha.clamp_min(1e-6) if alpha is not None else depth
+    valid = (alpha > 0.5) if alpha is not None else (d > 0)
+    if not bool(valid.any()):
+        return torch.zeros_like(d)
+    lo, hi = d[valid].min(), d[valid].max()
+    g = 1.0 - (d - lo) / (hi - lo).clamp_min(1e-6)
+    return torch.where(valid, 0.15 + 0.85 * g, torch.zeros_like(g))
+
+
+def features_to_rgb(features: torch.Tensor) -> torch.Tensor:
+    """(H, W, D) features -> (H, W, 3) colours: the first three channels, each min-max scaled."""
+    f = features[..., :3]
+    if f.shape[-1] < 3:
+        f = torch.cat([f, torch.zeros(*f.shape[:-1], 3 - f.shape[-1], dtype=f.dtype)], dim=-1)
+    lo = f.reshape(-1, 3).min(0).values
+    hi = f.reshape(-1, 3).max(0).values
+    return (f - lo) / (hi - lo).clamp_min(1e-6)
+
+
+def save_grid(rows: Sequence[Sequence[torch.Tensor | np.ndarray]], path: str | os.PathLike, pad: int = 2) -> Path:
+    """Saves a grid of equally sized images (rows of columns) as one PNG, atomically."""
+    tiles = [[to_uint8(img) for img in row] for row in rows]
+    h, w = tiles[0][0].shape[:2]
+    cols = max(len(r) for r in tiles)
+    canvas = np.full((len(tiles) * (h + pad) + pad, cols * (w + pad) + pad, 3), 255, dtype=np.uint8)
+    for i, row in enumerate(tiles):
+        for j, img in enumerate(row):
+            if img.shape[:2] != (h, w):
+                raise ValueError(f"save_grid: image ({i}, {j}) is {img.shape[:2]}, expected {(h, w)}")
+            y, x = pad + i * (h + pad), pad + j * (w + pad)
+            canvas[y : y + h, x : x + w] = img
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".png.tmp")
+    os.close(fd)
+    try:
+        Image.fromarray(canvas).save(tmp, format="PNG")
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return path
