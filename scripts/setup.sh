@@ -1,0 +1,39 @@
+#!/usr/bin/env bash
+# Sets up qsgf on a fresh Debian machine: system packages, a Rust toolchain check, a
+# Python virtual environment with torch, and the package itself (built by maturin).
+#
+#   bash scripts/setup.sh            # venv at $QSGF_VENV, default .venv in the repo
+#
+# Re-running is cheap: what is installed is reused.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+VENV="${QSGF_VENV:-.venv}"
+PY="${PYTHON:-python3}"
+
+need_apt=()
+command -v cc >/dev/null 2>&1 || need_apt+=(build-essential)
+"$PY" -c "import venv, ensurepip" >/dev/null 2>&1 || need_apt+=(python3-venv)
+if [ ${#need_apt[@]} -gt 0 ]; then
+  if [ "$(id -u)" = 0 ]; then
+    apt-get update -q && apt-get install -y -q "${need_apt[@]}"
+  else
+    echo "setup: missing system packages: ${need_apt[*]}; install them with: sudo apt-get install ${need_apt[*]}" >&2
+    exit 1
+  fi
+fi
+if ! command -v cargo >/dev/null 2>&1; then
+  echo "setup: cargo not found. Install a Rust toolchain (https://rustup.rs, or Debian's 'cargo' package) and re-run." >&2
+  exit 1
+fi
+
+if [ ! -x "$VENV/bin/python" ]; then
+  echo "setup: creating virtual environment $VENV"
+  "$PY" -m venv "$VENV"
+fi
+"$VENV/bin/python" -m pip install -q --upgrade pip
+# torch first (large); numpy < 2 because ManiSkill's motion planner (mplib) needs it.
+"$VENV/bin/python" -c "import torch" >/dev/null 2>&1 || "$VENV/bin/python" -m pip install -q torch "numpy<2"
+"$VENV/bin/python" -m pip install -q "numpy<2" maturin pytest pillow
+echo "setup: building and installing qsgf"
+"$VENV/bin/python" -m pip install -q .
+echo "setup: done. Activate with: source $VENV/bin/activate"
