@@ -394,8 +394,8 @@ fn backward_band_c<T: Real, M: MulAdd, C: Channels>(
                         continue;
                     }
                     let a = a_raw.min(alpha_max);
-                    let one_minus = T::one() - a;
-                    let t = *t_px / one_minus;
+                    let inv_one_minus = T::one() / (T::one() - a);
+                    let t = *t_px * inv_one_minus;
                     let w = a * t;
                     let mut dot = gd * s.z;
                     for ((gf, &go_c), &f_c) in g_feat.iter_mut().zip(go).zip(f) {
@@ -403,7 +403,7 @@ fn backward_band_c<T: Real, M: MulAdd, C: Channels>(
                         *gf = m.madd(w, go_c, *gf);
                     }
                     gz += w * gd;
-                    let g_alpha = t * dot - *suf / one_minus;
+                    let g_alpha = t * dot - *suf * inv_one_minus;
                     *suf += w * dot;
                     *t_px = t;
                     if a_raw <= alpha_max {
