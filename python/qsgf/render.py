@@ -145,7 +145,8 @@ def _rasterize_gsplat(means, quats, scales, opacities, features, viewmats, Ks, w
     1.3x the field of view, culls with its own radius (not the exact 1/255 ellipse), drops
     Gaussians beyond its far plane (1e10) and accumulates gradients with atomics, so results
     agree with the CPU renderer to float32 tolerance away from those edge cases and gradients
-    are not bit-reproducible.
+    are not bit-reproducible. Its kernels are float32 only. This path is not exercised by the
+    test suite, which runs on CPU machines.
     """
     try:
         import gsplat
