@@ -8,9 +8,11 @@
 //! if `T (1 - a) < 1e-4`; `C = sum a_i T_i f_i + T_final bg`, `alpha = 1 - T_final`,
 //! `depth = sum a_i T_i z_i`.
 //!
-//! The reverse pass walks the same lists back to front, rebuilding `T_i = T_{i+1} / (1 - a_i)`
-//! (well conditioned: `1 - a >= 0.01`), and writes one partial gradient per (tile, Gaussian)
-//! pair; [`crate::backward`] reduces them per Gaussian in a fixed order.
+//! The forward pass records, for every (tile, Gaussian) pair, the pixels it blended and their
+//! `exp(-sigma)`; the reverse pass walks those records back to front, rebuilding
+//! `T_i = T_{i+1} / (1 - a_i)` (well conditioned: `1 - a >= 0.01`) without evaluating any
+//! pixel again, and writes one partial gradient per pair; [`crate::backward`] reduces them
+//! per Gaussian in a fixed order.
 //!
 //! The Gaussians of each tile list are stored packed, one [`Splat`] and one feature row per
 //! (tile, Gaussian) pair in list order, so the loops stream through memory instead of
@@ -58,6 +60,21 @@ pub struct FrameView<'a, T> {
     pub height: usize,
 }
 
+/// A pixel a Gaussian blended into: its index inside the tile and `exp(-sigma)` there.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Record<T> {
+    pub e: T,
+    pub pixel: u8,
+}
+
+/// The blends of one band, grouped by pair: pair `j` of the band (in `entries` order) owns
+/// `items[offsets[j]..offsets[j + 1]]`.
+#[derive(Clone, Debug, Default)]
+pub struct BandRecords<T> {
+    pub offsets: Vec<u32>,
+    pub items: Vec<Record<T>>,
+}
+
 /// Mutable outputs of one band (tile row `ty`): rows `ty*TILE ..` of each image-sized array.
 pub struct BandOut<'a, T> {
     pub features: &'a mut [T],
@@ -65,8 +82,8 @@ pub struct BandOut<'a, T> {
     pub depth: &'a mut [T],
     /// Final transmittance per pixel, kept for the backward pass.
     pub transmittance: &'a mut [T],
-    /// Per pixel, the tile-list position of the Gaussian it stopped before (list length if none).
-    pub stop: &'a mut [u32],
+    /// Filled with this band's blends, for the backward pass.
+    pub records: &'a mut BandRecords<T>,
 }
 
 /// The columns of row `py` (within `r`) whose pixel centres can satisfy
@@ -106,7 +123,6 @@ struct Row<T> {
     ha: T,
     bdy: T,
     cdy: T,
-    dy: T,
 }
 
 #[inline(always)]
@@ -125,7 +141,6 @@ fn row<T: Real>(s: &Splat<T>, r: &Rect, tile: &Rect, py: usize) -> Option<Row<T>
         ha: half * s.conic[0],
         bdy: s.conic[1] * dy,
         cdy: half * s.conic[2] * dy * dy,
-        dy,
     })
 }
 
@@ -223,11 +238,20 @@ fn forward_band_c<T: Real, M: MulAdd, C: Channels>(frame: &FrameView<T>, ty: usi
     let mut depth = [T::zero(); TILE * TILE];
     let mut stop = [0u32; TILE * TILE];
     let mut acc = vec![T::zero(); TILE * TILE * c];
+    let band_first_pair = bins.offsets[ty * bins.tiles_x];
+    let band_pairs = bins.offsets[(ty + 1) * bins.tiles_x] - band_first_pair;
+    let records = out.records;
+    records.offsets.clear();
+    records.offsets.resize(band_pairs + 1, 0);
+    records.items.clear();
+    // A Gaussian of the QGFS scenes blends ~10 pixels per tile it touches.
+    records.items.reserve(band_pairs * 16);
     for tx in 0..bins.tiles_x {
         let tile = ty * bins.tiles_x + tx;
         let rect = bins.tile_rect(tile, frame.width, frame.height);
         let (first, end) = (bins.offsets[tile], bins.offsets[tile + 1]);
         let list_len = (end - first) as u32;
+        let pair0 = first - band_first_pair;
         trans.fill(T::one());
         depth.fill(T::zero());
         stop.fill(list_len);
@@ -235,7 +259,10 @@ fn forward_band_c<T: Real, M: MulAdd, C: Channels>(frame: &FrameView<T>, ty: usi
         let mut active = tile_pixels(&rect);
         let splats = &frame.pairs[first..end];
         let features = frame.pair_features[first * c..end * c].chunks_exact(c);
+        let mut processed = 0;
         for (k, (s, f)) in splats.iter().zip(features).enumerate() {
+            records.offsets[pair0 + k] = records.items.len() as u32;
+            processed = k + 1;
             let r = s.rect.intersect(&rect);
             for py in r.y0..r.y1 {
                 let Some(rw) = row(s, &r, &rect, py) else { continue };
@@ -245,14 +272,15 @@ fn forward_band_c<T: Real, M: MulAdd, C: Channels>(frame: &FrameView<T>, ty: usi
                     .zip(&mut stop[rw.lo..rw.hi])
                     .zip(&mut depth[rw.lo..rw.hi])
                     .zip(acc[rw.lo * c..rw.hi * c].chunks_exact_mut(c));
-                for (((t, st), d), a_px) in pixels {
+                for (p, (((t, st), d), a_px)) in (rw.lo..rw.hi).zip(pixels) {
                     let x = dx;
                     dx += T::one();
                     if *st != list_len {
                         continue;
                     }
                     let sigma = m.madd(m.madd(rw.ha, x, rw.bdy), x, rw.cdy);
-                    let a_raw = s.opacity * (-sigma).exp_blend(m);
+                    let e = (-sigma).exp_blend(m);
+                    let a_raw = s.opacity * e;
                     if a_raw < alpha_min {
                         continue;
                     }
@@ -269,11 +297,17 @@ fn forward_band_c<T: Real, M: MulAdd, C: Channels>(frame: &FrameView<T>, ty: usi
                     }
                     *d = m.madd(w, s.z, *d);
                     *t = t_next;
+                    records.items.push(Record { e, pixel: p as u8 });
                 }
             }
             if active == 0 {
                 break;
             }
+        }
+        // Pairs after an early exit blended nothing.
+        let len = records.items.len() as u32;
+        for o in &mut records.offsets[pair0 + processed..=pair0 + (end - first)] {
+            *o = len;
         }
         let w = frame.width;
         for py in rect.y0..rect.y1 {
@@ -287,7 +321,6 @@ fn forward_band_c<T: Real, M: MulAdd, C: Channels>(frame: &FrameView<T>, ty: usi
                 out.alpha[o] = T::one() - t;
                 out.depth[o] = depth[p];
                 out.transmittance[o] = t;
-                out.stop[o] = stop[p];
             }
         }
     }
@@ -299,7 +332,7 @@ pub struct BandGrad<'a, T> {
     pub alpha: &'a [T],
     pub depth: &'a [T],
     pub transmittance: &'a [T],
-    pub stop: &'a [u32],
+    pub records: &'a BandRecords<T>,
 }
 
 /// Reverse pass of band `ty`; `partials` holds `(PAIR_HEAD + C)` values for every pair of
@@ -330,21 +363,20 @@ fn backward_band_c<T: Real, M: MulAdd, C: Channels>(
     let c = ch.n();
     let stride = PAIR_HEAD + c;
     let bins = frame.bins;
-    let (alpha_min, alpha_max) = (T::of(ALPHA_MIN), T::of(ALPHA_MAX));
+    let alpha_max = T::of(ALPHA_MAX);
     let half = T::of(0.5);
     let band_first_pair = bins.offsets[ty * bins.tiles_x];
     let mut trans = [T::zero(); TILE * TILE];
     let mut suffix = [T::zero(); TILE * TILE];
-    let mut stop = [0u32; TILE * TILE];
     let mut g_out = vec![T::zero(); TILE * TILE * c];
     let mut g_depth = [T::zero(); TILE * TILE];
     let mut g_feat = vec![T::zero(); c];
+    let records = grad.records;
     let w = frame.width;
     for tx in 0..bins.tiles_x {
         let tile = ty * bins.tiles_x + tx;
         let rect = bins.tile_rect(tile, frame.width, frame.height);
-        let first = bins.offsets[tile];
-        let mut last = 0u32;
+        let (first, end) = (bins.offsets[tile], bins.offsets[tile + 1]);
         for py in rect.y0..rect.y1 {
             for px in rect.x0..rect.x1 {
                 let p = (py - rect.y0) * TILE + px - rect.x0;
@@ -358,67 +390,54 @@ fn backward_band_c<T: Real, M: MulAdd, C: Channels>(
                 }
                 trans[p] = t;
                 suffix[p] = t * s;
-                stop[p] = grad.stop[o];
-                last = last.max(stop[p]);
                 g_out[p * c..(p + 1) * c].copy_from_slice(go);
                 g_depth[p] = grad.depth[o];
             }
         }
-        for k in (0..last as usize).rev() {
-            let s = &frame.pairs[first + k];
-            let r = s.rect.intersect(&rect);
-            let f = &frame.pair_features[(first + k) * c..(first + k + 1) * c];
+        let (x_base, y_base) = (rect.x0 as f64 + 0.5, rect.y0 as f64 + 0.5);
+        for pair in (first..end).rev() {
+            let j = pair - band_first_pair;
+            let blends = &records.items[records.offsets[j] as usize..records.offsets[j + 1] as usize];
+            if blends.is_empty() {
+                continue;
+            }
+            let s = &frame.pairs[pair];
+            let f = &frame.pair_features[pair * c..(pair + 1) * c];
             let (mut gu, mut gv, mut ga, mut gb, mut gc, mut gop, mut gz) =
                 (T::zero(), T::zero(), T::zero(), T::zero(), T::zero(), T::zero(), T::zero());
             g_feat.fill(T::zero());
-            for py in r.y0..r.y1 {
-                let Some(rw) = row(s, &r, &rect, py) else { continue };
-                let dy = rw.dy;
-                let mut dx = rw.dx;
-                let pixels = trans[rw.lo..rw.hi]
-                    .iter_mut()
-                    .zip(&mut suffix[rw.lo..rw.hi])
-                    .zip(&stop[rw.lo..rw.hi])
-                    .zip(&g_depth[rw.lo..rw.hi])
-                    .zip(g_out[rw.lo * c..rw.hi * c].chunks_exact(c));
-                for ((((t_px, suf), &st), &gd), go) in pixels {
-                    let x = dx;
-                    dx += T::one();
-                    if k as u32 >= st {
-                        continue;
-                    }
-                    let sigma = m.madd(m.madd(rw.ha, x, rw.bdy), x, rw.cdy);
-                    let e = (-sigma).exp_blend(m);
-                    let a_raw = s.opacity * e;
-                    if a_raw < alpha_min {
-                        continue;
-                    }
-                    let a = a_raw.min(alpha_max);
-                    let inv_one_minus = T::one() / (T::one() - a);
-                    let t = *t_px * inv_one_minus;
-                    let w = a * t;
-                    let mut dot = gd * s.z;
-                    for ((gf, &go_c), &f_c) in g_feat.iter_mut().zip(go).zip(f) {
-                        dot = m.madd(go_c, f_c, dot);
-                        *gf = m.madd(w, go_c, *gf);
-                    }
-                    gz += w * gd;
-                    let g_alpha = t * dot - *suf * inv_one_minus;
-                    *suf += w * dot;
-                    *t_px = t;
-                    if a_raw <= alpha_max {
-                        gop += g_alpha * e;
-                        let g_sigma = -g_alpha * a_raw;
-                        ga += g_sigma * half * x * x;
-                        gc += g_sigma * half * dy * dy;
-                        gb += g_sigma * x * dy;
-                        // d sigma / d u = -(A dx + B dy), d sigma / d v = -(B dx + C dy).
-                        gu -= g_sigma * (s.conic[0] * x + s.conic[1] * dy);
-                        gv -= g_sigma * (s.conic[1] * x + s.conic[2] * dy);
-                    }
+            for rec in blends {
+                let p = rec.pixel as usize;
+                let x = T::of(x_base + (p % TILE) as f64) - s.u;
+                let dy = T::of(y_base + (p / TILE) as f64) - s.v;
+                let e = rec.e;
+                let a_raw = s.opacity * e;
+                let a = a_raw.min(alpha_max);
+                let inv_one_minus = T::one() / (T::one() - a);
+                let t = trans[p] * inv_one_minus;
+                let w = a * t;
+                let gop_pix = &g_out[p * c..(p + 1) * c];
+                let mut dot = g_depth[p] * s.z;
+                for ((gf, &go_c), &f_c) in g_feat.iter_mut().zip(gop_pix).zip(f) {
+                    dot = m.madd(go_c, f_c, dot);
+                    *gf = m.madd(w, go_c, *gf);
+                }
+                gz = m.madd(w, g_depth[p], gz);
+                let g_alpha = t * dot - suffix[p] * inv_one_minus;
+                suffix[p] = m.madd(w, dot, suffix[p]);
+                trans[p] = t;
+                if a_raw <= alpha_max {
+                    gop = m.madd(g_alpha, e, gop);
+                    let g_sigma = -g_alpha * a_raw;
+                    ga += g_sigma * half * x * x;
+                    gc += g_sigma * half * dy * dy;
+                    gb += g_sigma * x * dy;
+                    // d sigma / d u = -(A dx + B dy), d sigma / d v = -(B dx + C dy).
+                    gu -= g_sigma * m.madd(s.conic[0], x, s.conic[1] * dy);
+                    gv -= g_sigma * m.madd(s.conic[1], x, s.conic[2] * dy);
                 }
             }
-            let at = (first + k - band_first_pair) * stride;
+            let at = (pair - band_first_pair) * stride;
             let dst = &mut partials[at..at + stride];
             dst[..PAIR_HEAD].copy_from_slice(&[gu, gv, ga, gb, gc, gop, gz]);
             dst[PAIR_HEAD..].copy_from_slice(&g_feat);

@@ -23,7 +23,7 @@ pub use project::{ProjectionGrad, ALPHA_MIN};
 pub use real::Real;
 pub use tiles::TILE;
 
-use blend::{BandGrad, BandOut, FrameView, PAIR_HEAD};
+use blend::{BandGrad, BandOut, BandRecords, FrameView, PAIR_HEAD};
 use glam::{DVec3, DVec4};
 use rayon::prelude::*;
 use tiles::TileBins;
@@ -105,7 +105,8 @@ pub struct FrameState<T> {
     pub pairs: Vec<Splat<T>>,
     pub pair_features: Vec<T>,
     pub transmittance: Vec<T>,
-    pub stop: Vec<u32>,
+    /// One record list per band (tile row).
+    pub records: Vec<BandRecords<T>>,
 }
 
 /// What the backward pass needs from the forward pass.
@@ -165,7 +166,8 @@ fn project_frame<T: Real>(gs: &Gaussians<T>, b: usize, cam: &Camera, s: &Setting
         dst.copy_from_slice(&features[g as usize * c..(g as usize + 1) * c]);
     });
     let hw = s.width * s.height;
-    FrameState { bins, pairs, pair_features, transmittance: vec![T::one(); hw], stop: vec![0; hw] }
+    let records = (0..bins.tiles_y).map(|_| BandRecords::default()).collect();
+    FrameState { bins, pairs, pair_features, transmittance: vec![T::one(); hw], records }
 }
 
 fn frame_view<'a, T: Real>(st: &'a FrameState<T>, channels: usize, s: &'a Settings<T>) -> FrameView<'a, T> {
@@ -202,16 +204,16 @@ pub fn forward<T: Real>(gs: &Gaussians<T>, cameras: &[Camera], s: &Settings<T>) 
         .zip(out.depth.par_chunks_mut(h * w))
         .zip(frames.par_iter_mut())
         .for_each(|(((feat, alpha), depth), st)| {
-            let FrameState { bins, pairs, pair_features, transmittance, stop } = st;
+            let FrameState { bins, pairs, pair_features, transmittance, records } = st;
             let view = FrameView { bins, pairs, pair_features, channels: c, background: &s.background, width: w, height: h };
             feat.par_chunks_mut(band * c)
                 .zip(alpha.par_chunks_mut(band))
                 .zip(depth.par_chunks_mut(band))
                 .zip(transmittance.par_chunks_mut(band))
-                .zip(stop.par_chunks_mut(band))
+                .zip(records.par_iter_mut())
                 .enumerate()
-                .for_each(|(ty, ((((features, alpha), depth), transmittance), stop))| {
-                    blend::forward_band(&view, ty, BandOut { features, alpha, depth, transmittance, stop });
+                .for_each(|(ty, ((((features, alpha), depth), transmittance), records))| {
+                    blend::forward_band(&view, ty, BandOut { features, alpha, depth, transmittance, records });
                 });
         });
     (out, ForwardState { frames })
@@ -261,8 +263,8 @@ pub fn backward<T: Real>(
                     features: &grad.features[off * c..][frows],
                     alpha: &grad.alpha[off..][rows.clone()],
                     depth: &grad.depth[off..][rows.clone()],
-                    transmittance: &st.transmittance[rows.clone()],
-                    stop: &st.stop[rows],
+                    transmittance: &st.transmittance[rows],
+                    records: &st.records[ty],
                 };
                 blend::backward_band(&view, ty, g, chunk);
             });
