@@ -1,9 +1,9 @@
 //! Tile binning: which Gaussians can touch which 16x16 tile, in front-to-back order.
 //!
-//! Gaussians are sorted once per image by (camera-space depth, index) and then appended to
-//! every tile their opacity-aware bounding box overlaps, so each tile's list comes out
-//! depth-sorted. The same pass records, for every Gaussian, the positions of its entries
-//! (tile-major), which the backward pass uses to reduce per-tile gradients in a fixed order.
+//! Every Gaussian is appended to each tile its opacity-aware bounding box overlaps, then each
+//! tile's list is sorted by (camera-space depth, index), tiles in parallel. A last pass
+//! records, for every Gaussian, the positions of its entries in ascending tile order, which
+//! the backward pass uses to reduce per-tile gradients in a fixed order.
 
 use crate::project::Projection;
 use rayon::prelude::*;
@@ -36,15 +36,20 @@ impl Rect {
 
 /// The pixels whose centres lie inside the projection's bounding box, clipped to the image.
 pub fn pixel_rect(p: &Projection, width: usize, height: usize) -> Rect {
-    // Pixel i has centre i + 0.5: keep i with |i + 0.5 - u| <= r.
+    // Pixel i has centre i + 0.5: keep i with |i + 0.5 - u| <= r, i.e. i in [lo, hi].
+    // Casts of non-negative floats truncate (floor) and saturate; no libm calls.
     let span = |centre: f64, r: f64, n: usize| -> (usize, usize) {
-        let lo = (centre - r - 0.5).ceil().max(0.0);
-        let hi = (centre + r - 0.5).floor() + 1.0;
-        let hi = hi.min(n as f64);
-        if hi <= lo {
+        let (lo, hi) = (centre - r - 0.5, centre + r - 0.5);
+        if !(hi >= 0.0) || !(lo < n as f64) {
+            return (0, 0);
+        }
+        let lo = lo.max(0.0);
+        let first = lo as usize + usize::from((lo as usize as f64) < lo);
+        let end = (hi as usize + 1).min(n);
+        if end <= first {
             (0, 0)
         } else {
-            (lo as usize, hi as usize)
+            (first, end)
         }
     };
     let (x0, x1) = span(p.u, p.radius[0], width);
@@ -81,34 +86,6 @@ impl TileBins {
     }
 }
 
-/// Sorts `(depth bits, index)` pairs, given in ascending index order, by depth and then
-/// index. Depths are positive (>= near), so their IEEE bit patterns order like the numbers;
-/// a stable LSD radix sort over the bytes keeps equal depths in index order.
-fn sort_by_depth(mut items: Vec<(u64, u32)>) -> Vec<u32> {
-    let mut scratch = vec![(0u64, 0u32); items.len()];
-    for byte in 0..8 {
-        let shift = 8 * byte;
-        let mut count = [0usize; 256];
-        for &(k, _) in &items {
-            count[((k >> shift) & 0xff) as usize] += 1;
-        }
-        if count.iter().any(|&c| c == items.len()) {
-            continue; // every key has the same byte here
-        }
-        let mut start = [0usize; 256];
-        for d in 1..256 {
-            start[d] = start[d - 1] + count[d - 1];
-        }
-        for &item in &items {
-            let d = ((item.0 >> shift) & 0xff) as usize;
-            scratch[start[d]] = item;
-            start[d] += 1;
-        }
-        std::mem::swap(&mut items, &mut scratch);
-    }
-    items.into_iter().map(|(_, g)| g).collect()
-}
-
 /// Bins the Gaussians of one image. `projections[g]` is `None` for Gaussians that cannot
 /// contribute.
 pub fn bin(projections: &[Option<Projection>], width: usize, height: usize) -> TileBins {
@@ -124,57 +101,59 @@ pub fn bin(projections: &[Option<Projection>], width: usize, height: usize) -> T
         .collect();
     let tile_span = |r: &Rect| (r.x0 / TILE, (r.x1 - 1) / TILE + 1, r.y0 / TILE, (r.y1 - 1) / TILE + 1);
 
-    let keyed: Vec<(u64, u32)> = projections
-        .iter()
-        .zip(&rects)
-        .enumerate()
-        .filter_map(|(g, (p, r))| match p {
-            Some(p) if !r.is_empty() => Some((p.z.to_bits(), g as u32)),
-            _ => None,
-        })
-        .collect();
-    let order = sort_by_depth(keyed);
-
-    let mut counts = vec![0usize; n_tiles + 1];
-    for &g in &order {
-        let (tx0, tx1, ty0, ty1) = tile_span(&rects[g as usize]);
-        for ty in ty0..ty1 {
-            for tx in tx0..tx1 {
-                counts[ty * tiles_x + tx + 1] += 1;
-            }
-        }
-    }
-    for t in 0..n_tiles {
-        counts[t + 1] += counts[t];
-    }
-    let offsets = counts;
-    let n_pairs = offsets[n_tiles];
-
-    let mut fill = offsets.clone();
-    let mut entries = vec![0u32; n_pairs];
+    // Count and fill in index order (streaming through `rects`), then sort every tile's list
+    // by (depth, index) in parallel: small sorts that stay in cache.
+    let mut offsets = vec![0usize; n_tiles + 1];
     let mut slot_offsets = vec![0usize; projections.len() + 1];
     for (g, r) in rects.iter().enumerate() {
-        let n = if r.is_empty() {
-            0
-        } else {
+        let mut n = 0;
+        if !r.is_empty() {
             let (tx0, tx1, ty0, ty1) = tile_span(r);
-            (tx1 - tx0) * (ty1 - ty0)
-        };
+            for ty in ty0..ty1 {
+                for c in &mut offsets[ty * tiles_x + tx0 + 1..ty * tiles_x + tx1 + 1] {
+                    *c += 1;
+                }
+            }
+            n = (tx1 - tx0) * (ty1 - ty0);
+        }
         slot_offsets[g + 1] = slot_offsets[g] + n;
     }
-    let mut slots = vec![0u32; n_pairs];
-    for &g in &order {
-        let (tx0, tx1, ty0, ty1) = tile_span(&rects[g as usize]);
-        let mut s = slot_offsets[g as usize];
+    for t in 0..n_tiles {
+        offsets[t + 1] += offsets[t];
+    }
+    let n_pairs = offsets[n_tiles];
+    // Depths are positive (>= near), so their IEEE bit patterns order like the numbers.
+    let mut keyed = vec![(0u64, 0u32); n_pairs];
+    let mut fill = offsets.clone();
+    for (g, r) in rects.iter().enumerate() {
+        if r.is_empty() {
+            continue;
+        }
+        let z = projections[g].as_ref().expect("a non-empty rect comes from a projection").z.to_bits();
+        let (tx0, tx1, ty0, ty1) = tile_span(r);
         for ty in ty0..ty1 {
-            for tx in tx0..tx1 {
-                let t = ty * tiles_x + tx;
-                entries[fill[t]] = g;
-                slots[s] = fill[t] as u32;
+            for t in ty * tiles_x + tx0..ty * tiles_x + tx1 {
+                keyed[fill[t]] = (z, g as u32);
                 fill[t] += 1;
-                s += 1;
             }
         }
+    }
+    let mut tile_lists = Vec::with_capacity(n_tiles);
+    let mut rest = keyed.as_mut_slice();
+    for t in 0..n_tiles {
+        let (head, tail) = rest.split_at_mut(offsets[t + 1] - offsets[t]);
+        tile_lists.push(head);
+        rest = tail;
+    }
+    // (depth, index) is a total order, so the unstable sort is deterministic.
+    tile_lists.into_par_iter().for_each(|list| list.sort_unstable());
+    let entries: Vec<u32> = keyed.iter().map(|&(_, g)| g).collect();
+    // Gaussian-major positions of every pair, in ascending tile order.
+    let mut slots = vec![0u32; n_pairs];
+    let mut next = slot_offsets.clone();
+    for (pos, &g) in entries.iter().enumerate() {
+        slots[next[g as usize]] = pos as u32;
+        next[g as usize] += 1;
     }
     TileBins { tiles_x, tiles_y, offsets, entries, rects, slot_offsets, slots }
 }
@@ -185,15 +164,6 @@ mod tests {
 
     fn splat(u: f64, v: f64, r: f64, z: f64) -> Option<Projection> {
         Some(Projection { u, v, conic: [1.0, 0.0, 1.0], z, radius: [r, r], sigma_max: 1.0 })
-    }
-
-    #[test]
-    fn radix_sort_orders_by_depth_then_index() {
-        let depths = [3.5, 0.25, 3.5, 1e-2, 7.0, 0.25, 1e6, 3.5000001];
-        let items: Vec<(u64, u32)> = depths.iter().enumerate().map(|(i, z)| (f64::to_bits(*z), i as u32)).collect();
-        let mut expected: Vec<u32> = (0..depths.len() as u32).collect();
-        expected.sort_by(|&a, &b| depths[a as usize].total_cmp(&depths[b as usize]).then(a.cmp(&b)));
-        assert_eq!(sort_by_depth(items), expected);
     }
 
     #[test]
