@@ -12,6 +12,10 @@ PY="${PYTHON:-python3}"
 
 need_apt=()
 command -v cc >/dev/null 2>&1 || need_apt+=(build-essential)
+# MuJoCo renders headless through EGL with Mesa's software rasterizer.
+libs=$(ldconfig -p 2>/dev/null || /sbin/ldconfig -p 2>/dev/null || true)
+grep -q libEGL_mesa.so <<<"$libs" || need_apt+=(libegl1 libegl-mesa0 libgbm1)
+grep -q libGLX_mesa.so <<<"$libs" || need_apt+=(libgl1-mesa-dri libglx-mesa0)
 "$PY" -c "import venv, ensurepip" >/dev/null 2>&1 || need_apt+=(python3-venv)
 if [ ${#need_apt[@]} -gt 0 ]; then
   if [ "$(id -u)" = 0 ]; then
@@ -34,6 +38,6 @@ fi
 # torch first (large); numpy < 2 because ManiSkill's motion planner (mplib) needs it.
 "$VENV/bin/python" -c "import torch" >/dev/null 2>&1 || "$VENV/bin/python" -m pip install -q torch "numpy<2"
 "$VENV/bin/python" -m pip install -q "numpy<2" maturin pytest pillow
-echo "setup: building and installing qsgf"
-"$VENV/bin/python" -m pip install -q .
+echo "setup: building and installing qsgf (with the robosuite simulator)"
+"$VENV/bin/python" -m pip install -q ".[robosuite]" "numpy<2"
 echo "setup: done. Activate with: source $VENV/bin/activate"

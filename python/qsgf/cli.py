@@ -27,6 +27,47 @@ def _demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _collect(args: argparse.Namespace) -> int:
+    from qsgf.data.collect import CollectConfig, collect
+
+    cfg = CollectConfig(
+        env=args.env,
+        out=Path(args.out),
+        episodes=args.episodes,
+        steps=args.steps,
+        cameras=tuple(args.cameras.split(",")) if args.cameras else None,
+        width=args.size,
+        height=args.size,
+        policy=args.policy,
+        seed=args.seed,
+        overwrite=args.overwrite,
+    )
+    try:
+        r = collect(cfg, progress=not args.quiet)
+    except (ValueError, FileExistsError, PermissionError, RuntimeError) as err:
+        print(f"qsgf collect: {err}", file=sys.stderr)
+        return 2
+    print(
+        f"qsgf collect: wrote {r['path']}: {r['episodes']} episodes ({r['resumed']} kept from an interrupted run, "
+        f"{r['new_episodes']} new, {r['successes_new']} of them successful) in {r['seconds']:.0f} s"
+    )
+    return 0
+
+
+def _dataset_info(args: argparse.Namespace) -> int:
+    from qsgf.data.dataset import DatasetError
+    from qsgf.data.sheets import contact_sheet, describe
+
+    try:
+        print(describe(args.file))
+        png = contact_sheet(args.file, args.png or Path(args.file).with_suffix(".png"))
+    except DatasetError as err:
+        print(f"qsgf dataset info: {err}", file=sys.stderr)
+        return 2
+    print(f"  contact sheet (RGB | depth | segmentation, frames x views): {png}")
+    return 0
+
+
 def _info(args: argparse.Namespace) -> int:
     import qsgf
 
@@ -46,6 +87,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=0, help="rasterizer threads (default: all cores)")
     p.set_defaults(run=_demo)
+
+    p = sub.add_parser("collect", help="roll a policy in a simulator and write a multi-view RGBD dataset (resumable)")
+    p.add_argument("--env", default="robosuite:Lift", help="simulator:Task, e.g. robosuite:Lift (default)")
+    p.add_argument("--out", required=True, help="output HDF5 file")
+    p.add_argument("--episodes", type=int, default=2)
+    p.add_argument("--steps", type=int, default=50, help="steps per episode (default: 50)")
+    p.add_argument("--cameras", default="", help="comma-separated camera names (default: the adapter's two global views)")
+    p.add_argument("--size", type=int, default=128, help="image width and height (default: 128)")
+    p.add_argument("--policy", default="random", choices=["random"])
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--overwrite", action="store_true", help="replace an existing output file")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(run=_collect)
+
+    p = sub.add_parser("dataset", help="inspect datasets")
+    dsub = p.add_subparsers(dest="dataset_command", required=True)
+    q = dsub.add_parser("info", help="print what a dataset holds and write a PNG contact sheet")
+    q.add_argument("file")
+    q.add_argument("--png", default=None, help="contact sheet path (default: FILE with .png)")
+    q.set_defaults(run=_dataset_info)
 
     p = sub.add_parser("info", help="print the version and the rasterizer's thread count")
     p.set_defaults(run=_info)

@@ -50,3 +50,27 @@ def ring_cameras(
         eye = (target[0] + radius * math.cos(angle), target[1] + radius * math.sin(angle), target[2] + height)
         views.append(look_at(eye, target, dtype=dtype))
     return torch.stack(views)
+
+
+def unproject_depth(depth: torch.Tensor, K: torch.Tensor, cam2world: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """World points of every pixel centre (paper eq. "unprojection depth": x = P K^-1 (u, v, D)).
+
+    Args:
+        depth: (..., H, W) metric depth along the optical axis; 0, negative, inf or nan = no surface.
+        K: (..., 3, 3) intrinsics; cam2world: (..., 4, 4) camera->world, OpenCV axes.
+
+    Returns:
+        points (..., H, W, 3) in world coordinates (zeros where invalid) and valid (..., H, W).
+    """
+    H, W = depth.shape[-2:]
+    dtype = depth.dtype if depth.is_floating_point() else torch.float32
+    depth = depth.to(dtype)
+    ys, xs = torch.meshgrid(torch.arange(H, dtype=dtype) + 0.5, torch.arange(W, dtype=dtype) + 0.5, indexing="ij")
+    K = K.to(dtype)[..., None, None, :, :]
+    fx, fy, cx, cy = K[..., 0, 0], K[..., 1, 1], K[..., 0, 2], K[..., 1, 2]
+    valid = torch.isfinite(depth) & (depth > 0)
+    d = torch.where(valid, depth, torch.zeros_like(depth))
+    cam = torch.stack([(xs - cx) / fx * d, (ys - cy) / fy * d, d], dim=-1)
+    c2w = cam2world.to(dtype)[..., None, None, :, :]
+    world = (c2w[..., :3, :3] @ cam[..., None])[..., 0] + c2w[..., :3, 3]
+    return torch.where(valid[..., None], world, torch.zeros_like(world)), valid

@@ -1,0 +1,190 @@
+"""One dataset = one HDF5 file, written so that nothing finished is ever lost.
+
+While collecting, every finished episode is saved as its own file in `<out>.partial/`
+(written under a temporary name, then renamed), next to a `meta.json`; an interrupted run
+is resumed by pointing the same command at the same output. When all episodes are there
+they are assembled into `<out>` under a temporary name and renamed, and the partial folder
+is removed. A reader therefore sees either no file or a complete one.
+
+Layout of the HDF5 file (format "qsgf-multiview-1"):
+  /            attrs: format, env_id, seed, cameras (JSON), segmentation_table (JSON:
+               id -> [object, part]), versions (JSON), width, height, extra meta
+  /episodes/ep_000000/
+      rgb (T+1, V, H, W, 3) uint8       depth (T+1, V, H, W) float32 metres
+      K (T+1, V, 3, 3) float64          cam2world (T+1, V, 4, 4) float64, OpenCV axes
+      segmentation (T+1, V, H, W) int32 proprio (T+1, P) float32
+      actions (T, A) float32  rewards (T,) float32  terminated, truncated, success (T,) bool
+      optional: states (T+1, S) float64 (simulator states, to re-render), object (T+1, O)
+Observations include the one after the last action, so an episode of T steps has T + 1.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+FORMAT = "qsgf-multiview-1"
+OBSERVATION_KEYS = ("rgb", "depth", "K", "cam2world", "segmentation", "proprio")
+STEP_KEYS = ("actions", "rewards", "terminated", "truncated", "success")
+
+
+class DatasetError(RuntimeError):
+    """A dataset file is missing, incomplete or not ours; the message says what to do."""
+
+
+def _atomic_write(path: Path, write) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
+    os.close(fd)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def _check_episode(arrays: dict[str, np.ndarray]) -> None:
+    missing = [k for k in OBSERVATION_KEYS + STEP_KEYS if k not in arrays]
+    if missing:
+        raise ValueError(f"episode is missing {missing}")
+    n_obs, n_steps = len(arrays["rgb"]), len(arrays["actions"])
+    if n_obs != n_steps + 1:
+        raise ValueError(f"an episode of {n_steps} steps needs {n_steps + 1} observations, got {n_obs}")
+    for k in OBSERVATION_KEYS:
+        if len(arrays[k]) != n_obs:
+            raise ValueError(f"{k} has {len(arrays[k])} entries, expected {n_obs}")
+    for k in STEP_KEYS:
+        if len(arrays[k]) != n_steps:
+            raise ValueError(f"{k} has {len(arrays[k])} entries, expected {n_steps}")
+
+
+class DatasetWriter:
+    """Collects episodes for `path`, resumably; see the module docstring."""
+
+    def __init__(self, path: str | os.PathLike, meta: dict[str, Any], overwrite: bool = False):
+        self.path = Path(path)
+        self.partial = self.path.with_name(self.path.name + ".partial")
+        if self.path.exists() and not overwrite:
+            raise FileExistsError(f"{self.path} already exists; choose another output or pass --overwrite")
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            probe = tempfile.NamedTemporaryFile(dir=self.path.parent, prefix=".qsgf-write-test-")
+            probe.close()
+        except OSError as err:
+            raise PermissionError(f"cannot write to {self.path.parent}: {err}") from err
+        self.meta = json.loads(json.dumps(meta))  # what will be stored, normalised through JSON
+        meta_file = self.partial / "meta.json"
+        if meta_file.exists():
+            previous = json.loads(meta_file.read_text())
+            if previous != self.meta:
+                changed = sorted(k for k in set(previous) | set(self.meta) if previous.get(k) != self.meta.get(k))
+                raise ValueError(
+                    f"{self.partial} holds an interrupted collection with different settings ({', '.join(changed)}); "
+                    f"resume with the same settings, or delete {self.partial} to start over"
+                )
+        else:
+            self.partial.mkdir(parents=True, exist_ok=True)
+            _atomic_write(meta_file, lambda tmp: Path(tmp).write_text(json.dumps(self.meta, indent=1)))
+
+    def _episode_file(self, index: int) -> Path:
+        return self.partial / f"ep_{index:06d}.npz"
+
+    def completed(self) -> list[int]:
+        """Indices of the episodes already saved (by this or an interrupted earlier run)."""
+        return sorted(int(p.stem[3:]) for p in self.partial.glob("ep_*.npz"))
+
+    def write_episode(self, index: int, arrays: dict[str, np.ndarray]) -> None:
+        _check_episode(arrays)
+
+        def write(tmp):
+            with open(tmp, "wb") as f:
+                np.savez(f, **arrays)
+
+        _atomic_write(self._episode_file(index), write)
+
+    def finalize(self, expected: int) -> Path:
+        """Assembles the saved episodes 0..expected-1 into the HDF5 file and removes the partial folder."""
+        import h5py
+
+        done = self.completed()
+        if done != list(range(expected)):
+            raise DatasetError(f"cannot finalize {self.path}: have episodes {done}, expected 0..{expected - 1}")
+
+        def write(tmp):
+            with h5py.File(tmp, "w") as f:
+                f.attrs["format"] = FORMAT
+                for k, v in self.meta.items():
+                    f.attrs[k] = v if isinstance(v, (int, float, str)) else json.dumps(v)
+                group = f.create_group("episodes")
+                for i in done:
+                    with np.load(self._episode_file(i)) as ep:
+                        g = group.create_group(f"ep_{i:06d}")
+                        for k in ep.files:
+                            a = ep[k]
+                            big = a.ndim >= 3 and a.nbytes > 1 << 16
+                            g.create_dataset(k, data=a, compression="lzf" if big else None, chunks=True if big else None)
+
+        _atomic_write(self.path, write)
+        shutil.rmtree(self.partial)
+        return self.path
+
+
+class MultiViewDataset:
+    """Read access to a finished dataset file."""
+
+    def __init__(self, path: str | os.PathLike):
+        import h5py
+
+        self.path = Path(path)
+        if not self.path.exists():
+            partial = self.path.with_name(self.path.name + ".partial")
+            hint = f" ({partial} holds an interrupted collection: re-run the same collect command to finish it)" if partial.exists() else ""
+            raise DatasetError(f"no dataset at {self.path}{hint}")
+        try:
+            self._file = h5py.File(self.path, "r")
+        except OSError as err:
+            raise DatasetError(f"{self.path} is not a readable HDF5 file (truncated or corrupted?): {err}") from err
+        fmt = self._file.attrs.get("format")
+        if fmt != FORMAT or "episodes" not in self._file:
+            self._file.close()
+            raise DatasetError(f"{self.path} is not a {FORMAT} dataset (format attribute: {fmt!r})")
+        self.episode_names = sorted(self._file["episodes"].keys())
+
+    @property
+    def attrs(self) -> dict[str, Any]:
+        out = {}
+        for k, v in self._file.attrs.items():
+            if isinstance(v, str) and v[:1] in "[{":
+                v = json.loads(v)
+            out[k] = v
+        return out
+
+    @property
+    def segmentation_table(self) -> dict[int, tuple[str, str]]:
+        return {int(k): tuple(v) for k, v in self.attrs["segmentation_table"].items()}
+
+    def __len__(self) -> int:
+        return len(self.episode_names)
+
+    def episode(self, index: int) -> dict[str, np.ndarray]:
+        """All arrays of one episode, loaded."""
+        g = self._file["episodes"][self.episode_names[index]]
+        return {k: g[k][()] for k in g.keys()}
+
+    def steps(self) -> int:
+        return sum(len(self._file["episodes"][n]["actions"]) for n in self.episode_names)
+
+    def close(self) -> None:
+        self._file.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()

@@ -1,0 +1,80 @@
+"""The multi-view observation type and the adapter interface shared by all simulators.
+
+Conventions (shared/DESIGN.md): images uint8 (H, W, 3) top row first; depth float32 metres
+along the optical axis, 0 where there is no surface; K (3, 3) in pixels; cam2world (4, 4)
+in OpenCV axes (x right, y down, z forward); segmentation int32 ids, 0 = background, with a
+table id -> (object, part) names.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+# Segmentation table: id -> (object name, part name). Id 0 is always ("background", "background").
+SegmentationTable = dict[int, tuple[str, str]]
+
+
+@dataclass
+class MultiViewObservation:
+    """One time step seen by V cameras."""
+
+    rgb: np.ndarray  # (V, H, W, 3) uint8
+    depth: np.ndarray  # (V, H, W) float32 metres
+    K: np.ndarray  # (V, 3, 3) float64
+    cam2world: np.ndarray  # (V, 4, 4) float64
+    segmentation: np.ndarray  # (V, H, W) int32
+    proprio: np.ndarray  # (P,) float32
+    extras: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self):
+        v, h, w = self.depth.shape
+        expected = {"rgb": (v, h, w, 3), "K": (v, 3, 3), "cam2world": (v, 4, 4), "segmentation": (v, h, w)}
+        for name, shape in expected.items():
+            if getattr(self, name).shape != shape:
+                raise ValueError(f"MultiViewObservation.{name} has shape {getattr(self, name).shape}, expected {shape}")
+
+
+class EnvAdapter(Protocol):
+    """What collection and RL code needs from a simulator."""
+
+    env_id: str
+    camera_names: list[str]
+    action_dim: int
+    segmentation_table: SegmentationTable
+
+    def reset(self, seed: int | None = None) -> MultiViewObservation: ...
+
+    def step(self, action: np.ndarray) -> tuple[MultiViewObservation, float, bool, bool, dict[str, Any]]:
+        """Returns (observation, reward, terminated, truncated, info); info["success"] is a bool."""
+
+    def sample_action(self, rng: np.random.Generator) -> np.ndarray: ...
+
+    def versions(self) -> dict[str, str]: ...
+
+    def close(self) -> None: ...
+
+
+_SIMULATORS = {
+    "robosuite": ("qsgf.envs.robosuite_adapter", "RobosuiteAdapter"),
+}
+
+
+def known_envs() -> dict[str, list[str]]:
+    """Task names per simulator that `make_env` accepts."""
+    from qsgf.envs.robosuite_adapter import TASKS as robosuite_tasks
+
+    return {"robosuite": sorted(robosuite_tasks)}
+
+
+def make_env(env_id: str, **kwargs) -> EnvAdapter:
+    """Creates an adapter from an id "simulator:Task", e.g. "robosuite:Lift"."""
+    simulator, _, task = env_id.partition(":")
+    if simulator not in _SIMULATORS or not task:
+        raise ValueError(f"unknown env id {env_id!r}: use 'simulator:Task' with simulator one of {sorted(_SIMULATORS)}")
+    module, cls = _SIMULATORS[simulator]
+    import importlib
+
+    return getattr(importlib.import_module(module), cls)(task, **kwargs)

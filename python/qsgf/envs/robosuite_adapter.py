@@ -1,0 +1,203 @@
+"""robosuite (MuJoCo) tasks as multi-view RGBD observations: Lift, Can, Square, Transport.
+
+The cameras are rendered here with `mujoco.Renderer` (RGB, metric depth and geom
+segmentation from one renderer) rather than through robosuite's camera observations: with
+MuJoCo 3.x, robosuite 1.5.2's `get_real_depth_map` misreads the depth buffer by ~0.5 % (the
+table top at 0.8 m unprojects to 0.805 m from the front view), while mujoco.Renderer's depth
+puts it at 0.8000 m from every camera. Images come top row first; `get_camera_extrinsic_matrix`
+gives camera->world in OpenCV axes; segmentation stores geom id + 1, so 0 is background. The
+table names each id's object (the robosuite model instance owning the geom - Panda0,
+PandaGripper0_right, cube, ... - or, for arena geoms, the top-level body) and part (the
+MuJoCo body of the geom: an arm link, a finger, the nut's handle). Sites are not rendered.
+
+Kept fast and flat in memory, as measured on CPU (shared/FIELD-NOTES.md): hard_reset=False
+(a hard reset grows memory ~330 MB each time), no multisampling and no reflections on the
+sensor cameras. MuJoCo renders with MUJOCO_GL=egl unless the caller chose another backend.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import numpy as np
+
+from qsgf.envs.base import MultiViewObservation, SegmentationTable
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+# Task -> robots; the paper's names as aliases.
+TASKS: dict[str, Any] = {
+    "Lift": "Panda",
+    "PickPlaceCan": "Panda",
+    "NutAssemblySquare": "Panda",
+    "TwoArmTransport": ["Panda", "Panda"],
+}
+ALIASES = {"Can": "PickPlaceCan", "Square": "NutAssemblySquare", "Transport": "TwoArmTransport"}
+DEFAULT_CAMERAS = ["agentview", "frontview"]
+MUJOCO_RANGE = ((3, 3), (3, 10))  # robosuite 1.5.2 loads models with 3.3 <= mujoco < 3.10
+
+
+def _import_robosuite():
+    try:
+        import mujoco
+    except ImportError as err:
+        raise RuntimeError("robosuite tasks need MuJoCo: pip install 'mujoco>=3.3,<3.10' robosuite==1.5.2") from err
+    version = tuple(int(x) for x in mujoco.__version__.split(".")[:2])
+    if not (MUJOCO_RANGE[0] <= version < MUJOCO_RANGE[1]):
+        raise RuntimeError(
+            f"mujoco {mujoco.__version__} is installed, but robosuite 1.5.2 needs 3.3 <= mujoco < 3.10 "
+            "(newer versions fail in its model loading): pip install 'mujoco>=3.3,<3.10'"
+        )
+    try:
+        import robosuite
+        from robosuite.utils import camera_utils
+    except ImportError as err:
+        raise RuntimeError("robosuite is not installed: pip install robosuite==1.5.2") from err
+    return robosuite, camera_utils
+
+
+class RobosuiteAdapter:
+    """One robosuite environment with V cameras, RGB + depth + element segmentation."""
+
+    def __init__(
+        self,
+        task: str,
+        cameras: list[str] | None = None,
+        width: int = 128,
+        height: int = 128,
+        horizon: int = 500,
+        control_freq: int = 20,
+    ):
+        task = ALIASES.get(task, task)
+        if task not in TASKS:
+            raise ValueError(f"unknown robosuite task {task!r}; known: {sorted(TASKS)} (aliases {sorted(ALIASES)})")
+        if width < 8 or height < 8:
+            raise ValueError(f"camera images must be at least 8x8, got {width}x{height}")
+        suite, self._cu = _import_robosuite()
+        self.env_id = f"robosuite:{task}"
+        self.camera_names = list(cameras or DEFAULT_CAMERAS)
+        self.width, self.height = width, height
+        try:
+            self._env = suite.make(
+                task,
+                robots=TASKS[task],
+                has_renderer=False,
+                has_offscreen_renderer=False,
+                use_camera_obs=False,
+                use_object_obs=True,
+                hard_reset=False,
+                horizon=horizon,
+                control_freq=control_freq,
+                ignore_done=False,
+            )
+        except ValueError as err:
+            raise ValueError(f"{self.env_id}: {err}") from err
+        sim = self._env.sim
+        model = sim.model._model
+        known = [model.camera(i).name for i in range(model.ncam)]
+        unknown = [c for c in self.camera_names if c not in known]
+        if unknown:
+            raise ValueError(f"{self.env_id} has no camera {unknown}; its cameras: {known}")
+        model.vis.quality.offsamples = 0
+        model.mat_reflectance[:] = 0
+        model.vis.global_.offwidth = max(model.vis.global_.offwidth, width)
+        model.vis.global_.offheight = max(model.vis.global_.offheight, height)
+        import mujoco
+
+        try:
+            self._renderer = mujoco.Renderer(model, height, width)
+        except Exception as err:
+            raise RuntimeError(
+                f"MuJoCo cannot render (MUJOCO_GL={os.environ.get('MUJOCO_GL')}): {err}. "
+                "Install the system renderer: apt-get install libegl1 libgl1-mesa-dri "
+                "(or libosmesa6 and MUJOCO_GL=osmesa PYOPENGL_PLATFORM=osmesa)."
+            ) from err
+        self._scene_option = mujoco.MjvOption()
+        self._scene_option.sitegroup[:] = 0
+        self._geom_type = int(mujoco.mjtObj.mjOBJ_GEOM)
+        low, high = self._env.action_spec
+        self._action_low, self._action_high = np.asarray(low), np.asarray(high)
+        self.action_dim = int(self._action_low.shape[0])
+        self.segmentation_table = self._segmentation_table()
+        self._robot_prefixes = [r.robot_model.naming_prefix for r in self._env.robots]
+
+    def _segmentation_table(self) -> SegmentationTable:
+        sim = self._env.sim
+        model = sim.model
+        instances = getattr(self._env.model, "geom_ids_to_instances", {}) or {}
+        table: SegmentationTable = {0: ("background", "background")}
+        for g in range(model.ngeom):
+            body = int(model.geom_bodyid[g])
+            part = model.body_id2name(body) or f"body{body}"
+            root = body
+            while int(model.body_parentid[root]) != 0:
+                root = int(model.body_parentid[root])
+            obj = instances.get(g) or model.body_id2name(root) or "world"
+            table[g + 1] = (str(obj), str(part))
+        return table
+
+    def _render(self, cam: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        r, data = self._renderer, self._env.sim.data._data
+        r.update_scene(data, camera=cam, scene_option=self._scene_option)
+        rgb = r.render().copy()
+        r.enable_depth_rendering()
+        depth = r.render().astype(np.float32)
+        r.disable_depth_rendering()
+        r.enable_segmentation_rendering()
+        ids = r.render()
+        r.disable_segmentation_rendering()
+        seg = np.where(ids[..., 1] == self._geom_type, ids[..., 0] + 1, 0).astype(np.int32)
+        return rgb, depth, seg
+
+    def _convert(self, obs: dict[str, np.ndarray]) -> MultiViewObservation:
+        sim = self._env.sim
+        rgb, depth, seg, K, c2w = [], [], [], [], []
+        for cam in self.camera_names:
+            r, d, s = self._render(cam)
+            rgb.append(r)
+            depth.append(d)
+            seg.append(s)
+            K.append(self._cu.get_camera_intrinsic_matrix(sim, cam, self.height, self.width))
+            c2w.append(self._cu.get_camera_extrinsic_matrix(sim, cam))
+        proprio = np.concatenate([obs[f"{p}proprio-state"] for p in self._robot_prefixes]).astype(np.float32)
+        return MultiViewObservation(
+            rgb=np.stack(rgb),
+            depth=np.stack(depth),
+            K=np.stack(K).astype(np.float64),
+            cam2world=np.stack(c2w).astype(np.float64),
+            segmentation=np.stack(seg),
+            proprio=proprio,
+            extras={"object": obs["object-state"].astype(np.float32)},
+        )
+
+    def reset(self, seed: int | None = None) -> MultiViewObservation:
+        # robosuite draws object placements from numpy's global generator.
+        if seed is not None:
+            np.random.seed(seed)
+        return self._convert(self._env.reset())
+
+    def step(self, action: np.ndarray) -> tuple[MultiViewObservation, float, bool, bool, dict[str, Any]]:
+        action = np.asarray(action, dtype=np.float64)
+        if action.shape != (self.action_dim,):
+            raise ValueError(f"action must have shape ({self.action_dim},), got {action.shape}")
+        obs, reward, done, info = self._env.step(action)
+        success = bool(self._env._check_success())
+        return self._convert(obs), float(reward), False, bool(done), {**info, "success": success}
+
+    def sample_action(self, rng: np.random.Generator) -> np.ndarray:
+        return rng.uniform(self._action_low, self._action_high)
+
+    def sim_state(self) -> np.ndarray:
+        """The flattened MuJoCo state (robomimic's `states`), to re-render a step later."""
+        return np.asarray(self._env.sim.get_state().flatten())
+
+    def versions(self) -> dict[str, str]:
+        import mujoco
+        import robosuite
+
+        return {"robosuite": robosuite.__version__, "mujoco": mujoco.__version__}
+
+    def close(self) -> None:
+        self._renderer.close()
+        self._env.close()
