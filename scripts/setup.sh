@@ -25,6 +25,14 @@ if [ ${#need_apt[@]} -gt 0 ]; then
     exit 1
   fi
 fi
+# SAPIEN (ManiSkill3) renders through Vulkan: Mesa 25's lavapipe from backports on Debian 12.
+if [ ! -f /usr/share/vulkan/icd.d/lvp_icd.json ] || ! grep -rqs backports /etc/apt/sources.list.d/; then
+  if [ "$(id -u)" = 0 ]; then
+    bash scripts/install-vulkan.sh
+  else
+    echo "setup: ManiSkill needs a Vulkan driver; run: sudo bash scripts/install-vulkan.sh" >&2
+  fi
+fi
 if ! command -v cargo >/dev/null 2>&1; then
   echo "setup: cargo not found. Install a Rust toolchain (https://rustup.rs, or Debian's 'cargo' package) and re-run." >&2
   exit 1
@@ -38,6 +46,6 @@ fi
 # torch first (large); numpy < 2 because ManiSkill's motion planner (mplib) needs it.
 "$VENV/bin/python" -c "import torch" >/dev/null 2>&1 || "$VENV/bin/python" -m pip install -q torch "numpy<2"
 "$VENV/bin/python" -m pip install -q "numpy<2" maturin pytest pillow
-echo "setup: building and installing qsgf (with the robosuite simulator)"
-"$VENV/bin/python" -m pip install -q ".[robosuite]" "numpy<2"
+echo "setup: building and installing qsgf (with the robosuite and ManiSkill3 simulators)"
+"$VENV/bin/python" -m pip install -q ".[robosuite,maniskill]" "numpy<2"
 echo "setup: done. Activate with: source $VENV/bin/activate"

@@ -47,3 +47,37 @@ def random_scene(B, N, C, width, height, dtype=torch.float64, seed=0, edge_cases
 @pytest.fixture
 def scene_factory():
     return random_scene
+
+
+def assert_views_agree(obs, tolerance: float, min_visible: float = 0.3):
+    """Every pair of views agrees on depth: points unprojected from view a, projected into
+    view b, have the depth b measured there (bilinear), up to `tolerance` metres (median over
+    points b can see; the rest is occluded in b)."""
+    import numpy as np
+
+    from qsgf.geometry import unproject_depth
+
+    depth, K, c2w = torch.from_numpy(obs.depth).double(), torch.from_numpy(obs.K), torch.from_numpy(obs.cam2world)
+    pts, valid = unproject_depth(depth, K, c2w)
+    H, W = depth.shape[1:]
+    for a in range(len(depth)):
+        for b in range(len(depth)):
+            if a == b:
+                continue
+            X = pts[a][valid[a] & torch.from_numpy(obs.segmentation[a] > 0)]
+            w2c = torch.linalg.inv(c2w[b])
+            p = X @ w2c[:3, :3].T + w2c[:3, 3]
+            u = K[b, 0, 0] * p[:, 0] / p[:, 2] + K[b, 0, 2]
+            v = K[b, 1, 1] * p[:, 1] / p[:, 2] + K[b, 1, 2]
+            inside = (p[:, 2] > 0) & (u >= 1) & (u < W - 1) & (v >= 1) & (v < H - 1)
+            x, y = u[inside] - 0.5, v[inside] - 0.5  # pixel centres at +0.5
+            x0, y0 = x.floor().long(), y.floor().long()
+            fx, fy = x - x0, y - y0
+            D = depth[b]
+            seen = (D[y0, x0] * (1 - fx) * (1 - fy) + D[y0, x0 + 1] * fx * (1 - fy)
+                    + D[y0 + 1, x0] * (1 - fx) * fy + D[y0 + 1, x0 + 1] * fx * fy)
+            diff = (seen - p[inside, 2]).abs()
+            visible = diff < 0.05
+            assert visible.float().mean() > min_visible, f"views {a}->{b}: only {visible.float().mean():.0%} mutually visible"
+            med = diff[visible].median().item()
+            assert med < tolerance, f"views {a}->{b}: median depth disagreement {med * 1000:.1f} mm"

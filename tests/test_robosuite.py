@@ -14,6 +14,7 @@ import torch
 from qsgf.data import MultiViewDataset
 from qsgf.envs import make_env
 from qsgf.geometry import unproject_depth
+from conftest import assert_views_agree
 
 
 @pytest.fixture(scope="module")
@@ -49,28 +50,7 @@ def test_table_top_unprojects_to_its_height(lift):
 
 
 def test_views_agree_on_depth(lift):
-    obs = lift.reset(seed=3)
-    depth, K, c2w = torch.from_numpy(obs.depth).double(), torch.from_numpy(obs.K), torch.from_numpy(obs.cam2world)
-    pts, valid = unproject_depth(depth, K, c2w)
-    H, W = depth.shape[1:]
-    for a, b in ((0, 1), (1, 0)):
-        X = pts[a][valid[a] & torch.from_numpy(obs.segmentation[a] > 0)]
-        w2c = torch.linalg.inv(c2w[b])
-        p = X @ w2c[:3, :3].T + w2c[:3, 3]
-        u = K[b, 0, 0] * p[:, 0] / p[:, 2] + K[b, 0, 2]
-        v = K[b, 1, 1] * p[:, 1] / p[:, 2] + K[b, 1, 2]
-        inside = (p[:, 2] > 0) & (u >= 1) & (u < W - 1) & (v >= 1) & (v < H - 1)
-        # Bilinear depth of view b at the projection (pixel centres at +0.5).
-        x, y = u[inside] - 0.5, v[inside] - 0.5
-        x0, y0 = x.floor().long(), y.floor().long()
-        fx, fy = x - x0, y - y0
-        D = depth[b]
-        seen = (D[y0, x0] * (1 - fx) * (1 - fy) + D[y0, x0 + 1] * fx * (1 - fy)
-                + D[y0 + 1, x0] * (1 - fx) * fy + D[y0 + 1, x0 + 1] * fx * fy)
-        diff = (seen - p[inside, 2]).abs()
-        visible = diff < 0.05  # the rest is occluded in view b
-        assert visible.float().mean() > 0.3
-        assert diff[visible].median() < 0.002, f"views {a}->{b}: median depth disagreement {diff[visible].median():.4f} m"
+    assert_views_agree(lift.reset(seed=3), tolerance=0.002)
 
 
 def run_cli(*args, **kw):

@@ -36,6 +36,7 @@ def _collect(args: argparse.Namespace) -> int:
         episodes=args.episodes,
         steps=args.steps,
         cameras=tuple(args.cameras.split(",")) if args.cameras else None,
+        views=args.views,
         width=args.size,
         height=args.size,
         policy=args.policy,
@@ -89,11 +90,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(run=_demo)
 
     p = sub.add_parser("collect", help="roll a policy in a simulator and write a multi-view RGBD dataset (resumable)")
-    p.add_argument("--env", default="robosuite:Lift", help="simulator:Task, e.g. robosuite:Lift (default)")
+    p.add_argument("--env", default="robosuite:Lift", help="simulator:Task, e.g. robosuite:Lift (default) or maniskill:StackCube")
     p.add_argument("--out", required=True, help="output HDF5 file")
     p.add_argument("--episodes", type=int, default=2)
     p.add_argument("--steps", type=int, default=50, help="steps per episode (default: 50)")
-    p.add_argument("--cameras", default="", help="comma-separated camera names (default: the adapter's two global views)")
+    p.add_argument("--cameras", default="", help="robosuite: comma-separated camera names (default: agentview,frontview)")
+    p.add_argument("--views", type=int, default=2, help="ManiSkill: number of ring cameras (default: 2; 12 for pretraining)")
     p.add_argument("--size", type=int, default=128, help="image width and height (default: 128)")
     p.add_argument("--policy", default="random", choices=["random"])
     p.add_argument("--seed", type=int, default=0)

@@ -22,6 +22,7 @@ class CollectConfig:
     episodes: int = 2
     steps: int = 50
     cameras: tuple[str, ...] | None = None
+    views: int = 2  # ManiSkill ring cameras
     width: int = 128
     height: int = 128
     policy: str = "random"
@@ -36,7 +37,10 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict:
         if getattr(cfg, name) < 1:
             raise ValueError(f"{name} must be >= 1, got {getattr(cfg, name)}")
     t_start = time.perf_counter()
-    env = make_env(cfg.env, cameras=list(cfg.cameras) if cfg.cameras else None, width=cfg.width, height=cfg.height)
+    options = {"cameras": list(cfg.cameras) if cfg.cameras else None, "width": cfg.width, "height": cfg.height}
+    if cfg.env.startswith("maniskill:"):
+        options["views"] = cfg.views
+    env = make_env(cfg.env, **options)
     try:
         meta = {
             "env_id": env.env_id,

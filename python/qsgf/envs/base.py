@@ -59,21 +59,26 @@ class EnvAdapter(Protocol):
 
 _SIMULATORS = {
     "robosuite": ("qsgf.envs.robosuite_adapter", "RobosuiteAdapter"),
+    "maniskill": ("qsgf.envs.maniskill_adapter", "ManiSkillAdapter"),
 }
 
 
 def known_envs() -> dict[str, list[str]]:
     """Task names per simulator that `make_env` accepts."""
+    from qsgf.envs.maniskill_adapter import TASKS as maniskill_tasks
     from qsgf.envs.robosuite_adapter import TASKS as robosuite_tasks
 
-    return {"robosuite": sorted(robosuite_tasks)}
+    return {"maniskill": sorted(maniskill_tasks), "robosuite": sorted(robosuite_tasks)}
 
 
 def make_env(env_id: str, **kwargs) -> EnvAdapter:
-    """Creates an adapter from an id "simulator:Task", e.g. "robosuite:Lift"."""
+    """Creates an adapter from an id "simulator:Task", e.g. "robosuite:Lift" or
+    "maniskill:StackCube" (ManiSkill's own "StackCube-v1" is accepted too)."""
     simulator, _, task = env_id.partition(":")
     if simulator not in _SIMULATORS or not task:
         raise ValueError(f"unknown env id {env_id!r}: use 'simulator:Task' with simulator one of {sorted(_SIMULATORS)}")
+    if simulator == "maniskill" and task.endswith("-v1"):
+        task = task[: -len("-v1")]
     module, cls = _SIMULATORS[simulator]
     import importlib
 

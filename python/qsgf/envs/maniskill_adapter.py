@@ -1,0 +1,231 @@
+"""ManiSkill3 (SAPIEN) tasks as multi-view RGBD observations, on CPU.
+
+The paper's ManiSkill tasks: StackCube, PickSingleYCB, PlugCharger, OpenCabinetDrawer (the
+paper's OpenDrawer), TurnFaucet; PickSingleEGAD exists only in ManiSkill2, whose SAPIEN 2 cannot
+be installed beside ManiSkill3's SAPIEN 3 (both are the `sapien` package), so it is not offered.
+Tasks that ship their assets run offline; the others fail with the asset to download.
+
+Cameras: the task's own sensors are replaced by V views on a ring around the workspace
+(default V = 2, the paper's two global cameras; V = 12 gives the pretraining ring), each
+looking at the workspace centre. Conversions made here, once: depth from int16 millimetres to
+float32 metres (0 = no surface); cam2world = inverse of `extrinsic_cv` (OpenCV axes; ManiSkill's
+`cam2world_gl` uses OpenGL axes); segmentation ids as ManiSkill numbers them (0 = background),
+named through `segmentation_id_map`: links get their articulation as object (the robot, a
+cabinet) and their own name as part; rigid actors are objects of one part.
+
+Rendering needs a Vulkan driver with descriptor indexing: on Debian 12, Mesa 25's lavapipe
+from bookworm-backports (scripts/install-vulkan.sh); VK_ICD_FILENAMES points SAPIEN at it.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from qsgf.envs.base import MultiViewObservation, SegmentationTable
+
+LAVAPIPE_ICD = Path("/usr/share/vulkan/icd.d/lvp_icd.json")
+if LAVAPIPE_ICD.exists() and "VK_ICD_FILENAMES" not in os.environ and "VK_DRIVER_FILES" not in os.environ:
+    os.environ["VK_ICD_FILENAMES"] = str(LAVAPIPE_ICD)
+
+# Our names -> ManiSkill3 ids; the paper's names as aliases.
+TASKS = {
+    "StackCube": "StackCube-v1",
+    "PickSingleYCB": "PickSingleYCB-v1",
+    "PlugCharger": "PlugCharger-v1",
+    "OpenCabinetDrawer": "OpenCabinetDrawer-v1",
+    "TurnFaucet": "TurnFaucet-v1",
+    "PickCube": "PickCube-v1",
+    "PushCube": "PushCube-v1",
+    "PullCube": "PullCube-v1",
+    "PegInsertionSide": "PegInsertionSide-v1",
+    "LiftPegUpright": "LiftPegUpright-v1",
+    "PokeCube": "PokeCube-v1",
+}
+ALIASES = {"OpenDrawer": "OpenCabinetDrawer", "PickYCB": "PickSingleYCB"}
+NOT_IN_MANISKILL3 = {"PickSingleEGAD", "PickEGAD"}
+
+
+def ring_poses(views: int, radius: float = 0.6, height: float = 0.4, target=(-0.1, 0.0, 0.05)) -> list[tuple[list[float], list[float]]]:
+    """(eye, target) of `views` cameras: two views look from front-left and front-right
+    (+-40 degrees about +x, the side facing the robot), more views close the ring."""
+    if views == 1:
+        angles = [0.0]
+    elif views == 2:
+        angles = [-40.0, 40.0]
+    else:
+        angles = [-180.0 + (i + 0.5) * 360.0 / views for i in range(views)]
+    eyes = [[target[0] + radius * math.cos(math.radians(a)), target[1] + radius * math.sin(math.radians(a)), target[2] + height] for a in angles]
+    return [(eye, list(target)) for eye in eyes]
+
+
+def _import_maniskill():
+    # SAPIEN loads GL libraries that make a later MuJoCo EGL context fail (gladLoadGL error),
+    # so that both simulators work in one process, MuJoCo (if installed) is loaded first.
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    try:
+        import mujoco  # noqa: F401
+    except ImportError:
+        pass
+    try:
+        import gymnasium  # noqa: F401
+        import mani_skill.envs  # noqa: F401  (registers the tasks)
+        from mani_skill.utils.registration import REGISTERED_ENVS
+    except ImportError as err:
+        raise RuntimeError("ManiSkill tasks need mani-skill 3.0.x: pip install 'mani-skill==3.0.1' 'numpy<2'") from err
+    return REGISTERED_ENVS
+
+
+def missing_assets(ms_id: str) -> list[str]:
+    """ManiSkill data sources the task needs that are not under MS_ASSET_DIR."""
+    from mani_skill.utils.assets import data
+    from mani_skill.utils.registration import REGISTERED_ENVS
+
+    missing = []
+    for group in REGISTERED_ENVS[ms_id].asset_download_ids:
+        ids = [group] if group in data.DATA_SOURCES else data.expand_data_group_into_individual_data_source_ids(group)
+        if not all(data.is_data_source_downloaded(i) for i in ids):
+            missing.append(group)
+    return missing
+
+
+class ManiSkillAdapter:
+    """One ManiSkill3 environment (CPU physics, CPU rendering, one env) with V ring cameras."""
+
+    def __init__(
+        self,
+        task: str,
+        cameras: list[str] | None = None,
+        width: int = 128,
+        height: int = 128,
+        views: int = 2,
+        fov: float = 1.0,
+        control_mode: str = "pd_joint_delta_pos",
+        horizon: int | None = None,
+    ):
+        task = ALIASES.get(task, task)
+        if task in NOT_IN_MANISKILL3:
+            raise ValueError(
+                f"{task} exists only in ManiSkill2, whose SAPIEN 2 cannot be installed beside ManiSkill3's SAPIEN 3; "
+                f"available tasks: {sorted(TASKS)}"
+            )
+        if task not in TASKS:
+            raise ValueError(f"unknown ManiSkill task {task!r}; known: {sorted(TASKS)} (aliases {sorted(ALIASES)})")
+        if cameras:
+            raise ValueError("ManiSkill tasks take `views` (ring cameras), not camera names")
+        if views < 1:
+            raise ValueError(f"views must be >= 1, got {views}")
+        registry = _import_maniskill()
+        ms_id = TASKS[task]
+        missing = missing_assets(ms_id)
+        if missing:
+            raise RuntimeError(
+                f"{ms_id} needs the ManiSkill assets {missing}, which are not under "
+                f"{os.environ.get('MS_ASSET_DIR', '~/.maniskill/data')}. Download them with "
+                + " and ".join(f"`python -m mani_skill.utils.download_asset {m}`" for m in missing)
+                + " (or copy them there and set MS_ASSET_DIR)."
+            )
+        from mani_skill.sensors.camera import CameraConfig
+        from mani_skill.utils import sapien_utils
+
+        poses = ring_poses(views)
+        names = [f"view{i}" for i in range(views)]
+
+        base = registry[ms_id].cls
+
+        class WithRingCameras(base):  # the task with our cameras instead of its own sensors
+            @property
+            def _default_sensor_configs(self):
+                return [
+                    CameraConfig(n, sapien_utils.look_at(eye, target), width, height, fov, 0.01, 100)
+                    for n, (eye, target) in zip(names, poses)
+                ]
+
+        self.env_id = f"maniskill:{task}"
+        self.camera_names = names
+        self.width, self.height = width, height
+        self.horizon = horizon or registry[ms_id].max_episode_steps or 100
+        try:
+            self._env = WithRingCameras(
+                obs_mode="rgb+depth+segmentation",
+                sim_backend="physx_cpu",
+                render_backend="cpu",
+                num_envs=1,
+                control_mode=control_mode,
+            )
+        except RuntimeError as err:
+            if "physical device" in str(err) or "Vulkan" in str(err) or "vk" in str(err).lower():
+                raise RuntimeError(
+                    f"SAPIEN cannot render: {err}. It needs a Vulkan driver with descriptor indexing: "
+                    "on Debian 12 run `sudo bash scripts/install-vulkan.sh` (Mesa 25 lavapipe from bookworm-backports)."
+                ) from err
+            raise
+        space = self._env.action_space
+        self._low, self._high = np.asarray(space.low, dtype=np.float64).reshape(-1), np.asarray(space.high, dtype=np.float64).reshape(-1)
+        self.action_dim = int(self._low.shape[0])
+        self._steps = 0
+        self.segmentation_table: SegmentationTable = {}
+
+    def _table(self) -> SegmentationTable:
+        table: SegmentationTable = {0: ("background", "background")}
+        for i, obj in self._env.unwrapped.segmentation_id_map.items():
+            name = str(getattr(obj, "name", f"id{i}"))
+            art = getattr(obj, "articulation", None)
+            table[int(i)] = (str(art.name), name) if art is not None else (name, name)
+        return table
+
+    def _convert(self, obs: dict[str, Any]) -> MultiViewObservation:
+        rgb, depth, seg, K, c2w = [], [], [], [], []
+        for cam in self.camera_names:
+            d = obs["sensor_data"][cam]
+            p = obs["sensor_param"][cam]
+            rgb.append(d["rgb"][0].cpu().numpy())
+            depth.append(d["depth"][0, ..., 0].cpu().numpy().astype(np.float32) / 1000.0)
+            seg.append(d["segmentation"][0, ..., 0].cpu().numpy().astype(np.int32))
+            K.append(p["intrinsic_cv"][0].cpu().numpy().astype(np.float64))
+            ext = np.eye(4)
+            ext[:3] = p["extrinsic_cv"][0].cpu().numpy()
+            c2w.append(np.linalg.inv(ext))
+        agent = obs["agent"]
+        proprio = np.concatenate([agent["qpos"][0].cpu().numpy(), agent["qvel"][0].cpu().numpy()]).astype(np.float32)
+        return MultiViewObservation(
+            rgb=np.stack(rgb), depth=np.stack(depth), K=np.stack(K), cam2world=np.stack(c2w), segmentation=np.stack(seg), proprio=proprio
+        )
+
+    def reset(self, seed: int | None = None) -> MultiViewObservation:
+        obs, _ = self._env.reset(seed=seed)
+        self._steps = 0
+        if not self.segmentation_table:
+            self.segmentation_table = self._table()
+        return self._convert(obs)
+
+    def step(self, action: np.ndarray) -> tuple[MultiViewObservation, float, bool, bool, dict[str, Any]]:
+        action = np.asarray(action, dtype=np.float32)
+        if action.shape != (self.action_dim,):
+            raise ValueError(f"action must have shape ({self.action_dim},), got {action.shape}")
+        obs, reward, terminated, truncated, info = self._env.step(action[None])
+        self._steps += 1
+        success = bool(np.asarray(info["success"]).reshape(-1)[0])
+        truncated = bool(np.asarray(truncated).reshape(-1)[0]) or self._steps >= self.horizon
+        clean = {k: (v.cpu().numpy().reshape(-1)[0].item() if hasattr(v, "cpu") and v.numel() == 1 else v) for k, v in info.items()}
+        return self._convert(obs), float(np.asarray(reward).reshape(-1)[0]), bool(np.asarray(terminated).reshape(-1)[0]), truncated, {**clean, "success": success}
+
+    def sample_action(self, rng: np.random.Generator) -> np.ndarray:
+        return rng.uniform(self._low, self._high)
+
+    def sim_state(self) -> np.ndarray:
+        """The flattened simulator state, to replay or re-render a step later."""
+        return self._env.unwrapped.get_state()[0].cpu().numpy().astype(np.float64)
+
+    def versions(self) -> dict[str, str]:
+        import mani_skill
+        import sapien
+
+        return {"mani_skill": mani_skill.__version__, "sapien": sapien.__version__}
+
+    def close(self) -> None:
+        self._env.close()

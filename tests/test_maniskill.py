@@ -1,0 +1,73 @@
+"""ManiSkill3 adapter on a real StackCube scene (CPU physics, lavapipe rendering)."""
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import assert_views_agree
+from qsgf.data import MultiViewDataset
+from qsgf.data.collect import CollectConfig, collect
+from qsgf.envs import make_env
+from qsgf.envs.maniskill_adapter import missing_assets, ring_poses
+from qsgf.geometry import unproject_depth
+
+
+@pytest.fixture(scope="module")
+def stack():
+    env = make_env("maniskill:StackCube", width=96, height=96, views=3)
+    yield env
+    env.close()
+
+
+def test_observation_and_names(stack):
+    obs = stack.reset(seed=0)
+    assert obs.rgb.shape == (3, 96, 96, 3) and obs.depth.dtype == np.float32
+    objects = {o for o, _ in stack.segmentation_table.values()}
+    assert {"cubeA", "cubeB", "table-workspace"} <= objects
+    parts = {p for _, p in stack.segmentation_table.values()}
+    assert {"panda_leftfinger", "panda_hand"} <= parts
+    assert set(np.unique(obs.segmentation)) <= set(stack.segmentation_table)
+
+
+def test_table_surface_is_at_zero(stack):
+    obs = stack.reset(seed=1)
+    pts, valid = unproject_depth(torch.from_numpy(obs.depth).double(), torch.from_numpy(obs.K), torch.from_numpy(obs.cam2world))
+    table = [i for i, (o, _) in stack.segmentation_table.items() if o == "table-workspace"]
+    for v in range(3):
+        z = pts[v][torch.from_numpy(np.isin(obs.segmentation[v], table)) & valid[v]][:, 2]
+        assert ((z.abs() < 0.003).float().mean() > 0.9), f"view {v}: table not at z = 0"
+
+
+def test_views_agree_on_depth(stack):
+    assert_views_agree(stack.reset(seed=2), tolerance=0.003)
+
+
+def test_step_and_collect(tmp_path, stack):
+    rng = np.random.default_rng(0)
+    stack.reset(seed=0)
+    obs, reward, terminated, truncated, info = stack.step(stack.sample_action(rng))
+    assert isinstance(info["success"], bool) and obs.proprio.shape == (18,)
+    r = collect(CollectConfig(env="maniskill:StackCube", out=tmp_path / "s.h5", episodes=1, steps=3, width=32, height=32), progress=False)
+    with MultiViewDataset(r["path"]) as ds:
+        ep = ds.episode(0)
+        assert ep["rgb"].shape == (4, 2, 32, 32, 3) and ep["actions"].shape == (3, 8) and ep["states"].shape[0] == 4
+        assert ds.attrs["env_id"] == "maniskill:StackCube"
+
+
+def test_missing_assets_and_unsupported_tasks():
+    assert missing_assets("StackCube-v1") == []
+    if missing_assets("PickSingleYCB-v1"):
+        with pytest.raises(RuntimeError, match="download_asset ycb"):
+            make_env("maniskill:PickSingleYCB")
+    with pytest.raises(ValueError, match="only in ManiSkill2"):
+        make_env("maniskill:PickSingleEGAD")
+    with pytest.raises(ValueError, match="unknown ManiSkill task"):
+        make_env("maniskill:Juggle")
+
+
+def test_ring_poses_look_at_the_workspace():
+    for v in (1, 2, 12):
+        poses = ring_poses(v)
+        assert len(poses) == v
+        for eye, target in poses:
+            assert eye[2] > target[2]
