@@ -91,3 +91,17 @@ def test_unknown_envs_are_named():
         make_env("bullet:Lift")
     with pytest.raises(ValueError, match="unknown robosuite task 'Stack'"):
         make_env("robosuite:Stack")
+
+
+def test_scripted_lift_demonstrations_succeed(tmp_path):
+    from qsgf.data.collect import CollectConfig, collect
+
+    r = collect(CollectConfig(env="robosuite:Lift", out=tmp_path / "demo.h5", episodes=2, steps=80, width=32, height=32, policy="scripted"), progress=False)
+    assert r["successes_new"] == 2
+    with MultiViewDataset(r["path"]) as ds:
+        for i in range(2):
+            ep = ds.episode(i)
+            assert ep["success"][-1] and not ep["success"][:-1].any() and len(ep["actions"]) < 60
+    with pytest.raises(ValueError, match="no scripted policy"):
+        collect(CollectConfig(env="robosuite:PickPlaceCan", out=tmp_path / "can.h5", episodes=1, steps=5, width=32, height=32, policy="scripted"), progress=False)
+    assert not (tmp_path / "can.h5.partial").exists()

@@ -12,7 +12,7 @@ import numpy as np
 from qsgf.data.dataset import DatasetWriter
 from qsgf.envs import make_env
 
-POLICIES = ("random",)
+POLICIES = ("random", "scripted")
 
 
 @dataclass
@@ -42,6 +42,11 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict:
         options["views"] = cfg.views
     env = make_env(cfg.env, **options)
     try:
+        scripted = None
+        if cfg.policy == "scripted":
+            from qsgf.data.scripted import make_policy
+
+            scripted = make_policy(env.env_id)
         meta = {
             "env_id": env.env_id,
             "seed": cfg.seed,
@@ -65,11 +70,13 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict:
         for ep in todo:
             rng = np.random.default_rng(cfg.seed * 100_003 + ep)
             obs = env.reset(seed=cfg.seed * 100_003 + ep)
+            if scripted is not None:
+                scripted.reset()
             observations, extras, states, steps = [obs], [obs.extras.get("object")], [], {k: [] for k in ("actions", "rewards", "terminated", "truncated", "success")}
             if hasattr(env, "sim_state"):
                 states.append(env.sim_state())
             for _ in range(cfg.steps):
-                action = env.sample_action(rng)
+                action = scripted(env.privileged_state()) if scripted is not None else env.sample_action(rng)
                 obs, reward, terminated, truncated, info = env.step(action)
                 observations.append(obs)
                 extras.append(obs.extras.get("object"))
@@ -79,7 +86,8 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict:
                     steps[k].append(v)
                 if bar is not None:
                     bar.update()
-                if terminated or truncated:
+                # A demonstration ends at its first success, like robomimic's datasets.
+                if terminated or truncated or (scripted is not None and info["success"]):
                     break
             arrays = {k: np.stack([getattr(o, k) for o in observations]) for k in ("rgb", "depth", "K", "cam2world", "segmentation", "proprio")}
             arrays["actions"] = np.asarray(steps["actions"], dtype=np.float32)

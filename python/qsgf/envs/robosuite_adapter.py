@@ -150,7 +150,13 @@ class RobosuiteAdapter:
         seg = np.where(ids[..., 1] == self._geom_type, ids[..., 0] + 1, 0).astype(np.int32)
         return rgb, depth, seg
 
+    def privileged_state(self) -> dict[str, np.ndarray]:
+        """robosuite's low-dimensional observations of the last step (object and end-effector
+        poses): for scripted demonstration policies, not for the learning agents."""
+        return dict(self._last_obs)
+
     def _convert(self, obs: dict[str, np.ndarray]) -> MultiViewObservation:
+        self._last_obs = {k: np.asarray(v) for k, v in obs.items()}
         sim = self._env.sim
         rgb, depth, seg, K, c2w = [], [], [], [], []
         for cam in self.camera_names:
