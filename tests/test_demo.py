@@ -23,3 +23,11 @@ def test_cli_demo_and_help(tmp_path, capsys):
     assert "forward" in out and "PSNR" in out
     assert Path(tmp_path, "scene.png").exists()
     assert main(["demo", "--steps", "0"]) == 2
+
+
+def test_doctor_passes_here(capsys):
+    # CI installs both simulators and their renderers, so every check must pass.
+    code = main(["doctor"])
+    out = capsys.readouterr().out
+    assert code == 0, out
+    assert "robosuite / MuJoCo" in out and "ManiSkill3 / SAPIEN" in out

@@ -69,6 +69,12 @@ def _dataset_info(args: argparse.Namespace) -> int:
     return 0
 
 
+def _doctor(args: argparse.Namespace) -> int:
+    from qsgf import doctor
+
+    return doctor.run()
+
+
 def _info(args: argparse.Namespace) -> int:
     import qsgf
 
@@ -109,6 +115,9 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("file")
     q.add_argument("--png", default=None, help="contact sheet path (default: FILE with .png)")
     q.set_defaults(run=_dataset_info)
+
+    p = sub.add_parser("doctor", help="check the rasterizer, torch and both simulators' renderers; print fixes")
+    p.set_defaults(run=_doctor)
 
     p = sub.add_parser("info", help="print the version and the rasterizer's thread count")
     p.set_defaults(run=_info)
