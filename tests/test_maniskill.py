@@ -71,3 +71,17 @@ def test_ring_poses_look_at_the_workspace():
         assert len(poses) == v
         for eye, target in poses:
             assert eye[2] > target[2]
+
+
+def test_motion_planning_demos_replay_to_success(tmp_path):
+    r = collect(CollectConfig(env="maniskill:StackCube", out=tmp_path / "demos.h5", episodes=1, width=32, height=32, policy="demo"), progress=False)
+    assert r["successes_new"] == 1
+    with MultiViewDataset(r["path"]) as ds:
+        ep = ds.episode(0)
+        assert ep["success"].any() and len(ep["actions"]) > 50  # full demos, past the task's 50-step limit
+        assert ds.attrs["policy"] == "demo"
+    assert not (tmp_path / "demos.h5.partial").exists()
+    with pytest.raises(ValueError, match="no motion-planning solution"):
+        from qsgf.data.demos import generate_maniskill_demos
+
+        generate_maniskill_demos("TurnFaucet", 1, tmp_path)

@@ -103,7 +103,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cameras", default="", help="robosuite: comma-separated camera names (default: agentview,frontview)")
     p.add_argument("--views", type=int, default=2, help="ManiSkill: number of ring cameras (default: 2; 12 for pretraining)")
     p.add_argument("--size", type=int, default=128, help="image width and height (default: 128)")
-    p.add_argument("--policy", default="random", choices=["random", "scripted"], help="random actions, or a scripted demonstrator (robosuite:Lift)")
+    p.add_argument("--policy", default="random", choices=["random", "scripted", "demo"],
+                   help="random actions; scripted (robosuite:Lift demonstrator); demo (ManiSkill motion planning, replayed)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--overwrite", action="store_true", help="replace an existing output file")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -1,5 +1,13 @@
 """`qsgf collect`: roll a policy in a simulator adapter and write a multi-view dataset,
-resumably (see qsgf.data.dataset)."""
+resumably (see qsgf.data.dataset).
+
+Policies:
+  random    - uniform actions for `steps` steps (or until the episode ends);
+  scripted  - a scripted demonstrator reading privileged state (qsgf.data.scripted; robosuite
+              Lift), stopping at the first success as robomimic's demonstrations do;
+  demo      - ManiSkill's motion-planning solutions (qsgf.data.demos), generated once into the
+              partial folder and replayed in full from their first state; `steps` is unused.
+"""
 
 from __future__ import annotations
 
@@ -12,7 +20,8 @@ import numpy as np
 from qsgf.data.dataset import DatasetWriter
 from qsgf.envs import make_env
 
-POLICIES = ("random", "scripted")
+POLICIES = ("random", "scripted", "demo")
+OBSERVATION_FIELDS = ("rgb", "depth", "K", "cam2world", "segmentation", "proprio")
 
 
 @dataclass
@@ -30,16 +39,56 @@ class CollectConfig:
     overwrite: bool = False
 
 
+class _Episode:
+    """Buffers one episode's observations and steps."""
+
+    def __init__(self, env, obs):
+        self.env = env
+        self.observations, self.objects, self.states = [obs], [obs.extras.get("object")], []
+        self.steps: dict[str, list] = {k: [] for k in ("actions", "rewards", "terminated", "truncated", "success")}
+        self._record_state()
+
+    def _record_state(self):
+        if hasattr(self.env, "sim_state"):
+            self.states.append(self.env.sim_state())
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self.observations.append(obs)
+        self.objects.append(obs.extras.get("object"))
+        self._record_state()
+        for k, v in (("actions", action), ("rewards", reward), ("terminated", terminated), ("truncated", truncated), ("success", info["success"])):
+            self.steps[k].append(v)
+        return obs, terminated, truncated, info["success"]
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        out = {k: np.stack([getattr(o, k) for o in self.observations]) for k in OBSERVATION_FIELDS}
+        out["actions"] = np.asarray(self.steps["actions"], dtype=np.float32)
+        out["rewards"] = np.asarray(self.steps["rewards"], dtype=np.float32)
+        for k in ("terminated", "truncated", "success"):
+            out[k] = np.asarray(self.steps[k], dtype=bool)
+        if self.states:
+            out["states"] = np.stack(self.states)
+        if all(o is not None for o in self.objects):
+            out["object"] = np.stack(self.objects)
+        return out
+
+
 def collect(cfg: CollectConfig, progress: bool = True) -> dict:
     if cfg.policy not in POLICIES:
         raise ValueError(f"policy must be one of {POLICIES}, got {cfg.policy!r}")
     for name in ("episodes", "steps"):
         if getattr(cfg, name) < 1:
             raise ValueError(f"{name} must be >= 1, got {getattr(cfg, name)}")
+    maniskill = cfg.env.startswith("maniskill:")
+    if cfg.policy == "demo" and not maniskill:
+        raise ValueError("--policy demo replays ManiSkill motion-planning solutions; for robosuite use --policy scripted")
     t_start = time.perf_counter()
     options = {"cameras": list(cfg.cameras) if cfg.cameras else None, "width": cfg.width, "height": cfg.height}
-    if cfg.env.startswith("maniskill:"):
+    if maniskill:
         options["views"] = cfg.views
+        if cfg.policy == "demo":
+            options["control_mode"] = "pd_joint_pos"  # the motion planner's actions
     env = make_env(cfg.env, **options)
     try:
         scripted = None
@@ -61,43 +110,40 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict:
         writer = DatasetWriter(cfg.out, meta, overwrite=cfg.overwrite)
         done = set(writer.completed())
         todo = [e for e in range(cfg.episodes) if e not in done]
+        demos = []
+        if cfg.policy == "demo" and todo:
+            from qsgf.data.demos import generate_maniskill_demos, load_maniskill_demos
+
+            task = env.env_id.split(":", 1)[1]
+            demos = load_maniskill_demos(generate_maniskill_demos(task, cfg.episodes, writer.partial / "motionplanning"))
         bar = None
         if progress:
             from tqdm import tqdm
 
-            bar = tqdm(total=len(todo) * cfg.steps, desc=f"collect {env.env_id}", unit="step")
+            total = sum(len(demos[e].actions) for e in todo) if demos else len(todo) * cfg.steps
+            bar = tqdm(total=total, desc=f"collect {env.env_id} ({cfg.policy})", unit="step")
         successes = 0
         for ep in todo:
-            rng = np.random.default_rng(cfg.seed * 100_003 + ep)
-            obs = env.reset(seed=cfg.seed * 100_003 + ep)
-            if scripted is not None:
-                scripted.reset()
-            observations, extras, states, steps = [obs], [obs.extras.get("object")], [], {k: [] for k in ("actions", "rewards", "terminated", "truncated", "success")}
-            if hasattr(env, "sim_state"):
-                states.append(env.sim_state())
-            for _ in range(cfg.steps):
-                action = scripted(env.privileged_state()) if scripted is not None else env.sample_action(rng)
-                obs, reward, terminated, truncated, info = env.step(action)
-                observations.append(obs)
-                extras.append(obs.extras.get("object"))
-                if hasattr(env, "sim_state"):
-                    states.append(env.sim_state())
-                for k, v in (("actions", action), ("rewards", reward), ("terminated", terminated), ("truncated", truncated), ("success", info["success"])):
-                    steps[k].append(v)
-                if bar is not None:
-                    bar.update()
-                # A demonstration ends at its first success, like robomimic's datasets.
-                if terminated or truncated or (scripted is not None and info["success"]):
-                    break
-            arrays = {k: np.stack([getattr(o, k) for o in observations]) for k in ("rgb", "depth", "K", "cam2world", "segmentation", "proprio")}
-            arrays["actions"] = np.asarray(steps["actions"], dtype=np.float32)
-            arrays["rewards"] = np.asarray(steps["rewards"], dtype=np.float32)
-            for k in ("terminated", "truncated", "success"):
-                arrays[k] = np.asarray(steps[k], dtype=bool)
-            if states:
-                arrays["states"] = np.stack(states)
-            if all(e is not None for e in extras):
-                arrays["object"] = np.stack(extras)
+            seed = cfg.seed * 100_003 + ep
+            rng = np.random.default_rng(seed)
+            if demos:
+                episode = _Episode(env, env.reset_to_state(demos[ep].seed, demos[ep].first_state))
+                for action in demos[ep].actions:
+                    _, terminated, _, _ = episode.step(action)
+                    bar is not None and bar.update()
+                    if terminated:
+                        break
+            else:
+                episode = _Episode(env, env.reset(seed=seed))
+                if scripted is not None:
+                    scripted.reset()
+                for _ in range(cfg.steps):
+                    action = scripted(env.privileged_state()) if scripted is not None else env.sample_action(rng)
+                    _, terminated, truncated, success = episode.step(action)
+                    bar is not None and bar.update()
+                    if terminated or truncated or (scripted is not None and success):
+                        break
+            arrays = episode.arrays()
             writer.write_episode(ep, arrays)
             successes += int(arrays["success"].any())
         if bar is not None:

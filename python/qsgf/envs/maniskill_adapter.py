@@ -203,6 +203,16 @@ class ManiSkillAdapter:
             self.segmentation_table = self._table()
         return self._convert(obs)
 
+    def reset_to_state(self, seed: int, state: dict) -> MultiViewObservation:
+        """Resets with `seed`, then sets the simulator to `state` ({"actors": {name: pose and
+        velocities}, "articulations": {name: ...}}, as ManiSkill's trajectory files store it)."""
+        import torch
+
+        self.reset(seed=seed)
+        batched = {kind: {k: torch.as_tensor(np.asarray(v))[None] for k, v in items.items()} for kind, items in state.items()}
+        self._env.unwrapped.set_state_dict(batched)
+        return self._convert(self._env.unwrapped.get_obs())
+
     def step(self, action: np.ndarray) -> tuple[MultiViewObservation, float, bool, bool, dict[str, Any]]:
         action = np.asarray(action, dtype=np.float32)
         if action.shape != (self.action_dim,):
