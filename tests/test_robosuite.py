@@ -105,3 +105,18 @@ def test_scripted_lift_demonstrations_succeed(tmp_path):
     with pytest.raises(ValueError, match="no scripted policy"):
         collect(CollectConfig(env="robosuite:PickPlaceCan", out=tmp_path / "can.h5", episodes=1, steps=5, width=32, height=32, policy="scripted"), progress=False)
     assert not (tmp_path / "can.h5.partial").exists()
+
+
+def test_ring_views_agree_and_see_the_table():
+    env = make_env("robosuite:Lift", width=64, height=64, views=4)
+    try:
+        obs = env.reset(seed=4)
+        assert obs.rgb.shape == (4, 64, 64, 3)
+        pts, valid = unproject_depth(torch.from_numpy(obs.depth).double(), torch.from_numpy(obs.K), torch.from_numpy(obs.cam2world))
+        top = [i for i, (o, p) in env.segmentation_table.items() if o == "table"]
+        for v in range(4):
+            z = pts[v][torch.from_numpy(np.isin(obs.segmentation[v], top)) & valid[v]][:, 2]
+            assert len(z) > 100 and ((z - 0.8).abs() < 0.004).float().mean() > 0.5
+        assert_views_agree(obs, tolerance=0.003, min_visible=0.2)
+    finally:
+        env.close()

@@ -101,7 +101,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=2)
     p.add_argument("--steps", type=int, default=50, help="steps per episode (default: 50)")
     p.add_argument("--cameras", default="", help="robosuite: comma-separated camera names (default: agentview,frontview)")
-    p.add_argument("--views", type=int, default=2, help="ManiSkill: number of ring cameras (default: 2; 12 for pretraining)")
+    p.add_argument("--views", type=int, default=2, help="ring cameras around the workspace (default: 2; 12 for pretraining); "
+                   "robosuite uses its named cameras unless --views is not 2")
     p.add_argument("--size", type=int, default=128, help="image width and height (default: 128)")
     p.add_argument("--policy", default="random", choices=["random", "scripted", "demo"],
                    help="random actions; scripted (robosuite:Lift demonstrator); demo (ManiSkill motion planning, replayed)")

@@ -31,7 +31,7 @@ class CollectConfig:
     episodes: int = 2
     steps: int = 50
     cameras: tuple[str, ...] | None = None
-    views: int = 2  # ManiSkill ring cameras
+    views: int = 2  # ring cameras (ManiSkill always; robosuite when not 2 and no names are given)
     width: int = 128
     height: int = 128
     policy: str = "random"
@@ -87,6 +87,8 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict:
     options = {"cameras": list(cfg.cameras) if cfg.cameras else None, "width": cfg.width, "height": cfg.height}
     if maniskill:
         options["views"] = cfg.views
+    elif not cfg.cameras and cfg.views != 2:
+        options["views"] = cfg.views  # robosuite: a ring instead of its named cameras
         if cfg.policy == "demo":
             options["control_mode"] = "pd_joint_pos"  # the motion planner's actions
     env = make_env(cfg.env, **options)

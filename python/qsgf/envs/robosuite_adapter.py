@@ -8,7 +8,8 @@ puts it at 0.8000 m from every camera. Images come top row first; `get_camera_ex
 gives camera->world in OpenCV axes; segmentation stores geom id + 1, so 0 is background. The
 table names each id's object (the robosuite model instance owning the geom - Panda0,
 PandaGripper0_right, cube, ... - or, for arena geoms, the top-level body) and part (the
-MuJoCo body of the geom: an arm link, a finger, the nut's handle). Sites are not rendered.
+MuJoCo body of the geom: an arm link, a finger, the nut's handle). Sites and collision geoms
+(group 0) are not rendered, as in robosuite's own cameras.
 
 Kept fast and flat in memory, as measured on CPU (shared/FIELD-NOTES.md): hard_reset=False
 (a hard reset grows memory ~330 MB each time), no multisampling and no reflections on the
@@ -66,6 +67,7 @@ class RobosuiteAdapter:
         cameras: list[str] | None = None,
         width: int = 128,
         height: int = 128,
+        views: int | None = None,
         horizon: int = 500,
         control_freq: int = 20,
     ):
@@ -76,7 +78,12 @@ class RobosuiteAdapter:
             raise ValueError(f"camera images must be at least 8x8, got {width}x{height}")
         suite, self._cu = _import_robosuite()
         self.env_id = f"robosuite:{task}"
-        self.camera_names = list(cameras or DEFAULT_CAMERAS)
+        if views is not None and cameras:
+            raise ValueError("give either camera names or a number of ring views, not both")
+        if views is not None and views < 1:
+            raise ValueError(f"views must be >= 1, got {views}")
+        self._ring = views
+        self.camera_names = [f"ring{i}" for i in range(views)] if views else list(cameras or DEFAULT_CAMERAS)
         self.width, self.height = width, height
         try:
             self._env = suite.make(
@@ -96,7 +103,7 @@ class RobosuiteAdapter:
         sim = self._env.sim
         model = sim.model._model
         known = [model.camera(i).name for i in range(model.ncam)]
-        unknown = [c for c in self.camera_names if c not in known]
+        unknown = [] if self._ring else [c for c in self.camera_names if c not in known]
         if unknown:
             raise ValueError(f"{self.env_id} has no camera {unknown}; its cameras: {known}")
         model.vis.quality.offsamples = 0
@@ -115,7 +122,9 @@ class RobosuiteAdapter:
             ) from err
         self._scene_option = mujoco.MjvOption()
         self._scene_option.sitegroup[:] = 0
+        self._scene_option.geomgroup[0] = 0  # robosuite's collision geoms; its visual geoms are group 1
         self._geom_type = int(mujoco.mjtObj.mjOBJ_GEOM)
+        self._free_cameras = [self._ring_camera(i, views) for i in range(views)] if views else []
         low, high = self._env.action_spec
         self._action_low, self._action_high = np.asarray(low), np.asarray(high)
         self.action_dim = int(self._action_low.shape[0])
@@ -137,7 +146,35 @@ class RobosuiteAdapter:
             table[g + 1] = (str(obj), str(part))
         return table
 
-    def _render(self, cam: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _ring_camera(self, i: int, views: int):
+        """A free MuJoCo camera on a ring around the table: 1.3 m from its centre, 35 degrees
+        above it; two views look from front-left and front-right, more close the ring."""
+        import mujoco
+
+        cam = mujoco.MjvCamera()
+        cam.type = mujoco.mjtCamera.mjCAMERA_FREE
+        cam.lookat[:] = np.asarray(getattr(self._env, "table_offset", (0.0, 0.0, 0.8))) + [0.0, 0.0, 0.05]
+        cam.distance = 1.3
+        cam.elevation = -35.0
+        cam.azimuth = {1: [180.0], 2: [145.0, 215.0]}.get(views, [360.0 * (k + 0.5) / views for k in range(views)])[i]
+        return cam
+
+    def _free_camera_matrices(self) -> tuple[np.ndarray, np.ndarray]:
+        """K and OpenCV cam2world of the camera the renderer's scene was last built for, read
+        from MuJoCo's own GL camera (position, forward and up), with the model's free-camera fovy."""
+        gl = self._renderer.scene.camera[0]
+        forward, up = np.asarray(gl.forward, dtype=np.float64), np.asarray(gl.up, dtype=np.float64)
+        down = -up
+        right = np.cross(down, forward)
+        c2w = np.eye(4)
+        c2w[:3, :3] = np.stack([right, down, forward], axis=1)
+        c2w[:3, 3] = gl.pos
+        fovy = np.radians(self._env.sim.model._model.vis.global_.fovy)
+        f = 0.5 * self.height / np.tan(fovy / 2)
+        K = np.array([[f, 0.0, self.width / 2], [0.0, f, self.height / 2], [0.0, 0.0, 1.0]])
+        return K, c2w
+
+    def _render(self, cam) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         r, data = self._renderer, self._env.sim.data._data
         r.update_scene(data, camera=cam, scene_option=self._scene_option)
         rgb = r.render().copy()
@@ -159,13 +196,18 @@ class RobosuiteAdapter:
         self._last_obs = {k: np.asarray(v) for k, v in obs.items()}
         sim = self._env.sim
         rgb, depth, seg, K, c2w = [], [], [], [], []
-        for cam in self.camera_names:
-            r, d, s = self._render(cam)
+        for i, cam in enumerate(self.camera_names):
+            r, d, s = self._render(self._free_cameras[i] if self._ring else cam)
             rgb.append(r)
             depth.append(d)
             seg.append(s)
-            K.append(self._cu.get_camera_intrinsic_matrix(sim, cam, self.height, self.width))
-            c2w.append(self._cu.get_camera_extrinsic_matrix(sim, cam))
+            if self._ring:
+                k, c = self._free_camera_matrices()
+            else:
+                k = self._cu.get_camera_intrinsic_matrix(sim, cam, self.height, self.width)
+                c = self._cu.get_camera_extrinsic_matrix(sim, cam)
+            K.append(k)
+            c2w.append(c)
         proprio = np.concatenate([obs[f"{p}proprio-state"] for p in self._robot_prefixes]).astype(np.float32)
         return MultiViewObservation(
             rgb=np.stack(rgb),
