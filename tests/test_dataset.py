@@ -117,3 +117,34 @@ def test_unwritable_output(tmp_path):
     blocker.write_text("x")  # a regular file where the output folder should be
     with pytest.raises(PermissionError, match="cannot write"):
         DatasetWriter(blocker / "d.h5", META)
+
+
+def test_robomimic_export_layout(tmp_path):
+    import h5py
+
+    from qsgf.data.robomimic_export import export_robomimic
+
+    meta = {**META, "env_id": "robosuite:Lift"}
+    w = DatasetWriter(tmp_path / "lift.h5", meta)
+    eps = [episode(3, i) for i in range(4)]
+    for i, e in enumerate(eps):
+        e["states"] = np.random.default_rng(i).random((4, 9))
+        w.write_episode(i, e)
+    w.finalize(4)
+    out = export_robomimic(tmp_path / "lift.h5", tmp_path / "lift_robomimic.hdf5", valid_fraction=0.25)
+    with h5py.File(out) as f:
+        data = f["data"]
+        assert data.attrs["total"] == 12 and json.loads(data.attrs["env_args"])["env_name"] == "Lift"
+        demo = data["demo_2"]
+        assert demo.attrs["num_samples"] == 3
+        np.testing.assert_array_equal(demo["obs/a_image"][()], eps[2]["rgb"][:3, 0])
+        np.testing.assert_array_equal(demo["next_obs/b_image"][()], eps[2]["rgb"][1:, 1])
+        assert demo["obs/a_depth"].shape == (3, 3, 4, 1)
+        np.testing.assert_array_equal(demo["actions"][()], eps[2]["actions"])
+        assert demo["dones"][()].tolist() == [0, 0, 1] and demo["states"].shape == (3, 9)
+        assert [n.decode() for n in f["mask/valid"][()]] == ["demo_3"]
+    other = DatasetWriter(tmp_path / "ms.h5", {**META, "env_id": "maniskill:StackCube"})
+    other.write_episode(0, episode())
+    other.finalize(1)
+    with pytest.raises(DatasetError, match="robosuite datasets"):
+        export_robomimic(tmp_path / "ms.h5", tmp_path / "x.hdf5")

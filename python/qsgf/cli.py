@@ -75,6 +75,19 @@ def _doctor(args: argparse.Namespace) -> int:
     return doctor.run()
 
 
+def _dataset_export(args: argparse.Namespace) -> int:
+    from qsgf.data.dataset import DatasetError
+    from qsgf.data.robomimic_export import export_robomimic
+
+    try:
+        out = export_robomimic(args.file, args.out)
+    except DatasetError as err:
+        print(f"qsgf dataset export-robomimic: {err}", file=sys.stderr)
+        return 2
+    print(f"qsgf dataset export-robomimic: wrote {out}")
+    return 0
+
+
 def _info(args: argparse.Namespace) -> int:
     import qsgf
 
@@ -117,6 +130,10 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("file")
     q.add_argument("--png", default=None, help="contact sheet path (default: FILE with .png)")
     q.set_defaults(run=_dataset_info)
+    q = dsub.add_parser("export-robomimic", help="write a robosuite dataset in robomimic's HDF5 layout")
+    q.add_argument("file")
+    q.add_argument("out")
+    q.set_defaults(run=_dataset_export)
 
     p = sub.add_parser("doctor", help="check the rasterizer, torch and both simulators' renderers; print fixes")
     p.set_defaults(run=_doctor)
