@@ -88,6 +88,35 @@ def _dataset_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def _semantics(args: argparse.Namespace) -> int:
+    import h5py
+    import numpy as np
+    import torch
+
+    from qsgf.data.dataset import DatasetError, MultiViewDataset
+    from qsgf.semantics.autoencoder import TrainConfig
+    from qsgf.semantics.maps import compute_maps
+    from qsgf.viz import features_to_rgb, save_grid
+
+    try:
+        r = compute_maps(args.dataset, embedder=args.embedder, mode=args.mode, out=args.out,
+                         train=TrainConfig(epochs=args.epochs, lr=args.lr), overwrite=args.overwrite, progress=not args.quiet)
+    except (DatasetError, ValueError, FileExistsError, RuntimeError) as err:
+        print(f"qsgf semantics: {err}", file=sys.stderr)
+        return 2
+    if r["cached"]:
+        print(f"qsgf semantics: {r['path']} is up to date")
+        return 0
+    with MultiViewDataset(args.dataset) as ds, h5py.File(r["path"], "r") as f:
+        rgb = ds.episode(0)["rgb"][0]
+        maps = f["episodes"][ds.episode_names[0]][0].astype(np.float32)
+    rows = [[rgb[v] / 255.0, features_to_rgb(torch.from_numpy(maps[v]))] for v in range(len(rgb))]
+    png = save_grid(rows, Path(r["path"]).with_suffix(".png"))
+    print(f"qsgf semantics: {r['ids']} segment ids -> 3-d codes (autoencoder L_ae {r['loss_first']:.4f} -> {r['loss_last']:.4f}) "
+          f"in {r['seconds']:.0f} s\n  maps: {r['path']}\n  autoencoder: {r['autoencoder']}\n  preview (RGB | map): {png}")
+    return 0
+
+
 def _info(args: argparse.Namespace) -> int:
     import qsgf
 
@@ -134,6 +163,18 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("file")
     q.add_argument("out")
     q.set_defaults(run=_dataset_export)
+
+    p = sub.add_parser("semantics", help="HSE: per-pixel semantic maps of a dataset, compressed to 3-d by the autoencoder")
+    p.add_argument("dataset")
+    p.add_argument("--masks", default="sim", choices=["sim"], help="mask source: the simulator's segmentation (SAM: not yet)")
+    p.add_argument("--embedder", default="text", choices=["text"], help="text: all-MiniLM-L6-v2 on object/part names (CLIP: not yet)")
+    p.add_argument("--mode", default="clip+mask+part", choices=["clip", "clip+mask", "clip+mask+part"], help="hierarchy levels (the paper's ablation)")
+    p.add_argument("--epochs", type=int, default=200, help="autoencoder epochs (default: 200, the paper's)")
+    p.add_argument("--lr", type=float, default=5e-4, help="autoencoder learning rate (default: 5e-4, the paper's)")
+    p.add_argument("--out", default=None, help="output HDF5 (default: beside the dataset)")
+    p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(run=_semantics)
 
     p = sub.add_parser("doctor", help="check the rasterizer, torch and both simulators' renderers; print fixes")
     p.set_defaults(run=_doctor)
