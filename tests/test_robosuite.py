@@ -120,3 +120,22 @@ def test_ring_views_agree_and_see_the_table():
         assert_views_agree(obs, tolerance=0.003, min_visible=0.2)
     finally:
         env.close()
+
+
+def test_robomimic_round_trip_rerenders_the_same_images(tmp_path):
+    from qsgf.data.collect import CollectConfig, collect
+    from qsgf.data.robomimic_export import export_robomimic, import_robomimic
+
+    src = collect(CollectConfig(env="robosuite:Lift", out=tmp_path / "lift.h5", episodes=1, steps=4, width=32, height=32), progress=False)["path"]
+    rm = export_robomimic(src, tmp_path / "lift_robomimic.hdf5")
+    back = import_robomimic(rm, tmp_path / "back.h5", width=32, height=32, progress=False)
+    with MultiViewDataset(src) as a, MultiViewDataset(back) as b:
+        ea, eb = a.episode(0), b.episode(0)
+    # robomimic keeps T states for T actions: the re-render has the first T observations.
+    T = len(ea["actions"])
+    assert eb["rgb"].shape[0] == T and eb["actions"].shape[0] == T - 1
+    # The flattened state (time, qpos, qvel) omits the controller's mocap targets, so a pixel
+    # at an edge may differ; everything else must match.
+    assert (eb["segmentation"] != ea["segmentation"][:T]).mean() < 0.001
+    assert np.median(np.abs(eb["depth"] - ea["depth"][:T])) == 0
+    assert np.abs(eb["rgb"].astype(int) - ea["rgb"][:T].astype(int)).mean() < 0.5

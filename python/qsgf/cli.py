@@ -117,6 +117,20 @@ def _semantics(args: argparse.Namespace) -> int:
     return 0
 
 
+def _dataset_import(args: argparse.Namespace) -> int:
+    from qsgf.data.dataset import DatasetError
+    from qsgf.data.robomimic_export import import_robomimic
+
+    try:
+        out = import_robomimic(args.file, args.out, cameras=args.cameras.split(",") if args.cameras else None,
+                               views=args.views, width=args.size, height=args.size, overwrite=args.overwrite, progress=not args.quiet)
+    except (DatasetError, ValueError, FileExistsError, RuntimeError) as err:
+        print(f"qsgf dataset import-robomimic: {err}", file=sys.stderr)
+        return 2
+    print(f"qsgf dataset import-robomimic: wrote {out}")
+    return 0
+
+
 def _info(args: argparse.Namespace) -> int:
     import qsgf
 
@@ -163,6 +177,15 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("file")
     q.add_argument("out")
     q.set_defaults(run=_dataset_export)
+    q = dsub.add_parser("import-robomimic", help="re-render a robomimic dataset from its states with our cameras, depth, segmentation")
+    q.add_argument("file")
+    q.add_argument("out")
+    q.add_argument("--cameras", default="", help="robosuite camera names (default: agentview,frontview)")
+    q.add_argument("--views", type=int, default=None, help="ring cameras instead of named ones (e.g. 12)")
+    q.add_argument("--size", type=int, default=128)
+    q.add_argument("--overwrite", action="store_true")
+    q.add_argument("--quiet", action="store_true")
+    q.set_defaults(run=_dataset_import)
 
     p = sub.add_parser("semantics", help="HSE: per-pixel semantic maps of a dataset, compressed to 3-d by the autoencoder")
     p.add_argument("dataset")

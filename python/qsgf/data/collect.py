@@ -6,7 +6,7 @@ Policies:
   scripted  - a scripted demonstrator reading privileged state (qsgf.data.scripted; robosuite
               Lift), stopping at the first success as robomimic's demonstrations do;
   demo      - ManiSkill's motion-planning solutions (qsgf.data.demos), generated once into the
-              partial folder and replayed in full from their first state; `steps` is unused.
+              partial folder and replayed state by state; `steps` is unused.
 """
 
 from __future__ import annotations
@@ -54,12 +54,15 @@ class _Episode:
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
+        self.record(action, obs, reward, terminated, truncated, info["success"])
+        return obs, terminated, truncated, info["success"]
+
+    def record(self, action, obs, reward, terminated, truncated, success):
         self.observations.append(obs)
         self.objects.append(obs.extras.get("object"))
         self._record_state()
-        for k, v in (("actions", action), ("rewards", reward), ("terminated", terminated), ("truncated", truncated), ("success", info["success"])):
+        for k, v in (("actions", action), ("rewards", reward), ("terminated", terminated), ("truncated", truncated), ("success", success)):
             self.steps[k].append(v)
-        return obs, terminated, truncated, info["success"]
 
     def arrays(self) -> dict[str, np.ndarray]:
         out = {k: np.stack([getattr(o, k) for o in self.observations]) for k in OBSERVATION_FIELDS}
@@ -129,12 +132,13 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict:
             seed = cfg.seed * 100_003 + ep
             rng = np.random.default_rng(seed)
             if demos:
-                episode = _Episode(env, env.reset_to_state(demos[ep].seed, demos[ep].first_state))
-                for action in demos[ep].actions:
-                    _, terminated, _, _ = episode.step(action)
+                demo = demos[ep]
+                env.reset(seed=demo.seed)
+                episode = _Episode(env, env.observe_state(demo.state(0))[0])
+                for t, action in enumerate(demo.actions):
+                    obs, reward, success = env.observe_state(demo.state(t + 1), action)
+                    episode.record(action, obs, reward, False, False, success)
                     bar is not None and bar.update()
-                    if terminated:
-                        break
             else:
                 episode = _Episode(env, env.reset(seed=seed))
                 if scripted is not None:

@@ -2,8 +2,10 @@
 
 ManiSkill3: its motion-planning solutions (mplib) run in a child process - mplib can crash
 the interpreter, and a crash must not take the collection with it - and write trajectories
-(seed, `pd_joint_pos` actions, simulator states). They are then replayed through our
-adapter from their first state, so the observations use our cameras. Tasks with a solver:
+(seed, `pd_joint_pos` actions, simulator states). They are replayed through our adapter
+state by state - the simulator is set to each recorded state and rendered with our cameras -
+because re-simulating the actions from the first state alone diverges now and then (the PD
+drives' targets are not part of the recorded state) and loses grasps. Tasks with a solver:
 StackCube, PickCube, PlugCharger, PegInsertionSide (and PushCube, PullCube, LiftPegUpright).
 """
 
@@ -25,7 +27,10 @@ MOTION_PLANNING_TASKS = {"StackCube", "PickCube", "PlugCharger", "PegInsertionSi
 class Demo:
     seed: int
     actions: np.ndarray  # (T, A), pd_joint_pos
-    first_state: dict  # {"actors": {name: (13,)}, "articulations": {name: (D,)}}
+    states: dict  # {"actors": {name: (T + 1, 13)}, "articulations": {name: (T + 1, D)}}
+
+    def state(self, t: int) -> dict:
+        return {kind: {name: rows[t] for name, rows in items.items()} for kind, items in self.states.items()}
 
 
 def generate_maniskill_demos(task: str, count: int, folder: Path, timeout_s: float = 3600) -> Path:
@@ -68,6 +73,6 @@ def load_maniskill_demos(path: Path) -> list[Demo]:
         for ep in meta["episodes"]:
             g = f[f"traj_{ep['episode_id']}"]
             states = g["env_states"]
-            first = {kind: {name: states[kind][name][0] for name in states[kind]} for kind in states}
-            demos.append(Demo(seed=int(ep["episode_seed"]), actions=g["actions"][()], first_state=first))
+            rows = {kind: {name: states[kind][name][()] for name in states[kind]} for kind in states}
+            demos.append(Demo(seed=int(ep["episode_seed"]), actions=g["actions"][()], states=rows))
     return demos

@@ -1,5 +1,7 @@
-"""Export of a robosuite dataset to robomimic's HDF5 layout, for offline RL (BCQ, IQL, IRIS)
-and so that robomimic's own tooling can read our demonstrations.
+"""robomimic's HDF5 layout: export of our robosuite datasets (for offline RL with BCQ, IQL,
+IRIS, and robomimic's own tooling), and import of robomimic datasets - ours or its published
+ones - re-rendered from their stored simulator states with our cameras, metric depth and
+segmentation.
 
 robomimic's layout (robomimic.utils.dataset.SequenceDataset):
   data/               attrs: total (samples), env_args (JSON: env_name, type = 1 for robosuite, env_kwargs)
@@ -88,3 +90,58 @@ def export_robomimic(source: str | os.PathLike, out: str | os.PathLike, valid_fr
             if os.path.exists(tmp):
                 os.unlink(tmp)
     return out
+
+
+def import_robomimic(source: str | os.PathLike, out: str | os.PathLike, cameras: list[str] | None = None, views: int | None = None,
+                     width: int = 128, height: int = 128, overwrite: bool = False, progress: bool = True) -> Path:
+    """Re-renders every demo of a robomimic file from its `states`. A demo of T states gives T
+    observations and its first T - 1 actions (the state after the last action is not stored)."""
+    import h5py
+
+    from qsgf.data.dataset import DatasetWriter
+    from qsgf.envs import make_env
+
+    source = Path(source)
+    try:
+        f = h5py.File(source, "r")
+    except OSError as err:
+        raise DatasetError(f"{source} is not a readable HDF5 file: {err}") from err
+    with f:
+        if "data" not in f or "env_args" not in f["data"].attrs:
+            raise DatasetError(f"{source} is not a robomimic dataset (no data group with env_args)")
+        env_name = json.loads(f["data"].attrs["env_args"])["env_name"]
+        demos = sorted(f["data"].keys(), key=lambda n: int(n.split("_")[-1]))
+        if not demos or "states" not in f["data"][demos[0]]:
+            raise DatasetError(f"{source} has no demos with stored states to re-render")
+        env = make_env(f"robosuite:{env_name}", cameras=cameras, views=views, width=width, height=height)
+        try:
+            meta = {"env_id": env.env_id, "seed": 0, "policy": f"robomimic:{source.name}", "steps": 0, "cameras": env.camera_names,
+                    "width": width, "height": height, "segmentation_table": {str(k): list(v) for k, v in env.segmentation_table.items()},
+                    "versions": env.versions()}
+            writer = DatasetWriter(out, meta, overwrite=overwrite)
+            done = set(writer.completed())
+            bar = None
+            if progress:
+                from tqdm import tqdm
+
+                bar = tqdm(total=len(demos), desc=f"re-render {source.name}", unit="demo")
+            for i, name in enumerate(demos):
+                if i not in done:
+                    g = f["data"][name]
+                    states = g["states"][()]
+                    obs = [env.observe_state(s) for s in states]
+                    T = len(states) - 1
+                    dones = g["dones"][()].astype(bool) if "dones" in g else np.zeros(T + 1, bool)
+                    episode = {k: np.stack([getattr(o, k) for o in obs]) for k in ("rgb", "depth", "K", "cam2world", "segmentation", "proprio")}
+                    episode.update(
+                        actions=g["actions"][:T].astype(np.float32), rewards=g["rewards"][:T].astype(np.float32),
+                        terminated=np.zeros(T, bool), truncated=np.zeros(T, bool), success=dones[:T], states=states,
+                    )
+                    writer.write_episode(i, episode)
+                if bar is not None:
+                    bar.update()
+            if bar is not None:
+                bar.close()
+            return writer.finalize(len(demos))
+        finally:
+            env.close()

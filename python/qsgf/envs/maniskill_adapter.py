@@ -203,15 +203,20 @@ class ManiSkillAdapter:
             self.segmentation_table = self._table()
         return self._convert(obs)
 
-    def reset_to_state(self, seed: int, state: dict) -> MultiViewObservation:
-        """Resets with `seed`, then sets the simulator to `state` ({"actors": {name: pose and
-        velocities}, "articulations": {name: ...}}, as ManiSkill's trajectory files store it)."""
+    def observe_state(self, state: dict, action: np.ndarray | None = None) -> tuple[MultiViewObservation, float, bool]:
+        """Sets the simulator to `state` ({"actors": {name: pose and velocities},
+        "articulations": {name: ...}}, as ManiSkill's trajectory files store it) and renders
+        it; returns the observation, the task's reward for `action` there, and success."""
         import torch
 
-        self.reset(seed=seed)
-        batched = {kind: {k: torch.as_tensor(np.asarray(v))[None] for k, v in items.items()} for kind, items in state.items()}
-        self._env.unwrapped.set_state_dict(batched)
-        return self._convert(self._env.unwrapped.get_obs())
+        env = self._env.unwrapped
+        env.set_state_dict({kind: {k: torch.as_tensor(np.asarray(v))[None] for k, v in items.items()} for kind, items in state.items()})
+        obs = env.get_obs()
+        info = env.get_info()
+        reward = 0.0
+        if action is not None:
+            reward = float(np.asarray(env.get_reward(obs=obs, action=torch.as_tensor(action)[None], info=info)).reshape(-1)[0])
+        return self._convert(obs), reward, bool(np.asarray(info["success"]).reshape(-1)[0])
 
     def step(self, action: np.ndarray) -> tuple[MultiViewObservation, float, bool, bool, dict[str, Any]]:
         action = np.asarray(action, dtype=np.float32)

@@ -195,6 +195,9 @@ class RobosuiteAdapter:
     def _convert(self, obs: dict[str, np.ndarray]) -> MultiViewObservation:
         self._last_obs = {k: np.asarray(v) for k, v in obs.items()}
         sim = self._env.sim
+        # After mj_step the body poses still describe the last substep's start; recompute
+        # them so that the images show exactly the stored state (no effect on the physics).
+        sim.forward()
         rgb, depth, seg, K, c2w = [], [], [], [], []
         for i, cam in enumerate(self.camera_names):
             r, d, s = self._render(self._free_cameras[i] if self._ring else cam)
@@ -235,6 +238,13 @@ class RobosuiteAdapter:
 
     def sample_action(self, rng: np.random.Generator) -> np.ndarray:
         return rng.uniform(self._action_low, self._action_high)
+
+    def observe_state(self, state: np.ndarray) -> MultiViewObservation:
+        """Sets the simulator to a flattened MuJoCo state (robomimic's `states`) and renders it."""
+        sim = self._env.sim
+        sim.set_state_from_flattened(np.asarray(state, dtype=np.float64))
+        sim.forward()
+        return self._convert(self._env._get_observations(force_update=True))
 
     def sim_state(self) -> np.ndarray:
         """The flattened MuJoCo state (robomimic's `states`), to re-render a step later."""
