@@ -51,7 +51,7 @@ def robosuite_rows(n: int, size: int):
     ours_sps = steps_per_second(lambda: env.step(zero), n)
     from qsgf.data.scripted import make_policy
 
-    policy = make_policy("robosuite:Lift")
+    policy = make_policy(env)
     t0 = time.perf_counter()
     env.reset(seed=1)
     policy.reset()

@@ -103,8 +103,15 @@ def test_scripted_lift_demonstrations_succeed(tmp_path):
             ep = ds.episode(i)
             assert ep["success"][-1] and not ep["success"][:-1].any() and len(ep["actions"]) < 60
     with pytest.raises(ValueError, match="no scripted policy"):
-        collect(CollectConfig(env="robosuite:PickPlaceCan", out=tmp_path / "can.h5", episodes=1, steps=5, width=32, height=32, policy="scripted"), progress=False)
-    assert not (tmp_path / "can.h5.partial").exists()
+        collect(CollectConfig(env="robosuite:NutAssemblySquare", out=tmp_path / "sq.h5", episodes=1, steps=5, width=32, height=32, policy="scripted"), progress=False)
+    assert not (tmp_path / "sq.h5.partial").exists()
+
+
+def test_scripted_can_demonstration_succeeds(tmp_path):
+    from qsgf.data.collect import CollectConfig, collect
+
+    r = collect(CollectConfig(env="robosuite:Can", out=tmp_path / "can.h5", episodes=1, steps=250, width=24, height=24, policy="scripted"), progress=False)
+    assert r["successes_new"] == 1
 
 
 def test_ring_views_agree_and_see_the_table():

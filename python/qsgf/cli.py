@@ -161,7 +161,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "robosuite uses its named cameras unless --views is not 2")
     p.add_argument("--size", type=int, default=128, help="image width and height (default: 128)")
     p.add_argument("--policy", default="random", choices=["random", "scripted", "demo"],
-                   help="random actions; scripted (robosuite:Lift demonstrator); demo (ManiSkill motion planning, replayed)")
+                   help="random actions; scripted (robosuite Lift and Can demonstrators); demo (ManiSkill motion planning, replayed)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--overwrite", action="store_true", help="replace an existing output file")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

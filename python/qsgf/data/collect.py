@@ -100,7 +100,7 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict:
         if cfg.policy == "scripted":
             from qsgf.data.scripted import make_policy
 
-            scripted = make_policy(env.env_id)
+            scripted = make_policy(env)
         meta = {
             "env_id": env.env_id,
             "seed": cfg.seed,
