@@ -384,10 +384,7 @@ fn backward_band_c<T: Real, M: MulAdd, C: Channels>(
                 let t = grad.transmittance[o];
                 let go = &grad.features[o * c..(o + 1) * c];
                 // d out / d T_final = bg (features) and -1 (alpha).
-                let mut s = -grad.alpha[o];
-                for ch in 0..c {
-                    s += go[ch] * frame.background[ch];
-                }
+                let s = go.iter().zip(frame.background).fold(-grad.alpha[o], |acc, (&g, &bg)| acc + g * bg);
                 trans[p] = t;
                 suffix[p] = t * s;
                 g_out[p * c..(p + 1) * c].copy_from_slice(go);

@@ -301,13 +301,10 @@ pub fn backward<T: Real>(
             }
             let pg = ProjectionGrad { u: sum[0], v: sum[1], conic: [sum[2], sum[3], sum[4]], z: sum[6] };
             let gg = project::project_backward(gs.mean(b, g), gs.quat(b, g), gs.scale(b, g), &cams[b], s.eps2d, s.near, &pg);
-            for k in 0..3 {
-                g_mean[k] = T::of(gg.mean[k]);
-                g_scale[k] = T::of(gg.scale[k]);
-            }
-            for k in 0..4 {
-                g_quat[k] = T::of(gg.quat[k]);
-            }
+            let cast = |dst: &mut [T], src: &[f64]| dst.iter_mut().zip(src).for_each(|(d, &s)| *d = T::of(s));
+            cast(g_mean, &gg.mean);
+            cast(g_scale, &gg.scale);
+            cast(g_quat, &gg.quat);
         });
     grads
 }

@@ -7,6 +7,9 @@
 //! conic `Sigma'^-1`. The Gaussian can only reach pixels where `o exp(-sigma) >= 1/255`, i.e.
 //! `sigma <= ln(255 o)`; its axis-aligned bounding box follows exactly from that.
 
+// `!(x >= y)` is meant: it is also true when x is NaN, which must be rejected too.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
 use crate::camera::Camera;
 use glam::{DMat3, DVec3, DVec4};
 

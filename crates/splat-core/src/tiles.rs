@@ -5,6 +5,9 @@
 //! records, for every Gaussian, the positions of its entries in ascending tile order, which
 //! the backward pass uses to reduce per-tile gradients in a fixed order.
 
+// `!(x >= y)` is meant: it is also true when x is NaN, which must be rejected too.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
 use crate::project::Projection;
 use rayon::prelude::*;
 
