@@ -81,3 +81,14 @@ def assert_views_agree(obs, tolerance: float, min_visible: float = 0.3):
             assert visible.float().mean() > min_visible, f"views {a}->{b}: only {visible.float().mean():.0%} mutually visible"
             med = diff[visible].median().item()
             assert med < tolerance, f"views {a}->{b}: median depth disagreement {med * 1000:.1f} mm"
+
+
+def surface_heights(obs, table, object_name):
+    """Per view, the world z of every valid pixel whose segment belongs to `object_name`."""
+    import numpy as np
+
+    from qsgf.geometry import unproject_depth
+
+    pts, valid = unproject_depth(torch.from_numpy(obs.depth).double(), torch.from_numpy(obs.K), torch.from_numpy(obs.cam2world))
+    ids = [i for i, (o, _) in table.items() if o == object_name]
+    return [pts[v][torch.from_numpy(np.isin(obs.segmentation[v], ids)) & valid[v]][:, 2] for v in range(len(obs.depth))]

@@ -2,14 +2,12 @@
 
 import numpy as np
 import pytest
-import torch
 
-from conftest import assert_views_agree
+from conftest import assert_views_agree, surface_heights
 from qsgf.data import MultiViewDataset
 from qsgf.data.collect import CollectConfig, collect
 from qsgf.envs import make_env
 from qsgf.envs.maniskill_adapter import missing_assets, ring_poses
-from qsgf.geometry import unproject_depth
 
 
 @pytest.fixture(scope="module")
@@ -30,11 +28,8 @@ def test_observation_and_names(stack):
 
 
 def test_table_surface_is_at_zero(stack):
-    obs = stack.reset(seed=1)
-    pts, valid = unproject_depth(torch.from_numpy(obs.depth).double(), torch.from_numpy(obs.K), torch.from_numpy(obs.cam2world))
-    table = [i for i, (o, _) in stack.segmentation_table.items() if o == "table-workspace"]
-    for v in range(3):
-        z = pts[v][torch.from_numpy(np.isin(obs.segmentation[v], table)) & valid[v]][:, 2]
+    heights = surface_heights(stack.reset(seed=1), stack.segmentation_table, "table-workspace")
+    for v, z in enumerate(heights):
         assert ((z.abs() < 0.003).float().mean() > 0.9), f"view {v}: table not at z = 0"
 
 

@@ -9,12 +9,10 @@ import time
 
 import numpy as np
 import pytest
-import torch
 
 from qsgf.data import MultiViewDataset
 from qsgf.envs import make_env
-from qsgf.geometry import unproject_depth
-from conftest import assert_views_agree
+from conftest import assert_views_agree, surface_heights
 
 
 @pytest.fixture(scope="module")
@@ -39,11 +37,7 @@ def test_observation_layout(lift):
 
 
 def test_table_top_unprojects_to_its_height(lift):
-    obs = lift.reset(seed=2)
-    pts, valid = unproject_depth(torch.from_numpy(obs.depth).double(), torch.from_numpy(obs.K), torch.from_numpy(obs.cam2world))
-    table_ids = [i for i, (o, _) in lift.segmentation_table.items() if o == "table"]
-    for v in range(2):
-        z = pts[v][torch.from_numpy(np.isin(obs.segmentation[v], table_ids)) & valid[v]][:, 2]
+    for v, z in enumerate(surface_heights(lift.reset(seed=2), lift.segmentation_table, "table")):
         # Lift's table top is at z = 0.8 m; the legs are below it.
         near_top = ((z - 0.8).abs() < 0.004).float().mean().item()
         assert near_top > 0.5, f"view {v}: only {near_top:.0%} of table pixels at 0.8 m"
@@ -119,10 +113,7 @@ def test_ring_views_agree_and_see_the_table():
     try:
         obs = env.reset(seed=4)
         assert obs.rgb.shape == (4, 64, 64, 3)
-        pts, valid = unproject_depth(torch.from_numpy(obs.depth).double(), torch.from_numpy(obs.K), torch.from_numpy(obs.cam2world))
-        top = [i for i, (o, p) in env.segmentation_table.items() if o == "table"]
-        for v in range(4):
-            z = pts[v][torch.from_numpy(np.isin(obs.segmentation[v], top)) & valid[v]][:, 2]
+        for z in surface_heights(obs, env.segmentation_table, "table"):
             assert len(z) > 100 and ((z - 0.8).abs() < 0.004).float().mean() > 0.5
         assert_views_agree(obs, tolerance=0.003, min_visible=0.2)
     finally:

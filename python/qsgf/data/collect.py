@@ -17,11 +17,10 @@ from pathlib import Path
 
 import numpy as np
 
-from qsgf.data.dataset import DatasetWriter
+from qsgf.data.dataset import DatasetWriter, stack_observations
 from qsgf.envs import make_env
 
 POLICIES = ("random", "scripted", "demo")
-OBSERVATION_FIELDS = ("rgb", "depth", "K", "cam2world", "segmentation", "proprio")
 
 
 @dataclass
@@ -65,7 +64,7 @@ class _Episode:
             self.steps[k].append(v)
 
     def arrays(self) -> dict[str, np.ndarray]:
-        out = {k: np.stack([getattr(o, k) for o in self.observations]) for k in OBSERVATION_FIELDS}
+        out = stack_observations(self.observations)
         out["actions"] = np.asarray(self.steps["actions"], dtype=np.float32)
         out["rewards"] = np.asarray(self.steps["rewards"], dtype=np.float32)
         for k in ("terminated", "truncated", "success"):

@@ -34,6 +34,11 @@ OBSERVATION_KEYS = ("rgb", "depth", "K", "cam2world", "segmentation", "proprio")
 STEP_KEYS = ("actions", "rewards", "terminated", "truncated", "success")
 
 
+def stack_observations(observations) -> dict[str, np.ndarray]:
+    """The per-episode observation arrays of a list of MultiViewObservation."""
+    return {k: np.stack([getattr(o, k) for o in observations]) for k in OBSERVATION_KEYS}
+
+
 class DatasetError(RuntimeError):
     """A dataset file is missing, incomplete or not ours; the message says what to do."""
 

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from qsgf.data.dataset import DatasetError, MultiViewDataset
+from qsgf.data.dataset import DatasetError, MultiViewDataset, stack_observations
 
 
 def export_robomimic(source: str | os.PathLike, out: str | os.PathLike, valid_fraction: float = 0.1) -> Path:
@@ -132,7 +132,7 @@ def import_robomimic(source: str | os.PathLike, out: str | os.PathLike, cameras:
                     obs = [env.observe_state(s) for s in states]
                     T = len(states) - 1
                     dones = g["dones"][()].astype(bool) if "dones" in g else np.zeros(T + 1, bool)
-                    episode = {k: np.stack([getattr(o, k) for o in obs]) for k in ("rgb", "depth", "K", "cam2world", "segmentation", "proprio")}
+                    episode = stack_observations(obs)
                     episode.update(
                         actions=g["actions"][:T].astype(np.float32), rewards=g["rewards"][:T].astype(np.float32),
                         terminated=np.zeros(T, bool), truncated=np.zeros(T, bool), success=dones[:T], states=states,
