@@ -96,7 +96,7 @@ def _semantics(args: argparse.Namespace) -> int:
     from qsgf.data.dataset import DatasetError, MultiViewDataset
     from qsgf.semantics.autoencoder import TrainConfig
     from qsgf.semantics.maps import compute_maps
-    from qsgf.viz import features_to_rgb, save_grid
+    from qsgf.viz import codes_to_rgb, save_grid
 
     try:
         r = compute_maps(args.dataset, embedder=args.embedder, mode=args.mode, out=args.out,
@@ -110,7 +110,7 @@ def _semantics(args: argparse.Namespace) -> int:
     with MultiViewDataset(args.dataset) as ds, h5py.File(r["path"], "r") as f:
         rgb = ds.episode(0)["rgb"][0]
         maps = f["episodes"][ds.episode_names[0]][0].astype(np.float32)
-    rows = [[rgb[v] / 255.0, features_to_rgb(torch.from_numpy(maps[v]))] for v in range(len(rgb))]
+    rows = [[rgb[v] / 255.0, codes_to_rgb(torch.from_numpy(maps[v]).float())] for v in range(len(rgb))]
     png = save_grid(rows, Path(r["path"]).with_suffix(".png"))
     print(f"qsgf semantics: {r['ids']} segment ids -> 3-d codes (autoencoder L_ae {r['loss_first']:.4f} -> {r['loss_last']:.4f}) "
           f"in {r['seconds']:.0f} s\n  maps: {r['path']}\n  autoencoder: {r['autoencoder']}\n  preview (RGB | map): {png}")
@@ -128,6 +128,41 @@ def _dataset_import(args: argparse.Namespace) -> int:
         print(f"qsgf dataset import-robomimic: {err}", file=sys.stderr)
         return 2
     print(f"qsgf dataset import-robomimic: wrote {out}")
+    return 0
+
+
+def _pretrain(args: argparse.Namespace) -> int:
+    from qsgf import config as config_io
+    from qsgf.data.dataset import DatasetError
+    from qsgf.pretrain import PretrainConfig, pretrain
+
+    try:
+        cfg = config_io.load(PretrainConfig, args.config, dict(config_io.parse_override(o) for o in args.set))
+        r = pretrain(cfg, resume=not args.restart, progress=not args.quiet)
+    except (config_io.ConfigError, DatasetError, ValueError, FileNotFoundError) as err:
+        print(f"qsgf pretrain: {err}", file=sys.stderr)
+        return 2
+    if int(os.environ.get("RANK", "0")) != 0:
+        return 0
+    evals = f", held-out novel-view PSNR {r['eval/psnr']:.2f} dB, SSIM {r['eval/ssim']:.3f}" if "eval/psnr" in r else ""
+    print(f"qsgf pretrain: {r['steps']} steps (resumed at {r['resumed_from']}) in {r['seconds']:.0f} s{evals}\n"
+          f"  model: {r['out']}/model.pt\n  curves: {r['out']}/metrics.csv, TensorBoard: tensorboard --logdir {r['out']}/tb\n"
+          f"  pictures: {r['out']}/images/")
+    return 0
+
+
+def _render(args: argparse.Namespace) -> int:
+    from qsgf.data.dataset import DatasetError
+    from qsgf.pretrain import render_novel_views
+
+    try:
+        steps = tuple(int(s) for s in args.steps.split(","))
+        paths = render_novel_views(args.checkpoint, args.dataset, args.out, episode=args.episode, steps=steps)
+    except (DatasetError, ValueError, FileNotFoundError) as err:
+        print(f"qsgf render: {err}", file=sys.stderr)
+        return 2
+    for p in paths:
+        print(f"qsgf render: {p} (rows: ground truth | RGB | semantics | depth; one column per camera)")
     return 0
 
 
@@ -199,6 +234,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(run=_semantics)
 
+    p = sub.add_parser("pretrain", help="pretrain a scene encoder (QGFS) from a TOML config; resumes an interrupted run")
+    p.add_argument("config", help="TOML file, e.g. configs/pretrain-quickstart.toml")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config value, e.g. train.epochs=2")
+    p.add_argument("--restart", action="store_true", help="ignore an existing checkpoint in train.out and start over")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(run=_pretrain)
+
+    p = sub.add_parser("render", help="render novel views of dataset states with a pretrained model, as PNG")
+    p.add_argument("checkpoint", help="a run's model.pt (or checkpoints/last.pt)")
+    p.add_argument("dataset")
+    p.add_argument("--out", default="runs/render", help="folder for the PNGs (default: runs/render)")
+    p.add_argument("--episode", type=int, default=0)
+    p.add_argument("--steps", default="0", help="comma-separated observation indices (default: 0)")
+    p.set_defaults(run=_render)
+
     p = sub.add_parser("doctor", help="check the rasterizer, torch and both simulators' renderers; print fixes")
     p.set_defaults(run=_doctor)
 
@@ -210,7 +260,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     for name in ("size", "views", "steps"):
-        if getattr(args, name, 1) < 1:
+        value = getattr(args, name, 1)
+        if isinstance(value, int) and value < 1:
             print(f"qsgf {args.command}: --{name} must be >= 1", file=sys.stderr)
             return 2
     return args.run(args)

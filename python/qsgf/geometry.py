@@ -74,3 +74,22 @@ def unproject_depth(depth: torch.Tensor, K: torch.Tensor, cam2world: torch.Tenso
     c2w = cam2world.to(dtype)[..., None, None, :, :]
     world = (c2w[..., :3, :3] @ cam[..., None])[..., 0] + c2w[..., :3, 3]
     return torch.where(valid[..., None], world, torch.zeros_like(world)), valid
+
+
+def positional_encoding(x: torch.Tensor, frequencies: int) -> torch.Tensor:
+    """NeRF's gamma(x) = (sin(2^k pi x), cos(2^k pi x)) for k < `frequencies`, per coordinate.
+
+    (..., D) -> (..., 2 * frequencies * D), ordered [sin k=0 (all D), cos k=0, sin k=1, ...].
+    The raw x is not included: QGFS concatenates it (and the colour) itself.
+    """
+    if frequencies < 0:
+        raise ValueError(f"frequencies must be >= 0, got {frequencies}")
+    scales = (2.0 ** torch.arange(frequencies, dtype=x.dtype, device=x.device)) * math.pi
+    angles = x[..., None, :] * scales[:, None]  # (..., F, D)
+    return torch.stack([angles.sin(), angles.cos()], dim=-2).flatten(-3)
+
+
+def inside_box(points: torch.Tensor, box) -> torch.Tensor:
+    """(..., 3) -> (...) bool: inside the axis-aligned box (xmin, ymin, zmin, xmax, ymax, zmax)."""
+    b = torch.as_tensor(box, dtype=points.dtype, device=points.device)
+    return ((points >= b[:3]) & (points <= b[3:])).all(dim=-1)

@@ -42,6 +42,12 @@ def features_to_rgb(features: torch.Tensor) -> torch.Tensor:
     return (f - lo) / (hi - lo).clamp_min(1e-6)
 
 
+def codes_to_rgb(codes: torch.Tensor) -> torch.Tensor:
+    """(H, W, 3) HSE codes in [-1, 1] (the autoencoder's tanh range) -> colours (c + 1) / 2,
+    the same mapping for every image, so that one colour means one code everywhere."""
+    return ((codes[..., :3] + 1) / 2).clamp(0, 1)
+
+
 def save_grid(rows: Sequence[Sequence[torch.Tensor | np.ndarray]], path: str | os.PathLike, pad: int = 2) -> Path:
     """Saves a grid of equally sized images (rows of columns) as one PNG, atomically."""
     tiles = [[to_uint8(img) for img in row] for row in rows]

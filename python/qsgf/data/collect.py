@@ -109,6 +109,7 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict:
             "width": cfg.width,
             "height": cfg.height,
             "segmentation_table": {str(k): list(v) for k, v in env.segmentation_table.items()},
+            "workspace": list(env.workspace),
             "versions": env.versions(),
         }
         writer = DatasetWriter(cfg.out, meta, overwrite=cfg.overwrite)

@@ -182,6 +182,10 @@ class MultiViewDataset:
         g = self._file["episodes"][self.episode_names[index]]
         return {k: g[k][()] for k in g.keys()}
 
+    def observations(self, index: int) -> int:
+        """Number of observations (steps + 1) of one episode, without loading it."""
+        return len(self._file["episodes"][self.episode_names[index]]["rgb"])
+
     def steps(self) -> int:
         return sum(len(self._file["episodes"][n]["actions"]) for n in self.episode_names)
 

@@ -44,6 +44,9 @@ class EnvAdapter(Protocol):
     camera_names: list[str]
     action_dim: int
     segmentation_table: SegmentationTable
+    # World box (xmin, ymin, zmin, xmax, ymax, zmax) holding the robot and the task's objects:
+    # scene representations model what is inside it (floor and walls beyond are left out).
+    workspace: tuple[float, float, float, float, float, float]
 
     def reset(self, seed: int | None = None) -> MultiViewObservation: ...
 

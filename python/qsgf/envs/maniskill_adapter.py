@@ -96,6 +96,9 @@ def missing_assets(ms_id: str) -> list[str]:
 class ManiSkillAdapter:
     """One ManiSkill3 environment (CPU physics, CPU rendering, one env) with V ring cameras."""
 
+    # The table-top scene's table surface (z = 0) around the robot at x = -0.615, 0.8 m up.
+    workspace = (-0.8, -0.6, -0.02, 0.5, 0.6, 0.8)
+
     def __init__(
         self,
         task: str,

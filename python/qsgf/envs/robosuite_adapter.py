@@ -129,6 +129,7 @@ class RobosuiteAdapter:
         self._action_low, self._action_high = np.asarray(low), np.asarray(high)
         self.action_dim = int(self._action_low.shape[0])
         self.segmentation_table = self._segmentation_table()
+        self.workspace = self._workspace()
         self._robot_prefixes = [r.robot_model.naming_prefix for r in self._env.robots]
 
     def _segmentation_table(self) -> SegmentationTable:
@@ -145,6 +146,17 @@ class RobosuiteAdapter:
             obj = instances.get(g) or model.body_id2name(root) or "world"
             table[g + 1] = (str(obj), str(part))
         return table
+
+    def _workspace(self) -> tuple[float, ...]:
+        """The table top (robosuite's `table_full_size` at `table_offset`) widened by 0.4 m
+        behind it for the robot, up to 0.8 m above it; arenas without one table (Can's bins,
+        Transport's two tables) get 1 m around the origin from 0.6 to 1.8 m up."""
+        offset = getattr(self._env, "table_offset", None)
+        size = getattr(self._env, "table_full_size", None)
+        if offset is None or size is None:
+            return (-1.0, -1.0, 0.6, 1.0, 1.0, 1.8)
+        (ox, oy, oz), (hx, hy) = np.asarray(offset, dtype=float), np.asarray(size, dtype=float)[:2] / 2
+        return (ox - hx - 0.4, oy - hy - 0.1, oz - 0.05, ox + hx + 0.1, oy + hy + 0.1, oz + 0.8)
 
     def _ring_camera(self, i: int, views: int):
         """A free MuJoCo camera on a ring around the table: 1.3 m from its centre, 35 degrees

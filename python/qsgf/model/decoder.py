@@ -1,0 +1,85 @@
+"""The query decoder Q_d and the four Gaussian heads of QGFS (paper eqs. "query decoder" and
+"regression gs param"):
+
+    f_local = Q_d(gamma(x) (+) z)
+    q = norm(H_r(f_local)),  s = exp(H_s(f_local)),  o = sigmoid(H_o(f_local)),  f = tanh(H_f(f_local))
+
+Every valid pixel of every input view is one query (its unprojected surface point x); as the
+appendix says, the per-point input is gamma(x) concatenated with x itself and the pixel's
+colour, the decoder is two 1x1 convolutions over the views' pixel grids and each head is two
+3x3 convolutions (the linear map W, b of the equation is the first of them). The position and
+colour of each Gaussian stay those of its RGBD point.
+
+Decisions: x enters gamma normalised by the scene centre and scale (so that the frequencies
+span the workspace); the last layer of every head starts near zero with biases giving identity
+rotations, scales of `init_scale` metres and opacities of `init_opacity`; pixels without depth
+become padding Gaussians (opacity 0).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import torch
+from torch import nn
+
+from qsgf.geometry import positional_encoding
+
+
+@dataclass
+class DecoderConfig:
+    frequencies: int = 6
+    hidden: int = 128
+    head_hidden: int = 64
+    feature_dim: int = 3
+    init_scale: float = 0.01
+    init_opacity: float = 0.5
+
+
+class GaussianMaps(NamedTuple):
+    """Per input pixel Gaussian parameters, each (B, V, H, W, k), already activated."""
+
+    quats: torch.Tensor
+    scales: torch.Tensor
+    opacities: torch.Tensor
+    features: torch.Tensor
+
+
+def _head(hidden: int, head_hidden: int, out: int, bias: list[float]) -> nn.Sequential:
+    last = nn.Conv2d(head_hidden, out, 3, padding=1)
+    with torch.no_grad():
+        last.weight.mul_(0.01)
+        last.bias.copy_(torch.tensor(bias))
+    return nn.Sequential(nn.Conv2d(hidden, head_hidden, 3, padding=1), nn.ReLU(), last)
+
+
+class QueryDecoder(nn.Module):
+    def __init__(self, latent: int, config: DecoderConfig = DecoderConfig()):
+        super().__init__()
+        self.config = config
+        c = config
+        inputs = 3 + 3 + 2 * 3 * c.frequencies + latent
+        self.query = nn.Sequential(nn.Conv2d(inputs, c.hidden, 1), nn.ReLU(), nn.Conv2d(c.hidden, c.hidden, 1), nn.ReLU())
+        self.rotation = _head(c.hidden, c.head_hidden, 4, [1.0, 0.0, 0.0, 0.0])
+        self.scale = _head(c.hidden, c.head_hidden, 3, [math.log(c.init_scale)] * 3)
+        self.opacity = _head(c.hidden, c.head_hidden, 1, [math.log(c.init_opacity / (1 - c.init_opacity))])
+        self.feature = _head(c.hidden, c.head_hidden, c.feature_dim, [0.0] * c.feature_dim)
+
+    def forward(self, points: torch.Tensor, colours: torch.Tensor, valid: torch.Tensor, z: torch.Tensor) -> GaussianMaps:
+        """points (B,V,H,W,3) normalised scene coordinates, colours (B,V,H,W,3), valid (B,V,H,W), z (B,L)."""
+        B, V, H, W, _ = points.shape
+        per_point = torch.cat([points, positional_encoding(points, self.config.frequencies), colours], dim=-1)
+        latent = z[:, None, None, None, :].expand(B, V, H, W, z.shape[-1])
+        x = torch.cat([per_point, latent], dim=-1).reshape(B * V, H, W, -1).permute(0, 3, 1, 2)
+        f_local = self.query(x)
+
+        def grid(t: torch.Tensor) -> torch.Tensor:
+            return t.permute(0, 2, 3, 1).reshape(B, V, H, W, -1)
+
+        quats = torch.nn.functional.normalize(grid(self.rotation(f_local)), dim=-1)
+        scales = torch.exp(grid(self.scale(f_local)))
+        opacities = torch.sigmoid(grid(self.opacity(f_local))) * valid[..., None].to(points.dtype)
+        features = torch.tanh(grid(self.feature(f_local)))
+        return GaussianMaps(quats, scales, opacities, features)

@@ -1,0 +1,82 @@
+"""QGFS losses (paper eqs. "Gaussian loss" and "feature loss") and SSIM (Wang et al. 2004).
+
+    L_gs   = lambda * L1(I, R) + (1 - lambda) * (1 - SSIM(I, R))
+    L_feat = eta * L1(F, R_f) + (1 - eta) * (1 - cos(F, R_f))
+    L      = beta1 * L_gs + beta2 * L_feat, without L_feat during the warm-up iterations.
+
+The paper writes "+ (1 - lambda) SSIM"; a loss must fall as similarity rises, so 1 - SSIM is
+used, as in 3DGS. L1 is the mean absolute difference over pixels and channels. The cosine term
+is averaged over the pixels whose target feature is non-zero (background pixels have no
+semantic code, and a cosine with a zero vector is undefined).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+
+def _gaussian_window(size: int, sigma: float, dtype: torch.dtype) -> torch.Tensor:
+    x = torch.arange(size, dtype=dtype) - (size - 1) / 2
+    g = torch.exp(-(x**2) / (2 * sigma**2))
+    return g / g.sum()
+
+
+def ssim(a: torch.Tensor, b: torch.Tensor, window: int = 11, sigma: float = 1.5, data_range: float = 1.0) -> torch.Tensor:
+    """Mean SSIM of images (B, H, W, C) in [0, data_range]: Gaussian window 11 / sigma 1.5,
+    K1 0.01, K2 0.03, statistics over the window's valid positions only (no padding)."""
+    if a.shape != b.shape or a.ndim != 4:
+        raise ValueError(f"ssim: images must both be (B, H, W, C), got {tuple(a.shape)} and {tuple(b.shape)}")
+    C = a.shape[-1]
+    x, y = a.permute(0, 3, 1, 2), b.permute(0, 3, 1, 2)
+    g = _gaussian_window(window, sigma, a.dtype).to(a.device)
+    kernel_h = g.view(1, 1, 1, window).expand(C, 1, 1, window)
+    kernel_v = g.view(1, 1, window, 1).expand(C, 1, window, 1)
+
+    def blur(t: torch.Tensor) -> torch.Tensor:
+        return F.conv2d(F.conv2d(t, kernel_h, groups=C), kernel_v, groups=C)
+
+    c1, c2 = (0.01 * data_range) ** 2, (0.03 * data_range) ** 2
+    mu_x, mu_y = blur(x), blur(y)
+    var_x = blur(x * x) - mu_x**2
+    var_y = blur(y * y) - mu_y**2
+    cov = blur(x * y) - mu_x * mu_y
+    s = ((2 * mu_x * mu_y + c1) * (2 * cov + c2)) / ((mu_x**2 + mu_y**2 + c1) * (var_x + var_y + c2))
+    return s.mean()
+
+
+def gs_loss(target: torch.Tensor, rendered: torch.Tensor, lam: float = 0.8) -> torch.Tensor:
+    """L_gs of (B, H, W, 3) images."""
+    return lam * (target - rendered).abs().mean() + (1 - lam) * (1 - ssim(target, rendered))
+
+
+def feature_loss(target: torch.Tensor, rendered: torch.Tensor, eta: float = 0.99) -> torch.Tensor:
+    """L_feat of (B, H, W, D) feature maps."""
+    l1 = (target - rendered).abs().mean()
+    has_feature = target.norm(dim=-1) > 0
+    if not bool(has_feature.any()):
+        return eta * l1
+    cos = F.cosine_similarity(target[has_feature], rendered[has_feature], dim=-1, eps=1e-8)
+    return eta * l1 + (1 - eta) * (1 - cos.mean())
+
+
+@dataclass
+class LossWeights:
+    beta1: float = 0.4
+    beta2: float = 0.6
+    eta: float = 0.99
+    lam: float = 0.8
+    warmup_iterations: int = 5000
+
+
+def total_loss(rgb_target, rgb_rendered, feat_target, feat_rendered, iteration: int, w: LossWeights) -> dict[str, torch.Tensor]:
+    """{'total', 'gs', 'feat'}; 'feat' is computed for logging but left out of 'total' while
+    iteration < w.warmup_iterations (the paper's warm-up stage)."""
+    l_gs = gs_loss(rgb_target, rgb_rendered, w.lam)
+    l_feat = feature_loss(feat_target, feat_rendered, w.eta) if feat_target is not None else rgb_rendered.new_zeros(())
+    total = w.beta1 * l_gs
+    if iteration >= w.warmup_iterations and feat_target is not None:
+        total = total + w.beta2 * l_feat
+    return {"total": total, "gs": l_gs, "feat": l_feat}

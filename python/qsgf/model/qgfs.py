@@ -1,0 +1,93 @@
+"""Query-based Generalizable Feature Splatting (paper section "QGFS"): encode the input views to
+z, query z at the input views' unprojected depth points, and splat the resulting Gaussians
+(RGB of the points, predicted 3-d semantics) at a target camera with `qsgf.rasterize`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import torch
+from torch import nn
+
+from qsgf.geometry import inside_box, unproject_depth
+from qsgf.model.decoder import DecoderConfig, GaussianMaps, QueryDecoder
+from qsgf.model.encoder import EncoderConfig, MultiViewEncoder
+from qsgf.render import RenderOutput, rasterize
+
+
+class Views(NamedTuple):
+    """A batch of posed RGBD views: rgb (B,V,H,W,3) float in [0,1], depth (B,V,H,W) metres,
+    K (B,V,3,3), cam2world (B,V,4,4) (OpenCV axes)."""
+
+    rgb: torch.Tensor
+    depth: torch.Tensor
+    K: torch.Tensor
+    cam2world: torch.Tensor
+
+
+@dataclass
+class QGFSConfig:
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    decoder: DecoderConfig = field(default_factory=DecoderConfig)
+    # Positions enter gamma(x) as (x - scene_center) / scene_scale; `qsgf pretrain` measures
+    # both from the dataset's depth when they are left unset (None / 0).
+    scene_center: tuple[float, float, float] | None = None
+    scene_scale: float = 0.0
+    # Only points inside this world box (xmin, ymin, zmin, xmax, ymax, zmax) become Gaussians;
+    # () = all points. `qsgf pretrain` takes it from the dataset (the adapter's workspace).
+    workspace: tuple[float, ...] = ()
+    background: tuple[float, ...] = ()
+
+
+class Splats(NamedTuple):
+    """Flattened Gaussians of a batch, (B, N, k) each, N = V * H * W input pixels."""
+
+    means: torch.Tensor
+    quats: torch.Tensor
+    scales: torch.Tensor
+    opacities: torch.Tensor
+    colours: torch.Tensor
+    features: torch.Tensor
+
+
+class QGFS(nn.Module):
+    def __init__(self, config: QGFSConfig = QGFSConfig()):
+        super().__init__()
+        self.config = config
+        self.encoder = MultiViewEncoder(config.encoder)
+        self.decoder = QueryDecoder(config.encoder.latent, config.decoder)
+        if config.scene_center is None or config.scene_scale <= 0:
+            raise ValueError("QGFSConfig: scene_center and scene_scale must be set (see qsgf.pretrain.scene_bounds)")
+        self.register_buffer("scene_center", torch.tensor(config.scene_center, dtype=torch.float32))
+
+    def encode(self, views: Views) -> torch.Tensor:
+        return self.encoder(views.rgb, views.depth, views.K, views.cam2world)
+
+    def splats(self, views: Views, z: torch.Tensor) -> Splats:
+        points, valid = unproject_depth(views.depth, views.K, views.cam2world)
+        if self.config.workspace:
+            valid = valid & inside_box(points, self.config.workspace)
+        points = points.to(z.dtype)
+        normalised = torch.where(valid[..., None], (points - self.scene_center) / self.config.scene_scale, torch.zeros_like(points))
+        maps: GaussianMaps = self.decoder(normalised, views.rgb, valid, z)
+        B = points.shape[0]
+
+        def flat(t: torch.Tensor) -> torch.Tensor:
+            return t.reshape(B, -1, t.shape[-1])
+
+        return Splats(flat(points), flat(maps.quats), flat(maps.scales), flat(maps.opacities)[..., 0], flat(views.rgb), flat(maps.features))
+
+    def render(self, splats: Splats, K: torch.Tensor, cam2world: torch.Tensor, width: int, height: int) -> RenderOutput:
+        """Splat at one target camera per batch element: K (B,3,3), cam2world (B,4,4).
+        features of the output are RGB (3) then the semantic code (feature_dim)."""
+        viewmats = torch.linalg.inv(cam2world.to(torch.float64)).to(splats.means.dtype)
+        features = torch.cat([splats.colours, splats.features], dim=-1)
+        bg = torch.tensor(self.config.background, dtype=features.dtype) if self.config.background else None
+        return rasterize(splats.means, splats.quats, splats.scales, splats.opacities, features, viewmats, K.to(features.dtype),
+                         width, height, background=bg)
+
+    def forward(self, views: Views, K: torch.Tensor, cam2world: torch.Tensor, width: int, height: int) -> tuple[torch.Tensor, RenderOutput]:
+        z = self.encode(views)
+        return z, self.render(self.splats(views, z), K, cam2world, width, height)

@@ -1,0 +1,356 @@
+"""`qsgf pretrain CONFIG`: train a scene encoder on a multi-view dataset (paper, "Implementation
+details": Adam, lr 5e-5, 10 epochs; the HSE autoencoder is trained beforehand by `qsgf semantics`).
+
+The loop is written so that a run can be killed at any moment and resumed exactly: the batch
+of step k is a function of (seed, k) only, and a checkpoint (weights, optimiser, step) is
+written atomically every `checkpoint_every` steps and at the end. Under torchrun every process
+takes its own slice of each batch and DDP averages the gradients.
+
+Outputs in `train.out`: config.toml-equivalent `config.json`, `checkpoints/last.pt`,
+`model.pt` (weights and config, for `qsgf render` and the RL encoders), `metrics.csv`,
+TensorBoard scalars in `tb/`, and PNG grids in `images/`.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from qsgf import config as config_io
+from qsgf.data.dataset import MultiViewDataset
+from qsgf.data.views import PretrainSamples, split_episodes
+from qsgf.model.losses import LossWeights, ssim, total_loss
+from qsgf.model.qgfs import QGFS, QGFSConfig, Views
+
+
+@dataclass
+class DataSection:
+    dataset: str = ""
+    # HSE maps: "auto" = the file `qsgf semantics DATASET` writes by default, if present;
+    # "" = none (RGB only); or a path.
+    semantics: str = "auto"
+    inputs: int = 2
+    input_views: tuple[int, ...] = ()
+    holdout_episodes: int = 1
+    # World box (xmin, ymin, zmin, xmax, ymax, zmax) of the scene to represent; () = the
+    # dataset's "workspace" attribute (written by `qsgf collect`).
+    workspace: tuple[float, ...] = ()
+
+
+@dataclass
+class TrainSection:
+    out: str = "runs/pretrain"
+    epochs: int = 10
+    max_steps: int = 0  # > 0: stop after this many steps (whatever epochs says)
+    lr: float = 5e-5
+    batch_size: int = 4
+    seed: int = 0
+    threads: int = 0  # rasterizer threads per process; 0 = all cores / processes
+    log_every: int = 10
+    image_every: int = 200
+    checkpoint_every: int = 200
+    eval_every: int = 200
+    eval_samples: int = 16
+
+
+@dataclass
+class PretrainConfig:
+    method: str = "qgfs"
+    data: DataSection = field(default_factory=DataSection)
+    model: QGFSConfig = field(default_factory=QGFSConfig)
+    loss: LossWeights = field(default_factory=LossWeights)
+    train: TrainSection = field(default_factory=TrainSection)
+
+
+def default_semantics_path(dataset: Path) -> Path:
+    return dataset.with_name(f"{dataset.stem}.semantics-text-clip_mask_part.h5")
+
+
+def resolve_workspace(cfg: DataSection) -> tuple[float, ...]:
+    if cfg.workspace:
+        box = tuple(float(v) for v in cfg.workspace)
+    else:
+        with MultiViewDataset(cfg.dataset) as ds:
+            box = tuple(float(v) for v in ds.attrs.get("workspace", ()))
+        if not box:
+            raise ValueError(f"data.workspace: {cfg.dataset} has no workspace attribute (collected by an older qsgf); "
+                             "give the box as [xmin, ymin, zmin, xmax, ymax, zmax] in metres")
+    if len(box) != 6 or any(lo >= hi for lo, hi in zip(box[:3], box[3:])):
+        raise ValueError(f"data.workspace must be [xmin, ymin, zmin, xmax, ymax, zmax] with min < max, got {list(box)}")
+    return box
+
+
+def scene_bounds(workspace: tuple[float, ...]) -> tuple[tuple[float, float, float], float]:
+    """Centre and half-diagonal of the workspace box: positions enter gamma(x) within [-1, 1]."""
+    lo, hi = np.asarray(workspace[:3]), np.asarray(workspace[3:])
+    return tuple(float(c) for c in (lo + hi) / 2), float(np.linalg.norm(hi - lo) / 2)
+
+
+def collate(items: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
+    return {k: torch.stack([it[k] for it in items]) for k in items[0]}
+
+
+def batch_views(batch: dict[str, torch.Tensor]) -> Views:
+    return Views(batch["rgb"], batch["depth"], batch["K"], batch["cam2world"])
+
+
+def psnr(a: torch.Tensor, b: torch.Tensor) -> float:
+    mse = float(((a - b) ** 2).mean())
+    return 10 * math.log10(1.0 / max(mse, 1e-12))
+
+
+def _atomic_save(obj, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
+    os.close(fd)
+    try:
+        torch.save(obj, tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def batch_indices(step: int, steps_per_epoch: int, num_samples: int, batch_size: int, seed: int, rank: int, world: int) -> list[int]:
+    """This process's sample indices for global step `step` (a fresh permutation per epoch)."""
+    epoch, k = divmod(step, steps_per_epoch)
+    perm = torch.randperm(num_samples, generator=torch.Generator().manual_seed(seed * 100_003 + epoch))
+    start = (k * world + rank) * batch_size
+    return perm[start : start + batch_size].tolist()
+
+
+def _run_identity(cfg: dict) -> dict:
+    """The settings a resumed run must share with its checkpoint; how long to train and how
+    often to log may change."""
+    t = cfg["train"]
+    return {k: cfg[k] for k in ("method", "data", "model", "loss")} | {k: t[k] for k in ("lr", "batch_size", "seed")}
+
+
+def build_model(cfg: PretrainConfig) -> QGFS:
+    if cfg.method != "qgfs":
+        raise ValueError(f"method must be 'qgfs' (baselines are not available yet), got {cfg.method!r}")
+    cfg.model.encoder.views = cfg.data.inputs if not cfg.data.input_views else len(cfg.data.input_views)
+    return QGFS(cfg.model)
+
+
+def load_model(path: str | os.PathLike) -> tuple[QGFS, PretrainConfig]:
+    """A trained model from `model.pt` or a `checkpoints/last.pt` of a run."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"no checkpoint at {path} (give a run's model.pt or checkpoints/last.pt)")
+    state = torch.load(path, map_location="cpu", weights_only=False)
+    cfg = config_io.from_dict(PretrainConfig, state["config"])
+    model = build_model(cfg)
+    model.load_state_dict(state["model"])
+    return model.eval(), cfg
+
+
+class _Logger:
+    """metrics.csv (appended, so a resumed run continues it) and TensorBoard scalars."""
+
+    def __init__(self, out: Path):
+        from torch.utils.tensorboard import SummaryWriter
+
+        self.csv_path = out / "metrics.csv"
+        self.tb = SummaryWriter(str(out / "tb"))
+
+    def scalars(self, step: int, values: dict[str, float]) -> None:
+        new = not self.csv_path.exists()
+        with open(self.csv_path, "a", newline="") as f:
+            w = csv.writer(f)
+            if new:
+                w.writerow(["step", "name", "value"])
+            for k, v in values.items():
+                w.writerow([step, k, f"{v:.6g}"])
+                self.tb.add_scalar(k, v, step)
+        self.tb.flush()
+
+    def close(self) -> None:
+        self.tb.close()
+
+
+def render_sample_grid(model: QGFS, batch: dict[str, torch.Tensor], path: Path, count: int = 4) -> Path:
+    """Rows per sample: inputs | target | rendered RGB | target semantics | rendered semantics | depth."""
+    from qsgf.viz import codes_to_rgb, depth_to_gray, save_grid
+
+    n = min(count, len(batch["rgb"]))
+    sub = {k: v[:n] for k, v in batch.items()}
+    H, W = sub["target_rgb"].shape[1:3]
+    with torch.no_grad():
+        _, out = model(batch_views(sub), sub["target_K"], sub["target_cam2world"], W, H)
+    rows = []
+    for i in range(n):
+        row = [*sub["rgb"][i], sub["target_rgb"][i], out.features[i, ..., :3]]
+        if "target_semantics" in sub:
+            row.append(codes_to_rgb(sub["target_semantics"][i]))
+        row += [codes_to_rgb(out.features[i, ..., 3:]), depth_to_gray(out.depth[i], out.alpha[i])]
+        rows.append(row)
+    return save_grid(rows, path)
+
+
+def evaluate(model: QGFS, samples: PretrainSamples, count: int) -> dict[str, float]:
+    """Novel-view PSNR / SSIM of the RGB rendered at the held-out samples' target views."""
+    if len(samples) == 0:
+        return {}
+    picks = np.linspace(0, len(samples) - 1, min(count, len(samples))).round().astype(int)
+    p, s = [], []
+    with torch.no_grad():
+        for i in picks:
+            b = collate([samples[int(i)]])
+            H, W = b["target_rgb"].shape[1:3]
+            _, out = model(batch_views(b), b["target_K"], b["target_cam2world"], W, H)
+            rgb = out.features[..., :3].clamp(0, 1)
+            p.append(psnr(rgb, b["target_rgb"]))
+            s.append(float(ssim(rgb, b["target_rgb"])))
+    return {"eval/psnr": float(np.mean(p)), "eval/ssim": float(np.mean(s))}
+
+
+def pretrain(cfg: PretrainConfig, resume: bool = True, progress: bool = True) -> dict:
+    """Train (or resume) the run described by `cfg`; returns a summary."""
+    from qsgf import set_num_threads
+
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    if world > 1 and not torch.distributed.is_initialized():
+        torch.distributed.init_process_group("gloo")
+    threads = cfg.train.threads or max(1, (os.cpu_count() or 1) // world)
+    set_num_threads(threads)
+    torch.set_num_threads(threads)
+
+    dataset = Path(cfg.data.dataset)
+    if not cfg.data.dataset:
+        raise ValueError("data.dataset: give the multi-view dataset to pretrain on (qsgf collect writes one)")
+    semantics = default_semantics_path(dataset) if cfg.data.semantics == "auto" else (Path(cfg.data.semantics) if cfg.data.semantics else None)
+    if semantics is not None and not semantics.exists():
+        if cfg.data.semantics != "auto":
+            raise FileNotFoundError(f"data.semantics: {semantics} does not exist (run `qsgf semantics {dataset}`)")
+        semantics = None
+    with MultiViewDataset(dataset) as ds:
+        episodes = len(ds)
+    train_eps, eval_eps = split_episodes(episodes, cfg.data.holdout_episodes)
+    if not cfg.model.workspace:
+        cfg.model.workspace = resolve_workspace(cfg.data)
+    if cfg.model.scene_center is None or cfg.model.scene_scale <= 0:
+        cfg.model.scene_center, cfg.model.scene_scale = scene_bounds(cfg.model.workspace)
+    train_set = PretrainSamples(dataset, train_eps, cfg.data.inputs, cfg.data.input_views, semantics, cfg.model.workspace)
+    eval_set = PretrainSamples(dataset, eval_eps, cfg.data.inputs, cfg.data.input_views, semantics, cfg.model.workspace) if eval_eps else None
+
+    global_batch = cfg.train.batch_size * world
+    steps_per_epoch = len(train_set) // global_batch
+    if steps_per_epoch == 0:
+        raise ValueError(f"train.batch_size: {global_batch} samples per step, but the training split has only {len(train_set)}")
+    total_steps = cfg.train.max_steps if cfg.train.max_steps > 0 else cfg.train.epochs * steps_per_epoch
+
+    torch.manual_seed(cfg.train.seed)
+    model = build_model(cfg)
+    optimiser = torch.optim.Adam(model.parameters(), lr=cfg.train.lr)
+    out = Path(cfg.train.out)
+    ckpt_path = out / "checkpoints" / "last.pt"
+    step = 0
+    if resume and ckpt_path.exists():
+        state = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+        if _run_identity(state["config"]) != _run_identity(config_io.to_dict(cfg)):
+            raise ValueError(f"{ckpt_path} was written with another config (data, model, loss, lr, batch size or seed differ); "
+                             "use another train.out, or --restart to start over")
+        model.load_state_dict(state["model"])
+        optimiser.load_state_dict(state["optimizer"])
+        step = state["step"]
+    train_model = torch.nn.parallel.DistributedDataParallel(model) if world > 1 else model
+    is_main = rank == 0
+    logger = None
+    if is_main:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "config.json").write_text(json.dumps(config_io.to_dict(cfg), indent=2))
+        logger = _Logger(out)
+
+    def checkpoint() -> None:
+        if is_main:
+            _atomic_save({"model": model.state_dict(), "optimizer": optimiser.state_dict(), "step": step,
+                          "config": config_io.to_dict(cfg)}, ckpt_path)
+
+    from tqdm import tqdm
+
+    bar = tqdm(total=total_steps, initial=step, desc="pretrain", disable=not (progress and is_main), dynamic_ncols=True)
+    start_step, t0, last = step, time.perf_counter(), {}
+    H, W = train_set.height, train_set.width
+    while step < total_steps:
+        idx = batch_indices(step, steps_per_epoch, len(train_set), cfg.train.batch_size, cfg.train.seed, rank, world)
+        batch = collate([train_set[i] for i in idx])
+        _, out_r = train_model(batch_views(batch), batch["target_K"], batch["target_cam2world"], W, H)
+        losses = total_loss(batch["target_rgb"], out_r.features[..., :3], batch.get("target_semantics"), out_r.features[..., 3:], step, cfg.loss)
+        optimiser.zero_grad(set_to_none=True)
+        losses["total"].backward()
+        optimiser.step()
+        step += 1
+        bar.update(1)
+        if not is_main:
+            continue
+        if step % cfg.train.log_every == 0 or step == total_steps:
+            last = {f"train/{k}": float(v.detach()) for k, v in losses.items()}
+            last["train/psnr"] = psnr(out_r.features[..., :3].detach().clamp(0, 1), batch["target_rgb"])
+            last["train/steps_per_s"] = (step - start_step) / (time.perf_counter() - t0)
+            logger.scalars(step, last)
+            bar.set_postfix(loss=f"{last['train/total']:.4f}", psnr=f"{last['train/psnr']:.1f}")
+        if step % cfg.train.image_every == 0 or step == total_steps:
+            render_sample_grid(model, batch, out / "images" / f"step_{step:07d}.png")
+        if eval_set is not None and (step % cfg.train.eval_every == 0 or step == total_steps):
+            logger.scalars(step, evaluate(model, eval_set, cfg.train.eval_samples))
+        if step % cfg.train.checkpoint_every == 0 or step == total_steps:
+            checkpoint()
+    bar.close()
+    summary = {"out": str(out), "steps": step, "resumed_from": start_step, "semantics": str(semantics) if semantics else None,
+               "train_samples": len(train_set), "seconds": time.perf_counter() - t0, **last}
+    if is_main:
+        if eval_set is not None:
+            summary.update(evaluate(model, eval_set, cfg.train.eval_samples))
+        _atomic_save({"model": model.state_dict(), "config": config_io.to_dict(cfg)}, out / "model.pt")
+        logger.close()
+    if world > 1:
+        torch.distributed.destroy_process_group()
+    return summary
+
+
+def render_novel_views(model_path: str | os.PathLike, dataset: str | os.PathLike, out: str | os.PathLike,
+                       episode: int = 0, steps: tuple[int, ...] = (0,)) -> list[Path]:
+    """`qsgf render`: encode a state's input views (the first group's inputs of the model's
+    config) and render every view of the dataset's cameras; one PNG per state with rows
+    ground truth | rendered RGB | rendered semantics | rendered depth, one column per view."""
+    from qsgf.data.views import view_groups
+    from qsgf.viz import codes_to_rgb, depth_to_gray, save_grid
+
+    model, cfg = load_model(model_path)
+    out = Path(out)
+    written = []
+    with MultiViewDataset(dataset) as ds:
+        if not 0 <= episode < len(ds):
+            raise ValueError(f"episode: {dataset} has episodes 0..{len(ds) - 1}, got {episode}")
+        ep = ds.episode(episode)
+    num_views, H, W = ep["rgb"].shape[1:4]
+    inputs = list(view_groups(num_views, cfg.data.inputs, cfg.data.input_views)[0][:-1])
+    for t in steps:
+        if not 0 <= t < len(ep["rgb"]):
+            raise ValueError(f"steps: episode {episode} has observations 0..{len(ep['rgb']) - 1}, got {t}")
+        rgb = torch.from_numpy(ep["rgb"][t].astype(np.float32) / 255.0)
+        views = Views(rgb[inputs][None], torch.from_numpy(ep["depth"][t][inputs])[None],
+                      torch.from_numpy(ep["K"][t][inputs]).float()[None], torch.from_numpy(ep["cam2world"][t][inputs])[None])
+        with torch.no_grad():
+            z = model.encode(views)
+            splats = model.splats(views, z)
+            rows = [[], [], [], []]
+            for v in range(num_views):
+                r = model.render(splats, torch.from_numpy(ep["K"][t][v]).float()[None], torch.from_numpy(ep["cam2world"][t][v])[None], W, H)
+                rows[0].append(rgb[v])
+                rows[1].append(r.features[0, ..., :3].clamp(0, 1))
+                rows[2].append(codes_to_rgb(r.features[0, ..., 3:]))
+                rows[3].append(depth_to_gray(r.depth[0], r.alpha[0]))
+        written.append(save_grid(rows, out / f"episode{episode:03d}_step{t:04d}.png"))
+    return written

@@ -1,0 +1,70 @@
+"""A small multi-view dataset (and its HSE maps file) made by rendering the demo's Gaussian
+tabletop with the rasterizer: ground-truth RGB, depth and 3-d semantic codes at ring cameras,
+with the objects moved from episode to episode. For pretraining tests without a simulator."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import h5py
+import numpy as np
+import torch
+
+from qsgf import rasterize
+from qsgf.data.dataset import DatasetWriter
+from qsgf.demo import tabletop
+from qsgf.geometry import intrinsics, ring_cameras
+
+WORKSPACE = (-0.5, -0.5, -0.05, 0.5, 0.5, 0.4)
+
+
+def render_state(scene: dict[str, torch.Tensor], views: int, size: int) -> dict[str, np.ndarray]:
+    viewmats = ring_cameras(views, radius=0.9, height=0.65, target=(0.0, 0.0, 0.05)).float()
+    Ks = intrinsics(size, size, 50.0).float().expand(views, 3, 3)
+    batch = {k: v[None].expand(views, *v.shape) for k, v in scene.items()}
+    with torch.no_grad():
+        out = rasterize(**batch, viewmats=viewmats, Ks=Ks, width=size, height=size)
+    solid = out.alpha > 0.5
+    depth = torch.where(solid, out.depth / out.alpha.clamp_min(1e-6), torch.zeros_like(out.depth))
+    return {
+        "rgb": (out.features[..., :3].clamp(0, 1) * 255 + 0.5).to(torch.uint8).numpy(),
+        "depth": depth.numpy().astype(np.float32),
+        "K": Ks.double().numpy(),
+        "cam2world": torch.linalg.inv(viewmats.double()).numpy(),
+        "segmentation": solid.to(torch.int32).numpy(),
+        "semantics": torch.where(solid[..., None], out.features[..., 3:], torch.zeros_like(out.features[..., 3:])).numpy(),
+    }
+
+
+def write_tabletop_dataset(path: Path, episodes: int = 3, steps: int = 1, views: int = 6, size: int = 32) -> tuple[Path, Path]:
+    """Writes `path` (format qsgf-multiview-1) and its default HSE maps file beside it."""
+    rng = np.random.default_rng(0)
+    base = tabletop(0)
+    writer = DatasetWriter(path, {"env_id": "synthetic:Tabletop", "seed": 0, "cameras": [f"ring{v}" for v in range(views)],
+                                  "width": size, "height": size, "workspace": list(WORKSPACE),
+                                  "segmentation_table": {"0": ["background", "background"], "1": ["table", "table"]}})
+    maps = {}
+    for e in range(episodes):
+        obs = []
+        for _ in range(steps + 1):
+            scene = dict(base)
+            moved = base["means"][:, 2] > 1e-3  # everything but the table top
+            shift = torch.tensor([*rng.uniform(-0.08, 0.08, 2), 0.0], dtype=torch.float32)
+            scene["means"] = torch.where(moved[:, None], base["means"] + shift, base["means"])
+            obs.append(render_state(scene, views, size))
+        arrays = {k: np.stack([o[k] for o in obs]) for k in ("rgb", "depth", "K", "cam2world", "segmentation")}
+        arrays["proprio"] = np.zeros((steps + 1, 1), np.float32)
+        arrays["actions"] = np.zeros((steps, 1), np.float32)
+        arrays["rewards"] = np.zeros(steps, np.float32)
+        for k in ("terminated", "truncated", "success"):
+            arrays[k] = np.zeros(steps, bool)
+        writer.write_episode(e, arrays)
+        maps[f"ep_{e:06d}"] = np.stack([o["semantics"] for o in obs]).astype(np.float16)
+    writer.finalize(episodes)
+    sem_path = path.with_name(f"{path.stem}.semantics-text-clip_mask_part.h5")
+    with h5py.File(sem_path, "w") as f:
+        f.attrs["settings"] = json.dumps({"dataset": path.name, "embedder": "text", "mode": "clip+mask+part"})
+        for name, m in maps.items():
+            f.create_dataset(f"episodes/{name}", data=m)
+    return path, sem_path

@@ -1,0 +1,184 @@
+"""QGFS modules: positional encoding, unprojection against the renderer, shapes and
+activations of the encoder, decoder and heads, and the losses against hand-computed values."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from qsgf import rasterize
+from qsgf.geometry import inside_box, intrinsics, look_at, positional_encoding, unproject_depth
+from qsgf.model.decoder import DecoderConfig, QueryDecoder
+from qsgf.model.encoder import EncoderConfig, MultiViewEncoder
+from qsgf.model.losses import LossWeights, feature_loss, gs_loss, ssim, total_loss
+from qsgf.model.qgfs import QGFS, QGFSConfig, Views
+
+
+def test_positional_encoding_by_hand():
+    x = torch.tensor([[0.25, -0.5, 0.0]], dtype=torch.float64)
+    pe = positional_encoding(x, 2)
+    expected = [math.sin(math.pi / 4), math.sin(-math.pi / 2), 0.0, math.cos(math.pi / 4), math.cos(-math.pi / 2), 1.0,
+                math.sin(math.pi / 2), math.sin(-math.pi), 0.0, math.cos(math.pi / 2), math.cos(-math.pi), 1.0]
+    torch.testing.assert_close(pe[0], torch.tensor(expected, dtype=torch.float64))
+    assert positional_encoding(torch.zeros(5, 7, 3), 4).shape == (5, 7, 24)
+
+
+def test_unprojection_round_trip_through_the_renderer():
+    """A plane of Gaussians facing a tilted camera at 0.8 m (all at the same camera depth, so
+    the renderer's expected depth is exact): its rendered depth, unprojected to world
+    coordinates, lies back on the plane, and every covered pixel's point is where that
+    pixel's ray meets the plane."""
+    viewmat = look_at((0.6, -0.4, 0.7), (0.0, 0.0, 0.1))
+    cam2world = torch.linalg.inv(viewmat)
+    n = 50
+    u = (torch.arange(n, dtype=torch.float64) + 0.5) / n - 0.5
+    xs, ys = torch.meshgrid(u * 0.8, u * 0.6, indexing="ij")
+    cam_points = torch.stack([xs.reshape(-1), ys.reshape(-1), torch.full((n * n,), 0.8, dtype=torch.float64)], -1)
+    means = (cam2world[:3, :3] @ cam_points.T).T + cam2world[:3, 3]
+    N = len(means)
+    K = intrinsics(48, 40, 50.0)
+    out = rasterize(means[None], torch.tensor([1.0, 0, 0, 0], dtype=torch.float64).expand(1, N, 4), torch.full((1, N, 3), 0.02, dtype=torch.float64),
+                    torch.full((1, N), 0.99, dtype=torch.float64), torch.ones(1, N, 1, dtype=torch.float64), viewmat[None], K[None], 48, 40)
+    solid = out.alpha[0] > 0.99
+    assert solid.float().mean() > 0.5
+    depth = torch.where(solid, out.depth[0] / out.alpha[0], torch.zeros_like(out.depth[0]))
+    points, valid = unproject_depth(depth, K, cam2world)
+    assert torch.equal(valid, solid)
+    normal, origin = cam2world[:3, 2], cam2world[:3, 3] + 0.8 * cam2world[:3, 2]
+    assert ((points[valid] - origin) @ normal).abs().max() < 1e-9
+    # Back into the camera: the pixel centre at depth 0.8.
+    cam = (viewmat[:3, :3] @ points[valid].T).T + viewmat[:3, 3]
+    pix = (K @ cam.T).T
+    vs, us = torch.nonzero(valid, as_tuple=True)
+    torch.testing.assert_close(pix[:, 0] / pix[:, 2], us.double() + 0.5)
+    torch.testing.assert_close(pix[:, 1] / pix[:, 2], vs.double() + 0.5)
+    box = (*(origin - 1).tolist(), *(origin + 1).tolist())
+    assert bool(inside_box(points[valid], box).all())
+    assert not bool(inside_box(points[valid], (9, 9, 9, 10, 10, 10)).any())
+
+
+def _views(B=2, V=2, H=24, W=32, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    depth = 0.5 + torch.rand(B, V, H, W, generator=g)
+    depth[:, :, :3, :5] = 0.0  # no surface there
+    c2w = torch.stack([torch.linalg.inv(look_at((0.8 * math.cos(a), 0.8 * math.sin(a), 0.6), (0, 0, 0))) for a in (0.3, 1.1)][:V])
+    return Views(torch.rand(B, V, H, W, 3, generator=g), depth, intrinsics(W, H, 50.0).float().expand(B, V, 3, 3),
+                 c2w.expand(B, V, 4, 4))
+
+
+def test_encoder_shapes_and_camera_dependence():
+    v = _views()
+    enc = MultiViewEncoder(EncoderConfig(views=2, latent=48, channels=16))
+    z = enc(*v)
+    assert z.shape == (2, 48)
+    moved = v.cam2world.clone()
+    moved[..., 0, 3] += 0.1
+    assert not torch.allclose(enc(v.rgb, v.depth, v.K, moved), z)
+    with pytest.raises(ValueError, match="rgb"):
+        enc(v.rgb[:, :1], v.depth[:, :1], v.K[:, :1], v.cam2world[:, :1])
+
+
+def test_decoder_heads_activations_and_initialisation():
+    B, V, H, W = 2, 2, 10, 12
+    dec = QueryDecoder(latent=8, config=DecoderConfig(frequencies=3, hidden=16, head_hidden=8, init_scale=0.01, init_opacity=0.2))
+    valid = torch.ones(B, V, H, W, dtype=torch.bool)
+    valid[0, 0, 0, 0] = False
+    maps = dec(torch.rand(B, V, H, W, 3) * 2 - 1, torch.rand(B, V, H, W, 3), valid, torch.randn(B, 8))
+    assert maps.quats.shape == (B, V, H, W, 4) and maps.scales.shape == (B, V, H, W, 3)
+    assert maps.opacities.shape == (B, V, H, W, 1) and maps.features.shape == (B, V, H, W, 3)
+    torch.testing.assert_close(maps.quats.norm(dim=-1), torch.ones(B, V, H, W))
+    # At initialisation: identity rotation, the configured scale and opacity, features near 0.
+    assert (maps.quats[..., 0] > 0.99).all()
+    assert ((maps.scales / 0.01 - 1).abs() < 0.2).all()
+    assert ((maps.opacities[valid] - 0.2).abs() < 0.05).all()
+    assert maps.opacities[0, 0, 0, 0] == 0  # pixels without depth are padding Gaussians
+    assert (maps.features.abs() < 0.2).all()
+
+
+def test_qgfs_renders_rgb_and_semantics_in_one_call():
+    v = _views()
+    model = QGFS(QGFSConfig(EncoderConfig(views=2, latent=16, channels=16), DecoderConfig(frequencies=2, hidden=16, head_hidden=8),
+                            scene_center=(0, 0, 0), scene_scale=1.0, workspace=(-5, -5, -5, 5, 5, 5)))
+    z, out = model(v, v.K[:, 0], v.cam2world[:, 0], 32, 24)
+    assert z.shape == (2, 16)
+    assert out.features.shape == (2, 24, 32, 6) and out.alpha.shape == (2, 24, 32)
+    splats = model.splats(v, z)
+    assert splats.means.shape == (2, 2 * 24 * 32, 3)
+    # The Gaussians sit at the unprojected depth and carry the pixels' colours.
+    points, valid = unproject_depth(v.depth, v.K, v.cam2world)
+    torch.testing.assert_close(splats.means, points.reshape(2, -1, 3).float())
+    torch.testing.assert_close(splats.colours, v.rgb.reshape(2, -1, 3))
+    assert (splats.opacities.reshape(valid.shape)[~valid] == 0).all()
+    # A workspace that excludes everything leaves no Gaussian and an empty image.
+    empty = QGFS(QGFSConfig(model.config.encoder, model.config.decoder, scene_center=(0, 0, 0), scene_scale=1.0, workspace=(9, 9, 9, 10, 10, 10)))
+    with torch.no_grad():
+        assert float(empty(v, v.K[:, 0], v.cam2world[:, 0], 32, 24)[1].alpha.max()) == 0.0
+
+
+def _ssim_at(a: np.ndarray, b: np.ndarray, r: int, c: int) -> float:
+    """SSIM of one 11x11 window (top-left corner r, c) of 2-d images, from the definition."""
+    x = np.arange(11) - 5
+    g = np.exp(-(x**2) / (2 * 1.5**2))
+    w = np.outer(g, g) / np.outer(g, g).sum()
+    pa, pb = a[r : r + 11, c : c + 11], b[r : r + 11, c : c + 11]
+    ma, mb = (w * pa).sum(), (w * pb).sum()
+    va, vb = (w * pa**2).sum() - ma**2, (w * pb**2).sum() - mb**2
+    cov = (w * pa * pb).sum() - ma * mb
+    c1, c2 = 0.01**2, 0.03**2
+    return ((2 * ma * mb + c1) * (2 * cov + c2)) / ((ma**2 + mb**2 + c1) * (va + vb + c2))
+
+
+def test_ssim_against_the_definition():
+    rng = np.random.default_rng(0)
+    a = rng.random((11, 11))
+    b = np.clip(a + rng.normal(0, 0.1, a.shape), 0, 1)
+    got = float(ssim(torch.from_numpy(a)[None, :, :, None], torch.from_numpy(b)[None, :, :, None]))
+    assert got == pytest.approx(_ssim_at(a, b, 0, 0), rel=1e-10)
+    big_a, big_b = rng.random((14, 13)), rng.random((14, 13))
+    windows = [_ssim_at(big_a, big_b, r, c) for r in range(4) for c in range(3)]
+    got = float(ssim(torch.from_numpy(big_a)[None, :, :, None], torch.from_numpy(big_b)[None, :, :, None]))
+    assert got == pytest.approx(np.mean(windows), rel=1e-10)
+    same = torch.rand(2, 16, 16, 3)
+    assert float(ssim(same, same)) == pytest.approx(1.0)
+
+
+def test_ssim_of_constant_images_by_hand():
+    # Constant images: variances and covariance vanish, SSIM = (2ab + C1) / (a^2 + b^2 + C1).
+    a, b = 0.3, 0.7
+    expected = (2 * a * b + 1e-4) / (a * a + b * b + 1e-4)
+    got = float(ssim(torch.full((1, 12, 12, 3), a, dtype=torch.float64), torch.full((1, 12, 12, 3), b, dtype=torch.float64)))
+    assert got == pytest.approx(expected, rel=1e-9)
+
+
+def test_gs_and_feature_losses_by_hand():
+    a = torch.full((1, 12, 12, 3), 0.3, dtype=torch.float64)
+    b = torch.full((1, 12, 12, 3), 0.7, dtype=torch.float64)
+    s = (2 * 0.21 + 1e-4) / (0.09 + 0.49 + 1e-4)
+    assert float(gs_loss(a, b, lam=0.8)) == pytest.approx(0.8 * 0.4 + 0.2 * (1 - s), rel=1e-9)
+    assert float(gs_loss(a, a)) == pytest.approx(0.0, abs=1e-12)
+    # Features: target (1, 0, 0) everywhere but a background pixel (0); rendered (0, 1, 0).
+    t = torch.zeros(1, 2, 2, 3, dtype=torch.float64)
+    t[..., 0] = 1.0
+    t[0, 0, 0] = 0.0
+    r = torch.zeros_like(t)
+    r[..., 1] = 1.0
+    l1 = (t - r).abs().mean()  # (3 pixels * 2 + 1 pixel * 1) / 12
+    assert float(l1) == pytest.approx(7 / 12)
+    # cos = 0 on the 3 pixels with a target feature: 1 - cos = 1.
+    assert float(feature_loss(t, r, eta=0.99)) == pytest.approx(0.99 * 7 / 12 + 0.01 * 1.0)
+    assert float(feature_loss(t, t, eta=0.5)) == pytest.approx(0.0, abs=1e-12)
+
+
+def test_total_loss_warm_up_leaves_out_the_feature_term():
+    a, b = torch.rand(1, 12, 12, 3), torch.rand(1, 12, 12, 3)
+    fa, fb = torch.rand(1, 12, 12, 3), torch.rand(1, 12, 12, 3)
+    w = LossWeights(warmup_iterations=10)
+    warm = total_loss(a, b, fa, fb, 9, w)
+    after = total_loss(a, b, fa, fb, 10, w)
+    assert float(warm["total"]) == pytest.approx(0.4 * float(warm["gs"]))
+    assert float(after["total"]) == pytest.approx(0.4 * float(after["gs"]) + 0.6 * float(after["feat"]))
+    fb.requires_grad_(True)
+    b.requires_grad_(True)
+    total_loss(a, b, fa, fb, 9, w)["total"].backward()
+    assert fb.grad is None and b.grad is not None

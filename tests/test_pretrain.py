@@ -1,0 +1,179 @@
+"""QGFS pretraining: view grouping, samples, a full training step with all its outputs, an
+overfit run, exact resume, DDP under torchrun, and config errors."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from qsgf import config as config_io
+from qsgf.data.views import PretrainSamples, view_groups
+from qsgf.model.losses import gs_loss
+from qsgf.pretrain import (DataSection, PretrainConfig, TrainSection, batch_views, build_model, collate, load_model, pretrain, psnr,
+                           render_novel_views, scene_bounds)
+from synthetic_data import WORKSPACE, write_tabletop_dataset
+
+
+@pytest.fixture(scope="module")
+def tabletop(tmp_path_factory):
+    return write_tabletop_dataset(tmp_path_factory.mktemp("data") / "tabletop.h5")
+
+
+def small_config(dataset: Path, out: Path, **train) -> PretrainConfig:
+    cfg = PretrainConfig(data=DataSection(dataset=str(dataset), holdout_episodes=1),
+                         train=TrainSection(out=str(out), batch_size=2, lr=1e-3, log_every=1, image_every=2, eval_every=2,
+                                            checkpoint_every=2, eval_samples=2, threads=1, **train))
+    cfg.model.encoder.latent, cfg.model.encoder.channels = 16, 16
+    cfg.model.decoder.frequencies, cfg.model.decoder.hidden, cfg.model.decoder.head_hidden = 3, 16, 8
+    cfg.loss.warmup_iterations = 1
+    return cfg
+
+
+def test_view_groups_follow_the_paper():
+    assert view_groups(12, 2) == [(0, 1, 2), (3, 4, 5), (6, 7, 8), (9, 10, 11)]
+    assert view_groups(12, 3) == [(0, 1, 2, 3), (4, 5, 6, 7), (8, 9, 10, 11)]
+    assert view_groups(12, 1)[:2] == [(0, 1), (2, 3)]
+    assert view_groups(4, 1, input_views=(0,)) == [(0, 1), (0, 2), (0, 3)]
+    with pytest.raises(ValueError, match="inputs"):
+        view_groups(3, 3)
+    with pytest.raises(ValueError, match="input_views"):
+        view_groups(3, 1, input_views=(0, 5))
+
+
+def test_samples_hold_inputs_target_and_mask_outside_the_workspace(tabletop):
+    dataset, semantics = tabletop
+    samples = PretrainSamples(dataset, [0, 1], inputs=2, semantics=semantics)
+    assert len(samples) == 2 * 2 * 2  # episodes x observations x groups of (2 inputs + target) in 6 views
+    item = samples[0]
+    assert item["rgb"].shape == (2, 32, 32, 3) and item["target_rgb"].shape == (32, 32, 3)
+    assert item["target_semantics"].shape == (32, 32, 3)
+    # A box holding only the table's near half: the rest of the target goes to the background.
+    half = PretrainSamples(dataset, [0], inputs=2, semantics=semantics, workspace=(-0.5, -0.5, -0.05, 0.0, 0.5, 0.4))[0]
+    dropped = (half["target_rgb"] == 0).all(-1) & (item["target_rgb"] != 0).any(-1)
+    assert 0.05 < float(dropped.float().mean()) < 0.95
+    assert (half["target_semantics"][dropped] == 0).all()
+
+
+def test_one_training_step_writes_model_curves_pictures_and_novel_views(tabletop, tmp_path):
+    dataset, _ = tabletop
+    r = pretrain(small_config(dataset, tmp_path / "run", max_steps=1), progress=False)
+    assert r["steps"] == 1 and r["semantics"].endswith(".h5")
+    assert {"eval/psnr", "eval/ssim", "train/total", "train/feat"} <= set(r)
+    run = tmp_path / "run"
+    for f in ("config.json", "model.pt", "metrics.csv", "checkpoints/last.pt", "images/step_0000001.png"):
+        assert (run / f).exists(), f
+    assert any((run / "tb").iterdir())
+    model, cfg = load_model(run / "model.pt")
+    assert cfg.model.workspace == WORKSPACE
+    pngs = render_novel_views(run / "model.pt", dataset, tmp_path / "render", episode=2, steps=(0, 1))
+    assert [p.name for p in pngs] == ["episode002_step0000.png", "episode002_step0001.png"]
+    with pytest.raises(ValueError, match="episode"):
+        render_novel_views(run / "model.pt", dataset, tmp_path / "render", episode=7)
+
+
+def test_overfit_one_scene(tabletop):
+    """On one sample the rendered target rises well above its initial PSNR."""
+    dataset, _ = tabletop
+    torch.manual_seed(0)
+    cfg = small_config(dataset, Path("unused"))
+    cfg.model.workspace = WORKSPACE
+    cfg.model.scene_center, cfg.model.scene_scale = scene_bounds(WORKSPACE)
+    model = build_model(cfg)
+    # Target between the inputs (views 0 and 2 of 6, target 1), so that most of it is seen.
+    b = collate([PretrainSamples(dataset, [0], inputs=2, input_views=(0, 2), workspace=WORKSPACE)[0]])
+    opt = torch.optim.Adam(model.parameters(), lr=1e-2)
+    history = []
+    for _ in range(150):
+        _, out = model(batch_views(b), b["target_K"], b["target_cam2world"], 32, 32)
+        loss = gs_loss(b["target_rgb"], out.features[..., :3])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        history.append(psnr(out.features[..., :3].detach().clamp(0, 1), b["target_rgb"]))
+    assert history[-1] > history[0] + OVERFIT_GAIN_DB, history[::10]
+    assert history[-1] > OVERFIT_PSNR_DB, history[::10]
+
+
+# Measured: 18.7 dB at initialisation (opacity 0.5, scale 1 cm), 22.3 dB after 150 steps; the
+# rest is the part of the target that neither input view sees.
+OVERFIT_GAIN_DB = 2.0
+OVERFIT_PSNR_DB = 21.0
+
+
+def test_resume_gives_the_same_next_steps_as_an_uninterrupted_run(tabletop, tmp_path):
+    dataset, _ = tabletop
+    straight = pretrain(small_config(dataset, tmp_path / "a", max_steps=4), progress=False)
+    pretrain(small_config(dataset, tmp_path / "b", max_steps=2), progress=False)  # "killed" after step 2
+    resumed = pretrain(small_config(dataset, tmp_path / "b", max_steps=4), progress=False)
+    assert resumed["resumed_from"] == 2 and resumed["steps"] == straight["steps"] == 4
+    a = torch.load(tmp_path / "a" / "model.pt", weights_only=False)["model"]
+    b = torch.load(tmp_path / "b" / "model.pt", weights_only=False)["model"]
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    other = small_config(dataset, tmp_path / "b", max_steps=6)
+    other.train.lr = 1e-4
+    with pytest.raises(ValueError, match="another config"):
+        pretrain(other, progress=False)
+
+
+def test_ddp_under_torchrun_matches_one_process(tabletop, tmp_path):
+    """2 processes x batch 1 average the same gradients as 1 process x batch 2 (RGB losses
+    only: the L1 and SSIM means of a batch are the means of its samples' means)."""
+    dataset, _ = tabletop
+    single = small_config(dataset, tmp_path / "single", max_steps=2)
+    single.loss.warmup_iterations = 100
+    pretrain(single, progress=False)
+    ddp = small_config(dataset, tmp_path / "ddp", max_steps=2)
+    ddp.loss.warmup_iterations = 100
+    ddp.train.batch_size = 1
+    single_model = torch.load(tmp_path / "single" / "model.pt", weights_only=False)["model"]
+    cfg_file = tmp_path / "ddp.toml"
+    cfg_file.write_text(toml_of(config_io.to_dict(ddp)))
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m", "qsgf.cli",
+                           "pretrain", str(cfg_file), "--quiet"], capture_output=True, text=True, env=env, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    ddp_model = torch.load(tmp_path / "ddp" / "model.pt", weights_only=False)["model"]
+    for k in single_model:
+        torch.testing.assert_close(ddp_model[k], single_model[k], atol=2e-5, rtol=1e-4, msg=k)
+
+
+def toml_of(d: dict, prefix: str = "") -> str:
+    """A minimal TOML writer for the nested config dicts of these tests."""
+    lines, tables = [], []
+    for k, v in d.items():
+        if isinstance(v, dict):
+            tables.append((f"{prefix}{k}", v))
+        elif v is None:
+            continue
+        elif isinstance(v, str):
+            lines.append(f'{k} = "{v}"')
+        elif isinstance(v, bool):
+            lines.append(f"{k} = {str(v).lower()}")
+        elif isinstance(v, (list, tuple)):
+            lines.append(f"{k} = [{', '.join(repr(float(x)) if isinstance(x, float) else str(x) for x in v)}]")
+        else:
+            lines.append(f"{k} = {v!r}")
+    text = "\n".join(lines) + "\n"
+    for name, table in tables:
+        text += f"\n[{name}]\n" + toml_of(table, f"{name}.")
+    return text
+
+
+def test_config_errors_name_the_key(tmp_path, tabletop):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[train]\nepochz = 3\n')
+    with pytest.raises(config_io.ConfigError, match="epochz"):
+        config_io.load(PretrainConfig, bad)
+    with pytest.raises(ValueError, match="data.dataset"):
+        pretrain(PretrainConfig(), progress=False)
+    dataset, _ = tabletop
+    too_big = small_config(dataset, tmp_path / "x", max_steps=1)
+    too_big.train.batch_size = 100
+    with pytest.raises(ValueError, match="batch_size"):
+        pretrain(too_big, progress=False)
+    cfg = config_io.load(PretrainConfig, Path(__file__).parent.parent / "configs" / "pretrain-paper.toml", {"train.epochs": 1})
+    assert cfg.train.epochs == 1 and cfg.train.lr == 5e-5 and cfg.loss.warmup_iterations == 5000
