@@ -60,8 +60,12 @@ class QueryDecoder(nn.Module):
         super().__init__()
         self.config = config
         c = config
-        inputs = 3 + 3 + 2 * 3 * c.frequencies + latent
-        self.query = nn.Sequential(nn.Conv2d(inputs, c.hidden, 1), nn.ReLU(), nn.Conv2d(c.hidden, c.hidden, 1), nn.ReLU())
+        # The first 1x1 convolution of Q_d over [point features (+) z] is split into its point
+        # columns and its z columns: z is the same at every pixel, so its product is computed
+        # once per sample and broadcast (the same function, without a (B,V,H,W,latent) tensor).
+        self.query_point = nn.Conv2d(3 + 3 + 2 * 3 * c.frequencies, c.hidden, 1)
+        self.query_latent = nn.Linear(latent, c.hidden, bias=False)
+        self.query = nn.Sequential(nn.ReLU(), nn.Conv2d(c.hidden, c.hidden, 1), nn.ReLU())
         self.rotation = _head(c.hidden, c.head_hidden, 4, [1.0, 0.0, 0.0, 0.0])
         self.scale = _head(c.hidden, c.head_hidden, 3, [math.log(c.init_scale)] * 3)
         self.opacity = _head(c.hidden, c.head_hidden, 1, [math.log(c.init_opacity / (1 - c.init_opacity))])
@@ -71,8 +75,8 @@ class QueryDecoder(nn.Module):
         """points (B,V,H,W,3) normalised scene coordinates, colours (B,V,H,W,3), valid (B,V,H,W), z (B,L)."""
         B, V, H, W, _ = points.shape
         per_point = torch.cat([points, positional_encoding(points, self.config.frequencies), colours], dim=-1)
-        latent = z[:, None, None, None, :].expand(B, V, H, W, z.shape[-1])
-        x = torch.cat([per_point, latent], dim=-1).reshape(B * V, H, W, -1).permute(0, 3, 1, 2)
+        x = self.query_point(per_point.reshape(B * V, H, W, -1).permute(0, 3, 1, 2))
+        x = x + self.query_latent(z).repeat_interleave(V, dim=0)[:, :, None, None]
         f_local = self.query(x)
 
         def grid(t: torch.Tensor) -> torch.Tensor:

@@ -1,0 +1,141 @@
+"""Pretraining speed of QGFS at the quickstart config (configs/pretrain-quickstart.toml: 2
+input views + 1 target at 64x64, batch 2) on this machine, and where the time of one step
+goes: encoder, decoder (query MLP + heads) and rendering, each forward and backward, measured
+inside the same steps by cutting the autograd graph between the stages. Writes
+benches/RESULTS-pretrain.md.
+
+    python benches/bench_pretrain.py [--steps 20] [--dataset FILE.h5]
+
+Without --dataset the batch comes from the synthetic tabletop of the tests rendered at 64x64
+from 12 ring views (no simulator needed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tests"))
+
+
+def stage_times(model, batch, cfg) -> dict[str, float]:
+    from qsgf.model.losses import total_loss
+    from qsgf.pretrain import batch_views
+
+    H, W = batch["target_rgb"].shape[1:3]
+    t = {}
+    t0 = time.perf_counter()
+    z = model.encode(batch_views(batch))
+    t1 = time.perf_counter()
+    z_cut = z.detach().requires_grad_()
+    splats = model.splats(batch_views(batch), z_cut)
+    t2 = time.perf_counter()
+    cut = [s.detach().requires_grad_(s.requires_grad) for s in splats]
+    out = model.render(type(splats)(*cut), batch["target_K"], batch["target_cam2world"], W, H)
+    losses = total_loss(batch["target_rgb"], out.features[..., :3], batch.get("target_semantics"), out.features[..., 3:], 10**9, cfg.loss)
+    t3 = time.perf_counter()
+    losses["total"].backward()
+    t4 = time.perf_counter()
+    pairs = [(s, c.grad) for s, c in zip(splats, cut) if c.grad is not None]
+    torch.autograd.backward([p for p, _ in pairs], [g for _, g in pairs])
+    t5 = time.perf_counter()
+    z.backward(z_cut.grad)
+    t6 = time.perf_counter()
+    return {"encoder forward": t1 - t0, "decoder forward": t2 - t1, "render + loss forward": t3 - t2,
+            "render + loss backward": t4 - t3, "decoder backward": t5 - t4, "encoder backward": t6 - t5}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--steps", type=int, default=20)
+    parser.add_argument("--dataset", default="")
+    args = parser.parse_args()
+
+    import qsgf
+    from qsgf import config as config_io
+    from qsgf.data.views import PretrainSamples
+    from qsgf.pretrain import PretrainConfig, batch_views, build_model, collate, resolve_workspace, scene_bounds
+    from qsgf.model.losses import total_loss
+
+    cfg = config_io.load(PretrainConfig, ROOT / "configs" / "pretrain-quickstart.toml")
+    tmp = None
+    if args.dataset:
+        dataset = Path(args.dataset)
+        semantics = None
+    else:
+        from synthetic_data import write_tabletop_dataset
+
+        tmp = tempfile.TemporaryDirectory()
+        dataset, semantics = write_tabletop_dataset(Path(tmp.name) / "tabletop.h5", episodes=2, steps=1, views=12, size=64)
+    cfg.data.dataset = str(dataset)
+    cfg.model.workspace = resolve_workspace(cfg.data)
+    cfg.model.scene_center, cfg.model.scene_scale = scene_bounds(cfg.model.workspace)
+    torch.manual_seed(0)
+    model = build_model(cfg)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.train.lr)
+    samples = PretrainSamples(dataset, [0], cfg.data.inputs, (), semantics, cfg.model.workspace)
+    batch = collate([samples[i % len(samples)] for i in range(cfg.train.batch_size)])
+    H, W = batch["target_rgb"].shape[1:3]
+
+    def full_step():
+        _, out = model(batch_views(batch), batch["target_K"], batch["target_cam2world"], W, H)
+        losses = total_loss(batch["target_rgb"], out.features[..., :3], batch.get("target_semantics"), out.features[..., 3:], 10**9, cfg.loss)
+        opt.zero_grad(set_to_none=True)
+        losses["total"].backward()
+        opt.step()
+
+    for _ in range(3):
+        full_step()
+    step_times, stages = [], []
+    for _ in range(args.steps):
+        t0 = time.perf_counter()
+        full_step()
+        step_times.append(time.perf_counter() - t0)
+        opt.zero_grad(set_to_none=True)
+        stages.append(stage_times(model, batch, cfg))
+    med = float(np.median(step_times))
+    stage_med = {k: float(np.median([s[k] for s in stages])) for k in stages[0]}
+    total = sum(stage_med.values())
+    n_gauss = cfg.train.batch_size * cfg.data.inputs * H * W
+    lines = [
+        "# QGFS pretraining speed (benches/bench_pretrain.py)",
+        "",
+        f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, "
+        f"rasterizer threads {qsgf.get_num_threads()}, torch threads {torch.get_num_threads()}.",
+        f"Config: configs/pretrain-quickstart.toml (latent {cfg.model.encoder.latent}, batch {cfg.train.batch_size}, "
+        f"{cfg.data.inputs} input views + 1 target at {W}x{H}: {n_gauss} Gaussians per step, RGB + 3-d semantics), "
+        f"data: {'synthetic tabletop (tests/synthetic_data.py)' if not args.dataset else Path(args.dataset).name}; "
+        f"median of {args.steps} steps.",
+        "",
+        f"**{1 / med:.2f} iterations/s** ({med * 1000:.0f} ms per optimiser step, Adam included).",
+        "",
+        "| stage | ms (median) | share |",
+        "|---|---:|---:|",
+    ]
+    for k, v in stage_med.items():
+        lines.append(f"| {k} | {v * 1000:.1f} | {v / total:.0%} |")
+    groups = {"encoder": ("encoder forward", "encoder backward"), "decoder": ("decoder forward", "decoder backward"),
+              "rendering (+ losses)": ("render + loss forward", "render + loss backward")}
+    lines += ["", "| part | share of the step's stages |", "|---|---:|"]
+    for name, keys in groups.items():
+        lines.append(f"| {name} | {sum(stage_med[k] for k in keys) / total:.0%} |")
+    text = "\n".join(lines) + "\n"
+    print(text)
+    (ROOT / "benches" / "RESULTS-pretrain.md").write_text(text)
+    if tmp is not None:
+        tmp.cleanup()
+
+
+if __name__ == "__main__":
+    main()
