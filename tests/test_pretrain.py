@@ -74,33 +74,40 @@ def test_one_training_step_writes_model_curves_pictures_and_novel_views(tabletop
         render_novel_views(run / "model.pt", dataset, tmp_path / "render", episode=7)
 
 
-def test_overfit_one_scene(tabletop):
-    """On one sample the rendered target rises well above its initial PSNR."""
-    dataset, _ = tabletop
+def _overfit(dataset, sample: dict, steps: int, lr: float = 3e-3) -> list[float]:
     torch.manual_seed(0)
     cfg = small_config(dataset, Path("unused"))
     cfg.model.workspace = WORKSPACE
     cfg.model.scene_center, cfg.model.scene_scale = scene_bounds(WORKSPACE)
     model = build_model(cfg)
-    # Target between the inputs (views 0 and 2 of 6, target 1), so that most of it is seen.
-    b = collate([PretrainSamples(dataset, [0], inputs=2, input_views=(0, 2), workspace=WORKSPACE)[0]])
-    opt = torch.optim.Adam(model.parameters(), lr=1e-2)
+    b = collate([sample])
+    opt = torch.optim.Adam(model.parameters(), lr=lr)
     history = []
-    for _ in range(150):
+    for _ in range(steps):
         _, out = model(batch_views(b), b["target_K"], b["target_cam2world"], 32, 32)
         loss = gs_loss(b["target_rgb"], out.features[..., :3])
         opt.zero_grad()
         loss.backward()
         opt.step()
         history.append(psnr(out.features[..., :3].detach().clamp(0, 1), b["target_rgb"]))
-    assert history[-1] > history[0] + OVERFIT_GAIN_DB, history[::10]
-    assert history[-1] > OVERFIT_PSNR_DB, history[::10]
+    return history
 
 
-# Measured: 18.7 dB at initialisation (opacity 0.5, scale 1 cm), 22.3 dB after 150 steps; the
-# rest is the part of the target that neither input view sees.
-OVERFIT_GAIN_DB = 2.0
-OVERFIT_PSNR_DB = 21.0
+def test_overfit_one_scene(tabletop):
+    """On one state of the synthetic tabletop (inputs: views 0 and 2 of 6), PSNR rises above
+    stated bounds. Measured here: rendering input view 0 itself, 20.3 dB at initialisation
+    (opacity 0.5, scales 1 cm) -> 24.7 dB within 20 steps (the rest is the blur of eps2d and of
+    overlapping Gaussians); the novel view 1 between them, 18.7 -> 20.9-22.5 dB in 200 steps
+    (the rest is the part of the target neither input sees)."""
+    dataset, _ = tabletop
+    sample = PretrainSamples(dataset, [0], inputs=2, input_views=(0, 2), workspace=WORKSPACE)[0]
+    own = dict(sample)
+    for k in ("rgb", "depth", "K", "cam2world"):
+        own["target_" + k] = sample[k][0]
+    history = _overfit(dataset, own, 40)
+    assert history[0] < 21.0 and history[-1] > 24.0, history[::5]
+    history = _overfit(dataset, sample, 200)
+    assert history[-1] > history[0] + 1.5 and history[-1] > 20.0, history[::20]
 
 
 def test_resume_gives_the_same_next_steps_as_an_uninterrupted_run(tabletop, tmp_path):
