@@ -44,6 +44,7 @@ class DataSection:
     # World box (xmin, ymin, zmin, xmax, ymax, zmax) of the scene to represent; () = the
     # dataset's "workspace" attribute (written by `qsgf collect`).
     workspace: tuple[float, ...] = ()
+    ring_views: int = 0  # set from the dataset: how many cameras each state has
 
 
 @dataclass
@@ -93,6 +94,11 @@ def scene_bounds(workspace: tuple[float, ...]) -> tuple[tuple[float, float, floa
     """Centre and half-diagonal of the workspace box: positions enter gamma(x) within [-1, 1]."""
     lo, hi = np.asarray(workspace[:3]), np.asarray(workspace[3:])
     return tuple(float(c) for c in (lo + hi) / 2), float(np.linalg.norm(hi - lo) / 2)
+
+
+def train_set_views(dataset: Path) -> int:
+    with MultiViewDataset(dataset) as ds:
+        return len(ds.attrs["cameras"])
 
 
 def collate(items: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
@@ -237,6 +243,7 @@ def pretrain(cfg: PretrainConfig, resume: bool = True, progress: bool = True) ->
     with MultiViewDataset(dataset) as ds:
         episodes = len(ds)
     train_eps, eval_eps = split_episodes(episodes, cfg.data.holdout_episodes)
+    cfg.data.ring_views = cfg.data.ring_views or train_set_views(dataset)
     if not cfg.model.workspace:
         cfg.model.workspace = resolve_workspace(cfg.data)
     if cfg.model.scene_center is None or cfg.model.scene_scale <= 0:

@@ -109,6 +109,7 @@ class ManiSkillAdapter:
         fov: float = 1.0,
         control_mode: str = "pd_joint_delta_pos",
         horizon: int | None = None,
+        ring_subset: list[int] | None = None,
     ):
         task = ALIASES.get(task, task)
         if task in NOT_IN_MANISKILL3:
@@ -135,8 +136,12 @@ class ManiSkillAdapter:
         from mani_skill.sensors.camera import CameraConfig
         from mani_skill.utils import sapien_utils
 
-        poses = ring_poses(views)
-        names = [f"view{i}" for i in range(views)]
+        # ring_subset: only these positions of the `views` ring, named as in the full ring.
+        positions = list(range(views)) if ring_subset is None else list(ring_subset)
+        if any(not 0 <= i < views for i in positions):
+            raise ValueError(f"ring_subset must index the {views} ring views, got {ring_subset}")
+        poses = [ring_poses(views)[i] for i in positions]
+        names = [f"view{i}" for i in positions]
 
         base = registry[ms_id].cls
 

@@ -70,6 +70,7 @@ class RobosuiteAdapter:
         views: int | None = None,
         horizon: int = 500,
         control_freq: int = 20,
+        ring_subset: list[int] | None = None,
     ):
         task = ALIASES.get(task, task)
         if task not in TASKS:
@@ -83,7 +84,14 @@ class RobosuiteAdapter:
         if views is not None and views < 1:
             raise ValueError(f"views must be >= 1, got {views}")
         self._ring = views
-        self.camera_names = [f"ring{i}" for i in range(views)] if views else list(cameras or DEFAULT_CAMERAS)
+        # ring_subset: render only these positions of the `views` ring (e.g. an RL agent's two
+        # input cameras of a 12-view pretraining ring), named as in the full ring.
+        self._ring_positions = list(range(views)) if views else []
+        if ring_subset is not None:
+            if not views or any(not 0 <= i < views for i in ring_subset):
+                raise ValueError(f"ring_subset must index the {views} ring views, got {ring_subset}")
+            self._ring_positions = list(ring_subset)
+        self.camera_names = [f"ring{i}" for i in self._ring_positions] if views else list(cameras or DEFAULT_CAMERAS)
         self.width, self.height = width, height
         try:
             self._env = suite.make(
@@ -124,7 +132,7 @@ class RobosuiteAdapter:
         self._scene_option.sitegroup[:] = 0
         self._scene_option.geomgroup[0] = 0  # robosuite's collision geoms; its visual geoms are group 1
         self._geom_type = int(mujoco.mjtObj.mjOBJ_GEOM)
-        self._free_cameras = [self._ring_camera(i, views) for i in range(views)] if views else []
+        self._free_cameras = [self._ring_camera(i, views) for i in self._ring_positions] if views else []
         low, high = self._env.action_spec
         self._action_low, self._action_high = np.asarray(low), np.asarray(high)
         self.action_dim = int(self._action_low.shape[0])

@@ -1,0 +1,288 @@
+"""DAPG for the ManiSkill tasks: behaviour cloning on demonstrations, then PPO with a
+demonstration term that decays over iterations.
+
+The paper cites Rajeswaran et al. (natural policy gradient, demonstration samples added with a
+decaying advantage weight). This file implements ManiSkill2-Learn's "DAPG", the one the
+paper's ManiSkill2 setting ran with: PPO's clipped objective plus lambda_k * NLL of the
+demonstrated actions, lambda_k = demo_coef * demo_decay^k at iteration k (the same decaying
+demonstration term on a first-order optimiser; NPG's conjugate-gradient step buys little with
+small networks and costs a Fisher solve per iteration).
+
+Read top to bottom: config, networks, behaviour cloning, the PPO loop with the demonstration
+term, evaluation. Observations are vectors: for ManiSkill they are [z, proprio] from
+`qsgf.rl.envs.LatentEnv` (the scene encoder is frozen inside the env); any gymnasium env with
+a Box observation works (tests use qsgf.rl.toy). A run checkpoints after every iteration and
+resumes from it (environments restart their episodes).
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+import tempfile
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Callable
+
+import gymnasium as gym
+import numpy as np
+import torch
+from torch import nn
+
+
+@dataclass
+class DAPGConfig:
+    total_steps: int = 100_000  # environment steps, all envs together
+    num_envs: int = 2
+    rollout_steps: int = 200  # per env and iteration
+    gamma: float = 0.95
+    gae_lambda: float = 0.95
+    clip: float = 0.2
+    lr: float = 3e-4
+    update_epochs: int = 10
+    minibatches: int = 4
+    vf_coef: float = 0.5
+    ent_coef: float = 0.0
+    max_grad_norm: float = 0.5
+    demo_coef: float = 0.1  # lambda_0
+    demo_decay: float = 0.995  # lambda_{k+1} = demo_decay * lambda_k
+    bc_epochs: int = 50  # behaviour-cloning warm start on the demonstrations
+    bc_lr: float = 1e-3
+    bc_batch: int = 256
+    hidden: tuple[int, ...] = (256, 256)
+    init_log_std: float = -0.5
+    seed: int = 0
+    eval_every: int = 5  # iterations
+    eval_episodes: int = 10
+    async_envs: bool = False  # one process per env (gymnasium AsyncVectorEnv)
+
+
+def demo_weight(cfg: DAPGConfig, iteration: int) -> float:
+    """lambda_k of the demonstration NLL at PPO iteration k."""
+    return cfg.demo_coef * cfg.demo_decay**iteration
+
+
+def mlp(sizes: list[int], out_gain: float = 1.0) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for i in range(len(sizes) - 1):
+        linear = nn.Linear(sizes[i], sizes[i + 1])
+        last = i == len(sizes) - 2
+        nn.init.orthogonal_(linear.weight, out_gain if last else np.sqrt(2))
+        nn.init.zeros_(linear.bias)
+        layers += [linear] if last else [linear, nn.Tanh()]
+    return nn.Sequential(*layers)
+
+
+class Agent(nn.Module):
+    """Gaussian policy (state-independent log std) and a value function, separate MLPs."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...], init_log_std: float):
+        super().__init__()
+        self.actor = mlp([obs_dim, *hidden, act_dim], out_gain=0.01)
+        self.critic = mlp([obs_dim, *hidden, 1], out_gain=1.0)
+        self.log_std = nn.Parameter(torch.full((act_dim,), init_log_std))
+        self.register_buffer("obs_mean", torch.zeros(obs_dim))
+        self.register_buffer("obs_std", torch.ones(obs_dim))
+
+    def normalise(self, obs: torch.Tensor) -> torch.Tensor:
+        return (obs - self.obs_mean) / self.obs_std
+
+    def dist(self, obs: torch.Tensor) -> torch.distributions.Normal:
+        return torch.distributions.Normal(self.actor(self.normalise(obs)), self.log_std.exp())
+
+    def value(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.critic(self.normalise(obs)).squeeze(-1)
+
+    def act(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
+        with torch.no_grad():
+            d = self.dist(torch.as_tensor(obs, dtype=torch.float32))
+            return (d.mean if deterministic else d.sample()).numpy()
+
+
+def behaviour_cloning(agent: Agent, demo_obs: torch.Tensor, demo_act: torch.Tensor, cfg: DAPGConfig) -> list[float]:
+    """Warm start: maximise the likelihood of the demonstrated actions (mean and log std)."""
+    opt = torch.optim.Adam(list(agent.actor.parameters()) + [agent.log_std], lr=cfg.bc_lr)
+    g = torch.Generator().manual_seed(cfg.seed)
+    losses = []
+    for _ in range(cfg.bc_epochs):
+        perm = torch.randperm(len(demo_obs), generator=g)
+        total = 0.0
+        for i in range(0, len(perm), cfg.bc_batch):
+            idx = perm[i : i + cfg.bc_batch]
+            loss = -agent.dist(demo_obs[idx]).log_prob(demo_act[idx]).sum(-1).mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            total += float(loss.detach()) * len(idx)
+        losses.append(total / len(perm))
+    return losses
+
+
+def evaluate(agent: Agent, make_env: Callable[[int], gym.Env], episodes: int, seed: int) -> dict[str, float]:
+    """Deterministic policy; success = info["success"] at any step of the episode."""
+    env = make_env(10_000 + seed)
+    successes, returns = [], []
+    for e in range(episodes):
+        obs, _ = env.reset(seed=10_000 * (seed + 1) + e)
+        done, ret, success = False, 0.0, False
+        while not done:
+            obs, r, term, trunc, info = env.step(agent.act(obs[None])[0])
+            ret += float(r)
+            success = success or bool(info.get("success", False))
+            done = term or trunc
+        successes.append(success)
+        returns.append(ret)
+    env.close()
+    return {"success_rate": float(np.mean(successes)), "return": float(np.mean(returns))}
+
+
+def _atomic_save(obj, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
+    os.close(fd)
+    try:
+        torch.save(obj, tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def train(cfg: DAPGConfig, make_env: Callable[[int], gym.Env], out: str | os.PathLike, demos: tuple[np.ndarray, np.ndarray] | None = None,
+          progress: bool = True) -> dict:
+    """Train (or resume) a run in `out`; `demos` = (observations (N, obs_dim), actions (N, act_dim)).
+    Writes out/checkpoint.pt, out/curve.csv (env steps, success rate, return) and TensorBoard."""
+    from torch.utils.tensorboard import SummaryWriter
+    from tqdm import tqdm
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(cfg.seed)
+    np.random.seed(cfg.seed)
+    fns = [(lambda i=i: make_env(cfg.seed * 1000 + i)) for i in range(cfg.num_envs)]
+    envs = gym.vector.AsyncVectorEnv(fns) if cfg.async_envs else gym.vector.SyncVectorEnv(fns)
+    obs_dim = envs.single_observation_space.shape[0]
+    act_dim = envs.single_action_space.shape[0]
+    low, high = envs.single_action_space.low, envs.single_action_space.high
+    agent = Agent(obs_dim, act_dim, cfg.hidden, cfg.init_log_std)
+    optimiser = torch.optim.Adam(agent.parameters(), lr=cfg.lr, eps=1e-5)
+    demo_obs = torch.as_tensor(demos[0], dtype=torch.float32) if demos is not None else None
+    demo_act = torch.as_tensor(demos[1], dtype=torch.float32) if demos is not None else None
+
+    ckpt = out / "checkpoint.pt"
+    iteration, global_step, curve, bc_losses = 0, 0, [], []
+    if ckpt.exists():
+        state = torch.load(ckpt, map_location="cpu", weights_only=False)
+        if {**state["config"], "total_steps": 0} != {**asdict(cfg), "total_steps": 0}:
+            raise ValueError(f"{ckpt} was written with another DAPG config; use another output folder")
+        agent.load_state_dict(state["agent"])
+        optimiser.load_state_dict(state["optimizer"])
+        iteration, global_step, curve, bc_losses = state["iteration"], state["global_step"], state["curve"], state["bc_losses"]
+    else:
+        if demo_obs is not None:
+            # Observation normalisation from the demonstrations (kept fixed afterwards).
+            agent.obs_mean.copy_(demo_obs.mean(0))
+            agent.obs_std.copy_(demo_obs.std(0).clamp_min(1e-3))
+            if cfg.bc_epochs:
+                bc_losses = behaviour_cloning(agent, demo_obs, demo_act, cfg)
+        curve.append({"env_steps": 0, "iteration": 0, **evaluate(agent, make_env, cfg.eval_episodes, cfg.seed)})
+
+    def checkpoint() -> None:
+        _atomic_save({"agent": agent.state_dict(), "optimizer": optimiser.state_dict(), "iteration": iteration,
+                      "global_step": global_step, "curve": curve, "bc_losses": bc_losses, "config": asdict(cfg),
+                      "obs_dim": obs_dim, "act_dim": act_dim}, ckpt)
+
+    tb = SummaryWriter(str(out / "tb"))
+    batch = cfg.num_envs * cfg.rollout_steps
+    iterations = max(1, cfg.total_steps // batch)
+    bar = tqdm(total=iterations, initial=iteration, desc="dapg", disable=not progress, dynamic_ncols=True)
+    obs_buf = torch.zeros(cfg.rollout_steps, cfg.num_envs, obs_dim)
+    act_buf = torch.zeros(cfg.rollout_steps, cfg.num_envs, act_dim)
+    logp_buf = torch.zeros(cfg.rollout_steps, cfg.num_envs)
+    rew_buf = torch.zeros(cfg.rollout_steps, cfg.num_envs)
+    done_buf = torch.zeros(cfg.rollout_steps, cfg.num_envs)
+    val_buf = torch.zeros(cfg.rollout_steps, cfg.num_envs)
+    next_obs, _ = envs.reset(seed=cfg.seed * 1000 + iteration)
+    next_obs = torch.as_tensor(next_obs, dtype=torch.float32)
+    next_done = torch.zeros(cfg.num_envs)
+    t0 = time.perf_counter()
+    steps_at_start = global_step
+    while iteration < iterations:
+        # Rollout.
+        for t in range(cfg.rollout_steps):
+            obs_buf[t], done_buf[t] = next_obs, next_done
+            with torch.no_grad():
+                d = agent.dist(next_obs)
+                action = d.sample()
+                logp_buf[t], val_buf[t] = d.log_prob(action).sum(-1), agent.value(next_obs)
+            act_buf[t] = action
+            o, r, term, trunc, _ = envs.step(np.clip(action.numpy(), low, high))
+            rew_buf[t] = torch.as_tensor(r, dtype=torch.float32)
+            next_obs = torch.as_tensor(o, dtype=torch.float32)
+            next_done = torch.as_tensor(np.logical_or(term, trunc), dtype=torch.float32)
+            global_step += cfg.num_envs
+        # Generalised advantage estimation (episodes that time out are bootstrapped as ended).
+        with torch.no_grad():
+            next_value = agent.value(next_obs)
+            adv = torch.zeros_like(rew_buf)
+            last = torch.zeros(cfg.num_envs)
+            for t in reversed(range(cfg.rollout_steps)):
+                nonterminal = 1.0 - (next_done if t == cfg.rollout_steps - 1 else done_buf[t + 1])
+                nv = next_value if t == cfg.rollout_steps - 1 else val_buf[t + 1]
+                delta = rew_buf[t] + cfg.gamma * nv * nonterminal - val_buf[t]
+                last = delta + cfg.gamma * cfg.gae_lambda * nonterminal * last
+                adv[t] = last
+            returns = adv + val_buf
+        b_obs, b_act = obs_buf.reshape(-1, obs_dim), act_buf.reshape(-1, act_dim)
+        b_logp, b_adv, b_ret = logp_buf.reshape(-1), adv.reshape(-1), returns.reshape(-1)
+        # PPO epochs with the decaying demonstration term.
+        lam = demo_weight(cfg, iteration)
+        mb = batch // cfg.minibatches
+        stats = []
+        for _ in range(cfg.update_epochs):
+            perm = torch.randperm(batch)
+            for i in range(0, batch, mb):
+                idx = perm[i : i + mb]
+                d = agent.dist(b_obs[idx])
+                logp = d.log_prob(b_act[idx]).sum(-1)
+                ratio = (logp - b_logp[idx]).exp()
+                a = b_adv[idx]
+                a = (a - a.mean()) / (a.std() + 1e-8)
+                pg_loss = torch.max(-a * ratio, -a * ratio.clamp(1 - cfg.clip, 1 + cfg.clip)).mean()
+                v_loss = 0.5 * ((agent.value(b_obs[idx]) - b_ret[idx]) ** 2).mean()
+                loss = pg_loss + cfg.vf_coef * v_loss - cfg.ent_coef * d.entropy().sum(-1).mean()
+                demo_loss = torch.zeros(())
+                if demo_obs is not None and lam > 0:
+                    j = torch.randint(len(demo_obs), (mb,))
+                    demo_loss = -agent.dist(demo_obs[j]).log_prob(demo_act[j]).sum(-1).mean()
+                    loss = loss + lam * demo_loss
+                optimiser.zero_grad()
+                loss.backward()
+                nn.utils.clip_grad_norm_(agent.parameters(), cfg.max_grad_norm)
+                optimiser.step()
+                stats.append((float(pg_loss.detach()), float(v_loss.detach()), float(demo_loss.detach())))
+        iteration += 1
+        pg, vl, dl = np.mean(stats, axis=0)
+        for k, v in {"loss/policy": pg, "loss/value": vl, "loss/demo_nll": dl, "demo_weight": lam,
+                     "steps_per_s": (global_step - steps_at_start) / (time.perf_counter() - t0)}.items():
+            tb.add_scalar(k, v, global_step)
+        if iteration % cfg.eval_every == 0 or iteration == iterations:
+            curve.append({"env_steps": global_step, "iteration": iteration, **evaluate(agent, make_env, cfg.eval_episodes, cfg.seed)})
+            tb.add_scalar("eval/success_rate", curve[-1]["success_rate"], global_step)
+            bar.set_postfix(success=f"{curve[-1]['success_rate']:.2f}")
+        checkpoint()
+        bar.update(1)
+    bar.close()
+    envs.close()
+    tb.close()
+    write_curve(curve, out / "curve.csv")
+    return {"iterations": iteration, "env_steps": global_step, "curve": curve, "bc_losses": bc_losses,
+            "steps_per_s": (global_step - steps_at_start) / max(time.perf_counter() - t0, 1e-9), "agent": agent}
+
+
+def write_curve(curve: list[dict], path: Path) -> None:
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(curve[0]))
+        w.writeheader()
+        w.writerows(curve)

@@ -1,0 +1,43 @@
+"""A simulator as a gymnasium env whose observation is [z, proprio]: the adapter renders the
+scene encoder's cameras (its ring positions only), the frozen encoder maps them to z."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from qsgf.model.qgfs import Views
+
+
+class LatentEnv(gym.Env):
+    def __init__(self, env_id: str, encoder, width: int, height: int, seed: int = 0, horizon: int | None = None):
+        from qsgf.envs import make_env
+
+        options = {"width": width, "height": height, "views": encoder.ring_views, "ring_subset": encoder.input_views}
+        if horizon:
+            options["horizon"] = horizon
+        self.sim = make_env(env_id, **options)
+        self.encoder = encoder
+        self._seed = seed
+        first = self.sim.reset(seed=seed)
+        dim = encoder.latent_dim + first.proprio.shape[0]
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (dim,), np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (self.sim.action_dim,), np.float32)
+
+    def observe(self, obs) -> np.ndarray:
+        views = Views(torch.from_numpy(obs.rgb.astype(np.float32) / 255.0)[None], torch.from_numpy(obs.depth)[None],
+                      torch.from_numpy(obs.K).float()[None], torch.from_numpy(obs.cam2world)[None])
+        z = self.encoder.encode(views)[0].numpy()
+        return np.concatenate([z, obs.proprio]).astype(np.float32)
+
+    def reset(self, *, seed: int | None = None, options=None):
+        super().reset(seed=seed)
+        return self.observe(self.sim.reset(seed=seed)), {}
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.sim.step(np.asarray(action, dtype=np.float64))
+        return self.observe(obs), float(reward), bool(terminated), bool(truncated), info
+
+    def close(self):
+        self.sim.close()

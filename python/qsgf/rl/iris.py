@@ -1,0 +1,102 @@
+"""IRIS (Mandlekar et al. 2020, "Implicit Reinforcement without Interaction at Scale") for the
+robomimic Transport task: a high-level planner picks a subgoal, a low-level controller reaches it.
+
+  * Subgoals are observations `horizon` steps ahead in the dataset.
+  * High level = BCQ in subgoal space: its VAE proposes subgoals g ~ p(g | s) seen in the data,
+    its critic Q(s, g) is trained on H-step transitions (s_t, g = s_{t+H}, R = sum of the
+    discounted rewards in between, s_{t+H}), and the planner takes the best of n proposals
+    (qsgf.rl.bcq with goals scaled to [-1, 1] by the dataset's range).
+  * Low level = goal-conditioned behaviour cloning pi(a | s, g) on (s_t, s_{t+H}, a_t).
+Decisions: the low-level controller is an MLP (the paper's is an RNN over sub-trajectories) and
+the planner re-plans at every step (acting stays a function of the observation alone).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from qsgf.rl.bcq import BCQ, BCQConfig
+from qsgf.rl.iql import mlp
+from qsgf.rl.offline_data import Transitions
+
+
+@dataclass
+class IRISConfig:
+    steps: int = 100_000
+    batch_size: int = 100
+    lr: float = 1e-3
+    gamma: float = 0.99
+    horizon: int = 10  # subgoal horizon H
+    proposals: int = 100  # subgoals sampled by the planner
+    hidden: tuple[int, ...] = (400, 300)
+    vae_hidden: tuple[int, ...] = (750, 750)
+    seed: int = 0
+
+
+class IRIS(nn.Module):
+    def __init__(self, obs_dim: int, act_dim: int, cfg: IRISConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.planner = BCQ(obs_dim, obs_dim, BCQConfig(lr=cfg.lr, gamma=cfg.gamma**cfg.horizon, samples=cfg.proposals,
+                                                       hidden=cfg.hidden, vae_hidden=cfg.vae_hidden, phi=0.05))
+        self.controller = mlp([2 * obs_dim, *cfg.hidden, act_dim])
+        self.register_buffer("goal_low", torch.zeros(obs_dim))
+        self.register_buffer("goal_high", torch.ones(obs_dim))
+        self.optimizers = {**{f"planner_{k}": o for k, o in self.planner.optimizers.items()},
+                           "controller": torch.optim.Adam(self.controller.parameters(), lr=cfg.lr)}
+        self._future = None
+
+    def scale(self, g: torch.Tensor) -> torch.Tensor:
+        return 2 * (g - self.goal_low) / (self.goal_high - self.goal_low) - 1
+
+    def unscale(self, g: torch.Tensor) -> torch.Tensor:
+        return (g + 1) / 2 * (self.goal_high - self.goal_low) + self.goal_low
+
+    def prepare(self, data: Transitions) -> None:
+        """Goal range and the H-step index of every row (called before training)."""
+        allobs = np.concatenate([data.obs, data.next_obs])
+        lo, hi = allobs.min(0), allobs.max(0)
+        pad = np.maximum(hi - lo, 1e-3) * 0.05
+        self.goal_low.copy_(torch.from_numpy(lo - pad))
+        self.goal_high.copy_(torch.from_numpy(hi + pad))
+        self._future = data.future(self.cfg.horizon)
+        # Discounted reward sums and done flags over each row's H-step window.
+        n = len(data)
+        self._returns = np.zeros(n, np.float32)
+        self._dones = np.zeros(n, np.float32)
+        for i in range(n):
+            j = self._future[i]
+            r = data.rewards[i : j + 1]
+            self._returns[i] = float(np.sum(r * self.cfg.gamma ** np.arange(len(r))))
+            self._dones[i] = float(data.dones[i : j + 1].max())
+
+    def sample(self, data: Transitions, batch: int, rng: np.random.Generator) -> dict[str, torch.Tensor]:
+        idx = rng.integers(0, len(data), batch)
+        j = self._future[idx]
+        t = lambda a: torch.from_numpy(np.ascontiguousarray(a))
+        return {"obs": t(data.obs[idx]), "actions": t(data.actions[idx]), "goal": t(data.next_obs[j]),
+                "returns": t(self._returns[idx]), "goal_next": t(data.next_obs[j]), "dones": t(self._dones[idx])}
+
+    def update(self, b: dict[str, torch.Tensor]) -> dict[str, float]:
+        goal = self.scale(b["goal"]).clamp(-1, 1)
+        stats = self.planner.update({"obs": b["obs"], "actions": goal, "rewards": b["returns"], "next_obs": b["goal_next"], "dones": b["dones"]})
+        pred = torch.tanh(self.controller(torch.cat([b["obs"], b["goal"]], -1)))
+        bc_loss = ((pred - b["actions"]) ** 2).mean()
+        self.optimizers["controller"].zero_grad()
+        bc_loss.backward()
+        self.optimizers["controller"].step()
+        return {**{f"planner/{k}": v for k, v in stats.items()}, "loss/controller": float(bc_loss.detach())}
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        o = torch.as_tensor(obs, dtype=torch.float32)
+        goal = self.unscale(torch.from_numpy(self.planner.act(obs)))
+        with torch.no_grad():
+            return torch.tanh(self.controller(torch.cat([o, goal], -1))).numpy()
+
+
+def make(data: Transitions, cfg: IRISConfig) -> IRIS:
+    return IRIS(data.obs.shape[1], data.actions.shape[1], cfg)

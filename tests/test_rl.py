@@ -1,0 +1,125 @@
+"""RL algorithms on small problems whose answers are known: DAPG on the point-mass reach,
+the demonstration term and its decay, BCQ / IQL picking the better of two dataset actions,
+IRIS reaching goals from noisy demonstrations; save, kill and resume."""
+
+import numpy as np
+import pytest
+import torch
+
+from qsgf.rl import dapg
+from qsgf.rl.iql import expectile_loss
+from qsgf.rl.offline import config_for, train_offline
+from qsgf.rl.offline_data import Transitions
+from qsgf.rl.toy import PointMassReach, expert_action, rollouts
+
+
+def success_rate(agent, episodes=20, seed=777):
+    env = PointMassReach()
+    wins = []
+    for e in range(episodes):
+        obs, _ = env.reset(seed=seed + e)
+        done, ok = False, False
+        while not done:
+            obs, _, term, trunc, info = env.step(agent.act(obs[None])[0])
+            ok, done = ok or info["success"], term or trunc
+        wins.append(ok)
+    return float(np.mean(wins))
+
+
+def demo_arrays(episodes=20, noise=0.1):
+    demos = rollouts(episodes, seed=1, noise=noise)
+    return np.concatenate([d["obs"][:-1] for d in demos]), np.concatenate([d["actions"] for d in demos])
+
+
+def test_toy_expert_solves_the_toy():
+    class Expert:
+        act = staticmethod(expert_action)
+
+    assert success_rate(Expert()) == 1.0
+
+
+def test_demo_weight_decays_geometrically():
+    cfg = dapg.DAPGConfig(demo_coef=0.1, demo_decay=0.9)
+    assert [round(dapg.demo_weight(cfg, k), 6) for k in (0, 1, 2, 10)] == [0.1, 0.09, 0.081, round(0.1 * 0.9**10, 6)]
+
+
+class ZeroRewardReach(PointMassReach):
+    """The reach without any reward: only the demonstration term can teach anything."""
+
+    def step(self, action):
+        obs, _, term, trunc, info = super().step(action)
+        return obs, 0.0, term, trunc, info
+
+
+def test_demonstration_term_teaches_the_demonstrated_actions(tmp_path):
+    obs, act = demo_arrays()
+    base = dict(total_steps=6 * 256, num_envs=1, rollout_steps=256, hidden=(32, 32), eval_every=100, eval_episodes=1, bc_epochs=0)
+    nll = lambda agent: float(-agent.dist(torch.from_numpy(obs)).log_prob(torch.from_numpy(act)).sum(-1).mean())
+    with_demos = dapg.train(dapg.DAPGConfig(demo_coef=1.0, demo_decay=1.0, **base), lambda s: ZeroRewardReach(), tmp_path / "a", (obs, act), progress=False)
+    without = dapg.train(dapg.DAPGConfig(demo_coef=0.0, **base), lambda s: ZeroRewardReach(), tmp_path / "b", (obs, act), progress=False)
+    assert nll(with_demos["agent"]) < nll(without["agent"]) - 1.0
+
+
+def test_dapg_solves_the_point_mass_reach(tmp_path):
+    """BC warm start + PPO with the demo term: measured 0.3 success after BC, 1.0 by 12k steps."""
+    obs, act = demo_arrays()
+    cfg = dapg.DAPGConfig(total_steps=14 * 1024, num_envs=2, rollout_steps=512, hidden=(64, 64), eval_every=7, eval_episodes=20, bc_epochs=30)
+    r = dapg.train(cfg, lambda s: PointMassReach(), tmp_path / "run", (obs, act), progress=False)
+    assert r["curve"][-1]["success_rate"] >= 0.9, r["curve"]
+    assert r["curve"][-1]["env_steps"] == 14 * 1024
+    assert (tmp_path / "run" / "curve.csv").exists() and (tmp_path / "run" / "checkpoint.pt").exists()
+
+
+def test_dapg_resumes_after_a_kill(tmp_path):
+    obs, act = demo_arrays(5)
+    cfg = dapg.DAPGConfig(total_steps=4 * 128, num_envs=1, rollout_steps=128, hidden=(16, 16), eval_every=2, eval_episodes=2, bc_epochs=2)
+    half = dapg.DAPGConfig(**{**cfg.__dict__, "total_steps": 2 * 128})
+    dapg.train(half, lambda s: PointMassReach(), tmp_path / "run", (obs, act), progress=False)  # "killed" after 2 iterations
+    resumed = dapg.train(cfg, lambda s: PointMassReach(), tmp_path / "run", (obs, act), progress=False)
+    assert resumed["iterations"] == 4 and resumed["env_steps"] == 4 * 128
+    assert [c["iteration"] for c in resumed["curve"]] == [0, 2, 4]
+    other = dapg.DAPGConfig(**{**cfg.__dict__, "lr": 1e-2})
+    with pytest.raises(ValueError, match="another DAPG config"):
+        dapg.train(other, lambda s: PointMassReach(), tmp_path / "run", (obs, act), progress=False)
+
+
+def bandit(n=2000, seed=0):
+    """One state; the dataset's actions are (0.5, 0.5) with reward 1 or (-0.5, -0.5) with
+    reward 0, half each: the answer is (0.5, 0.5), behaviour cloning's mean is 0."""
+    rng = np.random.default_rng(seed)
+    good = rng.random(n) < 0.5
+    actions = np.where(good[:, None], 0.5, -0.5) + rng.normal(0, 0.05, (n, 2))
+    obs = np.zeros((n, 2), np.float32)
+    return Transitions(obs=obs, actions=actions.astype(np.float32), rewards=good.astype(np.float32), next_obs=obs,
+                       dones=np.ones(n, np.float32), episode=np.arange(n), step=np.zeros(n, np.int64))
+
+
+@pytest.mark.parametrize("name,steps", [("iql", 1500), ("bcq", 1500)])
+def test_offline_algorithms_pick_the_rewarded_action(name, steps, tmp_path):
+    cfg = config_for(name, {"steps": steps, "hidden": [64, 64], **({"vae_hidden": [64, 64]} if name == "bcq" else {})})
+    r = train_offline(name, cfg, bandit(), tmp_path, progress=False)
+    action = r["agent"].act(np.zeros((1, 2), np.float32))[0]
+    assert np.all(np.abs(action - 0.5) < 0.15), action
+
+
+def test_expectile_loss_by_hand():
+    diff = torch.tensor([1.0, -2.0])
+    assert float(expectile_loss(diff, 0.7)) == pytest.approx((0.7 * 1 + 0.3 * 4) / 2)
+
+
+def test_iris_reaches_goals_from_noisy_demonstrations(tmp_path):
+    data = Transitions.from_episodes(rollouts(60, seed=3, noise=0.3))
+    cfg = config_for("iris", {"steps": 2000, "hidden": [128, 128], "vae_hidden": [128, 128], "horizon": 5, "proposals": 20})
+    r = train_offline("iris", cfg, data, tmp_path, progress=False)
+    assert success_rate(r["agent"]) >= 0.8
+
+
+def test_offline_training_resumes_where_it_stopped(tmp_path):
+    cfg = config_for("iql", {"steps": 40, "hidden": [16, 16]})
+    straight = train_offline("iql", cfg, bandit(200), tmp_path / "a", progress=False, checkpoint_every=20)
+    half = config_for("iql", {"steps": 20, "hidden": [16, 16]})
+    train_offline("iql", half, bandit(200), tmp_path / "b", progress=False, checkpoint_every=20)
+    resumed = train_offline("iql", cfg, bandit(200), tmp_path / "b", progress=False, checkpoint_every=20)
+    assert resumed["resumed_from"] == 20
+    for k, v in straight["agent"].state_dict().items():
+        torch.testing.assert_close(resumed["agent"].state_dict()[k], v, msg=k)
