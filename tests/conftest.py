@@ -1,6 +1,10 @@
 import math
+import os
 import sys
 from pathlib import Path
+
+# Headless MuJoCo: must be chosen before anything imports mujoco (robosuite does on import).
+os.environ.setdefault("MUJOCO_GL", "egl")
 
 import pytest
 import torch

@@ -42,6 +42,8 @@ def _collect(args: argparse.Namespace) -> int:
         policy=args.policy,
         seed=args.seed,
         overwrite=args.overwrite,
+        ring_subset=tuple(int(v) for v in args.ring_subset.split(",")) if args.ring_subset else None,
+        action_noise=args.noise,
     )
     try:
         r = collect(cfg, progress=not args.quiet)
@@ -166,6 +168,52 @@ def _render(args: argparse.Namespace) -> int:
     return 0
 
 
+def _train_rl(args: argparse.Namespace) -> int:
+    from qsgf import config as config_io
+    from qsgf.data.dataset import DatasetError
+    from qsgf.rl.runner import RLConfig, train_rl
+
+    try:
+        cfg = config_io.load(RLConfig, args.config, dict(config_io.parse_override(o) for o in args.set))
+        r = train_rl(cfg, progress=not args.quiet)
+    except (config_io.ConfigError, DatasetError, ValueError, FileNotFoundError, RuntimeError) as err:
+        print(f"qsgf train-rl: {err}", file=sys.stderr)
+        return 2
+    rates = ", ".join(f"{x:.2f}" for x in r["success_rates"])
+    print(f"qsgf train-rl: {r['algorithm']} on {r['env']}: success {r['mean']:.2f} +- {r['std']:.2f} over seeds {r['seeds']} ({rates}); "
+          f"dataset episodes successful: {r['dataset_success']:.2f}\n  results: {cfg.out}/results.json\n  learning curve: {r['curve_png']}")
+    return 0
+
+
+def _eval(args: argparse.Namespace) -> int:
+    from qsgf.rl.runner import evaluate_checkpoint
+
+    try:
+        r = evaluate_checkpoint(args.run, episodes=args.episodes, seed=args.seed)
+    except (ValueError, FileNotFoundError, RuntimeError) as err:
+        print(f"qsgf eval: {err}", file=sys.stderr)
+        return 2
+    print(f"qsgf eval: {args.run}: success rate {r['success_rate']:.2f} over {args.episodes} episodes (mean return {r['return']:.2f})")
+    return 0
+
+
+def _experiment(args: argparse.Namespace) -> int:
+    from qsgf import config as config_io
+    from qsgf.experiments.runner import ExperimentConfig, run_experiment
+
+    try:
+        cfg = config_io.load(ExperimentConfig, args.config, dict(config_io.parse_override(o) for o in args.set))
+    except config_io.ConfigError as err:
+        print(f"qsgf experiment: {err}", file=sys.stderr)
+        return 2
+    r = run_experiment(cfg, use_ray=args.ray is not None, ray_address=args.ray or None)
+    failed = [k for k, c in r["cells"].items() if not c["ok"]]
+    print(f"qsgf experiment {cfg.name}: {len(r['cells']) - len(failed)} of {len(r['cells'])} cells done"
+          + (f", {len(failed)} failed (listed in the table)" if failed else ""))
+    print(f"  table: {r['tables'][0]}\n  learning curves: {r['root']}/curves/")
+    return 0 if not failed else 1
+
+
 def _info(args: argparse.Namespace) -> int:
     import qsgf
 
@@ -198,6 +246,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--policy", default="random", choices=["random", "scripted", "demo"],
                    help="random actions; scripted (robosuite Lift and Can demonstrators); demo (ManiSkill motion planning, replayed)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--ring-subset", default="", help="render only these ring positions, e.g. 0,1 (an encoder's input cameras)")
+    p.add_argument("--noise", type=float, default=0.0, help="std of Gaussian noise on scripted actions (default: 0)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output file")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(run=_collect)
@@ -248,6 +298,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episode", type=int, default=0)
     p.add_argument("--steps", default="0", help="comma-separated observation indices (default: 0)")
     p.set_defaults(run=_render)
+
+    p = sub.add_parser("train-rl", help="RL (dapg, bcq, iql, iris) on a pretrained encoder's latent state, over seeds; resumable")
+    p.add_argument("config", help="TOML file, e.g. configs/rl-quickstart.toml")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config value, e.g. bcq.steps=500")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(run=_train_rl)
+
+    p = sub.add_parser("eval", help="roll out the policy of one seed of a train-rl run in the simulator")
+    p.add_argument("run", help="a seed folder of a train-rl run, e.g. runs/quickstart/rl/seed_0")
+    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(run=_eval)
+
+    p = sub.add_parser("experiment", help="collect -> semantics -> pretrain -> RL -> eval over tasks x methods x seeds; tables and curves")
+    p.add_argument("config", nargs="?", default="configs/experiment-quickstart.toml",
+                   help="TOML file (default: configs/experiment-quickstart.toml)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config value, e.g. seeds=[0,1]")
+    p.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
+                   help="run the jobs of each stage as Ray tasks (a local Ray, or a cluster's address)")
+    p.set_defaults(run=_experiment)
 
     p = sub.add_parser("doctor", help="check the rasterizer, torch and both simulators' renderers; print fixes")
     p.set_defaults(run=_doctor)

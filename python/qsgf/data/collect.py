@@ -36,6 +36,8 @@ class CollectConfig:
     policy: str = "random"
     seed: int = 0
     overwrite: bool = False
+    ring_subset: tuple[int, ...] | None = None  # render only these positions of the ring
+    action_noise: float = 0.0  # std of Gaussian noise added to scripted actions (varied-quality data)
 
 
 class _Episode:
@@ -93,6 +95,8 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict:
         options["views"] = cfg.views  # robosuite: a ring instead of its named cameras
         if cfg.policy == "demo":
             options["control_mode"] = "pd_joint_pos"  # the motion planner's actions
+    if cfg.ring_subset:
+        options["ring_subset"] = list(cfg.ring_subset)
     env = make_env(cfg.env, **options)
     try:
         scripted = None
@@ -111,6 +115,8 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict:
             "segmentation_table": {str(k): list(v) for k, v in env.segmentation_table.items()},
             "workspace": list(env.workspace),
             "versions": env.versions(),
+            "ring_views": cfg.views,
+            "action_noise": cfg.action_noise,
         }
         writer = DatasetWriter(cfg.out, meta, overwrite=cfg.overwrite)
         done = set(writer.completed())
@@ -145,6 +151,8 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict:
                     scripted.reset()
                 for _ in range(cfg.steps):
                     action = scripted(env.privileged_state()) if scripted is not None else env.sample_action(rng)
+                    if scripted is not None and cfg.action_noise > 0:
+                        action = np.clip(action + rng.normal(0.0, cfg.action_noise, action.shape), -1.0, 1.0)
                     _, terminated, truncated, success = episode.step(action)
                     bar is not None and bar.update()
                     if terminated or truncated or (scripted is not None and success):

@@ -119,9 +119,8 @@ def behaviour_cloning(agent: Agent, demo_obs: torch.Tensor, demo_act: torch.Tens
     return losses
 
 
-def evaluate(agent: Agent, make_env: Callable[[int], gym.Env], episodes: int, seed: int) -> dict[str, float]:
+def evaluate(agent: Agent, env: gym.Env, episodes: int, seed: int) -> dict[str, float]:
     """Deterministic policy; success = info["success"] at any step of the episode."""
-    env = make_env(10_000 + seed)
     successes, returns = [], []
     for e in range(episodes):
         obs, _ = env.reset(seed=10_000 * (seed + 1) + e)
@@ -133,7 +132,6 @@ def evaluate(agent: Agent, make_env: Callable[[int], gym.Env], episodes: int, se
             done = term or trunc
         successes.append(success)
         returns.append(ret)
-    env.close()
     return {"success_rate": float(np.mean(successes)), "return": float(np.mean(returns))}
 
 
@@ -165,6 +163,7 @@ def train(cfg: DAPGConfig, make_env: Callable[[int], gym.Env], out: str | os.Pat
     obs_dim = envs.single_observation_space.shape[0]
     act_dim = envs.single_action_space.shape[0]
     low, high = envs.single_action_space.low, envs.single_action_space.high
+    eval_env = make_env(10_000 + cfg.seed)  # created once: simulators are slow to start
     agent = Agent(obs_dim, act_dim, cfg.hidden, cfg.init_log_std)
     optimiser = torch.optim.Adam(agent.parameters(), lr=cfg.lr, eps=1e-5)
     demo_obs = torch.as_tensor(demos[0], dtype=torch.float32) if demos is not None else None
@@ -186,7 +185,7 @@ def train(cfg: DAPGConfig, make_env: Callable[[int], gym.Env], out: str | os.Pat
             agent.obs_std.copy_(demo_obs.std(0).clamp_min(1e-3))
             if cfg.bc_epochs:
                 bc_losses = behaviour_cloning(agent, demo_obs, demo_act, cfg)
-        curve.append({"env_steps": 0, "iteration": 0, **evaluate(agent, make_env, cfg.eval_episodes, cfg.seed)})
+        curve.append({"env_steps": 0, "iteration": 0, **evaluate(agent, eval_env, cfg.eval_episodes, cfg.seed)})
 
     def checkpoint() -> None:
         _atomic_save({"agent": agent.state_dict(), "optimizer": optimiser.state_dict(), "iteration": iteration,
@@ -268,13 +267,14 @@ def train(cfg: DAPGConfig, make_env: Callable[[int], gym.Env], out: str | os.Pat
                      "steps_per_s": (global_step - steps_at_start) / (time.perf_counter() - t0)}.items():
             tb.add_scalar(k, v, global_step)
         if iteration % cfg.eval_every == 0 or iteration == iterations:
-            curve.append({"env_steps": global_step, "iteration": iteration, **evaluate(agent, make_env, cfg.eval_episodes, cfg.seed)})
+            curve.append({"env_steps": global_step, "iteration": iteration, **evaluate(agent, eval_env, cfg.eval_episodes, cfg.seed)})
             tb.add_scalar("eval/success_rate", curve[-1]["success_rate"], global_step)
             bar.set_postfix(success=f"{curve[-1]['success_rate']:.2f}")
         checkpoint()
         bar.update(1)
     bar.close()
     envs.close()
+    eval_env.close()
     tb.close()
     write_curve(curve, out / "curve.csv")
     return {"iterations": iteration, "env_steps": global_step, "curve": curve, "bc_losses": bc_losses,

@@ -1,0 +1,306 @@
+"""`qsgf experiment CONFIG`: collect -> semantics -> pretrain -> RL -> eval over a grid of tasks x
+methods x seeds (and the paper's two ablations), written to `results/<name>/` as the paper's
+tables (Markdown and CSV, mean +- std success rates) with learning-curve PNGs.
+
+Stages run in dependency order and every product is kept: a dataset, a semantics file, a
+pretrained model, a seed's RL run that exists is reused, so rerunning the command resumes.
+A cell (task, method, algorithm, semantic mode, input views) that fails is recorded with its
+error in the table and the others go on. With `--ray` the independent jobs of each stage run
+as Ray tasks (a local Ray, or a cluster's address); otherwise one after the other here.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+import traceback
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+PAPER_TASKS_ALGORITHMS = {"Lift": ["bcq", "iql"], "PickPlaceCan": ["bcq", "iql"], "Can": ["bcq", "iql"],
+                          "NutAssemblySquare": ["bcq", "iql"], "Square": ["bcq", "iql"], "TwoArmTransport": ["iris"], "Transport": ["iris"]}
+METHODS = ("qgfs", "cnn-ae", "curl", "nerf-rl", "snerl", "gsrl")
+
+
+@dataclass
+class CollectSection:
+    views: int = 12  # pretraining ring
+    size: int = 64
+    pretrain_episodes: int = 6
+    pretrain_steps: int = 48
+    rl_episodes: int = 30
+    rl_steps: int = 60
+    noise: float = 0.3  # on scripted RL data (varied quality, as robomimic's mixed datasets)
+
+
+@dataclass
+class ExperimentConfig:
+    name: str = "quickstart"
+    out: str = "results"
+    tasks: tuple[str, ...] = ("robosuite:Lift",)
+    methods: tuple[str, ...] = ("qgfs",)
+    seeds: tuple[int, ...] = (0,)
+    # Per task name, the RL algorithms; default: DAPG for ManiSkill, the paper's for robomimic.
+    algorithms: dict[str, list[str]] = field(default_factory=dict)
+    # Ablations: the first entry of each is the main setting.
+    semantic_modes: tuple[str, ...] = ("clip+mask+part",)
+    input_views: tuple[int, ...] = (2,)
+    collect: CollectSection = field(default_factory=CollectSection)
+    semantics_epochs: int = 200
+    pretrain_config: str = "configs/pretrain-quickstart.toml"
+    pretrain: dict[str, Any] = field(default_factory=dict)  # dotted overrides, e.g. {"train.epochs" = 2}
+    rl_config: str = "configs/rl-quickstart.toml"
+    rl: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Cell:
+    task: str
+    method: str
+    algorithm: str
+    mode: str
+    inputs: int
+
+    @property
+    def key(self) -> str:
+        return f"{slug(self.task)}__{self.method}__{self.algorithm}__{self.mode.replace('+', '_')}__in{self.inputs}"
+
+
+def slug(task: str) -> str:
+    return task.replace(":", "-")
+
+
+def algorithms_for(cfg: ExperimentConfig, task: str) -> list[str]:
+    name = task.split(":", 1)[-1]
+    if name in cfg.algorithms:
+        return list(cfg.algorithms[name])
+    return ["dapg"] if task.startswith("maniskill:") else PAPER_TASKS_ALGORITHMS.get(name, ["bcq", "iql"])
+
+
+def cells(cfg: ExperimentConfig) -> list[Cell]:
+    """The main grid (first mode, first input count) plus each ablation's variations, for the
+    first method (ours)."""
+    out = []
+    main_mode, main_inputs = cfg.semantic_modes[0], cfg.input_views[0]
+    for task in cfg.tasks:
+        for algo in algorithms_for(cfg, task):
+            for method in cfg.methods:
+                out.append(Cell(task, method, algo, main_mode, main_inputs))
+            for mode in cfg.semantic_modes[1:]:
+                out.append(Cell(task, cfg.methods[0], algo, mode, main_inputs))
+            for inputs in cfg.input_views[1:]:
+                out.append(Cell(task, cfg.methods[0], algo, main_mode, inputs))
+    return out
+
+
+class Paths:
+    def __init__(self, cfg: ExperimentConfig):
+        self.root = Path(cfg.out) / cfg.name
+        self.cfg = cfg
+
+    def pretrain_data(self, task: str) -> Path:
+        c = self.cfg.collect
+        return self.root / "data" / f"{slug(task)}-ring{c.views}-{c.size}.h5"
+
+    def semantics(self, task: str, mode: str) -> Path:
+        d = self.pretrain_data(task)
+        return d.with_name(f"{d.stem}.semantics-text-{mode.replace('+', '_')}.h5")
+
+    def rl_data(self, task: str, inputs: int) -> Path:
+        return self.root / "data" / f"{slug(task)}-rl-in{inputs}-{self.cfg.collect.size}.h5"
+
+    def pretrain_run(self, cell: Cell) -> Path:
+        return self.root / "pretrain" / f"{slug(cell.task)}__{cell.method}__{cell.mode.replace('+', '_')}__in{cell.inputs}"
+
+    def rl_run(self, cell: Cell) -> Path:
+        return self.root / "rl" / cell.key
+
+
+# --- stages -----------------------------------------------------------------------------
+
+def _policy(task: str) -> str:
+    return "demo" if task.startswith("maniskill:") else "scripted"
+
+
+def stage_data(cfg: ExperimentConfig, task: str) -> None:
+    """Pretraining views (the full ring) of one task; its RL data comes with stage_rl_data."""
+    from qsgf.data.collect import CollectConfig, collect
+
+    p = Paths(cfg).pretrain_data(task)
+    if not p.exists():
+        c = cfg.collect
+        collect(CollectConfig(env=task, out=p, episodes=c.pretrain_episodes, steps=c.pretrain_steps, views=c.views, width=c.size,
+                              height=c.size, policy=_policy(task), seed=0), progress=False)
+
+
+def stage_semantics(cfg: ExperimentConfig, task: str, mode: str) -> None:
+    from qsgf.semantics.autoencoder import TrainConfig
+    from qsgf.semantics.maps import compute_maps
+
+    paths = Paths(cfg)
+    compute_maps(paths.pretrain_data(task), mode=mode, out=paths.semantics(task, mode), train=TrainConfig(epochs=cfg.semantics_epochs),
+                 progress=False)
+
+
+def stage_pretrain(cfg: ExperimentConfig, cell: Cell) -> Path:
+    from qsgf import config as config_io
+    from qsgf.pretrain import PretrainConfig, pretrain
+
+    paths = Paths(cfg)
+    run = paths.pretrain_run(cell)
+    if (run / "model.pt").exists():
+        return run / "model.pt"
+    if cell.method != "qgfs":
+        raise NotImplementedError(f"method {cell.method!r}: the baselines are not implemented yet (only 'qgfs')")
+    overrides = {**cfg.pretrain, "data.dataset": str(paths.pretrain_data(cell.task)), "data.semantics": str(paths.semantics(cell.task, cell.mode)),
+                 "data.inputs": cell.inputs, "train.out": str(run)}
+    pretrain(config_io.load(PretrainConfig, cfg.pretrain_config, overrides), progress=False)
+    return run / "model.pt"
+
+
+def stage_rl_data(cfg: ExperimentConfig, task: str, inputs: int) -> None:
+    """Offline / demonstration data seen by the encoder's input cameras (ring positions of the
+    first group, 0..inputs-1)."""
+    from qsgf.data.collect import CollectConfig, collect
+
+    p = Paths(cfg).rl_data(task, inputs)
+    if not p.exists():
+        c = cfg.collect
+        collect(CollectConfig(env=task, out=p, episodes=c.rl_episodes, steps=c.rl_steps, views=c.views, width=c.size, height=c.size,
+                              policy=_policy(task), seed=1, ring_subset=tuple(range(inputs)),
+                              action_noise=c.noise if _policy(task) == "scripted" else 0.0), progress=False)
+
+
+def stage_rl(cfg: ExperimentConfig, cell: Cell) -> dict:
+    from qsgf import config as config_io
+    from qsgf.rl.runner import RLConfig, train_rl
+
+    paths = Paths(cfg)
+    overrides = {**cfg.rl, "algorithm": cell.algorithm, "out": str(paths.rl_run(cell)), "dataset": str(paths.rl_data(cell.task, cell.inputs)),
+                 "seeds": list(cfg.seeds), "encoder.checkpoint": str(paths.pretrain_run(cell) / "model.pt"), "env.id": cell.task,
+                 "env.size": cfg.collect.size}
+    return train_rl(config_io.load(RLConfig, cfg.rl_config, overrides), progress=False)
+
+
+# --- running ----------------------------------------------------------------------------
+
+def _guarded(fn: Callable, *args) -> dict:
+    try:
+        return {"ok": True, "value": fn(*args)}
+    except Exception as err:  # noqa: BLE001 - a failed job is reported, the others go on
+        return {"ok": False, "error": f"{type(err).__name__}: {err}", "trace": traceback.format_exc(limit=5)}
+
+
+def _map(jobs: list[tuple[Callable, tuple]], use_ray: bool) -> list[dict]:
+    if not use_ray:
+        return [_guarded(fn, *args) for fn, args in jobs]
+    import ray
+
+    remote = ray.remote(_guarded)
+    return ray.get([remote.remote(fn, *args) for fn, args in jobs])
+
+
+def run_experiment(cfg: ExperimentConfig, use_ray: bool = False, ray_address: str | None = None, log: Callable[[str], None] = print) -> dict:
+    if use_ray:
+        import ray
+
+        ray.init(address=ray_address, ignore_reinit_error=True, log_to_driver=False)
+    paths = Paths(cfg)
+    paths.root.mkdir(parents=True, exist_ok=True)
+    (paths.root / "config.json").write_text(json.dumps(asdict(cfg), indent=2))
+    grid = cells(cfg)
+    failed: dict[str, str] = {}  # what failed, by stage product, to blame the cells that needed it
+
+    def run_stage(title: str, jobs: dict[Any, tuple[Callable, tuple]], needs: Callable[[Any], list[Any]] = lambda k: []) -> None:
+        todo = {k: j for k, j in jobs.items() if not any(n in failed for n in needs(k))}
+        for k in jobs:
+            if k not in todo:
+                failed[k] = next(failed[n] for n in needs(k) if n in failed)
+        log(f"qsgf experiment {cfg.name}: {title} ({len(todo)} job(s))")
+        for k, r in zip(todo, _map(list(todo.values()), use_ray)):
+            if not r["ok"]:
+                failed[k] = r["error"]
+                log(f"  failed: {k}: {r['error']}")
+
+    tasks = list(dict.fromkeys(c.task for c in grid))
+    modes = list(dict.fromkeys((c.task, c.mode) for c in grid))
+    pre = list(dict.fromkeys((c.task, c.method, c.mode, c.inputs) for c in grid))
+    rl_data = list(dict.fromkeys((c.task, c.inputs) for c in grid))
+    run_stage("collect pretraining views", {("data", t): (stage_data, (cfg, t)) for t in tasks})
+    run_stage("semantics", {("sem", t, m): (stage_semantics, (cfg, t, m)) for t, m in modes}, lambda k: [("data", k[1])])
+    run_stage("pretrain", {("pre", *p): (stage_pretrain, (cfg, Cell(p[0], p[1], "", p[2], p[3]))) for p in pre},
+              lambda k: [("sem", k[1], k[3])])
+    run_stage("collect RL data", {("rldata", t, i): (stage_rl_data, (cfg, t, i)) for t, i in rl_data})
+    results: dict[str, dict] = {}
+    jobs = {("rl", c): (stage_rl, (cfg, c)) for c in grid}
+    needs = lambda k: [("pre", k[1].task, k[1].method, k[1].mode, k[1].inputs), ("rldata", k[1].task, k[1].inputs)]
+    todo = {k: j for k, j in jobs.items() if not any(n in failed for n in needs(k))}
+    log(f"qsgf experiment {cfg.name}: RL and evaluation ({len(todo)} cell(s))")
+    outcomes = dict(zip(todo, _map(list(todo.values()), use_ray)))
+    for c in grid:
+        k = ("rl", c)
+        if k in outcomes and outcomes[k]["ok"]:
+            results[c.key] = {"cell": asdict(c), "ok": True, **{x: outcomes[k]["value"][x] for x in ("mean", "std", "success_rates", "curve_png")}}
+            curves = paths.root / "curves"
+            curves.mkdir(exist_ok=True)
+            shutil.copyfile(outcomes[k]["value"]["curve_png"], curves / f"{c.key}.png")
+        else:
+            why = outcomes[k]["error"] if k in outcomes else next(failed[n] for n in needs(k) if n in failed)
+            results[c.key] = {"cell": asdict(c), "ok": False, "error": why}
+            log(f"  cell failed: {c.key}: {why}")
+    (paths.root / "cells.json").write_text(json.dumps(results, indent=2))
+    tables = write_tables(cfg, results, paths.root)
+    return {"root": str(paths.root), "tables": tables, "cells": results}
+
+
+# --- tables -----------------------------------------------------------------------------
+
+def _fmt(r: dict | None) -> str:
+    if r is None:
+        return "-"
+    if not r["ok"]:
+        return "failed"
+    return f"{r['mean']:.2f} ± {r['std']:.2f}"
+
+
+def write_tables(cfg: ExperimentConfig, results: dict[str, dict], root: Path) -> list[Path]:
+    """results.md (all tables, failures listed with their errors) and one CSV per table."""
+    main_mode, main_inputs = cfg.semantic_modes[0], cfg.input_views[0]
+    by = {(r["cell"]["task"], r["cell"]["method"], r["cell"]["algorithm"], r["cell"]["mode"], r["cell"]["inputs"]): r for r in results.values()}
+    tables = []  # (title, header, rows)
+    ms = [t for t in cfg.tasks if t.startswith("maniskill:")]
+    rm = [t for t in cfg.tasks if not t.startswith("maniskill:")]
+    if ms:
+        rows = [[t.split(":")[1], *[_fmt(by.get((t, m, "dapg", main_mode, main_inputs))) for m in cfg.methods]] for t in ms]
+        tables.append(("Table I: ManiSkill tasks, DAPG (success rate, mean ± std over seeds)", ["task", *cfg.methods], rows))
+    if rm:
+        rows = [[t.split(":")[1], a.upper(), *[_fmt(by.get((t, m, a, main_mode, main_inputs))) for m in cfg.methods]]
+                for t in rm for a in algorithms_for(cfg, t)]
+        tables.append(("Table II: robomimic tasks (success rate, mean ± std over seeds)", ["task", "algorithm", *cfg.methods], rows))
+    if len(cfg.semantic_modes) > 1:
+        rows = [[t.split(":")[1], a, *[_fmt(by.get((t, cfg.methods[0], a, mode, main_inputs))) for mode in cfg.semantic_modes]]
+                for t in cfg.tasks for a in algorithms_for(cfg, t)]
+        tables.append(("Ablation: semantic levels", ["task", "algorithm", *cfg.semantic_modes], rows))
+    if len(cfg.input_views) > 1:
+        rows = [[t.split(":")[1], a, *[_fmt(by.get((t, cfg.methods[0], a, main_mode, i))) for i in cfg.input_views]]
+                for t in cfg.tasks for a in algorithms_for(cfg, t)]
+        tables.append(("Ablation: number of input views", ["task", "algorithm", *[f"{i} views" for i in cfg.input_views]], rows))
+    lines = [f"# {cfg.name}: results", "", f"Seeds: {list(cfg.seeds)}. Curves: curves/*.png. Every cell: cells.json.", ""]
+    written = []
+    for i, (title, header, rows) in enumerate(tables):
+        lines += [f"## {title}", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+        lines += ["| " + " | ".join(r) + " |" for r in rows] + [""]
+        path = root / f"table{i + 1}.csv"
+        with open(path, "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(header)
+            w.writerows(rows)
+        written.append(path)
+    failures = [r for r in results.values() if not r["ok"]]
+    if failures:
+        lines += ["## Failed cells", ""] + [f"- {'/'.join(str(v) for v in r['cell'].values())}: {r['error']}" for r in failures] + [""]
+    md = root / "results.md"
+    md.write_text("\n".join(lines))
+    return [md, *written]

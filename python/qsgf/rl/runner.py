@@ -1,0 +1,231 @@
+"""`qsgf train-rl CONFIG` and `qsgf eval CHECKPOINT`: an RL algorithm on the latent state of a
+pretrained scene encoder, over several seeds, with success rates as mean +- std (the paper's
+tables) and learning curves (CSV per seed, one PNG with the mean and spread).
+
+Offline algorithms (bcq, iql, iris) train on `dataset`, encoded once to [z, proprio] and
+cached in `out`; DAPG behaviour-clones `dataset`'s episodes and then interacts with the
+simulator through `qsgf.rl.envs.LatentEnv`. Evaluation always rolls the policy out in the
+simulator. Every seed's run resumes from its checkpoint; a finished seed is skipped.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from qsgf.rl import dapg
+from qsgf.rl.bcq import BCQConfig
+from qsgf.rl.iql import IQLConfig
+from qsgf.rl.iris import IRISConfig
+
+OFFLINE = ("bcq", "iql", "iris")
+
+
+@dataclass
+class EncoderSection:
+    kind: str = "qgfs"
+    checkpoint: str = ""
+
+
+@dataclass
+class EnvSection:
+    id: str = "robosuite:Lift"
+    size: int = 64  # camera width and height: those of the encoder's pretraining data
+    horizon: int = 0  # 0: the adapter's default
+
+
+@dataclass
+class EvalSection:
+    episodes: int = 10
+    every: int = 1000  # gradient steps between evaluations of offline algorithms
+
+
+@dataclass
+class RLConfig:
+    algorithm: str = "bcq"
+    out: str = "runs/rl"
+    dataset: str = ""  # offline data, or DAPG's demonstrations (a qsgf collect file)
+    seeds: tuple[int, ...] = (0,)
+    encoder: EncoderSection = field(default_factory=EncoderSection)
+    env: EnvSection = field(default_factory=EnvSection)
+    eval: EvalSection = field(default_factory=EvalSection)
+    dapg: dapg.DAPGConfig = field(default_factory=dapg.DAPGConfig)
+    bcq: BCQConfig = field(default_factory=BCQConfig)
+    iql: IQLConfig = field(default_factory=IQLConfig)
+    iris: IRISConfig = field(default_factory=IRISConfig)
+
+
+def camera_names(env_id: str, positions: list[int]) -> list[str]:
+    """The adapters' names of ring positions: robosuite ring{i}, ManiSkill view{i}."""
+    prefix = "view" if env_id.startswith("maniskill:") else "ring"
+    return [f"{prefix}{p}" for p in positions]
+
+
+def encode_dataset(dataset: str | os.PathLike, encoder, env_id: str, cache: Path | None = None) -> list[dict[str, np.ndarray]]:
+    """Episodes of [z, proprio] observations, actions, rewards and dones (success or
+    termination) of a qsgf dataset, through the encoder's input cameras."""
+    from qsgf.data.dataset import MultiViewDataset
+    from qsgf.model.qgfs import Views
+
+    key = {"dataset": str(Path(dataset).resolve()), "mtime": os.path.getmtime(dataset), "encoder": getattr(encoder, "checkpoint", ""),
+           "encoder_mtime": os.path.getmtime(encoder.checkpoint) if getattr(encoder, "checkpoint", "") else 0}
+    if cache is not None and cache.exists():
+        stored = torch.load(cache, weights_only=False)
+        if stored["key"] == key:
+            return stored["episodes"]
+    episodes = []
+    with MultiViewDataset(dataset) as ds:
+        names = list(ds.attrs["cameras"])
+        wanted = camera_names(env_id, encoder.input_views)
+        missing = [n for n in wanted if n not in names]
+        if missing:
+            raise ValueError(f"dataset: {dataset} has cameras {names}, the encoder needs {wanted} (collect with "
+                             f"--views {encoder.ring_views} --ring-subset {','.join(map(str, encoder.input_views))})")
+        cols = [names.index(n) for n in wanted]
+        for i in range(len(ds)):
+            ep = ds.episode(i)
+            views = Views(torch.from_numpy(ep["rgb"][:, cols].astype(np.float32) / 255.0), torch.from_numpy(ep["depth"][:, cols]),
+                          torch.from_numpy(ep["K"][:, cols]).float(), torch.from_numpy(ep["cam2world"][:, cols]))
+            z = torch.cat([encoder.encode(Views(*(t[j : j + 64] for t in views))) for j in range(0, len(views.rgb), 64)]).numpy()
+            episodes.append({"obs": np.concatenate([z, ep["proprio"]], 1).astype(np.float32), "actions": ep["actions"].astype(np.float32),
+                             "rewards": ep["rewards"].astype(np.float32), "dones": ep["terminated"] | ep["success"],
+                             "success": bool(ep["success"].any())})
+    if cache is not None:
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        torch.save({"key": key, "episodes": episodes}, cache)
+    return episodes
+
+
+def rollout_success(policy, env, episodes: int, seed: int) -> dict[str, float]:
+    wins, returns = [], []
+    for e in range(episodes):
+        obs, _ = env.reset(seed=100_000 + 1000 * seed + e)
+        done, ok, ret = False, False, 0.0
+        while not done:
+            obs, r, term, trunc, info = env.step(policy.act(obs[None])[0])
+            ok, done, ret = ok or bool(info.get("success", False)), term or trunc, ret + r
+        wins.append(ok)
+        returns.append(ret)
+    return {"success_rate": float(np.mean(wins)), "return": float(np.mean(returns))}
+
+
+def _make_env(cfg: RLConfig, encoder, seed: int):
+    from qsgf.rl.envs import LatentEnv
+
+    return LatentEnv(cfg.env.id, encoder, cfg.env.size, cfg.env.size, seed=seed, horizon=cfg.env.horizon or None)
+
+
+def train_rl(cfg: RLConfig, progress: bool = True) -> dict:
+    """Every seed of `cfg`; returns the summary also written to out/results.json."""
+    from qsgf.rl.encoders import load_scene_encoder
+    from qsgf.rl.offline import train_offline
+    from qsgf.rl.offline_data import Transitions
+
+    if cfg.algorithm not in (*OFFLINE, "dapg"):
+        raise ValueError(f"algorithm must be one of {['dapg', *OFFLINE]}, got {cfg.algorithm!r}")
+    if not cfg.dataset:
+        raise ValueError("dataset: give the qsgf dataset to learn from (offline data, or DAPG's demonstrations)")
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.json").write_text(json.dumps(asdict(cfg), indent=2))
+    encoder = load_scene_encoder(cfg.encoder.kind, cfg.encoder.checkpoint)
+    episodes = encode_dataset(cfg.dataset, encoder, cfg.env.id, out / "latents.pt")
+    finals, curves = {}, {}
+    for seed in cfg.seeds:
+        run = out / f"seed_{seed}"
+        done_file = run / "final.json"
+        if done_file.exists():
+            stored = json.loads(done_file.read_text())
+            finals[seed], curves[seed] = stored["final"], stored["curve"]
+            continue
+        torch.manual_seed(seed)
+        if cfg.algorithm == "dapg":
+            demo_obs = np.concatenate([e["obs"][:-1] for e in episodes])
+            demo_act = np.concatenate([e["actions"] for e in episodes])
+            algo_cfg = dapg.DAPGConfig(**{**asdict(cfg.dapg), "seed": seed})
+            r = dapg.train(algo_cfg, lambda s: _make_env(cfg, encoder, s), run, (demo_obs, np.clip(demo_act, -1, 1)), progress=progress)
+            curve = [{"steps": c["env_steps"], "success_rate": c["success_rate"]} for c in r["curve"]]
+            final = rollout_success(r["agent"], _make_env(cfg, encoder, 50_000 + seed), cfg.eval.episodes, seed)
+        else:
+            algo_cfg = type(getattr(cfg, cfg.algorithm))(**{**asdict(getattr(cfg, cfg.algorithm)), "seed": seed})
+            env = _make_env(cfg, encoder, 50_000 + seed)
+            r = train_offline(cfg.algorithm, algo_cfg, Transitions.from_episodes(episodes), run,
+                              evaluate=lambda agent: rollout_success(agent, env, cfg.eval.episodes, seed), eval_every=cfg.eval.every,
+                              checkpoint_every=cfg.eval.every, progress=progress)
+            curve = [{"steps": c["gradient_steps"], "success_rate": c["success_rate"]} for c in r["curve"]]
+            final = r["curve"][-1]
+            env.close()
+        finals[seed], curves[seed] = final, curve
+        done_file.write_text(json.dumps({"final": final, "curve": curve}))
+    rates = [finals[s]["success_rate"] for s in cfg.seeds]
+    summary = {"algorithm": cfg.algorithm, "env": cfg.env.id, "seeds": list(cfg.seeds), "success_rates": rates,
+               "mean": float(np.mean(rates)), "std": float(np.std(rates)), "dataset_success": float(np.mean([e["success"] for e in episodes])),
+               "curve_png": str(plot_curves(curves, out / "curve.png", f"{cfg.algorithm} on {cfg.env.id}",
+                                            "env steps" if cfg.algorithm == "dapg" else "gradient steps"))}
+    (out / "results.json").write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def plot_curves(curves: dict[int, list[dict]], path: Path, title: str, xlabel: str) -> Path:
+    """Success rate vs steps: mean over seeds, shaded min..max."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 3.2), dpi=120)
+    steps = sorted({c["steps"] for cs in curves.values() for c in cs})
+    table = np.full((len(curves), len(steps)), np.nan)
+    for i, cs in enumerate(curves.values()):
+        for c in cs:
+            table[i, steps.index(c["steps"])] = c["success_rate"]
+    mean = np.nanmean(table, 0)
+    ax.plot(steps, mean, marker="o", label=f"mean of {len(curves)} seed(s)")
+    ax.fill_between(steps, np.nanmin(table, 0), np.nanmax(table, 0), alpha=0.25)
+    ax.set(xlabel=xlabel, ylabel="success rate", title=title, ylim=(-0.05, 1.05))
+    ax.legend(loc="lower right")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp.png")
+    fig.savefig(tmp)
+    plt.close(fig)
+    os.replace(tmp, path)
+    return path
+
+
+def evaluate_checkpoint(run_dir: str | os.PathLike, episodes: int = 10, seed: int = 0) -> dict[str, float]:
+    """`qsgf eval RUN/seed_S`: load the agent of one seed's run and roll it out."""
+    from qsgf import config as config_io
+    from qsgf.rl.encoders import load_scene_encoder
+    from qsgf.rl.offline import ALGORITHMS
+
+    run = Path(run_dir)
+    cfg_file = run.parent / "config.json"
+    ckpt = run / "checkpoint.pt"
+    if not ckpt.exists() or not cfg_file.exists():
+        raise FileNotFoundError(f"{run} is not a seed folder of a `qsgf train-rl` run (needs checkpoint.pt and ../config.json)")
+    cfg = config_io.from_dict(RLConfig, json.loads(cfg_file.read_text()))
+    state = torch.load(ckpt, map_location="cpu", weights_only=False)
+    encoder = load_scene_encoder(cfg.encoder.kind, cfg.encoder.checkpoint)
+    if cfg.algorithm == "dapg":
+        c = dapg.DAPGConfig(**state["config"])
+        agent = dapg.Agent(state["obs_dim"], state["act_dim"], c.hidden, c.init_log_std)
+        agent.load_state_dict(state["agent"])
+    else:
+        cls, _ = ALGORITHMS[cfg.algorithm]
+        algo_cfg = config_io.from_dict(cls, state["config"])
+        from qsgf.rl import bcq, iql, iris
+
+        module = {"bcq": bcq.BCQ, "iql": iql.IQL, "iris": iris.IRIS}[cfg.algorithm]
+        agent = module(state["obs_dim"], state["act_dim"], algo_cfg)
+        agent.load_state_dict(state["agent"])
+    env = _make_env(cfg, encoder, 90_000 + seed)
+    try:
+        return rollout_success(agent, env, episodes, seed)
+    finally:
+        env.close()

@@ -1,0 +1,48 @@
+"""The experiment runner on a toy grid with tiny budgets (robosuite Lift at 16x16, 4 ring
+views): a complete table, a failing cell reported without stopping the others, and a rerun
+that finds every finished product and redoes nothing."""
+
+import json
+import time
+
+import pytest
+
+pytest.importorskip("robosuite")
+
+from qsgf.experiments.runner import CollectSection, ExperimentConfig, run_experiment  # noqa: E402
+
+
+def toy_config(tmp_path) -> ExperimentConfig:
+    return ExperimentConfig(
+        name="toy", out=str(tmp_path / "results"), tasks=("robosuite:Lift",), methods=("qgfs", "cnn-ae"), seeds=(0, 1),
+        algorithms={"Lift": ["bcq"]},
+        collect=CollectSection(views=4, size=16, pretrain_episodes=1, pretrain_steps=3, rl_episodes=2, rl_steps=4, noise=0.3),
+        semantics_epochs=2,
+        pretrain={"train.max_steps": 2, "train.batch_size": 1, "data.holdout_episodes": 0, "model.encoder.latent": 8,
+                  "model.encoder.channels": 8, "model.decoder.hidden": 8, "model.decoder.head_hidden": 8},
+        rl={"bcq.steps": 3, "bcq.hidden": [8, 8], "bcq.vae_hidden": [8, 8], "eval.episodes": 1, "eval.every": 3, "env.horizon": 3},
+    )
+
+
+def test_toy_grid_table_failure_and_resume(tmp_path):
+    cfg = toy_config(tmp_path)
+    logs = []
+    r = run_experiment(cfg, log=logs.append)
+    root = tmp_path / "results" / "toy"
+    cells = r["cells"]
+    ours = cells["robosuite-Lift__qgfs__bcq__clip_mask_part__in2"]
+    assert ours["ok"] and len(ours["success_rates"]) == 2, ours
+    assert not cells["robosuite-Lift__cnn-ae__bcq__clip_mask_part__in2"]["ok"]  # baselines: not implemented yet
+    table = (root / "results.md").read_text()
+    assert "Table II" in table and "| Lift | BCQ | " in table and "failed" in table and "cnn-ae" in table
+    assert (root / "table1.csv").exists() and list((root / "curves").glob("*.png"))
+    # Resume: every product is found, nothing is trained again.
+    model = root / "pretrain" / "robosuite-Lift__qgfs__clip_mask_part__in2" / "model.pt"
+    seed_file = root / "rl" / "robosuite-Lift__qgfs__bcq__clip_mask_part__in2" / "seed_1" / "final.json"
+    stamps = (model.stat().st_mtime_ns, seed_file.stat().st_mtime_ns)
+    t0 = time.perf_counter()
+    again = run_experiment(cfg, log=logs.append)
+    assert (model.stat().st_mtime_ns, seed_file.stat().st_mtime_ns) == stamps
+    assert again["cells"]["robosuite-Lift__qgfs__bcq__clip_mask_part__in2"]["mean"] == ours["mean"]
+    assert json.loads((root / "cells.json").read_text()).keys() == cells.keys()
+    assert time.perf_counter() - t0 < 60
