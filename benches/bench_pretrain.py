@@ -31,7 +31,7 @@ sys.path.insert(0, str(ROOT / "tests"))
 
 def stage_times(model, batch, cfg) -> dict[str, float]:
     from qsgf.model.losses import total_loss
-    from qsgf.pretrain import batch_views
+    from qsgf.model.objective import batch_views
 
     H, W = batch["target_rgb"].shape[1:3]
     t = {}
@@ -65,7 +65,8 @@ def main() -> None:
     import qsgf
     from qsgf import config as config_io
     from qsgf.data.views import PretrainSamples
-    from qsgf.pretrain import PretrainConfig, batch_views, build_model, collate, resolve_workspace, scene_bounds
+    from qsgf.model.objective import batch_views
+    from qsgf.pretrain import PretrainConfig, build_model, collate, resolve_workspace, scene_bounds
     from qsgf.model.losses import total_loss
 
     cfg = config_io.load(PretrainConfig, ROOT / "configs" / "pretrain-quickstart.toml")
@@ -82,7 +83,7 @@ def main() -> None:
     cfg.model.workspace = resolve_workspace(cfg.data)
     cfg.model.scene_center, cfg.model.scene_scale = scene_bounds(cfg.model.workspace)
     torch.manual_seed(0)
-    model = build_model(cfg)
+    model = build_model(cfg).qgfs
     opt = torch.optim.Adam(model.parameters(), lr=cfg.train.lr)
     samples = PretrainSamples(dataset, [0], cfg.data.inputs, (), semantics, cfg.model.workspace)
     batch = collate([samples[i % len(samples)] for i in range(cfg.train.batch_size)])
@@ -130,6 +131,36 @@ def main() -> None:
     lines += ["", "| part | share of the step's stages |", "|---|---:|"]
     for name, keys in groups.items():
         lines.append(f"| {name} | {sum(stage_med[k] for k in keys) / total:.0%} |")
+    # Every method's optimiser step on the same batch (the paper's argument: splatting from
+    # surface queries is cheaper than NeRF's ray sampling).
+    lines += ["", "## One optimiser step of each method on the same batch", "",
+              f"Batch as above; NeRF-RL / SNeRL sample {cfg.nerf.rays} rays per sample with {cfg.nerf.coarse} + {cfg.nerf.fine} "
+              "points (coarse + fine); CNN-AE reconstructs the input views; CURL encodes two crops.", "",
+              "| method | ms per step (median) | vs QGFS | supervised pixels per step | ms per 1000 supervised pixels |",
+              "|---|---:|---:|---:|---:|"]
+    B = cfg.train.batch_size
+    pixels = {"qgfs": B * H * W, "cnn-ae": B * cfg.data.inputs * H * W, "curl": 0, "nerf-rl": B * cfg.nerf.rays, "snerl": B * cfg.snerl.rays}
+    method_ms = {}
+    for method in ("qgfs", "cnn-ae", "curl", "nerf-rl", "snerl"):
+        mcfg = config_io.load(PretrainConfig, ROOT / "configs" / "pretrain-quickstart.toml")
+        mcfg.method = method
+        mcfg.model.workspace, mcfg.model.scene_center, mcfg.model.scene_scale = cfg.model.workspace, cfg.model.scene_center, cfg.model.scene_scale
+        mcfg.snerl.classes = 2
+        torch.manual_seed(0)
+        m = build_model(mcfg)
+        o = torch.optim.Adam(m.parameters(), lr=1e-4)
+        times = []
+        for i in range(3 + args.steps // 2):
+            t0 = time.perf_counter()
+            loss = m(batch, 10**9 + i)["total"]
+            o.zero_grad(set_to_none=True)
+            loss.backward()
+            o.step()
+            times.append(time.perf_counter() - t0)
+        method_ms[method] = float(np.median(times[3:])) * 1000
+    for method, ms in method_ms.items():
+        per = f"{1000 * ms / pixels[method]:.1f}" if pixels[method] else "n/a (contrastive)"
+        lines.append(f"| {method} | {ms:.0f} | {ms / method_ms['qgfs']:.2f}x | {pixels[method] or '-'} | {per} |")
     text = "\n".join(lines) + "\n"
     print(text)
     (ROOT / "benches" / "RESULTS-pretrain.md").write_text(text)

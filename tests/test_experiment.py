@@ -14,7 +14,7 @@ from qsgf.experiments.runner import CollectSection, ExperimentConfig, run_experi
 
 def toy_config(tmp_path) -> ExperimentConfig:
     return ExperimentConfig(
-        name="toy", out=str(tmp_path / "results"), tasks=("robosuite:Lift",), methods=("qgfs", "cnn-ae"), seeds=(0, 1),
+        name="toy", out=str(tmp_path / "results"), tasks=("robosuite:Lift",), methods=("qgfs", "cnn-ae", "gsrl"), seeds=(0, 1),
         algorithms={"Lift": ["bcq"]},
         collect=CollectSection(views=4, size=16, pretrain_episodes=1, pretrain_steps=3, rl_episodes=2, rl_steps=4, noise=0.3),
         semantics_epochs=2,
@@ -32,9 +32,10 @@ def test_toy_grid_table_failure_and_resume(tmp_path):
     cells = r["cells"]
     ours = cells["robosuite-Lift__qgfs__bcq__clip_mask_part__in2"]
     assert ours["ok"] and len(ours["success_rates"]) == 2, ours
-    assert not cells["robosuite-Lift__cnn-ae__bcq__clip_mask_part__in2"]["ok"]  # baselines: not implemented yet
+    assert cells["robosuite-Lift__cnn-ae__bcq__clip_mask_part__in2"]["ok"]
+    assert not cells["robosuite-Lift__gsrl__bcq__clip_mask_part__in2"]["ok"]  # not implemented yet: reported, the rest goes on
     table = (root / "results.md").read_text()
-    assert "Table II" in table and "| Lift | BCQ | " in table and "failed" in table and "cnn-ae" in table
+    assert "Table II" in table and "| Lift | BCQ | " in table and "failed" in table and "gsrl" in table
     assert (root / "table1.csv").exists() and list((root / "curves").glob("*.png"))
     # Resume: every product is found, nothing is trained again.
     model = root / "pretrain" / "robosuite-Lift__qgfs__clip_mask_part__in2" / "model.pt"

@@ -12,7 +12,8 @@ import torch
 from qsgf import config as config_io
 from qsgf.data.views import PretrainSamples, view_groups
 from qsgf.model.losses import gs_loss
-from qsgf.pretrain import (DataSection, PretrainConfig, TrainSection, batch_views, build_model, collate, load_model, pretrain, psnr,
+from qsgf.model.objective import batch_views, psnr
+from qsgf.pretrain import (DataSection, PretrainConfig, TrainSection, build_model, collate, load_model, pretrain,
                            render_novel_views, scene_bounds)
 from synthetic_data import WORKSPACE, write_tabletop_dataset
 
@@ -79,7 +80,7 @@ def _overfit(dataset, sample: dict, steps: int, lr: float = 3e-3) -> list[float]
     cfg = small_config(dataset, Path("unused"))
     cfg.model.workspace = WORKSPACE
     cfg.model.scene_center, cfg.model.scene_scale = scene_bounds(WORKSPACE)
-    model = build_model(cfg)
+    model = build_model(cfg).qgfs
     b = collate([sample])
     opt = torch.optim.Adam(model.parameters(), lr=lr)
     history = []

@@ -14,6 +14,7 @@ TensorBoard scalars in `tb/`, and PNG grids in `images/`.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import math
 import os
@@ -24,12 +25,17 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from torch import nn
 
 from qsgf import config as config_io
 from qsgf.data.dataset import MultiViewDataset
 from qsgf.data.views import PretrainSamples, split_episodes
-from qsgf.model.losses import LossWeights, ssim, total_loss
-from qsgf.model.qgfs import QGFS, QGFSConfig, Views
+from qsgf.baselines.cnn_ae import CNNAE, CNNAEConfig
+from qsgf.baselines.curl import CURL, CURLConfig
+from qsgf.baselines.nerf import NeRFConfig, NeRFRL
+from qsgf.model.losses import LossWeights
+from qsgf.model.objective import QGFSObjective
+from qsgf.model.qgfs import QGFSConfig, Views
 
 
 @dataclass
@@ -65,11 +71,19 @@ class TrainSection:
 
 @dataclass
 class PretrainConfig:
-    method: str = "qgfs"
+    method: str = "qgfs"  # one of METHODS
     data: DataSection = field(default_factory=DataSection)
+    # QGFS; its `encoder` section is the encoder Omega of every method.
     model: QGFSConfig = field(default_factory=QGFSConfig)
     loss: LossWeights = field(default_factory=LossWeights)
+    cnn_ae: CNNAEConfig = field(default_factory=CNNAEConfig)
+    curl: CURLConfig = field(default_factory=CURLConfig)
+    nerf: NeRFConfig = field(default_factory=NeRFConfig)  # NeRF-RL
+    snerl: NeRFConfig = field(default_factory=NeRFConfig)  # SNeRL (its semantic fields are always on)
     train: TrainSection = field(default_factory=TrainSection)
+
+
+METHODS = ("qgfs", "cnn-ae", "curl", "nerf-rl", "snerl")
 
 
 def default_semantics_path(dataset: Path) -> Path:
@@ -105,15 +119,6 @@ def collate(items: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
     return {k: torch.stack([it[k] for it in items]) for k in items[0]}
 
 
-def batch_views(batch: dict[str, torch.Tensor]) -> Views:
-    return Views(batch["rgb"], batch["depth"], batch["K"], batch["cam2world"])
-
-
-def psnr(a: torch.Tensor, b: torch.Tensor) -> float:
-    mse = float(((a - b) ** 2).mean())
-    return 10 * math.log10(1.0 / max(mse, 1e-12))
-
-
 def _atomic_save(obj, path: Path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
@@ -138,17 +143,26 @@ def _run_identity(cfg: dict) -> dict:
     """The settings a resumed run must share with its checkpoint; how long to train and how
     often to log may change."""
     t = cfg["train"]
-    return {k: cfg[k] for k in ("method", "data", "model", "loss")} | {k: t[k] for k in ("lr", "batch_size", "seed")}
+    return {k: cfg[k] for k in ("method", "data", "model", "loss", "cnn_ae", "curl", "nerf", "snerl")} | {k: t[k] for k in ("lr", "batch_size", "seed")}
 
 
-def build_model(cfg: PretrainConfig) -> QGFS:
-    if cfg.method != "qgfs":
-        raise ValueError(f"method must be 'qgfs' (baselines are not available yet), got {cfg.method!r}")
+def build_model(cfg: PretrainConfig) -> nn.Module:
+    """The method's module: `encoder` (Omega), `forward(batch, step)` -> losses with "total",
+    `metrics(batch)`, `picture_rows(batch)`."""
     cfg.model.encoder.views = cfg.data.inputs if not cfg.data.input_views else len(cfg.data.input_views)
-    return QGFS(cfg.model)
+    if cfg.method == "qgfs":
+        return QGFSObjective(cfg.model, cfg.loss)
+    if cfg.method == "cnn-ae":
+        return CNNAE(cfg.model.encoder, cfg.cnn_ae)
+    if cfg.method == "curl":
+        return CURL(cfg.model.encoder, cfg.curl)
+    if cfg.method in ("nerf-rl", "snerl"):
+        nerf = cfg.nerf if cfg.method == "nerf-rl" else dataclasses.replace(cfg.snerl, semantic=True)
+        return NeRFRL(cfg.model.encoder, nerf, cfg.model.workspace, cfg.model.scene_center, cfg.model.scene_scale)
+    raise ValueError(f"method must be one of {list(METHODS)}, got {cfg.method!r}")
 
 
-def load_model(path: str | os.PathLike) -> tuple[QGFS, PretrainConfig]:
+def load_model(path: str | os.PathLike) -> tuple[nn.Module, PretrainConfig]:
     """A trained model from `model.pt` or a `checkpoints/last.pt` of a run."""
     path = Path(path)
     if not path.exists():
@@ -184,40 +198,22 @@ class _Logger:
         self.tb.close()
 
 
-def render_sample_grid(model: QGFS, batch: dict[str, torch.Tensor], path: Path, count: int = 4) -> Path:
-    """Rows per sample: inputs | target | rendered RGB | target semantics | rendered semantics | depth."""
-    from qsgf.viz import codes_to_rgb, depth_to_gray, save_grid
+def render_sample_grid(model: nn.Module, batch: dict[str, torch.Tensor], path: Path, count: int = 4) -> Path:
+    from qsgf.viz import save_grid
 
-    n = min(count, len(batch["rgb"]))
-    sub = {k: v[:n] for k, v in batch.items()}
-    H, W = sub["target_rgb"].shape[1:3]
-    with torch.no_grad():
-        _, out = model(batch_views(sub), sub["target_K"], sub["target_cam2world"], W, H)
-    rows = []
-    for i in range(n):
-        row = [*sub["rgb"][i], sub["target_rgb"][i], out.features[i, ..., :3]]
-        if "target_semantics" in sub:
-            row.append(codes_to_rgb(sub["target_semantics"][i]))
-        row += [codes_to_rgb(out.features[i, ..., 3:]), depth_to_gray(out.depth[i], out.alpha[i])]
-        rows.append(row)
-    return save_grid(rows, path)
+    return save_grid(model.picture_rows({k: v[:count] for k, v in batch.items()}), path)
 
 
-def evaluate(model: QGFS, samples: PretrainSamples, count: int) -> dict[str, float]:
-    """Novel-view PSNR / SSIM of the RGB rendered at the held-out samples' target views."""
+def evaluate(model: nn.Module, samples: PretrainSamples, count: int) -> dict[str, float]:
+    """The method's metrics on up to `count` held-out samples, evenly spread, as one batch
+    (QGFS: novel-view PSNR / SSIM; CNN-AE: reconstruction PSNR; CURL: matching accuracy)."""
     if len(samples) == 0:
         return {}
     picks = np.linspace(0, len(samples) - 1, min(count, len(samples))).round().astype(int)
-    p, s = [], []
-    with torch.no_grad():
-        for i in picks:
-            b = collate([samples[int(i)]])
-            H, W = b["target_rgb"].shape[1:3]
-            _, out = model(batch_views(b), b["target_K"], b["target_cam2world"], W, H)
-            rgb = out.features[..., :3].clamp(0, 1)
-            p.append(psnr(rgb, b["target_rgb"]))
-            s.append(float(ssim(rgb, b["target_rgb"])))
-    return {"eval/psnr": float(np.mean(p)), "eval/ssim": float(np.mean(s))}
+    batch = collate([samples[int(i)] for i in sorted(set(picks.tolist()))])
+    if len(batch["rgb"]) < 2 and isinstance(model, CURL):
+        return {}
+    return {f"eval/{k}": v for k, v in model.metrics(batch).items()}
 
 
 def pretrain(cfg: PretrainConfig, resume: bool = True, progress: bool = True) -> dict:
@@ -248,6 +244,12 @@ def pretrain(cfg: PretrainConfig, resume: bool = True, progress: bool = True) ->
         cfg.model.workspace = resolve_workspace(cfg.data)
     if cfg.model.scene_center is None or cfg.model.scene_scale <= 0:
         cfg.model.scene_center, cfg.model.scene_scale = scene_bounds(cfg.model.workspace)
+    if cfg.method == "snerl":
+        if semantics is None:
+            raise FileNotFoundError(f"data.semantics: SNeRL distils the HSE maps; run `qsgf semantics {dataset}` first")
+        if not cfg.snerl.classes:
+            with MultiViewDataset(dataset) as ds:
+                cfg.snerl.classes = 1 + len({o for i, (o, _) in ds.segmentation_table.items() if i != 0})
     train_set = PretrainSamples(dataset, train_eps, cfg.data.inputs, cfg.data.input_views, semantics, cfg.model.workspace)
     eval_set = PretrainSamples(dataset, eval_eps, cfg.data.inputs, cfg.data.input_views, semantics, cfg.model.workspace) if eval_eps else None
 
@@ -288,12 +290,10 @@ def pretrain(cfg: PretrainConfig, resume: bool = True, progress: bool = True) ->
 
     bar = tqdm(total=total_steps, initial=step, desc="pretrain", disable=not (progress and is_main), dynamic_ncols=True)
     start_step, t0, last = step, time.perf_counter(), {}
-    H, W = train_set.height, train_set.width
     while step < total_steps:
         idx = batch_indices(step, steps_per_epoch, len(train_set), cfg.train.batch_size, cfg.train.seed, rank, world)
         batch = collate([train_set[i] for i in idx])
-        _, out_r = train_model(batch_views(batch), batch["target_K"], batch["target_cam2world"], W, H)
-        losses = total_loss(batch["target_rgb"], out_r.features[..., :3], batch.get("target_semantics"), out_r.features[..., 3:], step, cfg.loss)
+        losses = train_model(batch, step)
         optimiser.zero_grad(set_to_none=True)
         losses["total"].backward()
         optimiser.step()
@@ -303,10 +303,9 @@ def pretrain(cfg: PretrainConfig, resume: bool = True, progress: bool = True) ->
             continue
         if step % cfg.train.log_every == 0 or step == total_steps:
             last = {f"train/{k}": float(v.detach()) for k, v in losses.items()}
-            last["train/psnr"] = psnr(out_r.features[..., :3].detach().clamp(0, 1), batch["target_rgb"])
             last["train/steps_per_s"] = (step - start_step) / (time.perf_counter() - t0)
             logger.scalars(step, last)
-            bar.set_postfix(loss=f"{last['train/total']:.4f}", psnr=f"{last['train/psnr']:.1f}")
+            bar.set_postfix(loss=f"{last['train/total']:.4f}")
         if step % cfg.train.image_every == 0 or step == total_steps:
             render_sample_grid(model, batch, out / "images" / f"step_{step:07d}.png")
         if eval_set is not None and (step % cfg.train.eval_every == 0 or step == total_steps):
@@ -334,7 +333,10 @@ def render_novel_views(model_path: str | os.PathLike, dataset: str | os.PathLike
     from qsgf.data.views import view_groups
     from qsgf.viz import codes_to_rgb, depth_to_gray, save_grid
 
-    model, cfg = load_model(model_path)
+    method, cfg = load_model(model_path)
+    if cfg.method != "qgfs":
+        raise ValueError(f"qsgf render draws QGFS models; {model_path} was pretrained with method {cfg.method!r}")
+    model = method.qgfs
     out = Path(out)
     written = []
     with MultiViewDataset(dataset) as ds:

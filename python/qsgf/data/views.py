@@ -39,7 +39,8 @@ class PretrainSamples(torch.utils.data.Dataset):
     """(episode, step, group) samples of a dataset file and, optionally, its HSE maps file.
 
     Item: input views rgb (V,H,W,3) float, depth, K, cam2world; target_rgb, target_depth,
-    target_K, target_cam2world and, with HSE maps, target_semantics (H,W,3). With a
+    target_K, target_cam2world, target_object (H,W) object labels and, with HSE maps,
+    target_semantics (H,W,3). With a
     `workspace` box, target pixels whose surface lies outside it are set to the background
     (0) in target_rgb and target_semantics: the representation models the workspace only.
     Files are opened lazily per process (safe with DataLoader workers).
@@ -52,6 +53,14 @@ class PretrainSamples(torch.utils.data.Dataset):
         self.semantics_path = Path(semantics) if semantics else None
         with MultiViewDataset(self.dataset_path) as ds:
             self.episode_names = ds.episode_names
+            table = ds.segmentation_table
+            # Object label of every segmentation id (0 = background, then objects by name):
+            # SNeRL's semantic classes.
+            objects = sorted({o for i, (o, _) in table.items() if i != 0})
+            self.id_to_object = np.zeros(max(table) + 1 if table else 1, dtype=np.int64)
+            for i, (o, _) in table.items():
+                if i != 0:
+                    self.id_to_object[i] = 1 + objects.index(o)
             first = ds.episode(0)
             self.num_views, self.height, self.width = first["rgb"].shape[1:4]
             lengths = {e: ds.observations(e) for e in episodes}
@@ -81,13 +90,16 @@ class PretrainSamples(torch.utils.data.Dataset):
         depth = torch.from_numpy(ep["depth"][t][views].astype(np.float32))
         K = torch.from_numpy(ep["K"][t][views].astype(np.float32))
         c2w = torch.from_numpy(ep["cam2world"][t][views].astype(np.float64))
+        seg = ep["segmentation"][t][views[-1]]
         item = {"rgb": rgb[:-1], "depth": depth[:-1], "K": K[:-1], "cam2world": c2w[:-1],
-                "target_rgb": rgb[-1], "target_depth": depth[-1], "target_K": K[-1], "target_cam2world": c2w[-1]}
+                "target_rgb": rgb[-1], "target_depth": depth[-1], "target_K": K[-1], "target_cam2world": c2w[-1],
+                "target_object": torch.from_numpy(self.id_to_object[np.clip(seg, 0, len(self.id_to_object) - 1)])}
         if sem is not None:
             item["target_semantics"] = torch.from_numpy(sem["episodes"][name][t][views[-1]].astype(np.float32))
         if self.workspace:
             points, valid = unproject_depth(depth[-1], K[-1], c2w[-1])
             keep = (valid & inside_box(points, self.workspace))[..., None]
+            item["target_object"] = torch.where(keep[..., 0], item["target_object"], torch.zeros_like(item["target_object"]))
             for key in ("target_rgb", "target_semantics"):
                 if key in item:
                     item[key] = torch.where(keep, item[key], torch.zeros_like(item[key]))

@@ -146,15 +146,16 @@ def stage_semantics(cfg: ExperimentConfig, task: str, mode: str) -> None:
 
 def stage_pretrain(cfg: ExperimentConfig, cell: Cell) -> Path:
     from qsgf import config as config_io
+    from qsgf.pretrain import METHODS as PRETRAIN_METHODS
     from qsgf.pretrain import PretrainConfig, pretrain
 
     paths = Paths(cfg)
     run = paths.pretrain_run(cell)
     if (run / "model.pt").exists():
         return run / "model.pt"
-    if cell.method != "qgfs":
-        raise NotImplementedError(f"method {cell.method!r}: the baselines are not implemented yet (only 'qgfs')")
-    overrides = {**cfg.pretrain, "data.dataset": str(paths.pretrain_data(cell.task)), "data.semantics": str(paths.semantics(cell.task, cell.mode)),
+    if cell.method not in PRETRAIN_METHODS:
+        raise NotImplementedError(f"method {cell.method!r} is not implemented yet (available: {list(PRETRAIN_METHODS)})")
+    overrides = {**cfg.pretrain, "method": cell.method, "data.dataset": str(paths.pretrain_data(cell.task)), "data.semantics": str(paths.semantics(cell.task, cell.mode)),
                  "data.inputs": cell.inputs, "train.out": str(run)}
     pretrain(config_io.load(PretrainConfig, cfg.pretrain_config, overrides), progress=False)
     return run / "model.pt"

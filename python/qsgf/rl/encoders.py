@@ -1,7 +1,7 @@
 """The `SceneEncoder` interface every RL algorithm sees: posed multi-view RGBD -> a latent z.
 
-The pretrained QGFS encoder Omega is one implementation; baselines implement the same
-interface. `encode` takes `qsgf.model.Views` of the cameras the encoder was trained on, in
+`PretrainedSceneEncoder` is the encoder Omega of any `qsgf pretrain` run: QGFS or a baseline
+(the method is read from the checkpoint). `encode` takes `qsgf.model.Views` of the cameras the encoder was trained on, in
 that order (`input_views` of the pretraining ring). The encoders are frozen during RL here;
 the paper's fine-tuning at lr 1e-7 is not implemented yet.
 """
@@ -27,8 +27,8 @@ class SceneEncoder(Protocol):
         """(B, latent_dim)."""
 
 
-class QGFSSceneEncoder(nn.Module):
-    """Omega of a `qsgf pretrain` run (its model.pt); the decoder is dropped."""
+class PretrainedSceneEncoder(nn.Module):
+    """Omega of a `qsgf pretrain` run (its model.pt); decoders and heads are dropped."""
 
     def __init__(self, checkpoint: str | os.PathLike):
         super().__init__()
@@ -36,6 +36,7 @@ class QGFSSceneEncoder(nn.Module):
         from qsgf.pretrain import load_model
 
         model, cfg = load_model(checkpoint)
+        self.method = cfg.method
         self.checkpoint = str(Path(checkpoint))
         self.encoder = model.encoder.requires_grad_(False).eval()
         self.latent_dim = cfg.model.encoder.latent
@@ -48,9 +49,9 @@ class QGFSSceneEncoder(nn.Module):
 
 
 def load_scene_encoder(kind: str, checkpoint: str):
-    """The encoder named by an RL config: "qgfs" (a pretrain run's model.pt)."""
-    if kind != "qgfs":
-        raise ValueError(f"encoder.kind must be 'qgfs', got {kind!r}")
+    """The encoder named by an RL config: "pretrained" (a `qsgf pretrain` run's model.pt)."""
+    if kind != "pretrained":
+        raise ValueError(f"encoder.kind must be 'pretrained', got {kind!r}")
     if not checkpoint:
         raise ValueError("encoder.checkpoint: give the model.pt of a `qsgf pretrain` run")
-    return QGFSSceneEncoder(checkpoint)
+    return PretrainedSceneEncoder(checkpoint)

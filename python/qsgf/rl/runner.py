@@ -28,7 +28,7 @@ OFFLINE = ("bcq", "iql", "iris")
 
 @dataclass
 class EncoderSection:
-    kind: str = "qgfs"
+    kind: str = "pretrained"
     checkpoint: str = ""
 
 

@@ -1,0 +1,87 @@
+"""CURL baseline (Srinivas, Laskin and Abbeel 2020), in the multi-view adaptation the paper uses:
+a contrastive objective between two random crops of the same multi-view observation.
+
+    q = Omega(aug1(o)),  k = Omega_key(aug2(o)),  logits = q W k^T,  loss = CE(logits, diagonal)
+
+The key encoder is a momentum (EMA, tau = 0.05 as CURL's code) copy of the query encoder,
+W a learnt bilinear similarity; the other states of the batch are the negatives.
+Decisions: the crop is CURL's random crop written as a random shift (pad by `shift` pixels
+with the border, crop back to the input size; 84 of 100 px in CURL, +-4 of 64 px here), drawn
+for every view independently with the camera's principal point moved with it; the encoder is
+QGFS's Omega; augmentation draws come from (seed, step), so that a resumed run repeats them.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from qsgf.model.encoder import EncoderConfig, MultiViewEncoder
+
+
+@dataclass
+class CURLConfig:
+    shift: int = 4
+    momentum: float = 0.05
+    seed: int = 0
+
+
+def random_shift(batch: dict[str, torch.Tensor], shift: int, generator: torch.Generator) -> dict[str, torch.Tensor]:
+    """Each view shifted by (dx, dy) in [-shift, shift] pixels, content moving with K."""
+    rgb, depth, K = batch["rgb"], batch["depth"], batch["K"]
+    B, V, H, W, _ = rgb.shape
+    x = torch.cat([rgb, depth[..., None]], -1).reshape(B * V, H, W, 4).permute(0, 3, 1, 2)
+    x = F.pad(x, (shift, shift, shift, shift), mode="replicate")
+    offsets = torch.randint(0, 2 * shift + 1, (B * V, 2), generator=generator)
+    crops = torch.stack([x[i, :, oy : oy + H, ox : ox + W] for i, (ox, oy) in enumerate(offsets.tolist())])
+    crops = crops.permute(0, 2, 3, 1).reshape(B, V, H, W, 4)
+    K = K.clone()
+    K[..., 0, 2] -= (offsets[:, 0] - shift).view(B, V).to(K.dtype)
+    K[..., 1, 2] -= (offsets[:, 1] - shift).view(B, V).to(K.dtype)
+    return {**batch, "rgb": crops[..., :3], "depth": crops[..., 3], "K": K}
+
+
+class CURL(nn.Module):
+    def __init__(self, encoder: EncoderConfig, config: CURLConfig = CURLConfig()):
+        super().__init__()
+        self.encoder = MultiViewEncoder(encoder)
+        self.key_encoder = copy.deepcopy(self.encoder).requires_grad_(False)
+        self.W = nn.Parameter(torch.randn(encoder.latent, encoder.latent) * 0.01)
+        self.config = config
+
+    def logits(self, batch: dict[str, torch.Tensor], generator: torch.Generator) -> tuple[torch.Tensor, dict, dict]:
+        anchor = random_shift(batch, self.config.shift, generator)
+        positive = random_shift(batch, self.config.shift, generator)
+        q = self.encoder(anchor["rgb"], anchor["depth"], anchor["K"], anchor["cam2world"])
+        with torch.no_grad():
+            k = self.key_encoder(positive["rgb"], positive["depth"], positive["K"], positive["cam2world"])
+        logits = q @ self.W @ k.T
+        return logits - logits.max(dim=1, keepdim=True).values.detach(), anchor, positive
+
+    def forward(self, batch: dict[str, torch.Tensor], step: int) -> dict[str, torch.Tensor]:
+        if len(batch["rgb"]) < 2:
+            raise ValueError("train.batch_size: CURL needs at least 2 samples per batch (the others are its negatives)")
+        with torch.no_grad():  # the momentum update, with the weights of the last optimiser step
+            for p, kp in zip(self.encoder.parameters(), self.key_encoder.parameters()):
+                kp.lerp_(p, self.config.momentum)
+        g = torch.Generator().manual_seed(self.config.seed * 1_000_003 + step)
+        logits, _, _ = self.logits(batch, g)
+        labels = torch.arange(len(logits))
+        loss = F.cross_entropy(logits, labels)
+        return {"total": loss, "contrastive": loss, "accuracy": (logits.argmax(1) == labels).float().mean()}
+
+    @torch.no_grad()
+    def metrics(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
+        """Top-1 accuracy of matching each crop to its own state among the batch's states."""
+        logits, _, _ = self.logits(batch, torch.Generator().manual_seed(12345))
+        return {"accuracy": float((logits.argmax(1) == torch.arange(len(logits))).float().mean())}
+
+    @torch.no_grad()
+    def picture_rows(self, batch: dict[str, torch.Tensor]) -> list[list[torch.Tensor]]:
+        """Per sample: the anchor crops of the views, then the positive crops."""
+        _, a, p = self.logits(batch, torch.Generator().manual_seed(0))
+        return [[*a["rgb"][i], *p["rgb"][i]] for i in range(len(batch["rgb"]))]

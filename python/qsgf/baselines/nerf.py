@@ -1,0 +1,209 @@
+"""NeRF-RL (Driess et al. 2022) and SNeRL (Shim et al. 2023) baselines: the multi-view encoder's z
+conditions a NeRF that is rendered at the target view by volumetric rendering.
+
+    C(r) = sum_i T_i (1 - exp(-sigma_i delta_i)) c_i,   T_i = exp(-sum_{j<i} sigma_j delta_j)
+
+with stratified coarse samples and importance-sampled fine samples along each ray (two MLPs,
+as NeRF). SNeRL adds, on the fine network, a semantic field (the simulator's object labels,
+cross-entropy) and a distilled feature field (the HSE codes), with its loss weights
+(rgb MSE + 0.004 CE + 0.04 feature). Decisions: the encoder is QGFS's Omega; each ray is
+sampled only inside the workspace box (rays that miss it are background, as the targets are);
+`rays` random target pixels per sample and step; the MLPs are smaller than the papers' 8x256
+by default (4x128, configurable) so that the CPU configs run.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from qsgf.geometry import positional_encoding
+from qsgf.model.encoder import EncoderConfig, MultiViewEncoder
+from qsgf.model.objective import psnr
+
+
+@dataclass
+class NeRFConfig:
+    rays: int = 256  # per sample and step
+    coarse: int = 32
+    fine: int = 32
+    layers: int = 4
+    width: int = 128
+    frequencies: int = 6
+    semantic: bool = False  # SNeRL's semantic and feature fields
+    classes: int = 0  # semantic classes (objects + background); set from the dataset
+    feature_dim: int = 3
+    ce_weight: float = 0.004
+    feature_weight: float = 0.04
+
+
+def composite(sigma: torch.Tensor, values: torch.Tensor, t: torch.Tensor, far: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Volumetric rendering of samples at depths t (R, S) with densities sigma (R, S) and
+    values (R, S, C): returns (R, C) and the weights (R, S). The last interval ends at `far`."""
+    delta = torch.cat([t[:, 1:] - t[:, :-1], (far[:, None] - t[:, -1:]).clamp_min(0)], dim=1)
+    alpha = 1 - torch.exp(-sigma * delta)
+    transmittance = torch.exp(-torch.cumsum(torch.cat([torch.zeros_like(sigma[:, :1]), sigma[:, :-1] * delta[:, :-1]], 1), 1))
+    weights = transmittance * alpha
+    return (weights[..., None] * values).sum(1), weights
+
+
+def stratified(near: torch.Tensor, far: torch.Tensor, n: int, generator: torch.Generator | None) -> torch.Tensor:
+    """(R, n) depths, one uniform draw in each of n equal bins of [near, far] (bin centres
+    without a generator)."""
+    u = torch.rand(len(near), n, generator=generator) if generator is not None else torch.full((len(near), n), 0.5)
+    edges = torch.linspace(0, 1, n + 1)
+    frac = edges[:-1] + (edges[1:] - edges[:-1]) * u
+    return near[:, None] + (far - near)[:, None] * frac
+
+
+def importance(t: torch.Tensor, weights: torch.Tensor, n: int, generator: torch.Generator | None) -> torch.Tensor:
+    """n depths drawn from the piecewise-constant density of the coarse weights (inverse CDF)."""
+    w = weights[:, :-1] + 1e-5
+    pdf = w / w.sum(1, keepdim=True)
+    cdf = torch.cat([torch.zeros_like(pdf[:, :1]), torch.cumsum(pdf, 1)], 1)
+    u = torch.rand(len(t), n, generator=generator) if generator is not None else torch.linspace(0, 1, n).expand(len(t), n)
+    idx = torch.searchsorted(cdf, u.contiguous(), right=True).clamp(1, cdf.shape[1] - 1)
+    lo, hi = torch.gather(cdf, 1, idx - 1), torch.gather(cdf, 1, idx)
+    t_lo, t_hi = torch.gather(t, 1, idx - 1), torch.gather(t, 1, idx)
+    frac = (u - lo) / (hi - lo).clamp_min(1e-8)
+    return t_lo + frac * (t_hi - t_lo)
+
+
+def camera_rays(K: torch.Tensor, cam2world: torch.Tensor, H: int, W: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Origins and directions (H*W, 3) of pixel centres; t along a direction is the depth."""
+    v, u = torch.meshgrid(torch.arange(H, dtype=torch.float64) + 0.5, torch.arange(W, dtype=torch.float64) + 0.5, indexing="ij")
+    pix = torch.stack([u, v, torch.ones_like(u)], -1).reshape(-1, 3)
+    d_cam = pix @ torch.linalg.inv(K.double()).T
+    c2w = cam2world.double()
+    return c2w[:3, 3].expand(len(pix), 3).float(), (d_cam @ c2w[:3, :3].T).float()
+
+
+def box_interval(origins: torch.Tensor, dirs: torch.Tensor, box) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Slab test: (near, far, hit) of each ray against the box (xmin, ymin, zmin, xmax, ymax, zmax)."""
+    b = torch.as_tensor(box, dtype=origins.dtype)
+    inv = 1 / torch.where(dirs.abs() < 1e-9, torch.full_like(dirs, 1e-9), dirs)
+    t0, t1 = (b[:3] - origins) * inv, (b[3:] - origins) * inv
+    near = torch.minimum(t0, t1).max(-1).values.clamp_min(1e-3)
+    far = torch.maximum(t0, t1).min(-1).values
+    return near, far, far > near
+
+
+class FieldMLP(nn.Module):
+    """(gamma(x) (+) x, z) -> density (softplus) and values (sigmoid RGB [, class logits, tanh features])."""
+
+    def __init__(self, latent: int, cfg: NeRFConfig):
+        super().__init__()
+        self.cfg = cfg
+        inp = 3 + 6 * cfg.frequencies + latent
+        layers: list[nn.Module] = []
+        for i in range(cfg.layers):
+            layers += [nn.Linear(inp if i == 0 else cfg.width, cfg.width), nn.ReLU()]
+        self.body = nn.Sequential(*layers)
+        self.extra = (cfg.classes + cfg.feature_dim) if cfg.semantic else 0
+        self.head = nn.Linear(cfg.width, 4 + self.extra)
+
+    def forward(self, x: torch.Tensor, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        h = self.body(torch.cat([x, positional_encoding(x, self.cfg.frequencies), z], -1))
+        out = self.head(h)
+        values = [torch.sigmoid(out[..., 1:4])]
+        if self.extra:
+            values += [out[..., 4 : 4 + self.cfg.classes], torch.tanh(out[..., 4 + self.cfg.classes :])]
+        return F.softplus(out[..., 0]), torch.cat(values, -1)
+
+
+class NeRFRL(nn.Module):
+    """NeRF-RL; with `semantic` = True, SNeRL."""
+
+    def __init__(self, encoder: EncoderConfig, config: NeRFConfig, workspace, scene_center, scene_scale: float):
+        super().__init__()
+        if config.semantic and config.classes < 2:
+            raise ValueError("snerl.classes: the semantic field needs the number of object classes (set from the dataset)")
+        self.encoder = MultiViewEncoder(encoder)
+        self.config = config
+        self.coarse = FieldMLP(encoder.latent, config)
+        self.fine = FieldMLP(encoder.latent, config)
+        self.workspace = tuple(workspace)
+        self.register_buffer("center", torch.tensor(scene_center, dtype=torch.float32))
+        self.scale = float(scene_scale)
+
+    def render_rays(self, z: torch.Tensor, origins: torch.Tensor, dirs: torch.Tensor, generator: torch.Generator | None) -> dict[str, torch.Tensor]:
+        """z (R, L) per ray; returns coarse and fine (R, C) values, zero for rays that miss the workspace."""
+        near, far, hit = box_interval(origins, dirs, self.workspace)
+        near, far = torch.where(hit, near, torch.zeros_like(near)), torch.where(hit, far, torch.ones_like(far))
+        out = {}
+        t = stratified(near, far, self.config.coarse, generator)
+        for name, field, t_s in (("coarse", self.coarse, t), ("fine", self.fine, None)):
+            if t_s is None:
+                t_s = torch.sort(torch.cat([t, importance(t, out["coarse_weights"].detach(), self.config.fine, generator).detach()], 1), 1).values
+            x = (origins[:, None] + t_s[..., None] * dirs[:, None] - self.center) / self.scale
+            sigma, values = field(x, z[:, None].expand(-1, t_s.shape[1], -1))
+            value, weights = composite(sigma, values, t_s, far)
+            out[name] = value * hit[:, None]
+            out[f"{name}_weights"] = weights
+        return out
+
+    def _targets(self, batch, i: int, pixels: torch.Tensor) -> dict[str, torch.Tensor]:
+        tgt = {"rgb": batch["target_rgb"][i].reshape(-1, 3)[pixels]}
+        if self.config.semantic:
+            tgt["object"] = batch["target_object"][i].reshape(-1)[pixels]
+            tgt["semantics"] = batch["target_semantics"][i].reshape(-1, self.config.feature_dim)[pixels]
+        return tgt
+
+    def _rays(self, batch, z, pixels_per_sample, generator):
+        H, W = batch["target_rgb"].shape[1:3]
+        origins, dirs, zs, targets = [], [], [], []
+        for i in range(len(z)):
+            o, d = camera_rays(batch["target_K"][i], batch["target_cam2world"][i], H, W)
+            pix = pixels_per_sample(i, H * W)
+            origins.append(o[pix]), dirs.append(d[pix]), zs.append(z[i].expand(len(pix), -1)), targets.append(self._targets(batch, i, pix))
+        return torch.cat(origins), torch.cat(dirs), torch.cat(zs), {k: torch.cat([t[k] for t in targets]) for k in targets[0]}
+
+    def forward(self, batch: dict[str, torch.Tensor], step: int) -> dict[str, torch.Tensor]:
+        g = torch.Generator().manual_seed(1_000_003 + step)
+        z = self.encoder(batch["rgb"], batch["depth"], batch["K"], batch["cam2world"])
+        o, d, zr, tgt = self._rays(batch, z, lambda i, n: torch.randperm(n, generator=g)[: self.config.rays], g)
+        out = self.render_rays(zr, o, d, g)
+        rgb_loss = sum(((out[k][:, :3] - tgt["rgb"]) ** 2).mean() for k in ("coarse", "fine"))
+        losses = {"rgb": rgb_loss, "psnr": torch.tensor(psnr(out["fine"][:, :3].detach().clamp(0, 1), tgt["rgb"]))}
+        total = rgb_loss
+        if self.config.semantic:
+            c = self.config.classes
+            logits, feats = out["fine"][:, 3 : 3 + c], out["fine"][:, 3 + c :]
+            ce = F.cross_entropy(logits, tgt["object"])
+            feat = ((feats - tgt["semantics"]) ** 2).mean()
+            total = total + self.config.ce_weight * ce + self.config.feature_weight * feat
+            losses.update(ce=ce, feature=feat)
+        losses["total"] = total
+        return losses
+
+    @torch.no_grad()
+    def render_image(self, batch: dict[str, torch.Tensor], i: int, chunk: int = 4096) -> torch.Tensor:
+        """(H, W, C) fine values of every pixel of sample i's target view (evenly spaced samples)."""
+        H, W = batch["target_rgb"].shape[1:3]
+        z = self.encoder(batch["rgb"][i : i + 1], batch["depth"][i : i + 1], batch["K"][i : i + 1], batch["cam2world"][i : i + 1])
+        o, d = camera_rays(batch["target_K"][i], batch["target_cam2world"][i], H, W)
+        parts = [self.render_rays(z.expand(len(o[j : j + chunk]), -1), o[j : j + chunk], d[j : j + chunk], None)["fine"] for j in range(0, len(o), chunk)]
+        return torch.cat(parts).reshape(H, W, -1)
+
+    @torch.no_grad()
+    def metrics(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
+        """Novel-view PSNR of the target RGB."""
+        p = [psnr(self.render_image(batch, i)[..., :3].clamp(0, 1), batch["target_rgb"][i]) for i in range(len(batch["rgb"]))]
+        return {"psnr": sum(p) / len(p)}
+
+    @torch.no_grad()
+    def picture_rows(self, batch: dict[str, torch.Tensor]) -> list[list[torch.Tensor]]:
+        """Per sample: inputs | target | rendered RGB [| rendered semantic code]."""
+        from qsgf.viz import codes_to_rgb
+
+        rows = []
+        for i in range(len(batch["rgb"])):
+            img = self.render_image(batch, i)
+            row = [*batch["rgb"][i], batch["target_rgb"][i], img[..., :3].clamp(0, 1)]
+            if self.config.semantic:
+                row.append(codes_to_rgb(img[..., 3 + self.config.classes :]))
+            rows.append(row)
+        return rows

@@ -1,0 +1,82 @@
+"""Baselines behind the pretraining interface: each trains with a falling loss on a fixed
+batch and gives the encoder's latent; CURL's crops keep the cameras consistent."""
+
+import pytest
+import torch
+
+from qsgf.baselines.curl import random_shift
+from qsgf.baselines.nerf import box_interval, composite
+from qsgf.data.views import PretrainSamples
+from qsgf.geometry import unproject_depth
+from qsgf.pretrain import DataSection, PretrainConfig, build_model, collate, scene_bounds
+from synthetic_data import WORKSPACE, write_tabletop_dataset
+
+
+@pytest.fixture(scope="module")
+def batch(tmp_path_factory):
+    dataset, semantics = write_tabletop_dataset(tmp_path_factory.mktemp("data") / "tabletop.h5", episodes=2)
+    samples = PretrainSamples(dataset, [0, 1], inputs=2, semantics=semantics, workspace=WORKSPACE)
+    return collate([samples[i] for i in range(4)])
+
+
+@pytest.mark.parametrize("method", ["cnn-ae", "curl", "nerf-rl", "snerl"])
+def test_baseline_loss_falls_and_latent_has_the_interface_shape(method, batch):
+    torch.manual_seed(0)
+    cfg = PretrainConfig(method=method, data=DataSection(inputs=2))
+    cfg.model.encoder.latent, cfg.model.encoder.channels = 24, 16
+    cfg.model.workspace = WORKSPACE
+    cfg.model.scene_center, cfg.model.scene_scale = scene_bounds(WORKSPACE)
+    for nerf in (cfg.nerf, cfg.snerl):
+        nerf.rays, nerf.coarse, nerf.fine, nerf.width, nerf.classes = 128, 16, 16, 64, 2
+    model = build_model(cfg)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    losses = []
+    for step in range(30):
+        loss = model(batch, step)["total"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss.detach()))
+    assert sum(losses[-5:]) / 5 < 0.8 * sum(losses[:5]) / 5, losses[::5]
+    z = model.encoder(batch["rgb"], batch["depth"], batch["K"], batch["cam2world"])
+    assert z.shape == (4, 24)
+    metrics = model.metrics(batch)
+    assert metrics and all(isinstance(v, float) for v in metrics.values())
+    assert len(model.picture_rows(batch)) == 4
+
+
+def test_curl_shift_moves_pixels_and_intrinsics_together(batch):
+    shifted = random_shift(batch, 3, torch.Generator().manual_seed(1))
+    before, _ = unproject_depth(batch["depth"], batch["K"], batch["cam2world"])
+    after, valid_a = unproject_depth(shifted["depth"], shifted["K"], shifted["cam2world"])
+    assert valid_a.float().mean() > 0.3
+    dK = shifted["K"][..., :2, 2] - batch["K"][..., :2, 2]
+    assert dK.abs().max() <= 3 and dK.abs().max() > 0
+    # An interior pixel (v, u) of the shifted view is the original's (v - dy, u - dx), and it
+    # unprojects, with the moved principal point, to the same world point.
+    b, v = 0, 0
+    dx, dy = int(dK[b, v, 0]), int(dK[b, v, 1])
+    torch.testing.assert_close(shifted["rgb"][b, v, 10, 10], batch["rgb"][b, v, 10 - dy, 10 - dx])
+    torch.testing.assert_close(after[b, v, 10, 10], before[b, v, 10 - dy, 10 - dx], atol=1e-5, rtol=1e-5)
+
+
+def test_volumetric_rendering_of_a_hand_computed_ray():
+    """Three samples at t = 1, 2, 3 with sigma = 0.5, 1, 2 and far = 4: delta = 1 each,
+    alpha_i = 1 - exp(-sigma_i), T = 1, exp(-0.5), exp(-1.5)."""
+    import math
+
+    sigma = torch.tensor([[0.5, 1.0, 2.0]], dtype=torch.float64)
+    t = torch.tensor([[1.0, 2.0, 3.0]], dtype=torch.float64)
+    values = torch.tensor([[[1.0], [10.0], [100.0]]], dtype=torch.float64)
+    out, w = composite(sigma, values, t, torch.tensor([4.0], dtype=torch.float64))
+    expected_w = [1 - math.exp(-0.5), math.exp(-0.5) * (1 - math.exp(-1.0)), math.exp(-1.5) * (1 - math.exp(-2.0))]
+    torch.testing.assert_close(w[0], torch.tensor(expected_w, dtype=torch.float64))
+    assert float(out[0, 0]) == pytest.approx(expected_w[0] + 10 * expected_w[1] + 100 * expected_w[2])
+
+
+def test_rays_enter_and_leave_the_workspace_box():
+    origins = torch.tensor([[0.0, 0.0, 2.0], [5.0, 5.0, 5.0]])
+    dirs = torch.tensor([[0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
+    near, far, hit = box_interval(origins, dirs, (-0.5, -0.5, -0.05, 0.5, 0.5, 0.4))
+    assert hit.tolist() == [True, False]
+    assert float(near[0]) == pytest.approx(1.6) and float(far[0]) == pytest.approx(2.05)
