@@ -47,5 +47,5 @@ fi
 "$VENV/bin/python" -c "import torch" >/dev/null 2>&1 || "$VENV/bin/python" -m pip install -q torch "numpy<2"
 "$VENV/bin/python" -m pip install -q "numpy<2" maturin pytest pillow
 echo "setup: building and installing qsgf (with the robosuite and ManiSkill3 simulators)"
-"$VENV/bin/python" -m pip install -q ".[robosuite,maniskill,semantics]" "numpy<2"
+"$VENV/bin/python" -m pip install -q ".[robosuite,maniskill,semantics,ray]" "numpy<2"
 echo "setup: done. Activate with: source $VENV/bin/activate"
