@@ -91,10 +91,10 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict:
     options = {"cameras": list(cfg.cameras) if cfg.cameras else None, "width": cfg.width, "height": cfg.height}
     if maniskill:
         options["views"] = cfg.views
-    elif not cfg.cameras and cfg.views != 2:
-        options["views"] = cfg.views  # robosuite: a ring instead of its named cameras
         if cfg.policy == "demo":
             options["control_mode"] = "pd_joint_pos"  # the motion planner's actions
+    elif not cfg.cameras and cfg.views != 2:
+        options["views"] = cfg.views  # robosuite: a ring instead of its named cameras
     if cfg.ring_subset:
         options["ring_subset"] = list(cfg.ring_subset)
     env = make_env(cfg.env, **options)

@@ -55,6 +55,10 @@ class EnvAdapter(Protocol):
 
     def sample_action(self, rng: np.random.Generator) -> np.ndarray: ...
 
+    @property
+    def action_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """(low, high) of the action vector."""
+
     def versions(self) -> dict[str, str]: ...
 
     def close(self) -> None: ...

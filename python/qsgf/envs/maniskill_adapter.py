@@ -240,6 +240,10 @@ class ManiSkillAdapter:
     def sample_action(self, rng: np.random.Generator) -> np.ndarray:
         return rng.uniform(self._low, self._high)
 
+    @property
+    def action_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        return self._low, self._high
+
     def sim_state(self) -> np.ndarray:
         """The flattened simulator state, to replay or re-render a step later."""
         return self._env.unwrapped.get_state()[0].cpu().numpy().astype(np.float64)

@@ -256,6 +256,10 @@ class RobosuiteAdapter:
         success = bool(self._env._check_success())
         return self._convert(obs), float(reward), False, bool(done), {**info, "success": success}
 
+    @property
+    def action_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        return self._action_low, self._action_high
+
     def sample_action(self, rng: np.random.Generator) -> np.ndarray:
         return rng.uniform(self._action_low, self._action_high)
 

@@ -181,7 +181,7 @@ def stage_rl(cfg: ExperimentConfig, cell: Cell) -> dict:
     paths = Paths(cfg)
     overrides = {**cfg.rl, "algorithm": cell.algorithm, "out": str(paths.rl_run(cell)), "dataset": str(paths.rl_data(cell.task, cell.inputs)),
                  "seeds": list(cfg.seeds), "encoder.checkpoint": str(paths.pretrain_run(cell) / "model.pt"), "env.id": cell.task,
-                 "env.size": cfg.collect.size}
+                 "env.size": cfg.collect.size, **({"env.control_mode": "pd_joint_pos"} if cell.task.startswith("maniskill:") else {})}
     return train_rl(config_io.load(RLConfig, cfg.rl_config, overrides), progress=False)
 
 

@@ -11,19 +11,22 @@ from qsgf.model.qgfs import Views
 
 
 class LatentEnv(gym.Env):
-    def __init__(self, env_id: str, encoder, width: int, height: int, seed: int = 0, horizon: int | None = None):
+    def __init__(self, env_id: str, encoder, width: int, height: int, seed: int = 0, horizon: int | None = None, control_mode: str = ""):
         from qsgf.envs import make_env
 
         options = {"width": width, "height": height, "views": encoder.ring_views, "ring_subset": encoder.input_views}
         if horizon:
             options["horizon"] = horizon
+        if control_mode:
+            options["control_mode"] = control_mode
         self.sim = make_env(env_id, **options)
         self.encoder = encoder
         self._seed = seed
         first = self.sim.reset(seed=seed)
         dim = encoder.latent_dim + first.proprio.shape[0]
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (dim,), np.float32)
-        self.action_space = gym.spaces.Box(-1.0, 1.0, (self.sim.action_dim,), np.float32)
+        low, high = self.sim.action_bounds
+        self.action_space = gym.spaces.Box(np.asarray(low, np.float32), np.asarray(high, np.float32), dtype=np.float32)
 
     def observe(self, obs) -> np.ndarray:
         views = Views(torch.from_numpy(obs.rgb.astype(np.float32) / 255.0)[None], torch.from_numpy(obs.depth)[None],

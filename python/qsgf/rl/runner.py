@@ -37,6 +37,9 @@ class EnvSection:
     id: str = "robosuite:Lift"
     size: int = 64  # camera width and height: those of the encoder's pretraining data
     horizon: int = 0  # 0: the adapter's default
+    # ManiSkill controller; "" = the adapter's default. DAPG's demonstrations from the motion
+    # planner (qsgf collect --policy demo) are pd_joint_pos actions.
+    control_mode: str = ""
 
 
 @dataclass
@@ -117,7 +120,8 @@ def rollout_success(policy, env, episodes: int, seed: int) -> dict[str, float]:
 def _make_env(cfg: RLConfig, encoder, seed: int):
     from qsgf.rl.envs import LatentEnv
 
-    return LatentEnv(cfg.env.id, encoder, cfg.env.size, cfg.env.size, seed=seed, horizon=cfg.env.horizon or None)
+    return LatentEnv(cfg.env.id, encoder, cfg.env.size, cfg.env.size, seed=seed, horizon=cfg.env.horizon or None,
+                     control_mode=cfg.env.control_mode)
 
 
 def train_rl(cfg: RLConfig, progress: bool = True) -> dict:
@@ -148,7 +152,7 @@ def train_rl(cfg: RLConfig, progress: bool = True) -> dict:
             demo_obs = np.concatenate([e["obs"][:-1] for e in episodes])
             demo_act = np.concatenate([e["actions"] for e in episodes])
             algo_cfg = dapg.DAPGConfig(**{**asdict(cfg.dapg), "seed": seed})
-            r = dapg.train(algo_cfg, lambda s: _make_env(cfg, encoder, s), run, (demo_obs, np.clip(demo_act, -1, 1)), progress=progress)
+            r = dapg.train(algo_cfg, lambda s: _make_env(cfg, encoder, s), run, (demo_obs, demo_act), progress=progress)
             curve = [{"steps": c["env_steps"], "success_rate": c["success_rate"]} for c in r["curve"]]
             final = rollout_success(r["agent"], _make_env(cfg, encoder, 50_000 + seed), cfg.eval.episodes, seed)
         else:
