@@ -47,3 +47,21 @@ def test_toy_grid_table_failure_and_resume(tmp_path):
     assert again["cells"]["robosuite-Lift__qgfs__bcq__clip_mask_part__in2"]["mean"] == ours["mean"]
     assert json.loads((root / "cells.json").read_text()).keys() == cells.keys()
     assert time.perf_counter() - t0 < 60
+
+
+def test_stage_jobs_run_as_ray_tasks():
+    ray = pytest.importorskip("ray")
+    from qsgf.experiments.runner import _map
+
+    def _square_or_fail(x):  # local, so that Ray ships it by value to its workers
+        if x < 0:
+            raise ValueError("negative")
+        return x * x
+
+    ray.init(num_cpus=1, include_dashboard=False, ignore_reinit_error=True, log_to_driver=False)
+    try:
+        out = _map([(_square_or_fail, (3,)), (_square_or_fail, (-1,)), (_square_or_fail, (4,))], use_ray=True)
+    finally:
+        ray.shutdown()
+    assert [o["ok"] for o in out] == [True, False, True]
+    assert out[0]["value"] == 9 and out[2]["value"] == 16 and "negative" in out[1]["error"]
