@@ -34,7 +34,7 @@ def stage_times(model, batch, cfg) -> dict[str, float]:
     from qsgf.model.objective import batch_views
 
     H, W = batch["target_rgb"].shape[1:3]
-    t = {}
+
     t0 = time.perf_counter()
     z = model.encode(batch_views(batch))
     t1 = time.perf_counter()

@@ -57,8 +57,6 @@ def assert_views_agree(obs, tolerance: float, min_visible: float = 0.3):
     """Every pair of views agrees on depth: points unprojected from view a, projected into
     view b, have the depth b measured there (bilinear), up to `tolerance` metres (median over
     points b can see; the rest is occluded in b)."""
-    import numpy as np
-
     from qsgf.geometry import unproject_depth
 
     depth, K, c2w = torch.from_numpy(obs.depth).double(), torch.from_numpy(obs.K), torch.from_numpy(obs.cam2world)

@@ -1,7 +1,5 @@
 """qsgf.rasterize against the dense PyTorch reference, finite differences and closed forms."""
 
-import math
-
 import pytest
 import torch
 

@@ -1,7 +1,6 @@
 """robosuite adapter on a real Lift scene: metric depth and camera poses agree across views,
 and small collections write, describe and resume datasets."""
 
-import os
 import signal
 import subprocess
 import sys

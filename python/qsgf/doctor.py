@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import os
 import platform
-from pathlib import Path
 from typing import Callable
 
 Check = tuple[str, Callable[[], str], str]  # (name, probe returning a detail, how to fix)

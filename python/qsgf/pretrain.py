@@ -16,9 +16,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
-import math
 import os
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,6 +25,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from qsgf.checkpoints import atomic_save
 from qsgf import config as config_io
 from qsgf.data.dataset import MultiViewDataset
 from qsgf.data.views import PretrainSamples, split_episodes
@@ -117,18 +116,6 @@ def train_set_views(dataset: Path) -> int:
 
 def collate(items: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
     return {k: torch.stack([it[k] for it in items]) for k in items[0]}
-
-
-def _atomic_save(obj, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    os.close(fd)
-    try:
-        torch.save(obj, tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
 
 
 def batch_indices(step: int, steps_per_epoch: int, num_samples: int, batch_size: int, seed: int, rank: int, world: int) -> list[int]:
@@ -283,7 +270,7 @@ def pretrain(cfg: PretrainConfig, resume: bool = True, progress: bool = True) ->
 
     def checkpoint() -> None:
         if is_main:
-            _atomic_save({"model": model.state_dict(), "optimizer": optimiser.state_dict(), "step": step,
+            atomic_save({"model": model.state_dict(), "optimizer": optimiser.state_dict(), "step": step,
                           "config": config_io.to_dict(cfg)}, ckpt_path)
 
     from tqdm import tqdm
@@ -318,7 +305,7 @@ def pretrain(cfg: PretrainConfig, resume: bool = True, progress: bool = True) ->
     if is_main:
         if eval_set is not None:
             summary.update(evaluate(model, eval_set, cfg.train.eval_samples))
-        _atomic_save({"model": model.state_dict(), "config": config_io.to_dict(cfg)}, out / "model.pt")
+        atomic_save({"model": model.state_dict(), "config": config_io.to_dict(cfg)}, out / "model.pt")
         logger.close()
     if world > 1:
         torch.distributed.destroy_process_group()

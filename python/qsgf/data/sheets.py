@@ -30,7 +30,7 @@ def describe(path: str | Path) -> str:
         lines = [
             f"{path}: {a.get('env_id')} ({a.get('policy')} policy, seed {a.get('seed')})",
             f"  {len(ds)} episodes, {ds.steps()} steps; {len(a['cameras'])} cameras {a['cameras']} at {a['width']}x{a['height']}",
-            f"  per step: " + ", ".join(f"{k} {tuple(v.shape[1:])} {v.dtype}" for k, v in ep0.items()),
+            "  per step: " + ", ".join(f"{k} {tuple(v.shape[1:])} {v.dtype}" for k, v in ep0.items()),
             f"  segmentation: {len(table) - 1} ids over {len(objects)} objects: {', '.join(objects)}",
             f"  versions: {a.get('versions')}",
         ]

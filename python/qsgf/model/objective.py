@@ -27,8 +27,12 @@ class QGFSObjective(nn.Module):
     def __init__(self, config: QGFSConfig, weights: LossWeights):
         super().__init__()
         self.qgfs = QGFS(config)
-        self.encoder = self.qgfs.encoder
         self.weights = weights
+
+    @property
+    def encoder(self) -> nn.Module:
+        """Omega (a property, so that its weights are stored once, under qgfs.encoder)."""
+        return self.qgfs.encoder
 
     def render_target(self, batch: dict[str, torch.Tensor]):
         H, W = batch["target_rgb"].shape[1:3]

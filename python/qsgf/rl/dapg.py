@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import csv
 import os
-import tempfile
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -29,6 +28,8 @@ import gymnasium as gym
 import numpy as np
 import torch
 from torch import nn
+
+from qsgf.checkpoints import atomic_save
 
 
 @dataclass
@@ -54,7 +55,7 @@ class DAPGConfig:
     init_log_std: float = -0.5
     seed: int = 0
     eval_every: int = 5  # iterations
-    eval_episodes: int = 10
+    eval_episodes: int = 10  # 0: no evaluation
     async_envs: bool = False  # one process per env (gymnasium AsyncVectorEnv)
 
 
@@ -135,18 +136,6 @@ def evaluate(agent: Agent, env: gym.Env, episodes: int, seed: int) -> dict[str, 
     return {"success_rate": float(np.mean(successes)), "return": float(np.mean(returns))}
 
 
-def _atomic_save(obj, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    os.close(fd)
-    try:
-        torch.save(obj, tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-
-
 def train(cfg: DAPGConfig, make_env: Callable[[int], gym.Env], out: str | os.PathLike, demos: tuple[np.ndarray, np.ndarray] | None = None,
           progress: bool = True) -> dict:
     """Train (or resume) a run in `out`; `demos` = (observations (N, obs_dim), actions (N, act_dim)).
@@ -185,10 +174,11 @@ def train(cfg: DAPGConfig, make_env: Callable[[int], gym.Env], out: str | os.Pat
             agent.obs_std.copy_(demo_obs.std(0).clamp_min(1e-3))
             if cfg.bc_epochs:
                 bc_losses = behaviour_cloning(agent, demo_obs, demo_act, cfg)
-        curve.append({"env_steps": 0, "iteration": 0, **evaluate(agent, eval_env, cfg.eval_episodes, cfg.seed)})
+        if cfg.eval_episodes > 0:
+            curve.append({"env_steps": 0, "iteration": 0, **evaluate(agent, eval_env, cfg.eval_episodes, cfg.seed)})
 
     def checkpoint() -> None:
-        _atomic_save({"agent": agent.state_dict(), "optimizer": optimiser.state_dict(), "iteration": iteration,
+        atomic_save({"agent": agent.state_dict(), "optimizer": optimiser.state_dict(), "iteration": iteration,
                       "global_step": global_step, "curve": curve, "bc_losses": bc_losses, "config": asdict(cfg),
                       "obs_dim": obs_dim, "act_dim": act_dim}, ckpt)
 
@@ -266,7 +256,7 @@ def train(cfg: DAPGConfig, make_env: Callable[[int], gym.Env], out: str | os.Pat
         for k, v in {"loss/policy": pg, "loss/value": vl, "loss/demo_nll": dl, "demo_weight": lam,
                      "steps_per_s": (global_step - steps_at_start) / (time.perf_counter() - t0)}.items():
             tb.add_scalar(k, v, global_step)
-        if iteration % cfg.eval_every == 0 or iteration == iterations:
+        if cfg.eval_episodes > 0 and (iteration % cfg.eval_every == 0 or iteration == iterations):
             curve.append({"env_steps": global_step, "iteration": iteration, **evaluate(agent, eval_env, cfg.eval_episodes, cfg.seed)})
             tb.add_scalar("eval/success_rate", curve[-1]["success_rate"], global_step)
             bar.set_postfix(success=f"{curve[-1]['success_rate']:.2f}")
@@ -276,7 +266,8 @@ def train(cfg: DAPGConfig, make_env: Callable[[int], gym.Env], out: str | os.Pat
     envs.close()
     eval_env.close()
     tb.close()
-    write_curve(curve, out / "curve.csv")
+    if curve:
+        write_curve(curve, out / "curve.csv")
     return {"iterations": iteration, "env_steps": global_step, "curve": curve, "bc_losses": bc_losses,
             "steps_per_s": (global_step - steps_at_start) / max(time.perf_counter() - t0, 1e-9), "agent": agent}
 

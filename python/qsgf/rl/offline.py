@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import csv
 import os
-import tempfile
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -15,6 +14,7 @@ from typing import Callable
 import numpy as np
 import torch
 
+from qsgf.checkpoints import atomic_save
 from qsgf.rl import bcq, iql, iris
 from qsgf.rl.offline_data import Transitions
 
@@ -31,18 +31,6 @@ def config_for(name: str, values: dict | None = None):
     from qsgf import config as config_io
 
     return config_io.from_dict(ALGORITHMS[name][0], values or {}, name)
-
-
-def _atomic_save(obj, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    os.close(fd)
-    try:
-        torch.save(obj, tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
 
 
 def train_offline(name: str, cfg, data: Transitions, out: str | os.PathLike, evaluate: Callable | None = None,
@@ -71,7 +59,7 @@ def train_offline(name: str, cfg, data: Transitions, out: str | os.PathLike, eva
         torch.set_rng_state(state["torch_rng"])
 
     def checkpoint() -> None:
-        _atomic_save({"algorithm": name, "config": asdict(cfg), "agent": agent.state_dict(), "step": step, "curve": curve,
+        atomic_save({"algorithm": name, "config": asdict(cfg), "agent": agent.state_dict(), "step": step, "curve": curve,
                       "optimizers": {k: o.state_dict() for k, o in agent.optimizers.items()}, "rng": rng.bit_generator.state,
                       "torch_rng": torch.get_rng_state(), "obs_dim": data.obs.shape[1], "act_dim": data.actions.shape[1]}, ckpt)
 
