@@ -121,5 +121,5 @@ def test_offline_training_resumes_where_it_stopped(tmp_path):
     train_offline("iql", half, bandit(200), tmp_path / "b", progress=False, checkpoint_every=20)
     resumed = train_offline("iql", cfg, bandit(200), tmp_path / "b", progress=False, checkpoint_every=20)
     assert resumed["resumed_from"] == 20
-    for k, v in straight["agent"].state_dict().items():
-        torch.testing.assert_close(resumed["agent"].state_dict()[k], v, msg=k)
+    for k, v in straight["agent"].agent.state_dict().items():
+        torch.testing.assert_close(resumed["agent"].agent.state_dict()[k], v, msg=k)

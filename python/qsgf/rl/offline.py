@@ -5,6 +5,7 @@ callback for learning curves (success vs gradient steps), CSV and TensorBoard.""
 from __future__ import annotations
 
 import csv
+import dataclasses
 import os
 import time
 from dataclasses import asdict
@@ -33,17 +34,41 @@ def config_for(name: str, values: dict | None = None):
     return config_io.from_dict(ALGORITHMS[name][0], values or {}, name)
 
 
+class Normalised:
+    """An agent trained on standardised observations, acting on raw ones. Observations are
+    standardised per dimension with the dataset's mean and std: a latent z can vary across
+    states far less than its offset (measured on the quickstart: std 0.02 around |z| ~ 5), and
+    unnormalised it is nearly invisible to the networks."""
+
+    def __init__(self, agent, mean: np.ndarray, std: np.ndarray):
+        self.agent, self.mean, self.std = agent, mean.astype(np.float32), std.astype(np.float32)
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        return self.agent.act((np.asarray(obs, np.float32) - self.mean) / self.std)
+
+
+def standardise(data: Transitions) -> tuple[Transitions, np.ndarray, np.ndarray]:
+    mean = data.obs.mean(0)
+    std = np.maximum(data.obs.std(0), 1e-6)
+    scaled = dataclasses.replace(data, obs=((data.obs - mean) / std).astype(np.float32), next_obs=((data.next_obs - mean) / std).astype(np.float32))
+    return scaled, mean, std
+
+
 def train_offline(name: str, cfg, data: Transitions, out: str | os.PathLike, evaluate: Callable | None = None,
                   eval_every: int = 1000, checkpoint_every: int = 1000, progress: bool = True) -> dict:
     """`evaluate(agent) -> {"success_rate": ..., ...}` is called every `eval_every` steps and at
-    the end. Returns the agent, the learning curve and the speed in gradient steps per second."""
+    the end. The agent is trained on standardised observations (`Normalised`). Returns the
+    agent (acting on raw observations), the learning curve and the speed in gradient steps
+    per second."""
     from torch.utils.tensorboard import SummaryWriter
     from tqdm import tqdm
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
+    data, obs_mean, obs_std = standardise(data)
     agent = ALGORITHMS[name][1](data, cfg)
+    policy = Normalised(agent, obs_mean, obs_std)
     rng = np.random.default_rng(cfg.seed)
     step, curve = 0, []
     ckpt = out / "checkpoint.pt"
@@ -61,7 +86,8 @@ def train_offline(name: str, cfg, data: Transitions, out: str | os.PathLike, eva
     def checkpoint() -> None:
         atomic_save({"algorithm": name, "config": asdict(cfg), "agent": agent.state_dict(), "step": step, "curve": curve,
                       "optimizers": {k: o.state_dict() for k, o in agent.optimizers.items()}, "rng": rng.bit_generator.state,
-                      "torch_rng": torch.get_rng_state(), "obs_dim": data.obs.shape[1], "act_dim": data.actions.shape[1]}, ckpt)
+                      "torch_rng": torch.get_rng_state(), "obs_dim": data.obs.shape[1], "act_dim": data.actions.shape[1],
+                     "obs_mean": obs_mean, "obs_std": obs_std}, ckpt)
 
     tb = SummaryWriter(str(out / "tb"))
     bar = tqdm(total=cfg.steps, initial=step, desc=name, disable=not progress, dynamic_ncols=True)
@@ -76,7 +102,7 @@ def train_offline(name: str, cfg, data: Transitions, out: str | os.PathLike, eva
             for k, v in stats.items():
                 tb.add_scalar(k, v, step)
         if evaluate is not None and (step % eval_every == 0 or step == cfg.steps):
-            curve.append({"gradient_steps": step, **evaluate(agent)})
+            curve.append({"gradient_steps": step, **evaluate(policy)})
             tb.add_scalar("eval/success_rate", curve[-1]["success_rate"], step)
             bar.set_postfix(success=f"{curve[-1]['success_rate']:.2f}")
         if step % checkpoint_every == 0 or step == cfg.steps:
@@ -88,5 +114,5 @@ def train_offline(name: str, cfg, data: Transitions, out: str | os.PathLike, eva
             w = csv.DictWriter(f, fieldnames=list(curve[0]))
             w.writeheader()
             w.writerows(curve)
-    return {"agent": agent, "curve": curve, "steps": step, "resumed_from": start,
+    return {"agent": policy, "curve": curve, "steps": step, "resumed_from": start,
             "steps_per_s": (step - start) / max(time.perf_counter() - t0, 1e-9)}

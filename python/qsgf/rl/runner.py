@@ -226,8 +226,11 @@ def evaluate_checkpoint(run_dir: str | os.PathLike, episodes: int = 10, seed: in
         from qsgf.rl import bcq, iql, iris
 
         module = {"bcq": bcq.BCQ, "iql": iql.IQL, "iris": iris.IRIS}[cfg.algorithm]
-        agent = module(state["obs_dim"], state["act_dim"], algo_cfg)
-        agent.load_state_dict(state["agent"])
+        from qsgf.rl.offline import Normalised
+
+        trained = module(state["obs_dim"], state["act_dim"], algo_cfg)
+        trained.load_state_dict(state["agent"])
+        agent = Normalised(trained, state["obs_mean"], state["obs_std"])
     env = _make_env(cfg, encoder, 90_000 + seed)
     try:
         return rollout_success(agent, env, episodes, seed)
