@@ -47,6 +47,10 @@ def test_toy_grid_table_failure_and_resume(tmp_path):
     assert again["cells"]["robosuite-Lift__qgfs__bcq__clip_mask_part__in2"]["mean"] == ours["mean"]
     assert json.loads((root / "cells.json").read_text()).keys() == cells.keys()
     assert time.perf_counter() - t0 < 60
+    # `qsgf eval` on one seed of the grid's RL run.
+    from qsgf.cli import main
+
+    assert main(["eval", str(seed_file.parent), "--episodes", "1"]) == 0
 
 
 def test_stage_jobs_run_as_ray_tasks():

@@ -189,11 +189,11 @@ def _eval(args: argparse.Namespace) -> int:
     from qsgf.rl.runner import evaluate_checkpoint
 
     try:
-        r = evaluate_checkpoint(args.run, episodes=args.episodes, seed=args.seed)
+        r = evaluate_checkpoint(args.run_dir, episodes=args.episodes, seed=args.seed)
     except (ValueError, FileNotFoundError, RuntimeError) as err:
         print(f"qsgf eval: {err}", file=sys.stderr)
         return 2
-    print(f"qsgf eval: {args.run}: success rate {r['success_rate']:.2f} over {args.episodes} episodes (mean return {r['return']:.2f})")
+    print(f"qsgf eval: {args.run_dir}: success rate {r['success_rate']:.2f} over {args.episodes} episodes (mean return {r['return']:.2f})")
     return 0
 
 
@@ -284,7 +284,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(run=_semantics)
 
-    p = sub.add_parser("pretrain", help="pretrain a scene encoder (QGFS) from a TOML config; resumes an interrupted run")
+    p = sub.add_parser("pretrain", help="pretrain a scene encoder (QGFS or a baseline: method = ...) from a TOML config; resumes an interrupted run")
     p.add_argument("config", help="TOML file, e.g. configs/pretrain-quickstart.toml")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config value, e.g. train.epochs=2")
     p.add_argument("--restart", action="store_true", help="ignore an existing checkpoint in train.out and start over")
@@ -306,7 +306,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(run=_train_rl)
 
     p = sub.add_parser("eval", help="roll out the policy of one seed of a train-rl run in the simulator")
-    p.add_argument("run", help="a seed folder of a train-rl run, e.g. runs/quickstart/rl/seed_0")
+    p.add_argument("run_dir", metavar="RUN", help="a seed folder of a train-rl run, e.g. runs/quickstart/rl/seed_0")
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(run=_eval)
