@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from qsgf.checkpoints import atomic_save
+from qsgf.atomic import atomic_save
 from qsgf import config as config_io
 from qsgf.data.dataset import MultiViewDataset
 from qsgf.data.views import PretrainSamples, split_episodes

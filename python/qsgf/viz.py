@@ -4,13 +4,14 @@ as PNG."""
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 import torch
 from PIL import Image
+
+from qsgf.atomic import atomic_path
 
 
 def to_uint8(image: torch.Tensor | np.ndarray) -> np.ndarray:
@@ -60,14 +61,6 @@ def save_grid(rows: Sequence[Sequence[torch.Tensor | np.ndarray]], path: str | o
                 raise ValueError(f"save_grid: image ({i}, {j}) is {img.shape[:2]}, expected {(h, w)}")
             y, x = pad + i * (h + pad), pad + j * (w + pad)
             canvas[y : y + h, x : x + w] = img
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".png.tmp")
-    os.close(fd)
-    try:
+    with atomic_path(path) as tmp:
         Image.fromarray(canvas).save(tmp, format="PNG")
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
     return path

@@ -29,6 +29,8 @@ from typing import Any
 
 import numpy as np
 
+from qsgf.atomic import atomic_path
+
 FORMAT = "qsgf-multiview-1"
 OBSERVATION_KEYS = ("rgb", "depth", "K", "cam2world", "segmentation", "proprio")
 STEP_KEYS = ("actions", "rewards", "terminated", "truncated", "success")
@@ -41,17 +43,6 @@ def stack_observations(observations) -> dict[str, np.ndarray]:
 
 class DatasetError(RuntimeError):
     """A dataset file is missing, incomplete or not ours; the message says what to do."""
-
-
-def _atomic_write(path: Path, write) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
 
 
 def _check_episode(arrays: dict[str, np.ndarray]) -> None:
@@ -95,7 +86,8 @@ class DatasetWriter:
                 )
         else:
             self.partial.mkdir(parents=True, exist_ok=True)
-            _atomic_write(meta_file, lambda tmp: Path(tmp).write_text(json.dumps(self.meta, indent=1)))
+            with atomic_path(meta_file) as tmp:
+                Path(tmp).write_text(json.dumps(self.meta, indent=1))
 
     def _episode_file(self, index: int) -> Path:
         return self.partial / f"ep_{index:06d}.npz"
@@ -107,11 +99,8 @@ class DatasetWriter:
     def write_episode(self, index: int, arrays: dict[str, np.ndarray]) -> None:
         _check_episode(arrays)
 
-        def write(tmp):
-            with open(tmp, "wb") as f:
-                np.savez(f, **arrays)
-
-        _atomic_write(self._episode_file(index), write)
+        with atomic_path(self._episode_file(index)) as tmp, open(tmp, "wb") as f:
+            np.savez(f, **arrays)
 
     def finalize(self, expected: int) -> Path:
         """Assembles the saved episodes 0..expected-1 into the HDF5 file and removes the partial folder."""
@@ -121,21 +110,18 @@ class DatasetWriter:
         if done != list(range(expected)):
             raise DatasetError(f"cannot finalize {self.path}: have episodes {done}, expected 0..{expected - 1}")
 
-        def write(tmp):
-            with h5py.File(tmp, "w") as f:
-                f.attrs["format"] = FORMAT
-                for k, v in self.meta.items():
-                    f.attrs[k] = v if isinstance(v, (int, float, str)) else json.dumps(v)
-                group = f.create_group("episodes")
-                for i in done:
-                    with np.load(self._episode_file(i)) as ep:
-                        g = group.create_group(f"ep_{i:06d}")
-                        for k in ep.files:
-                            a = ep[k]
-                            big = a.ndim >= 3 and a.nbytes > 1 << 16
-                            g.create_dataset(k, data=a, compression="lzf" if big else None, chunks=True if big else None)
-
-        _atomic_write(self.path, write)
+        with atomic_path(self.path) as tmp, h5py.File(tmp, "w") as f:
+            f.attrs["format"] = FORMAT
+            for k, v in self.meta.items():
+                f.attrs[k] = v if isinstance(v, (int, float, str)) else json.dumps(v)
+            group = f.create_group("episodes")
+            for i in done:
+                with np.load(self._episode_file(i)) as ep:
+                    g = group.create_group(f"ep_{i:06d}")
+                    for k in ep.files:
+                        a = ep[k]
+                        big = a.ndim >= 3 and a.nbytes > 1 << 16
+                        g.create_dataset(k, data=a, compression="lzf" if big else None, chunks=True if big else None)
         shutil.rmtree(self.partial)
         return self.path
 

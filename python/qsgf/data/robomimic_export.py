@@ -18,11 +18,11 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from qsgf.atomic import atomic_path
 from qsgf.data.dataset import DatasetError, MultiViewDataset, stack_observations
 
 
@@ -51,44 +51,36 @@ def export_robomimic(source: str | os.PathLike, out: str | os.PathLike, valid_fr
         }
         names = [f"demo_{i}" for i in range(len(ds))]
         n_valid = int(round(valid_fraction * len(names))) if len(names) > 1 else 0
-        out.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=out.parent, suffix=".tmp")
-        os.close(fd)
-        try:
-            with h5py.File(tmp, "w") as f:
-                data = f.create_group("data")
-                total = 0
-                for i, name in enumerate(names):
-                    ep = ds.episode(i)
-                    T = len(ep["actions"])
-                    g = data.create_group(name)
-                    full = {"robot0_proprio-state": ep["proprio"]}
-                    if "object" in ep:
-                        full["object"] = ep["object"]
-                    for v, cam in enumerate(cameras):
-                        full[f"{cam}_image"] = ep["rgb"][:, v]
-                        full[f"{cam}_depth"] = ep["depth"][:, v, ..., None]
-                    for key, series in full.items():
-                        g.create_dataset(f"obs/{key}", data=series[:T])
-                        g.create_dataset(f"next_obs/{key}", data=series[1:T + 1])
-                    g.create_dataset("actions", data=ep["actions"])
-                    g.create_dataset("rewards", data=ep["rewards"])
-                    dones = (ep["terminated"] | ep["success"]).astype(np.int64)
-                    dones[-1] = 1
-                    g.create_dataset("dones", data=dones)
-                    if "states" in ep:
-                        g.create_dataset("states", data=ep["states"][:T])
-                    g.attrs["num_samples"] = T
-                    total += T
-                data.attrs["total"] = total
-                data.attrs["env_args"] = json.dumps(env_args)
-                mask = f.create_group("mask")
-                mask.create_dataset("train", data=np.array(names[: len(names) - n_valid], dtype="S"))
-                mask.create_dataset("valid", data=np.array(names[len(names) - n_valid:], dtype="S"))
-            os.replace(tmp, out)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
+        with atomic_path(out) as tmp, h5py.File(tmp, "w") as f:
+            data = f.create_group("data")
+            total = 0
+            for i, name in enumerate(names):
+                ep = ds.episode(i)
+                T = len(ep["actions"])
+                g = data.create_group(name)
+                full = {"robot0_proprio-state": ep["proprio"]}
+                if "object" in ep:
+                    full["object"] = ep["object"]
+                for v, cam in enumerate(cameras):
+                    full[f"{cam}_image"] = ep["rgb"][:, v]
+                    full[f"{cam}_depth"] = ep["depth"][:, v, ..., None]
+                for key, series in full.items():
+                    g.create_dataset(f"obs/{key}", data=series[:T])
+                    g.create_dataset(f"next_obs/{key}", data=series[1:T + 1])
+                g.create_dataset("actions", data=ep["actions"])
+                g.create_dataset("rewards", data=ep["rewards"])
+                dones = (ep["terminated"] | ep["success"]).astype(np.int64)
+                dones[-1] = 1
+                g.create_dataset("dones", data=dones)
+                if "states" in ep:
+                    g.create_dataset("states", data=ep["states"][:T])
+                g.attrs["num_samples"] = T
+                total += T
+            data.attrs["total"] = total
+            data.attrs["env_args"] = json.dumps(env_args)
+            mask = f.create_group("mask")
+            mask.create_dataset("train", data=np.array(names[: len(names) - n_valid], dtype="S"))
+            mask.create_dataset("valid", data=np.array(names[len(names) - n_valid:], dtype="S"))
     return out
 
 

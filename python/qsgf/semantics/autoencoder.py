@@ -11,12 +11,13 @@ default (the paper's numbers), minibatches of pixels.
 from __future__ import annotations
 
 import os
-import tempfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
 from torch import nn
+
+from qsgf.atomic import atomic_save
 
 
 @dataclass
@@ -104,17 +105,7 @@ def train_autoencoder(
 
 def save_autoencoder(model: SemanticAutoencoder, path: str | os.PathLike) -> Path:
     """Writes config and weights to `path` atomically (temporary file, then rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    os.close(fd)
-    try:
-        torch.save({"config": asdict(model.config), "state_dict": model.state_dict()}, tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return path
+    return atomic_save({"config": asdict(model.config), "state_dict": model.state_dict()}, path)
 
 
 def load_autoencoder(path: str | os.PathLike) -> SemanticAutoencoder:

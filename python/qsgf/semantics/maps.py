@@ -12,13 +12,13 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from qsgf.atomic import atomic_path
 from qsgf.data.dataset import MultiViewDataset
 from qsgf.semantics.autoencoder import AutoencoderConfig, TrainConfig, save_autoencoder, train_autoencoder
 from qsgf.semantics.pooling import MODES, Level, hierarchical_feature_map
@@ -87,22 +87,14 @@ def compute_maps(dataset: str | os.PathLike, embedder: str = "text", mode: str =
         codes[np.linalg.norm(features, axis=1) == 0] = 0.0
         import h5py
 
-        out.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=out.parent, suffix=".tmp")
-        os.close(fd)
-        try:
-            with h5py.File(tmp, "w") as f:
-                f.attrs["settings"] = json.dumps(settings)
-                f.attrs["latent"] = codes.shape[1]
-                f.create_dataset("id_codes", data=codes)
-                f.create_dataset("id_features", data=features)
-                for i, name in enumerate(ds.episode_names):
-                    seg = ds.episode(i)["segmentation"]
-                    f.create_dataset(f"episodes/{name}", data=codes[seg].astype(np.float16), compression="lzf", chunks=True)
-            os.replace(tmp, out)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
+        with atomic_path(out) as tmp, h5py.File(tmp, "w") as f:
+            f.attrs["settings"] = json.dumps(settings)
+            f.attrs["latent"] = codes.shape[1]
+            f.create_dataset("id_codes", data=codes)
+            f.create_dataset("id_features", data=features)
+            for i, name in enumerate(ds.episode_names):
+                seg = ds.episode(i)["segmentation"]
+                f.create_dataset(f"episodes/{name}", data=codes[seg].astype(np.float16), compression="lzf", chunks=True)
     ae_path = save_autoencoder(model, out.with_suffix(".autoencoder.pt"))
     return {"path": str(out), "cached": False, "autoencoder": str(ae_path), "loss_first": history[0], "loss_last": history[-1],
             "ids": int((counts > 0).sum()), "seconds": time.perf_counter() - t0}
