@@ -11,8 +11,8 @@ import torch
 
 from qsgf import config as config_io
 from qsgf.data.views import PretrainSamples, view_groups
-from qsgf.model.losses import gs_loss
-from qsgf.model.objective import batch_views, psnr
+from qsgf.model.losses import gs_loss, psnr
+from qsgf.model.objective import batch_views
 from qsgf.pretrain import (DataSection, PretrainConfig, TrainSection, build_model, collate, load_model, pretrain,
                            render_novel_views, scene_bounds)
 from synthetic_data import WORKSPACE, write_tabletop_dataset

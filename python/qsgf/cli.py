@@ -139,7 +139,7 @@ def _pretrain(args: argparse.Namespace) -> int:
     from qsgf.pretrain import PretrainConfig, pretrain
 
     try:
-        cfg = config_io.load(PretrainConfig, args.config, dict(config_io.parse_override(o) for o in args.set))
+        cfg = config_io.load(PretrainConfig, args.config, config_io.parse_overrides(args.set))
         r = pretrain(cfg, resume=not args.restart, progress=not args.quiet)
     except (config_io.ConfigError, DatasetError, ValueError, FileNotFoundError) as err:
         print(f"qsgf pretrain: {err}", file=sys.stderr)
@@ -174,7 +174,7 @@ def _train_rl(args: argparse.Namespace) -> int:
     from qsgf.rl.runner import RLConfig, train_rl
 
     try:
-        cfg = config_io.load(RLConfig, args.config, dict(config_io.parse_override(o) for o in args.set))
+        cfg = config_io.load(RLConfig, args.config, config_io.parse_overrides(args.set))
         r = train_rl(cfg, progress=not args.quiet)
     except (config_io.ConfigError, DatasetError, ValueError, FileNotFoundError, RuntimeError) as err:
         print(f"qsgf train-rl: {err}", file=sys.stderr)
@@ -202,7 +202,7 @@ def _experiment(args: argparse.Namespace) -> int:
     from qsgf.experiments.runner import ExperimentConfig, run_experiment
 
     try:
-        cfg = config_io.load(ExperimentConfig, args.config, dict(config_io.parse_override(o) for o in args.set))
+        cfg = config_io.load(ExperimentConfig, args.config, config_io.parse_overrides(args.set))
     except config_io.ConfigError as err:
         print(f"qsgf experiment: {err}", file=sys.stderr)
         return 2

@@ -70,3 +70,8 @@ def parse_override(text: str) -> tuple[str, Any]:
     except tomllib.TOMLDecodeError:
         value = raw
     return key.strip(), value
+
+
+def parse_overrides(texts: list[str]) -> dict[str, Any]:
+    """Command-line `--set` values -> the overrides mapping of `load`."""
+    return dict(parse_override(t) for t in texts)

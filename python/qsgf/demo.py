@@ -18,6 +18,7 @@ import torch
 
 from qsgf import get_num_threads
 from qsgf.geometry import intrinsics, ring_cameras
+from qsgf.model.losses import psnr
 from qsgf.render import rasterize
 from qsgf.viz import depth_to_gray, features_to_rgb, save_grid
 
@@ -81,11 +82,6 @@ def tabletop(seed: int = 0, dtype: torch.dtype = torch.float32) -> dict[str, tor
         opacities=torch.full((count,), 0.9, dtype=dtype),
         features=torch.cat([torch.cat(colours), torch.cat(semantics)], dim=1),
     )
-
-
-def psnr(a: torch.Tensor, b: torch.Tensor) -> float:
-    mse = torch.mean((a - b) ** 2).item()
-    return 10 * math.log10(1.0 / max(mse, 1e-12))
 
 
 def render_views(scene: dict[str, torch.Tensor], viewmats: torch.Tensor, Ks: torch.Tensor, size: int):

@@ -16,7 +16,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from qsgf.model.encoder import EncoderConfig, MultiViewEncoder
-from qsgf.model.objective import psnr
+from qsgf.model.losses import psnr
 
 
 @dataclass

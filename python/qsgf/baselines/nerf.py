@@ -22,7 +22,7 @@ from torch import nn
 
 from qsgf.geometry import positional_encoding
 from qsgf.model.encoder import EncoderConfig, MultiViewEncoder
-from qsgf.model.objective import psnr
+from qsgf.model.losses import psnr
 
 
 @dataclass

@@ -214,16 +214,22 @@ def run_experiment(cfg: ExperimentConfig, use_ray: bool = False, ray_address: st
     grid = cells(cfg)
     failed: dict[str, str] = {}  # what failed, by stage product, to blame the cells that needed it
 
-    def run_stage(title: str, jobs: dict[Any, tuple[Callable, tuple]], needs: Callable[[Any], list[Any]] = lambda k: []) -> None:
+    def run_stage(title: str, jobs: dict[Any, tuple[Callable, tuple]], needs: Callable[[Any], list[Any]] = lambda k: []) -> dict[Any, Any]:
+        """Runs the jobs whose inputs did not fail; returns the values of those that succeeded
+        and records every failure (its own error, or the error of what it needed)."""
         todo = {k: j for k, j in jobs.items() if not any(n in failed for n in needs(k))}
         for k in jobs:
             if k not in todo:
                 failed[k] = next(failed[n] for n in needs(k) if n in failed)
         log(f"qsgf experiment {cfg.name}: {title} ({len(todo)} job(s))")
+        values = {}
         for k, r in zip(todo, _map(list(todo.values()), use_ray)):
-            if not r["ok"]:
+            if r["ok"]:
+                values[k] = r["value"]
+            else:
                 failed[k] = r["error"]
                 log(f"  failed: {k}: {r['error']}")
+        return values
 
     tasks = list(dict.fromkeys(c.task for c in grid))
     modes = list(dict.fromkeys((c.task, c.mode) for c in grid))
@@ -234,23 +240,18 @@ def run_experiment(cfg: ExperimentConfig, use_ray: bool = False, ray_address: st
     run_stage("pretrain", {("pre", *p): (stage_pretrain, (cfg, Cell(p[0], p[1], "", p[2], p[3]))) for p in pre},
               lambda k: [("sem", k[1], k[3])])
     run_stage("collect RL data", {("rldata", t, i): (stage_rl_data, (cfg, t, i)) for t, i in rl_data})
+    outcomes = run_stage("RL and evaluation", {("rl", c): (stage_rl, (cfg, c)) for c in grid},
+                         lambda k: [("pre", k[1].task, k[1].method, k[1].mode, k[1].inputs), ("rldata", k[1].task, k[1].inputs)])
     results: dict[str, dict] = {}
-    jobs = {("rl", c): (stage_rl, (cfg, c)) for c in grid}
-    needs = lambda k: [("pre", k[1].task, k[1].method, k[1].mode, k[1].inputs), ("rldata", k[1].task, k[1].inputs)]
-    todo = {k: j for k, j in jobs.items() if not any(n in failed for n in needs(k))}
-    log(f"qsgf experiment {cfg.name}: RL and evaluation ({len(todo)} cell(s))")
-    outcomes = dict(zip(todo, _map(list(todo.values()), use_ray)))
+    curves = paths.root / "curves"
+    curves.mkdir(exist_ok=True)
     for c in grid:
-        k = ("rl", c)
-        if k in outcomes and outcomes[k]["ok"]:
-            results[c.key] = {"cell": asdict(c), "ok": True, **{x: outcomes[k]["value"][x] for x in ("mean", "std", "success_rates", "curve_png")}}
-            curves = paths.root / "curves"
-            curves.mkdir(exist_ok=True)
-            shutil.copyfile(outcomes[k]["value"]["curve_png"], curves / f"{c.key}.png")
+        r = outcomes.get(("rl", c))
+        if r is not None:
+            results[c.key] = {"cell": asdict(c), "ok": True, **{x: r[x] for x in ("mean", "std", "success_rates", "curve_png")}}
+            shutil.copyfile(r["curve_png"], curves / f"{c.key}.png")
         else:
-            why = outcomes[k]["error"] if k in outcomes else next(failed[n] for n in needs(k) if n in failed)
-            results[c.key] = {"cell": asdict(c), "ok": False, "error": why}
-            log(f"  cell failed: {c.key}: {why}")
+            results[c.key] = {"cell": asdict(c), "ok": False, "error": failed[("rl", c)]}
     (paths.root / "cells.json").write_text(json.dumps(results, indent=2))
     tables = write_tables(cfg, results, paths.root)
     return {"root": str(paths.root), "tables": tables, "cells": results}

@@ -5,22 +5,15 @@ losses with "total", `metrics(batch)`, `picture_rows(batch)`."""
 
 from __future__ import annotations
 
-import math
-
 import torch
 from torch import nn
 
-from qsgf.model.losses import LossWeights, ssim, total_loss
+from qsgf.model.losses import LossWeights, psnr, ssim, total_loss
 from qsgf.model.qgfs import QGFS, QGFSConfig, Views
 
 
 def batch_views(batch: dict[str, torch.Tensor]) -> Views:
     return Views(batch["rgb"], batch["depth"], batch["K"], batch["cam2world"])
-
-
-def psnr(a: torch.Tensor, b: torch.Tensor) -> float:
-    mse = float(((a - b) ** 2).mean())
-    return 10 * math.log10(1.0 / max(mse, 1e-12))
 
 
 class QGFSObjective(nn.Module):

@@ -22,7 +22,6 @@ import torch
 from torch import nn
 
 from qsgf.rl.iql import mlp
-from qsgf.rl.offline_data import Transitions
 
 
 @dataclass
@@ -129,7 +128,3 @@ class BCQ(nn.Module):
                 for p, tp in zip(net.parameters(), target.parameters()):
                     tp.lerp_(p, self.cfg.polyak)
         return {"loss/vae": float(vae_loss.detach()), "loss/critic": float(critic_loss.detach()), "loss/actor": float(actor_loss.detach())}
-
-
-def make(data: Transitions, cfg: BCQConfig) -> BCQ:
-    return BCQ(data.obs.shape[1], data.actions.shape[1], cfg)

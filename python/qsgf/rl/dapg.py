@@ -9,7 +9,7 @@ demonstration term on a first-order optimiser; NPG's conjugate-gradient step buy
 small networks and costs a Fisher solve per iteration).
 
 Read top to bottom: config, networks, behaviour cloning, the PPO loop with the demonstration
-term, evaluation. Observations are vectors: for ManiSkill they are [z, proprio] from
+term (evaluated by `qsgf.rl.envs.rollout_success`). Observations are vectors: for ManiSkill they are [z, proprio] from
 `qsgf.rl.envs.LatentEnv` (the scene encoder is frozen inside the env); any gymnasium env with
 a Box observation works (tests use qsgf.rl.toy). A run checkpoints after every iteration and
 resumes from it (environments restart their episodes).
@@ -29,7 +29,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from qsgf.checkpoints import atomic_save
+from qsgf.atomic import atomic_save
+from qsgf.rl.envs import rollout_success
 
 
 @dataclass
@@ -120,22 +121,6 @@ def behaviour_cloning(agent: Agent, demo_obs: torch.Tensor, demo_act: torch.Tens
     return losses
 
 
-def evaluate(agent: Agent, env: gym.Env, episodes: int, seed: int) -> dict[str, float]:
-    """Deterministic policy; success = info["success"] at any step of the episode."""
-    successes, returns = [], []
-    for e in range(episodes):
-        obs, _ = env.reset(seed=10_000 * (seed + 1) + e)
-        done, ret, success = False, 0.0, False
-        while not done:
-            obs, r, term, trunc, info = env.step(agent.act(obs[None])[0])
-            ret += float(r)
-            success = success or bool(info.get("success", False))
-            done = term or trunc
-        successes.append(success)
-        returns.append(ret)
-    return {"success_rate": float(np.mean(successes)), "return": float(np.mean(returns))}
-
-
 def train(cfg: DAPGConfig, make_env: Callable[[int], gym.Env], out: str | os.PathLike, demos: tuple[np.ndarray, np.ndarray] | None = None,
           progress: bool = True) -> dict:
     """Train (or resume) a run in `out`; `demos` = (observations (N, obs_dim), actions (N, act_dim)).
@@ -175,7 +160,7 @@ def train(cfg: DAPGConfig, make_env: Callable[[int], gym.Env], out: str | os.Pat
             if cfg.bc_epochs:
                 bc_losses = behaviour_cloning(agent, demo_obs, demo_act, cfg)
         if cfg.eval_episodes > 0:
-            curve.append({"env_steps": 0, "iteration": 0, **evaluate(agent, eval_env, cfg.eval_episodes, cfg.seed)})
+            curve.append({"env_steps": 0, "iteration": 0, **rollout_success(agent, eval_env, cfg.eval_episodes, cfg.seed)})
 
     def checkpoint() -> None:
         atomic_save({"agent": agent.state_dict(), "optimizer": optimiser.state_dict(), "iteration": iteration,
@@ -257,7 +242,7 @@ def train(cfg: DAPGConfig, make_env: Callable[[int], gym.Env], out: str | os.Pat
                      "steps_per_s": (global_step - steps_at_start) / (time.perf_counter() - t0)}.items():
             tb.add_scalar(k, v, global_step)
         if cfg.eval_episodes > 0 and (iteration % cfg.eval_every == 0 or iteration == iterations):
-            curve.append({"env_steps": global_step, "iteration": iteration, **evaluate(agent, eval_env, cfg.eval_episodes, cfg.seed)})
+            curve.append({"env_steps": global_step, "iteration": iteration, **rollout_success(agent, eval_env, cfg.eval_episodes, cfg.seed)})
             tb.add_scalar("eval/success_rate", curve[-1]["success_rate"], global_step)
             bar.set_postfix(success=f"{curve[-1]['success_rate']:.2f}")
         checkpoint()

@@ -1,5 +1,6 @@
-"""A simulator as a gymnasium env whose observation is [z, proprio]: the adapter renders the
-scene encoder's cameras (its ring positions only), the frozen encoder maps them to z."""
+"""A simulator as a gymnasium env whose observation is [z, proprio] (the adapter renders the
+scene encoder's cameras, its ring positions only; the frozen encoder maps them to z), and the
+evaluation of a policy by its success rate in any gymnasium env."""
 
 from __future__ import annotations
 
@@ -44,3 +45,18 @@ class LatentEnv(gym.Env):
 
     def close(self):
         self.sim.close()
+
+
+def rollout_success(policy, env: gym.Env, episodes: int, seed: int) -> dict[str, float]:
+    """Success rate (info["success"] at any step) and mean return of `policy.act` over
+    `episodes` episodes, reset with seeds derived from `seed`."""
+    wins, returns = [], []
+    for e in range(episodes):
+        obs, _ = env.reset(seed=100_000 + 1000 * seed + e)
+        done, ok, ret = False, False, 0.0
+        while not done:
+            obs, r, term, trunc, info = env.step(policy.act(obs[None])[0])
+            ok, done, ret = ok or bool(info.get("success", False)), term or trunc, ret + r
+        wins.append(ok)
+        returns.append(ret)
+    return {"success_rate": float(np.mean(wins)), "return": float(np.mean(returns))}

@@ -18,7 +18,6 @@ import numpy as np
 import torch
 from torch import nn
 
-from qsgf.rl.offline_data import Transitions
 
 
 @dataclass
@@ -101,7 +100,3 @@ class IQL(nn.Module):
                 for p, tp in zip(net.parameters(), target.parameters()):
                     tp.lerp_(p, self.cfg.polyak)
         return {"loss/v": float(v_loss.detach()), "loss/q": float(q_loss.detach()), "loss/policy": float(pi_loss.detach())}
-
-
-def make(data: Transitions, cfg: IQLConfig) -> IQL:
-    return IQL(data.obs.shape[1], data.actions.shape[1], cfg)

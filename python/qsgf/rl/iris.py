@@ -96,7 +96,3 @@ class IRIS(nn.Module):
         goal = self.unscale(torch.from_numpy(self.planner.act(obs)))
         with torch.no_grad():
             return torch.tanh(self.controller(torch.cat([o, goal], -1))).numpy()
-
-
-def make(data: Transitions, cfg: IRISConfig) -> IRIS:
-    return IRIS(data.obs.shape[1], data.actions.shape[1], cfg)

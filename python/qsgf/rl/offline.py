@@ -15,14 +15,15 @@ from typing import Callable
 import numpy as np
 import torch
 
-from qsgf.checkpoints import atomic_save
+from qsgf.atomic import atomic_save
 from qsgf.rl import bcq, iql, iris
 from qsgf.rl.offline_data import Transitions
 
+# name -> (config dataclass, agent class built as Agent(obs_dim, act_dim, config))
 ALGORITHMS = {
-    "bcq": (bcq.BCQConfig, bcq.make),
-    "iql": (iql.IQLConfig, iql.make),
-    "iris": (iris.IRISConfig, iris.make),
+    "bcq": (bcq.BCQConfig, bcq.BCQ),
+    "iql": (iql.IQLConfig, iql.IQL),
+    "iris": (iris.IRISConfig, iris.IRIS),
 }
 
 
@@ -67,7 +68,7 @@ def train_offline(name: str, cfg, data: Transitions, out: str | os.PathLike, eva
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
     data, obs_mean, obs_std = standardise(data)
-    agent = ALGORITHMS[name][1](data, cfg)
+    agent = ALGORITHMS[name][1](data.obs.shape[1], data.actions.shape[1], cfg)
     policy = Normalised(agent, obs_mean, obs_std)
     rng = np.random.default_rng(cfg.seed)
     step, curve = 0, []

@@ -18,7 +18,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from qsgf.atomic import atomic_path
 from qsgf.rl import dapg
+from qsgf.rl.envs import rollout_success
 from qsgf.rl.bcq import BCQConfig
 from qsgf.rl.iql import IQLConfig
 from qsgf.rl.iris import IRISConfig
@@ -104,19 +106,6 @@ def encode_dataset(dataset: str | os.PathLike, encoder, env_id: str, cache: Path
     return episodes
 
 
-def rollout_success(policy, env, episodes: int, seed: int) -> dict[str, float]:
-    wins, returns = [], []
-    for e in range(episodes):
-        obs, _ = env.reset(seed=100_000 + 1000 * seed + e)
-        done, ok, ret = False, False, 0.0
-        while not done:
-            obs, r, term, trunc, info = env.step(policy.act(obs[None])[0])
-            ok, done, ret = ok or bool(info.get("success", False)), term or trunc, ret + r
-        wins.append(ok)
-        returns.append(ret)
-    return {"success_rate": float(np.mean(wins)), "return": float(np.mean(returns))}
-
-
 def _make_env(cfg: RLConfig, encoder, seed: int):
     from qsgf.rl.envs import LatentEnv
 
@@ -154,7 +143,9 @@ def train_rl(cfg: RLConfig, progress: bool = True) -> dict:
             algo_cfg = dapg.DAPGConfig(**{**asdict(cfg.dapg), "seed": seed})
             r = dapg.train(algo_cfg, lambda s: _make_env(cfg, encoder, s), run, (demo_obs, demo_act), progress=progress)
             curve = [{"steps": c["env_steps"], "success_rate": c["success_rate"]} for c in r["curve"]]
-            final = rollout_success(r["agent"], _make_env(cfg, encoder, 50_000 + seed), cfg.eval.episodes, seed)
+            env = _make_env(cfg, encoder, 50_000 + seed)
+            final = rollout_success(r["agent"], env, cfg.eval.episodes, seed)
+            env.close()
         else:
             algo_cfg = type(getattr(cfg, cfg.algorithm))(**{**asdict(getattr(cfg, cfg.algorithm)), "seed": seed})
             env = _make_env(cfg, encoder, 50_000 + seed)
@@ -194,11 +185,9 @@ def plot_curves(curves: dict[int, list[dict]], path: Path, title: str, xlabel: s
     ax.set(xlabel=xlabel, ylabel="success rate", title=title, ylim=(-0.05, 1.05))
     ax.legend(loc="lower right")
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp.png")
-    fig.savefig(tmp)
+    with atomic_path(path, suffix=".png") as tmp:  # savefig picks the format by extension
+        fig.savefig(tmp)
     plt.close(fig)
-    os.replace(tmp, path)
     return path
 
 
@@ -221,14 +210,10 @@ def evaluate_checkpoint(run_dir: str | os.PathLike, episodes: int = 10, seed: in
         agent = dapg.Agent(state["obs_dim"], state["act_dim"], c.hidden, c.init_log_std)
         agent.load_state_dict(state["agent"])
     else:
-        cls, _ = ALGORITHMS[cfg.algorithm]
-        algo_cfg = config_io.from_dict(cls, state["config"])
-        from qsgf.rl import bcq, iql, iris
-
-        module = {"bcq": bcq.BCQ, "iql": iql.IQL, "iris": iris.IRIS}[cfg.algorithm]
         from qsgf.rl.offline import Normalised
 
-        trained = module(state["obs_dim"], state["act_dim"], algo_cfg)
+        config_cls, agent_cls = ALGORITHMS[cfg.algorithm]
+        trained = agent_cls(state["obs_dim"], state["act_dim"], config_io.from_dict(config_cls, state["config"]))
         trained.load_state_dict(state["agent"])
         agent = Normalised(trained, state["obs_mean"], state["obs_std"])
     env = _make_env(cfg, encoder, 90_000 + seed)
