@@ -2,7 +2,9 @@
 point-mass toy, where the simulator costs nothing, and on robosuite Lift seen through a QGFS
 encoder at the quickstart's 2 cameras of 64x64), and the gradient steps per second of BCQ,
 IQL and IRIS on transitions shaped like the quickstart's ([z (128), proprio (50)], 7-d
-actions). Writes benches/RESULTS-rl.md.
+actions), and BCQ's with the encoder in the loop: frozen (the latent stored), fine-tuned at
+1e-7 (the views stored, Omega run on every batch), GSRL (a PointNet over 512 Gaussians),
+with their ratios to the frozen encoder measured in the same run. Writes benches/RESULTS-rl.md.
 
     python benches/bench_rl.py [--skip-sim]
 """
@@ -36,19 +38,51 @@ def dapg_steps_per_second(make_env, iterations: int = 2) -> float:
         return dapg.train(cfg, make_env, out, None, progress=False)["steps_per_s"]
 
 
-def quickstart_encoder(tmp: Path) -> Path:
-    """A QGFS model.pt with the quickstart's architecture (random weights: speed only)."""
+def quickstart_model(tmp: Path, method: str = "qgfs") -> Path:
+    """A model.pt of `method` with the quickstart's architecture (random weights: speed only)."""
     from qsgf import config as config_io
     from qsgf.pretrain import PretrainConfig, build_model, scene_bounds
 
     cfg = config_io.load(PretrainConfig, ROOT / "configs" / "pretrain-quickstart.toml")
+    cfg.method = method
     cfg.model.workspace = (-0.8, -0.5, 0.75, 0.5, 0.5, 1.6)
     cfg.model.scene_center, cfg.model.scene_scale = scene_bounds(cfg.model.workspace)
     cfg.data.ring_views = 12
     model = build_model(cfg)
-    path = tmp / "model.pt"
+    path = tmp / f"{method}.pt"
     torch.save({"model": model.state_dict(), "config": config_io.to_dict(cfg)}, path)
     return path
+
+
+def encoder_in_the_loop(tmp: Path, steps: int = 30) -> list[tuple[str, float, str]]:
+    """BCQ (default config) gradient steps per second with each kind of encoder, on 400
+    observations of 2 random 64x64 views (+ 50 proprio numbers) prepared by the encoder."""
+    from qsgf.model.qgfs import Views
+    from qsgf.rl.encoders import EncoderSection, load_scene_encoder
+    from qsgf.rl.offline import config_for, train_offline
+    from qsgf.rl.offline_data import Transitions
+
+    g = torch.Generator().manual_seed(0)
+    n, H = 400, 64
+    K = torch.tensor([[64.0, 0, 32], [0, 64.0, 32], [0, 0, 1]]).expand(n, 2, 3, 3)
+    views = Views(torch.rand(n, 2, H, H, 3, generator=g), 0.8 + 0.7 * torch.rand(n, 2, H, H, generator=g), K, torch.eye(4).expand(n, 2, 4, 4))
+    qgfs, gsrl = str(quickstart_model(tmp, "qgfs")), str(quickstart_model(tmp, "gsrl"))
+    settings = [("frozen QGFS encoder (z stored)", EncoderSection(checkpoint=qgfs)),
+                ("QGFS encoder fine-tuned at 1e-7 (views stored)", EncoderSection(checkpoint=qgfs, lr=1e-7)),
+                ("GSRL: PointNet over 512 Gaussians, learning", EncoderSection(checkpoint=gsrl))]
+    rows, reference = [], None
+    for what, section in settings:
+        encoder = load_scene_encoder(section, H, H)
+        scene = torch.cat([encoder.prepare(Views(*(t[i : i + 50] for t in views))) for i in range(0, n, 50)]).numpy()
+        obs = np.concatenate([scene, np.zeros((n, 50), np.float32)], 1)
+        episodes = [{"obs": obs[i : i + 50], "actions": np.zeros((49, 7), np.float32), "rewards": np.zeros(49, np.float32),
+                     "dones": np.zeros(49, bool)} for i in range(0, n, 50)]
+        with tempfile.TemporaryDirectory() as out:
+            speed = train_offline("bcq", config_for("bcq", {"steps": steps}), Transitions.from_episodes(episodes), out, encoder=encoder,
+                                  progress=False, checkpoint_every=10**9)["steps_per_s"]
+        reference = reference or speed
+        rows.append((f"BCQ, {what}; x{speed / reference:.2f} of frozen", speed, "gradient steps/s"))
+    return rows
 
 
 def offline_steps_per_second(name: str, steps: int = 200) -> float:
@@ -73,15 +107,17 @@ def main() -> None:
 
     rows = [("DAPG, point-mass toy (algorithm cost alone)", dapg_steps_per_second(lambda s: PointMassReach()), "env steps/s")]
     if not args.skip_sim:
-        from qsgf.rl.encoders import load_scene_encoder
+        from qsgf.rl.encoders import EncoderSection, load_scene_encoder
         from qsgf.rl.envs import LatentEnv
 
         with tempfile.TemporaryDirectory() as tmp:
-            encoder = load_scene_encoder("pretrained", str(quickstart_encoder(Path(tmp))))
+            encoder = load_scene_encoder(EncoderSection(checkpoint=str(quickstart_model(Path(tmp)))))
             rows.append(("DAPG, robosuite Lift through the QGFS encoder (2 x 64x64)",
                          dapg_steps_per_second(lambda s: LatentEnv("robosuite:Lift", encoder, 64, 64, seed=s), iterations=1), "env steps/s"))
     for name in ("bcq", "iql", "iris"):
         rows.append((f"{name.upper()}, default config", offline_steps_per_second(name), "gradient steps/s"))
+    with tempfile.TemporaryDirectory() as tmp:
+        rows += encoder_in_the_loop(Path(tmp))
     lines = ["# RL speed (benches/bench_rl.py)", "",
              f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, "
              f"rasterizer threads {qsgf.get_num_threads()}. Default configs (qsgf.rl.dapg.DAPGConfig: 2 envs x 200 steps per "

@@ -14,7 +14,7 @@ from qsgf.experiments.runner import CollectSection, ExperimentConfig, run_experi
 
 def toy_config(tmp_path) -> ExperimentConfig:
     return ExperimentConfig(
-        name="toy", out=str(tmp_path / "results"), tasks=("robosuite:Lift",), methods=("qgfs", "cnn-ae", "gsrl"), seeds=(0, 1),
+        name="toy", out=str(tmp_path / "results"), tasks=("robosuite:Lift",), methods=("qgfs", "cnn-ae", "gsrl", "nosuch"), seeds=(0, 1),
         algorithms={"Lift": ["bcq"]},
         collect=CollectSection(views=4, size=16, pretrain_episodes=1, pretrain_steps=3, rl_episodes=2, rl_steps=4, noise=0.3),
         semantics_epochs=2,
@@ -33,7 +33,9 @@ def test_toy_grid_table_failure_and_resume(tmp_path):
     ours = cells["robosuite-Lift__qgfs__bcq__clip_mask_part__in2"]
     assert ours["ok"] and len(ours["success_rates"]) == 2, ours
     assert cells["robosuite-Lift__cnn-ae__bcq__clip_mask_part__in2"]["ok"]
-    assert not cells["robosuite-Lift__gsrl__bcq__clip_mask_part__in2"]["ok"]  # not implemented yet: reported, the rest goes on
+    assert cells["robosuite-Lift__gsrl__bcq__clip_mask_part__in2"]["ok"]
+    failed = cells["robosuite-Lift__nosuch__bcq__clip_mask_part__in2"]  # an unknown method: reported, the rest goes on
+    assert not failed["ok"] and "method must be one of" in failed["error"]
     table = (root / "results.md").read_text()
     assert "Table II" in table and "| Lift | BCQ | " in table and "failed" in table and "gsrl" in table
     assert (root / "table1.csv").exists() and list((root / "curves").glob("*.png"))

@@ -31,6 +31,7 @@ from qsgf.data.dataset import MultiViewDataset
 from qsgf.data.views import PretrainSamples, split_episodes
 from qsgf.baselines.cnn_ae import CNNAE, CNNAEConfig
 from qsgf.baselines.curl import CURL, CURLConfig
+from qsgf.baselines.gsrl import gsrl_model_config
 from qsgf.baselines.nerf import NeRFConfig, NeRFRL
 from qsgf.model.losses import LossWeights
 from qsgf.model.objective import QGFSObjective
@@ -82,7 +83,7 @@ class PretrainConfig:
     train: TrainSection = field(default_factory=TrainSection)
 
 
-METHODS = ("qgfs", "cnn-ae", "curl", "nerf-rl", "snerl")
+METHODS = ("qgfs", "cnn-ae", "curl", "nerf-rl", "snerl", "gsrl")
 
 
 def default_semantics_path(dataset: Path) -> Path:
@@ -134,7 +135,7 @@ def _run_identity(cfg: dict) -> dict:
 
 
 def build_model(cfg: PretrainConfig) -> nn.Module:
-    """The method's module: `encoder` (Omega), `forward(batch, step)` -> losses with "total",
+    """The method's module: `encoder` (Omega; None for GSRL), `forward(batch, step)` -> losses with "total",
     `metrics(batch)`, `picture_rows(batch)`."""
     cfg.model.encoder.views = cfg.data.inputs if not cfg.data.input_views else len(cfg.data.input_views)
     if cfg.method == "qgfs":
@@ -146,6 +147,8 @@ def build_model(cfg: PretrainConfig) -> nn.Module:
     if cfg.method in ("nerf-rl", "snerl"):
         nerf = cfg.nerf if cfg.method == "nerf-rl" else dataclasses.replace(cfg.snerl, semantic=True)
         return NeRFRL(cfg.model.encoder, nerf, cfg.model.workspace, cfg.model.scene_center, cfg.model.scene_scale)
+    if cfg.method == "gsrl":  # QGFS's Gaussians without z and semantics; its PointNet is trained in RL
+        return QGFSObjective(gsrl_model_config(cfg.model), cfg.loss)
     raise ValueError(f"method must be one of {list(METHODS)}, got {cfg.method!r}")
 
 

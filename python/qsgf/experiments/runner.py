@@ -21,7 +21,6 @@ from typing import Any, Callable
 
 PAPER_TASKS_ALGORITHMS = {"Lift": ["bcq", "iql"], "PickPlaceCan": ["bcq", "iql"], "Can": ["bcq", "iql"],
                           "NutAssemblySquare": ["bcq", "iql"], "Square": ["bcq", "iql"], "TwoArmTransport": ["iris"], "Transport": ["iris"]}
-METHODS = ("qgfs", "cnn-ae", "curl", "nerf-rl", "snerl", "gsrl")
 
 
 @dataclass
@@ -146,15 +145,12 @@ def stage_semantics(cfg: ExperimentConfig, task: str, mode: str) -> None:
 
 def stage_pretrain(cfg: ExperimentConfig, cell: Cell) -> Path:
     from qsgf import config as config_io
-    from qsgf.pretrain import METHODS as PRETRAIN_METHODS
     from qsgf.pretrain import PretrainConfig, pretrain
 
     paths = Paths(cfg)
     run = paths.pretrain_run(cell)
     if (run / "model.pt").exists():
         return run / "model.pt"
-    if cell.method not in PRETRAIN_METHODS:
-        raise NotImplementedError(f"method {cell.method!r} is not implemented yet (available: {list(PRETRAIN_METHODS)})")
     overrides = {**cfg.pretrain, "method": cell.method, "data.dataset": str(paths.pretrain_data(cell.task)), "data.semantics": str(paths.semantics(cell.task, cell.mode)),
                  "data.inputs": cell.inputs, "train.out": str(run)}
     pretrain(config_io.load(PretrainConfig, cfg.pretrain_config, overrides), progress=False)

@@ -13,7 +13,8 @@ colour of each Gaussian stay those of its RGBD point.
 Decisions: x enters gamma normalised by the scene centre and scale (so that the frequencies
 span the workspace); the last layer of every head starts near zero with biases giving identity
 rotations, scales of `init_scale` metres and opacities of `init_opacity`; pixels without depth
-become padding Gaussians (opacity 0).
+become padding Gaussians (opacity 0). `latent = 0` (no z) and `feature_dim = 0` (no semantic
+head) give the per-pixel Gaussians of the GSRL baseline (qsgf.baselines.gsrl).
 """
 
 from __future__ import annotations
@@ -64,19 +65,20 @@ class QueryDecoder(nn.Module):
         # columns and its z columns: z is the same at every pixel, so its product is computed
         # once per sample and broadcast (the same function, without a (B,V,H,W,latent) tensor).
         self.query_point = nn.Conv2d(3 + 3 + 2 * 3 * c.frequencies, c.hidden, 1)
-        self.query_latent = nn.Linear(latent, c.hidden, bias=False)
+        self.query_latent = nn.Linear(latent, c.hidden, bias=False) if latent > 0 else None
         self.query = nn.Sequential(nn.ReLU(), nn.Conv2d(c.hidden, c.hidden, 1), nn.ReLU())
         self.rotation = _head(c.hidden, c.head_hidden, 4, [1.0, 0.0, 0.0, 0.0])
         self.scale = _head(c.hidden, c.head_hidden, 3, [math.log(c.init_scale)] * 3)
         self.opacity = _head(c.hidden, c.head_hidden, 1, [math.log(c.init_opacity / (1 - c.init_opacity))])
-        self.feature = _head(c.hidden, c.head_hidden, c.feature_dim, [0.0] * c.feature_dim)
+        self.feature = _head(c.hidden, c.head_hidden, c.feature_dim, [0.0] * c.feature_dim) if c.feature_dim > 0 else None
 
     def forward(self, points: torch.Tensor, colours: torch.Tensor, valid: torch.Tensor, z: torch.Tensor) -> GaussianMaps:
         """points (B,V,H,W,3) normalised scene coordinates, colours (B,V,H,W,3), valid (B,V,H,W), z (B,L)."""
         B, V, H, W, _ = points.shape
         per_point = torch.cat([points, positional_encoding(points, self.config.frequencies), colours], dim=-1)
         x = self.query_point(per_point.reshape(B * V, H, W, -1).permute(0, 3, 1, 2))
-        x = x + self.query_latent(z).repeat_interleave(V, dim=0)[:, :, None, None]
+        if self.query_latent is not None:
+            x = x + self.query_latent(z).repeat_interleave(V, dim=0)[:, :, None, None]
         f_local = self.query(x)
 
         def grid(t: torch.Tensor) -> torch.Tensor:
@@ -85,5 +87,5 @@ class QueryDecoder(nn.Module):
         quats = torch.nn.functional.normalize(grid(self.rotation(f_local)), dim=-1)
         scales = torch.exp(grid(self.scale(f_local)))
         opacities = torch.sigmoid(grid(self.opacity(f_local))) * valid[..., None].to(points.dtype)
-        features = torch.tanh(grid(self.feature(f_local)))
+        features = torch.tanh(grid(self.feature(f_local))) if self.feature is not None else points.new_zeros(B, V, H, W, 0)
         return GaussianMaps(quats, scales, opacities, features)

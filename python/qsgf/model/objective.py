@@ -31,9 +31,15 @@ class QGFSObjective(nn.Module):
         H, W = batch["target_rgb"].shape[1:3]
         return self.qgfs(batch_views(batch), batch["target_K"], batch["target_cam2world"], W, H)[1]
 
+    @property
+    def semantic(self) -> bool:
+        """Whether the Gaussians carry semantic codes (not for GSRL, whose config has none)."""
+        return self.qgfs.config.decoder.feature_dim > 0
+
     def forward(self, batch: dict[str, torch.Tensor], step: int) -> dict[str, torch.Tensor]:
         out = self.render_target(batch)
-        losses = total_loss(batch["target_rgb"], out.features[..., :3], batch.get("target_semantics"), out.features[..., 3:], step, self.weights)
+        target_semantics = batch.get("target_semantics") if self.semantic else None
+        losses = total_loss(batch["target_rgb"], out.features[..., :3], target_semantics, out.features[..., 3:], step, self.weights)
         losses["psnr"] = torch.tensor(psnr(out.features[..., :3].detach().clamp(0, 1), batch["target_rgb"]))
         return losses
 
@@ -54,8 +60,10 @@ class QGFSObjective(nn.Module):
         rows = []
         for i in range(len(batch["rgb"])):
             row = [*batch["rgb"][i], batch["target_rgb"][i], out.features[i, ..., :3].clamp(0, 1)]
-            if "target_semantics" in batch:
-                row.append(codes_to_rgb(batch["target_semantics"][i]))
-            row += [codes_to_rgb(out.features[i, ..., 3:]), depth_to_gray(out.depth[i], out.alpha[i])]
+            if self.semantic:
+                if "target_semantics" in batch:
+                    row.append(codes_to_rgb(batch["target_semantics"][i]))
+                row.append(codes_to_rgb(out.features[i, ..., 3:]))
+            row.append(depth_to_gray(out.depth[i], out.alpha[i]))
             rows.append(row)
         return rows

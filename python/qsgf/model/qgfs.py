@@ -56,13 +56,16 @@ class QGFS(nn.Module):
     def __init__(self, config: QGFSConfig = QGFSConfig()):
         super().__init__()
         self.config = config
-        self.encoder = MultiViewEncoder(config.encoder)
+        # latent = 0: no encoder, Gaussians from the pixels alone (the GSRL baseline).
+        self.encoder = MultiViewEncoder(config.encoder) if config.encoder.latent > 0 else None
         self.decoder = QueryDecoder(config.encoder.latent, config.decoder)
         if config.scene_center is None or config.scene_scale <= 0:
             raise ValueError("QGFSConfig: scene_center and scene_scale must be set (see qsgf.pretrain.scene_bounds)")
         self.register_buffer("scene_center", torch.tensor(config.scene_center, dtype=torch.float32))
 
     def encode(self, views: Views) -> torch.Tensor:
+        if self.encoder is None:
+            return views.rgb.new_zeros(views.rgb.shape[0], 0)
         return self.encoder(views.rgb, views.depth, views.K, views.cam2world)
 
     def splats(self, views: Views, z: torch.Tensor) -> Splats:
@@ -72,10 +75,9 @@ class QGFS(nn.Module):
         points = points.to(z.dtype)
         normalised = torch.where(valid[..., None], (points - self.scene_center) / self.config.scene_scale, torch.zeros_like(points))
         maps: GaussianMaps = self.decoder(normalised, views.rgb, valid, z)
-        B = points.shape[0]
 
         def flat(t: torch.Tensor) -> torch.Tensor:
-            return t.reshape(B, -1, t.shape[-1])
+            return t.flatten(1, -2)  # (B, V*H*W, k), also for k = 0
 
         return Splats(flat(points), flat(maps.quats), flat(maps.scales), flat(maps.opacities)[..., 0], flat(views.rgb), flat(maps.features))
 

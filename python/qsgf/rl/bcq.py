@@ -9,7 +9,8 @@ moves a sampled action by at most phi; twin critics are trained on
 and xi maximises Q1(s, a~ + xi(s, a~)). Acting samples n actions the same way and takes the
 one with the highest Q1. Defaults from the paper (phi 0.05, lambda 0.75, lr 1e-3, batch 100,
 VAE 750-750 with a latent of 2 x action size, critics and actor 400-300, n = 10).
-Actions are in [-1, 1].
+Actions are in [-1, 1]. When the observation encoder learns (`b["obs"]` carries its gradient),
+only the critic loss reaches it (the habit of SAC-AE / DrQ); the VAE and actor see it detached.
 """
 
 from __future__ import annotations
@@ -92,7 +93,8 @@ class BCQ(nn.Module):
             return a.view(len(o), self.cfg.samples, -1)[torch.arange(len(o)), best].numpy()
 
     def update(self, b: dict[str, torch.Tensor]) -> dict[str, float]:
-        obs, act, rew, nxt, done = b["obs"], b["actions"], b["rewards"], b["next_obs"], b["dones"]
+        obs_grad, act, rew, nxt, done = b["obs"], b["actions"], b["rewards"], b["next_obs"], b["dones"]
+        obs = obs_grad.detach()
         opt = self.optimizers
         # Generative model of the batch's actions.
         recon, mean, std = self.vae(obs, act)
@@ -111,7 +113,7 @@ class BCQ(nn.Module):
             q = self.cfg.lmbda * torch.min(q1, q2) + (1 - self.cfg.lmbda) * torch.max(q1, q2)
             q = q.view(len(obs), n).max(1).values
             y = rew + self.cfg.gamma * (1 - done) * q
-        sa = torch.cat([obs, act], -1)
+        sa = torch.cat([obs_grad, act], -1)
         critic_loss = ((self.q1(sa).squeeze(-1) - y) ** 2).mean() + ((self.q2(sa).squeeze(-1) - y) ** 2).mean()
         opt["critic"].zero_grad()
         critic_loss.backward()

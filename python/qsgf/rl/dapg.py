@@ -9,8 +9,9 @@ demonstration term on a first-order optimiser; NPG's conjugate-gradient step buy
 small networks and costs a Fisher solve per iteration).
 
 Read top to bottom: config, networks, behaviour cloning, the PPO loop with the demonstration
-term (evaluated by `qsgf.rl.envs.rollout_success`). Observations are vectors: for ManiSkill they are [z, proprio] from
-`qsgf.rl.envs.LatentEnv` (the scene encoder is frozen inside the env); any gymnasium env with
+term (evaluated by `qsgf.rl.envs.rollout_success`). Observations are vectors: for ManiSkill they
+are [encoder input, proprio] from `qsgf.rl.envs.LatentEnv`, mapped to [z, proprio] by the agent's
+`ObservationState` (so a fine-tuned encoder learns through the PPO loss); any gymnasium env with
 a Box observation works (tests use qsgf.rl.toy). A run checkpoints after every iteration and
 resumes from it (environments restart their episodes).
 """
@@ -31,6 +32,7 @@ from torch import nn
 
 from qsgf.atomic import atomic_save
 from qsgf.rl.envs import rollout_success
+from qsgf.rl.state import ObservationState
 
 
 @dataclass
@@ -77,24 +79,24 @@ def mlp(sizes: list[int], out_gain: float = 1.0) -> nn.Sequential:
 
 
 class Agent(nn.Module):
-    """Gaussian policy (state-independent log std) and a value function, separate MLPs."""
+    """Gaussian policy (state-independent log std) and a value function, separate MLPs, over
+    the state of `qsgf.rl.state.ObservationState` (the observation's z, standardised)."""
 
-    def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...], init_log_std: float):
+    def __init__(self, state: ObservationState, act_dim: int, hidden: tuple[int, ...], init_log_std: float):
         super().__init__()
-        self.actor = mlp([obs_dim, *hidden, act_dim], out_gain=0.01)
-        self.critic = mlp([obs_dim, *hidden, 1], out_gain=1.0)
+        self.state = state
+        self.actor = mlp([state.dim, *hidden, act_dim], out_gain=0.01)
+        self.critic = mlp([state.dim, *hidden, 1], out_gain=1.0)
         self.log_std = nn.Parameter(torch.full((act_dim,), init_log_std))
-        self.register_buffer("obs_mean", torch.zeros(obs_dim))
-        self.register_buffer("obs_std", torch.ones(obs_dim))
 
-    def normalise(self, obs: torch.Tensor) -> torch.Tensor:
-        return (obs - self.obs_mean) / self.obs_std
+    def policy(self, state: torch.Tensor) -> torch.distributions.Normal:
+        return torch.distributions.Normal(self.actor(state), self.log_std.exp())
 
     def dist(self, obs: torch.Tensor) -> torch.distributions.Normal:
-        return torch.distributions.Normal(self.actor(self.normalise(obs)), self.log_std.exp())
+        return self.policy(self.state(obs))
 
     def value(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.critic(self.normalise(obs)).squeeze(-1)
+        return self.critic(self.state(obs)).squeeze(-1)
 
     def act(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
         with torch.no_grad():
@@ -103,8 +105,10 @@ class Agent(nn.Module):
 
 
 def behaviour_cloning(agent: Agent, demo_obs: torch.Tensor, demo_act: torch.Tensor, cfg: DAPGConfig) -> list[float]:
-    """Warm start: maximise the likelihood of the demonstrated actions (mean and log std)."""
+    """Warm start: maximise the likelihood of the demonstrated actions (mean and log std); the
+    encoder, if it learns, starts learning with PPO."""
     opt = torch.optim.Adam(list(agent.actor.parameters()) + [agent.log_std], lr=cfg.bc_lr)
+    demo_states = torch.from_numpy(agent.state.states(demo_obs.numpy()))
     g = torch.Generator().manual_seed(cfg.seed)
     losses = []
     for _ in range(cfg.bc_epochs):
@@ -112,7 +116,7 @@ def behaviour_cloning(agent: Agent, demo_obs: torch.Tensor, demo_act: torch.Tens
         total = 0.0
         for i in range(0, len(perm), cfg.bc_batch):
             idx = perm[i : i + cfg.bc_batch]
-            loss = -agent.dist(demo_obs[idx]).log_prob(demo_act[idx]).sum(-1).mean()
+            loss = -agent.policy(demo_states[idx]).log_prob(demo_act[idx]).sum(-1).mean()
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -122,8 +126,10 @@ def behaviour_cloning(agent: Agent, demo_obs: torch.Tensor, demo_act: torch.Tens
 
 
 def train(cfg: DAPGConfig, make_env: Callable[[int], gym.Env], out: str | os.PathLike, demos: tuple[np.ndarray, np.ndarray] | None = None,
-          progress: bool = True) -> dict:
+          progress: bool = True, encoder: nn.Module | None = None) -> dict:
     """Train (or resume) a run in `out`; `demos` = (observations (N, obs_dim), actions (N, act_dim)).
+    Observations are [encoder input, proprio] for `encoder` (a qsgf.rl.encoders scene encoder,
+    which learns with the policy at its own `lr` when that is > 0), or states already (None).
     Writes out/checkpoint.pt, out/curve.csv (env steps, success rate, return) and TensorBoard."""
     from torch.utils.tensorboard import SummaryWriter
     from tqdm import tqdm
@@ -138,8 +144,12 @@ def train(cfg: DAPGConfig, make_env: Callable[[int], gym.Env], out: str | os.Pat
     act_dim = envs.single_action_space.shape[0]
     low, high = envs.single_action_space.low, envs.single_action_space.high
     eval_env = make_env(10_000 + cfg.seed)  # created once: simulators are slow to start
-    agent = Agent(obs_dim, act_dim, cfg.hidden, cfg.init_log_std)
-    optimiser = torch.optim.Adam(agent.parameters(), lr=cfg.lr, eps=1e-5)
+    state = ObservationState(obs_dim, encoder)
+    agent = Agent(state, act_dim, cfg.hidden, cfg.init_log_std)
+    groups = [{"params": [p for n, p in agent.named_parameters() if not n.startswith("state.")]}]
+    if state.trainable_parameters():
+        groups.append({"params": state.trainable_parameters(), "lr": state.lr})
+    optimiser = torch.optim.Adam(groups, lr=cfg.lr, eps=1e-5)
     demo_obs = torch.as_tensor(demos[0], dtype=torch.float32) if demos is not None else None
     demo_act = torch.as_tensor(demos[1], dtype=torch.float32) if demos is not None else None
 
@@ -154,9 +164,7 @@ def train(cfg: DAPGConfig, make_env: Callable[[int], gym.Env], out: str | os.Pat
         iteration, global_step, curve, bc_losses = state["iteration"], state["global_step"], state["curve"], state["bc_losses"]
     else:
         if demo_obs is not None:
-            # Observation normalisation from the demonstrations (kept fixed afterwards).
-            agent.obs_mean.copy_(demo_obs.mean(0))
-            agent.obs_std.copy_(demo_obs.std(0).clamp_min(1e-3))
+            state.fit(demos[0])  # standardisation from the demonstrations, fixed afterwards
             if cfg.bc_epochs:
                 bc_losses = behaviour_cloning(agent, demo_obs, demo_act, cfg)
         if cfg.eval_episodes > 0:
@@ -218,13 +226,14 @@ def train(cfg: DAPGConfig, make_env: Callable[[int], gym.Env], out: str | os.Pat
             perm = torch.randperm(batch)
             for i in range(0, batch, mb):
                 idx = perm[i : i + mb]
-                d = agent.dist(b_obs[idx])
+                s = agent.state(b_obs[idx])
+                d = agent.policy(s)
                 logp = d.log_prob(b_act[idx]).sum(-1)
                 ratio = (logp - b_logp[idx]).exp()
                 a = b_adv[idx]
                 a = (a - a.mean()) / (a.std() + 1e-8)
                 pg_loss = torch.max(-a * ratio, -a * ratio.clamp(1 - cfg.clip, 1 + cfg.clip)).mean()
-                v_loss = 0.5 * ((agent.value(b_obs[idx]) - b_ret[idx]) ** 2).mean()
+                v_loss = 0.5 * ((agent.critic(s).squeeze(-1) - b_ret[idx]) ** 2).mean()
                 loss = pg_loss + cfg.vf_coef * v_loss - cfg.ent_coef * d.entropy().sum(-1).mean()
                 demo_loss = torch.zeros(())
                 if demo_obs is not None and lam > 0:

@@ -1,16 +1,27 @@
 """The `SceneEncoder` interface every RL algorithm sees: posed multi-view RGBD -> a latent z.
 
-`PretrainedSceneEncoder` is the encoder Omega of any `qsgf pretrain` run: QGFS or a baseline
-(the method is read from the checkpoint). `encode` takes `qsgf.model.Views` of the cameras the encoder was trained on, in
-that order (`input_views` of the pretraining ring). The encoders are frozen during RL here;
-the paper's fine-tuning at lr 1e-7 is not implemented yet.
+An encoder works in two stages, so that stored observations cost what they must:
+`prepare(views)` turns a batch of views into a vector per observation (no gradient; what the
+environments return and the datasets store), and `forward(inputs)` maps those vectors to z
+(differentiable where the encoder learns during RL, at `lr`).
+
+  * `PretrainedSceneEncoder`: Omega of a `qsgf pretrain` run (QGFS or a baseline; the method
+    is read from the checkpoint), frozen: `prepare` is Omega, `forward` the identity.
+  * `FineTunedSceneEncoder`: the same Omega fine-tuned by the RL loss at a small learning rate
+    (the paper: "we set the learning rate of the pretrained 3D-aware encoder to be a very small
+    value, i.e. 1e-7"): `prepare` packs the views, `forward` runs Omega on them.
+  * `GSRLSceneEncoder`: the GSRL baseline: `prepare` turns the views into Gaussians with the
+    pretrained (frozen) GSRL network, `forward` is a PointNet trained from scratch by RL.
+
+`input_views` are the ring positions the encoder was pretrained on, in order (`input_views` of
+the pretraining ring); environments render only those cameras.
 """
 
 from __future__ import annotations
 
 import os
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Protocol
 
 import torch
 from torch import nn
@@ -18,17 +29,27 @@ from torch import nn
 from qsgf.model.qgfs import Views
 
 
-class SceneEncoder(Protocol):
-    latent_dim: int
-    ring_views: int  # size of the camera ring the encoder was pretrained on
-    input_views: list[int]  # the ring positions encode() expects, in order
+@dataclass
+class GSRLSection:
+    points: int = 512  # Gaussians per observation seen by the PointNet
+    hidden: tuple[int, ...] = (64, 128, 256)
+    latent: int = 64
+    lr: float = 3e-4  # the PointNet learns from scratch with the RL loss
 
-    def encode(self, views: Views) -> torch.Tensor:
-        """(B, latent_dim)."""
+
+@dataclass
+class EncoderSection:
+    checkpoint: str = ""  # model.pt of a `qsgf pretrain` run
+    # Learning rate of a pretrained encoder during RL: 0 = frozen; the paper fine-tunes at 1e-7.
+    lr: float = 0.0
+    gsrl: GSRLSection = field(default_factory=GSRLSection)
 
 
 class PretrainedSceneEncoder(nn.Module):
-    """Omega of a `qsgf pretrain` run (its model.pt); decoders and heads are dropped."""
+    """Omega of a `qsgf pretrain` run (its model.pt), frozen; decoders and heads are dropped."""
+
+    lr = 0.0
+    standardise_latent = True  # a pretrained z is standardised by the agents (qsgf.rl.state)
 
     def __init__(self, checkpoint: str | os.PathLike):
         super().__init__()
@@ -38,20 +59,105 @@ class PretrainedSceneEncoder(nn.Module):
         model, cfg = load_model(checkpoint)
         self.method = cfg.method
         self.checkpoint = str(Path(checkpoint))
-        self.encoder = model.encoder.requires_grad_(False).eval()
+        if model.encoder is None:
+            raise ValueError(f"encoder.checkpoint: {checkpoint} ({cfg.method}) has no encoder Omega")
+        self.omega = model.encoder.requires_grad_(False).eval()
         self.latent_dim = cfg.model.encoder.latent
+        self.input_dim = self.latent_dim
         self.ring_views = int(cfg.data.ring_views)
         self.input_views = list(view_groups(self.ring_views, cfg.data.inputs, cfg.data.input_views)[0][:-1])
 
     @torch.no_grad()
-    def encode(self, views: Views) -> torch.Tensor:
-        return self.encoder(views.rgb, views.depth, views.K.float(), views.cam2world)
+    def prepare(self, views: Views) -> torch.Tensor:
+        return self.omega(views.rgb, views.depth, views.K.float(), views.cam2world)
+
+    def forward(self, inputs: torch.Tensor) -> torch.Tensor:
+        return inputs
 
 
-def load_scene_encoder(kind: str, checkpoint: str):
-    """The encoder named by an RL config: "pretrained" (a `qsgf pretrain` run's model.pt)."""
-    if kind != "pretrained":
-        raise ValueError(f"encoder.kind must be 'pretrained', got {kind!r}")
-    if not checkpoint:
+class FineTunedSceneEncoder(PretrainedSceneEncoder):
+    """Omega learning at `lr` during RL; an observation is its packed views (`pack_views`)."""
+
+    def __init__(self, checkpoint: str | os.PathLike, lr: float, width: int, height: int):
+        super().__init__(checkpoint)
+        self.lr = lr
+        self.omega.requires_grad_(True)
+        self.shape = (len(self.input_views), height, width)
+        V, H, W = self.shape
+        self.input_dim = V * H * W * 4 + V * 25
+
+    @torch.no_grad()
+    def prepare(self, views: Views) -> torch.Tensor:
+        if tuple(views.depth.shape[1:]) != self.shape:
+            raise ValueError(f"views: the encoder was set up for (views, height, width) = {self.shape}, got {tuple(views.depth.shape[1:])}")
+        return pack_views(views)
+
+    def forward(self, inputs: torch.Tensor) -> torch.Tensor:
+        v = unpack_views(inputs, *self.shape)
+        return self.omega(v.rgb, v.depth, v.K, v.cam2world)
+
+
+def pack_views(views: Views) -> torch.Tensor:
+    """(B, V*H*W*4 + V*25): RGB, depth, K and cam2world of each view, flattened."""
+    B = views.rgb.shape[0]
+    return torch.cat([views.rgb.reshape(B, -1), views.depth.reshape(B, -1), views.K.float().reshape(B, -1),
+                      views.cam2world.float().reshape(B, -1)], dim=1)
+
+
+def unpack_views(packed: torch.Tensor, V: int, H: int, W: int) -> Views:
+    B = packed.shape[0]
+    rgb, depth, K, pose = packed.split([V * H * W * 3, V * H * W, V * 9, V * 16], dim=1)
+    return Views(rgb.reshape(B, V, H, W, 3), depth.reshape(B, V, H, W), K.reshape(B, V, 3, 3), pose.reshape(B, V, 4, 4))
+
+
+class GSRLSceneEncoder(nn.Module):
+    """GSRL: Gaussians from the frozen pretrained network, a PointNet over them (qsgf.baselines.gsrl)."""
+
+    standardise_latent = False  # LayerNorm + tanh already fix the PointNet's scale
+
+    def __init__(self, checkpoint: str | os.PathLike, section: GSRLSection):
+        super().__init__()
+        from qsgf.baselines.gsrl import POINT_FEATURES, PointNetEncoder
+        from qsgf.data.views import view_groups
+        from qsgf.pretrain import load_model
+
+        model, cfg = load_model(checkpoint)
+        if cfg.method != "gsrl":
+            raise ValueError(f"encoder.checkpoint: {checkpoint} was pretrained with method {cfg.method!r}, not 'gsrl'")
+        self.method, self.checkpoint, self.lr = "gsrl", str(Path(checkpoint)), section.lr
+        self.gaussians = model.qgfs.requires_grad_(False).eval()
+        self.points = section.points
+        self.pointnet = PointNetEncoder(section.latent, tuple(section.hidden))
+        self.latent_dim = section.latent
+        self.input_dim = section.points * POINT_FEATURES
+        self.ring_views = int(cfg.data.ring_views)
+        self.input_views = list(view_groups(self.ring_views, cfg.data.inputs, cfg.data.input_views)[0][:-1])
+
+    @torch.no_grad()
+    def prepare(self, views: Views) -> torch.Tensor:
+        from qsgf.baselines.gsrl import gaussian_points
+
+        v = Views(views.rgb, views.depth, views.K.float(), views.cam2world)
+        return gaussian_points(self.gaussians, v, self.points).reshape(len(views.rgb), -1)
+
+    def forward(self, inputs: torch.Tensor) -> torch.Tensor:
+        return self.pointnet(inputs.reshape(len(inputs), self.points, -1))
+
+
+def load_scene_encoder(section: EncoderSection, width: int = 0, height: int = 0) -> nn.Module:
+    """The encoder of an RL config: GSRL if the checkpoint is a GSRL run, otherwise the
+    pretrained Omega, frozen (`lr` 0) or fine-tuned at `lr` on views of width x height."""
+    if not section.checkpoint:
         raise ValueError("encoder.checkpoint: give the model.pt of a `qsgf pretrain` run")
-    return PretrainedSceneEncoder(checkpoint)
+    if section.lr < 0:
+        raise ValueError(f"encoder.lr must be >= 0 (0 = frozen), got {section.lr}")
+    if not Path(section.checkpoint).exists():
+        raise FileNotFoundError(f"encoder.checkpoint: no file at {section.checkpoint} (give a `qsgf pretrain` run's model.pt)")
+    method = torch.load(section.checkpoint, map_location="cpu", weights_only=False)["config"]["method"]
+    if method == "gsrl":
+        return GSRLSceneEncoder(section.checkpoint, section.gsrl)
+    if section.lr > 0:
+        if width <= 0 or height <= 0:
+            raise ValueError("a fine-tuned encoder needs the image size (env.size)")
+        return FineTunedSceneEncoder(section.checkpoint, section.lr, width, height)
+    return PretrainedSceneEncoder(section.checkpoint)

@@ -1,6 +1,8 @@
-"""A simulator as a gymnasium env whose observation is [z, proprio] (the adapter renders the
-scene encoder's cameras, its ring positions only; the frozen encoder maps them to z), and the
-evaluation of a policy by its success rate in any gymnasium env."""
+"""A simulator as a gymnasium env whose observation is [encoder input, proprio]: the adapter
+renders the scene encoder's cameras (its ring positions only) and the encoder's `prepare` turns
+them into its input (z itself for a frozen encoder; see qsgf.rl.encoders). The agents map it to
+their state with `qsgf.rl.state.ObservationState`. Also: the evaluation of a policy by its
+success rate in any gymnasium env."""
 
 from __future__ import annotations
 
@@ -24,7 +26,7 @@ class LatentEnv(gym.Env):
         self.encoder = encoder
         self._seed = seed
         first = self.sim.reset(seed=seed)
-        dim = encoder.latent_dim + first.proprio.shape[0]
+        dim = encoder.input_dim + first.proprio.shape[0]
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (dim,), np.float32)
         low, high = self.sim.action_bounds
         self.action_space = gym.spaces.Box(np.asarray(low, np.float32), np.asarray(high, np.float32), dtype=np.float32)
@@ -32,8 +34,8 @@ class LatentEnv(gym.Env):
     def observe(self, obs) -> np.ndarray:
         views = Views(torch.from_numpy(obs.rgb.astype(np.float32) / 255.0)[None], torch.from_numpy(obs.depth)[None],
                       torch.from_numpy(obs.K).float()[None], torch.from_numpy(obs.cam2world)[None])
-        z = self.encoder.encode(views)[0].numpy()
-        return np.concatenate([z, obs.proprio]).astype(np.float32)
+        scene = self.encoder.prepare(views)[0].numpy()
+        return np.concatenate([scene, obs.proprio]).astype(np.float32)
 
     def reset(self, *, seed: int | None = None, options=None):
         super().reset(seed=seed)

@@ -6,7 +6,8 @@
 
 Q' = min of the two target Q networks, Polyak-averaged. Defaults from the paper's locomotion
 settings (tau 0.7, beta 3, lr 3e-4, batch 256, 256x256 MLPs). The policy is a Gaussian with a
-tanh-bounded mean; acting uses the mean. Observations are vectors ([z, proprio] for robosuite).
+tanh-bounded mean; acting uses the mean. Observations are vectors ([z, proprio] for robosuite);
+when their encoder learns (`b["obs"]` carries its gradient), only L_Q reaches it.
 """
 
 from __future__ import annotations
@@ -71,7 +72,8 @@ class IQL(nn.Module):
             return torch.tanh(self.policy(torch.as_tensor(obs, dtype=torch.float32))).numpy()
 
     def update(self, b: dict[str, torch.Tensor]) -> dict[str, float]:
-        obs, act, rew, nxt, done = b["obs"], b["actions"], b["rewards"], b["next_obs"], b["dones"]
+        obs_grad, act, rew, nxt, done = b["obs"], b["actions"], b["rewards"], b["next_obs"], b["dones"]
+        obs = obs_grad.detach()
         sa = torch.cat([obs, act], -1)
         with torch.no_grad():
             q_target = torch.min(self.q1_target(sa), self.q2_target(sa)).squeeze(-1)
@@ -84,7 +86,8 @@ class IQL(nn.Module):
         # Q: one-step backup through V(s'), no action maximisation.
         with torch.no_grad():
             backup = rew + self.cfg.gamma * (1 - done) * self.v(nxt).squeeze(-1)
-        q_loss = ((self.q1(sa).squeeze(-1) - backup) ** 2).mean() + ((self.q2(sa).squeeze(-1) - backup) ** 2).mean()
+        sa_grad = torch.cat([obs_grad, act], -1)
+        q_loss = ((self.q1(sa_grad).squeeze(-1) - backup) ** 2).mean() + ((self.q2(sa_grad).squeeze(-1) - backup) ** 2).mean()
         self.q_opt.zero_grad()
         q_loss.backward()
         self.q_opt.step()

@@ -14,6 +14,7 @@ the planner re-plans at every step (acting stays a function of the observation a
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 import torch
@@ -56,9 +57,10 @@ class IRIS(nn.Module):
     def unscale(self, g: torch.Tensor) -> torch.Tensor:
         return (g + 1) / 2 * (self.goal_high - self.goal_low) + self.goal_low
 
-    def prepare(self, data: Transitions) -> None:
-        """Goal range and the H-step index of every row (called before training)."""
-        allobs = np.concatenate([data.obs, data.next_obs])
+    def prepare(self, data: Transitions, states: Callable[[np.ndarray], np.ndarray]) -> None:
+        """Goal range (over `states` of the data's observations, i.e. what the networks see) and
+        the H-step index of every row (called before training)."""
+        allobs = np.concatenate([states(data.obs), states(data.next_obs)])
         lo, hi = allobs.min(0), allobs.max(0)
         pad = np.maximum(hi - lo, 1e-3) * 0.05
         self.goal_low.copy_(torch.from_numpy(lo - pad))
@@ -84,7 +86,7 @@ class IRIS(nn.Module):
     def update(self, b: dict[str, torch.Tensor]) -> dict[str, float]:
         goal = self.scale(b["goal"]).clamp(-1, 1)
         stats = self.planner.update({"obs": b["obs"], "actions": goal, "rewards": b["returns"], "next_obs": b["goal_next"], "dones": b["dones"]})
-        pred = torch.tanh(self.controller(torch.cat([b["obs"], b["goal"]], -1)))
+        pred = torch.tanh(self.controller(torch.cat([b["obs"].detach(), b["goal"]], -1)))
         bc_loss = ((pred - b["actions"]) ** 2).mean()
         self.optimizers["controller"].zero_grad()
         bc_loss.backward()

@@ -5,7 +5,6 @@ callback for learning curves (success vs gradient steps), CSV and TensorBoard.""
 from __future__ import annotations
 
 import csv
-import dataclasses
 import os
 import time
 from dataclasses import asdict
@@ -18,6 +17,7 @@ import torch
 from qsgf.atomic import atomic_save
 from qsgf.rl import bcq, iql, iris
 from qsgf.rl.offline_data import Transitions
+from qsgf.rl.state import ObservationState
 
 # name -> (config dataclass, agent class built as Agent(obs_dim, act_dim, config))
 ALGORITHMS = {
@@ -35,68 +35,90 @@ def config_for(name: str, values: dict | None = None):
     return config_io.from_dict(ALGORITHMS[name][0], values or {}, name)
 
 
-class Normalised:
-    """An agent trained on standardised observations, acting on raw ones. Observations are
-    standardised per dimension with the dataset's mean and std: a latent z can vary across
-    states far less than its offset (measured on the quickstart: std 0.02 around |z| ~ 5), and
-    unnormalised it is nearly invisible to the networks."""
+# Batch entries that are observations; "obs" carries the encoder's gradient, the rest do not.
+OBSERVATION_KEYS = ("obs", "next_obs", "goal", "goal_next")
 
-    def __init__(self, agent, mean: np.ndarray, std: np.ndarray):
-        self.agent, self.mean, self.std = agent, mean.astype(np.float32), std.astype(np.float32)
+
+class StatePolicy:
+    """An agent trained on states, acting on observations through its `ObservationState`."""
+
+    def __init__(self, agent, state: ObservationState):
+        self.agent, self.state = agent, state
 
     def act(self, obs: np.ndarray) -> np.ndarray:
-        return self.agent.act((np.asarray(obs, np.float32) - self.mean) / self.std)
+        with torch.no_grad():
+            return self.agent.act(self.state(torch.as_tensor(obs, dtype=torch.float32)).numpy())
 
 
-def standardise(data: Transitions) -> tuple[Transitions, np.ndarray, np.ndarray]:
-    mean = data.obs.mean(0)
-    std = np.maximum(data.obs.std(0), 1e-6)
-    scaled = dataclasses.replace(data, obs=((data.obs - mean) / std).astype(np.float32), next_obs=((data.next_obs - mean) / std).astype(np.float32))
-    return scaled, mean, std
+def encoder_identity(encoder) -> dict:
+    return {} if encoder is None else {"checkpoint": getattr(encoder, "checkpoint", ""), "lr": float(encoder.lr), "input_dim": encoder.input_dim}
 
 
-def train_offline(name: str, cfg, data: Transitions, out: str | os.PathLike, evaluate: Callable | None = None,
+def train_offline(name: str, cfg, data: Transitions, out: str | os.PathLike, encoder=None, evaluate: Callable | None = None,
                   eval_every: int = 1000, checkpoint_every: int = 1000, progress: bool = True) -> dict:
-    """`evaluate(agent) -> {"success_rate": ..., ...}` is called every `eval_every` steps and at
-    the end. The agent is trained on standardised observations (`Normalised`). Returns the
-    agent (acting on raw observations), the learning curve and the speed in gradient steps
-    per second."""
+    """Train (or resume) `name` on `data`, whose observations are [encoder input, proprio] for
+    `encoder` (a qsgf.rl.encoders scene encoder; None: they are the states already). The agent
+    learns on `ObservationState` states; an encoder with `lr` > 0 learns with it, through the
+    loss that receives `obs` with its gradient (the critic's). `evaluate(policy) ->
+    {"success_rate": ..., ...}` is called every `eval_every` steps and at the end. Returns the
+    policy (acting on observations), the learning curve and the speed in gradient steps per
+    second."""
     from torch.utils.tensorboard import SummaryWriter
     from tqdm import tqdm
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
-    data, obs_mean, obs_std = standardise(data)
-    agent = ALGORITHMS[name][1](data.obs.shape[1], data.actions.shape[1], cfg)
-    policy = Normalised(agent, obs_mean, obs_std)
+    state = ObservationState(data.obs.shape[1], encoder)
+    agent = ALGORITHMS[name][1](state.dim, data.actions.shape[1], cfg)
+    policy = StatePolicy(agent, state)
+    optimizers = dict(agent.optimizers)
+    if state.trainable_parameters():
+        optimizers["encoder"] = torch.optim.Adam(state.trainable_parameters(), lr=state.lr)
     rng = np.random.default_rng(cfg.seed)
     step, curve = 0, []
     ckpt = out / "checkpoint.pt"
     if ckpt.exists():
-        state = torch.load(ckpt, map_location="cpu", weights_only=False)
-        if state["algorithm"] != name or {**state["config"], "steps": 0} != {**asdict(cfg), "steps": 0}:
-            raise ValueError(f"{ckpt} was written by another algorithm or config; use another output folder")
-        agent.load_state_dict(state["agent"])
-        for k, o in agent.optimizers.items():
-            o.load_state_dict(state["optimizers"][k])
-        step, curve = state["step"], state["curve"]
-        rng.bit_generator.state = state["rng"]
-        torch.set_rng_state(state["torch_rng"])
+        stored = torch.load(ckpt, map_location="cpu", weights_only=False)
+        if stored["algorithm"] != name or {**stored["config"], "steps": 0} != {**asdict(cfg), "steps": 0} \
+                or stored["encoder"] != encoder_identity(encoder):
+            raise ValueError(f"{ckpt} was written by another algorithm, config or encoder; use another output folder")
+        agent.load_state_dict(stored["agent"])
+        state.load_state_dict(stored["state"])
+        for k, o in optimizers.items():
+            o.load_state_dict(stored["optimizers"][k])
+        step, curve = stored["step"], stored["curve"]
+        rng.bit_generator.state = stored["rng"]
+        torch.set_rng_state(stored["torch_rng"])
+    else:
+        state.fit(data.obs)
 
     def checkpoint() -> None:
-        atomic_save({"algorithm": name, "config": asdict(cfg), "agent": agent.state_dict(), "step": step, "curve": curve,
-                      "optimizers": {k: o.state_dict() for k, o in agent.optimizers.items()}, "rng": rng.bit_generator.state,
-                      "torch_rng": torch.get_rng_state(), "obs_dim": data.obs.shape[1], "act_dim": data.actions.shape[1],
-                     "obs_mean": obs_mean, "obs_std": obs_std}, ckpt)
+        atomic_save({"algorithm": name, "config": asdict(cfg), "encoder": encoder_identity(encoder), "agent": agent.state_dict(),
+                     "state": state.state_dict(), "step": step, "curve": curve, "optimizers": {k: o.state_dict() for k, o in optimizers.items()},
+                     "rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(), "obs_dim": data.obs.shape[1],
+                     "act_dim": data.actions.shape[1]}, ckpt)
+
+    def states(batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        mapped = dict(batch)
+        for k in OBSERVATION_KEYS:
+            if k in batch:
+                with torch.set_grad_enabled(k == "obs" and "encoder" in optimizers):
+                    mapped[k] = state(batch[k])
+        return mapped
 
     tb = SummaryWriter(str(out / "tb"))
     bar = tqdm(total=cfg.steps, initial=step, desc=name, disable=not progress, dynamic_ncols=True)
     t0, start = time.perf_counter(), step
     if hasattr(agent, "prepare"):
-        agent.prepare(data)
+        agent.prepare(data, state.states)
     while step < cfg.steps:
-        stats = agent.update(agent.sample(data, cfg.batch_size, rng) if hasattr(agent, "sample") else data.sample(cfg.batch_size, rng))
+        batch = states(agent.sample(data, cfg.batch_size, rng) if hasattr(agent, "sample") else data.sample(cfg.batch_size, rng))
+        if "encoder" in optimizers:
+            optimizers["encoder"].zero_grad()
+        stats = agent.update(batch)
+        if "encoder" in optimizers:
+            optimizers["encoder"].step()
         step += 1
         bar.update(1)
         if step % 100 == 0:

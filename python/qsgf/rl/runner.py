@@ -2,9 +2,12 @@
 pretrained scene encoder, over several seeds, with success rates as mean +- std (the paper's
 tables) and learning curves (CSV per seed, one PNG with the mean and spread).
 
-Offline algorithms (bcq, iql, iris) train on `dataset`, encoded once to [z, proprio] and
-cached in `out`; DAPG behaviour-clones `dataset`'s episodes and then interacts with the
-simulator through `qsgf.rl.envs.LatentEnv`. Evaluation always rolls the policy out in the
+Offline algorithms (bcq, iql, iris) train on `dataset`, whose views are turned once into the
+encoder's input (`prepare`: z for a frozen encoder, the views for a fine-tuned one, Gaussians
+for GSRL) and cached in `out`; DAPG behaviour-clones `dataset`'s episodes and then interacts
+with the simulator through `qsgf.rl.envs.LatentEnv`. `encoder.lr` > 0 fine-tunes the
+pretrained encoder with the RL loss (the paper: 1e-7); GSRL's PointNet always learns. Every
+seed starts from the pretrained encoder. Evaluation always rolls the policy out in the
 simulator. Every seed's run resumes from its checkpoint; a finished seed is skipped.
 """
 
@@ -20,18 +23,13 @@ import torch
 
 from qsgf.atomic import atomic_path
 from qsgf.rl import dapg
+from qsgf.rl.encoders import EncoderSection, load_scene_encoder
 from qsgf.rl.envs import rollout_success
 from qsgf.rl.bcq import BCQConfig
 from qsgf.rl.iql import IQLConfig
 from qsgf.rl.iris import IRISConfig
 
 OFFLINE = ("bcq", "iql", "iris")
-
-
-@dataclass
-class EncoderSection:
-    kind: str = "pretrained"
-    checkpoint: str = ""
 
 
 @dataclass
@@ -72,13 +70,13 @@ def camera_names(env_id: str, positions: list[int]) -> list[str]:
 
 
 def encode_dataset(dataset: str | os.PathLike, encoder, env_id: str, cache: Path | None = None) -> list[dict[str, np.ndarray]]:
-    """Episodes of [z, proprio] observations, actions, rewards and dones (success or
-    termination) of a qsgf dataset, through the encoder's input cameras."""
+    """Episodes of [encoder input, proprio] observations (`encoder.prepare` of the encoder's
+    input cameras), actions, rewards and dones (success or termination) of a qsgf dataset."""
     from qsgf.data.dataset import MultiViewDataset
     from qsgf.model.qgfs import Views
 
-    key = {"dataset": str(Path(dataset).resolve()), "mtime": os.path.getmtime(dataset), "encoder": getattr(encoder, "checkpoint", ""),
-           "encoder_mtime": os.path.getmtime(encoder.checkpoint) if getattr(encoder, "checkpoint", "") else 0}
+    key = {"dataset": str(Path(dataset).resolve()), "mtime": os.path.getmtime(dataset), "encoder": encoder.checkpoint,
+           "encoder_mtime": os.path.getmtime(encoder.checkpoint), "kind": type(encoder).__name__, "input_dim": encoder.input_dim}
     if cache is not None and cache.exists():
         stored = torch.load(cache, weights_only=False)
         if stored["key"] == key:
@@ -96,8 +94,8 @@ def encode_dataset(dataset: str | os.PathLike, encoder, env_id: str, cache: Path
             ep = ds.episode(i)
             views = Views(torch.from_numpy(ep["rgb"][:, cols].astype(np.float32) / 255.0), torch.from_numpy(ep["depth"][:, cols]),
                           torch.from_numpy(ep["K"][:, cols]).float(), torch.from_numpy(ep["cam2world"][:, cols]))
-            z = torch.cat([encoder.encode(Views(*(t[j : j + 64] for t in views))) for j in range(0, len(views.rgb), 64)]).numpy()
-            episodes.append({"obs": np.concatenate([z, ep["proprio"]], 1).astype(np.float32), "actions": ep["actions"].astype(np.float32),
+            scene = torch.cat([encoder.prepare(Views(*(t[j : j + 64] for t in views))) for j in range(0, len(views.rgb), 64)]).numpy()
+            episodes.append({"obs": np.concatenate([scene, ep["proprio"]], 1).astype(np.float32), "actions": ep["actions"].astype(np.float32),
                              "rewards": ep["rewards"].astype(np.float32), "dones": ep["terminated"] | ep["success"],
                              "success": bool(ep["success"].any())})
     if cache is not None:
@@ -115,7 +113,6 @@ def _make_env(cfg: RLConfig, encoder, seed: int):
 
 def train_rl(cfg: RLConfig, progress: bool = True) -> dict:
     """Every seed of `cfg`; returns the summary also written to out/results.json."""
-    from qsgf.rl.encoders import load_scene_encoder
     from qsgf.rl.offline import train_offline
     from qsgf.rl.offline_data import Transitions
 
@@ -126,8 +123,8 @@ def train_rl(cfg: RLConfig, progress: bool = True) -> dict:
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(json.dumps(asdict(cfg), indent=2))
-    encoder = load_scene_encoder(cfg.encoder.kind, cfg.encoder.checkpoint)
-    episodes = encode_dataset(cfg.dataset, encoder, cfg.env.id, out / "latents.pt")
+    encoder = load_scene_encoder(cfg.encoder, cfg.env.size, cfg.env.size)
+    episodes = encode_dataset(cfg.dataset, encoder, cfg.env.id, out / "encoder-inputs.pt")
     finals, curves = {}, {}
     for seed in cfg.seeds:
         run = out / f"seed_{seed}"
@@ -137,11 +134,12 @@ def train_rl(cfg: RLConfig, progress: bool = True) -> dict:
             finals[seed], curves[seed] = stored["final"], stored["curve"]
             continue
         torch.manual_seed(seed)
+        encoder = load_scene_encoder(cfg.encoder, cfg.env.size, cfg.env.size)  # every seed from the pretrained weights
         if cfg.algorithm == "dapg":
             demo_obs = np.concatenate([e["obs"][:-1] for e in episodes])
             demo_act = np.concatenate([e["actions"] for e in episodes])
             algo_cfg = dapg.DAPGConfig(**{**asdict(cfg.dapg), "seed": seed})
-            r = dapg.train(algo_cfg, lambda s: _make_env(cfg, encoder, s), run, (demo_obs, demo_act), progress=progress)
+            r = dapg.train(algo_cfg, lambda s: _make_env(cfg, encoder, s), run, (demo_obs, demo_act), progress=progress, encoder=encoder)
             curve = [{"steps": c["env_steps"], "success_rate": c["success_rate"]} for c in r["curve"]]
             env = _make_env(cfg, encoder, 50_000 + seed)
             final = rollout_success(r["agent"], env, cfg.eval.episodes, seed)
@@ -149,7 +147,7 @@ def train_rl(cfg: RLConfig, progress: bool = True) -> dict:
         else:
             algo_cfg = type(getattr(cfg, cfg.algorithm))(**{**asdict(getattr(cfg, cfg.algorithm)), "seed": seed})
             env = _make_env(cfg, encoder, 50_000 + seed)
-            r = train_offline(cfg.algorithm, algo_cfg, Transitions.from_episodes(episodes), run,
+            r = train_offline(cfg.algorithm, algo_cfg, Transitions.from_episodes(episodes), run, encoder=encoder,
                               evaluate=lambda agent: rollout_success(agent, env, cfg.eval.episodes, seed), eval_every=cfg.eval.every,
                               checkpoint_every=cfg.eval.every, progress=progress)
             curve = [{"steps": c["gradient_steps"], "success_rate": c["success_rate"]} for c in r["curve"]]
@@ -194,8 +192,8 @@ def plot_curves(curves: dict[int, list[dict]], path: Path, title: str, xlabel: s
 def evaluate_checkpoint(run_dir: str | os.PathLike, episodes: int = 10, seed: int = 0) -> dict[str, float]:
     """`qsgf eval RUN/seed_S`: load the agent of one seed's run and roll it out."""
     from qsgf import config as config_io
-    from qsgf.rl.encoders import load_scene_encoder
-    from qsgf.rl.offline import ALGORITHMS
+    from qsgf.rl.offline import ALGORITHMS, StatePolicy
+    from qsgf.rl.state import ObservationState
 
     run = Path(run_dir)
     cfg_file = run.parent / "config.json"
@@ -203,19 +201,19 @@ def evaluate_checkpoint(run_dir: str | os.PathLike, episodes: int = 10, seed: in
     if not ckpt.exists() or not cfg_file.exists():
         raise FileNotFoundError(f"{run} is not a seed folder of a `qsgf train-rl` run (needs checkpoint.pt and ../config.json)")
     cfg = config_io.from_dict(RLConfig, json.loads(cfg_file.read_text()))
-    state = torch.load(ckpt, map_location="cpu", weights_only=False)
-    encoder = load_scene_encoder(cfg.encoder.kind, cfg.encoder.checkpoint)
+    stored = torch.load(ckpt, map_location="cpu", weights_only=False)
+    encoder = load_scene_encoder(cfg.encoder, cfg.env.size, cfg.env.size)
+    state = ObservationState(stored["obs_dim"], encoder)
     if cfg.algorithm == "dapg":
-        c = dapg.DAPGConfig(**state["config"])
-        agent = dapg.Agent(state["obs_dim"], state["act_dim"], c.hidden, c.init_log_std)
-        agent.load_state_dict(state["agent"])
+        c = dapg.DAPGConfig(**stored["config"])
+        agent = dapg.Agent(state, stored["act_dim"], c.hidden, c.init_log_std)
+        agent.load_state_dict(stored["agent"])
     else:
-        from qsgf.rl.offline import Normalised
-
         config_cls, agent_cls = ALGORITHMS[cfg.algorithm]
-        trained = agent_cls(state["obs_dim"], state["act_dim"], config_io.from_dict(config_cls, state["config"]))
-        trained.load_state_dict(state["agent"])
-        agent = Normalised(trained, state["obs_mean"], state["obs_std"])
+        trained = agent_cls(state.dim, stored["act_dim"], config_io.from_dict(config_cls, stored["config"]))
+        trained.load_state_dict(stored["agent"])
+        state.load_state_dict(stored["state"])  # the encoder as trained, if it learnt
+        agent = StatePolicy(trained, state)
     env = _make_env(cfg, encoder, 90_000 + seed)
     try:
         return rollout_success(agent, env, episodes, seed)
