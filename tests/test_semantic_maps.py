@@ -56,6 +56,14 @@ def test_text_embedder_runs_offline_and_separates_names():
     assert v.shape == (3, 384)
     np.testing.assert_allclose(np.linalg.norm(v, axis=1), 1.0, atol=1e-5)
     assert v[0] @ v[1] > v[0] @ v[2]
+    # Through the embedder interface: one vector per named mask; unnamed (SAM) masks are refused.
+    from qsgf.semantics.masks import SimulatorMasks
+
+    h = SimulatorMasks(TABLE).hierarchy(None, np.array([[0, 1, 2, 3]]))
+    np.testing.assert_allclose(emb.embed(None, h), emb.embed_names(h.names), atol=1e-6)
+    h.names = None
+    with pytest.raises(ValueError, match="mask names"):
+        emb.embed(None, h)
 
 
 def _dataset(path, table=TABLE):

@@ -97,11 +97,14 @@ def _semantics(args: argparse.Namespace) -> int:
 
     from qsgf.data.dataset import DatasetError, MultiViewDataset
     from qsgf.semantics.autoencoder import TrainConfig
+    from qsgf.semantics.checkpoints import ModelOptions
     from qsgf.semantics.maps import compute_maps
     from qsgf.viz import codes_to_rgb, save_grid
 
+    models = ModelOptions(clip_checkpoint=args.clip_checkpoint, clip_model=args.clip_model, sam_checkpoint=args.sam_checkpoint,
+                          sam_model=args.sam_model, sam_points_per_side=args.sam_points_per_side)
     try:
-        r = compute_maps(args.dataset, embedder=args.embedder, mode=args.mode, out=args.out,
+        r = compute_maps(args.dataset, embedder=args.embedder, mode=args.mode, out=args.out, masks=args.masks, models=models,
                          train=TrainConfig(epochs=args.epochs, lr=args.lr), overwrite=args.overwrite, progress=not args.quiet)
     except (DatasetError, ValueError, FileExistsError, RuntimeError) as err:
         print(f"qsgf semantics: {err}", file=sys.stderr)
@@ -114,7 +117,7 @@ def _semantics(args: argparse.Namespace) -> int:
         maps = f["episodes"][ds.episode_names[0]][0].astype(np.float32)
     rows = [[rgb[v] / 255.0, codes_to_rgb(torch.from_numpy(maps[v]).float())] for v in range(len(rgb))]
     png = save_grid(rows, Path(r["path"]).with_suffix(".png"))
-    print(f"qsgf semantics: {r['ids']} segment ids -> 3-d codes (autoencoder L_ae {r['loss_first']:.4f} -> {r['loss_last']:.4f}) "
+    print(f"qsgf semantics: {r['regions']} regions, {r['dim']}-d features -> 3-d codes (autoencoder L_ae {r['loss_first']:.4f} -> {r['loss_last']:.4f}) "
           f"in {r['seconds']:.0f} s\n  maps: {r['path']}\n  autoencoder: {r['autoencoder']}\n  preview (RGB | map): {png}")
     return 0
 
@@ -272,11 +275,22 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--quiet", action="store_true")
     q.set_defaults(run=_dataset_import)
 
+    from qsgf.semantics.checkpoints import CLIP_MODELS, SAM_MODELS
+
     p = sub.add_parser("semantics", help="HSE: per-pixel semantic maps of a dataset, compressed to 3-d by the autoencoder")
     p.add_argument("dataset")
-    p.add_argument("--masks", default="sim", choices=["sim"], help="mask source: the simulator's segmentation (SAM: not yet)")
-    p.add_argument("--embedder", default="text", choices=["text"], help="text: all-MiniLM-L6-v2 on object/part names (CLIP: not yet)")
+    p.add_argument("--masks", default="sim", choices=["sim", "sam"],
+                   help="mask source: sim = the simulator's segmentation (default); sam = Segment Anything's automatic masks (needs --sam-checkpoint)")
+    p.add_argument("--embedder", default="text", choices=["clip", "text", "image"],
+                   help="clip = CLIP ViT on masked crops, the paper's (needs --clip-checkpoint); text = all-MiniLM-L6-v2 on "
+                        "object/part names (default, sim masks only); image = EfficientNet-Lite0 on masked crops")
     p.add_argument("--mode", default="clip+mask+part", choices=["clip", "clip+mask", "clip+mask+part"], help="hierarchy levels (the paper's ablation)")
+    p.add_argument("--clip-checkpoint", metavar="PATH", help="open_clip state dict of --clip-model (e.g. open_clip_pytorch_model.bin)")
+    p.add_argument("--clip-model", default="ViT-B-32", choices=CLIP_MODELS,
+                   help="architecture of --clip-checkpoint; -quickgelu for OpenAI's weights (default: ViT-B-32)")
+    p.add_argument("--sam-checkpoint", metavar="PATH", help="SAM checkpoint of --sam-model (e.g. sam_vit_b_01ec64.pth)")
+    p.add_argument("--sam-model", default="vit_b", choices=list(SAM_MODELS), help="architecture of --sam-checkpoint (default: vit_b)")
+    p.add_argument("--sam-points-per-side", type=int, default=32, help="SAM's automatic point grid, N x N prompts per view (default: 32)")
     p.add_argument("--epochs", type=int, default=200, help="autoencoder epochs (default: 200, the paper's)")
     p.add_argument("--lr", type=float, default=5e-4, help="autoencoder learning rate (default: 5e-4, the paper's)")
     p.add_argument("--out", default=None, help="output HDF5 (default: beside the dataset)")

@@ -1,11 +1,19 @@
-"""HSE maps for a dataset with simulator masks (`qsgf semantics`): the paper's MAP over the
-scene / object / part hierarchy, compressed to 3 dimensions by the autoencoder.
+"""HSE maps of a dataset (`qsgf semantics`): the paper's MAP over the scene / object / part
+hierarchy of every view, compressed to 3 dimensions by the autoencoder (L_ae).
 
-With simulator masks every pixel's masks follow from its segmentation id (its object and its
-part), so the pooled feature of each id is computed once - by `hierarchical_feature_map` on
-an image with one pixel per id - and every view's map is a lookup. The autoencoder is trained
-on the features of the dataset's pixels (ids drawn with their pixel frequencies), and the
-3-d code of each id is written per pixel.
+A map is stored compactly as regions: pixels covered by the same set of masks share one pooled
+feature (`pooled_regions`). Two ways to find them:
+
+  per id    simulator masks with an embedder that reads names only (text): every pixel's
+            masks follow from its segmentation id (its object and its part), so the pooled
+            feature of each id is computed once - by `id_features`, on an image with one
+            pixel per id - and the segmentation is the region index of every view;
+  per view  any embedder that reads pixels (clip, image), and SAM masks, which carry no ids:
+            each view's hierarchy is embedded and pooled on its own, and its regions are
+            appended to one table for the dataset (memory: regions x D floats).
+
+The autoencoder is trained on region features drawn with their pixel frequencies; the 3-d code
+of every pixel is written per episode, as (T, V, H, W, 3) float16 under episodes/NAME.
 """
 
 from __future__ import annotations
@@ -21,80 +29,137 @@ import torch
 from qsgf.atomic import atomic_path
 from qsgf.data.dataset import MultiViewDataset
 from qsgf.semantics.autoencoder import AutoencoderConfig, TrainConfig, save_autoencoder, train_autoencoder
-from qsgf.semantics.pooling import MODES, Level, hierarchical_feature_map
+from qsgf.semantics.checkpoints import ModelOptions
+from qsgf.semantics.masks import SimulatorMasks, make_mask_source
+from qsgf.semantics.pooling import MODES, pooled_regions
 
 
 def id_features(table: dict[int, tuple[str, str]], embed_names, mode: str) -> np.ndarray:
-    """(max id + 1, D) pooled, unit-norm feature per segmentation id; zeros for background and
-    for ids no selected mask covers."""
+    """(max id + 1, D) pooled, unit-norm feature per segmentation id from the embeddings of the
+    simulator's names; zeros for background and for ids no selected mask covers."""
     ids = sorted(i for i in table if i != 0)
-    objects = sorted({table[i][0] for i in ids})
-    parts = sorted({table[i][1] for i in ids})
-    scene = "a scene with " + ", ".join(objects)
-    names = [scene, *objects, *parts]
-    emb = torch.from_numpy(embed_names(names))
-    n = len(ids)
-    masks, levels, rows = [torch.ones(1, n, dtype=torch.bool)], [Level.SCENE], [0]
-    for j, obj in enumerate(objects):
-        masks.append(torch.tensor([[table[i][0] == obj for i in ids]]))
-        levels.append(Level.OBJECT)
-        rows.append(1 + j)
-    for j, part in enumerate(parts):
-        masks.append(torch.tensor([[table[i][1] == part for i in ids]]))
-        levels.append(Level.PART)
-        rows.append(1 + len(objects) + j)
-    feats, _ = hierarchical_feature_map(torch.stack(masks), emb[rows], torch.tensor(levels), mode)
-    out = np.zeros((max(table) + 1, emb.shape[1]), dtype=np.float32)
-    out[ids] = feats[0].numpy()
+    one_pixel_each = np.array([ids], dtype=np.int64)
+    hierarchy = SimulatorMasks(table).hierarchy(None, one_pixel_each).select(MODES[mode])
+    index, pooled = pooled_regions(torch.from_numpy(hierarchy.masks), torch.from_numpy(embed_names(hierarchy.names)),
+                                   torch.from_numpy(hierarchy.levels), mode)
+    out = np.zeros((max(table) + 1, pooled.shape[1]), dtype=np.float32)
+    out[ids] = pooled[index[0]].numpy()
     return out
 
 
+def default_output(dataset: Path, masks: str, embedder: str, mode: str) -> Path:
+    """Beside the dataset; simulator masks keep the name `qsgf pretrain` looks for."""
+    source = "" if masks == "sim" else f"{masks}-"
+    return dataset.with_name(f"{dataset.stem}.semantics-{source}{embedder}-{mode.replace('+', '_')}.h5")
+
+
+def _settings(dataset: Path, masks: str, embedder: str, mode: str, options: ModelOptions) -> dict:
+    settings = {"dataset": dataset.name, "masks": masks, "embedder": embedder, "mode": mode}
+    if embedder == "clip":
+        settings.update(clip_model=options.clip_model, clip_checkpoint=str(options.clip_checkpoint))
+    if masks == "sam":
+        settings.update(sam_model=options.sam_model, sam_checkpoint=str(options.sam_checkpoint),
+                        sam_points_per_side=options.sam_points_per_side)
+    return settings
+
+
+def _regions_per_view(ds: MultiViewDataset, source, embedder, mode: str, progress: bool):
+    """Pools every view on its own: (R, D) features (row 0 zeros) and per episode its (T, V, H, W)
+    region index."""
+    tables = [np.zeros((1, embedder.dim), dtype=np.float32)]
+    offset = 1
+    indices = []
+    views = sum(ds.observations(i) for i in range(len(ds))) * len(ds.attrs["cameras"])
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=views, desc=f"{source.name} masks + {embedder.name}", unit="view")
+    for i in range(len(ds)):
+        episode = ds.episode(i)
+        rgb, seg = episode["rgb"], episode["segmentation"]
+        index = np.zeros(seg.shape, dtype=np.int32)
+        for t in range(rgb.shape[0]):
+            for v in range(rgb.shape[1]):
+                hierarchy = source.hierarchy(rgb[t, v], seg[t, v]).select(MODES[mode])
+                emb = embedder.embed(rgb[t, v], hierarchy)
+                view_index, pooled = pooled_regions(torch.from_numpy(hierarchy.masks), torch.from_numpy(emb),
+                                                    torch.from_numpy(hierarchy.levels), mode)
+                view_index = view_index.numpy()
+                index[t, v] = np.where(view_index > 0, view_index + offset - 1, 0)
+                tables.append(pooled[1:].numpy())
+                offset += len(pooled) - 1
+                if bar is not None:
+                    bar.update()
+        indices.append(index)
+    if bar is not None:
+        bar.close()
+    return np.concatenate(tables), indices
+
+
 def compute_maps(dataset: str | os.PathLike, embedder: str = "text", mode: str = "clip+mask+part", out: str | os.PathLike | None = None,
-                 train: TrainConfig | None = None, samples: int = 20_000, overwrite: bool = False, progress: bool = True) -> dict:
+                 train: TrainConfig | None = None, samples: int = 20_000, overwrite: bool = False, progress: bool = True,
+                 masks: str = "sim", models: ModelOptions | None = None) -> dict:
+    """Writes the HSE maps of `dataset` (and the autoencoder beside them); returns what was done.
+
+    masks: "sim" or "sam" (`qsgf.semantics.masks`); embedder: "text", "clip" or "image"
+    (`qsgf.semantics.embedders`); models: the checkpoint files CLIP and SAM need.
+    """
     from qsgf.semantics.embedders import make_embedder
 
     if mode not in MODES:
         raise ValueError(f"mode must be one of {sorted(MODES)}, got {mode!r}")
+    if masks == "sam" and embedder == "text":
+        raise ValueError("the text embedder embeds mask names, and SAM masks have none: use --embedder clip or image")
+    models = models or ModelOptions()
     dataset = Path(dataset)
-    out = Path(out) if out else dataset.with_name(f"{dataset.stem}.semantics-{embedder}-{mode.replace('+', '_')}.h5")
-    settings = {"dataset": dataset.name, "embedder": embedder, "mode": mode}
+    out = Path(out) if out else default_output(dataset, masks, embedder, mode)
+    settings = _settings(dataset, masks, embedder, mode, models)
     if out.exists() and not overwrite:
         import h5py
 
         with h5py.File(out, "r") as f:
-            if json.loads(f.attrs.get("settings", "{}")) == settings:
-                return {"path": str(out), "cached": True}
+            written = json.loads(f.attrs.get("settings", "{}"))
+        written.setdefault("masks", "sim")  # files written before mask sources were selectable
+        if written == settings:
+            return {"path": str(out), "cached": True}
         raise FileExistsError(f"{out} exists with other settings; pass --overwrite")
     t0 = time.perf_counter()
     with MultiViewDataset(dataset) as ds:
         table = ds.segmentation_table
-        if len(table) <= 1:
+        if masks == "sim" and len(table) <= 1:
             raise ValueError(f"{dataset} has no segmentation ids: simulator masks need a segmented dataset")
-        features = id_features(table, make_embedder(embedder).embed_names, mode)
+        source = make_mask_source(masks, table, models)
+        model = make_embedder(embedder, models)
+        per_id = masks == "sim" and not model.reads_pixels
+        if per_id:
+            features = id_features(table, model.embed_names, mode)
+            indices = [ds.episode(i)["segmentation"] for i in range(len(ds))]
+        else:
+            features, indices = _regions_per_view(ds, source, model, mode, progress)
         counts = np.zeros(len(features), dtype=np.int64)
-        for i in range(len(ds)):
-            counts += np.bincount(ds.episode(i)["segmentation"].ravel(), minlength=len(features))[: len(features)]
+        for index in indices:
+            counts += np.bincount(index.ravel(), minlength=len(features))[: len(features)]
         covered = counts * (np.linalg.norm(features, axis=1) > 0)
         if covered.sum() == 0:
             raise ValueError(f"no pixel of {dataset} lies in a mask selected by mode {mode!r}")
-        rng = np.random.default_rng(0)
-        draws = rng.choice(len(features), size=samples, p=covered / covered.sum())
-        model, history = train_autoencoder(
+        draws = np.random.default_rng(0).choice(len(features), size=samples, p=covered / covered.sum())
+        autoencoder, history = train_autoencoder(
             torch.from_numpy(features[draws]), AutoencoderConfig(dim=features.shape[1]), train or TrainConfig(), progress=progress
         )
         with torch.no_grad():
-            codes = model.encode(torch.from_numpy(features)).numpy()
+            codes = autoencoder.encode(torch.from_numpy(features)).numpy()
         codes[np.linalg.norm(features, axis=1) == 0] = 0.0
         import h5py
 
         with atomic_path(out) as tmp, h5py.File(tmp, "w") as f:
             f.attrs["settings"] = json.dumps(settings)
             f.attrs["latent"] = codes.shape[1]
-            f.create_dataset("id_codes", data=codes)
-            f.create_dataset("id_features", data=features)
-            for i, name in enumerate(ds.episode_names):
-                seg = ds.episode(i)["segmentation"]
-                f.create_dataset(f"episodes/{name}", data=codes[seg].astype(np.float16), compression="lzf", chunks=True)
-    ae_path = save_autoencoder(model, out.with_suffix(".autoencoder.pt"))
+            if per_id:
+                f.create_dataset("id_codes", data=codes)
+                f.create_dataset("id_features", data=features)
+            for name, index in zip(ds.episode_names, indices):
+                f.create_dataset(f"episodes/{name}", data=codes[index].astype(np.float16), compression="lzf", chunks=True)
+    ae_path = save_autoencoder(autoencoder, out.with_suffix(".autoencoder.pt"))
     return {"path": str(out), "cached": False, "autoencoder": str(ae_path), "loss_first": history[0], "loss_last": history[-1],
-            "ids": int((counts > 0).sum()), "seconds": time.perf_counter() - t0}
+            "regions": int((covered > 0).sum()), "dim": int(features.shape[1]), "seconds": time.perf_counter() - t0}
