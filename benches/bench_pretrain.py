@@ -135,13 +135,15 @@ def main() -> None:
     # surface queries is cheaper than NeRF's ray sampling).
     lines += ["", "## One optimiser step of each method on the same batch", "",
               f"Batch as above; NeRF-RL / SNeRL sample {cfg.nerf.rays} rays per sample with {cfg.nerf.coarse} + {cfg.nerf.fine} "
-              "points (coarse + fine); CNN-AE reconstructs the input views; CURL encodes two crops.", "",
+              "points (coarse + fine); CNN-AE reconstructs the input views; CURL encodes two crops; GSRL renders the target "
+              "from QGFS's per-pixel Gaussians without z or semantics (its PointNet trains in RL: benches/RESULTS-rl.md).", "",
               "| method | ms per step (median) | vs QGFS | supervised pixels per step | ms per 1000 supervised pixels |",
               "|---|---:|---:|---:|---:|"]
     B = cfg.train.batch_size
-    pixels = {"qgfs": B * H * W, "cnn-ae": B * cfg.data.inputs * H * W, "curl": 0, "nerf-rl": B * cfg.nerf.rays, "snerl": B * cfg.snerl.rays}
+    pixels = {"qgfs": B * H * W, "cnn-ae": B * cfg.data.inputs * H * W, "curl": 0, "nerf-rl": B * cfg.nerf.rays, "snerl": B * cfg.snerl.rays,
+              "gsrl": B * H * W}
     method_ms = {}
-    for method in ("qgfs", "cnn-ae", "curl", "nerf-rl", "snerl"):
+    for method in ("qgfs", "cnn-ae", "curl", "nerf-rl", "snerl", "gsrl"):
         mcfg = config_io.load(PretrainConfig, ROOT / "configs" / "pretrain-quickstart.toml")
         mcfg.method = method
         mcfg.model.workspace, mcfg.model.scene_center, mcfg.model.scene_scale = cfg.model.workspace, cfg.model.scene_center, cfg.model.scene_scale

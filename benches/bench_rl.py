@@ -16,6 +16,7 @@ import os
 import platform
 import sys
 import tempfile
+import time
 from dataclasses import asdict
 from pathlib import Path
 
@@ -73,7 +74,9 @@ def encoder_in_the_loop(tmp: Path, steps: int = 30) -> list[tuple[str, float, st
     rows, reference = [], None
     for what, section in settings:
         encoder = load_scene_encoder(section, H, H)
+        t0 = time.perf_counter()
         scene = torch.cat([encoder.prepare(Views(*(t[i : i + 50] for t in views))) for i in range(0, n, 50)]).numpy()
+        rows.append((f"`prepare` of one observation (what every env step costs), {what}", 1000 * (time.perf_counter() - t0) / n, "ms"))
         obs = np.concatenate([scene, np.zeros((n, 50), np.float32)], 1)
         episodes = [{"obs": obs[i : i + 50], "actions": np.zeros((49, 7), np.float32), "rewards": np.zeros(49, np.float32),
                      "dones": np.zeros(49, bool)} for i in range(0, n, 50)]
