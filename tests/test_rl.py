@@ -54,7 +54,7 @@ class ZeroRewardReach(PointMassReach):
 def test_demonstration_term_teaches_the_demonstrated_actions(tmp_path):
     obs, act = demo_arrays()
     base = dict(total_steps=6 * 256, num_envs=1, rollout_steps=256, hidden=(32, 32), eval_every=100, eval_episodes=1, bc_epochs=0)
-    nll = lambda agent: float(-agent.dist(torch.from_numpy(obs)).log_prob(torch.from_numpy(act)).sum(-1).mean())
+    nll = lambda agent: float(-agent.dist(torch.from_numpy(obs)).log_prob(torch.from_numpy(act)).sum(-1).mean().detach())
     with_demos = dapg.train(dapg.DAPGConfig(demo_coef=1.0, demo_decay=1.0, **base), lambda s: ZeroRewardReach(), tmp_path / "a", (obs, act), progress=False)
     without = dapg.train(dapg.DAPGConfig(demo_coef=0.0, **base), lambda s: ZeroRewardReach(), tmp_path / "b", (obs, act), progress=False)
     assert nll(with_demos["agent"]) < nll(without["agent"]) - 1.0
