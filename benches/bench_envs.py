@@ -1,6 +1,6 @@
 """Steps per second of the simulator adapters against the raw simulators, in one run, with
 2 cameras at 128x128 RGB + depth + segmentation; and the time to generate one scripted
-demonstration. Writes benches/RESULTS-envs.md.
+demonstration of each robosuite task that has one. Writes benches/RESULTS-envs.md.
 
     python benches/bench_envs.py [--steps 30]
 """
@@ -49,20 +49,28 @@ def robosuite_rows(n: int, size: int):
     env = make_env("robosuite:Lift", width=size, height=size)
     env.reset(seed=0)
     ours_sps = steps_per_second(lambda: env.step(zero), n)
-    from qsgf.data.scripted import make_policy
+    env.close()
+    return raw_sps, ours_sps
 
+
+def scripted_demo(task: str, size: int) -> tuple[float, int, bool]:
+    """Seconds and steps of one scripted demonstration (seed 1) until robosuite's success or
+    the end of the episode (the adapter's horizon)."""
+    from qsgf.data.scripted import make_policy
+    from qsgf.envs import make_env
+
+    env = make_env(task, width=size, height=size)
     policy = make_policy(env)
     t0 = time.perf_counter()
     env.reset(seed=1)
     policy.reset()
-    steps = 0
-    for steps in range(1, 200):
-        *_, info = env.step(policy(env.privileged_state()))
-        if info["success"]:
-            break
-    demo_s = time.perf_counter() - t0
+    steps, success, ended = 0, False, False
+    while not (success or ended):
+        _, _, terminated, truncated, info = env.step(policy(env.privileged_state()))
+        steps, success, ended = steps + 1, info["success"], terminated or truncated
+    seconds = time.perf_counter() - t0
     env.close()
-    return raw_sps, ours_sps, demo_s, steps
+    return seconds, steps, success
 
 
 def maniskill_rows(n: int, size: int):
@@ -83,7 +91,8 @@ def main() -> int:
     ap.add_argument("--size", type=int, default=128)
     ap.add_argument("--out", default=str(ROOT / "benches" / "RESULTS-envs.md"))
     args = ap.parse_args()
-    rs_raw, rs_ours, demo_s, demo_steps = robosuite_rows(args.steps, args.size)
+    rs_raw, rs_ours = robosuite_rows(args.steps, args.size)
+    demos = {task: scripted_demo(f"robosuite:{task}", args.size) for task in ("Lift", "PickPlaceCan", "NutAssemblySquare", "TwoArmTransport")}
     ms_raw, ms_ours = maniskill_rows(args.steps, args.size)
     lines = [
         "# Simulator adapter benchmark",
@@ -99,7 +108,11 @@ def main() -> int:
         "The robosuite adapter renders with mujoco.Renderer instead of robosuite's cameras (for exact metric depth);",
         "the ManiSkill adapter adds only the conversion to numpy, metres and OpenCV poses.",
         "",
-        f"Scripted Lift demonstration: {demo_s:.1f} s for {demo_steps} steps to success (with the cameras rendered every step).",
+        "Scripted demonstrations (seed 1, the cameras rendered every step):",
+        "",
+        "| task | seconds | steps | success |",
+        "|---|---:|---:|---|",
+        *(f"| robosuite {task} | {s:.1f} | {n} | {'yes' if ok else 'no'} |" for task, (s, n, ok) in demos.items()),
         "",
     ]
     text = "\n".join(lines)

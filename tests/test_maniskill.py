@@ -47,6 +47,8 @@ def test_step_and_collect(tmp_path, stack):
         ep = ds.episode(0)
         assert ep["rgb"].shape == (4, 2, 32, 32, 3) and ep["actions"].shape == (3, 8) and ep["states"].shape[0] == 4
         assert ds.attrs["env_id"] == "maniskill:StackCube"
+        assert set(np.unique(ep["segmentation"])) <= set(ds.segmentation_table)  # the table is written with the file
+        assert {"cubeA", "cubeB"} <= {o for o, _ in ds.segmentation_table.values()}
 
 
 def test_missing_assets_and_unsupported_tasks():

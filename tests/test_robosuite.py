@@ -5,6 +5,7 @@ import signal
 import subprocess
 import sys
 import time
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -44,6 +45,14 @@ def test_table_top_unprojects_to_its_height(lift):
 
 def test_views_agree_on_depth(lift):
     assert_views_agree(lift.reset(seed=3), tolerance=0.002)
+
+
+def test_a_seed_reproduces_the_episode_start(lift):
+    """Object placement and the arm's initial joint noise come from robosuite's own generator."""
+    first, other, again = lift.reset(seed=5), lift.reset(seed=6), lift.reset(seed=5)
+    np.testing.assert_array_equal(first.proprio, again.proprio)
+    np.testing.assert_array_equal(first.rgb, again.rgb)
+    assert not np.array_equal(first.proprio, other.proprio)
 
 
 def run_cli(*args, **kw):
@@ -88,6 +97,7 @@ def test_unknown_envs_are_named():
 
 def test_scripted_lift_demonstrations_succeed(tmp_path):
     from qsgf.data.collect import CollectConfig, collect
+    from qsgf.data.scripted import make_policy
 
     r = collect(CollectConfig(env="robosuite:Lift", out=tmp_path / "demo.h5", episodes=2, steps=80, width=32, height=32, policy="scripted"), progress=False)
     assert r["successes_new"] == 2
@@ -95,9 +105,8 @@ def test_scripted_lift_demonstrations_succeed(tmp_path):
         for i in range(2):
             ep = ds.episode(i)
             assert ep["success"][-1] and not ep["success"][:-1].any() and len(ep["actions"]) < 60
-    with pytest.raises(ValueError, match="no scripted policy"):
-        collect(CollectConfig(env="robosuite:NutAssemblySquare", out=tmp_path / "sq.h5", episodes=1, steps=5, width=32, height=32, policy="scripted"), progress=False)
-    assert not (tmp_path / "sq.h5.partial").exists()
+    with pytest.raises(ValueError, match="no scripted policy for maniskill:StackCube"):
+        make_policy(SimpleNamespace(env_id="maniskill:StackCube"))
 
 
 def test_scripted_can_demonstration_succeeds(tmp_path):
@@ -105,6 +114,17 @@ def test_scripted_can_demonstration_succeeds(tmp_path):
 
     r = collect(CollectConfig(env="robosuite:Can", out=tmp_path / "can.h5", episodes=1, steps=250, width=24, height=24, policy="scripted"), progress=False)
     assert r["successes_new"] == 1
+
+
+def test_scripted_square_demonstration_puts_the_nut_on_its_peg(tmp_path):
+    from qsgf.data.collect import CollectConfig, collect
+
+    r = collect(CollectConfig(env="robosuite:Square", out=tmp_path / "square.h5", episodes=1, steps=300, width=24, height=24, policy="scripted"), progress=False)
+    assert r["successes_new"] == 1
+    with MultiViewDataset(r["path"]) as ds:
+        ep = ds.episode(0)
+    # robosuite's own check (nut around the peg, near the table, gripper away) ends the episode.
+    assert ep["success"][-1] and not ep["success"][:-1].any() and len(ep["actions"]) < 250
 
 
 def test_ring_views_agree_and_see_the_table():

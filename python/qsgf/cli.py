@@ -247,7 +247,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "robosuite uses its named cameras unless --views is not 2")
     p.add_argument("--size", type=int, default=128, help="image width and height (default: 128)")
     p.add_argument("--policy", default="random", choices=["random", "scripted", "demo"],
-                   help="random actions; scripted (robosuite Lift and Can demonstrators); demo (ManiSkill motion planning, replayed)")
+                   help="random actions; scripted (robosuite Lift, Can, Square, Transport demonstrators); demo (ManiSkill motion planning, replayed)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--ring-subset", default="", help="render only these ring positions, e.g. 0,1 (an encoder's input cameras)")
     p.add_argument("--noise", type=float, default=0.0, help="std of Gaussian noise on scripted actions (default: 0)")

@@ -4,7 +4,7 @@ resumably (see qsgf.data.dataset).
 Policies:
   random    - uniform actions for `steps` steps (or until the episode ends);
   scripted  - a scripted demonstrator reading privileged state (qsgf.data.scripted; robosuite
-              Lift), stopping at the first success as robomimic's demonstrations do;
+              Lift, Can, Square, Transport), stopping at the first success as robomimic's demonstrations do;
   demo      - ManiSkill's motion-planning solutions (qsgf.data.demos), generated once into the
               partial folder and replayed state by state; `steps` is unused.
 """

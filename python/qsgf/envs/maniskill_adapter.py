@@ -176,7 +176,7 @@ class ManiSkillAdapter:
         self._low, self._high = np.asarray(space.low, dtype=np.float64).reshape(-1), np.asarray(space.high, dtype=np.float64).reshape(-1)
         self.action_dim = int(self._low.shape[0])
         self._steps = 0
-        self.segmentation_table: SegmentationTable = {}
+        self.segmentation_table: SegmentationTable = self._table()  # known before the first reset
 
     def _table(self) -> SegmentationTable:
         table: SegmentationTable = {0: ("background", "background")}
@@ -207,8 +207,7 @@ class ManiSkillAdapter:
     def reset(self, seed: int | None = None) -> MultiViewObservation:
         obs, _ = self._env.reset(seed=seed)
         self._steps = 0
-        if not self.segmentation_table:
-            self.segmentation_table = self._table()
+        self.segmentation_table = self._table()  # tasks that reconfigure on reset change it
         return self._convert(obs)
 
     def observe_state(self, state: dict, action: np.ndarray | None = None) -> tuple[MultiViewObservation, float, bool]:

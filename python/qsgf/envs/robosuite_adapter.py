@@ -243,8 +243,10 @@ class RobosuiteAdapter:
         )
 
     def reset(self, seed: int | None = None) -> MultiViewObservation:
-        # robosuite draws object placements from numpy's global generator.
         if seed is not None:
+            # robosuite 1.5 draws object placements and the robots' initial joint noise from its
+            # own generator (env.rng, shared by the samplers and robots): reseed it in place.
+            self._env.rng.bit_generator.state = np.random.default_rng(seed).bit_generator.state
             np.random.seed(seed)
         return self._convert(self._env.reset())
 
