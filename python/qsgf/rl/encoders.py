@@ -22,11 +22,30 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Protocol
 
 import torch
 from torch import nn
 
 from qsgf.model.qgfs import Views
+
+
+class SceneEncoder(Protocol):
+    """What the RL code needs of an encoder (an nn.Module)."""
+
+    checkpoint: str  # the `qsgf pretrain` model.pt it came from
+    latent_dim: int  # length of z
+    input_dim: int  # length of `prepare`'s vector per observation
+    lr: float  # its learning rate during RL; 0 = frozen
+    standardise_latent: bool  # whether the agents standardise z (qsgf.rl.state)
+    ring_views: int  # size of the camera ring it was pretrained on
+    input_views: list[int]  # the ring positions `prepare` expects, in order
+
+    def prepare(self, views: Views) -> torch.Tensor:
+        """(B, input_dim), without gradient."""
+
+    def forward(self, inputs: torch.Tensor) -> torch.Tensor:
+        """(B, input_dim) -> z (B, latent_dim); differentiable in the parameters that learn."""
 
 
 @dataclass
@@ -144,7 +163,7 @@ class GSRLSceneEncoder(nn.Module):
         return self.pointnet(inputs.reshape(len(inputs), self.points, -1))
 
 
-def load_scene_encoder(section: EncoderSection, width: int = 0, height: int = 0) -> nn.Module:
+def load_scene_encoder(section: EncoderSection, width: int = 0, height: int = 0) -> SceneEncoder:
     """The encoder of an RL config: GSRL if the checkpoint is a GSRL run, otherwise the
     pretrained Omega, frozen (`lr` 0) or fine-tuned at `lr` on views of width x height."""
     if not section.checkpoint:
