@@ -19,6 +19,19 @@ def batch(tmp_path_factory):
     return collate([samples[i] for i in range(4)])
 
 
+def fit(model, batch, steps: int) -> list[float]:
+    """Adam steps on one fixed batch; the losses."""
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    losses = []
+    for step in range(steps):
+        loss = model(batch, step)["total"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss.detach()))
+    return losses
+
+
 @pytest.mark.parametrize("method", ["cnn-ae", "curl", "nerf-rl", "snerl"])
 def test_baseline_loss_falls_and_latent_has_the_interface_shape(method, batch):
     torch.manual_seed(0)
@@ -29,20 +42,27 @@ def test_baseline_loss_falls_and_latent_has_the_interface_shape(method, batch):
     for nerf in (cfg.nerf, cfg.snerl):
         nerf.rays, nerf.coarse, nerf.fine, nerf.width, nerf.classes = 128, 16, 16, 64, 2
     model = build_model(cfg)
-    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
-    losses = []
-    for step in range(30):
-        loss = model(batch, step)["total"]
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        losses.append(float(loss.detach()))
+    losses = fit(model, batch, 30)
     assert sum(losses[-5:]) / 5 < 0.8 * sum(losses[:5]) / 5, losses[::5]
     z = model.encoder(batch["rgb"], batch["depth"], batch["K"], batch["cam2world"])
     assert z.shape == (4, 24)
     metrics = model.metrics(batch)
     assert metrics and all(isinstance(v, float) for v in metrics.values())
     assert len(model.picture_rows(batch)) == 4
+
+
+def test_gsrl_pretraining_loss_falls_without_latent_or_semantics(batch):
+    """GSRL's Gaussians are QGFS's per-pixel heads without z; its state (the PointNet) is
+    tested in tests/test_rl_encoders.py."""
+    torch.manual_seed(0)
+    cfg = PretrainConfig(method="gsrl", data=DataSection(inputs=2))
+    cfg.model.workspace = WORKSPACE
+    cfg.model.scene_center, cfg.model.scene_scale = scene_bounds(WORKSPACE)
+    model = build_model(cfg)
+    assert model.encoder is None and not model.semantic
+    losses = fit(model, batch, 30)
+    assert sum(losses[-5:]) / 5 < 0.9 * sum(losses[:5]) / 5, losses[::5]
+    assert model.metrics(batch)["psnr"] > 0 and len(model.picture_rows(batch)) == 4
 
 
 def test_curl_shift_moves_pixels_and_intrinsics_together(batch):

@@ -13,8 +13,8 @@ from qsgf.rl.offline_data import Transitions
 from qsgf.rl.toy import PointMassReach, expert_action, rollouts
 
 
-def success_rate(agent, episodes=20, seed=777):
-    env = PointMassReach()
+def success_rate(agent, episodes=20, seed=777, make_env=PointMassReach):
+    env = make_env()
     wins = []
     for e in range(episodes):
         obs, _ = env.reset(seed=seed + e)

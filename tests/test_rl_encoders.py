@@ -19,6 +19,7 @@ from qsgf.rl.offline_data import Transitions
 from qsgf.rl.state import ObservationState
 from qsgf.rl.toy import PointMassReach, rollouts
 from synthetic_data import WORKSPACE, write_tabletop_dataset
+from test_rl import success_rate
 
 MIX = np.random.default_rng(5).normal(size=(8, 4)).astype(np.float32)  # toy state (4) -> observation (8)
 
@@ -51,18 +52,6 @@ class Mixed(gym.ObservationWrapper):
 
 def mixed_rollouts(episodes, seed, noise):
     return [{**ep, "obs": ep["obs"] @ MIX.T} for ep in rollouts(episodes, seed=seed, noise=noise)]
-
-
-def success_rate(policy, episodes=20, seed=777):
-    env, wins = Mixed(), []
-    for e in range(episodes):
-        obs, _ = env.reset(seed=seed + e)
-        done, ok = False, False
-        while not done:
-            obs, _, term, trunc, info = env.step(policy.act(obs[None])[0])
-            ok, done = ok or info["success"], term or trunc
-        wins.append(ok)
-    return float(np.mean(wins))
 
 
 def test_observation_state_standardises_and_learns_only_with_a_rate():
@@ -108,7 +97,7 @@ def test_offline_rl_through_an_encoder_learnt_from_scratch_solves_the_toy(tmp_pa
     cfg = config_for("iql", {"steps": 1500, "hidden": [128, 128]})
     r = train_offline("iql", cfg, data, tmp_path, encoder=encoder, progress=False)
     assert (encoder.net.weight.detach() - before).abs().max() > 1e-2
-    assert success_rate(r["agent"]) >= 0.8
+    assert success_rate(r["agent"], make_env=Mixed) >= 0.8
 
 
 def test_dapg_with_a_learning_encoder_trains_it_and_resumes(tmp_path):
@@ -189,28 +178,3 @@ def test_gsrl_gaussians_are_the_unprojected_depth_inside_the_workspace(runs):
         torch.testing.assert_close(points[b, :, 10:].norm(dim=-1), torch.ones(256, dtype=torch.float64))  # unit quaternions
     z = encoder(encoder.prepare(views))
     assert z.shape == (len(views.rgb), encoder.latent_dim) and z.abs().max() <= 1
-
-
-def test_gsrl_pretraining_loss_falls_on_a_fixed_batch(runs):
-    from qsgf.data.views import PretrainSamples
-    from qsgf.pretrain import build_model, collate, scene_bounds
-
-    dataset, _ = runs
-    samples = PretrainSamples(dataset, [0, 1], inputs=2, workspace=WORKSPACE)
-    batch = collate([samples[i] for i in range(4)])
-    torch.manual_seed(0)
-    cfg = PretrainConfig(method="gsrl", data=DataSection(inputs=2))
-    cfg.model.workspace = WORKSPACE
-    cfg.model.scene_center, cfg.model.scene_scale = scene_bounds(WORKSPACE)
-    model = build_model(cfg)
-    assert model.encoder is None and not model.semantic
-    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
-    losses = []
-    for step in range(30):
-        loss = model(batch, step)["total"]
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        losses.append(float(loss.detach()))
-    assert sum(losses[-5:]) / 5 < 0.9 * sum(losses[:5]) / 5, losses[::5]
-    assert model.metrics(batch)["psnr"] > 0 and len(model.picture_rows(batch)) == 4
