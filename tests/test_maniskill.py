@@ -82,3 +82,24 @@ def test_motion_planning_demos_replay_to_success(tmp_path):
         from qsgf.data.demos import generate_maniskill_demos
 
         generate_maniskill_demos("TurnFaucet", 1, tmp_path)
+
+
+# Each offline task's object and the least number of its pixels in each of the encoder's two
+# input views (ring positions 0 and 1 of the 12-view ring at 64x64) at the first frame:
+# measured 16-549 pixels (PlugCharger's charger sits in the closed gripper, so its receptacle is
+# the object looked for).
+TASK_OBJECTS = {"StackCube": "cubeA", "PickCube": "cube", "PlugCharger": "receptacle", "PushCube": "cube", "PullCube": "cube",
+                "PegInsertionSide": "peg_0", "LiftPegUpright": "peg", "PokeCube": "cube"}
+
+
+@pytest.mark.parametrize("task", sorted(TASK_OBJECTS))
+def test_input_cameras_see_the_task_object(task):
+    env = make_env(f"maniskill:{task}", views=12, ring_subset=[0, 1], width=64, height=64)
+    try:
+        obs = env.reset(seed=0)
+        ids = [i for i, (obj, _) in env.segmentation_table.items() if obj == TASK_OBJECTS[task]]
+        for v in range(2):
+            pixels = int(np.isin(obs.segmentation[v], ids).sum())
+            assert pixels >= 8, f"{task}: view {v} sees {pixels} pixels of {TASK_OBJECTS[task]}"
+    finally:
+        env.close()

@@ -1,5 +1,6 @@
 """RL algorithms on small problems whose answers are known: DAPG on the point-mass reach,
-the demonstration term and its decay, BCQ / IQL picking the better of two dataset actions,
+the demonstration term and its decay, BCQ picking the better of two dataset actions and IQL's
+policy at its advantage-weighted mean,
 IRIS reaching goals from noisy demonstrations; save, kill and resume."""
 
 import numpy as np
@@ -94,12 +95,29 @@ def bandit(n=2000, seed=0):
                        dones=np.ones(n, np.float32), episode=np.arange(n), step=np.zeros(n, np.int64))
 
 
-@pytest.mark.parametrize("name,steps", [("iql", 1500), ("bcq", 1500)])
-def test_offline_algorithms_pick_the_rewarded_action(name, steps, tmp_path):
-    cfg = config_for(name, {"steps": steps, "hidden": [64, 64], **({"vae_hidden": [64, 64]} if name == "bcq" else {})})
-    r = train_offline(name, cfg, bandit(), tmp_path, progress=False)
+def test_bcq_picks_the_rewarded_action(tmp_path):
+    """With the BCQ paper's VAE weighting (0.5 x the KL averaged over the 4 latent dimensions,
+    prior samples clipped to 0.5) the VAE keeps both modes and the critic picks the rewarded
+    one. (robomimic's weight 1 on the summed KL collapses the VAE onto the actions' mean on this
+    bimodal set, which BCQ then cannot leave.)"""
+    cfg = config_for("bcq", {"steps": 1500, "hidden": [64, 64], "vae_hidden": [64, 64], "kl_weight": 0.5 / 4, "latent_clip": 0.5})
+    r = train_offline("bcq", cfg, bandit(), tmp_path, progress=False)
     action = r["agent"].act(np.zeros((1, 2), np.float32))[0]
     assert np.all(np.abs(action - 0.5) < 0.15), action
+
+
+@pytest.mark.parametrize("beta", [1.0, 1 / 3])
+def test_iql_policy_is_the_advantage_weighted_mean(beta, tmp_path):
+    """On the bandit Q(good) = 1, Q(bad) = 0 and V is their tau-expectile under the 50/50
+    mix, V = tau (tau (1 - V) = (1 - tau) V); the policy's mean is the exp(A / beta)-weighted
+    mean of the actions: 0.231 for robomimic's tau 0.9, beta 1; 0.453 for beta 1/3."""
+    tau = 0.9
+    w_good, w_bad = np.exp((1 - tau) / beta), np.exp(-tau / beta)
+    expected = 0.5 * (w_good - w_bad) / (w_good + w_bad)
+    cfg = config_for("iql", {"steps": 1500, "hidden": [64, 64], "expectile": tau, "beta": beta, "lr": 3e-4})
+    r = train_offline("iql", cfg, bandit(), tmp_path, progress=False)
+    action = r["agent"].act(np.zeros((1, 2), np.float32))[0]
+    assert np.all(np.abs(action - expected) < 0.04), (action, expected)
 
 
 def test_expectile_loss_by_hand():
@@ -123,3 +141,49 @@ def test_offline_training_resumes_where_it_stopped(tmp_path):
     assert resumed["resumed_from"] == 20
     for k, v in straight["agent"].agent.state_dict().items():
         torch.testing.assert_close(resumed["agent"].agent.state_dict()[k], v, msg=k)
+
+
+class StepCounter:
+    """An env whose episodes last 3, 4, 5, 3, ... steps (terminating, or truncating every
+    third one); the observation is the step within the episode. Records each episode's length."""
+
+    def __init__(self, lengths: list):
+        import gymnasium as gym
+
+        self.observation_space = gym.spaces.Box(0, 100, (1,), np.float32)
+        self.action_space = gym.spaces.Box(-1, 1, (1,), np.float32)
+        self.lengths, self.episode = lengths, -1
+        self.metadata, self.render_mode, self.spec, self.np_random = {}, None, None, np.random.default_rng(0)
+
+    def reset(self, *, seed=None, options=None):
+        self.episode, self.t = self.episode + 1, 0
+        return np.zeros(1, np.float32), {}
+
+    def step(self, action):
+        self.t += 1
+        end = self.t >= 3 + self.episode % 3
+        if end:
+            self.lengths.append(self.t)
+        truncated = end and self.episode % 3 == 2
+        return np.full(1, self.t, np.float32), 0.0, end and not truncated, truncated, {}
+
+    def close(self):
+        pass
+
+
+def test_rollout_records_one_transition_per_step_of_each_episode():
+    """Gymnasium 1.x's default autoreset spends the step after an episode's end on the reset:
+    a loop unaware of it records one spurious transition per episode."""
+    from qsgf.rl.state import ObservationState
+
+    lengths = [[], []]
+    envs = dapg.vector_envs([lambda i=i: StepCounter(lengths[i]) for i in range(2)])
+    agent = dapg.Agent(ObservationState(1), 1, (8,), 0.0)
+    obs, _ = envs.reset(seed=0)
+    r = dapg.rollout(envs, agent, 40, torch.as_tensor(obs), torch.zeros(2))
+    for i in range(2):
+        starts = [0] + [t for t in range(40) if r["dones"][t, i] == 1]
+        recorded = [b - a for a, b in zip(starts, starts[1:])]
+        assert recorded == lengths[i][: len(recorded)] and len(recorded) >= 8
+        # Every episode's first transition starts from the reset observation (step 0).
+        assert all(r["obs"][t, i, 0] == 0 for t in starts)

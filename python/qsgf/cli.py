@@ -67,7 +67,10 @@ def _dataset_info(args: argparse.Namespace) -> int:
     except DatasetError as err:
         print(f"qsgf dataset info: {err}", file=sys.stderr)
         return 2
-    print(f"  contact sheet (RGB | depth | segmentation, frames x views): {png}")
+    if png is None:
+        print("  no cameras (low-dimensional state only): no contact sheet")
+    else:
+        print(f"  contact sheet (RGB | depth | segmentation, frames x views): {png}")
     return 0
 
 
@@ -133,6 +136,21 @@ def _dataset_import(args: argparse.Namespace) -> int:
         print(f"qsgf dataset import-robomimic: {err}", file=sys.stderr)
         return 2
     print(f"qsgf dataset import-robomimic: wrote {out}")
+    return 0
+
+
+def _dataset_rerender(args: argparse.Namespace) -> int:
+    from qsgf.data.dataset import DatasetError
+    from qsgf.data.robomimic_export import rerender_dataset
+
+    try:
+        subset = [int(v) for v in args.ring_subset.split(",")] if args.ring_subset else None
+        out = rerender_dataset(args.file, args.out, views=args.views, ring_subset=subset, width=args.size, height=args.size,
+                               overwrite=args.overwrite, progress=not args.quiet)
+    except (DatasetError, ValueError, FileExistsError, RuntimeError) as err:
+        print(f"qsgf dataset rerender: {err}", file=sys.stderr)
+        return 2
+    print(f"qsgf dataset rerender: wrote {out}")
     return 0
 
 
@@ -241,16 +259,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--env", default="robosuite:Lift", help="simulator:Task, e.g. robosuite:Lift (default) or maniskill:StackCube")
     p.add_argument("--out", required=True, help="output HDF5 file")
     p.add_argument("--episodes", type=int, default=2)
-    p.add_argument("--steps", type=int, default=50, help="steps per episode (default: 50)")
+    p.add_argument("--steps", type=int, default=50, help="steps per episode (default: 50; scripted: the most an attempt may take)")
     p.add_argument("--cameras", default="", help="robosuite: comma-separated camera names (default: agentview,frontview)")
-    p.add_argument("--views", type=int, default=2, help="ring cameras around the workspace (default: 2; 12 for pretraining); "
-                   "robosuite uses its named cameras unless --views is not 2")
+    p.add_argument("--views", type=int, default=2, help="ring cameras around the workspace (default: 2; 12 for pretraining; "
+                   "robosuite: 0 for no cameras, the low-dimensional state only); robosuite uses its named cameras unless --views is not 2")
     p.add_argument("--size", type=int, default=128, help="image width and height (default: 128)")
     p.add_argument("--policy", default="random", choices=["random", "scripted", "demo"],
                    help="random actions; scripted (robosuite Lift, Can, Square, Transport demonstrators); demo (ManiSkill motion planning, replayed)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--ring-subset", default="", help="render only these ring positions, e.g. 0,1 (an encoder's input cameras)")
-    p.add_argument("--noise", type=float, default=0.0, help="std of Gaussian noise on scripted actions (default: 0)")
+    p.add_argument("--noise", type=float, default=0.0, help="std of Gaussian noise on the scripted arms' translation commands (default: 0)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output file")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(run=_collect)
@@ -274,6 +292,16 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--overwrite", action="store_true")
     q.add_argument("--quiet", action="store_true")
     q.set_defaults(run=_dataset_import)
+    q = dsub.add_parser("rerender", help="render a robosuite dataset's stored simulator states again with other cameras "
+                        "(e.g. a `collect --views 0` low-dim dataset for the encoders' ring)")
+    q.add_argument("file")
+    q.add_argument("out")
+    q.add_argument("--views", type=int, default=12, help="ring cameras (default: 12)")
+    q.add_argument("--ring-subset", default="", help="only these ring positions, e.g. 0,1 (an encoder's input cameras)")
+    q.add_argument("--size", type=int, default=64)
+    q.add_argument("--overwrite", action="store_true")
+    q.add_argument("--quiet", action="store_true")
+    q.set_defaults(run=_dataset_rerender)
 
     from qsgf.semantics.checkpoints import CLIP_MODELS, SAM_MODELS
 
@@ -345,8 +373,9 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     for name in ("size", "views", "steps"):
         value = getattr(args, name, 1)
-        if isinstance(value, int) and value < 1:
-            print(f"qsgf {args.command}: --{name} must be >= 1", file=sys.stderr)
+        least = 0 if (name, args.command) == ("views", "collect") else 1  # collect --views 0: no cameras
+        if isinstance(value, int) and value < least:
+            print(f"qsgf {args.command}: --{name} must be >= {least}", file=sys.stderr)
             return 2
     return args.run(args)
 

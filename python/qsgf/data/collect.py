@@ -4,7 +4,13 @@ resumably (see qsgf.data.dataset).
 Policies:
   random    - uniform actions for `steps` steps (or until the episode ends);
   scripted  - a scripted demonstrator reading privileged state (qsgf.data.scripted; robosuite
-              Lift, Can, Square, Transport), stopping at the first success as robomimic's demonstrations do;
+              Lift, Can, Square, Transport), stopping at the first success as robomimic's
+              demonstrations do. Only successful episodes are kept, as in robomimic's datasets:
+              an attempt that fails is discarded and the episode retried from a new seed, so
+              the count asked for is the count delivered. `action_noise` perturbs only the
+              arms' translation commands: rotation noise makes the gripper drift (the
+              demonstrators do not correct their orientation) and a noisy gripper command
+              flips sign near the object, which robosuite's gripper follows;
   demo      - ManiSkill's motion-planning solutions (qsgf.data.demos), generated once into the
               partial folder and replayed state by state; `steps` is unused.
 """
@@ -37,7 +43,8 @@ class CollectConfig:
     seed: int = 0
     overwrite: bool = False
     ring_subset: tuple[int, ...] | None = None  # render only these positions of the ring
-    action_noise: float = 0.0  # std of Gaussian noise added to scripted actions (varied-quality data)
+    action_noise: float = 0.0  # std of Gaussian noise on scripted translation commands (varied-quality data)
+    max_attempts: int = 20  # scripted: attempts per kept (successful) episode before giving up
 
 
 class _Episode:
@@ -45,7 +52,7 @@ class _Episode:
 
     def __init__(self, env, obs):
         self.env = env
-        self.observations, self.objects, self.states = [obs], [obs.extras.get("object")], []
+        self.observations, self.states = [obs], []
         self.steps: dict[str, list] = {k: [] for k in ("actions", "rewards", "terminated", "truncated", "success")}
         self._record_state()
 
@@ -60,7 +67,6 @@ class _Episode:
 
     def record(self, action, obs, reward, terminated, truncated, success):
         self.observations.append(obs)
-        self.objects.append(obs.extras.get("object"))
         self._record_state()
         for k, v in (("actions", action), ("rewards", reward), ("terminated", terminated), ("truncated", truncated), ("success", success)):
             self.steps[k].append(v)
@@ -73,17 +79,43 @@ class _Episode:
             out[k] = np.asarray(self.steps[k], dtype=bool)
         if self.states:
             out["states"] = np.stack(self.states)
-        if all(o is not None for o in self.objects):
-            out["object"] = np.stack(self.objects)
         return out
+
+
+def _scripted_episode(env, scripted, cfg: CollectConfig, seed: int, bar) -> _Episode:
+    """A successful episode of the scripted demonstrator: attempt k resets with seed
+    `seed + k * 1_000_003` (reproducible on resume); failures are discarded."""
+    from qsgf.data.scripted import translation_dims
+
+    noisy = translation_dims(env.action_dim)
+    for attempt in range(cfg.max_attempts):
+        attempt_seed = seed + attempt * 1_000_003
+        rng = np.random.default_rng(attempt_seed)
+        episode = _Episode(env, env.reset(seed=attempt_seed))
+        scripted.reset()
+        for _ in range(cfg.steps):
+            action = scripted(env.privileged_state())
+            if cfg.action_noise > 0:
+                action = action.copy()
+                action[noisy] = np.clip(action[noisy] + rng.normal(0.0, cfg.action_noise, len(noisy)), -1.0, 1.0)
+            _, terminated, truncated, success = episode.step(action)
+            bar is not None and bar.update()
+            if success:
+                return episode
+            if terminated or truncated:
+                break
+    raise RuntimeError(f"the scripted {env.env_id} demonstrator failed {cfg.max_attempts} attempts in a row (seed {seed}, "
+                       f"{cfg.steps} steps, noise {cfg.action_noise}): allow more --steps or less --noise")
 
 
 def collect(cfg: CollectConfig, progress: bool = True) -> dict:
     if cfg.policy not in POLICIES:
         raise ValueError(f"policy must be one of {POLICIES}, got {cfg.policy!r}")
-    for name in ("episodes", "steps"):
+    for name in ("episodes", "steps", "max_attempts"):
         if getattr(cfg, name) < 1:
             raise ValueError(f"{name} must be >= 1, got {getattr(cfg, name)}")
+    if cfg.action_noise < 0:
+        raise ValueError(f"action_noise must be >= 0, got {cfg.action_noise}")
     maniskill = cfg.env.startswith("maniskill:")
     if cfg.policy == "demo" and not maniskill:
         raise ValueError("--policy demo replays ManiSkill motion-planning solutions; for robosuite use --policy scripted")
@@ -94,7 +126,7 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict:
         if cfg.policy == "demo":
             options["control_mode"] = "pd_joint_pos"  # the motion planner's actions
     elif not cfg.cameras and cfg.views != 2:
-        options["views"] = cfg.views  # robosuite: a ring instead of its named cameras
+        options["views"] = cfg.views  # robosuite: a ring instead of its named cameras (0: none)
     if cfg.ring_subset:
         options["ring_subset"] = list(cfg.ring_subset)
     env = make_env(cfg.env, **options)
@@ -145,17 +177,14 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict:
                     obs, reward, success = env.observe_state(demo.state(t + 1), action)
                     episode.record(action, obs, reward, False, False, success)
                     bar is not None and bar.update()
+            elif scripted is not None:
+                episode = _scripted_episode(env, scripted, cfg, seed, bar)
             else:
                 episode = _Episode(env, env.reset(seed=seed))
-                if scripted is not None:
-                    scripted.reset()
                 for _ in range(cfg.steps):
-                    action = scripted(env.privileged_state()) if scripted is not None else env.sample_action(rng)
-                    if scripted is not None and cfg.action_noise > 0:
-                        action = np.clip(action + rng.normal(0.0, cfg.action_noise, action.shape), -1.0, 1.0)
-                    _, terminated, truncated, success = episode.step(action)
+                    _, terminated, truncated, _ = episode.step(env.sample_action(rng))
                     bar is not None and bar.update()
-                    if terminated or truncated or (scripted is not None and success):
+                    if terminated or truncated:
                         break
             arrays = episode.arrays()
             writer.write_episode(ep, arrays)

@@ -37,8 +37,12 @@ STEP_KEYS = ("actions", "rewards", "terminated", "truncated", "success")
 
 
 def stack_observations(observations) -> dict[str, np.ndarray]:
-    """The per-episode observation arrays of a list of MultiViewObservation."""
-    return {k: np.stack([getattr(o, k) for o in observations]) for k in OBSERVATION_KEYS}
+    """The per-episode observation arrays of a list of MultiViewObservation, with the
+    privileged `object` state when every observation has one."""
+    out = {k: np.stack([getattr(o, k) for o in observations]) for k in OBSERVATION_KEYS}
+    if all("object" in o.extras for o in observations):
+        out["object"] = np.stack([o.extras["object"] for o in observations])
+    return out
 
 
 class DatasetError(RuntimeError):

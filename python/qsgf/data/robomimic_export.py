@@ -10,7 +10,8 @@ robomimic's layout (robomimic.utils.dataset.SequenceDataset):
       actions (T, A), rewards (T,), dones (T,) int, states (T, S)
   mask/train, mask/valid          demo names of the filter keys robomimic splits on
 Observation keys follow robosuite's names: `<camera>_image` (T, H, W, 3) uint8,
-`<camera>_depth` (T, H, W, 1) float32 metres, `robot0_proprio-state`, `object`. Our datasets
+`<camera>_depth` (T, H, W, 1) float32 metres, robomimic's low-dim keys `robot0_eef_pos`,
+`robot0_eef_quat`, `robot0_gripper_qpos` (per robot) and `object`. Our datasets
 hold T + 1 observations per episode; `obs` are the first T and `next_obs` the last T.
 """
 
@@ -19,11 +20,13 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
 from qsgf.atomic import atomic_path
 from qsgf.data.dataset import DatasetError, MultiViewDataset, stack_observations
+from qsgf.envs.robosuite_adapter import proprio_keys
 
 
 def export_robomimic(source: str | os.PathLike, out: str | os.PathLike, valid_fraction: float = 0.1) -> Path:
@@ -58,7 +61,7 @@ def export_robomimic(source: str | os.PathLike, out: str | os.PathLike, valid_fr
                 ep = ds.episode(i)
                 T = len(ep["actions"])
                 g = data.create_group(name)
-                full = {"robot0_proprio-state": ep["proprio"]}
+                full = proprio_keys(ep["proprio"])
                 if "object" in ep:
                     full["object"] = ep["object"]
                 for v, cam in enumerate(cameras):
@@ -84,13 +87,46 @@ def export_robomimic(source: str | os.PathLike, out: str | os.PathLike, valid_fr
     return out
 
 
+def _rerender(env, states: np.ndarray, steps: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """An episode of `env`'s observations at each stored simulator state, with `steps` (the
+    actions, rewards, ... of the T = len(states) - 1 steps between them)."""
+    episode = stack_observations([env.observe_state(s) for s in states])
+    episode.update(steps, states=states)
+    return episode
+
+
+def _rerender_all(env, out, meta: dict, episodes: list[Callable[[], tuple[np.ndarray, dict]]], overwrite: bool, progress: bool,
+                  desc: str) -> Path:
+    from qsgf.data.dataset import DatasetWriter
+
+    writer = DatasetWriter(out, meta, overwrite=overwrite)
+    done = set(writer.completed())
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(episodes), initial=len(done), desc=desc, unit="episode")
+    for i, read in enumerate(episodes):
+        if i not in done:
+            writer.write_episode(i, _rerender(env, *read()))
+            if bar is not None:
+                bar.update()
+    if bar is not None:
+        bar.close()
+    return writer.finalize(len(episodes))
+
+
+def _meta(env, width: int, height: int, policy: str, **extra) -> dict:
+    return {"env_id": env.env_id, "seed": 0, "policy": policy, "steps": 0, "cameras": env.camera_names, "width": width, "height": height,
+            "segmentation_table": {str(k): list(v) for k, v in env.segmentation_table.items()}, "versions": env.versions(), **extra}
+
+
 def import_robomimic(source: str | os.PathLike, out: str | os.PathLike, cameras: list[str] | None = None, views: int | None = None,
                      width: int = 128, height: int = 128, overwrite: bool = False, progress: bool = True) -> Path:
     """Re-renders every demo of a robomimic file from its `states`. A demo of T states gives T
     observations and its first T - 1 actions (the state after the last action is not stored)."""
     import h5py
 
-    from qsgf.data.dataset import DatasetWriter
     from qsgf.envs import make_env
 
     source = Path(source)
@@ -105,35 +141,53 @@ def import_robomimic(source: str | os.PathLike, out: str | os.PathLike, cameras:
         demos = sorted(f["data"].keys(), key=lambda n: int(n.split("_")[-1]))
         if not demos or "states" not in f["data"][demos[0]]:
             raise DatasetError(f"{source} has no demos with stored states to re-render")
+
+        def reader(name: str) -> Callable[[], tuple[np.ndarray, dict]]:
+            def read():
+                g = f["data"][name]
+                states = g["states"][()]
+                T = len(states) - 1
+                dones = g["dones"][()].astype(bool) if "dones" in g else np.zeros(T + 1, bool)
+                return states, {"actions": g["actions"][:T].astype(np.float32), "rewards": g["rewards"][:T].astype(np.float32),
+                                "terminated": np.zeros(T, bool), "truncated": np.zeros(T, bool), "success": dones[:T]}
+            return read
+
         env = make_env(f"robosuite:{env_name}", cameras=cameras, views=views, width=width, height=height)
         try:
-            meta = {"env_id": env.env_id, "seed": 0, "policy": f"robomimic:{source.name}", "steps": 0, "cameras": env.camera_names,
-                    "width": width, "height": height, "segmentation_table": {str(k): list(v) for k, v in env.segmentation_table.items()},
-                    "versions": env.versions()}
-            writer = DatasetWriter(out, meta, overwrite=overwrite)
-            done = set(writer.completed())
-            bar = None
-            if progress:
-                from tqdm import tqdm
+            return _rerender_all(env, out, _meta(env, width, height, f"robomimic:{source.name}"), [reader(n) for n in demos], overwrite,
+                                 progress, f"re-render {source.name}")
+        finally:
+            env.close()
 
-                bar = tqdm(total=len(demos), desc=f"re-render {source.name}", unit="demo")
-            for i, name in enumerate(demos):
-                if i not in done:
-                    g = f["data"][name]
-                    states = g["states"][()]
-                    obs = [env.observe_state(s) for s in states]
-                    T = len(states) - 1
-                    dones = g["dones"][()].astype(bool) if "dones" in g else np.zeros(T + 1, bool)
-                    episode = stack_observations(obs)
-                    episode.update(
-                        actions=g["actions"][:T].astype(np.float32), rewards=g["rewards"][:T].astype(np.float32),
-                        terminated=np.zeros(T, bool), truncated=np.zeros(T, bool), success=dones[:T], states=states,
-                    )
-                    writer.write_episode(i, episode)
-                if bar is not None:
-                    bar.update()
-            if bar is not None:
-                bar.close()
-            return writer.finalize(len(demos))
+
+def rerender_dataset(source: str | os.PathLike, out: str | os.PathLike, views: int, ring_subset: list[int] | None = None, width: int = 64,
+                     height: int = 64, overwrite: bool = False, progress: bool = True) -> Path:
+    """A qsgf robosuite dataset seen by other cameras: every stored simulator state rendered
+    again (e.g. a fast low-dimensional collection, `collect --views 0`, rendered for the
+    encoders' ring later), with its actions, rewards and flags kept."""
+    from qsgf.envs import make_env
+
+    source = Path(source)
+    if Path(out).resolve() == source.resolve():
+        raise ValueError(f"out: {out} is the source dataset; write the re-rendered copy elsewhere")
+    with MultiViewDataset(source) as ds:
+        attrs = ds.attrs
+        env_id = str(attrs.get("env_id", ""))
+        if not env_id.startswith("robosuite:"):
+            raise DatasetError(f"{source} holds {env_id!r}; re-rendering from states is for robosuite datasets")
+
+        def reader(i: int) -> Callable[[], tuple[np.ndarray, dict]]:
+            def read():
+                ep = ds.episode(i)
+                if "states" not in ep:
+                    raise DatasetError(f"{source} episode {i} stores no simulator states to re-render")
+                return ep["states"], {k: ep[k] for k in ("actions", "rewards", "terminated", "truncated", "success")}
+            return read
+
+        env = make_env(env_id, views=views, ring_subset=ring_subset, width=width, height=height)
+        try:
+            meta = _meta(env, width, height, str(attrs.get("policy", "")), seed=int(attrs.get("seed", 0)), ring_views=views,
+                         rendered_from=str(source), workspace=list(env.workspace), action_noise=attrs.get("action_noise", 0.0))
+            return _rerender_all(env, out, meta, [reader(i) for i in range(len(ds))], overwrite, progress, f"re-render {source.name}")
         finally:
             env.close()

@@ -474,6 +474,11 @@ POLICIES = {
 }
 
 
+def translation_dims(action_dim: int) -> list[int]:
+    """The OSC position-delta entries of an action: 0-2 of each arm's 7 (Transport: 14)."""
+    return [arm * 7 + k for arm in range(action_dim // 7) for k in range(3)]
+
+
 def make_policy(env):
     """The scripted demonstrator of `env`'s task (it may read fixed task geometry from `env`)."""
     if env.env_id not in POLICIES:

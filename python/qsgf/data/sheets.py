@@ -37,10 +37,13 @@ def describe(path: str | Path) -> str:
         return "\n".join(lines)
 
 
-def contact_sheet(path: str | Path, out: str | Path, episode: int = 0, frames: int = 3) -> Path:
-    """Rows: chosen frames x views; columns: RGB, depth, segmentation."""
+def contact_sheet(path: str | Path, out: str | Path, episode: int = 0, frames: int = 3) -> Path | None:
+    """Rows: chosen frames x views; columns: RGB, depth, segmentation. None (nothing written)
+    for a dataset without cameras (low-dimensional state only)."""
     with MultiViewDataset(path) as ds:
         ep = ds.episode(episode)
+    if ep["rgb"].shape[1] == 0:
+        return None
     T = len(ep["rgb"])
     rows = []
     for t in sorted({0, T // 2, T - 1})[:frames]:

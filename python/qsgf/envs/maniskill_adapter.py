@@ -51,14 +51,16 @@ NOT_IN_MANISKILL3 = {"PickSingleEGAD", "PickEGAD"}
 
 
 def ring_poses(views: int, radius: float = 0.6, height: float = 0.4, target=(-0.1, 0.0, 0.05)) -> list[tuple[list[float], list[float]]]:
-    """(eye, target) of `views` cameras: two views look from front-left and front-right
-    (+-40 degrees about +x, the side facing the robot), more views close the ring."""
+    """(eye, target) of `views` cameras facing the robot from the workspace's far side (+x):
+    two views look from front-left and front-right (+-40 degrees about +x); a larger ring
+    starts with the pair either side of +x (positions 0 and 1: the encoder's input cameras)
+    and goes round."""
     if views == 1:
         angles = [0.0]
     elif views == 2:
         angles = [-40.0, 40.0]
     else:
-        angles = [-180.0 + (i + 0.5) * 360.0 / views for i in range(views)]
+        angles = [(i - 0.5) * 360.0 / views for i in range(views)]
     eyes = [[target[0] + radius * math.cos(math.radians(a)), target[1] + radius * math.sin(math.radians(a)), target[2] + height] for a in angles]
     return [(eye, list(target)) for eye in eyes]
 

@@ -11,6 +11,11 @@ PandaGripper0_right, cube, ... - or, for arena geoms, the top-level body) and pa
 MuJoCo body of the geom: an arm link, a finger, the nut's handle). Sites and collision geoms
 (group 0) are not rendered, as in robosuite's own cameras.
 
+`views=0` renders nothing: the observation is then robomimic's low-dimensional state alone
+(`proprio`: each robot's eef position, eef quaternion and gripper joint positions;
+`extras["object"]`: the task's object state), which is what privileged-state RL needs and
+steps several times faster. The episode length defaults to robomimic's rollout horizon.
+
 Kept fast and flat in memory, as measured on CPU (shared/FIELD-NOTES.md): hard_reset=False
 (a hard reset grows memory ~330 MB each time), no multisampling and no reflections on the
 sensor cameras. MuJoCo renders with MUJOCO_GL=egl unless the caller chose another backend.
@@ -35,6 +40,24 @@ TASKS: dict[str, Any] = {
     "TwoArmTransport": ["Panda", "Panda"],
 }
 ALIASES = {"Can": "PickPlaceCan", "Square": "NutAssemblySquare", "Transport": "TwoArmTransport"}
+# robomimic's rollout horizons (its configs' experiment.rollout.horizon): the default episode length.
+HORIZONS = {"Lift": 400, "PickPlaceCan": 400, "NutAssemblySquare": 400, "TwoArmTransport": 700}
+# robomimic's low-dimensional proprioception, per robot (robot{i}_...) and its sizes for the
+# Panda: the `proprio` of every observation, in this order.
+PROPRIO_KEYS = {"eef_pos": 3, "eef_quat": 4, "gripper_qpos": 2}
+
+
+def proprio_keys(proprio: np.ndarray) -> dict[str, np.ndarray]:
+    """robomimic's observation keys (robot0_eef_pos, ...) of `proprio` (..., 9 x robots)."""
+    per_robot = sum(PROPRIO_KEYS.values())
+    if proprio.shape[-1] % per_robot:
+        raise ValueError(f"proprio: expected a multiple of {per_robot} numbers per step, got {proprio.shape[-1]}")
+    out, i = {}, 0
+    for r in range(proprio.shape[-1] // per_robot):
+        for key, size in PROPRIO_KEYS.items():
+            out[f"robot{r}_{key}"] = proprio[..., i : i + size]
+            i += size
+    return out
 DEFAULT_CAMERAS = ["agentview", "frontview"]
 MUJOCO_RANGE = ((3, 3), (3, 10))  # robosuite 1.5.2 loads models with 3.3 <= mujoco < 3.10
 
@@ -50,11 +73,19 @@ def _import_robosuite():
             f"mujoco {mujoco.__version__} is installed, but robosuite 1.5.2 needs 3.3 <= mujoco < 3.10 "
             "(newer versions fail in its model loading): pip install 'mujoco>=3.3,<3.10'"
         )
+    import logging
+
+    # robosuite logs a page of warnings when imported (no private macro file, optional robot
+    # models) and a line per env created: none of it is for a qsgf user. Errors still show.
+    logging.disable(logging.WARNING)
     try:
         import robosuite
         from robosuite.utils import camera_utils
     except ImportError as err:
         raise RuntimeError("robosuite is not installed: pip install robosuite==1.5.2") from err
+    finally:
+        logging.disable(logging.NOTSET)
+    logging.getLogger("robosuite_logs").setLevel(logging.ERROR)
     return robosuite, camera_utils
 
 
@@ -68,7 +99,7 @@ class RobosuiteAdapter:
         width: int = 128,
         height: int = 128,
         views: int | None = None,
-        horizon: int = 500,
+        horizon: int | None = None,
         control_freq: int = 20,
         ring_subset: list[int] | None = None,
     ):
@@ -81,8 +112,10 @@ class RobosuiteAdapter:
         self.env_id = f"robosuite:{task}"
         if views is not None and cameras:
             raise ValueError("give either camera names or a number of ring views, not both")
-        if views is not None and views < 1:
-            raise ValueError(f"views must be >= 1, got {views}")
+        if views is not None and views < 0:
+            raise ValueError(f"views must be >= 0 (0: no cameras, low-dimensional state only), got {views}")
+        if horizon is not None and horizon < 1:
+            raise ValueError(f"horizon must be >= 1, got {horizon}")
         self._ring = views
         # ring_subset: render only these positions of the `views` ring (e.g. an RL agent's two
         # input cameras of a 12-view pretraining ring), named as in the full ring.
@@ -91,7 +124,8 @@ class RobosuiteAdapter:
             if not views or any(not 0 <= i < views for i in ring_subset):
                 raise ValueError(f"ring_subset must index the {views} ring views, got {ring_subset}")
             self._ring_positions = list(ring_subset)
-        self.camera_names = [f"ring{i}" for i in self._ring_positions] if views else list(cameras or DEFAULT_CAMERAS)
+        self.camera_names = [f"ring{i}" for i in self._ring_positions] if views is not None else list(cameras or DEFAULT_CAMERAS)
+        self.horizon = horizon or HORIZONS[task]
         self.width, self.height = width, height
         try:
             self._env = suite.make(
@@ -102,7 +136,7 @@ class RobosuiteAdapter:
                 use_camera_obs=False,
                 use_object_obs=True,
                 hard_reset=False,
-                horizon=horizon,
+                horizon=self.horizon,
                 control_freq=control_freq,
                 ignore_done=False,
             )
@@ -114,20 +148,22 @@ class RobosuiteAdapter:
         unknown = [] if self._ring else [c for c in self.camera_names if c not in known]
         if unknown:
             raise ValueError(f"{self.env_id} has no camera {unknown}; its cameras: {known}")
-        model.vis.quality.offsamples = 0
-        model.mat_reflectance[:] = 0
-        model.vis.global_.offwidth = max(model.vis.global_.offwidth, width)
-        model.vis.global_.offheight = max(model.vis.global_.offheight, height)
         import mujoco
 
-        try:
-            self._renderer = mujoco.Renderer(model, height, width)
-        except Exception as err:
-            raise RuntimeError(
-                f"MuJoCo cannot render (MUJOCO_GL={os.environ.get('MUJOCO_GL')}): {err}. "
-                "Install the system renderer: apt-get install libegl1 libgl1-mesa-dri "
-                "(or libosmesa6 and MUJOCO_GL=osmesa PYOPENGL_PLATFORM=osmesa)."
-            ) from err
+        self._renderer = None  # no cameras (views=0): low-dimensional state only, nothing rendered
+        if self.camera_names:
+            model.vis.quality.offsamples = 0
+            model.mat_reflectance[:] = 0
+            model.vis.global_.offwidth = max(model.vis.global_.offwidth, width)
+            model.vis.global_.offheight = max(model.vis.global_.offheight, height)
+            try:
+                self._renderer = mujoco.Renderer(model, height, width)
+            except Exception as err:
+                raise RuntimeError(
+                    f"MuJoCo cannot render (MUJOCO_GL={os.environ.get('MUJOCO_GL')}): {err}. "
+                    "Install the system renderer: apt-get install libegl1 libgl1-mesa-dri "
+                    "(or libosmesa6 and MUJOCO_GL=osmesa PYOPENGL_PLATFORM=osmesa)."
+                ) from err
         self._scene_option = mujoco.MjvOption()
         self._scene_option.sitegroup[:] = 0
         self._scene_option.geomgroup[0] = 0  # robosuite's collision geoms; its visual geoms are group 1
@@ -167,16 +203,19 @@ class RobosuiteAdapter:
         return (ox - hx - 0.4, oy - hy - 0.1, oz - 0.05, ox + hx + 0.1, oy + hy + 0.1, oz + 0.8)
 
     def _ring_camera(self, i: int, views: int):
-        """A free MuJoCo camera on a ring around the table: 1.3 m from its centre, 35 degrees
-        above it; two views look from front-left and front-right, more close the ring."""
+        """A free MuJoCo camera on a ring around the table: 1.0 m from its centre, 40 degrees
+        above it, facing the robot from the table's far side as robomimic's agentview does.
+        Two views look from front-left and front-right; a larger ring starts with the pair
+        either side of the front (positions 0 and 1: the encoder's input cameras) and goes round.
+        MuJoCo's azimuth is the direction the camera looks in: 180 looks along -x, at the robot."""
         import mujoco
 
         cam = mujoco.MjvCamera()
         cam.type = mujoco.mjtCamera.mjCAMERA_FREE
         cam.lookat[:] = np.asarray(getattr(self._env, "table_offset", (0.0, 0.0, 0.8))) + [0.0, 0.0, 0.05]
-        cam.distance = 1.3
-        cam.elevation = -35.0
-        cam.azimuth = {1: [180.0], 2: [145.0, 215.0]}.get(views, [360.0 * (k + 0.5) / views for k in range(views)])[i]
+        cam.distance = 1.0
+        cam.elevation = -40.0
+        cam.azimuth = {1: [180.0], 2: [145.0, 215.0]}.get(views, [180.0 + 360.0 * (k - 0.5) / views for k in range(views)])[i]
         return cam
 
     def _free_camera_matrices(self) -> tuple[np.ndarray, np.ndarray]:
@@ -215,9 +254,6 @@ class RobosuiteAdapter:
     def _convert(self, obs: dict[str, np.ndarray]) -> MultiViewObservation:
         self._last_obs = {k: np.asarray(v) for k, v in obs.items()}
         sim = self._env.sim
-        # After mj_step the body poses still describe the last substep's start; recompute
-        # them so that the images show exactly the stored state (no effect on the physics).
-        sim.forward()
         rgb, depth, seg, K, c2w = [], [], [], [], []
         for i, cam in enumerate(self.camera_names):
             r, d, s = self._render(self._free_cameras[i] if self._ring else cam)
@@ -231,13 +267,14 @@ class RobosuiteAdapter:
                 c = self._cu.get_camera_extrinsic_matrix(sim, cam)
             K.append(k)
             c2w.append(c)
-        proprio = np.concatenate([obs[f"{p}proprio-state"] for p in self._robot_prefixes]).astype(np.float32)
+        proprio = np.concatenate([obs[f"{p}{k}"] for p in self._robot_prefixes for k in PROPRIO_KEYS]).astype(np.float32)
+        h, w = self.height, self.width
         return MultiViewObservation(
-            rgb=np.stack(rgb),
-            depth=np.stack(depth),
-            K=np.stack(K).astype(np.float64),
-            cam2world=np.stack(c2w).astype(np.float64),
-            segmentation=np.stack(seg),
+            rgb=np.stack(rgb) if rgb else np.zeros((0, h, w, 3), np.uint8),
+            depth=np.stack(depth) if depth else np.zeros((0, h, w), np.float32),
+            K=np.stack(K).astype(np.float64) if K else np.zeros((0, 3, 3)),
+            cam2world=np.stack(c2w).astype(np.float64) if c2w else np.zeros((0, 4, 4)),
+            segmentation=np.stack(seg) if seg else np.zeros((0, h, w), np.int32),
             proprio=proprio,
             extras={"object": obs["object-state"].astype(np.float32)},
         )
@@ -254,7 +291,12 @@ class RobosuiteAdapter:
         action = np.asarray(action, dtype=np.float64)
         if action.shape != (self.action_dim,):
             raise ValueError(f"action must have shape ({self.action_dim},), got {action.shape}")
-        obs, reward, done, info = self._env.step(action)
+        _, reward, done, info = self._env.step(action)
+        # After mj_step the body poses still describe the last substep's start: recompute them
+        # (no effect on the physics) so that the observation, low-dim and images alike, is
+        # exactly that of the stored state, as a re-render from the state gives it.
+        self._env.sim.forward()
+        obs = self._env._get_observations(force_update=True)
         success = bool(self._env._check_success())
         return self._convert(obs), float(reward), False, bool(done), {**info, "success": success}
 
@@ -283,5 +325,6 @@ class RobosuiteAdapter:
         return {"robosuite": robosuite.__version__, "mujoco": mujoco.__version__}
 
     def close(self) -> None:
-        self._renderer.close()
+        if self._renderer is not None:
+            self._renderer.close()
         self._env.close()

@@ -5,8 +5,13 @@ tables (Markdown and CSV, mean +- std success rates) with learning-curve PNGs.
 Stages run in dependency order and every product is kept: a dataset, a semantics file, a
 pretrained model, a seed's RL run that exists is reused, so rerunning the command resumes.
 A cell (task, method, algorithm, semantic mode, input views) that fails is recorded with its
-error in the table and the others go on. With `--ray` the independent jobs of each stage run
-as Ray tasks (a local Ray, or a cluster's address); otherwise one after the other here.
+error in the table and the others go on. The independent jobs of each stage run in `workers`
+processes here (one torch thread each when there are fewer cores than workers would want), or
+as Ray tasks with `--ray` (a local Ray, or a cluster's address).
+
+The method `lowdim` is the privileged low-dimensional state (qsgf.rl.encoders.LowDimEncoder):
+it needs no pretraining and learns from the same RL data as the image methods; when it is the
+only method, the RL data is collected without cameras.
 """
 
 from __future__ import annotations
@@ -31,7 +36,7 @@ class CollectSection:
     pretrain_steps: int = 48
     rl_episodes: int = 30
     rl_steps: int = 60
-    noise: float = 0.3  # on scripted RL data (varied quality, as robomimic's mixed datasets)
+    noise: float = 0.1  # std on the scripted demonstrators' translation commands (qsgf.data.collect)
 
 
 @dataclass
@@ -52,6 +57,7 @@ class ExperimentConfig:
     pretrain: dict[str, Any] = field(default_factory=dict)  # dotted overrides, e.g. {"train.epochs" = 2}
     rl_config: str = "configs/rl-quickstart.toml"
     rl: dict[str, Any] = field(default_factory=dict)
+    workers: int = 1  # processes running a stage's independent jobs (RL cells) side by side
 
 
 @dataclass(frozen=True)
@@ -65,6 +71,9 @@ class Cell:
     @property
     def key(self) -> str:
         return f"{slug(self.task)}__{self.method}__{self.algorithm}__{self.mode.replace('+', '_')}__in{self.inputs}"
+
+
+LOWDIM = "lowdim"  # the privileged-state method: no pretraining
 
 
 def slug(task: str) -> str:
@@ -107,7 +116,14 @@ class Paths:
         d = self.pretrain_data(task)
         return d.with_name(f"{d.stem}.semantics-text-{mode.replace('+', '_')}.h5")
 
+    @property
+    def rl_cameras(self) -> bool:
+        """Whether the RL data needs cameras: only when a method other than lowdim uses it."""
+        return any(m != LOWDIM for m in self.cfg.methods)
+
     def rl_data(self, task: str, inputs: int) -> Path:
+        if not self.rl_cameras:
+            return self.root / "data" / f"{slug(task)}-rl-lowdim.h5"
         return self.root / "data" / f"{slug(task)}-rl-in{inputs}-{self.cfg.collect.size}.h5"
 
     def pretrain_run(self, cell: Cell) -> Path:
@@ -162,12 +178,14 @@ def stage_rl_data(cfg: ExperimentConfig, task: str, inputs: int) -> None:
     first group, 0..inputs-1)."""
     from qsgf.data.collect import CollectConfig, collect
 
-    p = Paths(cfg).rl_data(task, inputs)
+    paths = Paths(cfg)
+    p = paths.rl_data(task, inputs)
     if not p.exists():
         c = cfg.collect
-        collect(CollectConfig(env=task, out=p, episodes=c.rl_episodes, steps=c.rl_steps, views=c.views, width=c.size, height=c.size,
-                              policy=_policy(task), seed=1, ring_subset=tuple(range(inputs)),
-                              action_noise=c.noise if _policy(task) == "scripted" else 0.0), progress=False)
+        cameras = {"views": c.views, "ring_subset": tuple(range(inputs))} if paths.rl_cameras else {"views": 0}
+        collect(CollectConfig(env=task, out=p, episodes=c.rl_episodes, steps=c.rl_steps, width=c.size, height=c.size,
+                              policy=_policy(task), seed=1, action_noise=c.noise if _policy(task) == "scripted" else 0.0, **cameras),
+                progress=False)
 
 
 def stage_rl(cfg: ExperimentConfig, cell: Cell) -> dict:
@@ -175,8 +193,9 @@ def stage_rl(cfg: ExperimentConfig, cell: Cell) -> dict:
     from qsgf.rl.runner import RLConfig, train_rl
 
     paths = Paths(cfg)
+    encoder = {"encoder.method": LOWDIM} if cell.method == LOWDIM else {"encoder.checkpoint": str(paths.pretrain_run(cell) / "model.pt")}
     overrides = {**cfg.rl, "algorithm": cell.algorithm, "out": str(paths.rl_run(cell)), "dataset": str(paths.rl_data(cell.task, cell.inputs)),
-                 "seeds": list(cfg.seeds), "encoder.checkpoint": str(paths.pretrain_run(cell) / "model.pt"), "env.id": cell.task,
+                 "seeds": list(cfg.seeds), **encoder, "env.id": cell.task,
                  "env.size": cfg.collect.size, **({"env.control_mode": "pd_joint_pos"} if cell.task.startswith("maniskill:") else {})}
     return train_rl(config_io.load(RLConfig, cfg.rl_config, overrides), progress=False)
 
@@ -190,9 +209,26 @@ def _guarded(fn: Callable, *args) -> dict:
         return {"ok": False, "error": f"{type(err).__name__}: {err}", "trace": traceback.format_exc(limit=5)}
 
 
-def _map(jobs: list[tuple[Callable, tuple]], use_ray: bool) -> list[dict]:
-    if not use_ray:
+def _worker_init(threads: int) -> None:
+    import torch
+
+    torch.set_num_threads(threads)
+
+
+def _map(jobs: list[tuple[Callable, tuple]], use_ray: bool, workers: int = 1) -> list[dict]:
+    if not use_ray and (workers <= 1 or len(jobs) <= 1):
         return [_guarded(fn, *args) for fn, args in jobs]
+    if not use_ray:
+        import multiprocessing
+        import os
+        from concurrent.futures import ProcessPoolExecutor
+
+        n = min(workers, len(jobs))
+        threads = max(1, (os.cpu_count() or 1) // n)
+        # spawn: simulators and renderers do not survive a fork of a process that used them
+        with ProcessPoolExecutor(n, mp_context=multiprocessing.get_context("spawn"), initializer=_worker_init, initargs=(threads,)) as pool:
+            futures = [pool.submit(_guarded, fn, *args) for fn, args in jobs]
+            return [f.result() for f in futures]
     import ray
 
     remote = ray.remote(_guarded)
@@ -219,7 +255,7 @@ def run_experiment(cfg: ExperimentConfig, use_ray: bool = False, ray_address: st
                 failed[k] = next(failed[n] for n in needs(k) if n in failed)
         log(f"qsgf experiment {cfg.name}: {title} ({len(todo)} job(s))")
         values = {}
-        for k, r in zip(todo, _map(list(todo.values()), use_ray)):
+        for k, r in zip(todo, _map(list(todo.values()), use_ray, cfg.workers)):
             if r["ok"]:
                 values[k] = r["value"]
             else:
@@ -227,9 +263,9 @@ def run_experiment(cfg: ExperimentConfig, use_ray: bool = False, ray_address: st
                 log(f"  failed: {k}: {r['error']}")
         return values
 
-    tasks = list(dict.fromkeys(c.task for c in grid))
-    modes = list(dict.fromkeys((c.task, c.mode) for c in grid))
-    pre = list(dict.fromkeys((c.task, c.method, c.mode, c.inputs) for c in grid))
+    tasks = list(dict.fromkeys(c.task for c in grid if c.method != LOWDIM))
+    modes = list(dict.fromkeys((c.task, c.mode) for c in grid if c.method != LOWDIM))
+    pre = list(dict.fromkeys((c.task, c.method, c.mode, c.inputs) for c in grid if c.method != LOWDIM))
     rl_data = list(dict.fromkeys((c.task, c.inputs) for c in grid))
     run_stage("collect pretraining views", {("data", t): (stage_data, (cfg, t)) for t in tasks})
     run_stage("semantics", {("sem", t, m): (stage_semantics, (cfg, t, m)) for t, m in modes}, lambda k: [("data", k[1])])
@@ -237,14 +273,16 @@ def run_experiment(cfg: ExperimentConfig, use_ray: bool = False, ray_address: st
               lambda k: [("sem", k[1], k[3])])
     run_stage("collect RL data", {("rldata", t, i): (stage_rl_data, (cfg, t, i)) for t, i in rl_data})
     outcomes = run_stage("RL and evaluation", {("rl", c): (stage_rl, (cfg, c)) for c in grid},
-                         lambda k: [("pre", k[1].task, k[1].method, k[1].mode, k[1].inputs), ("rldata", k[1].task, k[1].inputs)])
+                         lambda k: [*([("pre", k[1].task, k[1].method, k[1].mode, k[1].inputs)] if k[1].method != LOWDIM else []),
+                                    ("rldata", k[1].task, k[1].inputs)])
     results: dict[str, dict] = {}
     curves = paths.root / "curves"
     curves.mkdir(exist_ok=True)
     for c in grid:
         r = outcomes.get(("rl", c))
         if r is not None:
-            results[c.key] = {"cell": asdict(c), "ok": True, **{x: r[x] for x in ("mean", "std", "success_rates", "curve_png")}}
+            results[c.key] = {"cell": asdict(c), "ok": True, "task": c.task, "method": c.method, "algorithm": c.algorithm,
+                              **{x: r[x] for x in ("mean", "std", "success_rates", "episodes", "horizon", "curve_png")}}
             shutil.copyfile(r["curve_png"], curves / f"{c.key}.png")
         else:
             results[c.key] = {"cell": asdict(c), "ok": False, "error": failed[("rl", c)]}

@@ -125,6 +125,37 @@ def behaviour_cloning(agent: Agent, demo_obs: torch.Tensor, demo_act: torch.Tens
     return losses
 
 
+def vector_envs(fns: list[Callable[[], gym.Env]], asynchronous: bool = False) -> gym.vector.VectorEnv:
+    """The vectorised envs, resetting in the step that ends an episode (gymnasium's same-step
+    autoreset): every step then returns a real transition. Under gymnasium 1.x's default
+    (next-step) mode the step after an episode's end only resets, and a rollout would record
+    that reset as one spurious transition per episode."""
+    mode = gym.vector.AutoresetMode.SAME_STEP
+    return gym.vector.AsyncVectorEnv(fns, autoreset_mode=mode) if asynchronous else gym.vector.SyncVectorEnv(fns, autoreset_mode=mode)
+
+
+def rollout(envs: gym.vector.VectorEnv, agent: Agent, steps: int, next_obs: torch.Tensor, next_done: torch.Tensor) -> dict[str, torch.Tensor]:
+    """`steps` steps of every env with actions sampled from `agent`'s policy: buffers (steps,
+    num_envs, ...) of obs, actions, logp, rewards, values and dones (dones[t]: obs[t] starts
+    an episode after one ended), and the next_obs / next_done to continue from."""
+    n = envs.num_envs
+    low, high = envs.single_action_space.low, envs.single_action_space.high
+    buf = {"obs": torch.zeros(steps, n, envs.single_observation_space.shape[0]), "actions": torch.zeros(steps, n, envs.single_action_space.shape[0]),
+           **{k: torch.zeros(steps, n) for k in ("logp", "rewards", "dones", "values")}}
+    for t in range(steps):
+        buf["obs"][t], buf["dones"][t] = next_obs, next_done
+        with torch.no_grad():
+            d = agent.dist(next_obs)
+            action = d.sample()
+            buf["logp"][t], buf["values"][t] = d.log_prob(action).sum(-1), agent.value(next_obs)
+        buf["actions"][t] = action
+        o, r, term, trunc, _ = envs.step(np.clip(action.numpy(), low, high))
+        buf["rewards"][t] = torch.as_tensor(r, dtype=torch.float32)
+        next_obs = torch.as_tensor(o, dtype=torch.float32)
+        next_done = torch.as_tensor(np.logical_or(term, trunc), dtype=torch.float32)
+    return {**buf, "next_obs": next_obs, "next_done": next_done}
+
+
 def train(cfg: DAPGConfig, make_env: Callable[[int], gym.Env], out: str | os.PathLike, demos: tuple[np.ndarray, np.ndarray] | None = None,
           progress: bool = True, encoder: nn.Module | None = None) -> dict:
     """Train (or resume) a run in `out`; `demos` = (observations (N, obs_dim), actions (N, act_dim)).
@@ -138,11 +169,9 @@ def train(cfg: DAPGConfig, make_env: Callable[[int], gym.Env], out: str | os.Pat
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
-    fns = [(lambda i=i: make_env(cfg.seed * 1000 + i)) for i in range(cfg.num_envs)]
-    envs = gym.vector.AsyncVectorEnv(fns) if cfg.async_envs else gym.vector.SyncVectorEnv(fns)
+    envs = vector_envs([(lambda i=i: make_env(cfg.seed * 1000 + i)) for i in range(cfg.num_envs)], cfg.async_envs)
     obs_dim = envs.single_observation_space.shape[0]
     act_dim = envs.single_action_space.shape[0]
-    low, high = envs.single_action_space.low, envs.single_action_space.high
     eval_env = make_env(10_000 + cfg.seed)  # created once: simulators are slow to start
     state = ObservationState(obs_dim, encoder)
     agent = Agent(state, act_dim, cfg.hidden, cfg.init_log_std)
@@ -179,31 +208,16 @@ def train(cfg: DAPGConfig, make_env: Callable[[int], gym.Env], out: str | os.Pat
     batch = cfg.num_envs * cfg.rollout_steps
     iterations = max(1, cfg.total_steps // batch)
     bar = tqdm(total=iterations, initial=iteration, desc="dapg", disable=not progress, dynamic_ncols=True)
-    obs_buf = torch.zeros(cfg.rollout_steps, cfg.num_envs, obs_dim)
-    act_buf = torch.zeros(cfg.rollout_steps, cfg.num_envs, act_dim)
-    logp_buf = torch.zeros(cfg.rollout_steps, cfg.num_envs)
-    rew_buf = torch.zeros(cfg.rollout_steps, cfg.num_envs)
-    done_buf = torch.zeros(cfg.rollout_steps, cfg.num_envs)
-    val_buf = torch.zeros(cfg.rollout_steps, cfg.num_envs)
     next_obs, _ = envs.reset(seed=cfg.seed * 1000 + iteration)
     next_obs = torch.as_tensor(next_obs, dtype=torch.float32)
     next_done = torch.zeros(cfg.num_envs)
     t0 = time.perf_counter()
     steps_at_start = global_step
     while iteration < iterations:
-        # Rollout.
-        for t in range(cfg.rollout_steps):
-            obs_buf[t], done_buf[t] = next_obs, next_done
-            with torch.no_grad():
-                d = agent.dist(next_obs)
-                action = d.sample()
-                logp_buf[t], val_buf[t] = d.log_prob(action).sum(-1), agent.value(next_obs)
-            act_buf[t] = action
-            o, r, term, trunc, _ = envs.step(np.clip(action.numpy(), low, high))
-            rew_buf[t] = torch.as_tensor(r, dtype=torch.float32)
-            next_obs = torch.as_tensor(o, dtype=torch.float32)
-            next_done = torch.as_tensor(np.logical_or(term, trunc), dtype=torch.float32)
-            global_step += cfg.num_envs
+        r = rollout(envs, agent, cfg.rollout_steps, next_obs, next_done)
+        obs_buf, act_buf, logp_buf, rew_buf, done_buf, val_buf = (r[k] for k in ("obs", "actions", "logp", "rewards", "dones", "values"))
+        next_obs, next_done = r["next_obs"], r["next_done"]
+        global_step += cfg.num_envs * cfg.rollout_steps
         # Generalised advantage estimation (episodes that time out are bootstrapped as ended).
         with torch.no_grad():
             next_value = agent.value(next_obs)

@@ -1,9 +1,14 @@
-"""The `SceneEncoder` interface every RL algorithm sees: posed multi-view RGBD -> a latent z.
+"""The `SceneEncoder` interface every RL algorithm sees: one time step's observation -> a latent z.
 
 An encoder works in two stages, so that stored observations cost what they must:
-`prepare(views)` turns a batch of views into a vector per observation (no gradient; what the
-environments return and the datasets store), and `forward(inputs)` maps those vectors to z
-(differentiable where the encoder learns during RL, at `lr`).
+`prepare_steps(steps)` turns the arrays of a run of time steps (the encoder's input cameras'
+rgb, depth, K, cam2world, and the privileged `object` state) into a vector per step (no
+gradient; what the environments return and the offline data holds), and `forward(inputs)` maps
+those vectors to z (differentiable where the encoder learns during RL, at `lr`).
+
+  * `LowDimEncoder` (`encoder.method = "lowdim"`): no camera; the simulator's privileged object
+    state (robomimic's `object` observation) is z. The upper bound of every results table: a
+    learned encoder is measured by how close it comes to it on the same data and budget.
 
   * `PretrainedSceneEncoder`: Omega of a `qsgf pretrain` run (QGFS or a baseline; the method
     is read from the checkpoint), frozen: `prepare` is Omega, `forward` the identity.
@@ -24,10 +29,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
 
+import numpy as np
 import torch
 from torch import nn
 
 from qsgf.model.qgfs import Views
+
+# Encoder methods that need no `qsgf pretrain` checkpoint.
+LOWDIM = "lowdim"
 
 
 class SceneEncoder(Protocol):
@@ -41,8 +50,10 @@ class SceneEncoder(Protocol):
     ring_views: int  # size of the camera ring it was pretrained on
     input_views: list[int]  # the ring positions `prepare` expects, in order
 
-    def prepare(self, views: Views) -> torch.Tensor:
-        """(B, input_dim), without gradient."""
+    def prepare_steps(self, steps: dict[str, np.ndarray]) -> np.ndarray:
+        """(T, input_dim) float32 for T steps: `steps` holds rgb (T, V, H, W, 3) uint8, depth
+        (T, V, H, W), K (T, V, 3, 3) and cam2world (T, V, 4, 4) of `input_views`, and object
+        (T, D); without gradient."""
 
     def forward(self, inputs: torch.Tensor) -> torch.Tensor:
         """(B, input_dim) -> z (B, latent_dim); differentiable in the parameters that learn."""
@@ -58,13 +69,57 @@ class GSRLSection:
 
 @dataclass
 class EncoderSection:
+    # "lowdim": the privileged low-dimensional state, no checkpoint; "": the checkpoint's method.
+    method: str = ""
     checkpoint: str = ""  # model.pt of a `qsgf pretrain` run
     # Learning rate of a pretrained encoder during RL: 0 = frozen; the paper fine-tunes at 1e-7.
     lr: float = 0.0
     gsrl: GSRLSection = field(default_factory=GSRLSection)
 
 
-class PretrainedSceneEncoder(nn.Module):
+class LowDimEncoder(nn.Module):
+    """The privileged state as z: robomimic's `object` observation (object poses and their
+    offsets from the gripper) for robosuite tasks; nothing is rendered and nothing learns."""
+
+    method = LOWDIM
+    checkpoint = LOWDIM
+    lr = 0.0
+    standardise_latent = True
+    ring_views = 0  # no camera
+    input_views: list[int] = []
+
+    def __init__(self, object_dim: int):
+        super().__init__()
+        if object_dim < 1:
+            raise ValueError(f"object_dim: the low-dimensional state needs the task's object state, got {object_dim} numbers")
+        self.latent_dim = self.input_dim = int(object_dim)
+
+    def prepare_steps(self, steps: dict[str, np.ndarray]) -> np.ndarray:
+        obj = steps.get("object")
+        if obj is None or obj.ndim != 2 or obj.shape[1] != self.input_dim:
+            raise ValueError(f"steps: the low-dimensional encoder needs object states (T, {self.input_dim}), "
+                             f"got {None if obj is None else obj.shape}")
+        return np.asarray(obj, dtype=np.float32)
+
+    def forward(self, inputs: torch.Tensor) -> torch.Tensor:
+        return inputs
+
+
+def views_of(steps: dict[str, np.ndarray]) -> Views:
+    """The Views of a run of steps' camera arrays (rgb uint8 -> [0, 1])."""
+    return Views(torch.from_numpy(np.asarray(steps["rgb"], dtype=np.float32) / 255.0), torch.from_numpy(np.asarray(steps["depth"], dtype=np.float32)),
+                 torch.from_numpy(np.asarray(steps["K"])).float(), torch.from_numpy(np.asarray(steps["cam2world"])))
+
+
+class _ViewEncoder(nn.Module):
+    """Encoders whose input is the views: `prepare_steps` runs `prepare` in chunks."""
+
+    def prepare_steps(self, steps: dict[str, np.ndarray], chunk: int = 64) -> np.ndarray:
+        views = views_of(steps)
+        return torch.cat([self.prepare(Views(*(t[j : j + chunk] for t in views))) for j in range(0, len(views.rgb), chunk)]).numpy()
+
+
+class PretrainedSceneEncoder(_ViewEncoder):
     """Omega of a `qsgf pretrain` run (its model.pt), frozen; decoders and heads are dropped."""
 
     lr = 0.0
@@ -129,7 +184,7 @@ def unpack_views(packed: torch.Tensor, V: int, H: int, W: int) -> Views:
     return Views(rgb.reshape(B, V, H, W, 3), depth.reshape(B, V, H, W), K.reshape(B, V, 3, 3), pose.reshape(B, V, 4, 4))
 
 
-class GSRLSceneEncoder(nn.Module):
+class GSRLSceneEncoder(_ViewEncoder):
     """GSRL: Gaussians from the frozen pretrained network, a PointNet over them (qsgf.baselines.gsrl)."""
 
     standardise_latent = False  # LayerNorm + tanh already fix the PointNet's scale
@@ -163,9 +218,14 @@ class GSRLSceneEncoder(nn.Module):
         return self.pointnet(inputs.reshape(len(inputs), self.points, -1))
 
 
-def load_scene_encoder(section: EncoderSection, width: int = 0, height: int = 0) -> SceneEncoder:
-    """The encoder of an RL config: GSRL if the checkpoint is a GSRL run, otherwise the
-    pretrained Omega, frozen (`lr` 0) or fine-tuned at `lr` on views of width x height."""
+def load_scene_encoder(section: EncoderSection, width: int = 0, height: int = 0, object_dim: int = 0) -> SceneEncoder:
+    """The encoder of an RL config: the low-dimensional state (`method` "lowdim", of
+    `object_dim` numbers), GSRL if the checkpoint is a GSRL run, otherwise the pretrained
+    Omega, frozen (`lr` 0) or fine-tuned at `lr` on views of width x height."""
+    if section.method == LOWDIM:
+        return LowDimEncoder(object_dim)
+    if section.method:
+        raise ValueError(f"encoder.method must be {LOWDIM!r} or empty (the checkpoint's method), got {section.method!r}")
     if not section.checkpoint:
         raise ValueError("encoder.checkpoint: give the model.pt of a `qsgf pretrain` run")
     if section.lr < 0:

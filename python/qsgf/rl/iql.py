@@ -2,51 +2,65 @@
 
     L_V  = E[ |tau - 1(Q'(s,a) - V(s) < 0)| (Q'(s,a) - V(s))^2 ]          (expectile tau)
     L_Q  = E[ (r + gamma (1 - d) V(s') - Q_i(s,a))^2 ],  i = 1, 2
-    L_pi = -E[ min(exp(beta (Q'(s,a) - V(s))), 100) log pi(a|s) ]           (advantage-weighted BC)
+    L_pi = -E[ min(exp((Q'(s,a) - V(s)) / beta), 100) log pi(a|s) ]         (advantage-weighted BC)
 
-Q' = min of the two target Q networks, Polyak-averaged. Defaults from the paper's locomotion
-settings (tau 0.7, beta 3, lr 3e-4, batch 256, 256x256 MLPs). The policy is a Gaussian with a
-tanh-bounded mean; acting uses the mean. Observations are vectors ([z, proprio] for robosuite);
-when their encoder learns (`b["obs"]` carries its gradient), only L_Q reaches it.
+Q' = min of the two target Q networks, Polyak-averaged. Defaults are robomimic 0.3's for
+low-dimensional data (its iql.json): lr 1e-4 for Q, V and the policy, tau 0.9 (robomimic's
+vf_quantile), beta 1, target rate 0.01, batch 100, 300-400 MLPs; the policy is a Gaussian
+whose state-dependent std is a softplus scaled to start near 0.3, its last layer initialised
+within +-0.001; acting uses the mean. (The paper's locomotion settings were tau 0.7, 1/beta 3,
+lr 3e-4, batch 256.) Observations are vectors ([z, proprio] for robosuite); when their encoder
+learns (`b["obs"]` carries its gradient), only L_Q reaches it.
 """
 
 from __future__ import annotations
 
 import copy
+import math
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 from torch import nn
+from torch.nn import functional as F
 
+from qsgf.rl.nets import adam, mlp, polyak_update
 
 
 @dataclass
 class IQLConfig:
     steps: int = 100_000  # gradient steps
-    batch_size: int = 256
-    lr: float = 3e-4
+    batch_size: int = 100
+    lr: float = 1e-4
     gamma: float = 0.99
-    expectile: float = 0.7
-    temperature: float = 3.0
-    polyak: float = 0.005
-    hidden: tuple[int, ...] = (256, 256)
+    expectile: float = 0.9
+    beta: float = 1.0  # advantage temperature: weights exp(A / beta)
+    polyak: float = 0.01
+    hidden: tuple[int, ...] = (300, 400)
+    init_std: float = 0.3
     seed: int = 0
-
-
-def mlp(sizes: list[int]) -> nn.Sequential:
-    layers: list[nn.Module] = []
-    for i in range(len(sizes) - 1):
-        layers.append(nn.Linear(sizes[i], sizes[i + 1]))
-        if i < len(sizes) - 2:
-            layers.append(nn.ReLU())
-    return nn.Sequential(*layers)
 
 
 def expectile_loss(diff: torch.Tensor, expectile: float) -> torch.Tensor:
     """E[|tau - 1(diff < 0)| diff^2] with diff = target - prediction."""
     weight = torch.where(diff < 0, 1 - expectile, expectile)
     return (weight * diff**2).mean()
+
+
+class GaussianPolicy(nn.Module):
+    """pi(a | s) = N(mu(s), sigma(s)) with sigma = softplus(.) * init_std / softplus(0)."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...], init_std: float):
+        super().__init__()
+        self.net = mlp([obs_dim, *hidden, 2 * act_dim])
+        last = self.net[-1]
+        nn.init.uniform_(last.weight, -1e-3, 1e-3)
+        nn.init.uniform_(last.bias, -1e-3, 1e-3)
+        self.std_scale = init_std / math.log(2.0)
+
+    def forward(self, obs: torch.Tensor) -> torch.distributions.Normal:
+        mean, raw_std = self.net(obs).chunk(2, -1)
+        return torch.distributions.Normal(mean, F.softplus(raw_std) * self.std_scale + 1e-6)
 
 
 class IQL(nn.Module):
@@ -57,19 +71,15 @@ class IQL(nn.Module):
         self.q1, self.q2 = mlp([obs_dim + act_dim, *h, 1]), mlp([obs_dim + act_dim, *h, 1])
         self.q1_target, self.q2_target = copy.deepcopy(self.q1).requires_grad_(False), copy.deepcopy(self.q2).requires_grad_(False)
         self.v = mlp([obs_dim, *h, 1])
-        self.policy = mlp([obs_dim, *h, act_dim])
-        self.log_std = nn.Parameter(torch.zeros(act_dim))
-        self.q_opt = torch.optim.Adam([*self.q1.parameters(), *self.q2.parameters()], lr=cfg.lr)
-        self.v_opt = torch.optim.Adam(self.v.parameters(), lr=cfg.lr)
-        self.pi_opt = torch.optim.Adam([*self.policy.parameters(), self.log_std], lr=cfg.lr)
+        self.policy = GaussianPolicy(obs_dim, act_dim, cfg.hidden, cfg.init_std)
+        self.q_opt = adam([*self.q1.parameters(), *self.q2.parameters()], cfg.lr)
+        self.v_opt = adam(self.v.parameters(), cfg.lr)
+        self.pi_opt = adam(self.policy.parameters(), cfg.lr)
         self.optimizers = {"q": self.q_opt, "v": self.v_opt, "policy": self.pi_opt}
-
-    def dist(self, obs: torch.Tensor) -> torch.distributions.Normal:
-        return torch.distributions.Normal(torch.tanh(self.policy(obs)), self.log_std.clamp(-5, 2).exp())
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         with torch.no_grad():
-            return torch.tanh(self.policy(torch.as_tensor(obs, dtype=torch.float32))).numpy()
+            return self.policy(torch.as_tensor(obs, dtype=torch.float32)).mean.clamp(-1, 1).numpy()
 
     def update(self, b: dict[str, torch.Tensor]) -> dict[str, float]:
         obs_grad, act, rew, nxt, done = b["obs"], b["actions"], b["rewards"], b["next_obs"], b["dones"]
@@ -93,13 +103,10 @@ class IQL(nn.Module):
         self.q_opt.step()
         # Policy: advantage-weighted regression.
         with torch.no_grad():
-            weight = torch.exp(self.cfg.temperature * (q_target - v.detach())).clamp(max=100.0)
-        pi_loss = -(weight * self.dist(obs).log_prob(act).sum(-1)).mean()
+            weight = torch.exp((q_target - v.detach()) / self.cfg.beta).clamp(max=100.0)
+        pi_loss = -(weight * self.policy(obs).log_prob(act).sum(-1)).mean()
         self.pi_opt.zero_grad()
         pi_loss.backward()
         self.pi_opt.step()
-        with torch.no_grad():
-            for net, target in ((self.q1, self.q1_target), (self.q2, self.q2_target)):
-                for p, tp in zip(net.parameters(), target.parameters()):
-                    tp.lerp_(p, self.cfg.polyak)
+        polyak_update(((self.q1, self.q1_target), (self.q2, self.q2_target)), self.cfg.polyak)
         return {"loss/v": float(v_loss.detach()), "loss/q": float(q_loss.detach()), "loss/policy": float(pi_loss.detach())}

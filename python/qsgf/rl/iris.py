@@ -21,7 +21,7 @@ import torch
 from torch import nn
 
 from qsgf.rl.bcq import BCQ, BCQConfig
-from qsgf.rl.iql import mlp
+from qsgf.rl.nets import adam, mlp, polyak_update
 from qsgf.rl.offline_data import Transitions
 
 
@@ -43,12 +43,13 @@ class IRIS(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.planner = BCQ(obs_dim, obs_dim, BCQConfig(lr=cfg.lr, gamma=cfg.gamma**cfg.horizon, samples=cfg.proposals,
-                                                       hidden=cfg.hidden, vae_hidden=cfg.vae_hidden, phi=0.05))
+                                                       rollout_samples=cfg.proposals, hidden=cfg.hidden, vae_hidden=cfg.vae_hidden,
+                                                       actor=True, phi=0.05, latent_clip=0.5, kl_weight=0.5 / (2 * obs_dim)))
         self.controller = mlp([2 * obs_dim, *cfg.hidden, act_dim])
         self.register_buffer("goal_low", torch.zeros(obs_dim))
         self.register_buffer("goal_high", torch.ones(obs_dim))
         self.optimizers = {**{f"planner_{k}": o for k, o in self.planner.optimizers.items()},
-                           "controller": torch.optim.Adam(self.controller.parameters(), lr=cfg.lr)}
+                           "controller": adam(self.controller.parameters(), cfg.lr)}
         self._future = None
 
     def scale(self, g: torch.Tensor) -> torch.Tensor:

@@ -51,6 +51,10 @@ class EvalSection:
 @dataclass
 class RLConfig:
     algorithm: str = "bcq"
+    # torch threads for the networks: at robomimic's sizes (300-400 MLPs, batch 100) one thread
+    # runs a gradient step about twice as fast as two on a 2-core machine (per-op overheads);
+    # 0 keeps torch's default. Run seeds or cells side by side instead (qsgf experiment's workers).
+    threads: int = 1
     out: str = "runs/rl"
     dataset: str = ""  # offline data, or DAPG's demonstrations (a qsgf collect file)
     seeds: tuple[int, ...] = (0,)
@@ -69,14 +73,25 @@ def camera_names(env_id: str, positions: list[int]) -> list[str]:
     return [f"{prefix}{p}" for p in positions]
 
 
-def encode_dataset(dataset: str | os.PathLike, encoder, env_id: str, cache: Path | None = None) -> list[dict[str, np.ndarray]]:
-    """Episodes of [encoder input, proprio] observations (`encoder.prepare` of the encoder's
-    input cameras), actions, rewards and dones (success or termination) of a qsgf dataset."""
+def dataset_object_dim(dataset: str | os.PathLike) -> int:
+    """Length of the privileged object state a dataset stores per step (0 if it stores none)."""
     from qsgf.data.dataset import MultiViewDataset
-    from qsgf.model.qgfs import Views
 
+    with MultiViewDataset(dataset) as ds:
+        ep = ds.episode(0) if len(ds) else {}
+    return int(ep["object"].shape[1]) if "object" in ep else 0
+
+
+def encode_dataset(dataset: str | os.PathLike, encoder, env_id: str, cache: Path | None = None) -> list[dict[str, np.ndarray]]:
+    """Episodes of [encoder input, proprio] observations (`encoder.prepare_steps` of the
+    encoder's input cameras and the object state), actions, rewards and dones (success or
+    termination) of a qsgf dataset."""
+    from qsgf.data.dataset import MultiViewDataset
+
+    checkpoint = Path(encoder.checkpoint)
     key = {"dataset": str(Path(dataset).resolve()), "mtime": os.path.getmtime(dataset), "encoder": encoder.checkpoint,
-           "encoder_mtime": os.path.getmtime(encoder.checkpoint), "kind": type(encoder).__name__, "input_dim": encoder.input_dim}
+           "encoder_mtime": os.path.getmtime(checkpoint) if checkpoint.is_file() else 0.0, "kind": type(encoder).__name__,
+           "input_dim": encoder.input_dim}
     if cache is not None and cache.exists():
         stored = torch.load(cache, weights_only=False)
         if stored["key"] == key:
@@ -92,9 +107,10 @@ def encode_dataset(dataset: str | os.PathLike, encoder, env_id: str, cache: Path
         cols = [names.index(n) for n in wanted]
         for i in range(len(ds)):
             ep = ds.episode(i)
-            views = Views(torch.from_numpy(ep["rgb"][:, cols].astype(np.float32) / 255.0), torch.from_numpy(ep["depth"][:, cols]),
-                          torch.from_numpy(ep["K"][:, cols]).float(), torch.from_numpy(ep["cam2world"][:, cols]))
-            scene = torch.cat([encoder.prepare(Views(*(t[j : j + 64] for t in views))) for j in range(0, len(views.rgb), 64)]).numpy()
+            steps = {k: ep[k][:, cols] for k in ("rgb", "depth", "K", "cam2world")}
+            if "object" in ep:
+                steps["object"] = ep["object"]
+            scene = encoder.prepare_steps(steps)
             episodes.append({"obs": np.concatenate([scene, ep["proprio"]], 1).astype(np.float32), "actions": ep["actions"].astype(np.float32),
                              "rewards": ep["rewards"].astype(np.float32), "dones": ep["terminated"] | ep["success"],
                              "success": bool(ep["success"].any())})
@@ -120,10 +136,15 @@ def train_rl(cfg: RLConfig, progress: bool = True) -> dict:
         raise ValueError(f"algorithm must be one of {['dapg', *OFFLINE]}, got {cfg.algorithm!r}")
     if not cfg.dataset:
         raise ValueError("dataset: give the qsgf dataset to learn from (offline data, or DAPG's demonstrations)")
+    if cfg.threads < 0:
+        raise ValueError(f"threads must be >= 0 (0: torch's default), got {cfg.threads}")
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(json.dumps(asdict(cfg), indent=2))
-    encoder = load_scene_encoder(cfg.encoder, cfg.env.size, cfg.env.size)
+    object_dim = dataset_object_dim(cfg.dataset)
+    encoder = load_scene_encoder(cfg.encoder, cfg.env.size, cfg.env.size, object_dim)
     episodes = encode_dataset(cfg.dataset, encoder, cfg.env.id, out / "encoder-inputs.pt")
     finals, curves = {}, {}
     for seed in cfg.seeds:
@@ -134,7 +155,7 @@ def train_rl(cfg: RLConfig, progress: bool = True) -> dict:
             finals[seed], curves[seed] = stored["final"], stored["curve"]
             continue
         torch.manual_seed(seed)
-        encoder = load_scene_encoder(cfg.encoder, cfg.env.size, cfg.env.size)  # every seed from the pretrained weights
+        encoder = load_scene_encoder(cfg.encoder, cfg.env.size, cfg.env.size, object_dim)  # every seed from the pretrained weights
         if cfg.algorithm == "dapg":
             demo_obs = np.concatenate([e["obs"][:-1] for e in episodes])
             demo_act = np.concatenate([e["actions"] for e in episodes])
@@ -156,8 +177,9 @@ def train_rl(cfg: RLConfig, progress: bool = True) -> dict:
         finals[seed], curves[seed] = final, curve
         done_file.write_text(json.dumps({"final": final, "curve": curve}))
     rates = [finals[s]["success_rate"] for s in cfg.seeds]
-    summary = {"algorithm": cfg.algorithm, "env": cfg.env.id, "seeds": list(cfg.seeds), "success_rates": rates,
-               "mean": float(np.mean(rates)), "std": float(np.std(rates)), "dataset_success": float(np.mean([e["success"] for e in episodes])),
+    summary = {"algorithm": cfg.algorithm, "env": cfg.env.id, "task": cfg.env.id, "method": encoder.method, "seeds": list(cfg.seeds),
+               "success_rates": rates, "mean": float(np.mean(rates)), "std": float(np.std(rates)), "episodes": cfg.eval.episodes,
+               "horizon": finals[cfg.seeds[0]].get("horizon"), "dataset_success": float(np.mean([e["success"] for e in episodes])),
                "curve_png": str(plot_curves(curves, out / "curve.png", f"{cfg.algorithm} on {cfg.env.id}",
                                             "env steps" if cfg.algorithm == "dapg" else "gradient steps"))}
     (out / "results.json").write_text(json.dumps(summary, indent=2))
@@ -202,7 +224,7 @@ def evaluate_checkpoint(run_dir: str | os.PathLike, episodes: int = 10, seed: in
         raise FileNotFoundError(f"{run} is not a seed folder of a `qsgf train-rl` run (needs checkpoint.pt and ../config.json)")
     cfg = config_io.from_dict(RLConfig, json.loads(cfg_file.read_text()))
     stored = torch.load(ckpt, map_location="cpu", weights_only=False)
-    encoder = load_scene_encoder(cfg.encoder, cfg.env.size, cfg.env.size)
+    encoder = load_scene_encoder(cfg.encoder, cfg.env.size, cfg.env.size, dataset_object_dim(cfg.dataset))
     state = ObservationState(stored["obs_dim"], encoder)
     if cfg.algorithm == "dapg":
         c = dapg.DAPGConfig(**stored["config"])

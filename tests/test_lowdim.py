@@ -1,0 +1,154 @@
+"""The privileged low-dimensional state and the data and evaluation around it: robosuite
+without cameras gives robomimic's low-dim observation, scripted collection keeps only
+successful episodes and perturbs only translation, the encoder's input cameras face the task
+object, and an evaluation episode ends at its first success."""
+
+import json
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+pytest.importorskip("robosuite")
+
+from qsgf.data import MultiViewDataset  # noqa: E402
+from qsgf.data.collect import CollectConfig, collect  # noqa: E402
+from qsgf.envs import make_env  # noqa: E402
+from qsgf.rl.envs import rollout_success  # noqa: E402
+
+
+def test_lowdim_observation_is_robomimics_and_renders_nothing():
+    env = make_env("robosuite:Lift", views=0)
+    try:
+        obs = env.reset(seed=0)
+        state = env.privileged_state()
+        assert obs.rgb.shape[0] == 0 and obs.depth.shape[0] == 0 and env.camera_names == []
+        expected = np.concatenate([state["robot0_eef_pos"], state["robot0_eef_quat"], state["robot0_gripper_qpos"]])
+        np.testing.assert_allclose(obs.proprio, expected, rtol=0, atol=1e-6)
+        assert obs.proprio.shape == (9,) and obs.extras["object"].shape == (10,)
+        np.testing.assert_allclose(obs.extras["object"][:3], state["cube_pos"], atol=1e-6)
+        assert env.horizon == 400  # robomimic's rollout horizon
+        obs, *_ = env.step(np.zeros(7))
+        assert obs.rgb.shape[0] == 0
+    finally:
+        env.close()
+
+
+def test_horizon_defaults_to_robomimics_per_task():
+    env = make_env("robosuite:Transport", views=0)
+    try:
+        assert env.horizon == 700
+    finally:
+        env.close()
+    env = make_env("robosuite:Lift", views=0, horizon=50)
+    try:
+        assert env.horizon == 50
+    finally:
+        env.close()
+
+
+def test_scripted_collection_keeps_successes_and_perturbs_only_translation(tmp_path):
+    out = tmp_path / "lift.h5"
+    collect(CollectConfig(env="robosuite:Lift", out=out, episodes=3, steps=200, views=0, policy="scripted", action_noise=0.3, seed=4),
+            progress=False)
+    with MultiViewDataset(out) as ds:
+        assert len(ds) == 3
+        for i in range(3):
+            ep = ds.episode(i)
+            # Every kept episode ends at its first success; none fails.
+            assert ep["success"][-1] and not ep["success"][:-1].any()
+            a = ep["actions"]
+            # Lift's demonstrator commands no rotation and a gripper of exactly -1 or +1: the
+            # noise left both alone, and moved the translation off its clipped, noise-free values.
+            assert np.all(a[:, 3:6] == 0) and set(np.unique(a[:, 6])) <= {-1.0, 1.0}
+            assert np.mean(np.abs(a[:, :3]) < 0.999) > 0.3
+
+
+def test_scripted_collection_says_when_the_demonstrator_keeps_failing(tmp_path):
+    with pytest.raises(RuntimeError, match="failed 2 attempts"):
+        collect(CollectConfig(env="robosuite:Lift", out=tmp_path / "x.h5", episodes=1, steps=3, views=0, policy="scripted", max_attempts=2),
+                progress=False)
+
+
+# Each task's object at its first frame, and the least number of its pixels seen in each of
+# the encoder's two input views (ring positions 0 and 1 of the 12-view ring at 64x64): measured
+# 14-41 pixels (Transport's hammer lies under the start bin's lid, so the lid is its object).
+TASK_OBJECTS = {"Lift": "cube", "Can": "Can", "Square": "SquareNut", "Transport": "transport_start_bin_lid"}
+
+
+@pytest.mark.parametrize("task", sorted(TASK_OBJECTS))
+def test_input_cameras_see_the_task_object(task):
+    env = make_env(f"robosuite:{task}", views=12, ring_subset=[0, 1], width=64, height=64)
+    try:
+        obs = env.reset(seed=0)
+        ids = [i for i, (obj, _) in env.segmentation_table.items() if obj == TASK_OBJECTS[task]]
+        for v in range(2):
+            pixels = int(np.isin(obs.segmentation[v], ids).sum())
+            assert pixels >= 8, f"{task}: view {v} sees {pixels} pixels of {TASK_OBJECTS[task]}"
+    finally:
+        env.close()
+
+
+class SucceedsAtStep3(gym.Env):
+    """Never terminates by itself; success holds from step 3 on; horizon 10."""
+
+    observation_space = gym.spaces.Box(-1, 1, (1,), np.float32)
+    action_space = gym.spaces.Box(-1, 1, (1,), np.float32)
+    horizon = 10
+
+    def reset(self, *, seed=None, options=None):
+        self.t = 0
+        return np.zeros(1, np.float32), {}
+
+    def step(self, action):
+        self.t += 1
+        return np.zeros(1, np.float32), 1.0, False, self.t >= self.horizon, {"success": self.t >= 3}
+
+
+class Zero:
+    def act(self, obs):
+        return np.zeros((len(obs), 1), np.float32)
+
+
+def test_evaluation_ends_each_episode_at_its_first_success():
+    r = rollout_success(Zero(), SucceedsAtStep3(), episodes=4, seed=0)
+    assert r["success_rate"] == 1.0 and r["length"] == 3 and r["return"] == 3.0 and r["episodes"] == 4 and r["horizon"] == 10
+    with pytest.raises(ValueError, match="eval.episodes"):
+        rollout_success(Zero(), SucceedsAtStep3(), episodes=0, seed=0)
+
+
+def test_lowdim_runs_through_train_rl_and_eval(tmp_path):
+    from qsgf import config as config_io
+    from qsgf.cli import main
+    from qsgf.rl.runner import RLConfig, train_rl
+
+    data = tmp_path / "lift.h5"
+    collect(CollectConfig(env="robosuite:Lift", out=data, episodes=2, steps=200, views=0, policy="scripted"), progress=False)
+    cfg = config_io.from_dict(RLConfig, {"algorithm": "iql", "out": str(tmp_path / "rl"), "dataset": str(data), "seeds": [0, 1],
+                                         "encoder": {"method": "lowdim"}, "env": {"horizon": 5}, "eval": {"episodes": 2, "every": 4},
+                                         "iql": {"steps": 4, "hidden": [16, 16]}})
+    r = train_rl(cfg, progress=False)
+    assert r["method"] == "lowdim" and r["episodes"] == 2 and r["horizon"] == 5 and len(r["success_rates"]) == 2
+    assert json.loads((tmp_path / "rl" / "results.json").read_text())["task"] == "robosuite:Lift"
+    assert main(["eval", str(tmp_path / "rl" / "seed_0"), "--episodes", "1"]) == 0
+
+
+def test_a_lowdim_collection_renders_again_with_cameras(tmp_path):
+    """The same episodes seen by the encoders' input cameras: images from the stored states,
+    actions and low-dim state unchanged."""
+    from qsgf.data.robomimic_export import rerender_dataset
+
+    lowdim = tmp_path / "lowdim.h5"
+    collect(CollectConfig(env="robosuite:Lift", out=lowdim, episodes=1, steps=200, views=0, policy="scripted"), progress=False)
+    seen = rerender_dataset(lowdim, tmp_path / "seen.h5", views=12, ring_subset=[0, 1], width=32, height=32, progress=False)
+    with MultiViewDataset(lowdim) as a, MultiViewDataset(seen) as b:
+        ea, eb = a.episode(0), b.episode(0)
+        assert b.attrs["cameras"] == ["ring0", "ring1"] and eb["rgb"].shape[1:] == (2, 32, 32, 3)
+        for k in ("actions", "rewards", "success", "states"):
+            np.testing.assert_array_equal(ea[k], eb[k])
+        np.testing.assert_allclose(eb["object"], ea["object"], atol=1e-6)
+        np.testing.assert_allclose(eb["proprio"], ea["proprio"], atol=1e-6)
+        ids = [i for i, (obj, _) in b.segmentation_table.items() if obj == "cube"]
+        assert np.isin(eb["segmentation"][0], ids).any()
+    with pytest.raises(ValueError, match="is the source"):
+        rerender_dataset(lowdim, lowdim, views=12)
