@@ -7,7 +7,8 @@ rolled out through our adapter with robomimic's observation keys.
 
     python benches/bench_robomimic.py DATASET [--algorithms bc bcq iql] [--steps 20000] [--seeds 0 1 2]
 
-`--speed` only times one gradient step of each side on the same batch and network sizes.
+`--speed` only times one gradient step of each side on the same batch and network sizes
+(benches/bench_rl.py does too, into RESULTS-rl.md).
 Needs robomimic 0.3.0 (`pip install --no-deps robomimic==0.3.0`: its egl_probe dependency
 builds only with cmake and is used by its env wrapper alone). Writes benches/RESULTS-robomimic.md.
 """
@@ -122,45 +123,6 @@ def task_of(dataset: str) -> str:
         return str(ds.attrs["env_id"])
 
 
-def speed(repeats: int = 200) -> list[str]:
-    """One gradient step of ours and robomimic's on the same random batch (Lift's 19-d state,
-    7-d actions, batch 100, robomimic's default networks), interleaved, one thread."""
-    from qsgf.rl.bcq import BCQ, BCQConfig
-    from qsgf.rl.iql import IQL, IQLConfig
-    from robomimic.algo import algo_factory
-    from robomimic.config import config_factory
-    from robomimic.utils import obs_utils
-
-    torch.set_num_threads(1)
-    rng = np.random.default_rng(0)
-    B, shapes = 100, {"robot0_eef_pos": 3, "robot0_eef_quat": 4, "robot0_gripper_qpos": 2, "object": 10}
-    obs = {k: torch.from_numpy(rng.standard_normal((B, n)).astype(np.float32)) for k, n in shapes.items()}
-    nxt = {k: torch.from_numpy(rng.standard_normal((B, n)).astype(np.float32)) for k, n in shapes.items()}
-    act = torch.from_numpy(rng.uniform(-1, 1, (B, 7)).astype(np.float32))
-    ours_batch = {"obs": torch.cat(list(obs.values()), 1), "next_obs": torch.cat(list(nxt.values()), 1), "actions": act,
-                  "rewards": torch.zeros(B), "dones": torch.zeros(B)}
-    lines = ["| algorithm | ours (steps/s) | robomimic 0.3 (steps/s) | ours / robomimic |", "|---|---:|---:|---:|"]
-    for name, ours in (("bcq", BCQ(19, 7, BCQConfig())), ("iql", IQL(19, 7, IQLConfig()))):
-        config = config_factory(name)
-        with config.values_unlocked():
-            config.observation.modalities.obs.low_dim = LOW_DIM_KEYS
-        obs_utils.initialize_obs_utils_with_config(config)
-        theirs = algo_factory(name, config, obs_key_shapes={k: (n,) for k, n in shapes.items()}, ac_dim=7, device=torch.device("cpu"))
-        # as each algorithm's process_batch_for_training leaves them: BCQ's scalars (B, 1), IQL's (B,)
-        scalar = (B, 1) if name == "bcq" else (B,)
-        rm_batch = {"obs": obs, "next_obs": nxt, "goal_obs": None, "actions": act, "rewards": torch.zeros(scalar), "dones": torch.zeros(scalar)}
-        times = {"ours": [], "robomimic": []}
-        for i in range(repeats + 10):
-            for side in ("ours", "robomimic"):
-                t = time.perf_counter()
-                ours.update(ours_batch) if side == "ours" else theirs.train_on_batch(rm_batch, epoch=1, validate=False)
-                if i >= 10:
-                    times[side].append(time.perf_counter() - t)
-        o, r = 1 / np.median(times["ours"]), 1 / np.median(times["robomimic"])
-        lines.append(f"| {name.upper()} | {o:.0f} | {r:.0f} | {o / r:.2f}x |")
-    return lines
-
-
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("dataset", nargs="?", help="a qsgf robosuite dataset with the object state (collect --views 0)")
@@ -177,7 +139,9 @@ def main() -> int:
         print("bench_robomimic: needs robomimic 0.3.0: pip install --no-deps robomimic==0.3.0", file=sys.stderr)
         return 2
     if args.speed:
-        lines = speed()
+        from bench_rl import robomimic_speed
+
+        lines = robomimic_speed()
         print("\n".join(lines))
         return 0
     if not args.dataset:

@@ -48,4 +48,8 @@ fi
 "$VENV/bin/python" -m pip install -q "numpy<2" maturin pytest pillow
 echo "setup: building and installing qsgf (with the robosuite and ManiSkill3 simulators)"
 "$VENV/bin/python" -m pip install -q ".[robosuite,maniskill,semantics,ray]" "numpy<2"
+# robomimic 0.3's algorithms, for the cross-checks (tests/test_robomimic_crosscheck.py,
+# benches/bench_robomimic.py). Without its dependencies: egl_probe builds only with cmake and
+# serves robomimic's env wrapper alone (which needs mujoco_py, not installable beside robosuite 1.5).
+"$VENV/bin/python" -c "import robomimic" >/dev/null 2>&1 || "$VENV/bin/python" -m pip install -q --no-deps "robomimic==0.3.0" termcolor psutil imageio
 echo "setup: done. Activate with: source $VENV/bin/activate"

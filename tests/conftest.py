@@ -6,6 +6,7 @@ from pathlib import Path
 # Headless MuJoCo: must be chosen before anything imports mujoco (robosuite does on import).
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+import numpy as np
 import pytest
 import torch
 
@@ -87,10 +88,25 @@ def assert_views_agree(obs, tolerance: float, min_visible: float = 0.3):
 
 def surface_heights(obs, table, object_name):
     """Per view, the world z of every valid pixel whose segment belongs to `object_name`."""
-    import numpy as np
 
     from qsgf.geometry import unproject_depth
 
     pts, valid = unproject_depth(torch.from_numpy(obs.depth).double(), torch.from_numpy(obs.K), torch.from_numpy(obs.cam2world))
     ids = [i for i, (o, _) in table.items() if o == object_name]
     return [pts[v][torch.from_numpy(np.isin(obs.segmentation[v], ids)) & valid[v]][:, 2] for v in range(len(obs.depth))]
+
+
+def assert_input_cameras_see(env_id: str, obj: str, least: int = 8) -> None:
+    """The task object `obj` covers at least `least` pixels of each of the encoder's two input
+    views (ring positions 0 and 1 of the 12-view ring at 64x64) at the first frame of seed 0."""
+    from qsgf.envs import make_env
+
+    env = make_env(env_id, views=12, ring_subset=[0, 1], width=64, height=64)
+    try:
+        obs = env.reset(seed=0)
+        ids = [i for i, (name, _) in env.segmentation_table.items() if name == obj]
+        for v in range(2):
+            pixels = int(np.isin(obs.segmentation[v], ids).sum())
+            assert pixels >= least, f"{env_id}: view {v} sees {pixels} pixels of {obj}"
+    finally:
+        env.close()

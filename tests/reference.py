@@ -1,4 +1,4 @@
-"""Dense PyTorch twin of the renderer contract (shared/DESIGN.md): every pixel against every
+"""Dense PyTorch twin of the renderer contract (docs/DESIGN.md): every pixel against every
 Gaussian, blended one Gaussian at a time in depth order. Slow and obviously correct; the
 tests differentiate it with torch autograd and compare with qsgf.rasterize."""
 

@@ -11,6 +11,7 @@ import pytest
 
 pytest.importorskip("robosuite")
 
+from conftest import assert_input_cameras_see  # noqa: E402
 from qsgf.data import MultiViewDataset  # noqa: E402
 from qsgf.data.collect import CollectConfig, collect  # noqa: E402
 from qsgf.envs import make_env  # noqa: E402
@@ -78,15 +79,7 @@ TASK_OBJECTS = {"Lift": "cube", "Can": "Can", "Square": "SquareNut", "Transport"
 
 @pytest.mark.parametrize("task", sorted(TASK_OBJECTS))
 def test_input_cameras_see_the_task_object(task):
-    env = make_env(f"robosuite:{task}", views=12, ring_subset=[0, 1], width=64, height=64)
-    try:
-        obs = env.reset(seed=0)
-        ids = [i for i, (obj, _) in env.segmentation_table.items() if obj == TASK_OBJECTS[task]]
-        for v in range(2):
-            pixels = int(np.isin(obs.segmentation[v], ids).sum())
-            assert pixels >= 8, f"{task}: view {v} sees {pixels} pixels of {TASK_OBJECTS[task]}"
-    finally:
-        env.close()
+    assert_input_cameras_see(f"robosuite:{task}", TASK_OBJECTS[task])
 
 
 class SucceedsAtStep3(gym.Env):

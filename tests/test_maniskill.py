@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from conftest import assert_views_agree, surface_heights
+from conftest import assert_input_cameras_see, assert_views_agree, surface_heights
 from qsgf.data import MultiViewDataset
 from qsgf.data.collect import CollectConfig, collect
 from qsgf.envs import make_env
@@ -94,12 +94,4 @@ TASK_OBJECTS = {"StackCube": "cubeA", "PickCube": "cube", "PlugCharger": "recept
 
 @pytest.mark.parametrize("task", sorted(TASK_OBJECTS))
 def test_input_cameras_see_the_task_object(task):
-    env = make_env(f"maniskill:{task}", views=12, ring_subset=[0, 1], width=64, height=64)
-    try:
-        obs = env.reset(seed=0)
-        ids = [i for i, (obj, _) in env.segmentation_table.items() if obj == TASK_OBJECTS[task]]
-        for v in range(2):
-            pixels = int(np.isin(obs.segmentation[v], ids).sum())
-            assert pixels >= 8, f"{task}: view {v} sees {pixels} pixels of {TASK_OBJECTS[task]}"
-    finally:
-        env.close()
+    assert_input_cameras_see(f"maniskill:{task}", TASK_OBJECTS[task])

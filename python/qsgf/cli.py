@@ -201,8 +201,10 @@ def _train_rl(args: argparse.Namespace) -> int:
         print(f"qsgf train-rl: {err}", file=sys.stderr)
         return 2
     rates = ", ".join(f"{x:.2f}" for x in r["success_rates"])
-    print(f"qsgf train-rl: {r['algorithm']} on {r['env']}: success {r['mean']:.2f} +- {r['std']:.2f} over seeds {r['seeds']} ({rates}); "
-          f"dataset episodes successful: {r['dataset_success']:.2f}\n  results: {cfg.out}/results.json\n  learning curve: {r['curve_png']}")
+    warm = f"; behaviour cloning alone {r['warm_start_mean']:.2f} +- {r['warm_start_std']:.2f}" if "warm_start_mean" in r else ""
+    print(f"qsgf train-rl: {r['algorithm']} ({r['method']}) on {r['env']}: success {r['mean']:.2f} +- {r['std']:.2f} over seeds {r['seeds']} "
+          f"({rates}; {r['episodes']} episodes each, horizon {r['horizon']}){warm}; dataset episodes successful: {r['dataset_success']:.2f}"
+          f"\n  results: {cfg.out}/results.json\n  learning curve: {r['curve_png']}")
     return 0
 
 
@@ -231,6 +233,7 @@ def _experiment(args: argparse.Namespace) -> int:
     failed = [k for k, c in r["cells"].items() if not c["ok"]]
     print(f"qsgf experiment {cfg.name}: {len(r['cells']) - len(failed)} of {len(r['cells'])} cells done"
           + (f", {len(failed)} failed (listed in the table)" if failed else ""))
+    print(Path(r["tables"][0]).read_text())
     print(f"  table: {r['tables'][0]}\n  learning curves: {r['root']}/curves/")
     return 0 if not failed else 1
 

@@ -1,5 +1,5 @@
 """Camera conventions shared by the package: OpenCV axes (x right, y down, z forward),
-`viewmat` = world->camera 4x4, `K` = 3x3 pinhole intrinsics in pixels (shared/DESIGN.md)."""
+`viewmat` = world->camera 4x4, `K` = 3x3 pinhole intrinsics in pixels (docs/DESIGN.md)."""
 
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """The one public renderer: `rasterize`, a torch autograd Function over the Rust core.
 
-Implements the renderer contract of shared/DESIGN.md: EWA splatting (paper eq. 2-3) and
+Implements the renderer contract of docs/DESIGN.md: EWA splatting (paper eq. 2-3) and
 front-to-back alpha blending of C feature channels (paper eq. 4), with alpha and expected
 depth. CPU tensors run on the Rust tile rasterizer (qsgf._splat); CUDA tensors go to gsplat
 when it is installed.

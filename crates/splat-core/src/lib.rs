@@ -1,7 +1,7 @@
 //! splat-core: a tile-based CPU rasterizer of 3D Gaussians carrying any number of feature
 //! channels, with exact gradients. Pure Rust (rayon, glam); no Python.
 //!
-//! The contract (shared/DESIGN.md, "The renderer contract"): EWA projection with `eps2d`
+//! The contract (docs/DESIGN.md, "The renderer contract"): EWA projection with `eps2d`
 //! (paper eq. 2-3), opacity-aware tile culling that equals the 1/255 rule, depth-sorted
 //! front-to-back blending (paper eq. 4) of C channels, alpha and expected depth outputs,
 //! a background, and the 1e-4 transmittance stop.

@@ -1,4 +1,4 @@
-"""On-disk multi-view datasets (shared/DESIGN.md, "Data") and their collection."""
+"""On-disk multi-view datasets (docs/DESIGN.md, "Datasets") and their collection."""
 
 from qsgf.data.dataset import DatasetError, DatasetWriter, MultiViewDataset
 

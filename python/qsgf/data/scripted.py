@@ -67,10 +67,15 @@ def _reach(eef: np.ndarray, target: np.ndarray, gripper: float, eef_quat: np.nda
 
 
 class LiftPolicy:
-    """Lift: above the cube -> down to it -> close -> up by 20 cm."""
+    """Lift: above the cube -> down to it, closing the gripper once within `close_within` of
+    the grasp point -> hold still while it closes -> up by 20 cm.
 
-    def __init__(self, hover: float = 0.08, grasp_depth: float = 0.0, close_steps: int = 8):
-        self.hover, self.grasp_depth, self.close_steps = hover, grasp_depth, close_steps
+    Closing on the way in, as a person does, rather than after stopping: a demonstrator that
+    stops open at the cube and then closes makes "open" and "close" the data's answers at the
+    same resting state, and a policy fitting their mean rests there forever."""
+
+    def __init__(self, hover: float = 0.08, grasp_depth: float = 0.0, close_steps: int = 8, close_within: float = 0.02):
+        self.hover, self.grasp_depth, self.close_steps, self.close_within = hover, grasp_depth, close_steps, close_within
         self.reset()
 
     def reset(self) -> None:
@@ -85,9 +90,10 @@ class LiftPolicy:
             return _towards(eef, target, OPEN)
         if self.phase == "down":
             target = cube + [0.0, 0.0, self.grasp_depth]
-            if np.linalg.norm(target - eef) < 0.006:
+            distance = np.linalg.norm(target - eef)
+            if distance < 0.006:
                 self.phase = "close"
-            return _towards(eef, target, OPEN)
+            return _towards(eef, target, CLOSED if distance < self.close_within else OPEN)
         if self.phase == "close":
             self.count += 1
             if self.count >= self.close_steps:
@@ -101,8 +107,9 @@ class CanPolicy:
     compartment -> down -> open. The target compartment comes from the task
     (`target_bin_placements`), passed in as `target` by `make_policy`."""
 
-    def __init__(self, target: np.ndarray, hover: float = 0.1, carry_z: float = 1.05, close_steps: int = 8):
+    def __init__(self, target: np.ndarray, hover: float = 0.1, carry_z: float = 1.05, close_steps: int = 8, close_within: float = 0.02):
         self.target, self.hover, self.carry_z, self.close_steps = np.asarray(target, dtype=float), hover, carry_z, close_steps
+        self.close_within = close_within
         self.reset()
 
     def reset(self) -> None:
@@ -120,9 +127,11 @@ class CanPolicy:
             # The fingers may touch the bin floor before the palm reaches the can's centre:
             # close when near it, or when the descent has stalled.
             self.count += 1
-            if np.linalg.norm(can - eef) < 0.012 or self.count > 25:
+            distance = np.linalg.norm(can - eef)
+            if distance < 0.012 or self.count > 25:
                 self.phase, self.count = "close", 0
-            return _towards(eef, can, OPEN)
+            # Closing on the way in, as LiftPolicy does (see there).
+            return _towards(eef, can, CLOSED if distance < self.close_within else OPEN)
         if self.phase == "close":
             self.count += 1
             if self.count >= self.close_steps:

@@ -1,6 +1,6 @@
 """The multi-view observation type and the adapter interface shared by all simulators.
 
-Conventions (shared/DESIGN.md): images uint8 (H, W, 3) top row first; depth float32 metres
+Conventions (docs/DESIGN.md): images uint8 (H, W, 3) top row first; depth float32 metres
 along the optical axis, 0 where there is no surface; K (3, 3) in pixels; cam2world (4, 4)
 in OpenCV axes (x right, y down, z forward); segmentation int32 ids, 0 = background, with a
 table id -> (object, part) names.

@@ -13,6 +13,11 @@ float32 metres (0 = no surface); cam2world = inverse of `extrinsic_cv` (OpenCV a
 named through `segmentation_id_map`: links get their articulation as object (the robot, a
 cabinet) and their own name as part; rigid actors are objects of one part.
 
+`views=0` renders nothing (ManiSkill's `state_dict` observation, render backend "none"): the
+observation is then `proprio` (qpos, qvel) and `extras["object"]`, ManiSkill's `extra`
+observation flattened (tcp pose, object poses, goal positions); together they are ManiSkill's
+flat `state` observation, the privileged low-dimensional state of the `lowdim` encoder.
+
 Rendering needs a Vulkan driver with descriptor indexing: on Debian 12, Mesa 25's lavapipe
 from bookworm-backports (scripts/install-vulkan.sh); VK_ICD_FILENAMES points SAPIEN at it.
 """
@@ -123,8 +128,8 @@ class ManiSkillAdapter:
             raise ValueError(f"unknown ManiSkill task {task!r}; known: {sorted(TASKS)} (aliases {sorted(ALIASES)})")
         if cameras:
             raise ValueError("ManiSkill tasks take `views` (ring cameras), not camera names")
-        if views < 1:
-            raise ValueError(f"views must be >= 1, got {views}")
+        if views < 0:
+            raise ValueError(f"views must be >= 0 (0: no cameras, the state observation only), got {views}")
         registry = _import_maniskill()
         ms_id = TASKS[task]
         missing = missing_assets(ms_id)
@@ -155,15 +160,20 @@ class ManiSkillAdapter:
                     for n, (eye, target) in zip(names, poses)
                 ]
 
+            @property
+            def _default_human_render_camera_configs(self):
+                return []
+
         self.env_id = f"maniskill:{task}"
         self.camera_names = names
         self.width, self.height = width, height
         self.horizon = horizon or registry[ms_id].max_episode_steps or 100
         try:
+            # views=0: the state observation only, nothing rendered (render_backend "none").
             self._env = WithRingCameras(
-                obs_mode="rgb+depth+segmentation",
+                obs_mode="rgb+depth+segmentation" if names else "state_dict",
                 sim_backend="physx_cpu",
-                render_backend="cpu",
+                render_backend="cpu" if names else "none",
                 num_envs=1,
                 control_mode=control_mode,
             )
@@ -202,8 +212,20 @@ class ManiSkillAdapter:
             c2w.append(np.linalg.inv(ext))
         agent = obs["agent"]
         proprio = np.concatenate([agent["qpos"][0].cpu().numpy(), agent["qvel"][0].cpu().numpy()]).astype(np.float32)
+        h, w = self.height, self.width
+        extras = {}
+        if not self.camera_names:
+            # The task's privileged state: ManiSkill's `extra` observation (tcp pose, object
+            # poses, goals), which with `proprio` makes up its flat `state` observation.
+            extras["object"] = np.concatenate([np.asarray(v[0].cpu().numpy(), np.float32).reshape(-1) for v in obs["extra"].values()])
         return MultiViewObservation(
-            rgb=np.stack(rgb), depth=np.stack(depth), K=np.stack(K), cam2world=np.stack(c2w), segmentation=np.stack(seg), proprio=proprio
+            rgb=np.stack(rgb) if rgb else np.zeros((0, h, w, 3), np.uint8),
+            depth=np.stack(depth) if depth else np.zeros((0, h, w), np.float32),
+            K=np.stack(K) if K else np.zeros((0, 3, 3)),
+            cam2world=np.stack(c2w) if c2w else np.zeros((0, 4, 4)),
+            segmentation=np.stack(seg) if seg else np.zeros((0, h, w), np.int32),
+            proprio=proprio,
+            extras=extras,
         )
 
     def reset(self, seed: int | None = None) -> MultiViewObservation:

@@ -16,7 +16,7 @@ MuJoCo body of the geom: an arm link, a finger, the nut's handle). Sites and col
 `extras["object"]`: the task's object state), which is what privileged-state RL needs and
 steps several times faster. The episode length defaults to robomimic's rollout horizon.
 
-Kept fast and flat in memory, as measured on CPU (shared/FIELD-NOTES.md): hard_reset=False
+Kept fast and flat in memory, as measured on CPU (docs/DESIGN.md): hard_reset=False
 (a hard reset grows memory ~330 MB each time), no multisampling and no reflections on the
 sensor cameras. MuJoCo renders with MUJOCO_GL=egl unless the caller chose another backend.
 """

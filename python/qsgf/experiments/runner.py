@@ -240,6 +240,9 @@ def run_experiment(cfg: ExperimentConfig, use_ray: bool = False, ray_address: st
         import ray
 
         ray.init(address=ray_address, ignore_reinit_error=True, log_to_driver=False)
+    import time
+
+    t0 = time.perf_counter()
     paths = Paths(cfg)
     paths.root.mkdir(parents=True, exist_ok=True)
     (paths.root / "config.json").write_text(json.dumps(asdict(cfg), indent=2))
@@ -287,7 +290,7 @@ def run_experiment(cfg: ExperimentConfig, use_ray: bool = False, ray_address: st
         else:
             results[c.key] = {"cell": asdict(c), "ok": False, "error": failed[("rl", c)]}
     (paths.root / "cells.json").write_text(json.dumps(results, indent=2))
-    tables = write_tables(cfg, results, paths.root)
+    tables = write_tables(cfg, results, paths.root, wall_s=time.perf_counter() - t0)
     return {"root": str(paths.root), "tables": tables, "cells": results}
 
 
@@ -301,7 +304,7 @@ def _fmt(r: dict | None) -> str:
     return f"{r['mean']:.2f} ± {r['std']:.2f}"
 
 
-def write_tables(cfg: ExperimentConfig, results: dict[str, dict], root: Path) -> list[Path]:
+def write_tables(cfg: ExperimentConfig, results: dict[str, dict], root: Path, wall_s: float | None = None) -> list[Path]:
     """results.md (all tables, failures listed with their errors) and one CSV per table."""
     main_mode, main_inputs = cfg.semantic_modes[0], cfg.input_views[0]
     by = {(r["cell"]["task"], r["cell"]["method"], r["cell"]["algorithm"], r["cell"]["mode"], r["cell"]["inputs"]): r for r in results.values()}
@@ -323,7 +326,13 @@ def write_tables(cfg: ExperimentConfig, results: dict[str, dict], root: Path) ->
         rows = [[t.split(":")[1], a, *[_fmt(by.get((t, cfg.methods[0], a, main_mode, i))) for i in cfg.input_views]]
                 for t in cfg.tasks for a in algorithms_for(cfg, t)]
         tables.append(("Ablation: number of input views", ["task", "algorithm", *[f"{i} views" for i in cfg.input_views]], rows))
-    lines = [f"# {cfg.name}: results", "", f"Seeds: {list(cfg.seeds)}. Curves: curves/*.png. Every cell: cells.json.", ""]
+    done = [r for r in results.values() if r["ok"]]
+    evaluation = sorted({(r.get("episodes"), r.get("horizon")) for r in done}, key=str)
+    lines = [f"# {cfg.name}: results", "",
+             f"Success rate, mean ± std over seeds {list(cfg.seeds)}; each seed evaluated over "
+             + ", ".join(f"{e} episodes at horizon {h}" for e, h in evaluation) + " (an episode ends at its first success)."
+             + (f" Wall time of this run: {wall_s / 60:.1f} min (products found from earlier runs not redone)." if wall_s is not None else "")
+             + " Curves: curves/*.png. Every cell: cells.json.", ""]
     written = []
     for i, (title, header, rows) in enumerate(tables):
         lines += [f"## {title}", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]

@@ -8,7 +8,8 @@ Q' = min of the two target Q networks, Polyak-averaged. Defaults are robomimic 0
 low-dimensional data (its iql.json): lr 1e-4 for Q, V and the policy, tau 0.9 (robomimic's
 vf_quantile), beta 1, target rate 0.01, batch 100, 300-400 MLPs; the policy is a Gaussian
 whose state-dependent std is a softplus scaled to start near 0.3, its last layer initialised
-within +-0.001; acting uses the mean. (The paper's locomotion settings were tau 0.7, 1/beta 3,
+within +-0.001, acting with the mean; departing from robomimic, the std has a floor
+(`min_std`, 0.05) for the exactly repeated action entries of scripted demonstrations. (The paper's locomotion settings were tau 0.7, 1/beta 3,
 lr 3e-4, batch 256.) Observations are vectors ([z, proprio] for robosuite); when their encoder
 learns (`b["obs"]` carries its gradient), only L_Q reaches it.
 """
@@ -38,6 +39,10 @@ class IQLConfig:
     polyak: float = 0.01
     hidden: tuple[int, ...] = (300, 400)
     init_std: float = 0.3
+    # Floor of the policy's std. Scripted demonstrations repeat some action entries exactly
+    # (Lift's rotation commands are all 0, the gripper's exactly +-1): without a floor their
+    # std collapses towards 0 and their 1/sigma^2-scaled errors swamp the policy's gradients.
+    min_std: float = 0.05
     seed: int = 0
 
 
@@ -48,19 +53,19 @@ def expectile_loss(diff: torch.Tensor, expectile: float) -> torch.Tensor:
 
 
 class GaussianPolicy(nn.Module):
-    """pi(a | s) = N(mu(s), sigma(s)) with sigma = softplus(.) * init_std / softplus(0)."""
+    """pi(a | s) = N(mu(s), sigma(s)) with sigma = softplus(.) * init_std / softplus(0) + min_std."""
 
-    def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...], init_std: float):
+    def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...], init_std: float, min_std: float):
         super().__init__()
         self.net = mlp([obs_dim, *hidden, 2 * act_dim])
         last = self.net[-1]
         nn.init.uniform_(last.weight, -1e-3, 1e-3)
         nn.init.uniform_(last.bias, -1e-3, 1e-3)
-        self.std_scale = init_std / math.log(2.0)
+        self.std_scale, self.min_std = init_std / math.log(2.0), min_std
 
     def forward(self, obs: torch.Tensor) -> torch.distributions.Normal:
         mean, raw_std = self.net(obs).chunk(2, -1)
-        return torch.distributions.Normal(mean, F.softplus(raw_std) * self.std_scale + 1e-6)
+        return torch.distributions.Normal(mean, F.softplus(raw_std) * self.std_scale + self.min_std)
 
 
 class IQL(nn.Module):
@@ -71,7 +76,7 @@ class IQL(nn.Module):
         self.q1, self.q2 = mlp([obs_dim + act_dim, *h, 1]), mlp([obs_dim + act_dim, *h, 1])
         self.q1_target, self.q2_target = copy.deepcopy(self.q1).requires_grad_(False), copy.deepcopy(self.q2).requires_grad_(False)
         self.v = mlp([obs_dim, *h, 1])
-        self.policy = GaussianPolicy(obs_dim, act_dim, cfg.hidden, cfg.init_std)
+        self.policy = GaussianPolicy(obs_dim, act_dim, cfg.hidden, cfg.init_std, cfg.min_std)
         self.q_opt = adam([*self.q1.parameters(), *self.q2.parameters()], cfg.lr)
         self.v_opt = adam(self.v.parameters(), cfg.lr)
         self.pi_opt = adam(self.policy.parameters(), cfg.lr)

@@ -164,6 +164,8 @@ def train_rl(cfg: RLConfig, progress: bool = True) -> dict:
             curve = [{"steps": c["env_steps"], "success_rate": c["success_rate"]} for c in r["curve"]]
             env = _make_env(cfg, encoder, 50_000 + seed)
             final = rollout_success(r["agent"], env, cfg.eval.episodes, seed)
+            if r["curve"] and r["curve"][0]["env_steps"] == 0:
+                final["warm_start"] = r["curve"][0]["success_rate"]  # behaviour cloning alone, before PPO
             env.close()
         else:
             algo_cfg = type(getattr(cfg, cfg.algorithm))(**{**asdict(getattr(cfg, cfg.algorithm)), "seed": seed})
@@ -182,6 +184,9 @@ def train_rl(cfg: RLConfig, progress: bool = True) -> dict:
                "horizon": finals[cfg.seeds[0]].get("horizon"), "dataset_success": float(np.mean([e["success"] for e in episodes])),
                "curve_png": str(plot_curves(curves, out / "curve.png", f"{cfg.algorithm} on {cfg.env.id}",
                                             "env steps" if cfg.algorithm == "dapg" else "gradient steps"))}
+    if all("warm_start" in finals[s] for s in cfg.seeds):
+        warm = [finals[s]["warm_start"] for s in cfg.seeds]
+        summary.update(warm_start_rates=warm, warm_start_mean=float(np.mean(warm)), warm_start_std=float(np.std(warm)))
     (out / "results.json").write_text(json.dumps(summary, indent=2))
     return summary
 
