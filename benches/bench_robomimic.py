@@ -5,7 +5,7 @@ cameras: 50 episodes at robomimic's horizon, each ending at its first success). 
 env wrapper imports mujoco_py, which does not install beside robosuite 1.5, so its policies are
 rolled out through our adapter with robomimic's observation keys.
 
-    python benches/bench_robomimic.py DATASET [--algorithms bc bcq iql] [--steps 20000] [--seeds 0 1 2]
+    python benches/bench_robomimic.py DATASET [--algorithms bc bcq iql] [--steps 20000] [--seeds 0 1 2] [--lr 1e-3]
 
 `--speed` only times one gradient step of each side on the same batch and network sizes
 (benches/bench_rl.py does too, into RESULTS-rl.md).
@@ -31,8 +31,9 @@ import torch
 LOW_DIM_KEYS = ["robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", "object"]
 
 
-def robomimic_model(algo: str, data: str, seed: int):
-    """robomimic's algorithm `algo` with its default config for low-dim data on `data`."""
+def robomimic_model(algo: str, data: str, seed: int, lr: float | None = None):
+    """robomimic's algorithm `algo` with its default config for low-dim data on `data` (every
+    network's learning rate `lr` if given)."""
     from robomimic.algo import algo_factory
     from robomimic.config import config_factory
     from robomimic.utils import file_utils, obs_utils, torch_utils
@@ -44,6 +45,9 @@ def robomimic_model(algo: str, data: str, seed: int):
         config.train.batch_size = 100
         config.observation.modalities.obs.low_dim = LOW_DIM_KEYS
         config.observation.modalities.obs.rgb = []
+        if lr is not None:
+            for net in config.algo.optim_params:
+                config.algo.optim_params[net].learning_rate.initial = lr
     obs_utils.initialize_obs_utils_with_config(config)
     shape = file_utils.get_shape_metadata_from_dataset(dataset_path=data, all_obs_keys=config.all_obs_keys, verbose=False)
     torch.manual_seed(seed)
@@ -63,15 +67,17 @@ def robomimic_batches(config, shape):
         yield from loader
 
 
-def train_robomimic(algo: str, data: str, seed: int, steps: int) -> tuple[object, float]:
+def train_robomimic(algo: str, data: str, seed: int, steps: int, lr: float | None) -> tuple[object, float]:
     """The trained RolloutPolicy and gradient steps per second."""
     from robomimic.algo import RolloutPolicy
 
-    config, model, shape = robomimic_model(algo, data, seed)
+    config, model, shape = robomimic_model(algo, data, seed, lr)
     batches = robomimic_batches(config, shape)
+    first = next(batches)  # loads and caches the dataset: not a gradient step's cost
     t0 = time.perf_counter()
     for step in range(steps):
-        batch = model.postprocess_batch_for_training(model.process_batch_for_training(next(batches)), obs_normalization_stats=None)
+        raw = first if step == 0 else next(batches)
+        batch = model.postprocess_batch_for_training(model.process_batch_for_training(raw), obs_normalization_stats=None)
         model.train_on_batch(batch, epoch=step // 100 + 1, validate=False)
         if (step + 1) % 100 == 0:
             model.on_epoch_end(step // 100 + 1)
@@ -105,12 +111,13 @@ def rollout_robomimic(policy, task: str, episodes: int, seed: int) -> dict:
     return {"success_rate": float(np.mean(wins)), "length": float(np.mean(lengths)), "episodes": episodes}
 
 
-def train_ours(algo: str, dataset: str, seed: int, steps: int, episodes: int, out: Path) -> dict:
+def train_ours(algo: str, dataset: str, seed: int, steps: int, episodes: int, out: Path, lr: float | None) -> dict:
     from qsgf import config as config_io
     from qsgf.rl.runner import RLConfig, train_rl
 
     cfg = config_io.from_dict(RLConfig, {"algorithm": algo, "out": str(out), "dataset": dataset, "seeds": [seed], "encoder": {"method": "lowdim"},
-                                         "env": {"id": task_of(dataset)}, "eval": {"episodes": episodes, "every": steps}, algo: {"steps": steps}})
+                                         "env": {"id": task_of(dataset)}, "eval": {"episodes": episodes, "every": steps},
+                                         algo: {"steps": steps, **({"lr": lr} if lr is not None else {})}})
     t0 = time.perf_counter()
     r = train_rl(cfg, progress=False)
     return {"success_rate": r["success_rates"][0], "seconds": time.perf_counter() - t0}
@@ -130,6 +137,7 @@ def main() -> int:
     ap.add_argument("--steps", type=int, default=20000)
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--episodes", type=int, default=50)
+    ap.add_argument("--lr", type=float, default=None, help="every network's learning rate, both sides (default: robomimic's)")
     ap.add_argument("--speed", action="store_true", help="only time one gradient step of each side")
     ap.add_argument("--out", default=str(Path(__file__).with_name("RESULTS-robomimic.md")))
     args = ap.parse_args()
@@ -157,17 +165,18 @@ def main() -> int:
             ours, theirs = [], []
             for seed in args.seeds:
                 if algo != "bc":
-                    r = train_ours(algo, args.dataset, seed, args.steps, args.episodes, Path(tmp) / f"ours-{algo}-{seed}")
+                    r = train_ours(algo, args.dataset, seed, args.steps, args.episodes, Path(tmp) / f"ours-{algo}-{seed}", args.lr)
                     ours.append(r["success_rate"])
-                policy, sps = train_robomimic(algo, exported, seed, args.steps)
+                policy, sps = train_robomimic(algo, exported, seed, args.steps, args.lr)
                 theirs.append(rollout_robomimic(policy, task, args.episodes, seed)["success_rate"])
                 print(f"{task} {algo} seed {seed}: ours {ours[-1] if ours else '-'}, robomimic {theirs[-1]:.2f} ({sps:.0f} steps/s)", flush=True)
             rows.append((algo, ours, theirs))
     fmt = lambda xs: f"{np.mean(xs):.2f} ± {np.std(xs):.2f}" if xs else "-"
     lines = [f"## {task}: qsgf vs robomimic 0.3 on the same data", "",
              f"`python benches/bench_robomimic.py {args.dataset} --algorithms {' '.join(args.algorithms)} --steps {args.steps} "
-             f"--seeds {' '.join(map(str, args.seeds))} --episodes {args.episodes}`", "",
-             f"{args.steps} gradient steps at batch 100, robomimic's default hyperparameters on both sides, {len(args.seeds)} seeds x "
+             f"--seeds {' '.join(map(str, args.seeds))} --episodes {args.episodes}" + (f" --lr {args.lr}" if args.lr else "") + "`", "",
+             f"{args.steps} gradient steps at batch 100, robomimic's default hyperparameters on both sides"
+             + (f" but lr {args.lr}" if args.lr else "") + f", {len(args.seeds)} seeds x "
              f"{args.episodes} episodes (success mean ± std over seeds).", "",
              "| algorithm | qsgf | robomimic 0.3 | difference |", "|---|---|---|---|"]
     for algo, ours, theirs in rows:

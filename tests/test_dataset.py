@@ -129,6 +129,7 @@ def test_robomimic_export_layout(tmp_path):
     eps = [episode(3, i) for i in range(4)]
     for i, e in enumerate(eps):
         e["states"] = np.random.default_rng(i).random((4, 9))
+        e["proprio"] = np.random.default_rng(10 + i).random((4, 9), dtype=np.float32)  # robosuite's: eef pos, eef quat, gripper qpos
         w.write_episode(i, e)
     w.finalize(4)
     out = export_robomimic(tmp_path / "lift.h5", tmp_path / "lift_robomimic.hdf5", valid_fraction=0.25)
@@ -141,6 +142,10 @@ def test_robomimic_export_layout(tmp_path):
         np.testing.assert_array_equal(demo["next_obs/b_image"][()], eps[2]["rgb"][1:, 1])
         assert demo["obs/a_depth"].shape == (3, 3, 4, 1)
         np.testing.assert_array_equal(demo["actions"][()], eps[2]["actions"])
+        # robomimic's low-dim keys, cut from the proprioception in robosuite's order
+        np.testing.assert_array_equal(demo["obs/robot0_eef_pos"][()], eps[2]["proprio"][:3, 0:3])
+        np.testing.assert_array_equal(demo["obs/robot0_eef_quat"][()], eps[2]["proprio"][:3, 3:7])
+        np.testing.assert_array_equal(demo["next_obs/robot0_gripper_qpos"][()], eps[2]["proprio"][1:, 7:9])
         assert demo["dones"][()].tolist() == [0, 0, 1] and demo["states"].shape == (3, 9)
         assert [n.decode() for n in f["mask/valid"][()]] == ["demo_3"]
     other = DatasetWriter(tmp_path / "ms.h5", {**META, "env_id": "maniskill:StackCube"})

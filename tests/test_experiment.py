@@ -14,9 +14,9 @@ from qsgf.experiments.runner import CollectSection, ExperimentConfig, run_experi
 
 def toy_config(tmp_path) -> ExperimentConfig:
     return ExperimentConfig(
-        name="toy", out=str(tmp_path / "results"), tasks=("robosuite:Lift",), methods=("qgfs", "cnn-ae", "gsrl", "nosuch"), seeds=(0, 1),
+        name="toy", out=str(tmp_path / "results"), tasks=("robosuite:Lift",), methods=("qgfs", "cnn-ae", "gsrl", "lowdim", "nosuch"), seeds=(0, 1),
         algorithms={"Lift": ["bcq"]},
-        collect=CollectSection(views=4, size=16, pretrain_episodes=1, pretrain_steps=3, rl_episodes=2, rl_steps=4, noise=0.3),
+        collect=CollectSection(views=4, size=16, pretrain_episodes=1, pretrain_steps=80, rl_episodes=2, rl_steps=80, noise=0.3),
         semantics_epochs=2,
         pretrain={"train.max_steps": 2, "train.batch_size": 1, "data.holdout_episodes": 0, "model.encoder.latent": 8,
                   "model.encoder.channels": 8, "model.decoder.hidden": 8, "model.decoder.head_hidden": 8},
@@ -34,6 +34,9 @@ def test_toy_grid_table_failure_and_resume(tmp_path):
     assert ours["ok"] and len(ours["success_rates"]) == 2, ours
     assert cells["robosuite-Lift__cnn-ae__bcq__clip_mask_part__in2"]["ok"]
     assert cells["robosuite-Lift__gsrl__bcq__clip_mask_part__in2"]["ok"]
+    lowdim = cells["robosuite-Lift__lowdim__bcq__clip_mask_part__in2"]  # the privileged state, on the same RL data, no pretraining
+    assert lowdim["ok"] and lowdim["episodes"] == 1 and lowdim["horizon"] == 3 and lowdim["method"] == "lowdim", lowdim
+    assert not (root / "pretrain" / "robosuite-Lift__lowdim__clip_mask_part__in2").exists()
     failed = cells["robosuite-Lift__nosuch__bcq__clip_mask_part__in2"]  # an unknown method: reported, the rest goes on
     assert not failed["ok"] and "method must be one of" in failed["error"]
     table = (root / "results.md").read_text()

@@ -74,7 +74,7 @@ class LiftPolicy:
     stops open at the cube and then closes makes "open" and "close" the data's answers at the
     same resting state, and a policy fitting their mean rests there forever."""
 
-    def __init__(self, hover: float = 0.08, grasp_depth: float = 0.0, close_steps: int = 8, close_within: float = 0.02):
+    def __init__(self, hover: float = 0.08, grasp_depth: float = 0.0, close_steps: int = 8, close_within: float = 0.01):
         self.hover, self.grasp_depth, self.close_steps, self.close_within = hover, grasp_depth, close_steps, close_within
         self.reset()
 
@@ -107,7 +107,7 @@ class CanPolicy:
     compartment -> down -> open. The target compartment comes from the task
     (`target_bin_placements`), passed in as `target` by `make_policy`."""
 
-    def __init__(self, target: np.ndarray, hover: float = 0.1, carry_z: float = 1.05, close_steps: int = 8, close_within: float = 0.02):
+    def __init__(self, target: np.ndarray, hover: float = 0.1, carry_z: float = 1.05, close_steps: int = 8, close_within: float = 0.01):
         self.target, self.hover, self.carry_z, self.close_steps = np.asarray(target, dtype=float), hover, carry_z, close_steps
         self.close_within = close_within
         self.reset()
