@@ -33,8 +33,14 @@ def test_table_surface_is_at_zero(stack):
         assert ((z.abs() < 0.003).float().mean() > 0.9), f"view {v}: table not at z = 0"
 
 
-def test_views_agree_on_depth(stack):
-    assert_views_agree(stack.reset(seed=2), tolerance=0.003)
+def test_views_agree_on_depth():
+    # Four neighbouring views of the 12-view ring, 30 degrees apart (a 3-view ring's third
+    # camera looks from behind the robot and shares only 14-26 % of the front views' pixels).
+    env = make_env("maniskill:StackCube", width=96, height=96, views=12, ring_subset=[11, 0, 1, 2])
+    try:
+        assert_views_agree(env.reset(seed=2), tolerance=0.003)
+    finally:
+        env.close()
 
 
 def test_step_and_collect(tmp_path, stack):
