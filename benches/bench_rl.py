@@ -168,7 +168,7 @@ def main() -> None:
              "| what | speed | unit |", "|---|---:|---|"]
     lines += [f"| {what} | {v:.1f} | {unit} |" for what, v, unit in rows]
     try:
-        import robomimic  # noqa: F401
+        import robomimic  # noqa: F401 - is it installed?
     except ImportError:
         lines += ["", "robomimic is not installed (`pip install --no-deps robomimic==0.3.0`): no comparison with its algorithms."]
     else:

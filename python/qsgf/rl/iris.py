@@ -21,7 +21,7 @@ import torch
 from torch import nn
 
 from qsgf.rl.bcq import BCQ, BCQConfig
-from qsgf.rl.nets import adam, mlp, polyak_update
+from qsgf.rl.nets import adam, mlp
 from qsgf.rl.offline_data import Transitions
 
 
