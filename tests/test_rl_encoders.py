@@ -178,3 +178,13 @@ def test_gsrl_gaussians_are_the_unprojected_depth_inside_the_workspace(runs):
         torch.testing.assert_close(points[b, :, 10:].norm(dim=-1), torch.ones(256, dtype=torch.float64))  # unit quaternions
     z = encoder(encoder.prepare(views))
     assert z.shape == (len(views.rgb), encoder.latent_dim) and z.abs().max() <= 1
+
+
+def test_observation_state_centres_but_does_not_scale_a_constant_entry():
+    from qsgf.rl.state import ObservationState
+
+    obs = np.stack([np.random.default_rng(0).normal(3.0, 2.0, 500), np.zeros(500)], 1).astype(np.float32)
+    state = ObservationState(2)
+    state.fit(obs)
+    out = state(torch.tensor([[3.0, 1.0]]))
+    assert abs(float(out[0, 0])) < 0.1 and float(out[0, 1]) == pytest.approx(1.0)  # not ~1e6

@@ -53,7 +53,11 @@ class ObservationState(nn.Module):
         """Mean and std of the states of `obs` (N, obs_dim), fixed from now on."""
         states = torch.cat([self.unscaled(torch.as_tensor(obs[i : i + chunk], dtype=torch.float32)) for i in range(0, len(obs), chunk)])
         mean = states.mean(0)
-        std = states.std(0).clamp_min(1e-6) if len(states) > 1 else torch.ones(self.dim)
+        std = states.std(0) if len(states) > 1 else torch.ones(self.dim)
+        # An entry constant in the data is centred, not scaled: dividing by its ~0 std would
+        # turn any other value it takes later into ~1e6 (ManiSkill's is_grasped flag in
+        # replayed demonstrations, which never recompute contacts, is always 0).
+        std = torch.where(std < 1e-6, torch.ones_like(std), std)
         if self.encoder is not None and not getattr(self.encoder, "standardise_latent", True):
             mean[: self.encoder.latent_dim], std[: self.encoder.latent_dim] = 0.0, 1.0
         self.mean.copy_(mean)
