@@ -24,6 +24,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
+from qsgf.rl.encoders import LOWDIM  # the privileged-state method: no pretraining
+
 PAPER_TASKS_ALGORITHMS = {"Lift": ["bcq", "iql"], "PickPlaceCan": ["bcq", "iql"], "Can": ["bcq", "iql"],
                           "NutAssemblySquare": ["bcq", "iql"], "Square": ["bcq", "iql"], "TwoArmTransport": ["iris"], "Transport": ["iris"]}
 
@@ -71,9 +73,6 @@ class Cell:
     @property
     def key(self) -> str:
         return f"{slug(self.task)}__{self.method}__{self.algorithm}__{self.mode.replace('+', '_')}__in{self.inputs}"
-
-
-LOWDIM = "lowdim"  # the privileged-state method: no pretraining
 
 
 def slug(task: str) -> str:
