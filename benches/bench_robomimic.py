@@ -31,9 +31,10 @@ import torch
 LOW_DIM_KEYS = ["robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", "object"]
 
 
-def robomimic_model(algo: str, data: str, seed: int, lr: float | None = None):
+def robomimic_model(algo: str, data: str, seed: int, lr: float | None = None, normalize: bool = False):
     """robomimic's algorithm `algo` with its default config for low-dim data on `data` (every
-    network's learning rate `lr` if given)."""
+    network's learning rate `lr` if given; observations standardised by the dataset's mean and
+    std if `normalize`, robomimic's `hdf5_normalize_obs`, as qsgf's agents always do)."""
     from robomimic.algo import algo_factory
     from robomimic.config import config_factory
     from robomimic.utils import file_utils, obs_utils, torch_utils
@@ -43,6 +44,7 @@ def robomimic_model(algo: str, data: str, seed: int, lr: float | None = None):
         config.train.data = data
         config.train.seed = seed
         config.train.batch_size = 100
+        config.train.hdf5_normalize_obs = normalize
         config.observation.modalities.obs.low_dim = LOW_DIM_KEYS
         config.observation.modalities.obs.rgb = []
         if lr is not None:
@@ -62,26 +64,31 @@ def robomimic_batches(config, shape):
     from torch.utils.data import DataLoader
 
     trainset, _ = train_utils.load_data_for_training(config, obs_keys=shape["all_obs_keys"])
+    stats = trainset.get_obs_normalization_stats() if config.train.hdf5_normalize_obs else None
     loader = DataLoader(trainset, batch_size=config.train.batch_size, shuffle=True, num_workers=0, drop_last=True)
+    return stats, _forever(loader)
+
+
+def _forever(loader):
     while True:
         yield from loader
 
 
-def train_robomimic(algo: str, data: str, seed: int, steps: int, lr: float | None) -> tuple[object, float]:
+def train_robomimic(algo: str, data: str, seed: int, steps: int, lr: float | None, normalize: bool) -> tuple[object, float]:
     """The trained RolloutPolicy and gradient steps per second."""
     from robomimic.algo import RolloutPolicy
 
-    config, model, shape = robomimic_model(algo, data, seed, lr)
-    batches = robomimic_batches(config, shape)
+    config, model, shape = robomimic_model(algo, data, seed, lr, normalize)
+    stats, batches = robomimic_batches(config, shape)
     first = next(batches)  # loads and caches the dataset: not a gradient step's cost
     t0 = time.perf_counter()
     for step in range(steps):
         raw = first if step == 0 else next(batches)
-        batch = model.postprocess_batch_for_training(model.process_batch_for_training(raw), obs_normalization_stats=None)
+        batch = model.postprocess_batch_for_training(model.process_batch_for_training(raw), obs_normalization_stats=stats)
         model.train_on_batch(batch, epoch=step // 100 + 1, validate=False)
         if (step + 1) % 100 == 0:
             model.on_epoch_end(step // 100 + 1)
-    return RolloutPolicy(model), steps / (time.perf_counter() - t0)
+    return RolloutPolicy(model, obs_normalization_stats=stats), steps / (time.perf_counter() - t0)
 
 
 def rollout_robomimic(policy, task: str, episodes: int, seed: int) -> dict:
@@ -138,6 +145,8 @@ def main() -> int:
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--lr", type=float, default=None, help="every network's learning rate, both sides (default: robomimic's)")
+    ap.add_argument("--raw-obs", action="store_true", help="robomimic's default: observations not standardised (qsgf's agents "
+                    "standardise them; without this flag robomimic does too, hdf5_normalize_obs)")
     ap.add_argument("--speed", action="store_true", help="only time one gradient step of each side")
     ap.add_argument("--out", default=str(Path(__file__).with_name("RESULTS-robomimic.md")))
     args = ap.parse_args()
@@ -167,16 +176,19 @@ def main() -> int:
                 if algo != "bc":
                     r = train_ours(algo, args.dataset, seed, args.steps, args.episodes, Path(tmp) / f"ours-{algo}-{seed}", args.lr)
                     ours.append(r["success_rate"])
-                policy, sps = train_robomimic(algo, exported, seed, args.steps, args.lr)
+                policy, sps = train_robomimic(algo, exported, seed, args.steps, args.lr, not args.raw_obs)
                 theirs.append(rollout_robomimic(policy, task, args.episodes, seed)["success_rate"])
                 print(f"{task} {algo} seed {seed}: ours {ours[-1] if ours else '-'}, robomimic {theirs[-1]:.2f} ({sps:.0f} steps/s)", flush=True)
             rows.append((algo, ours, theirs))
     fmt = lambda xs: f"{np.mean(xs):.2f} ± {np.std(xs):.2f}" if xs else "-"
     lines = [f"## {task}: qsgf vs robomimic 0.3 on the same data", "",
              f"`python benches/bench_robomimic.py {args.dataset} --algorithms {' '.join(args.algorithms)} --steps {args.steps} "
-             f"--seeds {' '.join(map(str, args.seeds))} --episodes {args.episodes}" + (f" --lr {args.lr}" if args.lr else "") + "`", "",
+             f"--seeds {' '.join(map(str, args.seeds))} --episodes {args.episodes}" + (f" --lr {args.lr}" if args.lr else "")
+             + (" --raw-obs" if args.raw_obs else "") + "`", "",
              f"{args.steps} gradient steps at batch 100, robomimic's default hyperparameters on both sides"
-             + (f" but lr {args.lr}" if args.lr else "") + f", {len(args.seeds)} seeds x "
+             + (f" but lr {args.lr}" if args.lr else "")
+             + (", robomimic's observations raw (qsgf standardises)" if args.raw_obs else ", observations standardised on both sides")
+             + f", {len(args.seeds)} seeds x "
              f"{args.episodes} episodes (success mean ± std over seeds).", "",
              "| algorithm | qsgf | robomimic 0.3 | difference |", "|---|---|---|---|"]
     for algo, ours, theirs in rows:

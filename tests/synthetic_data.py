@@ -43,17 +43,21 @@ def write_tabletop_dataset(path: Path, episodes: int = 3, steps: int = 1, views:
     base = tabletop(0)
     writer = DatasetWriter(path, {"env_id": "synthetic:Tabletop", "seed": 0, "cameras": [f"ring{v}" for v in range(views)],
                                   "width": size, "height": size, "workspace": list(WORKSPACE),
-                                  "segmentation_table": {"0": ["background", "background"], "1": ["table", "table"]}})
+                                  "segmentation_table": {"0": ["background", "background"], "1": ["table", "table"]},
+                                  "object_layout": [["objects_pos", 3], ["objects_quat", 4]]})
     maps = {}
     for e in range(episodes):
-        obs = []
+        obs, objects = [], []
         for _ in range(steps + 1):
             scene = dict(base)
             moved = base["means"][:, 2] > 1e-3  # everything but the table top
             shift = torch.tensor([*rng.uniform(-0.08, 0.08, 2), 0.0], dtype=torch.float32)
             scene["means"] = torch.where(moved[:, None], base["means"] + shift, base["means"])
             obs.append(render_state(scene, views, size))
+            # The privileged state: the moved objects' centroid and a fixed orientation (x, y, z, w).
+            objects.append(np.r_[scene["means"][moved].mean(0).numpy(), 0.0, 0.0, 0.0, 1.0].astype(np.float32))
         arrays = {k: np.stack([o[k] for o in obs]) for k in ("rgb", "depth", "K", "cam2world", "segmentation")}
+        arrays["object"] = np.stack(objects)
         arrays["proprio"] = np.zeros((steps + 1, 1), np.float32)
         arrays["actions"] = np.zeros((steps, 1), np.float32)
         arrays["rewards"] = np.zeros(steps, np.float32)

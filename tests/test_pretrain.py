@@ -117,8 +117,8 @@ def test_resume_gives_the_same_next_steps_as_an_uninterrupted_run(tabletop, tmp_
     pretrain(small_config(dataset, tmp_path / "b", max_steps=2), progress=False)  # "killed" after step 2
     resumed = pretrain(small_config(dataset, tmp_path / "b", max_steps=4), progress=False)
     assert resumed["resumed_from"] == 2 and resumed["steps"] == straight["steps"] == 4
-    a = torch.load(tmp_path / "a" / "model.pt", weights_only=False)["model"]
-    b = torch.load(tmp_path / "b" / "model.pt", weights_only=False)["model"]
+    a = torch.load(tmp_path / "a" / "model.pt", weights_only=True)["model"]
+    b = torch.load(tmp_path / "b" / "model.pt", weights_only=True)["model"]
     for k in a:
         assert torch.equal(a[k], b[k]), k
     other = small_config(dataset, tmp_path / "b", max_steps=6)
@@ -137,14 +137,14 @@ def test_ddp_under_torchrun_matches_one_process(tabletop, tmp_path):
     ddp = small_config(dataset, tmp_path / "ddp", max_steps=2)
     ddp.loss.warmup_iterations = 100
     ddp.train.batch_size = 1
-    single_model = torch.load(tmp_path / "single" / "model.pt", weights_only=False)["model"]
+    single_model = torch.load(tmp_path / "single" / "model.pt", weights_only=True)["model"]
     cfg_file = tmp_path / "ddp.toml"
     cfg_file.write_text(toml_of(config_io.to_dict(ddp)))
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m", "qsgf.cli",
                            "pretrain", str(cfg_file), "--quiet"], capture_output=True, text=True, env=env, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    ddp_model = torch.load(tmp_path / "ddp" / "model.pt", weights_only=False)["model"]
+    ddp_model = torch.load(tmp_path / "ddp" / "model.pt", weights_only=True)["model"]
     for k in single_model:
         torch.testing.assert_close(ddp_model[k], single_model[k], atol=2e-5, rtol=1e-4, msg=k)
 

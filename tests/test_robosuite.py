@@ -36,6 +36,24 @@ def test_observation_layout(lift):
         lift.step(np.zeros(3))
 
 
+def test_can_object_state_holds_the_can_in_the_gripper_frame_from_the_first_step():
+    """robomimic's Can `object` = [can in the eef frame (pos, quat), can pos, can quat]: the
+    relative position must equal R_eef^T (p_can - p_eef) from the absolute poses, at reset (where
+    robosuite's own reset observation has zeros) and after every step."""
+    from scipy.spatial.transform import Rotation
+
+    env = make_env("robosuite:Can", views=0)
+    try:
+        obs = env.reset(seed=3)
+        for t in range(4):
+            obj, eef_pos, eef_quat = obs.extras["object"], obs.proprio[0:3], obs.proprio[3:7]
+            expected = Rotation.from_quat(eef_quat).inv().apply(obj[7:10] - eef_pos)
+            np.testing.assert_allclose(obj[0:3], expected, atol=1e-6, err_msg=f"step {t}")
+            obs, *_ = env.step(np.r_[0.6, -0.4, 0.5, np.zeros(env.action_dim - 3)])
+    finally:
+        env.close()
+
+
 def test_table_top_unprojects_to_its_height(lift):
     for v, z in enumerate(surface_heights(lift.reset(seed=2), lift.segmentation_table, "table")):
         # Lift's table top is at z = 0.8 m; the legs are below it.

@@ -1,5 +1,6 @@
-"""Files written so that a crash never leaves a half-written one: everything is written to a
-temporary name in the target's folder and renamed over the target when complete."""
+"""Files written so that a crash never leaves a half-written one (everything is written to a
+temporary name in the target's folder and renamed over the target when complete), and
+checkpoints read without running anything they contain."""
 
 from __future__ import annotations
 
@@ -33,3 +34,24 @@ def atomic_save(obj, path: str | os.PathLike) -> Path:
     with atomic_path(path) as tmp:
         torch.save(obj, tmp)
     return Path(path)
+
+
+def load_checkpoint(path: str | os.PathLike, what: str = "checkpoint") -> dict:
+    """torch.load restricted to tensors and plain Python values (`weights_only`): a file from
+    someone else cannot run code when loaded. Every checkpoint qsgf writes is of that kind; a
+    file that is not gets a one-line error naming `what` and the path."""
+    import pickle
+
+    import torch
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{what}: no file at {path}")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except (pickle.UnpicklingError, RuntimeError, EOFError, OSError, ValueError, AttributeError) as e:
+        reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise ValueError(f"{what}: {path} is not a checkpoint of tensors and plain values that qsgf can load safely ({reason[:160]})") from None
+    if not isinstance(state, dict):
+        raise ValueError(f"{what}: {path} holds a {type(state).__name__}, not a qsgf checkpoint")
+    return state

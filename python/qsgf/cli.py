@@ -189,6 +189,21 @@ def _render(args: argparse.Namespace) -> int:
     return 0
 
 
+def _probe(args: argparse.Namespace) -> int:
+    from qsgf.data.dataset import DatasetError
+    from qsgf.probe import probe, summary_line, write_result
+
+    out = Path(args.out) if args.out else Path(args.checkpoint).with_name(f"probe-{Path(args.dataset).stem}.json")
+    try:
+        result = probe(args.checkpoint, args.dataset, holdout=args.holdout, seed=args.seed)
+    except (DatasetError, ValueError, FileNotFoundError) as err:
+        print(f"qsgf probe: {err}", file=sys.stderr)
+        return 2
+    write_result(result, out)
+    print(f"qsgf {summary_line(result)}\n  result: {out}")
+    return 0
+
+
 def _train_rl(args: argparse.Namespace) -> int:
     from qsgf import config as config_io
     from qsgf.data.dataset import DatasetError
@@ -343,6 +358,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episode", type=int, default=0)
     p.add_argument("--steps", default="0", help="comma-separated observation indices (default: 0)")
     p.set_defaults(run=_render)
+
+    p = sub.add_parser("probe", help="linear probe: how well z of a pretrained encoder predicts the object's pose on held-out episodes, "
+                                      "beside a random encoder and proprioception")
+    p.add_argument("checkpoint", help="model.pt of a `qsgf pretrain` run")
+    p.add_argument("dataset", help="a dataset with the encoder's input cameras and the object state (qsgf collect from robosuite)")
+    p.add_argument("--holdout", type=float, default=0.2, help="fraction of the episodes held out, the last ones (default 0.2)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the random encoder")
+    p.add_argument("--out", default="", help="JSON to write (default: probe-<dataset>.json beside the checkpoint)")
+    p.set_defaults(run=_probe)
 
     p = sub.add_parser("train-rl", help="RL (dapg, bcq, iql, iris) on a pretrained encoder's latent state, over seeds; resumable")
     p.add_argument("config", help="TOML file, e.g. configs/rl-quickstart.toml")

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from qsgf.atomic import atomic_save
+from qsgf.atomic import atomic_save, load_checkpoint
 from qsgf import config as config_io
 from qsgf.data.dataset import MultiViewDataset
 from qsgf.data.views import PretrainSamples, split_episodes
@@ -157,7 +157,7 @@ def load_model(path: str | os.PathLike) -> tuple[nn.Module, PretrainConfig]:
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"no checkpoint at {path} (give a run's model.pt or checkpoints/last.pt)")
-    state = torch.load(path, map_location="cpu", weights_only=False)
+    state = load_checkpoint(path, "model")
     cfg = config_io.from_dict(PretrainConfig, state["config"])
     model = build_model(cfg)
     model.load_state_dict(state["model"])
@@ -256,7 +256,7 @@ def pretrain(cfg: PretrainConfig, resume: bool = True, progress: bool = True) ->
     ckpt_path = out / "checkpoints" / "last.pt"
     step = 0
     if resume and ckpt_path.exists():
-        state = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+        state = load_checkpoint(ckpt_path, "resume checkpoint")
         if _run_identity(state["config"]) != _run_identity(config_io.to_dict(cfg)):
             raise ValueError(f"{ckpt_path} was written with another config (data, model, loss, lr, batch size or seed differ); "
                              "use another train.out, or --restart to start over")

@@ -150,6 +150,8 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict:
             "ring_views": cfg.views,
             "action_noise": cfg.action_noise,
         }
+        if getattr(env, "object_layout", None):
+            meta["object_layout"] = [list(piece) for piece in env.object_layout]
         writer = DatasetWriter(cfg.out, meta, overwrite=cfg.overwrite)
         done = set(writer.completed())
         todo = [e for e in range(cfg.episodes) if e not in done]

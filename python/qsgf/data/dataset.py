@@ -8,7 +8,9 @@ is removed. A reader therefore sees either no file or a complete one.
 
 Layout of the HDF5 file (format "qsgf-multiview-1"):
   /            attrs: format, env_id, seed, cameras (JSON), segmentation_table (JSON:
-               id -> [object, part]), versions (JSON), width, height, extra meta
+               id -> [object, part]), versions (JSON), width, height, extra meta, and
+               object_layout (JSON [[name, length], ...]: the pieces of `object`, in order,
+               e.g. Lift's cube_pos 3, cube_quat 4, gripper_to_cube_pos 3; robosuite only)
   /episodes/ep_000000/
       rgb (T+1, V, H, W, 3) uint8       depth (T+1, V, H, W) float32 metres
       K (T+1, V, 3, 3) float64          cam2world (T+1, V, 4, 4) float64, OpenCV axes

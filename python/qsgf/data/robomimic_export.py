@@ -118,7 +118,8 @@ def _rerender_all(env, out, meta: dict, episodes: list[Callable[[], tuple[np.nda
 
 def _meta(env, width: int, height: int, policy: str, **extra) -> dict:
     return {"env_id": env.env_id, "seed": 0, "policy": policy, "steps": 0, "cameras": env.camera_names, "width": width, "height": height,
-            "segmentation_table": {str(k): list(v) for k, v in env.segmentation_table.items()}, "versions": env.versions(), **extra}
+            "segmentation_table": {str(k): list(v) for k, v in env.segmentation_table.items()}, "versions": env.versions(),
+            **({"object_layout": [list(piece) for piece in env.object_layout]} if getattr(env, "object_layout", None) else {}), **extra}
 
 
 def import_robomimic(source: str | os.PathLike, out: str | os.PathLike, cameras: list[str] | None = None, views: int | None = None,

@@ -66,92 +66,109 @@ def _reach(eef: np.ndarray, target: np.ndarray, gripper: float, eef_quat: np.nda
     return action
 
 
-class LiftPolicy:
-    """Lift: above the cube -> down to it, closing the gripper once within `close_within` of
-    the grasp point -> hold still while it closes -> up by 20 cm.
-
-    Closing on the way in, as a person does, rather than after stopping: a demonstrator that
-    stops open at the cube and then closes makes "open" and "close" the data's answers at the
-    same resting state, and a policy fitting their mean rests there forever."""
-
-    def __init__(self, hover: float = 0.08, grasp_depth: float = 0.0, close_steps: int = 8, close_within: float = 0.01):
-        self.hover, self.grasp_depth, self.close_steps, self.close_within = hover, grasp_depth, close_steps, close_within
-        self.reset()
-
-    def reset(self) -> None:
-        self.phase, self.count, self.lift_target = "above", 0, None
-
-    def __call__(self, state: dict[str, np.ndarray]) -> np.ndarray:
-        eef, cube = state["robot0_eef_pos"], state["cube_pos"]
-        if self.phase == "above":
-            target = cube + [0.0, 0.0, self.hover]
-            if np.linalg.norm(target - eef) < 0.01:
-                self.phase = "down"
-            return _towards(eef, target, OPEN)
-        if self.phase == "down":
-            target = cube + [0.0, 0.0, self.grasp_depth]
-            distance = np.linalg.norm(target - eef)
-            if distance < 0.006:
-                self.phase = "close"
-            return _towards(eef, target, CLOSED if distance < self.close_within else OPEN)
-        if self.phase == "close":
-            self.count += 1
-            if self.count >= self.close_steps:
-                self.phase, self.lift_target = "lift", eef + [0.0, 0.0, 0.2]
-            return _towards(eef, eef, CLOSED)
-        return _towards(eef, self.lift_target, CLOSED)
+def _funnel(eef: np.ndarray, grasp: np.ndarray, hover: float, width: float) -> np.ndarray:
+    """The point to head for on the way to `grasp`: `hover` above it while the gripper is more
+    than `width` away horizontally, lower as it comes over it, `grasp` itself once above it.
+    Heading for it descends and aligns in one motion that ends only at the grasp."""
+    horizontal = float(np.linalg.norm((grasp - eef)[:2]))
+    return grasp + [0.0, 0.0, hover * min(1.0, horizontal / width)]
 
 
-class CanPolicy:
-    """PickPlaceCan: above the can -> down -> close -> up to carry height -> over its bin
-    compartment -> down -> open. The target compartment comes from the task
-    (`target_bin_placements`), passed in as `target` by `make_policy`."""
+class _Grip:
+    """Closing on an object: closes once the gripper is within `close_within` of the grasp
+    point (on the way in) and says when the fingers have stopped closing on it (the gap
+    between them shrank by less than 0.2 mm in a step after 2 steps of closing)."""
 
-    def __init__(self, target: np.ndarray, hover: float = 0.1, carry_z: float = 1.05, close_steps: int = 8, close_within: float = 0.01):
-        self.target, self.hover, self.carry_z, self.close_steps = np.asarray(target, dtype=float), hover, carry_z, close_steps
+    def __init__(self, close_within: float):
         self.close_within = close_within
         self.reset()
 
     def reset(self) -> None:
-        self.phase, self.count = "above", 0
+        self.closing, self.steps, self.gap = False, 0, None
+
+    def __call__(self, distance: float, gripper_qpos: np.ndarray) -> tuple[float, bool]:
+        """(gripper command, whether the fingers hold the object now)."""
+        gap = float(gripper_qpos[0] - gripper_qpos[1])
+        self.closing = self.closing or distance < self.close_within
+        self.steps += self.closing
+        held = self.closing and self.steps > 2 and self.gap is not None and self.gap - gap < 2e-4
+        self.gap = gap
+        return (CLOSED if self.closing else OPEN), held
+
+
+class LiftPolicy:
+    """Lift: towards the cube through a funnel (`hover` above it, descending as the gripper
+    comes over it), closing the gripper once within `close_within` of the grasp point, then up
+    by 20 cm as soon as the fingers hold the cube.
+
+    No state of the task is a resting point of the demonstrations: the gripper never stops at
+    a waypoint and never waits with its fingers still. A demonstrator that does (stops over the
+    cube, then descends; holds still for a count of steps while closing, then lifts) gives two
+    answers to one observation, and a policy fitted to their mean rests there forever; here
+    each phase ends on something the observation shows (the fingers stop closing)."""
+
+    def __init__(self, hover: float = 0.08, funnel: float = 0.03, grasp_depth: float = 0.0, close_within: float = 0.01):
+        self.hover, self.funnel, self.grasp_depth = hover, funnel, grasp_depth
+        self.grip = _Grip(close_within)
+        self.reset()
+
+    def reset(self) -> None:
+        self.grip.reset()
+        self.lift_target = None
+
+    def __call__(self, state: dict[str, np.ndarray]) -> np.ndarray:
+        eef, cube = state["robot0_eef_pos"], state["cube_pos"]
+        if self.lift_target is None:
+            grasp = cube + [0.0, 0.0, self.grasp_depth]
+            gripper, held = self.grip(float(np.linalg.norm(grasp - eef)), state["robot0_gripper_qpos"])
+            if not held:
+                return _towards(eef, _funnel(eef, grasp, self.hover, self.funnel), gripper)
+            self.lift_target = eef + [0.0, 0.0, 0.2]
+        return _towards(eef, self.lift_target, CLOSED)
+
+
+class CanPolicy:
+    """PickPlaceCan: towards the can through a funnel, closing on the way in (as LiftPolicy
+    does, see there) -> up to carry height as soon as the fingers hold it -> over its bin
+    compartment -> down -> open. The target compartment comes from the task
+    (`target_bin_placements`), passed in as `target` by `make_policy`. Each phase hands over to
+    the next before its target is reached, so that none ends at rest."""
+
+    def __init__(self, target: np.ndarray, hover: float = 0.1, funnel: float = 0.03, carry_z: float = 1.05, close_within: float = 0.012):
+        self.target, self.hover, self.funnel, self.carry_z = np.asarray(target, dtype=float), hover, funnel, carry_z
+        self.grip = _Grip(close_within)
+        self.reset()
+
+    def reset(self) -> None:
+        self.grip.reset()
+        self.phase, self.count = "reach", 0
 
     def __call__(self, state: dict[str, np.ndarray]) -> np.ndarray:
         eef, can = state["robot0_eef_pos"], state["Can_pos"]
         drop = np.array([self.target[0], self.target[1], self.target[2] + 0.12])
-        if self.phase == "above":
-            target = can + [0.0, 0.0, self.hover]
-            if np.linalg.norm(target - eef) < 0.01:
-                self.phase = "down"
-            return _towards(eef, target, OPEN)
-        if self.phase == "down":
+        if self.phase == "reach":
             # The fingers may touch the bin floor before the palm reaches the can's centre:
-            # close when near it, or when the descent has stalled.
-            self.count += 1
-            distance = np.linalg.norm(can - eef)
-            if distance < 0.012 or self.count > 25:
-                self.phase, self.count = "close", 0
-            # Closing on the way in, as LiftPolicy does (see there).
-            return _towards(eef, can, CLOSED if distance < self.close_within else OPEN)
-        if self.phase == "close":
-            self.count += 1
-            if self.count >= self.close_steps:
-                self.phase = "up"
-            return _towards(eef, eef, CLOSED)
+            # start closing when the descent has stalled over the can, too.
+            self.count += float(np.linalg.norm((can - eef)[:2])) < 0.01
+            distance = 0.0 if self.count > 25 else float(np.linalg.norm(can - eef))
+            gripper, held = self.grip(distance, state["robot0_gripper_qpos"])
+            if not held:
+                return _towards(eef, _funnel(eef, can, self.hover, self.funnel), gripper)
+            self.phase = "up"
         if self.phase == "up":
-            target = np.array([eef[0], eef[1], self.carry_z])
-            if abs(eef[2] - self.carry_z) < 0.02:
+            if eef[2] > self.carry_z - 0.03:
                 self.phase = "over"
-            return _towards(eef, target, CLOSED)
+            return _towards(eef, np.array([eef[0], eef[1], self.carry_z]), CLOSED)
         if self.phase == "over":
             target = np.array([drop[0], drop[1], self.carry_z])
-            if np.linalg.norm(target - eef) < 0.015:
+            if np.linalg.norm((target - eef)[:2]) < 0.02:
                 self.phase = "lower"
             return _towards(eef, target, CLOSED)
         if self.phase == "lower":
-            if np.linalg.norm(drop - eef) < 0.015:
+            if np.linalg.norm(drop - eef) < 0.02:
                 self.phase = "release"
             return _towards(eef, drop, CLOSED)
-        return _towards(eef, eef, OPEN)
+        return _towards(eef, drop, OPEN)
 
 
 def _nearest(angle: float, reference: float, period: float = 2 * np.pi) -> float:

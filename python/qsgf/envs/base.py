@@ -70,6 +70,12 @@ _SIMULATORS = {
 }
 
 
+def ring_camera_names(env_id: str, positions: list[int]) -> list[str]:
+    """The adapters' names of ring positions: robosuite ring{i}, ManiSkill view{i}."""
+    prefix = "view" if env_id.startswith("maniskill:") else "ring"
+    return [f"{prefix}{p}" for p in positions]
+
+
 def known_envs() -> dict[str, list[str]]:
     """Task names per simulator that `make_env` accepts."""
     from qsgf.envs.maniskill_adapter import TASKS as maniskill_tasks

@@ -175,6 +175,10 @@ class RobosuiteAdapter:
         self.segmentation_table = self._segmentation_table()
         self.workspace = self._workspace()
         self._robot_prefixes = [r.robot_model.naming_prefix for r in self._env.robots]
+        # The pieces of extras["object"] (robosuite's object-state), in order: name and length.
+        first = self._env._get_observations(force_update=True)
+        self.object_layout = [(name, int(np.asarray(first[name]).size)) for name, o in self._env._observables.items()
+                              if o.modality == "object" and o.is_enabled() and o.is_active()]
 
     def _segmentation_table(self) -> SegmentationTable:
         sim = self._env.sim
@@ -285,7 +289,8 @@ class RobosuiteAdapter:
             # own generator (env.rng, shared by the samplers and robots): reseed it in place.
             self._env.rng.bit_generator.state = np.random.default_rng(seed).bit_generator.state
             np.random.seed(seed)
-        return self._convert(self._env.reset())
+        self._env.reset()
+        return self._convert(self._observations())
 
     def step(self, action: np.ndarray) -> tuple[MultiViewObservation, float, bool, bool, dict[str, Any]]:
         action = np.asarray(action, dtype=np.float64)
@@ -296,7 +301,7 @@ class RobosuiteAdapter:
         # (no effect on the physics) so that the observation, low-dim and images alike, is
         # exactly that of the stored state, as a re-render from the state gives it.
         self._env.sim.forward()
-        obs = self._env._get_observations(force_update=True)
+        obs = self._observations()
         success = bool(self._env._check_success())
         return self._convert(obs), float(reward), False, bool(done), {**info, "success": success}
 
@@ -312,7 +317,15 @@ class RobosuiteAdapter:
         sim = self._env.sim
         sim.set_state_from_flattened(np.asarray(state, dtype=np.float64))
         sim.forward()
-        return self._convert(self._env._get_observations(force_update=True))
+        return self._convert(self._observations())
+
+    def _observations(self) -> dict[str, np.ndarray]:
+        """robosuite's observations of the current state. Two passes: the object-to-gripper
+        sensors of Can, Square and Transport read the end-effector pose from a cache that the
+        first pass refreshes (after reset they read 0, after a step the pose before
+        `forward`: up to 3 mm off on Square)."""
+        self._env._get_observations(force_update=True)
+        return self._env._get_observations(force_update=True)
 
     def sim_state(self) -> np.ndarray:
         """The flattened MuJoCo state (robomimic's `states`), to re-render a step later."""

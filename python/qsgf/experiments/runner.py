@@ -187,6 +187,21 @@ def stage_rl_data(cfg: ExperimentConfig, task: str, inputs: int) -> None:
                 progress=False)
 
 
+def stage_probe(cfg: ExperimentConfig, cell: Cell) -> dict:
+    """The linear probe (qsgf.probe) of a pretrained encoder on its task's RL data, whose
+    episodes it has never seen; kept beside the run as probe-<data>.json."""
+    from qsgf.probe import probe, write_result
+
+    paths = Paths(cfg)
+    data = paths.rl_data(cell.task, cell.inputs)
+    out = paths.pretrain_run(cell) / f"probe-{data.stem}.json"
+    if out.exists():
+        return json.loads(out.read_text())
+    result = probe(paths.pretrain_run(cell) / "model.pt", data)
+    write_result(result, out)
+    return result
+
+
 def stage_rl(cfg: ExperimentConfig, cell: Cell) -> dict:
     from qsgf import config as config_io
     from qsgf.rl.runner import RLConfig, train_rl
@@ -274,6 +289,11 @@ def run_experiment(cfg: ExperimentConfig, use_ray: bool = False, ray_address: st
     run_stage("pretrain", {("pre", *p): (stage_pretrain, (cfg, Cell(p[0], p[1], "", p[2], p[3]))) for p in pre},
               lambda k: [("sem", k[1], k[3])])
     run_stage("collect RL data", {("rldata", t, i): (stage_rl_data, (cfg, t, i)) for t, i in rl_data})
+    # Probed: every pretrained encoder that has a z of its own (not GSRL's), on robosuite tasks
+    # (whose data stores the object pose with its layout).
+    probed = [p for p in pre if p[1] != "gsrl" and not p[0].startswith("maniskill:") and paths.rl_cameras]
+    probes = run_stage("linear probe", {("probe", *p): (stage_probe, (cfg, Cell(p[0], p[1], "", p[2], p[3]))) for p in probed},
+                       lambda k: [("pre", *k[1:]), ("rldata", k[1], k[4])])
     outcomes = run_stage("RL and evaluation", {("rl", c): (stage_rl, (cfg, c)) for c in grid},
                          lambda k: [*([("pre", k[1].task, k[1].method, k[1].mode, k[1].inputs)] if k[1].method != LOWDIM else []),
                                     ("rldata", k[1].task, k[1].inputs)])
@@ -289,7 +309,10 @@ def run_experiment(cfg: ExperimentConfig, use_ray: bool = False, ray_address: st
         else:
             results[c.key] = {"cell": asdict(c), "ok": False, "error": failed[("rl", c)]}
     (paths.root / "cells.json").write_text(json.dumps(results, indent=2))
-    tables = write_tables(cfg, results, paths.root, wall_s=time.perf_counter() - t0)
+    probe_rows = {(k[1], k[2], k[3], k[4]): v for k, v in probes.items()}
+    (paths.root / "probes.json").write_text(json.dumps([{"task": t, "method": m, "mode": mode, "inputs": i, **v}
+                                                        for (t, m, mode, i), v in probe_rows.items()], indent=2))
+    tables = write_tables(cfg, results, paths.root, wall_s=time.perf_counter() - t0, probes=probe_rows)
     return {"root": str(paths.root), "tables": tables, "cells": results}
 
 
@@ -303,8 +326,15 @@ def _fmt(r: dict | None) -> str:
     return f"{r['mean']:.2f} ± {r['std']:.2f}"
 
 
-def write_tables(cfg: ExperimentConfig, results: dict[str, dict], root: Path, wall_s: float | None = None) -> list[Path]:
-    """results.md (all tables, failures listed with their errors) and one CSV per table."""
+def _probe_cell(row: dict, key: str) -> str:
+    r = row[key]
+    return f"{r['position_mm']:.1f}" + (f" / {r['orientation_deg']:.1f}°" if "orientation_deg" in r else "")
+
+
+def write_tables(cfg: ExperimentConfig, results: dict[str, dict], root: Path, wall_s: float | None = None,
+                 probes: dict[tuple, dict] | None = None) -> list[Path]:
+    """results.md (all tables, failures listed with their errors) and one CSV per table;
+    `probes` ((task, method, mode, inputs) -> qsgf.probe result) make a table of their own."""
     main_mode, main_inputs = cfg.semantic_modes[0], cfg.input_views[0]
     by = {(r["cell"]["task"], r["cell"]["method"], r["cell"]["algorithm"], r["cell"]["mode"], r["cell"]["inputs"]): r for r in results.values()}
     tables = []  # (title, header, rows)
@@ -325,6 +355,18 @@ def write_tables(cfg: ExperimentConfig, results: dict[str, dict], root: Path, wa
         rows = [[t.split(":")[1], a, *[_fmt(by.get((t, cfg.methods[0], a, main_mode, i))) for i in cfg.input_views]]
                 for t in cfg.tasks for a in algorithms_for(cfg, t)]
         tables.append(("Ablation: number of input views", ["task", "algorithm", *[f"{i} views" for i in cfg.input_views]], rows))
+    probed = [m for m in cfg.methods if any(k[1] == m for k in (probes or {}))]
+    if probed:
+        rows = []
+        for t in cfg.tasks:
+            mine = {k[1]: v for k, v in probes.items() if k[0] == t and k[2] == main_mode and k[3] == main_inputs}
+            if mine:
+                first = next(iter(mine.values()))
+                rows.append([t.split(":")[1], _probe_cell(first, "proprio"),
+                             *[f"{_probe_cell(mine[m], 'encoder')} (random {_probe_cell(mine[m], 'random_encoder')})" if m in mine else "-"
+                               for m in probed]])
+        tables.append(("Linear probe: the object's pose from the state, on held-out RL episodes (position error mm / orientation "
+                       "error °; lower is better; in brackets the same architecture untrained)", ["task", "proprio", *probed], rows))
     done = [r for r in results.values() if r["ok"]]
     evaluation = sorted({(r.get("episodes"), r.get("horizon")) for r in done}, key=str)
     lines = [f"# {cfg.name}: results", "",

@@ -30,7 +30,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from qsgf.atomic import atomic_save
+from qsgf.atomic import atomic_save, load_checkpoint
 from qsgf.rl.envs import rollout_success
 from qsgf.rl.state import ObservationState
 
@@ -185,7 +185,7 @@ def train(cfg: DAPGConfig, make_env: Callable[[int], gym.Env], out: str | os.Pat
     ckpt = out / "checkpoint.pt"
     iteration, global_step, curve, bc_losses = 0, 0, [], []
     if ckpt.exists():
-        state = torch.load(ckpt, map_location="cpu", weights_only=False)
+        state = load_checkpoint(ckpt, "resume checkpoint")
         if {**state["config"], "total_steps": 0} != {**asdict(cfg), "total_steps": 0}:
             raise ValueError(f"{ckpt} was written with another DAPG config; use another output folder")
         agent.load_state_dict(state["agent"])

@@ -33,6 +33,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from qsgf.atomic import load_checkpoint
 from qsgf.model.qgfs import Views
 
 # Encoder methods that need no `qsgf pretrain` checkpoint.
@@ -127,19 +128,12 @@ class PretrainedSceneEncoder(_ViewEncoder):
 
     def __init__(self, checkpoint: str | os.PathLike):
         super().__init__()
-        from qsgf.data.views import view_groups
-        from qsgf.pretrain import load_model
+        from qsgf.representation import load_encoder
 
-        model, cfg = load_model(checkpoint)
-        self.method = cfg.method
-        self.checkpoint = str(Path(checkpoint))
-        if model.encoder is None:
-            raise ValueError(f"encoder.checkpoint: {checkpoint} ({cfg.method}) has no encoder Omega")
-        self.omega = model.encoder.requires_grad_(False).eval()
-        self.latent_dim = cfg.model.encoder.latent
-        self.input_dim = self.latent_dim
-        self.ring_views = int(cfg.data.ring_views)
-        self.input_views = list(view_groups(self.ring_views, cfg.data.inputs, cfg.data.input_views)[0][:-1])
+        encoder = load_encoder(checkpoint)
+        self.method, self.checkpoint, self.omega = encoder.method, encoder.checkpoint, encoder.omega
+        self.latent_dim = self.input_dim = encoder.latent_dim
+        self.ring_views, self.input_views = encoder.ring_views, encoder.input_views
 
     @torch.no_grad()
     def prepare(self, views: Views) -> torch.Tensor:
@@ -232,7 +226,7 @@ def load_scene_encoder(section: EncoderSection, width: int = 0, height: int = 0,
         raise ValueError(f"encoder.lr must be >= 0 (0 = frozen), got {section.lr}")
     if not Path(section.checkpoint).exists():
         raise FileNotFoundError(f"encoder.checkpoint: no file at {section.checkpoint} (give a `qsgf pretrain` run's model.pt)")
-    method = torch.load(section.checkpoint, map_location="cpu", weights_only=False)["config"]["method"]
+    method = load_checkpoint(section.checkpoint, "encoder.checkpoint")["config"]["method"]
     if method == "gsrl":
         return GSRLSceneEncoder(section.checkpoint, section.gsrl)
     if section.lr > 0:

@@ -1,6 +1,7 @@
 """A simulator as a gymnasium env whose observation is [encoder input, proprio]: the adapter
-renders the scene encoder's cameras (its ring positions only) and the encoder's `prepare` turns
-them into its input (z itself for a frozen encoder; see qsgf.rl.encoders). The agents map it to
+renders the scene encoder's cameras (its ring positions only; qsgf.envs.gym_env) and the
+encoder's `prepare_steps` turns them into its input (z itself for a frozen encoder; see
+qsgf.rl.encoders). The agents map it to
 their state with `qsgf.rl.state.ObservationState`. Also: the evaluation of a policy by its
 success rate in any gymnasium env."""
 
@@ -10,47 +11,26 @@ import gymnasium as gym
 import numpy as np
 
 
-class LatentEnv(gym.Env):
-    def __init__(self, env_id: str, encoder, width: int, height: int, seed: int = 0, horizon: int | None = None, control_mode: str = ""):
-        from qsgf.envs import make_env
+class LatentEnv(gym.ObservationWrapper):
+    """`env_id` rendered by the encoder's input cameras only, observed as [encoder input, proprio]."""
 
-        options = {"width": width, "height": height, "views": encoder.ring_views}
-        if encoder.input_views:
-            options["ring_subset"] = encoder.input_views
-        if horizon:
-            options["horizon"] = horizon
-        if control_mode:
-            options["control_mode"] = control_mode
-        self.sim = make_env(env_id, **options)
+    def __init__(self, env_id: str, encoder, width: int, height: int, seed: int = 0, horizon: int | None = None, control_mode: str = ""):
+        from qsgf.envs.gym_env import MultiViewEnv
+
+        super().__init__(MultiViewEnv(env_id, views=encoder.ring_views, ring_subset=list(encoder.input_views) or None, width=width, height=height,
+                                      horizon=horizon or 0, control_mode=control_mode, seed=seed))
         self.encoder = encoder
-        self._seed = seed
-        first = self.sim.reset(seed=seed)
-        dim = encoder.input_dim + first.proprio.shape[0]
+        dim = encoder.input_dim + self.env.observation_space["proprio"].shape[0]
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (dim,), np.float32)
-        low, high = self.sim.action_bounds
-        self.action_space = gym.spaces.Box(np.asarray(low, np.float32), np.asarray(high, np.float32), dtype=np.float32)
 
     @property
     def horizon(self) -> int:
-        return int(self.sim.horizon)
+        return int(self.env.unwrapped.horizon)
 
-    def observe(self, obs) -> np.ndarray:
-        steps = {"rgb": obs.rgb[None], "depth": obs.depth[None], "K": obs.K[None], "cam2world": obs.cam2world[None]}
-        if "object" in obs.extras:
-            steps["object"] = obs.extras["object"][None]
+    def observation(self, observation: dict[str, np.ndarray]) -> np.ndarray:
+        steps = {k: v[None] for k, v in observation.items() if k != "proprio"}
         scene = self.encoder.prepare_steps(steps)[0]
-        return np.concatenate([scene, obs.proprio]).astype(np.float32)
-
-    def reset(self, *, seed: int | None = None, options=None):
-        super().reset(seed=seed)
-        return self.observe(self.sim.reset(seed=seed)), {}
-
-    def step(self, action):
-        obs, reward, terminated, truncated, info = self.sim.step(np.asarray(action, dtype=np.float64))
-        return self.observe(obs), float(reward), bool(terminated), bool(truncated), info
-
-    def close(self):
-        self.sim.close()
+        return np.concatenate([scene, observation["proprio"]]).astype(np.float32)
 
 
 def rollout_success(policy, env: gym.Env, episodes: int, seed: int) -> dict[str, float]:

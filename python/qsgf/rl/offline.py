@@ -14,7 +14,7 @@ from typing import Callable
 import numpy as np
 import torch
 
-from qsgf.atomic import atomic_save
+from qsgf.atomic import atomic_save, load_checkpoint
 from qsgf.rl import bcq, iql, iris
 from qsgf.rl.offline_data import Transitions
 from qsgf.rl.state import ObservationState
@@ -79,7 +79,7 @@ def train_offline(name: str, cfg, data: Transitions, out: str | os.PathLike, enc
     step, curve = 0, []
     ckpt = out / "checkpoint.pt"
     if ckpt.exists():
-        stored = torch.load(ckpt, map_location="cpu", weights_only=False)
+        stored = load_checkpoint(ckpt, "resume checkpoint")
         if stored["algorithm"] != name or {**stored["config"], "steps": 0} != {**asdict(cfg), "steps": 0} \
                 or stored["encoder"] != encoder_identity(encoder):
             raise ValueError(f"{ckpt} was written by another algorithm, config or encoder; use another output folder")

@@ -21,7 +21,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from qsgf.atomic import atomic_path
+from qsgf.atomic import atomic_path, atomic_save, load_checkpoint
+from qsgf.envs.base import ring_camera_names
 from qsgf.rl import dapg
 from qsgf.rl.encoders import EncoderSection, load_scene_encoder
 from qsgf.rl.envs import rollout_success
@@ -67,12 +68,6 @@ class RLConfig:
     iris: IRISConfig = field(default_factory=IRISConfig)
 
 
-def camera_names(env_id: str, positions: list[int]) -> list[str]:
-    """The adapters' names of ring positions: robosuite ring{i}, ManiSkill view{i}."""
-    prefix = "view" if env_id.startswith("maniskill:") else "ring"
-    return [f"{prefix}{p}" for p in positions]
-
-
 def dataset_object_dim(dataset: str | os.PathLike) -> int:
     """Length of the privileged object state a dataset stores per step (0 if it stores none)."""
     from qsgf.data.dataset import MultiViewDataset
@@ -93,13 +88,13 @@ def encode_dataset(dataset: str | os.PathLike, encoder, env_id: str, cache: Path
            "encoder_mtime": os.path.getmtime(checkpoint) if checkpoint.is_file() else 0.0, "kind": type(encoder).__name__,
            "input_dim": encoder.input_dim}
     if cache is not None and cache.exists():
-        stored = torch.load(cache, weights_only=False)
+        stored = load_checkpoint(cache, "encoded-dataset cache")
         if stored["key"] == key:
-            return stored["episodes"]
+            return [{k: v.numpy() if isinstance(v, torch.Tensor) else v for k, v in ep.items()} for ep in stored["episodes"]]
     episodes = []
     with MultiViewDataset(dataset) as ds:
         names = list(ds.attrs["cameras"])
-        wanted = camera_names(env_id, encoder.input_views)
+        wanted = ring_camera_names(env_id, encoder.input_views)
         missing = [n for n in wanted if n not in names]
         if missing:
             raise ValueError(f"dataset: {dataset} has cameras {names}, the encoder needs {wanted} (collect with "
@@ -114,9 +109,9 @@ def encode_dataset(dataset: str | os.PathLike, encoder, env_id: str, cache: Path
             episodes.append({"obs": np.concatenate([scene, ep["proprio"]], 1).astype(np.float32), "actions": ep["actions"].astype(np.float32),
                              "rewards": ep["rewards"].astype(np.float32), "dones": ep["terminated"] | ep["success"],
                              "success": bool(ep["success"].any())})
-    if cache is not None:
-        cache.parent.mkdir(parents=True, exist_ok=True)
-        torch.save({"key": key, "episodes": episodes}, cache)
+    if cache is not None:  # tensors, so that it loads without unpickling arrays
+        atomic_save({"key": key, "episodes": [{k: torch.from_numpy(v) if isinstance(v, np.ndarray) else v for k, v in ep.items()}
+                                              for ep in episodes]}, cache)
     return episodes
 
 
@@ -228,7 +223,7 @@ def evaluate_checkpoint(run_dir: str | os.PathLike, episodes: int = 10, seed: in
     if not ckpt.exists() or not cfg_file.exists():
         raise FileNotFoundError(f"{run} is not a seed folder of a `qsgf train-rl` run (needs checkpoint.pt and ../config.json)")
     cfg = config_io.from_dict(RLConfig, json.loads(cfg_file.read_text()))
-    stored = torch.load(ckpt, map_location="cpu", weights_only=False)
+    stored = load_checkpoint(ckpt, "run")
     encoder = load_scene_encoder(cfg.encoder, cfg.env.size, cfg.env.size, dataset_object_dim(cfg.dataset))
     state = ObservationState(stored["obs_dim"], encoder)
     if cfg.algorithm == "dapg":

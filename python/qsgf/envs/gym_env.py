@@ -1,0 +1,75 @@
+"""Any adapter as a gymnasium env whose observation is a dict of its cameras' arrays, the way a
+qsgf dataset stores one step: rgb (V, H, W, 3) uint8, depth (V, H, W) metres, K (V, 3, 3),
+cam2world (V, 4, 4), proprio (P,), and `object` (the privileged object state) where the
+simulator gives one. Wrap it with `qsgf.LatentObservation` for [z, proprio]."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from qsgf.envs.base import MultiViewObservation, make_env
+
+
+class MultiViewEnv(gym.Env):
+    """`env_id` ("robosuite:Lift", "maniskill:PickCube") rendered by the `views`-camera ring,
+    or only its positions `ring_subset`, at width x height; `horizon` 0 keeps the task's own."""
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, env_id: str, views: int = 2, ring_subset: list[int] | None = None, width: int = 64, height: int = 64,
+                 horizon: int = 0, control_mode: str = "", seed: int = 0):
+        options: dict[str, Any] = {"width": width, "height": height, "views": views}
+        if ring_subset is not None:
+            options["ring_subset"] = list(ring_subset)
+        if horizon:
+            options["horizon"] = horizon
+        if control_mode:
+            options["control_mode"] = control_mode
+        self.adapter = make_env(env_id, **options)
+        self.env_id = env_id
+        self.ring_positions = list(ring_subset) if ring_subset is not None else list(range(views))
+        first = self.adapter.reset(seed=seed)
+        V, H, W = first.depth.shape
+        spaces = {
+            "rgb": gym.spaces.Box(0, 255, (V, H, W, 3), np.uint8),
+            "depth": gym.spaces.Box(0.0, np.inf, (V, H, W), np.float32),
+            "K": gym.spaces.Box(-np.inf, np.inf, (V, 3, 3), np.float64),
+            "cam2world": gym.spaces.Box(-np.inf, np.inf, (V, 4, 4), np.float64),
+            "proprio": gym.spaces.Box(-np.inf, np.inf, first.proprio.shape, np.float32),
+        }
+        if "object" in first.extras:
+            spaces["object"] = gym.spaces.Box(-np.inf, np.inf, first.extras["object"].shape, np.float32)
+        self.observation_space = gym.spaces.Dict(spaces)
+        low, high = self.adapter.action_bounds
+        self.action_space = gym.spaces.Box(np.asarray(low, np.float32), np.asarray(high, np.float32), dtype=np.float32)
+
+    @classmethod
+    def for_encoder(cls, env_id: str, encoder, size: int = 64, **options) -> "MultiViewEnv":
+        """The env rendering exactly the encoder's input cameras (its ring positions) at size x size."""
+        return cls(env_id, views=encoder.ring_views, ring_subset=list(encoder.input_views) or None, width=size, height=size, **options)
+
+    @property
+    def horizon(self) -> int:
+        return int(self.adapter.horizon)
+
+    @staticmethod
+    def arrays(obs: MultiViewObservation) -> dict[str, np.ndarray]:
+        out = {"rgb": obs.rgb, "depth": obs.depth.astype(np.float32), "K": obs.K.astype(np.float64), "cam2world": obs.cam2world.astype(np.float64),
+               "proprio": obs.proprio.astype(np.float32)}
+        if "object" in obs.extras:
+            out["object"] = np.asarray(obs.extras["object"], np.float32)
+        return out
+
+    def reset(self, *, seed: int | None = None, options=None):
+        super().reset(seed=seed)
+        return self.arrays(self.adapter.reset(seed=seed)), {}
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.adapter.step(np.asarray(action, dtype=np.float64))
+        return self.arrays(obs), float(reward), bool(terminated), bool(truncated), info
+
+    def close(self):
+        self.adapter.close()

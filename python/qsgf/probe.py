@@ -1,0 +1,182 @@
+"""Linear probing: how much of the scene a representation carries, read off by ridge regression.
+
+For every step of a dataset the probe fits, on the training episodes, a ridge regression
+from a feature vector to the task object's pose in the privileged state (its position, and
+its orientation quaternion with the sign fixed so that w >= 0), and reports on the held-out
+episodes the mean position error in millimetres and the mean angle between the predicted
+(normalised) and the true orientation in degrees. Three feature vectors are fitted the same
+way: z of the pretrained encoder, z of a randomly initialised encoder of the same
+architecture (what the architecture alone gives), and the robot's proprioception (what the
+gripper's own pose says about the object it holds). The ridge strength is chosen per feature
+set by 5-fold cross-validation over training episodes.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ALPHAS = tuple(10.0**k for k in range(-4, 5))
+
+
+def ridge_fit(X: np.ndarray, Y: np.ndarray, alpha: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """min_W ||Xs W - (Y - mean Y)||^2 + alpha ||W||^2 on standardised X: (mean X, std X, W, mean Y)."""
+    mx, sx = X.mean(0), X.std(0)
+    sx = np.where(sx < 1e-12, 1.0, sx)
+    Xs = (X - mx) / sx
+    my = Y.mean(0)
+    W = np.linalg.solve(Xs.T @ Xs + alpha * np.eye(X.shape[1]), Xs.T @ (Y - my))
+    return mx, sx, W, my
+
+
+def ridge_predict(model: tuple[np.ndarray, ...], X: np.ndarray) -> np.ndarray:
+    mx, sx, W, my = model
+    return (X - mx) / sx @ W + my
+
+
+def choose_alpha(X: np.ndarray, Y: np.ndarray, groups: np.ndarray, folds: int = 5, alphas: tuple[float, ...] = ALPHAS) -> float:
+    """The ridge strength with the least held-out squared error (Y standardised) over `folds`
+    splits of the distinct `groups` (episodes), so that no episode is on both sides."""
+    names = np.unique(groups)
+    folds = min(folds, len(names))
+    if folds < 2:
+        return 1.0
+    Ys = (Y - Y.mean(0)) / np.where(Y.std(0) < 1e-12, 1.0, Y.std(0))
+    chunks = np.array_split(names, folds)
+    errors = []
+    for alpha in alphas:
+        err = 0.0
+        for held in chunks:
+            test = np.isin(groups, held)
+            model = ridge_fit(X[~test], Ys[~test], alpha)
+            err += float(((ridge_predict(model, X[test]) - Ys[test]) ** 2).sum())
+        errors.append(err)
+    return float(alphas[int(np.argmin(errors))])
+
+
+def pose_slices(layout: list[tuple[str, int]]) -> tuple[slice, slice | None]:
+    """Where the task object's absolute position (the first `*_pos` piece that is not a
+    relative `*_to_*` one) and orientation (likewise `*_quat`) sit in the object state."""
+    position = orientation = None
+    start = 0
+    for name, length in layout:
+        absolute = "_to_" not in name
+        if absolute and position is None and name.endswith("_pos") and length == 3:
+            position = slice(start, start + 3)
+        if absolute and orientation is None and name.endswith("_quat") and length == 4:
+            orientation = slice(start, start + 4)
+        start += length
+    if position is None:
+        raise ValueError(f"dataset: its object_layout {layout} names no object position (a '*_pos' piece of 3)")
+    return position, orientation
+
+
+def canonical_quaternions(q: np.ndarray) -> np.ndarray:
+    """Unit quaternions (x, y, z, w) with w >= 0: q and -q are the same rotation, and a linear
+    fit needs one of the two."""
+    q = q / np.linalg.norm(q, axis=1, keepdims=True)
+    return np.where(q[:, 3:4] < 0, -q, q)
+
+
+def angle_between(q_pred: np.ndarray, q_true: np.ndarray) -> np.ndarray:
+    """Rotation angle in degrees between each predicted (not necessarily unit) and true quaternion."""
+    qp = q_pred / np.maximum(np.linalg.norm(q_pred, axis=1, keepdims=True), 1e-12)
+    qt = q_true / np.linalg.norm(q_true, axis=1, keepdims=True)
+    dot = np.clip(np.abs((qp * qt).sum(1)), 0.0, 1.0)
+    return np.degrees(2.0 * np.arccos(dot))
+
+
+def probe_features(features: np.ndarray, position: np.ndarray, orientation: np.ndarray | None, episode: np.ndarray,
+                   train: np.ndarray) -> dict[str, float]:
+    """Ridge from `features` (N, F) to the object position (N, 3) metres and orientation (N, 4),
+    fitted on the rows `train` (bool), measured on the others."""
+    targets = position if orientation is None else np.concatenate([position, canonical_quaternions(orientation)], 1)
+    alpha = choose_alpha(features[train], targets[train], episode[train])
+    pred = ridge_predict(ridge_fit(features[train], targets[train], alpha), features[~train])
+    test = targets[~train]
+    out = {"position_mm": float(1000.0 * np.linalg.norm(pred[:, :3] - test[:, :3], axis=1).mean()), "alpha": alpha}
+    if orientation is not None:
+        out["orientation_deg"] = float(angle_between(pred[:, 3:], test[:, 3:]).mean())
+    return out
+
+
+def _encode(omega, views, chunk: int = 64) -> np.ndarray:
+    with torch.no_grad():
+        return torch.cat([omega(*(t[i : i + chunk] for t in views)) for i in range(0, len(views.rgb), chunk)]).numpy()
+
+
+def probe(checkpoint: str | os.PathLike, dataset: str | os.PathLike, holdout: float = 0.2, seed: int = 0) -> dict:
+    """The probe of a `qsgf pretrain` run's encoder on `dataset` (which must hold the encoder's
+    input cameras and the object state with its layout): errors of z, of a random encoder's z
+    and of proprioception, on the last `holdout` fraction of the episodes."""
+    from qsgf.data.dataset import MultiViewDataset
+    from qsgf.envs.base import ring_camera_names
+    from qsgf.pretrain import build_model, load_model
+    from qsgf.representation import encoder_of
+    from qsgf.rl.encoders import views_of
+
+    if not 0.0 < holdout < 1.0:
+        raise ValueError(f"holdout must be a fraction in (0, 1), got {holdout}")
+    model, cfg = load_model(checkpoint)
+    encoder = encoder_of(model, cfg, checkpoint)
+    with MultiViewDataset(dataset) as ds:
+        attrs = ds.attrs
+        layout = [tuple(piece) for piece in attrs.get("object_layout", [])]
+        if not layout:
+            raise ValueError(f"dataset: {dataset} has no object_layout (collect it with this qsgf from a robosuite task)")
+        episodes = len(ds)
+        if episodes < 3:
+            raise ValueError(f"dataset: the probe needs >= 3 episodes (train folds and held-out ones), {dataset} has {episodes}")
+        names = list(attrs["cameras"])
+        wanted = ring_camera_names(attrs["env_id"], encoder.input_views)
+        missing = [n for n in wanted if n not in names]
+        if missing:
+            raise ValueError(f"dataset: {dataset} has cameras {names}, the encoder takes {wanted}")
+        cols = [names.index(n) for n in wanted]
+        torch.manual_seed(seed)
+        random_omega = build_model(cfg).encoder.eval()
+        z, z_random, proprio, objects, episode = [], [], [], [], []
+        for i in range(episodes):
+            ep = ds.episode(i)
+            if "object" not in ep:
+                raise ValueError(f"dataset: episode {i} of {dataset} stores no object state")
+            views = views_of({k: ep[k][:, cols] for k in ("rgb", "depth", "K", "cam2world")})
+            z.append(_encode(encoder.omega, views))
+            z_random.append(_encode(random_omega, views))
+            proprio.append(ep["proprio"])
+            objects.append(ep["object"])
+            episode.append(np.full(len(ep["object"]), i))
+    episode = np.concatenate(episode)
+    obj = np.concatenate(objects).astype(np.float64)
+    pos_slice, quat_slice = pose_slices(layout)
+    position, orientation = obj[:, pos_slice], (obj[:, quat_slice] if quat_slice is not None else None)
+    held = max(1, int(round(holdout * episodes)))
+    train = episode < episodes - held
+    rows = {name: probe_features(np.concatenate(f).astype(np.float64), position, orientation, episode, train)
+            for name, f in (("encoder", z), ("random_encoder", z_random), ("proprio", proprio))}
+    return {"checkpoint": str(checkpoint), "dataset": str(dataset), "method": encoder.method, "env_id": attrs["env_id"],
+            "train_episodes": episodes - held, "heldout_episodes": held, "heldout_steps": int((~train).sum()),
+            "object_position_std_mm": float(1000.0 * np.linalg.norm(position[~train] - position[~train].mean(0), axis=1).mean()),
+            **rows}
+
+
+def summary_line(result: dict) -> str:
+    """One line: position (and orientation) error of each feature set."""
+    def cell(r: dict) -> str:
+        return f"{r['position_mm']:.1f} mm" + (f" / {r['orientation_deg']:.1f} deg" if "orientation_deg" in r else "")
+
+    return (f"probe {result['method']} on {Path(result['dataset']).name} ({result['heldout_episodes']} held-out episodes): "
+            f"z {cell(result['encoder'])}, random encoder {cell(result['random_encoder'])}, proprio {cell(result['proprio'])}; "
+            f"object spread {result['object_position_std_mm']:.1f} mm")
+
+
+def write_result(result: dict, path: str | os.PathLike) -> Path:
+    from qsgf.atomic import atomic_path
+
+    with atomic_path(path) as tmp:
+        Path(tmp).write_text(json.dumps(result, indent=2))
+    return Path(path)

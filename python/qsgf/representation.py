@@ -1,0 +1,130 @@
+"""The learned scene representation for RL code that is not qsgf's.
+
+    enc = qsgf.load_encoder("runs/quickstart/pretrain/model.pt")
+    z = enc.encode(rgb, depth, K, cam2world)          # one step's cameras -> (latent_dim,)
+    env = qsgf.LatentObservation(qsgf.MultiViewEnv.for_encoder("robosuite:Lift", enc), enc)
+    obs, info = env.reset(seed=0)                      # obs = [z, proprio], float32
+
+`load_encoder` reads the model.pt of any `qsgf pretrain` run whose method has an encoder
+Omega (QGFS, CNN-AE, CURL, NeRF-RL, SNeRL; GSRL's latent is the PointNet its RL run learns,
+so its pretraining has none). The encoder is frozen, as the paper uses it (Sec. IV-B: z = Omega
+of the input views, Eq. 1); `Encoder.omega` is the nn.Module for whoever wants to fine-tune it.
+Checkpoints are read without executing anything in them (`qsgf.atomic.load_checkpoint`).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import torch
+from torch import nn
+
+from qsgf.model.qgfs import Views
+
+# Each camera array's dimensions for one step, and its shape.
+_ARRAYS = (("rgb", 4, "(V, H, W, 3)"), ("depth", 3, "(V, H, W)"), ("K", 3, "(V, 3, 3)"), ("cam2world", 3, "(V, 4, 4)"))
+
+
+class Encoder:
+    """A pretrained Omega: the camera arrays of one step, or of a batch of steps, -> z."""
+
+    def __init__(self, omega: nn.Module, method: str, checkpoint: str, ring_views: int, input_views: list[int], latent_dim: int):
+        self.omega = omega
+        self.method = method  # the pretraining method: "qgfs", "cnn-ae", "curl", "nerf-rl", "snerl"
+        self.checkpoint = checkpoint  # the model.pt it was loaded from
+        self.ring_views = ring_views  # cameras on the ring it was pretrained with
+        self.input_views = input_views  # the ring positions `encode` takes, in this order
+        self.latent_dim = latent_dim
+
+    def __repr__(self) -> str:
+        return (f"Encoder(method={self.method!r}, latent_dim={self.latent_dim}, ring_views={self.ring_views}, "
+                f"input_views={self.input_views}, checkpoint={self.checkpoint!r})")
+
+    def views(self, rgb, depth, K, cam2world) -> tuple[Views, bool]:
+        """The arrays as a batch of Views (rgb in [0, 1]) and whether they were one step."""
+        arrays = {"rgb": rgb, "depth": depth, "K": K, "cam2world": cam2world}
+        tensors = {}
+        for name, value in arrays.items():
+            if isinstance(value, np.ndarray):
+                value = torch.from_numpy(np.ascontiguousarray(value))
+            if not isinstance(value, torch.Tensor):
+                raise TypeError(f"{name}: expected a numpy array or a torch tensor, got {type(value).__name__}")
+            tensors[name] = value
+        single = tensors["depth"].dim() == 3
+        V = len(self.input_views)
+        for name, dims, shape in _ARRAYS:
+            t = tensors[name]
+            if t.dim() != dims + (0 if single else 1):
+                raise ValueError(f"{name}: expected {shape} for one step or (B, {shape[1:]} for a batch, got shape {tuple(t.shape)}")
+            if single:
+                tensors[name] = t = t[None]
+            if t.shape[1] != V:
+                raise ValueError(f"{name}: the encoder takes {V} views (ring positions {self.input_views} of {self.ring_views}), got {t.shape[1]}")
+        B, _, H, W = tensors["depth"].shape
+        for name, tail in (("rgb", (B, V, H, W, 3)), ("K", (B, V, 3, 3)), ("cam2world", (B, V, 4, 4))):
+            if tuple(tensors[name].shape) != tail:
+                raise ValueError(f"{name}: expected shape {tail} to match depth {tuple(tensors['depth'].shape)}, got {tuple(tensors[name].shape)}")
+        rgb = tensors["rgb"]
+        rgb = rgb.float() / 255.0 if rgb.dtype == torch.uint8 else rgb.float()
+        views = Views(rgb, tensors["depth"].float(), tensors["K"].float(), tensors["cam2world"].float())
+        for name, t in zip(Views._fields, views):
+            if not torch.isfinite(t).all():
+                raise ValueError(f"{name}: holds NaN or infinite values")
+        return views, single
+
+    @torch.no_grad()
+    def encode(self, rgb, depth, K, cam2world) -> torch.Tensor:
+        """z (latent_dim,) of one step's arrays as a dataset stores them (rgb (V, H, W, 3)
+        uint8, depth (V, H, W) metres, K (V, 3, 3), cam2world (V, 4, 4), numpy or torch), or
+        z (B, latent_dim) of a batch with a leading dimension B. Float rgb is taken as [0, 1]."""
+        views, single = self.views(rgb, depth, K, cam2world)
+        z = self.omega(*views)
+        return z[0] if single else z
+
+    __call__ = encode
+
+
+def load_encoder(path: str | os.PathLike) -> Encoder:
+    """The frozen encoder Omega of a `qsgf pretrain` run's model.pt (any method that has one)."""
+    from qsgf.pretrain import load_model
+
+    return encoder_of(*load_model(path), path)
+
+
+def encoder_of(model: nn.Module, cfg, path: str | os.PathLike) -> Encoder:
+    """The Encoder of a pretrained model and its PretrainConfig, loaded from `path`."""
+    from qsgf.data.views import view_groups
+
+    if model.encoder is None:
+        raise ValueError(f"path: {path} was pretrained with method {cfg.method!r}, which has no encoder Omega "
+                         "(GSRL's latent is learnt by its RL run: `qsgf train-rl` with this checkpoint)")
+    omega = model.encoder.requires_grad_(False).eval()
+    ring_views = int(cfg.data.ring_views)
+    input_views = [int(v) for v in view_groups(ring_views, cfg.data.inputs, cfg.data.input_views)[0][:-1]]
+    return Encoder(omega, cfg.method, str(Path(path)), ring_views, input_views, int(cfg.model.encoder.latent))
+
+
+class LatentObservation(gym.ObservationWrapper):
+    """A `qsgf.MultiViewEnv` whose observation becomes [z, proprio] (float32): the state the
+    paper's agents see. The env must render the encoder's input cameras (`MultiViewEnv.for_encoder`)."""
+
+    def __init__(self, env: gym.Env, encoder: Encoder):
+        super().__init__(env)
+        cameras = getattr(env.unwrapped, "ring_positions", None)
+        if cameras is not None and list(cameras) != list(encoder.input_views):
+            raise ValueError(f"env: renders ring positions {list(cameras)}, the encoder takes {encoder.input_views} "
+                             f"(make it with MultiViewEnv.for_encoder)")
+        self.encoder = encoder
+        proprio = env.observation_space["proprio"].shape[0]
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (encoder.latent_dim + proprio,), np.float32)
+
+    @property
+    def horizon(self) -> int:
+        return int(self.env.unwrapped.horizon)
+
+    def observation(self, observation: dict[str, np.ndarray]) -> np.ndarray:
+        z = self.encoder.encode(observation["rgb"], observation["depth"], observation["K"], observation["cam2world"])
+        return np.concatenate([z.numpy(), observation["proprio"]]).astype(np.float32)

@@ -1,0 +1,174 @@
+"""The public representation API (qsgf.load_encoder, qsgf.LatentObservation) and the linear
+probe (qsgf probe): the ridge fit and pose errors against hand-computed answers, then the
+commands on a small pretraining run."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+import qsgf
+from qsgf.data.dataset import MultiViewDataset
+from qsgf.pretrain import DataSection, PretrainConfig, TrainSection, pretrain
+from qsgf.probe import angle_between, canonical_quaternions, choose_alpha, pose_slices, probe, probe_features, ridge_fit, ridge_predict
+from synthetic_data import write_tabletop_dataset
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    """A QGFS and a GSRL pretraining run (two steps each) on the synthetic tabletop (6 episodes
+    of 3 steps, objects moved in every state)."""
+    root = tmp_path_factory.mktemp("runs")
+    dataset, _ = write_tabletop_dataset(root / "tabletop.h5", episodes=6, steps=3)
+    out = {}
+    for method in ("qgfs", "gsrl"):
+        cfg = PretrainConfig(method=method, data=DataSection(dataset=str(dataset), holdout_episodes=0),
+                             train=TrainSection(out=str(root / method), batch_size=2, max_steps=2, lr=1e-3, threads=1))
+        cfg.model.encoder.latent, cfg.model.encoder.channels = 16, 16
+        cfg.model.decoder.frequencies, cfg.model.decoder.hidden, cfg.model.decoder.head_hidden = 3, 16, 8
+        pretrain(cfg, progress=False)
+        out[method] = root / method / "model.pt"
+    return dataset, out
+
+
+def first_step(dataset, cols):
+    with MultiViewDataset(dataset) as ds:
+        ep = ds.episode(0)
+    return {k: ep[k][:, cols] for k in ("rgb", "depth", "K", "cam2world")}
+
+
+def test_load_encoder_encodes_a_step_and_a_batch_alike_from_numpy_or_torch(runs):
+    from qsgf.rl.encoders import PretrainedSceneEncoder, views_of
+
+    dataset, models = runs
+    enc = qsgf.load_encoder(models["qgfs"])
+    assert enc.method == "qgfs" and enc.latent_dim == 16 and enc.ring_views == 6 and len(enc.input_views) == 2
+    steps = first_step(dataset, enc.input_views)
+    batch = enc.encode(steps["rgb"], steps["depth"], steps["K"], steps["cam2world"])
+    assert batch.shape == (4, 16) and not batch.requires_grad
+    one = enc.encode(*(torch.from_numpy(steps[k][2]) for k in ("rgb", "depth", "K", "cam2world")))
+    assert one.shape == (16,)
+    torch.testing.assert_close(one, batch[2], rtol=1e-5, atol=1e-5)
+    # What the RL code's frozen encoder computes from the same arrays.
+    torch.testing.assert_close(batch, PretrainedSceneEncoder(models["qgfs"]).prepare(views_of(steps)), rtol=1e-5, atol=1e-5)
+    # rgb as floats in [0, 1] is the same image.
+    torch.testing.assert_close(enc(steps["rgb"] / 255.0, steps["depth"], steps["K"], steps["cam2world"]), batch, rtol=1e-5, atol=1e-5)
+    # Two different states give two different z.
+    assert (batch[0] - batch[1]).abs().max() > 1e-6
+
+
+def test_load_encoder_names_what_is_wrong(runs, tmp_path):
+    dataset, models = runs
+    enc = qsgf.load_encoder(models["qgfs"])
+    s = first_step(dataset, enc.input_views)
+    with pytest.raises(ValueError, match=r"rgb: the encoder takes 2 views"):
+        enc.encode(s["rgb"][:, :1], s["depth"][:, :1], s["K"][:, :1], s["cam2world"][:, :1])
+    with pytest.raises(ValueError, match=r"K: expected \(V, 3, 3\)"):
+        enc.encode(s["rgb"][0], s["depth"][0], s["K"], s["cam2world"][0])
+    with pytest.raises(ValueError, match=r"rgb: expected shape"):
+        enc.encode(s["rgb"][:, :, :8], s["depth"], s["K"], s["cam2world"])
+    bad = s["cam2world"].copy()
+    bad[0, 0, 0, 3] = np.nan
+    with pytest.raises(ValueError, match="cam2world: holds NaN"):
+        enc.encode(s["rgb"], s["depth"], s["K"], bad)
+    with pytest.raises(TypeError, match="depth: expected a numpy array"):
+        enc.encode(s["rgb"], s["depth"].tolist(), s["K"], s["cam2world"])
+    with pytest.raises(ValueError, match="no encoder Omega"):
+        qsgf.load_encoder(models["gsrl"])
+    with pytest.raises(FileNotFoundError, match="no checkpoint at"):
+        qsgf.load_encoder(tmp_path / "missing.pt")
+
+
+def test_latent_observation_gives_z_and_proprio_of_the_rendered_cameras(runs):
+    """The wrapper on a simulator: [z, proprio] with z = encode of the env's own camera arrays."""
+    _, models = runs
+    enc = qsgf.load_encoder(models["qgfs"])
+    raw = qsgf.MultiViewEnv.for_encoder("robosuite:Lift", enc, size=32)
+    env = qsgf.LatentObservation(raw, enc)
+    try:
+        assert env.observation_space.shape == (16 + 9,) and env.horizon == 400
+        obs, _ = env.reset(seed=4)
+        arrays, _ = raw.reset(seed=4)
+        assert raw.observation_space.contains(arrays)
+        expected = np.concatenate([enc.encode(arrays["rgb"], arrays["depth"], arrays["K"], arrays["cam2world"]).numpy(), arrays["proprio"]])
+        np.testing.assert_allclose(obs, expected, rtol=1e-5, atol=1e-5)
+        obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+        assert obs.shape == (25,) and obs.dtype == np.float32 and "success" in info
+    finally:
+        env.close()
+    with pytest.raises(ValueError, match="renders ring positions"):
+        qsgf.LatentObservation(qsgf.MultiViewEnv("robosuite:Lift", views=6, ring_subset=[3, 4], width=32, height=32), enc)
+
+
+# The probe's pieces against answers computed by hand.
+
+def test_ridge_recovers_a_linear_map_and_cross_validation_prefers_strong_ridge_on_noise():
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(200, 5))
+    A, b = rng.normal(size=(5, 2)), np.array([0.3, -1.0])
+    Y = X @ A + b
+    np.testing.assert_allclose(ridge_predict(ridge_fit(X, Y, 1e-9), X), Y, atol=1e-6)
+    groups = np.repeat(np.arange(20), 10)
+    assert choose_alpha(X, Y, groups) <= 1e-2  # exact data: the least ridge wins
+    noise = rng.normal(size=(200, 40))  # features unrelated to Y, fewer samples per feature
+    assert choose_alpha(noise, Y, groups) >= 10.0
+
+
+def test_quaternion_angles():
+    identity = np.array([[0.0, 0.0, 0.0, 1.0]])
+    about_z_90 = np.array([[0.0, 0.0, np.sin(np.pi / 4), np.cos(np.pi / 4)]])
+    np.testing.assert_allclose(angle_between(about_z_90, identity), [90.0], atol=1e-9)
+    np.testing.assert_allclose(angle_between(-identity * 3.0, identity), [0.0], atol=1e-6)  # scale and sign do not matter
+    flipped = canonical_quaternions(np.array([[0.1, 0.2, 0.3, -0.9], [0.0, 0.0, 0.6, 0.8]]))
+    assert (flipped[:, 3] >= 0).all()
+    np.testing.assert_allclose(np.linalg.norm(flipped, axis=1), 1.0)
+
+
+def test_pose_slices_take_the_absolute_object_pose():
+    assert pose_slices([("cube_pos", 3), ("cube_quat", 4), ("gripper_to_cube_pos", 3)]) == (slice(0, 3), slice(3, 7))
+    can = [("Can_to_robot0_eef_pos", 3), ("Can_to_robot0_eef_quat", 4), ("Can_pos", 3), ("Can_quat", 4)]
+    assert pose_slices(can) == (slice(7, 10), slice(10, 14))
+    with pytest.raises(ValueError, match="no object position"):
+        pose_slices([("gripper_to_cube_pos", 3)])
+
+
+def test_probe_error_is_the_feature_noise_when_features_hold_the_position():
+    """Features = position + N(0, 1 mm) per axis: the error of a good fit is E|n| = sqrt(8/pi) mm
+    ~ 1.6 mm; features without the position give the spread of the position instead."""
+    rng = np.random.default_rng(1)
+    episodes, steps = 40, 25
+    episode = np.repeat(np.arange(episodes), steps)
+    position = rng.uniform(-0.1, 0.1, size=(episodes * steps, 3))
+    train = episode < 32
+    good = probe_features(position + rng.normal(scale=1e-3, size=position.shape), position, None, episode, train)
+    assert 1.2 < good["position_mm"] < 2.1
+    blind = probe_features(rng.normal(size=(episodes * steps, 6)), position, None, episode, train)
+    spread = 1000 * np.linalg.norm(position[~train] - position[train].mean(0), axis=1).mean()
+    assert abs(blind["position_mm"] - spread) / spread < 0.1
+
+
+def test_probe_command_on_a_pretraining_run(runs, tmp_path):
+    dataset, models = runs
+    result = probe(models["qgfs"], dataset, holdout=0.34)
+    assert result["heldout_episodes"] == 2 and result["train_episodes"] == 4 and result["heldout_steps"] == 8
+    for row in ("encoder", "random_encoder", "proprio"):
+        assert np.isfinite(result[row]["position_mm"]) and result[row]["orientation_deg"] < 1e-3  # the orientation never changes
+    # Proprioception is constant in the synthetic data: its fit predicts the training mean.
+    with MultiViewDataset(dataset) as ds:
+        pos = np.concatenate([ds.episode(i)["object"][:, :3] for i in range(6)]).astype(np.float64)
+    expected = 1000 * np.linalg.norm(pos[16:] - pos[:16].mean(0), axis=1).mean()
+    assert result["proprio"]["position_mm"] == pytest.approx(expected, rel=1e-6)
+
+    out = tmp_path / "probe.json"
+    cmd = [sys.executable, "-m", "qsgf", "probe", str(models["qgfs"]), str(dataset), "--out", str(out)]
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert "z " in r.stdout and "proprio" in r.stdout and json.loads(out.read_text())["method"] == "qgfs"
+    r = subprocess.run([sys.executable, "-m", "qsgf", "probe", str(models["qgfs"]), str(dataset), "--holdout", "1.5", "--out", str(tmp_path / "x.json")],
+                       capture_output=True, text=True)
+    assert r.returncode == 2 and "holdout" in r.stderr and len(r.stderr.strip().splitlines()) == 1 and not (tmp_path / "x.json").exists()
