@@ -127,6 +127,27 @@ def test_scripted_lift_demonstrations_succeed(tmp_path):
         make_policy(SimpleNamespace(env_id="maniskill:StackCube"))
 
 
+def test_lift_demonstrations_never_rest_before_success(tmp_path):
+    """A resting point of the demonstrator (gripper still, fingers still) is a resting point of
+    any policy fitted to it: in a noise-free Lift demonstration no two steps in a row leave the
+    gripper still (translation command < 0.1) with its fingers still (their gap not shrinking;
+    one such step is the demonstrator seeing that the fingers have stopped)."""
+    from qsgf.data.collect import CollectConfig, collect
+    from qsgf.data.scripted import CanPolicy, LiftPolicy, noisy_dims
+
+    r = collect(CollectConfig(env="robosuite:Lift", out=tmp_path / "demo.h5", episodes=3, steps=80, views=0, policy="scripted"), progress=False)
+    with MultiViewDataset(r["path"]) as ds:
+        for i in range(3):
+            ep = ds.episode(i)
+            gap = ep["proprio"][:, 7] - ep["proprio"][:, 8]
+            moving = np.linalg.norm(ep["actions"][:, :3], axis=1) >= 0.1
+            closing = gap[:-1] - gap[1:] > 2e-4
+            rest = ~(moving | closing)
+            assert not (rest[1:] & rest[:-1]).any(), f"episode {i}: rests at steps {np.flatnonzero(rest)}"
+    assert noisy_dims(LiftPolicy(), 7) == [0, 1, 2, 3, 4, 5]  # it corrects its rotation: noise may perturb it
+    assert noisy_dims(CanPolicy([0.0, 0.0, 0.0]), 7) == [0, 1, 2]
+
+
 def test_scripted_can_demonstration_succeeds(tmp_path):
     from qsgf.data.collect import CollectConfig, collect
 

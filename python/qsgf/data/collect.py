@@ -7,10 +7,10 @@ Policies:
               Lift, Can, Square, Transport), stopping at the first success as robomimic's
               demonstrations do. Only successful episodes are kept, as in robomimic's datasets:
               an attempt that fails is discarded and the episode retried from a new seed, so
-              the count asked for is the count delivered. `action_noise` perturbs only the
-              arms' translation commands: rotation noise makes the gripper drift (the
-              demonstrators do not correct their orientation) and a noisy gripper command
-              flips sign near the object, which robosuite's gripper follows;
+              the count asked for is the count delivered. `action_noise` perturbs the arms'
+              translation and rotation commands, which every demonstrator corrects (so the
+              data holds deviations and their corrections), not the gripper's: a noisy
+              gripper command flips sign near the object, which robosuite's gripper follows;
   demo      - ManiSkill's motion-planning solutions (qsgf.data.demos), generated once into the
               partial folder and replayed state by state; `steps` is unused.
 """
@@ -43,7 +43,7 @@ class CollectConfig:
     seed: int = 0
     overwrite: bool = False
     ring_subset: tuple[int, ...] | None = None  # render only these positions of the ring
-    action_noise: float = 0.0  # std of Gaussian noise on scripted translation commands (varied-quality data)
+    action_noise: float = 0.0  # std of Gaussian noise on scripted translation and rotation commands (varied-quality data)
     max_attempts: int = 20  # scripted: attempts per kept (successful) episode before giving up
 
 
@@ -85,9 +85,9 @@ class _Episode:
 def _scripted_episode(env, scripted, cfg: CollectConfig, seed: int, bar) -> _Episode:
     """A successful episode of the scripted demonstrator: attempt k resets with seed
     `seed + k * 1_000_003` (reproducible on resume); failures are discarded."""
-    from qsgf.data.scripted import translation_dims
+    from qsgf.data.scripted import noisy_dims
 
-    noisy = translation_dims(env.action_dim)
+    noisy = noisy_dims(scripted, env.action_dim)
     for attempt in range(cfg.max_attempts):
         attempt_seed = seed + attempt * 1_000_003
         rng = np.random.default_rng(attempt_seed)

@@ -5,8 +5,9 @@ both in the robot base's frame, gripper -1 open / +1 closed).
 They read the simulator's privileged object and end-effector poses
 (`RobosuiteAdapter.privileged_state`) and move through waypoints, turning the gripper about
 the vertical where the object's heading matters; each is a small state machine that a
-reader can follow top to bottom. Measured here (seeds 0-9, 32x32 cameras): Lift 10/10 in
-42-45 steps, PickPlaceCan 10/10 in 123-156 steps, NutAssemblySquare 10/10 in 116-155 steps,
+reader can follow top to bottom. Measured here: Lift 200/200 with noise 0.1 (`qsgf collect
+--views 0 --noise 0.1 --seed 1`) in 29-42 steps (mean 33), PickPlaceCan 5/5 with noise
+0.1 in 120-137 steps; without noise (seeds 0-9, 32x32 cameras) NutAssemblySquare 10/10 in 116-155 steps,
 TwoArmTransport 8/10 in 378-398 steps (in the miss looked at, robot1's grasp at the
 handover missed and the hammer fell; robot0 lets go without checking robot1's hold).
 """
@@ -18,9 +19,14 @@ import numpy as np
 OPEN, CLOSED = -1.0, 1.0
 
 
-def _towards(eef: np.ndarray, target: np.ndarray, gripper: float, gain: float = 12.0) -> np.ndarray:
+def _towards(eef: np.ndarray, target: np.ndarray, gripper: float, gain: float = 12.0, min_speed: float = 0.0) -> np.ndarray:
+    """Proportional position control towards `target`, at least `min_speed` (command norm)."""
     action = np.zeros(7)
-    action[:3] = np.clip((target - eef) * gain, -1.0, 1.0)
+    step = (target - eef) * gain
+    norm = float(np.linalg.norm(step))
+    if 0.0 < norm < min_speed:
+        step *= min_speed / norm
+    action[:3] = np.clip(step, -1.0, 1.0)
     action[6] = gripper
     return action
 
@@ -59,19 +65,20 @@ def _turning(eef_quat: np.ndarray, yaw: float, gain: float = 2.0) -> np.ndarray:
     return np.clip(axis * angle * gain, -1.0, 1.0)
 
 
-def _reach(eef: np.ndarray, target: np.ndarray, gripper: float, eef_quat: np.ndarray, yaw: float) -> np.ndarray:
+def _reach(eef: np.ndarray, target: np.ndarray, gripper: float, eef_quat: np.ndarray, yaw: float, min_speed: float = 0.0) -> np.ndarray:
     """Position and heading together: `_towards` the target while `_turning` to `yaw`."""
-    action = _towards(eef, target, gripper)
+    action = _towards(eef, target, gripper, min_speed=min_speed)
     action[3:6] = _turning(eef_quat, yaw)
     return action
 
 
-def _funnel(eef: np.ndarray, grasp: np.ndarray, hover: float, width: float) -> np.ndarray:
+def _funnel(eef: np.ndarray, grasp: np.ndarray, hover: float, width: float, within: float = 0.01) -> np.ndarray:
     """The point to head for on the way to `grasp`: `hover` above it while the gripper is more
-    than `width` away horizontally, lower as it comes over it, `grasp` itself once above it.
-    Heading for it descends and aligns in one motion that ends only at the grasp."""
+    than `within + width` away horizontally, lower as it comes over it, `grasp` itself within
+    `within` of above it. Heading for it descends and aligns in one motion that ends only at
+    the grasp (`within` keeps the noise's horizontal jitter from holding it up)."""
     horizontal = float(np.linalg.norm((grasp - eef)[:2]))
-    return grasp + [0.0, 0.0, hover * min(1.0, horizontal / width)]
+    return grasp + [0.0, 0.0, hover * float(np.clip((horizontal - within) / width, 0.0, 1.0))]
 
 
 class _Grip:
@@ -99,32 +106,43 @@ class _Grip:
 class LiftPolicy:
     """Lift: towards the cube through a funnel (`hover` above it, descending as the gripper
     comes over it), closing the gripper once within `close_within` of the grasp point, then up
-    by 20 cm as soon as the fingers hold the cube.
+    by 20 cm as soon as the fingers hold the cube. The grasp point is `grasp_height` above the
+    cube's centre: pointing straight down, the fingertips meet the table about 1.5 cm above it.
 
     No state of the task is a resting point of the demonstrations: the gripper never stops at
     a waypoint and never waits with its fingers still. A demonstrator that does (stops over the
     cube, then descends; holds still for a count of steps while closing, then lifts) gives two
     answers to one observation, and a policy fitted to their mean rests there forever; here
-    each phase ends on something the observation shows (the fingers stop closing)."""
+    each phase ends on something the observation shows (the fingers stop closing). Nor does it
+    slow down before it closes (at least `approach_speed` until then): a proportional approach
+    ends at a vanishing speed, and a policy that fits it a little short stops just outside the
+    distance at which the gripper closes. It holds the
+    gripper pointing down at its starting heading, so that noise on its rotation commands is
+    corrected as noise on its translation commands is."""
 
-    def __init__(self, hover: float = 0.08, funnel: float = 0.03, grasp_depth: float = 0.0, close_within: float = 0.01):
-        self.hover, self.funnel, self.grasp_depth = hover, funnel, grasp_depth
+    corrects_rotation = True
+
+    def __init__(self, hover: float = 0.08, funnel: float = 0.03, grasp_height: float = 0.01, close_within: float = 0.015,
+                 approach_speed: float = 0.25):
+        self.hover, self.funnel, self.grasp_height, self.approach_speed = hover, funnel, grasp_height, approach_speed
         self.grip = _Grip(close_within)
         self.reset()
 
     def reset(self) -> None:
         self.grip.reset()
-        self.lift_target = None
+        self.lift_target, self.heading = None, None
 
     def __call__(self, state: dict[str, np.ndarray]) -> np.ndarray:
-        eef, cube = state["robot0_eef_pos"], state["cube_pos"]
+        eef, cube, quat = state["robot0_eef_pos"], state["cube_pos"], state["robot0_eef_quat"]
+        self.heading = _yaw(quat) if self.heading is None else self.heading  # held pointing down at its start heading
         if self.lift_target is None:
-            grasp = cube + [0.0, 0.0, self.grasp_depth]
+            grasp = cube + [0.0, 0.0, self.grasp_height]
             gripper, held = self.grip(float(np.linalg.norm(grasp - eef)), state["robot0_gripper_qpos"])
             if not held:
-                return _towards(eef, _funnel(eef, grasp, self.hover, self.funnel), gripper)
+                speed = 0.0 if self.grip.closing else self.approach_speed
+                return _reach(eef, _funnel(eef, grasp, self.hover, self.funnel), gripper, quat, self.heading, speed)
             self.lift_target = eef + [0.0, 0.0, 0.2]
-        return _towards(eef, self.lift_target, CLOSED)
+        return _reach(eef, self.lift_target, CLOSED, quat, self.heading)
 
 
 class CanPolicy:
@@ -132,10 +150,16 @@ class CanPolicy:
     does, see there) -> up to carry height as soon as the fingers hold it -> over its bin
     compartment -> down -> open. The target compartment comes from the task
     (`target_bin_placements`), passed in as `target` by `make_policy`. Each phase hands over to
-    the next before its target is reached, so that none ends at rest."""
+    the next before its target is reached, so that none ends at rest. It leaves the gripper's
+    rotation alone (held straight down, the arm cannot reach the far compartments), so
+    demonstration noise perturbs its translation commands only."""
 
-    def __init__(self, target: np.ndarray, hover: float = 0.1, funnel: float = 0.03, carry_z: float = 1.05, close_within: float = 0.012):
+    corrects_rotation = False
+
+    def __init__(self, target: np.ndarray, hover: float = 0.1, funnel: float = 0.03, carry_z: float = 1.05, close_within: float = 0.015,
+                 approach_speed: float = 0.25):
         self.target, self.hover, self.funnel, self.carry_z = np.asarray(target, dtype=float), hover, funnel, carry_z
+        self.approach_speed = approach_speed
         self.grip = _Grip(close_within)
         self.reset()
 
@@ -145,6 +169,7 @@ class CanPolicy:
 
     def __call__(self, state: dict[str, np.ndarray]) -> np.ndarray:
         eef, can = state["robot0_eef_pos"], state["Can_pos"]
+
         drop = np.array([self.target[0], self.target[1], self.target[2] + 0.12])
         if self.phase == "reach":
             # The fingers may touch the bin floor before the palm reaches the can's centre:
@@ -153,7 +178,7 @@ class CanPolicy:
             distance = 0.0 if self.count > 25 else float(np.linalg.norm(can - eef))
             gripper, held = self.grip(distance, state["robot0_gripper_qpos"])
             if not held:
-                return _towards(eef, _funnel(eef, can, self.hover, self.funnel), gripper)
+                return _towards(eef, _funnel(eef, can, self.hover, self.funnel), gripper, min_speed=0.0 if self.grip.closing else self.approach_speed)
             self.phase = "up"
         if self.phase == "up":
             if eef[2] > self.carry_z - 0.03:
@@ -500,9 +525,14 @@ POLICIES = {
 }
 
 
-def translation_dims(action_dim: int) -> list[int]:
-    """The OSC position-delta entries of an action: 0-2 of each arm's 7 (Transport: 14)."""
-    return [arm * 7 + k for arm in range(action_dim // 7) for k in range(3)]
+def noisy_dims(policy, action_dim: int) -> list[int]:
+    """The entries of an action that demonstration noise perturbs: each arm's OSC position
+    deltas, and its rotation deltas where the demonstrator corrects its rotation
+    (`corrects_rotation`: it holds or turns the gripper's heading), so that the data shows
+    deviations and their corrections; never the gripper, whose command robosuite follows by
+    its sign."""
+    per_arm = 6 if getattr(policy, "corrects_rotation", False) else 3
+    return [arm * 7 + k for arm in range(action_dim // 7) for k in range(per_arm)]
 
 
 def make_policy(env):
