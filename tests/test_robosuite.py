@@ -36,6 +36,27 @@ def test_observation_layout(lift):
         lift.step(np.zeros(3))
 
 
+def test_every_process_builds_the_same_scene_and_episode():
+    """robosuite draws Lift's cube size when it builds the model: two processes must build the
+    same cube and, from the same reset seed and actions, step through the same states."""
+    script = (
+        "import numpy as np\n"
+        "from qsgf.envs import make_env\n"
+        "env = make_env('robosuite:Lift', views=0)\n"
+        "m = env._env.sim.model\n"
+        "sizes = [m.geom_size[g].tolist() for g in range(m.ngeom) if m.geom_id2name(g) == 'cube_g0']\n"
+        "obs = env.reset(seed=11)\n"
+        "for a in np.random.default_rng(0).uniform(-1, 1, (20, env.action_dim)):\n"
+        "    obs, *_ = env.step(a)\n"
+        "print(repr((sizes, obs.extras['object'].tolist(), obs.proprio.tolist())))\n"
+    )
+    runs = [subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300) for _ in range(2)]
+    for r in runs:
+        assert r.returncode == 0, r.stderr[-2000:]
+    first, second = (r.stdout.strip().splitlines()[-1] for r in runs)
+    assert first == second
+
+
 def test_can_object_state_holds_the_can_in_the_gripper_frame_from_the_first_step():
     """robomimic's Can `object` = [can in the eef frame (pos, quat), can pos, can quat]: the
     relative position must equal R_eef^T (p_can - p_eef) from the absolute poses, at reset (where

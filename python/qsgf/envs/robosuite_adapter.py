@@ -102,6 +102,7 @@ class RobosuiteAdapter:
         horizon: int | None = None,
         control_freq: int = 20,
         ring_subset: list[int] | None = None,
+        model_seed: int = 0,
     ):
         task = ALIASES.get(task, task)
         if task not in TASKS:
@@ -139,6 +140,13 @@ class RobosuiteAdapter:
                 horizon=self.horizon,
                 control_freq=control_freq,
                 ignore_done=False,
+                # robosuite draws some of the scene once, when it builds the model, from the env's
+                # generator: Lift's cube size (half-sides 2.0-2.2 cm, each drawn). Unseeded, every
+                # process had another cube, so a policy was evaluated on another cube than its
+                # demonstrations held (measured: one IQL checkpoint 0.75-1.00 over 20 episodes
+                # from process to process). Seeded, every process builds the same scene;
+                # `reset(seed)` then reseeds placements and joint noise.
+                seed=model_seed,
             )
         except ValueError as err:
             raise ValueError(f"{self.env_id}: {err}") from err
