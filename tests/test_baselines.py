@@ -100,3 +100,21 @@ def test_rays_enter_and_leave_the_workspace_box():
     near, far, hit = box_interval(origins, dirs, (-0.5, -0.5, -0.05, 0.5, 0.5, 0.4))
     assert hit.tolist() == [True, False]
     assert float(near[0]) == pytest.approx(1.6) and float(far[0]) == pytest.approx(2.05)
+
+
+@pytest.mark.parametrize("method", ["cnn-ae", "curl"])
+def test_baselines_pretrain_through_the_cli_and_report_their_own_metrics(method, tmp_path):
+    """`qsgf pretrain` with a baseline's method ends with exit 0 and its held-out metrics
+    (it printed QGFS's SSIM before, which the baselines do not measure)."""
+    import subprocess
+    import sys
+
+    from synthetic_data import write_tabletop_dataset
+
+    dataset, _ = write_tabletop_dataset(tmp_path / "tabletop.h5", episodes=3)
+    config = tmp_path / "pretrain.toml"
+    config.write_text(f'method = "{method}"\n[data]\ndataset = "{dataset}"\nsemantics = ""\ninputs = 2\nholdout_episodes = 1\n'
+                      f'[model.encoder]\nlatent = 16\nchannels = 8\n[train]\nout = "{tmp_path / "run"}"\nmax_steps = 2\nbatch_size = 2\nthreads = 1\n')
+    r = subprocess.run([sys.executable, "-m", "qsgf", "pretrain", str(config), "--quiet"], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "held-out" in r.stdout and (tmp_path / "run" / "model.pt").exists()

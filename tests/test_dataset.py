@@ -153,3 +153,11 @@ def test_robomimic_export_layout(tmp_path):
     other.finalize(1)
     with pytest.raises(DatasetError, match="robosuite datasets"):
         export_robomimic(tmp_path / "ms.h5", tmp_path / "x.hdf5")
+    # Neither the source nor an existing export is replaced unless asked.
+    source_bytes, out_bytes = (tmp_path / "lift.h5").read_bytes(), out.read_bytes()
+    with pytest.raises(ValueError, match="is the source dataset itself"):
+        export_robomimic(tmp_path / "lift.h5", tmp_path / "lift.h5", overwrite=True)
+    with pytest.raises(FileExistsError, match="--overwrite"):
+        export_robomimic(tmp_path / "lift.h5", out)
+    assert (tmp_path / "lift.h5").read_bytes() == source_bytes and out.read_bytes() == out_bytes
+    export_robomimic(tmp_path / "lift.h5", out, valid_fraction=0.25, overwrite=True)

@@ -85,8 +85,8 @@ def _dataset_export(args: argparse.Namespace) -> int:
     from qsgf.data.robomimic_export import export_robomimic
 
     try:
-        out = export_robomimic(args.file, args.out)
-    except DatasetError as err:
+        out = export_robomimic(args.file, args.out, overwrite=args.overwrite)
+    except (DatasetError, FileExistsError, ValueError) as err:
         print(f"qsgf dataset export-robomimic: {err}", file=sys.stderr)
         return 2
     print(f"qsgf dataset export-robomimic: wrote {out}")
@@ -167,7 +167,9 @@ def _pretrain(args: argparse.Namespace) -> int:
         return 2
     if int(os.environ.get("RANK", "0")) != 0:
         return 0
-    evals = f", held-out novel-view PSNR {r['eval/psnr']:.2f} dB, SSIM {r['eval/ssim']:.3f}" if "eval/psnr" in r else ""
+    # Each method has its own held-out metrics (QGFS: novel-view PSNR and SSIM; CNN-AE: PSNR; CURL: accuracy).
+    held = {k.split("/", 1)[1]: v for k, v in r.items() if k.startswith("eval/")}
+    evals = (", held-out " + ", ".join(f"{k} {v:.3f}" for k, v in held.items())) if held else ""
     print(f"qsgf pretrain: {r['steps']} steps (resumed at {r['resumed_from']}) in {r['seconds']:.0f} s{evals}\n"
           f"  model: {r['out']}/model.pt\n  curves: {r['out']}/metrics.csv, TensorBoard: tensorboard --logdir {r['out']}/tb\n"
           f"  pictures: {r['out']}/images/")
@@ -300,6 +302,7 @@ def build_parser() -> argparse.ArgumentParser:
     q = dsub.add_parser("export-robomimic", help="write a robosuite dataset in robomimic's HDF5 layout")
     q.add_argument("file")
     q.add_argument("out")
+    q.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
     q.set_defaults(run=_dataset_export)
     q = dsub.add_parser("import-robomimic", help="re-render a robomimic dataset from its states with our cameras, depth, segmentation")
     q.add_argument("file")

@@ -29,10 +29,16 @@ from qsgf.data.dataset import DatasetError, MultiViewDataset, stack_observations
 from qsgf.envs.robosuite_adapter import proprio_keys
 
 
-def export_robomimic(source: str | os.PathLike, out: str | os.PathLike, valid_fraction: float = 0.1) -> Path:
+def export_robomimic(source: str | os.PathLike, out: str | os.PathLike, valid_fraction: float = 0.1, overwrite: bool = False) -> Path:
     import h5py
 
     out = Path(out)
+    if out.resolve() == Path(source).resolve():
+        raise ValueError(f"out: {out} is the source dataset itself; give another file")
+    if out.exists() and not overwrite:
+        raise FileExistsError(f"out: {out} exists (pass --overwrite to replace it)")
+    if not 0.0 <= valid_fraction < 1.0:
+        raise ValueError(f"valid_fraction must be in [0, 1), got {valid_fraction}")
     with MultiViewDataset(source) as ds:
         attrs = ds.attrs
         env_id = str(attrs.get("env_id", ""))
