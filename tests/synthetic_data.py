@@ -72,3 +72,18 @@ def write_tabletop_dataset(path: Path, episodes: int = 3, steps: int = 1, views:
         for name, m in maps.items():
             f.create_dataset(f"episodes/{name}", data=m)
     return path, sem_path
+
+
+def tiny_pretraining_runs(root: Path, dataset: Path, methods: tuple[str, ...] = ("qgfs", "gsrl")) -> dict[str, Path]:
+    """model.pt of a two-step pretraining run per method on `dataset` (latent 16, small decoder)."""
+    from qsgf.pretrain import DataSection, PretrainConfig, TrainSection, pretrain
+
+    out = {}
+    for method in methods:
+        cfg = PretrainConfig(method=method, data=DataSection(dataset=str(dataset), holdout_episodes=0),
+                             train=TrainSection(out=str(root / method), batch_size=2, max_steps=2, lr=1e-3, threads=1))
+        cfg.model.encoder.latent, cfg.model.encoder.channels = 16, 16
+        cfg.model.decoder.frequencies, cfg.model.decoder.hidden, cfg.model.decoder.head_hidden = 3, 16, 8
+        pretrain(cfg, progress=False)
+        out[method] = root / method / "model.pt"
+    return out

@@ -14,9 +14,8 @@ import torch
 
 import qsgf
 from qsgf.data.dataset import MultiViewDataset
-from qsgf.pretrain import DataSection, PretrainConfig, TrainSection, pretrain
 from qsgf.probe import angle_between, canonical_quaternions, choose_alpha, pose_slices, probe, probe_features, ridge_fit, ridge_predict
-from synthetic_data import write_tabletop_dataset
+from synthetic_data import tiny_pretraining_runs, write_tabletop_dataset
 
 
 @pytest.fixture(scope="module")
@@ -25,15 +24,7 @@ def runs(tmp_path_factory):
     of 3 steps, objects moved in every state)."""
     root = tmp_path_factory.mktemp("runs")
     dataset, _ = write_tabletop_dataset(root / "tabletop.h5", episodes=6, steps=3)
-    out = {}
-    for method in ("qgfs", "gsrl"):
-        cfg = PretrainConfig(method=method, data=DataSection(dataset=str(dataset), holdout_episodes=0),
-                             train=TrainSection(out=str(root / method), batch_size=2, max_steps=2, lr=1e-3, threads=1))
-        cfg.model.encoder.latent, cfg.model.encoder.channels = 16, 16
-        cfg.model.decoder.frequencies, cfg.model.decoder.hidden, cfg.model.decoder.head_hidden = 3, 16, 8
-        pretrain(cfg, progress=False)
-        out[method] = root / method / "model.pt"
-    return dataset, out
+    return dataset, tiny_pretraining_runs(root, dataset)
 
 
 def first_step(dataset, cols):

@@ -11,14 +11,13 @@ from torch import nn
 
 from qsgf.baselines.gsrl import gaussian_points
 from qsgf.geometry import unproject_depth
-from qsgf.pretrain import DataSection, PretrainConfig, TrainSection, pretrain
 from qsgf.rl import dapg
 from qsgf.rl.encoders import EncoderSection, FineTunedSceneEncoder, GSRLSceneEncoder, PretrainedSceneEncoder, load_scene_encoder
 from qsgf.rl.offline import config_for, train_offline
 from qsgf.rl.offline_data import Transitions
 from qsgf.rl.state import ObservationState
 from qsgf.rl.toy import PointMassReach, rollouts
-from synthetic_data import WORKSPACE, write_tabletop_dataset
+from synthetic_data import WORKSPACE, tiny_pretraining_runs, write_tabletop_dataset
 from test_rl import success_rate
 
 MIX = np.random.default_rng(5).normal(size=(8, 4)).astype(np.float32)  # toy state (4) -> observation (8)
@@ -121,15 +120,7 @@ def runs(tmp_path_factory):
     """A QGFS and a GSRL pretraining run (two steps each) on the synthetic tabletop."""
     root = tmp_path_factory.mktemp("runs")
     dataset, _ = write_tabletop_dataset(root / "tabletop.h5", episodes=2)
-    out = {}
-    for method in ("qgfs", "gsrl"):
-        cfg = PretrainConfig(method=method, data=DataSection(dataset=str(dataset), holdout_episodes=0),
-                             train=TrainSection(out=str(root / method), batch_size=2, max_steps=2, lr=1e-3, threads=1))
-        cfg.model.encoder.latent, cfg.model.encoder.channels = 16, 16
-        cfg.model.decoder.frequencies, cfg.model.decoder.hidden, cfg.model.decoder.head_hidden = 3, 16, 8
-        pretrain(cfg, progress=False)
-        out[method] = root / method / "model.pt"
-    return dataset, out
+    return dataset, tiny_pretraining_runs(root, dataset)
 
 
 def views_of(dataset: Path, inputs: list[int]):
