@@ -116,6 +116,32 @@ def test_qgfs_renders_rgb_and_semantics_in_one_call():
         assert float(empty(v, v.K[:, 0], v.cam2world[:, 0], 32, 24)[1].alpha.max()) == 0.0
 
 
+def test_decoder_output_depends_on_z():
+    """The query decoder reads z (Eq. 2-3: the Gaussian parameters at a query point are a
+    function of the point and z): two different z give different rotations, scales, opacities
+    and semantic codes at the same query points, and a different render; the render's gradient
+    reaches z."""
+    torch.manual_seed(0)
+    v = _views()
+    model = QGFS(QGFSConfig(EncoderConfig(views=2, latent=16, channels=16), DecoderConfig(frequencies=2, hidden=16, head_hidden=8),
+                            scene_center=(0, 0, 0), scene_scale=1.0, workspace=(-5, -5, -5, 5, 5, 5)))
+    z = model.encode(v).detach()
+    other = z + torch.randn_like(z)
+    a, b = model.splats(v, z), model.splats(v, other)
+    torch.testing.assert_close(a.means, b.means)  # the query points themselves come from the depth
+    # Relative, and small at initialisation (the heads start near their biases), but far above
+    # float32 rounding (1e-7): z enters every head.
+    for name in ("quats", "scales", "opacities", "features"):
+        x, y = getattr(a, name), getattr(b, name)
+        assert (x - y).abs().max() / x.abs().max() > 1e-5, name
+    render = lambda splats: model.render(splats, v.K[:, 0], v.cam2world[:, 0], 32, 24).features  # noqa: E731
+    assert (render(a) - render(b)).abs().max() > 1e-4
+    torch.testing.assert_close(render(model.splats(v, z)), render(a))  # and the same z, the same render
+    z_grad = z.clone().requires_grad_(True)
+    render(model.splats(v, z_grad)).sum().backward()
+    assert z_grad.grad.abs().max() > 0
+
+
 def _ssim_at(a: np.ndarray, b: np.ndarray, r: int, c: int) -> float:
     """SSIM of one 11x11 window (top-left corner r, c) of 2-d images, from the definition."""
     x = np.arange(11) - 5
