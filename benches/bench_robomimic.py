@@ -84,7 +84,9 @@ def train_robomimic(algo: str, data: str, seed: int, steps: int, lr: float | Non
     t0 = time.perf_counter()
     for step in range(steps):
         raw = first if step == 0 else next(batches)
-        batch = model.postprocess_batch_for_training(model.process_batch_for_training(raw), obs_normalization_stats=stats)
+        # robomimic 0.3's dataset has normalised the observations already (hdf5_normalize_obs);
+        # the rollout policy normalises what the env returns with the same statistics.
+        batch = model.postprocess_batch_for_training(model.process_batch_for_training(raw), obs_normalization_stats=None)
         model.train_on_batch(batch, epoch=step // 100 + 1, validate=False)
         if (step + 1) % 100 == 0:
             model.on_epoch_end(step // 100 + 1)
@@ -147,6 +149,8 @@ def main() -> int:
     ap.add_argument("--lr", type=float, default=None, help="every network's learning rate, both sides (default: robomimic's)")
     ap.add_argument("--raw-obs", action="store_true", help="robomimic's default: observations not standardised (qsgf's agents "
                     "standardise them; without this flag robomimic does too, hdf5_normalize_obs)")
+    ap.add_argument("--robomimic-only", action="store_true", help="train and evaluate robomimic's side only (compare with a "
+                    "`qsgf train-rl` run on the same dataset and seeds: its evaluation episodes are the same)")
     ap.add_argument("--speed", action="store_true", help="only time one gradient step of each side")
     ap.add_argument("--out", default=str(Path(__file__).with_name("RESULTS-robomimic.md")))
     args = ap.parse_args()
@@ -173,7 +177,7 @@ def main() -> int:
         for algo in args.algorithms:
             ours, theirs = [], []
             for seed in args.seeds:
-                if algo != "bc":
+                if algo != "bc" and not args.robomimic_only:
                     r = train_ours(algo, args.dataset, seed, args.steps, args.episodes, Path(tmp) / f"ours-{algo}-{seed}", args.lr)
                     ours.append(r["success_rate"])
                 policy, sps = train_robomimic(algo, exported, seed, args.steps, args.lr, not args.raw_obs)
@@ -184,7 +188,7 @@ def main() -> int:
     lines = [f"## {task}: qsgf vs robomimic 0.3 on the same data", "",
              f"`python benches/bench_robomimic.py {args.dataset} --algorithms {' '.join(args.algorithms)} --steps {args.steps} "
              f"--seeds {' '.join(map(str, args.seeds))} --episodes {args.episodes}" + (f" --lr {args.lr}" if args.lr else "")
-             + (" --raw-obs" if args.raw_obs else "") + "`", "",
+             + (" --raw-obs" if args.raw_obs else "") + (" --robomimic-only" if args.robomimic_only else "") + "`", "",
              f"{args.steps} gradient steps at batch 100, robomimic's default hyperparameters on both sides"
              + (f" but lr {args.lr}" if args.lr else "")
              + (", robomimic's observations raw (qsgf standardises)" if args.raw_obs else ", observations standardised on both sides")
