@@ -48,7 +48,7 @@ def test_horizon_defaults_to_robomimics_per_task():
         env.close()
 
 
-def test_scripted_collection_keeps_successes_and_perturbs_only_translation(tmp_path):
+def test_scripted_collection_keeps_successes_and_perturbs_what_the_demonstrator_corrects(tmp_path):
     out = tmp_path / "lift.h5"
     collect(CollectConfig(env="robosuite:Lift", out=out, episodes=3, steps=200, views=0, policy="scripted", action_noise=0.3, seed=4),
             progress=False)
@@ -59,10 +59,18 @@ def test_scripted_collection_keeps_successes_and_perturbs_only_translation(tmp_p
             # Every kept episode ends at its first success; none fails.
             assert ep["success"][-1] and not ep["success"][:-1].any()
             a = ep["actions"]
-            # Lift's demonstrator commands no rotation and a gripper of exactly -1 or +1: the
-            # noise left both alone, and moved the translation off its clipped, noise-free values.
-            assert np.all(a[:, 3:6] == 0) and set(np.unique(a[:, 6])) <= {-1.0, 1.0}
-            assert np.mean(np.abs(a[:, :3]) < 0.999) > 0.3
+            # Lift's demonstrator holds its heading, so the noise moved its rotation commands as
+            # well as its translation off their noise-free values; its gripper command stayed
+            # exactly -1 or +1.
+            assert set(np.unique(a[:, 6])) <= {-1.0, 1.0}
+            assert np.mean(np.abs(a[:, :3]) < 0.999) > 0.3 and np.mean(np.abs(a[:, 3:6]) > 0.05) > 0.3
+    # Can's demonstrator leaves the rotation alone: the noise does too.
+    out = tmp_path / "can.h5"
+    collect(CollectConfig(env="robosuite:Can", out=out, episodes=1, steps=300, views=0, policy="scripted", action_noise=0.1, seed=4),
+            progress=False)
+    with MultiViewDataset(out) as ds:
+        a = ds.episode(0)["actions"]
+        assert np.all(a[:, 3:6] == 0) and set(np.unique(a[:, 6])) <= {-1.0, 1.0} and np.mean(np.abs(a[:, :3]) < 0.999) > 0.3
 
 
 def test_scripted_collection_says_when_the_demonstrator_keeps_failing(tmp_path):
