@@ -1,6 +1,6 @@
 """The privileged low-dimensional state and the data and evaluation around it: robosuite
 without cameras gives robomimic's low-dim observation, scripted collection keeps only
-successful episodes and perturbs only translation, the encoder's input cameras face the task
+successful episodes and perturbs only what the demonstrator corrects, the encoder's input cameras face the task
 object, and an evaluation episode ends at its first success."""
 
 import json
