@@ -37,8 +37,17 @@ def robosuite_rows(n: int, size: int):
 
     cams = ["agentview", "frontview"]
     raw = suite.make(
-        "Lift", robots="Panda", has_renderer=False, has_offscreen_renderer=True, use_camera_obs=True, camera_names=cams,
-        camera_widths=size, camera_heights=size, camera_depths=True, camera_segmentations=[["element"]] * 2, hard_reset=False,
+        "Lift",
+        robots="Panda",
+        has_renderer=False,
+        has_offscreen_renderer=True,
+        use_camera_obs=True,
+        camera_names=cams,
+        camera_widths=size,
+        camera_heights=size,
+        camera_depths=True,
+        camera_segmentations=[["element"]] * 2,
+        hard_reset=False,
     )
     raw.sim.model.vis.quality.offsamples = 0
     raw.sim.model.mat_reflectance[:] = 0
@@ -92,7 +101,9 @@ def main() -> int:
     ap.add_argument("--out", default=str(ROOT / "benches" / "RESULTS-envs.md"))
     args = ap.parse_args()
     rs_raw, rs_ours = robosuite_rows(args.steps, args.size)
-    demos = {task: scripted_demo(f"robosuite:{task}", args.size) for task in ("Lift", "PickPlaceCan", "NutAssemblySquare", "TwoArmTransport")}
+    demos = {
+        task: scripted_demo(f"robosuite:{task}", args.size) for task in ("Lift", "PickPlaceCan", "NutAssemblySquare", "TwoArmTransport")
+    }
     ms_raw, ms_ours = maniskill_rows(args.steps, args.size)
     lines = [
         "# Simulator adapter benchmark",

@@ -52,8 +52,14 @@ def stage_times(model, batch, cfg) -> dict[str, float]:
     t5 = time.perf_counter()
     z.backward(z_cut.grad)
     t6 = time.perf_counter()
-    return {"encoder forward": t1 - t0, "decoder forward": t2 - t1, "render + loss forward": t3 - t2,
-            "render + loss backward": t4 - t3, "decoder backward": t5 - t4, "encoder backward": t6 - t5}
+    return {
+        "encoder forward": t1 - t0,
+        "decoder forward": t2 - t1,
+        "render + loss forward": t3 - t2,
+        "render + loss backward": t4 - t3,
+        "decoder backward": t5 - t4,
+        "encoder backward": t6 - t5,
+    }
 
 
 def main() -> None:
@@ -64,10 +70,11 @@ def main() -> None:
 
     import qsgf
     from qsgf import config as config_io
-    from qsgf.data.views import PretrainSamples
-    from qsgf.model.objective import batch_views
-    from qsgf.pretrain import PretrainConfig, build_model, collate, resolve_workspace, scene_bounds
     from qsgf.model.losses import total_loss
+    from qsgf.model.objective import batch_views
+    from qsgf.pretraining import PretrainConfig, build_model, resolve
+    from qsgf.pretraining.samples import PretrainSamples
+    from qsgf.pretraining.train import collate
 
     cfg = config_io.load(PretrainConfig, ROOT / "configs" / "pretrain-quickstart.toml")
     tmp = None
@@ -80,8 +87,8 @@ def main() -> None:
         tmp = tempfile.TemporaryDirectory()
         dataset, semantics = write_tabletop_dataset(Path(tmp.name) / "tabletop.h5", episodes=2, steps=1, views=12, size=64)
     cfg.data.dataset = str(dataset)
-    cfg.model.workspace = resolve_workspace(cfg.data)
-    cfg.model.scene_center, cfg.model.scene_scale = scene_bounds(cfg.model.workspace)
+    cfg.data.semantics = str(semantics) if semantics else ""
+    cfg = resolve(cfg).config
     torch.manual_seed(0)
     model = build_model(cfg).qgfs
     opt = torch.optim.Adam(model.parameters(), lr=cfg.train.lr)
@@ -91,7 +98,9 @@ def main() -> None:
 
     def full_step():
         _, out = model(batch_views(batch), batch["target_K"], batch["target_cam2world"], W, H)
-        losses = total_loss(batch["target_rgb"], out.features[..., :3], batch.get("target_semantics"), out.features[..., 3:], 10**9, cfg.loss)
+        losses = total_loss(
+            batch["target_rgb"], out.features[..., :3], batch.get("target_semantics"), out.features[..., 3:], 10**9, cfg.loss
+        )
         opt.zero_grad(set_to_none=True)
         losses["total"].backward()
         opt.step()
@@ -126,27 +135,45 @@ def main() -> None:
     ]
     for k, v in stage_med.items():
         lines.append(f"| {k} | {v * 1000:.1f} | {v / total:.0%} |")
-    groups = {"encoder": ("encoder forward", "encoder backward"), "decoder": ("decoder forward", "decoder backward"),
-              "rendering (+ losses)": ("render + loss forward", "render + loss backward")}
+    groups = {
+        "encoder": ("encoder forward", "encoder backward"),
+        "decoder": ("decoder forward", "decoder backward"),
+        "rendering (+ losses)": ("render + loss forward", "render + loss backward"),
+    }
     lines += ["", "| part | share of the step's stages |", "|---|---:|"]
     for name, keys in groups.items():
         lines.append(f"| {name} | {sum(stage_med[k] for k in keys) / total:.0%} |")
     # Every method's optimiser step on the same batch (the paper's argument: splatting from
     # surface queries is cheaper than NeRF's ray sampling).
-    lines += ["", "## One optimiser step of each method on the same batch", "",
-              f"Batch as above; NeRF-RL / SNeRL sample {cfg.nerf.rays} rays per sample with {cfg.nerf.coarse} + {cfg.nerf.fine} "
-              "points (coarse + fine); CNN-AE reconstructs the input views; CURL encodes two crops; GSRL renders the target "
-              "from QGFS's per-pixel Gaussians without z or semantics (its PointNet trains in RL: benches/RESULTS-rl.md).", "",
-              "| method | ms per step (median) | vs QGFS | supervised pixels per step | ms per 1000 supervised pixels |",
-              "|---|---:|---:|---:|---:|"]
+    lines += [
+        "",
+        "## One optimiser step of each method on the same batch",
+        "",
+        f"Batch as above; NeRF-RL / SNeRL sample {cfg.nerf.rays} rays per sample with {cfg.nerf.coarse} + {cfg.nerf.fine} "
+        "points (coarse + fine); CNN-AE reconstructs the input views; CURL encodes two crops; GSRL renders the target "
+        "from QGFS's per-pixel Gaussians without z or semantics (its PointNet trains in RL: benches/RESULTS-rl.md).",
+        "",
+        "| method | ms per step (median) | vs QGFS | supervised pixels per step | ms per 1000 supervised pixels |",
+        "|---|---:|---:|---:|---:|",
+    ]
     B = cfg.train.batch_size
-    pixels = {"qgfs": B * H * W, "cnn-ae": B * cfg.data.inputs * H * W, "curl": 0, "nerf-rl": B * cfg.nerf.rays, "snerl": B * cfg.snerl.rays,
-              "gsrl": B * H * W}
+    pixels = {
+        "qgfs": B * H * W,
+        "cnn-ae": B * cfg.data.inputs * H * W,
+        "curl": 0,
+        "nerf-rl": B * cfg.nerf.rays,
+        "snerl": B * cfg.snerl.rays,
+        "gsrl": B * H * W,
+    }
     method_ms = {}
     for method in ("qgfs", "cnn-ae", "curl", "nerf-rl", "snerl", "gsrl"):
         mcfg = config_io.load(PretrainConfig, ROOT / "configs" / "pretrain-quickstart.toml")
         mcfg.method = method
-        mcfg.model.workspace, mcfg.model.scene_center, mcfg.model.scene_scale = cfg.model.workspace, cfg.model.scene_center, cfg.model.scene_scale
+        mcfg.model.workspace, mcfg.model.scene_center, mcfg.model.scene_scale = (
+            cfg.model.workspace,
+            cfg.model.scene_center,
+            cfg.model.scene_scale,
+        )
         mcfg.snerl.classes = 2
         torch.manual_seed(0)
         m = build_model(mcfg)

@@ -5,7 +5,7 @@ same run; writes benches/RESULTS.md.
 
 Rows:
 - qsgf over N x image size x C (float32, one image, forward and forward+backward);
-- the dense PyTorch reference of tests/reference.py on small scenes, with the ratio;
+- the dense PyTorch reference of qsgf.render_dense on small scenes, with the ratio;
 - 1 vs all threads;
 - gsplat's pure-PyTorch projection and tile intersection (gsplat/cuda/_torch_impl.py) when
   gsplat is installed: its pixel rasterization there calls a CUDA kernel, so only these two
@@ -34,7 +34,6 @@ import qsgf  # noqa: E402
 from qsgf import rasterize  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests"))
 
 
 def scene(n: int, c: int, size: int, seed: int = 0, dtype=torch.float32, grad: bool = True):
@@ -53,7 +52,10 @@ def scene(n: int, c: int, size: int, seed: int = 0, dtype=torch.float32, grad: b
     if grad:
         for t in gaussians:
             t.requires_grad_()
-    cams = [torch.eye(4, dtype=torch.float64)[None], torch.tensor([[[size, 0, size / 2], [0, size, size / 2], [0, 0, 1.0]]], dtype=torch.float64)]
+    cams = [
+        torch.eye(4, dtype=torch.float64)[None],
+        torch.tensor([[[size, 0, size / 2], [0, size, size / 2], [0, 0, 1.0]]], dtype=torch.float64),
+    ]
     return gaussians, cams
 
 
@@ -79,7 +81,7 @@ def time_qsgf(n, c, size, repeats, render=rasterize):
 
 
 def reference_rows(repeats):
-    from reference import render_dense
+    from qsgf.render_dense import render_dense
 
     rows = []
     for n, size in ((100, 32), (400, 64)):
@@ -102,9 +104,7 @@ def gsplat_rows(repeats):
 
         def stages():
             covars, _ = gs._quat_scale_to_covar_preci(quats[0], scales[0], compute_preci=False, triu=False)
-            radii, means2d, depths, conics, _ = gs._fully_fused_projection(
-                means[0], covars, vm.float(), K.float(), size, size
-            )
+            radii, means2d, depths, conics, _ = gs._fully_fused_projection(means[0], covars, vm.float(), K.float(), size, size)
             gs._isect_tiles(means2d, radii, depths, 16, size // 16, size // 16)
             return means2d, conics
 
@@ -165,7 +165,7 @@ def main() -> int:
     emit("Target of the rasterizer issue: 20k Gaussians, 128², C = 6, forward+backward under 10 ms.")
     emit()
 
-    emit("## Against the dense PyTorch reference (tests/reference.py), C = 6")
+    emit("## Against the dense PyTorch reference (qsgf.render_dense), C = 6")
     emit()
     emit("| N | image | qsgf fwd | dense fwd | ratio | qsgf fwd+bwd | dense fwd+bwd | ratio |")
     emit("|---:|---:|---:|---:|---:|---:|---:|---:|")
@@ -190,7 +190,9 @@ def main() -> int:
     if isinstance(g, str):
         emit(g)
     else:
-        emit("| N | gsplat torch: project+isect fwd | same, fwd+bwd | qsgf full render fwd | qsgf full fwd+bwd | ratio fwd | ratio fwd+bwd |")
+        emit(
+            "| N | gsplat torch: project+isect fwd | same, fwd+bwd | qsgf full render fwd | qsgf full fwd+bwd | ratio fwd | ratio fwd+bwd |"
+        )
         emit("|---:|---:|---:|---:|---:|---:|---:|")
         for n, size, gf, gfb, (of, ofb) in g:
             emit(f"| {n} | {gf:.1f} | {gfb:.1f} | {of:.2f} | {ofb:.2f} | {gf / of:.1f}x | {gfb / ofb:.1f}x |")

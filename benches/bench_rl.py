@@ -33,8 +33,15 @@ def dapg_steps_per_second(make_env, iterations: int = 2) -> float:
     from qsgf.rl import dapg
 
     cfg = dapg.DAPGConfig()
-    cfg = dapg.DAPGConfig(**{**asdict(cfg), "total_steps": iterations * cfg.num_envs * cfg.rollout_steps, "eval_every": 10**9,
-                             "eval_episodes": 0, "bc_epochs": 0})
+    cfg = dapg.DAPGConfig(
+        **{
+            **asdict(cfg),
+            "total_steps": iterations * cfg.num_envs * cfg.rollout_steps,
+            "eval_every": 10**9,
+            "eval_episodes": 0,
+            "bc_epochs": 0,
+        }
+    )
     with tempfile.TemporaryDirectory() as out:
         return dapg.train(cfg, make_env, out, None, progress=False)["steps_per_s"]
 
@@ -42,7 +49,7 @@ def dapg_steps_per_second(make_env, iterations: int = 2) -> float:
 def quickstart_model(tmp: Path, method: str = "qgfs") -> Path:
     """A model.pt of `method` with the quickstart's architecture (random weights: speed only)."""
     from qsgf import config as config_io
-    from qsgf.pretrain import PretrainConfig, build_model, scene_bounds
+    from qsgf.pretraining import PretrainConfig, build_model, scene_bounds
 
     cfg = config_io.load(PretrainConfig, ROOT / "configs" / "pretrain-quickstart.toml")
     cfg.method = method
@@ -58,19 +65,23 @@ def quickstart_model(tmp: Path, method: str = "qgfs") -> Path:
 def encoder_in_the_loop(tmp: Path, steps: int = 30) -> list[tuple[str, float, str]]:
     """BCQ (default config) gradient steps per second with each kind of encoder, on 400
     observations of 2 random 64x64 views (+ 50 proprio numbers) prepared by the encoder."""
-    from qsgf.model.qgfs import Views
+    from qsgf.model.views import Views
+    from qsgf.rl.algorithms import config_for, train_offline
     from qsgf.rl.encoders import EncoderSection, load_scene_encoder
-    from qsgf.rl.offline import config_for, train_offline
     from qsgf.rl.offline_data import Transitions
 
     g = torch.Generator().manual_seed(0)
     n, H = 400, 64
     K = torch.tensor([[64.0, 0, 32], [0, 64.0, 32], [0, 0, 1]]).expand(n, 2, 3, 3)
-    views = Views(torch.rand(n, 2, H, H, 3, generator=g), 0.8 + 0.7 * torch.rand(n, 2, H, H, generator=g), K, torch.eye(4).expand(n, 2, 4, 4))
+    views = Views(
+        torch.rand(n, 2, H, H, 3, generator=g), 0.8 + 0.7 * torch.rand(n, 2, H, H, generator=g), K, torch.eye(4).expand(n, 2, 4, 4)
+    )
     qgfs, gsrl = str(quickstart_model(tmp, "qgfs")), str(quickstart_model(tmp, "gsrl"))
-    settings = [("frozen QGFS encoder (z stored)", EncoderSection(checkpoint=qgfs)),
-                ("QGFS encoder fine-tuned at 1e-7 (views stored)", EncoderSection(checkpoint=qgfs, lr=1e-7)),
-                ("GSRL: PointNet over 512 Gaussians, learning", EncoderSection(checkpoint=gsrl))]
+    settings = [
+        ("frozen QGFS encoder (z stored)", EncoderSection(checkpoint=qgfs)),
+        ("QGFS encoder fine-tuned at 1e-7 (views stored)", EncoderSection(checkpoint=qgfs, lr=1e-7)),
+        ("GSRL: PointNet over 512 Gaussians, learning", EncoderSection(checkpoint=gsrl)),
+    ]
     rows, reference = [], None
     for what, section in settings:
         encoder = load_scene_encoder(section, H, H)
@@ -78,67 +89,48 @@ def encoder_in_the_loop(tmp: Path, steps: int = 30) -> list[tuple[str, float, st
         scene = torch.cat([encoder.prepare(Views(*(t[i : i + 50] for t in views))) for i in range(0, n, 50)]).numpy()
         rows.append((f"`prepare` of one observation (what every env step costs), {what}", 1000 * (time.perf_counter() - t0) / n, "ms"))
         obs = np.concatenate([scene, np.zeros((n, 50), np.float32)], 1)
-        episodes = [{"obs": obs[i : i + 50], "actions": np.zeros((49, 7), np.float32), "rewards": np.zeros(49, np.float32),
-                     "dones": np.zeros(49, bool)} for i in range(0, n, 50)]
+        episodes = [
+            {
+                "obs": obs[i : i + 50],
+                "actions": np.zeros((49, 7), np.float32),
+                "rewards": np.zeros(49, np.float32),
+                "dones": np.zeros(49, bool),
+            }
+            for i in range(0, n, 50)
+        ]
         with tempfile.TemporaryDirectory() as out:
-            speed = train_offline("bcq", config_for("bcq", {"steps": steps}), Transitions.from_episodes(episodes), out, encoder=encoder,
-                                  progress=False, checkpoint_every=10**9)["steps_per_s"]
+            speed = train_offline(
+                "bcq",
+                config_for("bcq", {"steps": steps}),
+                Transitions.from_episodes(episodes),
+                out,
+                encoder=encoder,
+                progress=False,
+                checkpoint_every=10**9,
+            )["steps_per_s"]
         reference = reference or speed
         rows.append((f"BCQ, {what}; x{speed / reference:.2f} of frozen", speed, "gradient steps/s"))
     return rows
 
 
 def offline_steps_per_second(name: str, steps: int = 200) -> float:
-    from qsgf.rl.offline import config_for, train_offline
+    from qsgf.rl.algorithms import config_for, train_offline
     from qsgf.rl.offline_data import Transitions
 
     rng = np.random.default_rng(0)
     n, obs_dim, act_dim = 5000, 178, 7
-    episodes = [{"obs": rng.normal(size=(51, obs_dim)).astype(np.float32), "actions": rng.uniform(-1, 1, (50, act_dim)).astype(np.float32),
-                 "rewards": rng.random(50).astype(np.float32), "dones": np.zeros(50, bool)} for _ in range(n // 50)]
+    episodes = [
+        {
+            "obs": rng.normal(size=(51, obs_dim)).astype(np.float32),
+            "actions": rng.uniform(-1, 1, (50, act_dim)).astype(np.float32),
+            "rewards": rng.random(50).astype(np.float32),
+            "dones": np.zeros(50, bool),
+        }
+        for _ in range(n // 50)
+    ]
     data = Transitions.from_episodes(episodes)
     with tempfile.TemporaryDirectory() as out:
         return train_offline(name, config_for(name, {"steps": steps}), data, out, progress=False, checkpoint_every=10**9)["steps_per_s"]
-
-
-def robomimic_speed(repeats: int = 200) -> list[str]:
-    """One gradient step of ours and robomimic's on the same random batch (Lift's 19-d state,
-    7-d actions, batch 100, robomimic's default networks), interleaved, one thread."""
-    from qsgf.rl.bcq import BCQ, BCQConfig
-    from qsgf.rl.iql import IQL, IQLConfig
-    from bench_robomimic import LOW_DIM_KEYS
-    from robomimic.algo import algo_factory
-    from robomimic.config import config_factory
-    from robomimic.utils import obs_utils
-
-    torch.set_num_threads(1)
-    rng = np.random.default_rng(0)
-    B, shapes = 100, {"robot0_eef_pos": 3, "robot0_eef_quat": 4, "robot0_gripper_qpos": 2, "object": 10}
-    obs = {k: torch.from_numpy(rng.standard_normal((B, n)).astype(np.float32)) for k, n in shapes.items()}
-    nxt = {k: torch.from_numpy(rng.standard_normal((B, n)).astype(np.float32)) for k, n in shapes.items()}
-    act = torch.from_numpy(rng.uniform(-1, 1, (B, 7)).astype(np.float32))
-    ours_batch = {"obs": torch.cat(list(obs.values()), 1), "next_obs": torch.cat(list(nxt.values()), 1), "actions": act,
-                  "rewards": torch.zeros(B), "dones": torch.zeros(B)}
-    lines = ["| algorithm | ours (steps/s) | robomimic 0.3 (steps/s) | ours / robomimic |", "|---|---:|---:|---:|"]
-    for name, ours in (("bcq", BCQ(19, 7, BCQConfig())), ("iql", IQL(19, 7, IQLConfig()))):
-        config = config_factory(name)
-        with config.values_unlocked():
-            config.observation.modalities.obs.low_dim = LOW_DIM_KEYS
-        obs_utils.initialize_obs_utils_with_config(config)
-        theirs = algo_factory(name, config, obs_key_shapes={k: (n,) for k, n in shapes.items()}, ac_dim=7, device=torch.device("cpu"))
-        # as each algorithm's process_batch_for_training leaves them: BCQ's scalars (B, 1), IQL's (B,)
-        scalar = (B, 1) if name == "bcq" else (B,)
-        rm_batch = {"obs": obs, "next_obs": nxt, "goal_obs": None, "actions": act, "rewards": torch.zeros(scalar), "dones": torch.zeros(scalar)}
-        times = {"ours": [], "robomimic": []}
-        for i in range(repeats + 10):
-            for side in ("ours", "robomimic"):
-                t = time.perf_counter()
-                ours.update(ours_batch) if side == "ours" else theirs.train_on_batch(rm_batch, epoch=1, validate=False)
-                if i >= 10:
-                    times[side].append(time.perf_counter() - t)
-        o, r = 1 / np.median(times["ours"]), 1 / np.median(times["robomimic"])
-        lines.append(f"| {name.upper()} | {o:.0f} | {r:.0f} | {o / r:.2f}x |")
-    return lines
 
 
 def main() -> None:
@@ -151,30 +143,48 @@ def main() -> None:
     rows = [("DAPG, point-mass toy (algorithm cost alone)", dapg_steps_per_second(lambda s: PointMassReach()), "env steps/s")]
     if not args.skip_sim:
         from qsgf.rl.encoders import EncoderSection, load_scene_encoder
-        from qsgf.rl.envs import LatentEnv
+        from qsgf.rl.latent_env import LatentEnv
 
         with tempfile.TemporaryDirectory() as tmp:
             encoder = load_scene_encoder(EncoderSection(checkpoint=str(quickstart_model(Path(tmp)))))
-            rows.append(("DAPG, robosuite Lift through the QGFS encoder (2 x 64x64)",
-                         dapg_steps_per_second(lambda s: LatentEnv("robosuite:Lift", encoder, 64, 64, seed=s), iterations=1), "env steps/s"))
+            rows.append(
+                (
+                    "DAPG, robosuite Lift through the QGFS encoder (2 x 64x64)",
+                    dapg_steps_per_second(lambda s: LatentEnv("robosuite:Lift", encoder, 64, 64, seed=s), iterations=1),
+                    "env steps/s",
+                )
+            )
     for name in ("bcq", "iql", "iris"):
         rows.append((f"{name.upper()}, default config", offline_steps_per_second(name), "gradient steps/s"))
     with tempfile.TemporaryDirectory() as tmp:
         rows += encoder_in_the_loop(Path(tmp))
-    lines = ["# RL speed (benches/bench_rl.py)", "",
-             f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, "
-             f"rasterizer threads {qsgf.get_num_threads()}. Default configs (qsgf.rl.dapg.DAPGConfig: 2 envs x 200 steps per "
-             "iteration, 10 PPO epochs; BCQ / IQL / IRIS configs as their modules), transitions shaped like the quickstart's.", "",
-             "| what | speed | unit |", "|---|---:|---|"]
+    lines = [
+        "# RL speed (benches/bench_rl.py)",
+        "",
+        f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, "
+        f"rasterizer threads {qsgf.get_num_threads()}. Default configs (qsgf.rl.dapg.DAPGConfig: 2 envs x 200 steps per "
+        "iteration, 10 PPO epochs; BCQ / IQL / IRIS configs as their modules), transitions shaped like the quickstart's.",
+        "",
+        "| what | speed | unit |",
+        "|---|---:|---|",
+    ]
     lines += [f"| {what} | {v:.1f} | {unit} |" for what, v, unit in rows]
     try:
         import robomimic  # noqa: F401 - is it installed?
     except ImportError:
         lines += ["", "robomimic is not installed (`pip install --no-deps robomimic==0.3.0`): no comparison with its algorithms."]
     else:
-        lines += ["", "## Beside robomimic 0.3's algorithm classes", "",
-                  "One gradient step on the same random batch (Lift's 19-d low-dim state, 7-d actions, batch 100), both with "
-                  "robomimic's default networks (300-400), one torch thread, interleaved; median of 200.", "", *robomimic_speed()]
+        from bench_robomimic import robomimic_speed
+
+        lines += [
+            "",
+            "## Beside robomimic 0.3's algorithm classes",
+            "",
+            "One gradient step on the same random batch (Lift's 19-d low-dim state, 7-d actions, batch 100), both with "
+            "robomimic's default networks (300-400), one torch thread, interleaved; median of 200.",
+            "",
+            *robomimic_speed(),
+        ]
     text = "\n".join(lines) + "\n"
     print(text)
     (ROOT / "benches" / "RESULTS-rl.md").write_text(text)

@@ -54,8 +54,13 @@ def robomimic_model(algo: str, data: str, seed: int, lr: float | None = None, no
     shape = file_utils.get_shape_metadata_from_dataset(dataset_path=data, all_obs_keys=config.all_obs_keys, verbose=False)
     torch.manual_seed(seed)
     np.random.seed(seed)
-    model = algo_factory(algo_name=algo, config=config, obs_key_shapes=shape["all_shapes"], ac_dim=shape["ac_dim"],
-                         device=torch_utils.get_torch_device(try_to_use_cuda=False))
+    model = algo_factory(
+        algo_name=algo,
+        config=config,
+        obs_key_shapes=shape["all_shapes"],
+        ac_dim=shape["ac_dim"],
+        device=torch_utils.get_torch_device(try_to_use_cuda=False),
+    )
     return config, model, shape
 
 
@@ -95,7 +100,7 @@ def train_robomimic(algo: str, data: str, seed: int, steps: int, lr: float | Non
 
 def rollout_robomimic(policy, task: str, episodes: int, seed: int) -> dict:
     """robomimic's rollout (terminate on success, its horizon) in our adapter without cameras,
-    with the same reset seeds as qsgf.rl.envs.rollout_success."""
+    with the same reset seeds as qsgf.rl.latent_env.rollout_success."""
     from qsgf.envs import make_env
     from qsgf.envs.robosuite_adapter import proprio_keys
 
@@ -124,9 +129,19 @@ def train_ours(algo: str, dataset: str, seed: int, steps: int, episodes: int, ou
     from qsgf import config as config_io
     from qsgf.rl.runner import RLConfig, train_rl
 
-    cfg = config_io.from_dict(RLConfig, {"algorithm": algo, "out": str(out), "dataset": dataset, "seeds": [seed], "encoder": {"method": "lowdim"},
-                                         "env": {"id": task_of(dataset)}, "eval": {"episodes": episodes, "every": steps},
-                                         algo: {"steps": steps, **({"lr": lr} if lr is not None else {})}})
+    cfg = config_io.from_dict(
+        RLConfig,
+        {
+            "algorithm": algo,
+            "out": str(out),
+            "dataset": dataset,
+            "seeds": [seed],
+            "encoder": {"method": "lowdim"},
+            "env": {"id": task_of(dataset)},
+            "eval": {"episodes": episodes, "every": steps},
+            algo: {"steps": steps, **({"lr": lr} if lr is not None else {})},
+        },
+    )
     t0 = time.perf_counter()
     r = train_rl(cfg, progress=False)
     return {"success_rate": r["success_rates"][0], "seconds": time.perf_counter() - t0}
@@ -139,6 +154,58 @@ def task_of(dataset: str) -> str:
         return str(ds.attrs["env_id"])
 
 
+def robomimic_speed(repeats: int = 200) -> list[str]:
+    """One gradient step of ours and robomimic's on the same random batch (Lift's 19-d state,
+    7-d actions, batch 100, robomimic's default networks), interleaved, one thread."""
+    from robomimic.algo import algo_factory
+    from robomimic.config import config_factory
+    from robomimic.utils import obs_utils
+
+    from qsgf.rl.bcq import BCQ, BCQConfig
+    from qsgf.rl.iql import IQL, IQLConfig
+
+    torch.set_num_threads(1)
+    rng = np.random.default_rng(0)
+    B, shapes = 100, {"robot0_eef_pos": 3, "robot0_eef_quat": 4, "robot0_gripper_qpos": 2, "object": 10}
+    obs = {k: torch.from_numpy(rng.standard_normal((B, n)).astype(np.float32)) for k, n in shapes.items()}
+    nxt = {k: torch.from_numpy(rng.standard_normal((B, n)).astype(np.float32)) for k, n in shapes.items()}
+    act = torch.from_numpy(rng.uniform(-1, 1, (B, 7)).astype(np.float32))
+    ours_batch = {
+        "obs": torch.cat(list(obs.values()), 1),
+        "next_obs": torch.cat(list(nxt.values()), 1),
+        "actions": act,
+        "rewards": torch.zeros(B),
+        "dones": torch.zeros(B),
+    }
+    lines = ["| algorithm | ours (steps/s) | robomimic 0.3 (steps/s) | ours / robomimic |", "|---|---:|---:|---:|"]
+    for name, ours in (("bcq", BCQ(19, 7, BCQConfig())), ("iql", IQL(19, 7, IQLConfig()))):
+        config = config_factory(name)
+        with config.values_unlocked():
+            config.observation.modalities.obs.low_dim = LOW_DIM_KEYS
+        obs_utils.initialize_obs_utils_with_config(config)
+        theirs = algo_factory(name, config, obs_key_shapes={k: (n,) for k, n in shapes.items()}, ac_dim=7, device=torch.device("cpu"))
+        # as each algorithm's process_batch_for_training leaves them: BCQ's scalars (B, 1), IQL's (B,)
+        scalar = (B, 1) if name == "bcq" else (B,)
+        rm_batch = {
+            "obs": obs,
+            "next_obs": nxt,
+            "goal_obs": None,
+            "actions": act,
+            "rewards": torch.zeros(scalar),
+            "dones": torch.zeros(scalar),
+        }
+        times = {"ours": [], "robomimic": []}
+        for i in range(repeats + 10):
+            for side in ("ours", "robomimic"):
+                t = time.perf_counter()
+                ours.update(ours_batch) if side == "ours" else theirs.train_on_batch(rm_batch, epoch=1, validate=False)
+                if i >= 10:
+                    times[side].append(time.perf_counter() - t)
+        o, r = 1 / np.median(times["ours"]), 1 / np.median(times["robomimic"])
+        lines.append(f"| {name.upper()} | {o:.0f} | {r:.0f} | {o / r:.2f}x |")
+    return lines
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("dataset", nargs="?", help="a qsgf robosuite dataset with the object state (collect --views 0)")
@@ -147,10 +214,18 @@ def main() -> int:
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--lr", type=float, default=None, help="every network's learning rate, both sides (default: robomimic's)")
-    ap.add_argument("--raw-obs", action="store_true", help="robomimic's default: observations not standardised (qsgf's agents "
-                    "standardise them; without this flag robomimic does too, hdf5_normalize_obs)")
-    ap.add_argument("--robomimic-only", action="store_true", help="train and evaluate robomimic's side only (compare with a "
-                    "`qsgf train-rl` run on the same dataset and seeds: its evaluation episodes are the same)")
+    ap.add_argument(
+        "--raw-obs",
+        action="store_true",
+        help="robomimic's default: observations not standardised (qsgf's agents "
+        "standardise them; without this flag robomimic does too, hdf5_normalize_obs)",
+    )
+    ap.add_argument(
+        "--robomimic-only",
+        action="store_true",
+        help="train and evaluate robomimic's side only (compare with a "
+        "`qsgf train-rl` run on the same dataset and seeds: its evaluation episodes are the same)",
+    )
     ap.add_argument("--speed", action="store_true", help="only time one gradient step of each side")
     ap.add_argument("--out", default=str(Path(__file__).with_name("RESULTS-robomimic.md")))
     args = ap.parse_args()
@@ -160,8 +235,6 @@ def main() -> int:
         print("bench_robomimic: needs robomimic 0.3.0: pip install --no-deps robomimic==0.3.0", file=sys.stderr)
         return 2
     if args.speed:
-        from bench_rl import robomimic_speed
-
         lines = robomimic_speed()
         print("\n".join(lines))
         return 0
@@ -182,19 +255,31 @@ def main() -> int:
                     ours.append(r["success_rate"])
                 policy, sps = train_robomimic(algo, exported, seed, args.steps, args.lr, not args.raw_obs)
                 theirs.append(rollout_robomimic(policy, task, args.episodes, seed)["success_rate"])
-                print(f"{task} {algo} seed {seed}: ours {ours[-1] if ours else '-'}, robomimic {theirs[-1]:.2f} ({sps:.0f} steps/s)", flush=True)
+                print(
+                    f"{task} {algo} seed {seed}: ours {ours[-1] if ours else '-'}, robomimic {theirs[-1]:.2f} ({sps:.0f} steps/s)",
+                    flush=True,
+                )
             rows.append((algo, ours, theirs))
     fmt = lambda xs: f"{np.mean(xs):.2f} ± {np.std(xs):.2f}" if xs else "-"
-    lines = [f"## {task}: qsgf vs robomimic 0.3 on the same data", "",
-             f"`python benches/bench_robomimic.py {args.dataset} --algorithms {' '.join(args.algorithms)} --steps {args.steps} "
-             f"--seeds {' '.join(map(str, args.seeds))} --episodes {args.episodes}" + (f" --lr {args.lr}" if args.lr else "")
-             + (" --raw-obs" if args.raw_obs else "") + (" --robomimic-only" if args.robomimic_only else "") + "`", "",
-             f"{args.steps} gradient steps at batch 100, robomimic's default hyperparameters on both sides"
-             + (f" but lr {args.lr}" if args.lr else "")
-             + (", robomimic's observations raw (qsgf standardises)" if args.raw_obs else ", observations standardised on both sides")
-             + f", {len(args.seeds)} seeds x "
-             f"{args.episodes} episodes (success mean ± std over seeds).", "",
-             "| algorithm | qsgf | robomimic 0.3 | difference |", "|---|---|---|---|"]
+    lines = [
+        f"## {task}: qsgf vs robomimic 0.3 on the same data",
+        "",
+        f"`python benches/bench_robomimic.py {args.dataset} --algorithms {' '.join(args.algorithms)} --steps {args.steps} "
+        f"--seeds {' '.join(map(str, args.seeds))} --episodes {args.episodes}"
+        + (f" --lr {args.lr}" if args.lr else "")
+        + (" --raw-obs" if args.raw_obs else "")
+        + (" --robomimic-only" if args.robomimic_only else "")
+        + "`",
+        "",
+        f"{args.steps} gradient steps at batch 100, robomimic's default hyperparameters on both sides"
+        + (f" but lr {args.lr}" if args.lr else "")
+        + (", robomimic's observations raw (qsgf standardises)" if args.raw_obs else ", observations standardised on both sides")
+        + f", {len(args.seeds)} seeds x "
+        f"{args.episodes} episodes (success mean ± std over seeds).",
+        "",
+        "| algorithm | qsgf | robomimic 0.3 | difference |",
+        "|---|---|---|---|",
+    ]
     for algo, ours, theirs in rows:
         diff = f"{np.mean(ours) - np.mean(theirs):+.2f}" if ours else "-"
         lines.append(f"| {algo.upper()} | {fmt(ours)} | {fmt(theirs)} | {diff} |")

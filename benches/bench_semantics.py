@@ -17,7 +17,6 @@ import argparse
 import datetime
 import os
 import platform
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -28,13 +27,12 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "python"))
 
 from qsgf.semantics.checkpoints import ModelOptions  # noqa: E402
 from qsgf.semantics.embedders import NameEmbedder  # noqa: E402
 from qsgf.semantics.maps import id_features  # noqa: E402
-from qsgf.semantics.masks import SimulatorMasks  # noqa: E402
 from qsgf.semantics.pooling import MODES, pooled_regions  # noqa: E402
+from qsgf.semantics.simulator_masks import SimulatorMasks  # noqa: E402
 
 MODE = "clip+mask+part"
 
@@ -120,7 +118,8 @@ def main() -> None:
         clip_file = Path(tmp) / "clip_vit_b_32_random.pt"
         torch.save(open_clip.create_model("ViT-B-32").state_dict(), clip_file)
         clip, loads["clip (ViT-B-32, from a checkpoint file)"] = timed(
-            lambda: ClipEmbedder.from_options(ModelOptions(clip_checkpoint=str(clip_file))))
+            lambda: ClipEmbedder.from_options(ModelOptions(clip_checkpoint=str(clip_file)))
+        )
         from segment_anything import sam_model_registry
 
         sam_file = Path(tmp) / "sam_vit_b_random.pth"
@@ -154,8 +153,10 @@ def main() -> None:
     for masks_name, embedder_name, masks, mask_s, embed_s in rows:
         total = mask_s + embed_s
         per_mask = f"{embed_s / masks:.4f}" if masks and embedder_name != "text" else "-"
-        lines.append(f"| {masks_name} | {embedder_name} | {masks:.1f} | {mask_s:.4f} | {embed_s:.4f} | {per_mask} | {total:.4f} | "
-                     f"{total / reference:.0f} |")
+        lines.append(
+            f"| {masks_name} | {embedder_name} | {masks:.1f} | {mask_s:.4f} | {embed_s:.4f} | {per_mask} | {total:.4f} | "
+            f"{total / reference:.0f} |"
+        )
     lines += [
         "",
         "sim + text is the reference as `compute_maps` runs it: the names are embedded and pooled once per segment id, "

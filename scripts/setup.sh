@@ -45,7 +45,7 @@ fi
 "$VENV/bin/python" -m pip install -q --upgrade pip
 # torch first (large); numpy < 2 because ManiSkill's motion planner (mplib) needs it.
 "$VENV/bin/python" -c "import torch" >/dev/null 2>&1 || "$VENV/bin/python" -m pip install -q torch "numpy<2"
-"$VENV/bin/python" -m pip install -q "numpy<2" maturin pytest pillow
+"$VENV/bin/python" -m pip install -q "numpy<2" maturin pytest pillow ruff
 echo "setup: building and installing qsgf (with the robosuite and ManiSkill3 simulators)"
 "$VENV/bin/python" -m pip install -q ".[robosuite,maniskill,semantics,ray]" "numpy<2"
 # robomimic 0.3's algorithms, for the cross-checks (tests/test_robomimic_crosscheck.py,

@@ -77,8 +77,12 @@ def assert_views_agree(obs, tolerance: float, min_visible: float = 0.3):
             x0, y0 = x.floor().long(), y.floor().long()
             fx, fy = x - x0, y - y0
             D = depth[b]
-            seen = (D[y0, x0] * (1 - fx) * (1 - fy) + D[y0, x0 + 1] * fx * (1 - fy)
-                    + D[y0 + 1, x0] * (1 - fx) * fy + D[y0 + 1, x0 + 1] * fx * fy)
+            seen = (
+                D[y0, x0] * (1 - fx) * (1 - fy)
+                + D[y0, x0 + 1] * fx * (1 - fy)
+                + D[y0 + 1, x0] * (1 - fx) * fy
+                + D[y0 + 1, x0 + 1] * fx * fy
+            )
             diff = (seen - p[inside, 2]).abs()
             visible = diff < 0.05
             assert visible.float().mean() > min_visible, f"views {a}->{b}: only {visible.float().mean():.0%} mutually visible"

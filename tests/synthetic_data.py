@@ -41,10 +41,19 @@ def write_tabletop_dataset(path: Path, episodes: int = 3, steps: int = 1, views:
     """Writes `path` (format qsgf-multiview-1) and its default HSE maps file beside it."""
     rng = np.random.default_rng(0)
     base = tabletop(0)
-    writer = DatasetWriter(path, {"env_id": "synthetic:Tabletop", "seed": 0, "cameras": [f"ring{v}" for v in range(views)],
-                                  "width": size, "height": size, "workspace": list(WORKSPACE),
-                                  "segmentation_table": {"0": ["background", "background"], "1": ["table", "table"]},
-                                  "object_layout": [["objects_pos", 3], ["objects_quat", 4]]})
+    writer = DatasetWriter(
+        path,
+        {
+            "env_id": "synthetic:Tabletop",
+            "seed": 0,
+            "cameras": [f"ring{v}" for v in range(views)],
+            "width": size,
+            "height": size,
+            "workspace": list(WORKSPACE),
+            "segmentation_table": {"0": ["background", "background"], "1": ["table", "table"]},
+            "object_layout": [["objects_pos", 3], ["objects_quat", 4]],
+        },
+    )
     maps = {}
     for e in range(episodes):
         obs, objects = [], []
@@ -76,14 +85,36 @@ def write_tabletop_dataset(path: Path, episodes: int = 3, steps: int = 1, views:
 
 def tiny_pretraining_runs(root: Path, dataset: Path, methods: tuple[str, ...] = ("qgfs", "gsrl")) -> dict[str, Path]:
     """model.pt of a two-step pretraining run per method on `dataset` (latent 16, small decoder)."""
-    from qsgf.pretrain import DataSection, PretrainConfig, TrainSection, pretrain
+    from qsgf.pretraining import DataSection, PretrainConfig, TrainSection
+    from qsgf.pretraining.train import pretrain
 
     out = {}
     for method in methods:
-        cfg = PretrainConfig(method=method, data=DataSection(dataset=str(dataset), holdout_episodes=0),
-                             train=TrainSection(out=str(root / method), batch_size=2, max_steps=2, lr=1e-3, threads=1))
+        cfg = PretrainConfig(
+            method=method,
+            data=DataSection(dataset=str(dataset), holdout_episodes=0),
+            train=TrainSection(out=str(root / method), batch_size=2, max_steps=2, lr=1e-3, threads=1),
+        )
         cfg.model.encoder.latent, cfg.model.encoder.channels = 16, 16
         cfg.model.decoder.frequencies, cfg.model.decoder.hidden, cfg.model.decoder.head_hidden = 3, 16, 8
         pretrain(cfg, progress=False)
         out[method] = root / method / "model.pt"
     return out
+
+
+def blank_episode(n: int, views: int, height: int, width: int, rgb=None, segmentation=None) -> dict:
+    """The arrays of an episode of `n` observations (black images, depth 1, identity cameras,
+    no reward) for `DatasetWriter.write_episode`; `rgb` and `segmentation` replace the blanks."""
+    return {
+        "rgb": np.zeros((n, views, height, width, 3), np.uint8) if rgb is None else rgb,
+        "depth": np.ones((n, views, height, width), np.float32),
+        "K": np.tile(np.eye(3), (n, views, 1, 1)),
+        "cam2world": np.tile(np.eye(4), (n, views, 1, 1)),
+        "segmentation": np.zeros((n, views, height, width), np.int32) if segmentation is None else segmentation,
+        "proprio": np.zeros((n, 2), np.float32),
+        "actions": np.zeros((n - 1, 2), np.float32),
+        "rewards": np.zeros(n - 1, np.float32),
+        "terminated": np.zeros(n - 1, bool),
+        "truncated": np.zeros(n - 1, bool),
+        "success": np.zeros(n - 1, bool),
+    }

@@ -6,9 +6,10 @@ import torch
 
 from qsgf.baselines.curl import random_shift
 from qsgf.baselines.nerf import box_interval, composite
-from qsgf.data.views import PretrainSamples
 from qsgf.geometry import unproject_depth
-from qsgf.pretrain import DataSection, PretrainConfig, build_model, collate, scene_bounds
+from qsgf.pretraining import DataSection, PretrainConfig, build_model, scene_bounds
+from qsgf.pretraining.samples import PretrainSamples
+from qsgf.pretraining.train import collate
 from synthetic_data import WORKSPACE, write_tabletop_dataset
 
 
@@ -113,8 +114,10 @@ def test_baselines_pretrain_through_the_cli_and_report_their_own_metrics(method,
 
     dataset, _ = write_tabletop_dataset(tmp_path / "tabletop.h5", episodes=3)
     config = tmp_path / "pretrain.toml"
-    config.write_text(f'method = "{method}"\n[data]\ndataset = "{dataset}"\nsemantics = ""\ninputs = 2\nholdout_episodes = 1\n'
-                      f'[model.encoder]\nlatent = 16\nchannels = 8\n[train]\nout = "{tmp_path / "run"}"\nmax_steps = 2\nbatch_size = 2\nthreads = 1\n')
+    config.write_text(
+        f'method = "{method}"\n[data]\ndataset = "{dataset}"\nsemantics = ""\ninputs = 2\nholdout_episodes = 1\n'
+        f'[model.encoder]\nlatent = 16\nchannels = 8\n[train]\nout = "{tmp_path / "run"}"\nmax_steps = 2\nbatch_size = 2\nthreads = 1\n'
+    )
     r = subprocess.run([sys.executable, "-m", "qsgf", "pretrain", str(config), "--quiet"], capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     assert "held-out" in r.stdout and (tmp_path / "run" / "model.pt").exists()

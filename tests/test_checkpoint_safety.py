@@ -32,7 +32,7 @@ def test_a_crafted_checkpoint_is_refused_without_running(tmp_path):
 def test_every_loader_of_a_user_file_refuses_it(tmp_path):
     """The pretrained-model loader (qsgf render, train-rl, load_encoder) and an RL run's
     checkpoint (qsgf eval) go through the safe loader."""
-    from qsgf.pretrain import load_model
+    from qsgf.pretraining import load_model
     from qsgf.rl.encoders import EncoderSection, load_scene_encoder
 
     marker = tmp_path / "ran"

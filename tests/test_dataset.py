@@ -7,7 +7,15 @@ import pytest
 
 from qsgf.data import DatasetError, DatasetWriter, MultiViewDataset
 
-META = {"env_id": "test:Toy", "seed": 0, "cameras": ["a", "b"], "width": 4, "height": 3, "segmentation_table": {"0": ["background", "background"], "1": ["cube", "cube_main"]}, "versions": {}}
+META = {
+    "env_id": "test:Toy",
+    "seed": 0,
+    "cameras": ["a", "b"],
+    "width": 4,
+    "height": 3,
+    "segmentation_table": {"0": ["background", "background"], "1": ["cube", "cube_main"]},
+    "versions": {},
+}
 
 
 def episode(steps=3, seed=0):

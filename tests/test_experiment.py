@@ -14,12 +14,23 @@ from qsgf.experiments.runner import CollectSection, ExperimentConfig, run_experi
 
 def toy_config(tmp_path) -> ExperimentConfig:
     return ExperimentConfig(
-        name="toy", out=str(tmp_path / "results"), tasks=("robosuite:Lift",), methods=("qgfs", "cnn-ae", "gsrl", "lowdim", "nosuch"), seeds=(0, 1),
+        name="toy",
+        out=str(tmp_path / "results"),
+        tasks=("robosuite:Lift",),
+        methods=("qgfs", "cnn-ae", "gsrl", "lowdim", "nosuch"),
+        seeds=(0, 1),
         algorithms={"Lift": ["bcq"]},
         collect=CollectSection(views=4, size=16, pretrain_episodes=1, pretrain_steps=80, rl_episodes=2, rl_steps=80, noise=0.3),
         semantics_epochs=2,
-        pretrain={"train.max_steps": 2, "train.batch_size": 1, "data.holdout_episodes": 0, "model.encoder.latent": 8,
-                  "model.encoder.channels": 8, "model.decoder.hidden": 8, "model.decoder.head_hidden": 8},
+        pretrain={
+            "train.max_steps": 2,
+            "train.batch_size": 1,
+            "data.holdout_episodes": 0,
+            "model.encoder.latent": 8,
+            "model.encoder.channels": 8,
+            "model.decoder.hidden": 8,
+            "model.decoder.head_hidden": 8,
+        },
         rl={"bcq.steps": 3, "bcq.hidden": [8, 8], "bcq.vae_hidden": [8, 8], "eval.episodes": 1, "eval.every": 3, "env.horizon": 3},
     )
 

@@ -15,7 +15,7 @@ from conftest import assert_input_cameras_see  # noqa: E402
 from qsgf.data import MultiViewDataset  # noqa: E402
 from qsgf.data.collect import CollectConfig, collect  # noqa: E402
 from qsgf.envs import make_env  # noqa: E402
-from qsgf.rl.envs import rollout_success  # noqa: E402
+from qsgf.rl.latent_env import rollout_success  # noqa: E402
 
 
 def test_lowdim_observation_is_robomimics_and_renders_nothing():
@@ -50,8 +50,10 @@ def test_horizon_defaults_to_robomimics_per_task():
 
 def test_scripted_collection_keeps_successes_and_perturbs_what_the_demonstrator_corrects(tmp_path):
     out = tmp_path / "lift.h5"
-    collect(CollectConfig(env="robosuite:Lift", out=out, episodes=3, steps=200, views=0, policy="scripted", action_noise=0.3, seed=4),
-            progress=False)
+    collect(
+        CollectConfig(env="robosuite:Lift", out=out, episodes=3, steps=200, views=0, policy="scripted", action_noise=0.3, seed=4),
+        progress=False,
+    )
     with MultiViewDataset(out) as ds:
         assert len(ds) == 3
         for i in range(3):
@@ -66,8 +68,10 @@ def test_scripted_collection_keeps_successes_and_perturbs_what_the_demonstrator_
             assert np.mean(np.abs(a[:, :3]) < 0.999) > 0.3 and np.mean(np.abs(a[:, 3:6]) > 0.05) > 0.3
     # Can's demonstrator leaves the rotation alone: the noise does too.
     out = tmp_path / "can.h5"
-    collect(CollectConfig(env="robosuite:Can", out=out, episodes=1, steps=300, views=0, policy="scripted", action_noise=0.1, seed=4),
-            progress=False)
+    collect(
+        CollectConfig(env="robosuite:Can", out=out, episodes=1, steps=300, views=0, policy="scripted", action_noise=0.1, seed=4),
+        progress=False,
+    )
     with MultiViewDataset(out) as ds:
         a = ds.episode(0)["actions"]
         assert np.all(a[:, 3:6] == 0) and set(np.unique(a[:, 6])) <= {-1.0, 1.0} and np.mean(np.abs(a[:, :3]) < 0.999) > 0.3
@@ -75,8 +79,10 @@ def test_scripted_collection_keeps_successes_and_perturbs_what_the_demonstrator_
 
 def test_scripted_collection_says_when_the_demonstrator_keeps_failing(tmp_path):
     with pytest.raises(RuntimeError, match="failed 2 attempts"):
-        collect(CollectConfig(env="robosuite:Lift", out=tmp_path / "x.h5", episodes=1, steps=3, views=0, policy="scripted", max_attempts=2),
-                progress=False)
+        collect(
+            CollectConfig(env="robosuite:Lift", out=tmp_path / "x.h5", episodes=1, steps=3, views=0, policy="scripted", max_attempts=2),
+            progress=False,
+        )
 
 
 # Each task's object at its first frame, and the least number of its pixels seen in each of
@@ -125,13 +131,34 @@ def test_lowdim_runs_through_train_rl_and_eval(tmp_path):
 
     data = tmp_path / "lift.h5"
     collect(CollectConfig(env="robosuite:Lift", out=data, episodes=2, steps=200, views=0, policy="scripted"), progress=False)
-    cfg = config_io.from_dict(RLConfig, {"algorithm": "iql", "out": str(tmp_path / "rl"), "dataset": str(data), "seeds": [0, 1],
-                                         "encoder": {"method": "lowdim"}, "env": {"horizon": 5}, "eval": {"episodes": 2, "every": 4},
-                                         "iql": {"steps": 4, "hidden": [16, 16]}})
+    cfg = config_io.from_dict(
+        RLConfig,
+        {
+            "algorithm": "iql",
+            "out": str(tmp_path / "rl"),
+            "dataset": str(data),
+            "seeds": [0, 1],
+            "encoder": {"method": "lowdim"},
+            "env": {"horizon": 5},
+            "eval": {"episodes": 2, "every": 4},
+            "iql": {"steps": 4, "hidden": [16, 16]},
+        },
+    )
     r = train_rl(cfg, progress=False)
     assert r["method"] == "lowdim" and r["episodes"] == 2 and r["horizon"] == 5 and len(r["success_rates"]) == 2
     assert json.loads((tmp_path / "rl" / "results.json").read_text())["task"] == "robosuite:Lift"
     assert main(["eval", str(tmp_path / "rl" / "seed_0"), "--episodes", "1"]) == 0
+    # The same folder takes more seeds and another evaluation, but not another algorithm: the
+    # finished seeds would be reported under its name.
+    more = config_io.from_dict(
+        RLConfig, {**json.loads((tmp_path / "rl" / "config.json").read_text()), "seeds": [0, 1], "eval": {"episodes": 1}}
+    )
+    assert train_rl(more, progress=False)["success_rates"] == r["success_rates"]
+    other = config_io.from_dict(RLConfig, {**json.loads((tmp_path / "rl" / "config.json").read_text()), "algorithm": "bcq"})
+    before = (tmp_path / "rl" / "config.json").read_text()
+    with pytest.raises(ValueError, match="another train-rl config .*algorithm"):
+        train_rl(other, progress=False)
+    assert (tmp_path / "rl" / "config.json").read_text() == before
 
 
 def test_a_lowdim_collection_renders_again_with_cameras(tmp_path):

@@ -30,7 +30,7 @@ def test_observation_and_names(stack):
 def test_table_surface_is_at_zero(stack):
     heights = surface_heights(stack.reset(seed=1), stack.segmentation_table, "table-workspace")
     for v, z in enumerate(heights):
-        assert ((z.abs() < 0.003).float().mean() > 0.9), f"view {v}: table not at z = 0"
+        assert (z.abs() < 0.003).float().mean() > 0.9, f"view {v}: table not at z = 0"
 
 
 def test_views_agree_on_depth():
@@ -77,7 +77,9 @@ def test_ring_poses_look_at_the_workspace():
 
 
 def test_motion_planning_demos_replay_to_success(tmp_path):
-    r = collect(CollectConfig(env="maniskill:StackCube", out=tmp_path / "demos.h5", episodes=1, width=32, height=32, policy="demo"), progress=False)
+    r = collect(
+        CollectConfig(env="maniskill:StackCube", out=tmp_path / "demos.h5", episodes=1, width=32, height=32, policy="demo"), progress=False
+    )
     assert r["successes_new"] == 1
     with MultiViewDataset(r["path"]) as ds:
         ep = ds.episode(0)
@@ -94,8 +96,16 @@ def test_motion_planning_demos_replay_to_success(tmp_path):
 # input views (ring positions 0 and 1 of the 12-view ring at 64x64) at the first frame:
 # measured 16-549 pixels (PlugCharger's charger sits in the closed gripper, so its receptacle is
 # the object looked for).
-TASK_OBJECTS = {"StackCube": "cubeA", "PickCube": "cube", "PlugCharger": "receptacle", "PushCube": "cube", "PullCube": "cube",
-                "PegInsertionSide": "peg_0", "LiftPegUpright": "peg", "PokeCube": "cube"}
+TASK_OBJECTS = {
+    "StackCube": "cubeA",
+    "PickCube": "cube",
+    "PlugCharger": "receptacle",
+    "PushCube": "cube",
+    "PullCube": "cube",
+    "PegInsertionSide": "peg_0",
+    "LiftPegUpright": "peg",
+    "PokeCube": "cube",
+}
 
 
 @pytest.mark.parametrize("task", sorted(TASK_OBJECTS))

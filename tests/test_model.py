@@ -12,14 +12,27 @@ from qsgf.geometry import inside_box, intrinsics, look_at, positional_encoding, 
 from qsgf.model.decoder import DecoderConfig, QueryDecoder
 from qsgf.model.encoder import EncoderConfig, MultiViewEncoder
 from qsgf.model.losses import LossWeights, feature_loss, gs_loss, ssim, total_loss
-from qsgf.model.qgfs import QGFS, QGFSConfig, Views
+from qsgf.model.qgfs import QGFS, QGFSConfig
+from qsgf.model.views import Views
 
 
 def test_positional_encoding_by_hand():
     x = torch.tensor([[0.25, -0.5, 0.0]], dtype=torch.float64)
     pe = positional_encoding(x, 2)
-    expected = [math.sin(math.pi / 4), math.sin(-math.pi / 2), 0.0, math.cos(math.pi / 4), math.cos(-math.pi / 2), 1.0,
-                math.sin(math.pi / 2), math.sin(-math.pi), 0.0, math.cos(math.pi / 2), math.cos(-math.pi), 1.0]
+    expected = [
+        math.sin(math.pi / 4),
+        math.sin(-math.pi / 2),
+        0.0,
+        math.cos(math.pi / 4),
+        math.cos(-math.pi / 2),
+        1.0,
+        math.sin(math.pi / 2),
+        math.sin(-math.pi),
+        0.0,
+        math.cos(math.pi / 2),
+        math.cos(-math.pi),
+        1.0,
+    ]
     torch.testing.assert_close(pe[0], torch.tensor(expected, dtype=torch.float64))
     assert positional_encoding(torch.zeros(5, 7, 3), 4).shape == (5, 7, 24)
 
@@ -38,8 +51,17 @@ def test_unprojection_round_trip_through_the_renderer():
     means = (cam2world[:3, :3] @ cam_points.T).T + cam2world[:3, 3]
     N = len(means)
     K = intrinsics(48, 40, 50.0)
-    out = rasterize(means[None], torch.tensor([1.0, 0, 0, 0], dtype=torch.float64).expand(1, N, 4), torch.full((1, N, 3), 0.02, dtype=torch.float64),
-                    torch.full((1, N), 0.99, dtype=torch.float64), torch.ones(1, N, 1, dtype=torch.float64), viewmat[None], K[None], 48, 40)
+    out = rasterize(
+        means[None],
+        torch.tensor([1.0, 0, 0, 0], dtype=torch.float64).expand(1, N, 4),
+        torch.full((1, N, 3), 0.02, dtype=torch.float64),
+        torch.full((1, N), 0.99, dtype=torch.float64),
+        torch.ones(1, N, 1, dtype=torch.float64),
+        viewmat[None],
+        K[None],
+        48,
+        40,
+    )
     solid = out.alpha[0] > 0.99
     assert solid.float().mean() > 0.5
     depth = torch.where(solid, out.depth[0] / out.alpha[0], torch.zeros_like(out.depth[0]))
@@ -63,8 +85,7 @@ def _views(B=2, V=2, H=24, W=32, seed=0):
     depth = 0.5 + torch.rand(B, V, H, W, generator=g)
     depth[:, :, :3, :5] = 0.0  # no surface there
     c2w = torch.stack([torch.linalg.inv(look_at((0.8 * math.cos(a), 0.8 * math.sin(a), 0.6), (0, 0, 0))) for a in (0.3, 1.1)][:V])
-    return Views(torch.rand(B, V, H, W, 3, generator=g), depth, intrinsics(W, H, 50.0).float().expand(B, V, 3, 3),
-                 c2w.expand(B, V, 4, 4))
+    return Views(torch.rand(B, V, H, W, 3, generator=g), depth, intrinsics(W, H, 50.0).float().expand(B, V, 3, 3), c2w.expand(B, V, 4, 4))
 
 
 def test_encoder_shapes_and_camera_dependence():
@@ -96,10 +117,21 @@ def test_decoder_heads_activations_and_initialisation():
     assert (maps.features.abs() < 0.2).all()
 
 
+def _small_qgfs() -> QGFS:
+    return QGFS(
+        QGFSConfig(
+            EncoderConfig(views=2, latent=16, channels=16),
+            DecoderConfig(frequencies=2, hidden=16, head_hidden=8),
+            scene_center=(0, 0, 0),
+            scene_scale=1.0,
+            workspace=(-5, -5, -5, 5, 5, 5),
+        )
+    )
+
+
 def test_qgfs_renders_rgb_and_semantics_in_one_call():
     v = _views()
-    model = QGFS(QGFSConfig(EncoderConfig(views=2, latent=16, channels=16), DecoderConfig(frequencies=2, hidden=16, head_hidden=8),
-                            scene_center=(0, 0, 0), scene_scale=1.0, workspace=(-5, -5, -5, 5, 5, 5)))
+    model = _small_qgfs()
     z, out = model(v, v.K[:, 0], v.cam2world[:, 0], 32, 24)
     assert z.shape == (2, 16)
     assert out.features.shape == (2, 24, 32, 6) and out.alpha.shape == (2, 24, 32)
@@ -111,7 +143,9 @@ def test_qgfs_renders_rgb_and_semantics_in_one_call():
     torch.testing.assert_close(splats.colours, v.rgb.reshape(2, -1, 3))
     assert (splats.opacities.reshape(valid.shape)[~valid] == 0).all()
     # A workspace that excludes everything leaves no Gaussian and an empty image.
-    empty = QGFS(QGFSConfig(model.config.encoder, model.config.decoder, scene_center=(0, 0, 0), scene_scale=1.0, workspace=(9, 9, 9, 10, 10, 10)))
+    empty = QGFS(
+        QGFSConfig(model.config.encoder, model.config.decoder, scene_center=(0, 0, 0), scene_scale=1.0, workspace=(9, 9, 9, 10, 10, 10))
+    )
     with torch.no_grad():
         assert float(empty(v, v.K[:, 0], v.cam2world[:, 0], 32, 24)[1].alpha.max()) == 0.0
 
@@ -123,8 +157,7 @@ def test_decoder_output_depends_on_z():
     reaches z."""
     torch.manual_seed(0)
     v = _views()
-    model = QGFS(QGFSConfig(EncoderConfig(views=2, latent=16, channels=16), DecoderConfig(frequencies=2, hidden=16, head_hidden=8),
-                            scene_center=(0, 0, 0), scene_scale=1.0, workspace=(-5, -5, -5, 5, 5, 5)))
+    model = _small_qgfs()
     z = model.encode(v).detach()
     other = z + torch.randn_like(z)
     a, b = model.splats(v, z), model.splats(v, other)

@@ -10,11 +10,12 @@ import pytest
 import torch
 
 from qsgf import config as config_io
-from qsgf.data.views import PretrainSamples, view_groups
 from qsgf.model.losses import gs_loss, psnr
 from qsgf.model.objective import batch_views
-from qsgf.pretrain import (DataSection, PretrainConfig, TrainSection, build_model, collate, load_model, pretrain,
-                           render_novel_views, scene_bounds)
+from qsgf.pretraining import DataSection, PretrainConfig, TrainSection, build_model, load_model, scene_bounds
+from qsgf.pretraining.render import render_novel_views
+from qsgf.pretraining.samples import PretrainSamples, view_groups
+from qsgf.pretraining.train import collate, pretrain
 from synthetic_data import WORKSPACE, write_tabletop_dataset
 
 
@@ -24,9 +25,21 @@ def tabletop(tmp_path_factory):
 
 
 def small_config(dataset: Path, out: Path, **train) -> PretrainConfig:
-    cfg = PretrainConfig(data=DataSection(dataset=str(dataset), holdout_episodes=1),
-                         train=TrainSection(out=str(out), batch_size=2, lr=1e-3, log_every=1, image_every=2, eval_every=2,
-                                            checkpoint_every=2, eval_samples=2, threads=1, **train))
+    cfg = PretrainConfig(
+        data=DataSection(dataset=str(dataset), holdout_episodes=1),
+        train=TrainSection(
+            out=str(out),
+            batch_size=2,
+            lr=1e-3,
+            log_every=1,
+            image_every=2,
+            eval_every=2,
+            checkpoint_every=2,
+            eval_samples=2,
+            threads=1,
+            **train,
+        ),
+    )
     cfg.model.encoder.latent, cfg.model.encoder.channels = 16, 16
     cfg.model.decoder.frequencies, cfg.model.decoder.hidden, cfg.model.decoder.head_hidden = 3, 16, 8
     cfg.loss.warmup_iterations = 1
@@ -141,8 +154,25 @@ def test_ddp_under_torchrun_matches_one_process(tabletop, tmp_path):
     cfg_file = tmp_path / "ddp.toml"
     cfg_file.write_text(toml_of(config_io.to_dict(ddp)))
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    proc = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m", "qsgf.cli",
-                           "pretrain", str(cfg_file), "--quiet"], capture_output=True, text=True, env=env, timeout=300)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "torch.distributed.run",
+            "--standalone",
+            "--nproc_per_node",
+            "2",
+            "-m",
+            "qsgf.cli",
+            "pretrain",
+            str(cfg_file),
+            "--quiet",
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     ddp_model = torch.load(tmp_path / "ddp" / "model.pt", weights_only=True)["model"]
     for k in single_model:
@@ -173,7 +203,7 @@ def toml_of(d: dict, prefix: str = "") -> str:
 
 def test_config_errors_name_the_key(tmp_path, tabletop):
     bad = tmp_path / "bad.toml"
-    bad.write_text('[train]\nepochz = 3\n')
+    bad.write_text("[train]\nepochz = 3\n")
     with pytest.raises(config_io.ConfigError, match="epochz"):
         config_io.load(PretrainConfig, bad)
     with pytest.raises(ValueError, match="data.dataset"):

@@ -5,7 +5,7 @@ import torch
 
 import qsgf
 from qsgf import rasterize
-from reference import render_dense
+from qsgf.render_dense import render_dense
 
 GAUSSIANS = ("means", "quats", "scales", "opacities", "features")
 
@@ -72,9 +72,13 @@ def test_large_channel_count(scene_factory):
 def test_empty_scene_gives_background():
     B, C, w, h = 2, 3, 8, 6
     scene = dict(
-        means=torch.zeros(B, 0, 3, requires_grad=True), quats=torch.zeros(B, 0, 4), scales=torch.zeros(B, 0, 3),
-        opacities=torch.zeros(B, 0), features=torch.zeros(B, 0, C, requires_grad=True),
-        viewmats=torch.eye(4).expand(B, 4, 4), Ks=torch.tensor([[5.0, 0, 4], [0, 5, 3], [0, 0, 1]]).expand(B, 3, 3),
+        means=torch.zeros(B, 0, 3, requires_grad=True),
+        quats=torch.zeros(B, 0, 4),
+        scales=torch.zeros(B, 0, 3),
+        opacities=torch.zeros(B, 0),
+        features=torch.zeros(B, 0, C, requires_grad=True),
+        viewmats=torch.eye(4).expand(B, 4, 4),
+        Ks=torch.tensor([[5.0, 0, 4], [0, 5, 3], [0, 0, 1]]).expand(B, 3, 3),
     )
     out = rasterize(**scene, width=w, height=h, background=[0.1, 0.2, 0.3])
     assert torch.equal(out.features, torch.tensor([0.1, 0.2, 0.3]).expand(B, h, w, C))
@@ -88,9 +92,16 @@ def test_single_gaussian_closed_form():
     f, z, s, o, eps, w, h = 30.0, 2.0, 0.1, 0.6, 0.3, 15, 11
     cx, cy = 7.2, 5.9
     out = rasterize(
-        torch.tensor([[[0.0, 0.0, z]]], dtype=torch.float64), torch.tensor([[[2.0, 0.0, 0.0, 0.0]]], dtype=torch.float64),
-        torch.full((1, 1, 3), s, dtype=torch.float64), torch.tensor([[o]], dtype=torch.float64), torch.ones(1, 1, 1, dtype=torch.float64),
-        torch.eye(4, dtype=torch.float64)[None], torch.tensor([[[f, 0, cx], [0, f, cy], [0, 0, 1]]], dtype=torch.float64), w, h, eps2d=eps,
+        torch.tensor([[[0.0, 0.0, z]]], dtype=torch.float64),
+        torch.tensor([[[2.0, 0.0, 0.0, 0.0]]], dtype=torch.float64),
+        torch.full((1, 1, 3), s, dtype=torch.float64),
+        torch.tensor([[o]], dtype=torch.float64),
+        torch.ones(1, 1, 1, dtype=torch.float64),
+        torch.eye(4, dtype=torch.float64)[None],
+        torch.tensor([[[f, 0, cx], [0, f, cy], [0, 0, 1]]], dtype=torch.float64),
+        w,
+        h,
+        eps2d=eps,
     )
     var = (f * s / z) ** 2 + eps
     ys, xs = torch.meshgrid(torch.arange(h, dtype=torch.float64) + 0.5, torch.arange(w, dtype=torch.float64) + 0.5, indexing="ij")
@@ -105,9 +116,14 @@ def _stack(opacity, n=4):
     """n coincident Gaussians whose mean projects onto the centre of pixel (2, 2)."""
     return rasterize(
         torch.tensor([[[0.0, 0.0, 1.0 + 0.1 * i] for i in range(n)]], dtype=torch.float64),
-        torch.tensor([[[1.0, 0, 0, 0]] * n], dtype=torch.float64), torch.full((1, n, 3), 0.05, dtype=torch.float64),
-        torch.full((1, n), opacity, dtype=torch.float64), torch.tensor([[[10.0**i] for i in range(n)]], dtype=torch.float64),
-        torch.eye(4, dtype=torch.float64)[None], torch.tensor([[[4.0, 0, 2.5], [0, 4, 2.5], [0, 0, 1]]], dtype=torch.float64), 5, 5,
+        torch.tensor([[[1.0, 0, 0, 0]] * n], dtype=torch.float64),
+        torch.full((1, n, 3), 0.05, dtype=torch.float64),
+        torch.full((1, n), opacity, dtype=torch.float64),
+        torch.tensor([[[10.0**i] for i in range(n)]], dtype=torch.float64),
+        torch.eye(4, dtype=torch.float64)[None],
+        torch.tensor([[[4.0, 0, 2.5], [0, 4, 2.5], [0, 0, 1]]], dtype=torch.float64),
+        5,
+        5,
     )
 
 

@@ -10,10 +10,14 @@ from qsgf import _splat, rasterize, set_num_threads
 def good(B=2, N=5, C=3, dtype=torch.float32):
     return dict(
         means=torch.rand(B, N, 3, dtype=dtype) + torch.tensor([0, 0, 2.0], dtype=dtype),
-        quats=torch.rand(B, N, 4, dtype=dtype), scales=torch.rand(B, N, 3, dtype=dtype) * 0.1,
-        opacities=torch.rand(B, N, dtype=dtype), features=torch.rand(B, N, C, dtype=dtype),
-        viewmats=torch.eye(4).expand(B, 4, 4).clone(), Ks=torch.tensor([[10.0, 0, 5], [0, 10, 5], [0, 0, 1]]).expand(B, 3, 3).clone(),
-        width=10, height=8,
+        quats=torch.rand(B, N, 4, dtype=dtype),
+        scales=torch.rand(B, N, 3, dtype=dtype) * 0.1,
+        opacities=torch.rand(B, N, dtype=dtype),
+        features=torch.rand(B, N, C, dtype=dtype),
+        viewmats=torch.eye(4).expand(B, 4, 4).clone(),
+        Ks=torch.tensor([[10.0, 0, 5], [0, 10, 5], [0, 0, 1]]).expand(B, 3, 3).clone(),
+        width=10,
+        height=8,
     )
 
 
@@ -95,6 +99,34 @@ def test_malformed_cameras_rejected():
     ks[0, 1, 1] = -3.0
     with pytest.raises(ValueError, match=r"Ks\[0\]"):
         call(Ks=ks)
+
+
+@pytest.mark.parametrize("name", ["means", "quats", "scales", "opacities", "features"])
+def test_non_finite_gaussians_rejected(name):
+    t = good()[name].clone()
+    t.view(-1)[3] = float("nan")
+    with pytest.raises(ValueError, match=f"{name} holds NaN"):
+        call(**{name: t})
+
+
+def test_negative_scales_and_opacities_outside_unit_interval_rejected():
+    scales = good()["scales"].clone()
+    scales[0, 1, 2] = -0.01
+    with pytest.raises(ValueError, match="scales must be >= 0"):
+        call(scales=scales)
+    for bad in (-0.1, 1.5):
+        opacities = good()["opacities"].clone()
+        opacities[1, 0] = bad
+        with pytest.raises(ValueError, match=r"opacities must lie in \[0, 1\]"):
+            call(opacities=opacities)
+
+
+@pytest.mark.parametrize("width, height, batch", [(100_000, 100_000, 1), (2**40, 1, 1), (4096, 4096, 64)])
+def test_sizes_over_the_limit_are_refused_before_allocating(width, height, batch):
+    """The process would abort (100000^2: ~40 GB) or the core panic (2^40): a ValueError instead."""
+    args = good(B=batch)
+    with pytest.raises(ValueError, match="width.*height|width x height"):
+        rasterize(**{**args, "width": width, "height": height})
 
 
 @pytest.mark.parametrize("name, value", [("width", 0), ("height", -2), ("width", 3.5), ("height", True)])

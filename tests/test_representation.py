@@ -34,7 +34,8 @@ def first_step(dataset, cols):
 
 
 def test_load_encoder_encodes_a_step_and_a_batch_alike_from_numpy_or_torch(runs):
-    from qsgf.rl.encoders import PretrainedSceneEncoder, views_of
+    from qsgf.model.views import Views
+    from qsgf.rl.encoders import PretrainedSceneEncoder
 
     dataset, models = runs
     enc = qsgf.load_encoder(models["qgfs"])
@@ -46,7 +47,7 @@ def test_load_encoder_encodes_a_step_and_a_batch_alike_from_numpy_or_torch(runs)
     assert one.shape == (16,)
     torch.testing.assert_close(one, batch[2], rtol=1e-5, atol=1e-5)
     # What the RL code's frozen encoder computes from the same arrays.
-    torch.testing.assert_close(batch, PretrainedSceneEncoder(models["qgfs"]).prepare(views_of(steps)), rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(batch, PretrainedSceneEncoder(models["qgfs"]).prepare(Views.of_steps(steps)), rtol=1e-5, atol=1e-5)
     # rgb as floats in [0, 1] is the same image.
     torch.testing.assert_close(enc(steps["rgb"] / 255.0, steps["depth"], steps["K"], steps["cam2world"]), batch, rtol=1e-5, atol=1e-5)
     # Two different states give two different z.
@@ -97,6 +98,7 @@ def test_latent_observation_gives_z_and_proprio_of_the_rendered_cameras(runs):
 
 
 # The probe's pieces against answers computed by hand.
+
 
 def test_ridge_recovers_a_linear_map_and_cross_validation_prefers_strong_ridge_on_noise():
     rng = np.random.default_rng(0)
@@ -160,6 +162,9 @@ def test_probe_command_on_a_pretraining_run(runs, tmp_path):
     r = subprocess.run(cmd, capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     assert "z " in r.stdout and "proprio" in r.stdout and json.loads(out.read_text())["method"] == "qgfs"
-    r = subprocess.run([sys.executable, "-m", "qsgf", "probe", str(models["qgfs"]), str(dataset), "--holdout", "1.5", "--out", str(tmp_path / "x.json")],
-                       capture_output=True, text=True)
+    r = subprocess.run(
+        [sys.executable, "-m", "qsgf", "probe", str(models["qgfs"]), str(dataset), "--holdout", "1.5", "--out", str(tmp_path / "x.json")],
+        capture_output=True,
+        text=True,
+    )
     assert r.returncode == 2 and "holdout" in r.stderr and len(r.stderr.strip().splitlines()) == 1 and not (tmp_path / "x.json").exists()

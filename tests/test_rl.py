@@ -8,8 +8,8 @@ import pytest
 import torch
 
 from qsgf.rl import dapg
+from qsgf.rl.algorithms import config_for, train_offline
 from qsgf.rl.iql import expectile_loss
-from qsgf.rl.offline import config_for, train_offline
 from qsgf.rl.offline_data import Transitions
 from qsgf.rl.toy import PointMassReach, expert_action, rollouts
 
@@ -56,7 +56,9 @@ def test_demonstration_term_teaches_the_demonstrated_actions(tmp_path):
     obs, act = demo_arrays()
     base = dict(total_steps=6 * 256, num_envs=1, rollout_steps=256, hidden=(32, 32), eval_every=100, eval_episodes=1, bc_epochs=0)
     nll = lambda agent: float(-agent.dist(torch.from_numpy(obs)).log_prob(torch.from_numpy(act)).sum(-1).mean().detach())
-    with_demos = dapg.train(dapg.DAPGConfig(demo_coef=1.0, demo_decay=1.0, **base), lambda s: ZeroRewardReach(), tmp_path / "a", (obs, act), progress=False)
+    with_demos = dapg.train(
+        dapg.DAPGConfig(demo_coef=1.0, demo_decay=1.0, **base), lambda s: ZeroRewardReach(), tmp_path / "a", (obs, act), progress=False
+    )
     without = dapg.train(dapg.DAPGConfig(demo_coef=0.0, **base), lambda s: ZeroRewardReach(), tmp_path / "b", (obs, act), progress=False)
     assert nll(with_demos["agent"]) < nll(without["agent"]) - 1.0
 
@@ -64,7 +66,9 @@ def test_demonstration_term_teaches_the_demonstrated_actions(tmp_path):
 def test_dapg_solves_the_point_mass_reach(tmp_path):
     """BC warm start + PPO with the demo term: measured 0.3 success after BC, 1.0 by 12k steps."""
     obs, act = demo_arrays()
-    cfg = dapg.DAPGConfig(total_steps=14 * 1024, num_envs=2, rollout_steps=512, hidden=(64, 64), eval_every=7, eval_episodes=20, bc_epochs=30)
+    cfg = dapg.DAPGConfig(
+        total_steps=14 * 1024, num_envs=2, rollout_steps=512, hidden=(64, 64), eval_every=7, eval_episodes=20, bc_epochs=30
+    )
     r = dapg.train(cfg, lambda s: PointMassReach(), tmp_path / "run", (obs, act), progress=False)
     assert r["curve"][-1]["success_rate"] >= 0.9, r["curve"]
     assert r["curve"][-1]["env_steps"] == 14 * 1024
@@ -91,8 +95,15 @@ def bandit(n=2000, seed=0):
     good = rng.random(n) < 0.5
     actions = np.where(good[:, None], 0.5, -0.5) + rng.normal(0, 0.05, (n, 2))
     obs = np.zeros((n, 2), np.float32)
-    return Transitions(obs=obs, actions=actions.astype(np.float32), rewards=good.astype(np.float32), next_obs=obs,
-                       dones=np.ones(n, np.float32), episode=np.arange(n), step=np.zeros(n, np.int64))
+    return Transitions(
+        obs=obs,
+        actions=actions.astype(np.float32),
+        rewards=good.astype(np.float32),
+        next_obs=obs,
+        dones=np.ones(n, np.float32),
+        episode=np.arange(n),
+        step=np.zeros(n, np.int64),
+    )
 
 
 def test_bcq_picks_the_rewarded_action(tmp_path):

@@ -12,8 +12,8 @@ from torch import nn
 from qsgf.baselines.gsrl import gaussian_points
 from qsgf.geometry import unproject_depth
 from qsgf.rl import dapg
+from qsgf.rl.algorithms import config_for, train_offline
 from qsgf.rl.encoders import EncoderSection, FineTunedSceneEncoder, GSRLSceneEncoder, PretrainedSceneEncoder, load_scene_encoder
-from qsgf.rl.offline import config_for, train_offline
 from qsgf.rl.offline_data import Transitions
 from qsgf.rl.state import ObservationState
 from qsgf.rl.toy import PointMassReach, rollouts
@@ -74,8 +74,13 @@ def test_observation_state_standardises_and_learns_only_with_a_rate():
 def test_finetuning_at_1e_7_moves_the_encoder_slightly_and_lr_0_not_at_all(name, tmp_path):
     """Steps of Adam move a weight by about lr each (at most ~3.2 lr with the default betas)."""
     data = Transitions.from_episodes(mixed_rollouts(10, seed=1, noise=0.3))
-    small = {"steps": 20, "hidden": [16, 16], "batch_size": 32, **({"vae_hidden": [16, 16]} if name != "iql" else {}),
-             **({"horizon": 3, "proposals": 4} if name == "iris" else {})}
+    small = {
+        "steps": 20,
+        "hidden": [16, 16],
+        "batch_size": 32,
+        **({"vae_hidden": [16, 16]} if name != "iql" else {}),
+        **({"horizon": 3, "proposals": 4} if name == "iris" else {}),
+    }
     for lr in (0.0, 1e-7):
         encoder = LinearEncoder(lr=lr)
         before = encoder.net.weight.detach().clone()
@@ -110,7 +115,9 @@ def test_dapg_with_a_learning_encoder_trains_it_and_resumes(tmp_path):
     after_two = encoder.net.weight.detach().clone()
     assert (after_two - before).abs().max() > 1e-4
     resumed_encoder = LinearEncoder(lr=1e-3)
-    r = dapg.train(dapg.DAPGConfig(total_steps=400, **base), lambda s: Mixed(), tmp_path, (obs, act), progress=False, encoder=resumed_encoder)
+    r = dapg.train(
+        dapg.DAPGConfig(total_steps=400, **base), lambda s: Mixed(), tmp_path, (obs, act), progress=False, encoder=resumed_encoder
+    )
     assert r["iterations"] == 4
     assert not torch.equal(resumed_encoder.net.weight.detach(), after_two)  # loaded, then trained on
 
@@ -125,7 +132,7 @@ def runs(tmp_path_factory):
 
 def views_of(dataset: Path, inputs: list[int]):
     from qsgf.data.dataset import MultiViewDataset
-    from qsgf.model.qgfs import Views
+    from qsgf.model.views import Views
 
     with MultiViewDataset(dataset) as ds:
         ep = ds.episode(0)
@@ -159,7 +166,9 @@ def test_gsrl_gaussians_are_the_unprojected_depth_inside_the_workspace(runs):
     qgfs = encoder.gaussians
     for b in range(len(points)):
         centres = points[b, :, :3] * qgfs.config.scene_scale + qgfs.scene_center.double()
-        inside = (valid[b] & torch.as_tensor(np.all((world[b].numpy() >= WORKSPACE[:3]) & (world[b].numpy() <= WORKSPACE[3:]), -1))).reshape(-1)
+        inside = (
+            valid[b] & torch.as_tensor(np.all((world[b].numpy() >= WORKSPACE[:3]) & (world[b].numpy() <= WORKSPACE[3:]), -1))
+        ).reshape(-1)
         candidates = world[b].reshape(-1, 3)[inside].double()
         colours = views.rgb[b].reshape(-1, 3)[inside].double()
         nearest = torch.cdist(centres, candidates).min(dim=1)

@@ -32,15 +32,25 @@ def robomimic_iql_mean(data, steps: int, lr: float, tau: float, beta: float) -> 
     for _ in range(steps):
         i = rng.integers(0, len(data), 100)
         t = lambda a: torch.from_numpy(np.ascontiguousarray(a))
-        model.train_on_batch({"obs": {"object": t(data.obs[i])}, "next_obs": {"object": t(data.next_obs[i])}, "goal_obs": None,
-                              "actions": t(data.actions[i]), "rewards": t(data.rewards[i]), "dones": t(data.dones[i])}, epoch=1, validate=False)
+        model.train_on_batch(
+            {
+                "obs": {"object": t(data.obs[i])},
+                "next_obs": {"object": t(data.next_obs[i])},
+                "goal_obs": None,
+                "actions": t(data.actions[i]),
+                "rewards": t(data.rewards[i]),
+                "dones": t(data.dones[i]),
+            },
+            epoch=1,
+            validate=False,
+        )
     model.set_eval()
     with torch.no_grad():
         return model.get_action({"object": torch.zeros(1, 2)})[0].numpy()
 
 
 def test_robomimic_and_qsgf_iql_reach_the_same_advantage_weighted_mean(tmp_path):
-    from qsgf.rl.offline import config_for, train_offline
+    from qsgf.rl.algorithms import config_for, train_offline
 
     tau, beta, lr, steps = 0.9, 1.0, 3e-4, 1500
     w_good, w_bad = np.exp((1 - tau) / beta), np.exp(-tau / beta)

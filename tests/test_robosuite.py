@@ -10,9 +10,9 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+from conftest import assert_views_agree, surface_heights
 from qsgf.data import MultiViewDataset
 from qsgf.envs import make_env
-from conftest import assert_views_agree, surface_heights
 
 
 @pytest.fixture(scope="module")
@@ -138,7 +138,10 @@ def test_scripted_lift_demonstrations_succeed(tmp_path):
     from qsgf.data.collect import CollectConfig, collect
     from qsgf.data.scripted import make_policy
 
-    r = collect(CollectConfig(env="robosuite:Lift", out=tmp_path / "demo.h5", episodes=2, steps=80, width=32, height=32, policy="scripted"), progress=False)
+    r = collect(
+        CollectConfig(env="robosuite:Lift", out=tmp_path / "demo.h5", episodes=2, steps=80, width=32, height=32, policy="scripted"),
+        progress=False,
+    )
     assert r["successes_new"] == 2
     with MultiViewDataset(r["path"]) as ds:
         for i in range(2):
@@ -156,7 +159,9 @@ def test_lift_demonstrations_never_rest_before_success(tmp_path):
     from qsgf.data.collect import CollectConfig, collect
     from qsgf.data.scripted import CanPolicy, LiftPolicy, noisy_dims
 
-    r = collect(CollectConfig(env="robosuite:Lift", out=tmp_path / "demo.h5", episodes=3, steps=80, views=0, policy="scripted"), progress=False)
+    r = collect(
+        CollectConfig(env="robosuite:Lift", out=tmp_path / "demo.h5", episodes=3, steps=80, views=0, policy="scripted"), progress=False
+    )
     with MultiViewDataset(r["path"]) as ds:
         for i in range(3):
             ep = ds.episode(i)
@@ -172,14 +177,20 @@ def test_lift_demonstrations_never_rest_before_success(tmp_path):
 def test_scripted_can_demonstration_succeeds(tmp_path):
     from qsgf.data.collect import CollectConfig, collect
 
-    r = collect(CollectConfig(env="robosuite:Can", out=tmp_path / "can.h5", episodes=1, steps=250, width=24, height=24, policy="scripted"), progress=False)
+    r = collect(
+        CollectConfig(env="robosuite:Can", out=tmp_path / "can.h5", episodes=1, steps=250, width=24, height=24, policy="scripted"),
+        progress=False,
+    )
     assert r["successes_new"] == 1
 
 
 def test_scripted_square_demonstration_puts_the_nut_on_its_peg(tmp_path):
     from qsgf.data.collect import CollectConfig, collect
 
-    r = collect(CollectConfig(env="robosuite:Square", out=tmp_path / "square.h5", episodes=1, steps=300, width=24, height=24, policy="scripted"), progress=False)
+    r = collect(
+        CollectConfig(env="robosuite:Square", out=tmp_path / "square.h5", episodes=1, steps=300, width=24, height=24, policy="scripted"),
+        progress=False,
+    )
     assert r["successes_new"] == 1
     with MultiViewDataset(r["path"]) as ds:
         ep = ds.episode(0)
@@ -203,7 +214,9 @@ def test_robomimic_round_trip_rerenders_the_same_images(tmp_path):
     from qsgf.data.collect import CollectConfig, collect
     from qsgf.data.robomimic_export import export_robomimic, import_robomimic
 
-    src = collect(CollectConfig(env="robosuite:Lift", out=tmp_path / "lift.h5", episodes=1, steps=4, width=32, height=32), progress=False)["path"]
+    src = collect(CollectConfig(env="robosuite:Lift", out=tmp_path / "lift.h5", episodes=1, steps=4, width=32, height=32), progress=False)[
+        "path"
+    ]
     rm = export_robomimic(src, tmp_path / "lift_robomimic.hdf5")
     back = import_robomimic(rm, tmp_path / "back.h5", width=32, height=32, progress=False)
     with MultiViewDataset(src) as a, MultiViewDataset(back) as b:

@@ -8,6 +8,7 @@ from qsgf.data import DatasetWriter
 from qsgf.semantics.autoencoder import TrainConfig
 from qsgf.semantics.embedders import NameEmbedder, readable
 from qsgf.semantics.maps import compute_maps, id_features
+from synthetic_data import blank_episode
 
 TABLE = {0: ("background", "background"), 1: ("cube", "cube_main"), 2: ("robot", "link1"), 3: ("robot", "finger")}
 
@@ -57,7 +58,7 @@ def test_text_embedder_runs_offline_and_separates_names():
     np.testing.assert_allclose(np.linalg.norm(v, axis=1), 1.0, atol=1e-5)
     assert v[0] @ v[1] > v[0] @ v[2]
     # Through the embedder interface: one vector per named mask; unnamed (SAM) masks are refused.
-    from qsgf.semantics.masks import SimulatorMasks
+    from qsgf.semantics.simulator_masks import SimulatorMasks
 
     h = SimulatorMasks(TABLE).hierarchy(None, np.array([[0, 1, 2, 3]]))
     np.testing.assert_allclose(emb.embed(None, h), emb.embed_names(h.names), atol=1e-6)
@@ -67,18 +68,20 @@ def test_text_embedder_runs_offline_and_separates_names():
 
 
 def _dataset(path, table=TABLE):
-    meta = {"env_id": "test:Toy", "seed": 0, "cameras": ["a"], "width": 4, "height": 3,
-            "segmentation_table": {str(k): list(v) for k, v in table.items()}, "versions": {}}
+    meta = {
+        "env_id": "test:Toy",
+        "seed": 0,
+        "cameras": ["a"],
+        "width": 4,
+        "height": 3,
+        "segmentation_table": {str(k): list(v) for k, v in table.items()},
+        "versions": {},
+    }
     w = DatasetWriter(path, meta)
     for ep in range(2):
         n = 3
         seg = np.random.default_rng(ep).integers(0, len(table), (n, 1, 3, 4)).astype(np.int32)
-        w.write_episode(ep, {
-            "rgb": np.zeros((n, 1, 3, 4, 3), np.uint8), "depth": np.ones((n, 1, 3, 4), np.float32),
-            "K": np.tile(np.eye(3), (n, 1, 1, 1)), "cam2world": np.tile(np.eye(4), (n, 1, 1, 1)), "segmentation": seg,
-            "proprio": np.zeros((n, 2), np.float32), "actions": np.zeros((n - 1, 2), np.float32), "rewards": np.zeros(n - 1, np.float32),
-            "terminated": np.zeros(n - 1, bool), "truncated": np.zeros(n - 1, bool), "success": np.zeros(n - 1, bool),
-        })
+        w.write_episode(ep, blank_episode(n, 1, 3, 4, segmentation=seg))
     return w.finalize(2)
 
 

@@ -12,9 +12,11 @@ import torch
 
 from qsgf.semantics.checkpoints import CheckpointError, ModelOptions
 from qsgf.semantics.crops import masked_crops
-from qsgf.semantics.masks import MaskHierarchy, SimulatorMasks
+from qsgf.semantics.hierarchy import MaskHierarchy
 from qsgf.semantics.pooling import MODES, Level, pooled_regions
 from qsgf.semantics.sam import load_sam, nest_masks
+from qsgf.semantics.simulator_masks import SimulatorMasks
+from synthetic_data import blank_episode
 
 TABLE = {0: ("background", "background"), 1: ("cube", "cube_main"), 2: ("robot", "link1"), 3: ("robot", "finger"), 4: ("robot", "finger")}
 
@@ -129,11 +131,15 @@ def clip_checkpoint(tmp_path_factory):
     import open_clip
 
     folder = tmp_path_factory.mktemp("clip")
-    (folder / f"{TINY_CLIP}.json").write_text(json.dumps({
-        "embed_dim": 512,
-        "vision_cfg": {"image_size": 64, "layers": 2, "width": 64, "head_width": 32, "patch_size": 16},
-        "text_cfg": {"context_length": 77, "vocab_size": 49408, "width": 64, "heads": 2, "layers": 1},
-    }))
+    (folder / f"{TINY_CLIP}.json").write_text(
+        json.dumps(
+            {
+                "embed_dim": 512,
+                "vision_cfg": {"image_size": 64, "layers": 2, "width": 64, "head_width": 32, "patch_size": 16},
+                "text_cfg": {"context_length": 77, "vocab_size": 49408, "width": 64, "heads": 2, "layers": 1},
+            }
+        )
+    )
     open_clip.add_model_config(folder / f"{TINY_CLIP}.json")
     torch.manual_seed(0)
     model = open_clip.create_model(TINY_CLIP)
@@ -197,13 +203,30 @@ def tiny_sam(size=64, dim=32):
     grid = size // 16
     torch.manual_seed(0)
     return Sam(
-        image_encoder=ImageEncoderViT(img_size=size, patch_size=16, embed_dim=64, depth=2, num_heads=2, mlp_ratio=2, out_chans=dim,
-                                      qkv_bias=True, norm_layer=partial(torch.nn.LayerNorm, eps=1e-6), use_rel_pos=True, window_size=2,
-                                      global_attn_indexes=[1]),
+        image_encoder=ImageEncoderViT(
+            img_size=size,
+            patch_size=16,
+            embed_dim=64,
+            depth=2,
+            num_heads=2,
+            mlp_ratio=2,
+            out_chans=dim,
+            qkv_bias=True,
+            norm_layer=partial(torch.nn.LayerNorm, eps=1e-6),
+            use_rel_pos=True,
+            window_size=2,
+            global_attn_indexes=[1],
+        ),
         prompt_encoder=PromptEncoder(embed_dim=dim, image_embedding_size=(grid, grid), input_image_size=(size, size), mask_in_chans=4),
-        mask_decoder=MaskDecoder(num_multimask_outputs=3, transformer=TwoWayTransformer(depth=1, embedding_dim=dim, mlp_dim=64, num_heads=2),
-                                 transformer_dim=dim, iou_head_depth=2, iou_head_hidden_dim=32),
-        pixel_mean=[123.675, 116.28, 103.53], pixel_std=[58.395, 57.12, 57.375],
+        mask_decoder=MaskDecoder(
+            num_multimask_outputs=3,
+            transformer=TwoWayTransformer(depth=1, embedding_dim=dim, mlp_dim=64, num_heads=2),
+            transformer_dim=dim,
+            iou_head_depth=2,
+            iou_head_hidden_dim=32,
+        ),
+        pixel_mean=[123.675, 116.28, 103.53],
+        pixel_std=[58.395, 57.12, 57.375],
     ).eval()
 
 
@@ -287,20 +310,22 @@ def test_image_embedder_loads_its_packaged_weights_offline():
 def _dataset(path, size=16):
     from qsgf.data import DatasetWriter
 
-    meta = {"env_id": "test:Toy", "seed": 0, "cameras": ["a", "b"], "width": size, "height": size,
-            "segmentation_table": {str(k): list(v) for k, v in TABLE.items()}, "versions": {}}
+    meta = {
+        "env_id": "test:Toy",
+        "seed": 0,
+        "cameras": ["a", "b"],
+        "width": size,
+        "height": size,
+        "segmentation_table": {str(k): list(v) for k, v in TABLE.items()},
+        "versions": {},
+    }
     w = DatasetWriter(path, meta)
     rng = np.random.default_rng(0)
     n = 2
     seg = np.zeros((n, 2, size, size), np.int32)
     seg[..., 2:8, 2:9], seg[..., 9:14, 3:12], seg[..., 10:13, 10:15] = 1, 2, 3
     rgb = (rng.random((n, 2, size, size, 3)) * 255).astype(np.uint8)
-    w.write_episode(0, {
-        "rgb": rgb, "depth": np.ones((n, 2, size, size), np.float32), "K": np.tile(np.eye(3), (n, 2, 1, 1)),
-        "cam2world": np.tile(np.eye(4), (n, 2, 1, 1)), "segmentation": seg, "proprio": np.zeros((n, 2), np.float32),
-        "actions": np.zeros((n - 1, 2), np.float32), "rewards": np.zeros(n - 1, np.float32), "terminated": np.zeros(n - 1, bool),
-        "truncated": np.zeros(n - 1, bool), "success": np.zeros(n - 1, bool),
-    })
+    w.write_episode(0, blank_episode(n, 2, size, size, rgb=rgb, segmentation=seg))
     return w.finalize(1), seg
 
 
@@ -337,8 +362,9 @@ def test_maps_with_sam_masks(tmp_path, monkeypatch):
     monkeypatch.setattr(maps, "make_mask_source", lambda name, table, options: source)
     data, seg = _dataset(tmp_path / "toy.h5")
     options = ModelOptions(sam_checkpoint="given.pth")
-    r = maps.compute_maps(data, masks="sam", embedder="image", models=options, train=TrainConfig(epochs=2, batch_size=512),
-                          samples=500, progress=False)
+    r = maps.compute_maps(
+        data, masks="sam", embedder="image", models=options, train=TrainConfig(epochs=2, batch_size=512), samples=500, progress=False
+    )
     assert r["path"].endswith("toy.semantics-sam-image-clip_mask_part.h5")
     with h5py.File(r["path"]) as f:
         settings = json.loads(f.attrs["settings"])
@@ -348,12 +374,18 @@ def test_maps_with_sam_masks(tmp_path, monkeypatch):
         maps.compute_maps(data, masks="sam", embedder="text", models=options, overwrite=True, progress=False)
 
 
-@pytest.mark.parametrize("flags, needed", [
-    (["--embedder", "clip"], "--clip-checkpoint PATH"),
-    (["--embedder", "clip", "--clip-checkpoint", "/nonexistent/open_clip_pytorch_model.bin"], "/nonexistent/open_clip_pytorch_model.bin: no such file"),
-    (["--masks", "sam", "--embedder", "image", "--sam-model", "vit_h"], "sam_vit_h_4b8939.pth"),
-    (["--masks", "sam", "--embedder", "image"], "--sam-checkpoint PATH"),
-])
+@pytest.mark.parametrize(
+    "flags, needed",
+    [
+        (["--embedder", "clip"], "--clip-checkpoint PATH"),
+        (
+            ["--embedder", "clip", "--clip-checkpoint", "/nonexistent/open_clip_pytorch_model.bin"],
+            "/nonexistent/open_clip_pytorch_model.bin: no such file",
+        ),
+        (["--masks", "sam", "--embedder", "image", "--sam-model", "vit_h"], "sam_vit_h_4b8939.pth"),
+        (["--masks", "sam", "--embedder", "image"], "--sam-checkpoint PATH"),
+    ],
+)
 def test_cli_names_the_missing_checkpoint(tmp_path, capsys, flags, needed):
     from qsgf.cli import main
 

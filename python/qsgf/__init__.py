@@ -16,8 +16,12 @@ if TYPE_CHECKING:
     from qsgf.representation import Encoder, LatentObservation, load_encoder
 
 # The RL-facing API is imported on first use, so that `import qsgf` stays as light as the renderer.
-_LAZY = {"load_encoder": "qsgf.representation", "Encoder": "qsgf.representation", "LatentObservation": "qsgf.representation",
-         "MultiViewEnv": "qsgf.envs.gym_env"}
+_LAZY = {
+    "load_encoder": "qsgf.representation",
+    "Encoder": "qsgf.representation",
+    "LatentObservation": "qsgf.representation",
+    "MultiViewEnv": "qsgf.envs.gym_env",
+}
 
 
 def __getattr__(name: str):
@@ -28,5 +32,14 @@ def __getattr__(name: str):
     raise AttributeError(f"module 'qsgf' has no attribute {name!r}")
 
 
-__all__ = ["rasterize", "RenderOutput", "set_num_threads", "get_num_threads", "load_encoder", "Encoder", "LatentObservation", "MultiViewEnv"]
+__all__ = [
+    "rasterize",
+    "RenderOutput",
+    "set_num_threads",
+    "get_num_threads",
+    "load_encoder",
+    "Encoder",
+    "LatentObservation",
+    "MultiViewEnv",
+]
 __version__ = "0.1.0"

@@ -1,9 +1,11 @@
 """Files written so that a crash never leaves a half-written one (everything is written to a
-temporary name in the target's folder and renamed over the target when complete), and
-checkpoints read without running anything they contain."""
+temporary name in the target's folder and renamed over the target when complete), one writer
+per output at a time (`exclusive`), and checkpoints read without running anything they
+contain."""
 
 from __future__ import annotations
 
+import fcntl
 import os
 import tempfile
 from contextlib import contextmanager
@@ -21,10 +23,45 @@ def atomic_path(path: str | os.PathLike, suffix: str = ".tmp") -> Iterator[str]:
     os.close(fd)
     try:
         yield tmp
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp creates 0600; the file gets what the umask allows, as open() would
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+@contextmanager
+def exclusive(path: str | os.PathLike, what: str, folder: bool = False) -> Iterator[None]:
+    """Holds a lock on the output `path` (a file, or with `folder` a run folder, created if
+    needed) while the block runs, so that a second process writing the same output is refused
+    with a one-line error naming `what` and the first writer's pid, instead of both writing and
+    mixing their results."""
+    path = Path(path)
+    lock = path / ".lock" if folder else path.with_name(path.name + ".lock")
+    lock.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        other = os.read(fd, 32).decode(errors="replace").strip() or "?"
+        os.close(fd)
+        raise FileExistsError(
+            f"{what}: {path} is being written by another process (pid {other}); wait for it to end or choose another output"
+        ) from None
+    try:
+        os.ftruncate(fd, 0)
+        os.write(fd, str(os.getpid()).encode())
+        yield
+    finally:
+        if lock.exists():
+            lock.unlink()
+        os.close(fd)
 
 
 def atomic_save(obj, path: str | os.PathLike) -> Path:
@@ -51,7 +88,9 @@ def load_checkpoint(path: str | os.PathLike, what: str = "checkpoint") -> dict:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except (pickle.UnpicklingError, RuntimeError, EOFError, OSError, ValueError, AttributeError) as e:
         reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise ValueError(f"{what}: {path} is not a checkpoint of tensors and plain values that qsgf can load safely ({reason[:160]})") from None
+        raise ValueError(
+            f"{what}: {path} is not a checkpoint of tensors and plain values that qsgf can load safely ({reason[:160]})"
+        ) from None
     if not isinstance(state, dict):
         raise ValueError(f"{what}: {path} holds a {type(state).__name__}, not a qsgf checkpoint")
     return state

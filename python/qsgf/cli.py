@@ -12,6 +12,10 @@ from pathlib import Path
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 
+class CommandError(Exception):
+    """A command's one-line refusal (its message names the argument), exit status 2."""
+
+
 def _demo(args: argparse.Namespace) -> int:
     from qsgf import demo, set_num_threads
 
@@ -42,14 +46,10 @@ def _collect(args: argparse.Namespace) -> int:
         policy=args.policy,
         seed=args.seed,
         overwrite=args.overwrite,
-        ring_subset=tuple(int(v) for v in args.ring_subset.split(",")) if args.ring_subset else None,
+        ring_subset=_positions(args.ring_subset, "--ring-subset"),
         action_noise=args.noise,
     )
-    try:
-        r = collect(cfg, progress=not args.quiet)
-    except (ValueError, FileExistsError, PermissionError, RuntimeError) as err:
-        print(f"qsgf collect: {err}", file=sys.stderr)
-        return 2
+    r = collect(cfg, progress=not args.quiet)
     print(
         f"qsgf collect: wrote {r['path']}: {r['episodes']} episodes ({r['resumed']} kept from an interrupted run, "
         f"{r['new_episodes']} new, {r['successes_new']} of them successful) in {r['seconds']:.0f} s"
@@ -58,15 +58,10 @@ def _collect(args: argparse.Namespace) -> int:
 
 
 def _dataset_info(args: argparse.Namespace) -> int:
-    from qsgf.data.dataset import DatasetError
     from qsgf.data.sheets import contact_sheet, describe
 
-    try:
-        print(describe(args.file))
-        png = contact_sheet(args.file, args.png or Path(args.file).with_suffix(".png"))
-    except DatasetError as err:
-        print(f"qsgf dataset info: {err}", file=sys.stderr)
-        return 2
+    print(describe(args.file))
+    png = contact_sheet(args.file, args.png or Path(args.file).with_suffix(".png"))
     if png is None:
         print("  no cameras (low-dimensional state only): no contact sheet")
     else:
@@ -74,133 +69,116 @@ def _dataset_info(args: argparse.Namespace) -> int:
     return 0
 
 
-def _doctor(args: argparse.Namespace) -> int:
-    from qsgf import doctor
-
-    return doctor.run()
-
-
 def _dataset_export(args: argparse.Namespace) -> int:
-    from qsgf.data.dataset import DatasetError
     from qsgf.data.robomimic_export import export_robomimic
 
-    try:
-        out = export_robomimic(args.file, args.out, overwrite=args.overwrite)
-    except (DatasetError, FileExistsError, ValueError) as err:
-        print(f"qsgf dataset export-robomimic: {err}", file=sys.stderr)
-        return 2
+    out = export_robomimic(args.file, args.out, overwrite=args.overwrite)
     print(f"qsgf dataset export-robomimic: wrote {out}")
     return 0
 
 
-def _semantics(args: argparse.Namespace) -> int:
-    import h5py
-    import numpy as np
-    import torch
-
-    from qsgf.data.dataset import DatasetError, MultiViewDataset
-    from qsgf.semantics.autoencoder import TrainConfig
-    from qsgf.semantics.checkpoints import ModelOptions
-    from qsgf.semantics.maps import compute_maps
-    from qsgf.viz import codes_to_rgb, save_grid
-
-    models = ModelOptions(clip_checkpoint=args.clip_checkpoint, clip_model=args.clip_model, sam_checkpoint=args.sam_checkpoint,
-                          sam_model=args.sam_model, sam_points_per_side=args.sam_points_per_side)
-    try:
-        r = compute_maps(args.dataset, embedder=args.embedder, mode=args.mode, out=args.out, masks=args.masks, models=models,
-                         train=TrainConfig(epochs=args.epochs, lr=args.lr), overwrite=args.overwrite, progress=not args.quiet)
-    except (DatasetError, ValueError, FileExistsError, RuntimeError) as err:
-        print(f"qsgf semantics: {err}", file=sys.stderr)
-        return 2
-    if r["cached"]:
-        print(f"qsgf semantics: {r['path']} is up to date")
-        return 0
-    with MultiViewDataset(args.dataset) as ds, h5py.File(r["path"], "r") as f:
-        rgb = ds.episode(0)["rgb"][0]
-        maps = f["episodes"][ds.episode_names[0]][0].astype(np.float32)
-    rows = [[rgb[v] / 255.0, codes_to_rgb(torch.from_numpy(maps[v]).float())] for v in range(len(rgb))]
-    png = save_grid(rows, Path(r["path"]).with_suffix(".png"))
-    print(f"qsgf semantics: {r['regions']} regions, {r['dim']}-d features -> 3-d codes (autoencoder L_ae {r['loss_first']:.4f} -> {r['loss_last']:.4f}) "
-          f"in {r['seconds']:.0f} s\n  maps: {r['path']}\n  autoencoder: {r['autoencoder']}\n  preview (RGB | map): {png}")
-    return 0
-
-
 def _dataset_import(args: argparse.Namespace) -> int:
-    from qsgf.data.dataset import DatasetError
     from qsgf.data.robomimic_export import import_robomimic
 
-    try:
-        out = import_robomimic(args.file, args.out, cameras=args.cameras.split(",") if args.cameras else None,
-                               views=args.views, width=args.size, height=args.size, overwrite=args.overwrite, progress=not args.quiet)
-    except (DatasetError, ValueError, FileExistsError, RuntimeError) as err:
-        print(f"qsgf dataset import-robomimic: {err}", file=sys.stderr)
-        return 2
+    out = import_robomimic(
+        args.file,
+        args.out,
+        cameras=args.cameras.split(",") if args.cameras else None,
+        views=args.views,
+        width=args.size,
+        height=args.size,
+        overwrite=args.overwrite,
+        progress=not args.quiet,
+    )
     print(f"qsgf dataset import-robomimic: wrote {out}")
     return 0
 
 
 def _dataset_rerender(args: argparse.Namespace) -> int:
-    from qsgf.data.dataset import DatasetError
     from qsgf.data.robomimic_export import rerender_dataset
 
-    try:
-        subset = [int(v) for v in args.ring_subset.split(",")] if args.ring_subset else None
-        out = rerender_dataset(args.file, args.out, views=args.views, ring_subset=subset, width=args.size, height=args.size,
-                               overwrite=args.overwrite, progress=not args.quiet)
-    except (DatasetError, ValueError, FileExistsError, RuntimeError) as err:
-        print(f"qsgf dataset rerender: {err}", file=sys.stderr)
-        return 2
+    out = rerender_dataset(
+        args.file,
+        args.out,
+        views=args.views,
+        ring_subset=_positions(args.ring_subset, "--ring-subset"),
+        width=args.size,
+        height=args.size,
+        overwrite=args.overwrite,
+        progress=not args.quiet,
+    )
     print(f"qsgf dataset rerender: wrote {out}")
+    return 0
+
+
+def _semantics(args: argparse.Namespace) -> int:
+    from qsgf.semantics.autoencoder import TrainConfig
+    from qsgf.semantics.checkpoints import ModelOptions
+    from qsgf.semantics.maps import compute_maps, preview
+
+    models = ModelOptions(
+        clip_checkpoint=args.clip_checkpoint,
+        clip_model=args.clip_model,
+        sam_checkpoint=args.sam_checkpoint,
+        sam_model=args.sam_model,
+        sam_points_per_side=args.sam_points_per_side,
+    )
+    r = compute_maps(
+        args.dataset,
+        embedder=args.embedder,
+        mode=args.mode,
+        out=args.out,
+        masks=args.masks,
+        models=models,
+        train=TrainConfig(epochs=args.epochs, lr=args.lr),
+        overwrite=args.overwrite,
+        progress=not args.quiet,
+    )
+    if r["cached"]:
+        print(f"qsgf semantics: {r['path']} is up to date")
+        return 0
+    png = preview(args.dataset, r["path"])
+    print(
+        f"qsgf semantics: {r['regions']} regions, {r['dim']}-d features -> 3-d codes (autoencoder L_ae {r['loss_first']:.4f} -> {r['loss_last']:.4f}) "
+        f"in {r['seconds']:.0f} s\n  maps: {r['path']}\n  autoencoder: {r['autoencoder']}\n  preview (RGB | map): {png}"
+    )
     return 0
 
 
 def _pretrain(args: argparse.Namespace) -> int:
     from qsgf import config as config_io
-    from qsgf.data.dataset import DatasetError
-    from qsgf.pretrain import PretrainConfig, pretrain
+    from qsgf.pretraining import PretrainConfig
+    from qsgf.pretraining.train import pretrain
 
-    try:
-        cfg = config_io.load(PretrainConfig, args.config, config_io.parse_overrides(args.set))
-        r = pretrain(cfg, resume=not args.restart, progress=not args.quiet)
-    except (config_io.ConfigError, DatasetError, ValueError, FileNotFoundError) as err:
-        print(f"qsgf pretrain: {err}", file=sys.stderr)
-        return 2
+    cfg = config_io.load(PretrainConfig, args.config, config_io.parse_overrides(args.set))
+    r = pretrain(cfg, resume=not args.restart, progress=not args.quiet)
     if int(os.environ.get("RANK", "0")) != 0:
         return 0
     # Each method has its own held-out metrics (QGFS: novel-view PSNR and SSIM; CNN-AE: PSNR; CURL: accuracy).
     held = {k.split("/", 1)[1]: v for k, v in r.items() if k.startswith("eval/")}
     evals = (", held-out " + ", ".join(f"{k} {v:.3f}" for k, v in held.items())) if held else ""
-    print(f"qsgf pretrain: {r['steps']} steps (resumed at {r['resumed_from']}) in {r['seconds']:.0f} s{evals}\n"
-          f"  model: {r['out']}/model.pt\n  curves: {r['out']}/metrics.csv, TensorBoard: tensorboard --logdir {r['out']}/tb\n"
-          f"  pictures: {r['out']}/images/")
+    print(
+        f"qsgf pretrain: {r['steps']} steps (resumed at {r['resumed_from']}) in {r['seconds']:.0f} s{evals}\n"
+        f"  model: {r['out']}/model.pt\n  curves: {r['out']}/metrics.csv, TensorBoard: tensorboard --logdir {r['out']}/tb\n"
+        f"  pictures: {r['out']}/images/"
+    )
     return 0
 
 
 def _render(args: argparse.Namespace) -> int:
-    from qsgf.data.dataset import DatasetError
-    from qsgf.pretrain import render_novel_views
+    from qsgf.pretraining.render import render_novel_views
 
-    try:
-        steps = tuple(int(s) for s in args.steps.split(","))
-        paths = render_novel_views(args.checkpoint, args.dataset, args.out, episode=args.episode, steps=steps)
-    except (DatasetError, ValueError, FileNotFoundError) as err:
-        print(f"qsgf render: {err}", file=sys.stderr)
-        return 2
-    for p in paths:
+    steps = tuple(_positions(args.steps, "--steps") or ())
+    for p in render_novel_views(args.checkpoint, args.dataset, args.out, episode=args.episode, steps=steps):
         print(f"qsgf render: {p} (rows: ground truth | RGB | semantics | depth; one column per camera)")
     return 0
 
 
 def _probe(args: argparse.Namespace) -> int:
-    from qsgf.data.dataset import DatasetError
     from qsgf.probe import probe, summary_line, write_result
 
     out = Path(args.out) if args.out else Path(args.checkpoint).with_name(f"probe-{Path(args.dataset).stem}.json")
-    try:
-        result = probe(args.checkpoint, args.dataset, holdout=args.holdout, seed=args.seed)
-    except (DatasetError, ValueError, FileNotFoundError) as err:
-        print(f"qsgf probe: {err}", file=sys.stderr)
-        return 2
+    result = probe(args.checkpoint, args.dataset, holdout=args.holdout, seed=args.seed)
     write_result(result, out)
     print(f"qsgf {summary_line(result)}\n  result: {out}")
     return 0
@@ -208,31 +186,24 @@ def _probe(args: argparse.Namespace) -> int:
 
 def _train_rl(args: argparse.Namespace) -> int:
     from qsgf import config as config_io
-    from qsgf.data.dataset import DatasetError
     from qsgf.rl.runner import RLConfig, train_rl
 
-    try:
-        cfg = config_io.load(RLConfig, args.config, config_io.parse_overrides(args.set))
-        r = train_rl(cfg, progress=not args.quiet)
-    except (config_io.ConfigError, DatasetError, ValueError, FileNotFoundError, RuntimeError) as err:
-        print(f"qsgf train-rl: {err}", file=sys.stderr)
-        return 2
+    cfg = config_io.load(RLConfig, args.config, config_io.parse_overrides(args.set))
+    r = train_rl(cfg, progress=not args.quiet)
     rates = ", ".join(f"{x:.2f}" for x in r["success_rates"])
     warm = f"; behaviour cloning alone {r['warm_start_mean']:.2f} +- {r['warm_start_std']:.2f}" if "warm_start_mean" in r else ""
-    print(f"qsgf train-rl: {r['algorithm']} ({r['method']}) on {r['env']}: success {r['mean']:.2f} +- {r['std']:.2f} over seeds {r['seeds']} "
-          f"({rates}; {r['episodes']} episodes each, horizon {r['horizon']}){warm}; dataset episodes successful: {r['dataset_success']:.2f}"
-          f"\n  results: {cfg.out}/results.json\n  learning curve: {r['curve_png']}")
+    print(
+        f"qsgf train-rl: {r['algorithm']} ({r['method']}) on {r['env']}: success {r['mean']:.2f} +- {r['std']:.2f} over seeds {r['seeds']} "
+        f"({rates}; {r['episodes']} episodes each, horizon {r['horizon']}){warm}; dataset episodes successful: {r['dataset_success']:.2f}"
+        f"\n  results: {cfg.out}/results.json\n  learning curve: {r['curve_png']}"
+    )
     return 0
 
 
 def _eval(args: argparse.Namespace) -> int:
     from qsgf.rl.runner import evaluate_checkpoint
 
-    try:
-        r = evaluate_checkpoint(args.run_dir, episodes=args.episodes, seed=args.seed)
-    except (ValueError, FileNotFoundError, RuntimeError) as err:
-        print(f"qsgf eval: {err}", file=sys.stderr)
-        return 2
+    r = evaluate_checkpoint(args.run_dir, episodes=args.episodes, seed=args.seed)
     print(f"qsgf eval: {args.run_dir}: success rate {r['success_rate']:.2f} over {args.episodes} episodes (mean return {r['return']:.2f})")
     return 0
 
@@ -241,18 +212,22 @@ def _experiment(args: argparse.Namespace) -> int:
     from qsgf import config as config_io
     from qsgf.experiments.runner import ExperimentConfig, run_experiment
 
-    try:
-        cfg = config_io.load(ExperimentConfig, args.config, config_io.parse_overrides(args.set))
-    except config_io.ConfigError as err:
-        print(f"qsgf experiment: {err}", file=sys.stderr)
-        return 2
+    cfg = config_io.load(ExperimentConfig, args.config, config_io.parse_overrides(args.set))
     r = run_experiment(cfg, use_ray=args.ray is not None, ray_address=args.ray or None)
     failed = [k for k, c in r["cells"].items() if not c["ok"]]
-    print(f"qsgf experiment {cfg.name}: {len(r['cells']) - len(failed)} of {len(r['cells'])} cells done"
-          + (f", {len(failed)} failed (listed in the table)" if failed else ""))
+    print(
+        f"qsgf experiment {cfg.name}: {len(r['cells']) - len(failed)} of {len(r['cells'])} cells done"
+        + (f", {len(failed)} failed (listed in the table)" if failed else "")
+    )
     print(Path(r["tables"][0]).read_text())
     print(f"  table: {r['tables'][0]}\n  learning curves: {r['root']}/curves/")
     return 0 if not failed else 1
+
+
+def _doctor(args: argparse.Namespace) -> int:
+    from qsgf import doctor
+
+    return doctor.run()
 
 
 def _info(args: argparse.Namespace) -> int:
@@ -260,6 +235,16 @@ def _info(args: argparse.Namespace) -> int:
 
     print(f"qsgf {qsgf.__version__}; rasterizer threads: {qsgf.get_num_threads()} (RAYON_NUM_THREADS or qsgf.set_num_threads)")
     return 0
+
+
+def _positions(text: str, flag: str) -> tuple[int, ...] | None:
+    """ "0,1,2" -> (0, 1, 2); "" -> None."""
+    if not text:
+        return None
+    try:
+        return tuple(int(v) for v in text.split(","))
+    except ValueError:
+        raise CommandError(f"{flag} must be comma-separated integers, e.g. 0,1; got {text!r}") from None
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -281,11 +266,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=2)
     p.add_argument("--steps", type=int, default=50, help="steps per episode (default: 50; scripted: the most an attempt may take)")
     p.add_argument("--cameras", default="", help="robosuite: comma-separated camera names (default: agentview,frontview)")
-    p.add_argument("--views", type=int, default=2, help="ring cameras around the workspace (default: 2; 12 for pretraining; "
-                   "robosuite: 0 for no cameras, the low-dimensional state only); robosuite uses its named cameras unless --views is not 2")
+    p.add_argument(
+        "--views",
+        type=int,
+        default=2,
+        help="ring cameras around the workspace (default: 2; 12 for pretraining; "
+        "robosuite: 0 for no cameras, the low-dimensional state only); robosuite uses its named cameras unless --views is not 2",
+    )
     p.add_argument("--size", type=int, default=128, help="image width and height (default: 128)")
-    p.add_argument("--policy", default="random", choices=["random", "scripted", "demo"],
-                   help="random actions; scripted (robosuite Lift, Can, Square, Transport demonstrators); demo (ManiSkill motion planning, replayed)")
+    p.add_argument(
+        "--policy",
+        default="random",
+        choices=["random", "scripted", "demo"],
+        help="random actions; scripted (robosuite Lift, Can, Square, Transport demonstrators); demo (ManiSkill motion planning, replayed)",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--ring-subset", default="", help="render only these ring positions, e.g. 0,1 (an encoder's input cameras)")
     p.add_argument("--noise", type=float, default=0.0, help="std of Gaussian noise on the scripted arms' translation commands (default: 0)")
@@ -313,8 +307,11 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--overwrite", action="store_true")
     q.add_argument("--quiet", action="store_true")
     q.set_defaults(run=_dataset_import)
-    q = dsub.add_parser("rerender", help="render a robosuite dataset's stored simulator states again with other cameras "
-                        "(e.g. a `collect --views 0` low-dim dataset for the encoders' ring)")
+    q = dsub.add_parser(
+        "rerender",
+        help="render a robosuite dataset's stored simulator states again with other cameras "
+        "(e.g. a `collect --views 0` low-dim dataset for the encoders' ring)",
+    )
     q.add_argument("file")
     q.add_argument("out")
     q.add_argument("--views", type=int, default=12, help="ring cameras (default: 12)")
@@ -328,15 +325,29 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("semantics", help="HSE: per-pixel semantic maps of a dataset, compressed to 3-d by the autoencoder")
     p.add_argument("dataset")
-    p.add_argument("--masks", default="sim", choices=["sim", "sam"],
-                   help="mask source: sim = the simulator's segmentation (default); sam = Segment Anything's automatic masks (needs --sam-checkpoint)")
-    p.add_argument("--embedder", default="text", choices=["clip", "text", "image"],
-                   help="clip = CLIP ViT on masked crops, the paper's (needs --clip-checkpoint); text = all-MiniLM-L6-v2 on "
-                        "object/part names (default, sim masks only); image = EfficientNet-Lite0 on masked crops")
-    p.add_argument("--mode", default="clip+mask+part", choices=["clip", "clip+mask", "clip+mask+part"], help="hierarchy levels (the paper's ablation)")
+    p.add_argument(
+        "--masks",
+        default="sim",
+        choices=["sim", "sam"],
+        help="mask source: sim = the simulator's segmentation (default); sam = Segment Anything's automatic masks (needs --sam-checkpoint)",
+    )
+    p.add_argument(
+        "--embedder",
+        default="text",
+        choices=["clip", "text", "image"],
+        help="clip = CLIP ViT on masked crops, the paper's (needs --clip-checkpoint); text = all-MiniLM-L6-v2 on "
+        "object/part names (default, sim masks only); image = EfficientNet-Lite0 on masked crops",
+    )
+    p.add_argument(
+        "--mode", default="clip+mask+part", choices=["clip", "clip+mask", "clip+mask+part"], help="hierarchy levels (the paper's ablation)"
+    )
     p.add_argument("--clip-checkpoint", metavar="PATH", help="open_clip state dict of --clip-model (e.g. open_clip_pytorch_model.bin)")
-    p.add_argument("--clip-model", default="ViT-B-32", choices=CLIP_MODELS,
-                   help="architecture of --clip-checkpoint; -quickgelu for OpenAI's weights (default: ViT-B-32)")
+    p.add_argument(
+        "--clip-model",
+        default="ViT-B-32",
+        choices=CLIP_MODELS,
+        help="architecture of --clip-checkpoint; -quickgelu for OpenAI's weights (default: ViT-B-32)",
+    )
     p.add_argument("--sam-checkpoint", metavar="PATH", help="SAM checkpoint of --sam-model (e.g. sam_vit_b_01ec64.pth)")
     p.add_argument("--sam-model", default="vit_b", choices=list(SAM_MODELS), help="architecture of --sam-checkpoint (default: vit_b)")
     p.add_argument("--sam-points-per-side", type=int, default=32, help="SAM's automatic point grid, N x N prompts per view (default: 32)")
@@ -347,7 +358,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(run=_semantics)
 
-    p = sub.add_parser("pretrain", help="pretrain a scene encoder (QGFS or a baseline: method = ...) from a TOML config; resumes an interrupted run")
+    p = sub.add_parser(
+        "pretrain", help="pretrain a scene encoder (QGFS or a baseline: method = ...) from a TOML config; resumes an interrupted run"
+    )
     p.add_argument("config", help="TOML file, e.g. configs/pretrain-quickstart.toml")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config value, e.g. train.epochs=2")
     p.add_argument("--restart", action="store_true", help="ignore an existing checkpoint in train.out and start over")
@@ -362,8 +375,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", default="0", help="comma-separated observation indices (default: 0)")
     p.set_defaults(run=_render)
 
-    p = sub.add_parser("probe", help="linear probe: how well z of a pretrained encoder predicts the object's pose on held-out episodes, "
-                                      "beside a random encoder and proprioception")
+    p = sub.add_parser(
+        "probe",
+        help="linear probe: how well z of a pretrained encoder predicts the object's pose on held-out episodes, "
+        "beside a random encoder and proprioception",
+    )
     p.add_argument("checkpoint", help="model.pt of a `qsgf pretrain` run")
     p.add_argument("dataset", help="a dataset with the encoder's input cameras and the object state (qsgf collect from robosuite)")
     p.add_argument("--holdout", type=float, default=0.2, help="fraction of the episodes held out, the last ones (default 0.2)")
@@ -384,11 +400,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(run=_eval)
 
     p = sub.add_parser("experiment", help="collect -> semantics -> pretrain -> RL -> eval over tasks x methods x seeds; tables and curves")
-    p.add_argument("config", nargs="?", default="configs/experiment-quickstart.toml",
-                   help="TOML file (default: configs/experiment-quickstart.toml)")
+    p.add_argument(
+        "config", nargs="?", default="configs/experiment-quickstart.toml", help="TOML file (default: configs/experiment-quickstart.toml)"
+    )
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config value, e.g. seeds=[0,1]")
-    p.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
-                   help="run the jobs of each stage as Ray tasks (a local Ray, or a cluster's address)")
+    p.add_argument(
+        "--ray",
+        nargs="?",
+        const="",
+        default=None,
+        metavar="ADDRESS",
+        help="run the jobs of each stage as Ray tasks (a local Ray, or a cluster's address)",
+    )
     p.set_defaults(run=_experiment)
 
     p = sub.add_parser("doctor", help="check the rasterizer, torch and both simulators' renderers; print fixes")
@@ -407,7 +430,22 @@ def main(argv: list[str] | None = None) -> int:
         if isinstance(value, int) and value < least:
             print(f"qsgf {args.command}: --{name} must be >= {least}", file=sys.stderr)
             return 2
-    return args.run(args)
+    from qsgf.config import ConfigError
+    from qsgf.data.dataset import DatasetError
+
+    name = " ".join(n for n in (args.command, getattr(args, "dataset_command", None)) if n)
+    try:
+        return args.run(args)
+    except (CommandError, ConfigError, DatasetError, ValueError, FileNotFoundError, FileExistsError, PermissionError, RuntimeError) as err:
+        print(f"qsgf {name}: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(
+            f"qsgf {name}: interrupted; finished files and checkpoints are kept, and the same command resumes "
+            "(collect, semantics, pretrain, train-rl and experiment continue where they stopped)",
+            file=sys.stderr,
+        )
+        return 130
 
 
 if __name__ == "__main__":

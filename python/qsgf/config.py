@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import tomllib
 import typing
 from pathlib import Path
 from typing import Any, TypeVar
+
+import tomllib
 
 T = TypeVar("T")
 
@@ -61,7 +62,7 @@ def load(cls: type[T], path: str | os.PathLike, overrides: dict[str, Any] | None
 
 
 def parse_override(text: str) -> tuple[str, Any]:
-    """"train.epochs=3" -> ("train.epochs", 3): the value is read as TOML, else kept as a string."""
+    """ "train.epochs=3" -> ("train.epochs", 3): the value is read as TOML, else kept as a string."""
     if "=" not in text:
         raise ConfigError(f"override {text!r} must look like section.key=value")
     key, raw = text.split("=", 1)

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import torch
 
-from qsgf import get_num_threads
+from qsgf._splat import get_num_threads
 from qsgf.geometry import intrinsics, ring_cameras
 from qsgf.model.losses import psnr
 from qsgf.render import rasterize
@@ -146,9 +146,7 @@ def run(cfg: DemoConfig = DemoConfig()) -> dict[str, float]:
         for v in range(cfg.views)
     ]
     scene_png = save_grid(rows, cfg.out / "scene.png")
-    fit_rows = [
-        [rgb(start, v), rgb(fitted, v), rgb(target, v), features_to_rgb(fitted.features[v, ..., 3:])] for v in range(cfg.views)
-    ]
+    fit_rows = [[rgb(start, v), rgb(fitted, v), rgb(target, v), features_to_rgb(fitted.features[v, ..., 3:])] for v in range(cfg.views)]
     fit_png = save_grid(fit_rows, cfg.out / "fit.png")
     median = lambda xs: sorted(xs)[len(xs) // 2]
     return {

@@ -43,14 +43,16 @@ def _mujoco() -> str:
 
 
 def _sapien() -> str:
-    from qsgf.envs.maniskill_adapter import LAVAPIPE_ICD  # sets VK_ICD_FILENAMES when lavapipe is there
-
     import mani_skill
     import sapien
 
+    from qsgf.envs.maniskill_adapter import LAVAPIPE_ICD  # sets VK_ICD_FILENAMES when lavapipe is there
+
     sapien.render.RenderSystem(sapien.Device("cpu"))
     icd = os.environ.get("VK_ICD_FILENAMES") or os.environ.get("VK_DRIVER_FILES") or "the system default"
-    return f"mani_skill {mani_skill.__version__}, sapien {sapien.__version__} renders through {icd}" + ("" if LAVAPIPE_ICD.exists() else " (no lavapipe found)")
+    return f"mani_skill {mani_skill.__version__}, sapien {sapien.__version__} renders through {icd}" + (
+        "" if LAVAPIPE_ICD.exists() else " (no lavapipe found)"
+    )
 
 
 def _h5py() -> str:

@@ -20,6 +20,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from qsgf.model.views import Views
+
 ALPHAS = tuple(10.0**k for k in range(-4, 5))
 
 
@@ -90,8 +92,9 @@ def angle_between(q_pred: np.ndarray, q_true: np.ndarray) -> np.ndarray:
     return np.degrees(2.0 * np.arccos(dot))
 
 
-def probe_features(features: np.ndarray, position: np.ndarray, orientation: np.ndarray | None, episode: np.ndarray,
-                   train: np.ndarray) -> dict[str, float]:
+def probe_features(
+    features: np.ndarray, position: np.ndarray, orientation: np.ndarray | None, episode: np.ndarray, train: np.ndarray
+) -> dict[str, float]:
     """Ridge from `features` (N, F) to the object position (N, 3) metres and orientation (N, 4),
     fitted on the rows `train` (bool), measured on the others."""
     targets = position if orientation is None else np.concatenate([position, canonical_quaternions(orientation)], 1)
@@ -104,9 +107,9 @@ def probe_features(features: np.ndarray, position: np.ndarray, orientation: np.n
     return out
 
 
-def _encode(omega, views, chunk: int = 64) -> np.ndarray:
+def _encode(omega, views: Views, chunk: int = 64) -> np.ndarray:
     with torch.no_grad():
-        return torch.cat([omega(*(t[i : i + chunk] for t in views)) for i in range(0, len(views.rgb), chunk)]).numpy()
+        return torch.cat([omega(*piece) for piece in views.chunks(chunk)]).numpy()
 
 
 def probe(checkpoint: str | os.PathLike, dataset: str | os.PathLike, holdout: float = 0.2, seed: int = 0) -> dict:
@@ -114,10 +117,8 @@ def probe(checkpoint: str | os.PathLike, dataset: str | os.PathLike, holdout: fl
     input cameras and the object state with its layout): errors of z, of a random encoder's z
     and of proprioception, on the last `holdout` fraction of the episodes."""
     from qsgf.data.dataset import MultiViewDataset
-    from qsgf.envs.base import ring_camera_names
-    from qsgf.pretrain import build_model, load_model
+    from qsgf.pretraining import build_model, load_model
     from qsgf.representation import encoder_of
-    from qsgf.rl.encoders import views_of
 
     if not 0.0 < holdout < 1.0:
         raise ValueError(f"holdout must be a fraction in (0, 1), got {holdout}")
@@ -131,12 +132,7 @@ def probe(checkpoint: str | os.PathLike, dataset: str | os.PathLike, holdout: fl
         episodes = len(ds)
         if episodes < 3:
             raise ValueError(f"dataset: the probe needs >= 3 episodes (train folds and held-out ones), {dataset} has {episodes}")
-        names = list(attrs["cameras"])
-        wanted = ring_camera_names(attrs["env_id"], encoder.input_views)
-        missing = [n for n in wanted if n not in names]
-        if missing:
-            raise ValueError(f"dataset: {dataset} has cameras {names}, the encoder takes {wanted}")
-        cols = [names.index(n) for n in wanted]
+        cols = ds.ring_columns(encoder.input_views, encoder.ring_views)
         torch.manual_seed(seed)
         random_omega = build_model(cfg).encoder.eval()
         z, z_random, proprio, objects, episode = [], [], [], [], []
@@ -144,7 +140,7 @@ def probe(checkpoint: str | os.PathLike, dataset: str | os.PathLike, holdout: fl
             ep = ds.episode(i)
             if "object" not in ep:
                 raise ValueError(f"dataset: episode {i} of {dataset} stores no object state")
-            views = views_of({k: ep[k][:, cols] for k in ("rgb", "depth", "K", "cam2world")})
+            views = Views.of_steps(ep, cols)
             z.append(_encode(encoder.omega, views))
             z_random.append(_encode(random_omega, views))
             proprio.append(ep["proprio"])
@@ -156,22 +152,34 @@ def probe(checkpoint: str | os.PathLike, dataset: str | os.PathLike, holdout: fl
     position, orientation = obj[:, pos_slice], (obj[:, quat_slice] if quat_slice is not None else None)
     held = max(1, int(round(holdout * episodes)))
     train = episode < episodes - held
-    rows = {name: probe_features(np.concatenate(f).astype(np.float64), position, orientation, episode, train)
-            for name, f in (("encoder", z), ("random_encoder", z_random), ("proprio", proprio))}
-    return {"checkpoint": str(checkpoint), "dataset": str(dataset), "method": encoder.method, "env_id": attrs["env_id"],
-            "train_episodes": episodes - held, "heldout_episodes": held, "heldout_steps": int((~train).sum()),
-            "object_position_std_mm": float(1000.0 * np.linalg.norm(position[~train] - position[~train].mean(0), axis=1).mean()),
-            **rows}
+    rows = {
+        name: probe_features(np.concatenate(f).astype(np.float64), position, orientation, episode, train)
+        for name, f in (("encoder", z), ("random_encoder", z_random), ("proprio", proprio))
+    }
+    return {
+        "checkpoint": str(checkpoint),
+        "dataset": str(dataset),
+        "method": encoder.method,
+        "env_id": attrs["env_id"],
+        "train_episodes": episodes - held,
+        "heldout_episodes": held,
+        "heldout_steps": int((~train).sum()),
+        "object_position_std_mm": float(1000.0 * np.linalg.norm(position[~train] - position[~train].mean(0), axis=1).mean()),
+        **rows,
+    }
 
 
 def summary_line(result: dict) -> str:
     """One line: position (and orientation) error of each feature set."""
+
     def cell(r: dict) -> str:
         return f"{r['position_mm']:.1f} mm" + (f" / {r['orientation_deg']:.1f} deg" if "orientation_deg" in r else "")
 
-    return (f"probe {result['method']} on {Path(result['dataset']).name} ({result['heldout_episodes']} held-out episodes): "
-            f"z {cell(result['encoder'])}, random encoder {cell(result['random_encoder'])}, proprio {cell(result['proprio'])}; "
-            f"object spread {result['object_position_std_mm']:.1f} mm")
+    return (
+        f"probe {result['method']} on {Path(result['dataset']).name} ({result['heldout_episodes']} held-out episodes): "
+        f"z {cell(result['encoder'])}, random encoder {cell(result['random_encoder'])}, proprio {cell(result['proprio'])}; "
+        f"object spread {result['object_position_std_mm']:.1f} mm"
+    )
 
 
 def write_result(result: dict, path: str | os.PathLike) -> Path:

@@ -13,7 +13,7 @@ from typing import NamedTuple, Sequence
 import numpy as np
 import torch
 
-from qsgf import _splat
+import qsgf._splat as _splat
 
 
 class RenderOutput(NamedTuple):
@@ -25,6 +25,10 @@ class RenderOutput(NamedTuple):
 
 
 _GAUSSIAN_ARGS = ("means", "quats", "scales", "opacities", "features")
+# The largest image the renderer allocates: width * height per camera, and the output buffers
+# (features, alpha, depth) of the whole batch, before any work is done.
+MAX_PIXELS = 1 << 26  # 8192 x 8192
+MAX_OUTPUT_BYTES = 8 << 30
 
 
 def _numpy(t: torch.Tensor) -> np.ndarray:
@@ -127,15 +131,35 @@ def rasterize(
     for name, value in (("width", width), ("height", height)):
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
             raise ValueError(f"{name} must be a positive int, got {value!r}")
+    if width * height > MAX_PIXELS:
+        raise ValueError(f"width x height = {width} x {height} exceeds the renderer's limit of {MAX_PIXELS} pixels per image (8192 x 8192)")
+    batch, channels = features.shape[0] if features.dim() else 1, features.shape[-1] if features.dim() else 1
+    out_bytes = batch * width * height * (channels + 2) * features.element_size()
+    if out_bytes > MAX_OUTPUT_BYTES:
+        raise ValueError(
+            f"width, height: {batch} images of {width} x {height} x {channels + 2} channels need {out_bytes / 2**30:.1f} GiB, "
+            f"over the renderer's limit of {MAX_OUTPUT_BYTES >> 30} GiB; render fewer or smaller images per call"
+        )
+    for name in _GAUSSIAN_ARGS:  # cameras are checked per camera by the core
+        if not torch.isfinite(tensors[name]).all():
+            raise ValueError(f"{name} holds NaN or infinite values")
+    if (scales < 0).any():
+        raise ValueError("scales must be >= 0 (standard deviations, already activated)")
+    if ((opacities < 0) | (opacities > 1)).any():
+        raise ValueError("opacities must lie in [0, 1] (already activated; 0 marks padding)")
     if background is not None:
         background = np.ascontiguousarray(
-            background.detach().cpu().to(torch.float64).numpy() if isinstance(background, torch.Tensor) else np.asarray(background, dtype=np.float64)
+            background.detach().cpu().to(torch.float64).numpy()
+            if isinstance(background, torch.Tensor)
+            else np.asarray(background, dtype=np.float64)
         )
     if means.device.type == "cuda":
         return _rasterize_gsplat(means, quats, scales, opacities, features, viewmats, Ks, width, height, near, background, eps2d)
     if means.device.type != "cpu":
         raise ValueError(f"means is on {means.device}; qsgf renders on CPU (and on CUDA through gsplat)")
-    return RenderOutput(*_Rasterize.apply(means, quats, scales, opacities, features, viewmats, Ks, width, height, float(near), float(eps2d), background))
+    return RenderOutput(
+        *_Rasterize.apply(means, quats, scales, opacities, features, viewmats, Ks, width, height, float(near), float(eps2d), background)
+    )
 
 
 def _rasterize_gsplat(means, quats, scales, opacities, features, viewmats, Ks, width, height, near, background, eps2d) -> RenderOutput:
@@ -151,16 +175,24 @@ def _rasterize_gsplat(means, quats, scales, opacities, features, viewmats, Ks, w
     try:
         import gsplat
     except ImportError as err:
-        raise ValueError(
-            "means is a CUDA tensor but gsplat is not installed: `pip install gsplat`, or move the tensors to CPU"
-        ) from err
+        raise ValueError("means is a CUDA tensor but gsplat is not installed: `pip install gsplat`, or move the tensors to CPU") from err
     bg = None
     if background is not None:
         bg = torch.as_tensor(background, dtype=features.dtype, device=means.device).expand(means.shape[0], 1, -1)
     renders, alphas, _ = gsplat.rasterization(
-        means, quats, scales, opacities, features,
-        viewmats[:, None].to(means.dtype), Ks[:, None].to(means.dtype), width, height,
-        near_plane=near, eps2d=eps2d, backgrounds=bg, render_mode="RGB+D",
+        means,
+        quats,
+        scales,
+        opacities,
+        features,
+        viewmats[:, None].to(means.dtype),
+        Ks[:, None].to(means.dtype),
+        width,
+        height,
+        near_plane=near,
+        eps2d=eps2d,
+        backgrounds=bg,
+        render_mode="RGB+D",
     )
     # renders (B, 1, H, W, C + 1): the features then accumulated depth sum a_i T_i z_i.
     return RenderOutput(renders[:, 0, ..., :-1], alphas[:, 0, ..., 0], renders[:, 0, ..., -1])

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from qsgf.model.qgfs import Views
+from qsgf.model.views import Views
 
 # Each camera array's dimensions for one step, and its shape.
 _ARRAYS = (("rgb", 4, "(V, H, W, 3)"), ("depth", 3, "(V, H, W)"), ("K", 3, "(V, 3, 3)"), ("cam2world", 3, "(V, 4, 4)"))
@@ -40,8 +40,10 @@ class Encoder:
         self.latent_dim = latent_dim
 
     def __repr__(self) -> str:
-        return (f"Encoder(method={self.method!r}, latent_dim={self.latent_dim}, ring_views={self.ring_views}, "
-                f"input_views={self.input_views}, checkpoint={self.checkpoint!r})")
+        return (
+            f"Encoder(method={self.method!r}, latent_dim={self.latent_dim}, ring_views={self.ring_views}, "
+            f"input_views={self.input_views}, checkpoint={self.checkpoint!r})"
+        )
 
     def views(self, rgb, depth, K, cam2world) -> tuple[Views, bool]:
         """The arrays as a batch of Views (rgb in [0, 1]) and whether they were one step."""
@@ -62,14 +64,16 @@ class Encoder:
             if single:
                 tensors[name] = t = t[None]
             if t.shape[1] != V:
-                raise ValueError(f"{name}: the encoder takes {V} views (ring positions {self.input_views} of {self.ring_views}), got {t.shape[1]}")
+                raise ValueError(
+                    f"{name}: the encoder takes {V} views (ring positions {self.input_views} of {self.ring_views}), got {t.shape[1]}"
+                )
         B, _, H, W = tensors["depth"].shape
         for name, tail in (("rgb", (B, V, H, W, 3)), ("K", (B, V, 3, 3)), ("cam2world", (B, V, 4, 4))):
             if tuple(tensors[name].shape) != tail:
-                raise ValueError(f"{name}: expected shape {tail} to match depth {tuple(tensors['depth'].shape)}, got {tuple(tensors[name].shape)}")
-        rgb = tensors["rgb"]
-        rgb = rgb.float() / 255.0 if rgb.dtype == torch.uint8 else rgb.float()
-        views = Views(rgb, tensors["depth"].float(), tensors["K"].float(), tensors["cam2world"].float())
+                raise ValueError(
+                    f"{name}: expected shape {tail} to match depth {tuple(tensors['depth'].shape)}, got {tuple(tensors[name].shape)}"
+                )
+        views = Views.from_arrays(*(tensors[name] for name in Views._fields))
         for name, t in zip(Views._fields, views):
             if not torch.isfinite(t).all():
                 raise ValueError(f"{name}: holds NaN or infinite values")
@@ -89,22 +93,22 @@ class Encoder:
 
 def load_encoder(path: str | os.PathLike) -> Encoder:
     """The frozen encoder Omega of a `qsgf pretrain` run's model.pt (any method that has one)."""
-    from qsgf.pretrain import load_model
+    from qsgf.pretraining import load_model
 
     return encoder_of(*load_model(path), path)
 
 
 def encoder_of(model: nn.Module, cfg, path: str | os.PathLike) -> Encoder:
     """The Encoder of a pretrained model and its PretrainConfig, loaded from `path`."""
-    from qsgf.data.views import view_groups
+    from qsgf.pretraining import input_positions
 
     if model.encoder is None:
-        raise ValueError(f"path: {path} was pretrained with method {cfg.method!r}, which has no encoder Omega "
-                         "(GSRL's latent is learnt by its RL run: `qsgf train-rl` with this checkpoint)")
+        raise ValueError(
+            f"path: {path} was pretrained with method {cfg.method!r}, which has no encoder Omega "
+            "(GSRL's latent is learnt by its RL run: `qsgf train-rl` with this checkpoint)"
+        )
     omega = model.encoder.requires_grad_(False).eval()
-    ring_views = int(cfg.data.ring_views)
-    input_views = [int(v) for v in view_groups(ring_views, cfg.data.inputs, cfg.data.input_views)[0][:-1]]
-    return Encoder(omega, cfg.method, str(Path(path)), ring_views, input_views, int(cfg.model.encoder.latent))
+    return Encoder(omega, cfg.method, str(Path(path)), int(cfg.data.ring_views), input_positions(cfg.data), int(cfg.model.encoder.latent))
 
 
 class LatentObservation(gym.ObservationWrapper):
@@ -115,8 +119,10 @@ class LatentObservation(gym.ObservationWrapper):
         super().__init__(env)
         cameras = getattr(env.unwrapped, "ring_positions", None)
         if cameras is not None and list(cameras) != list(encoder.input_views):
-            raise ValueError(f"env: renders ring positions {list(cameras)}, the encoder takes {encoder.input_views} "
-                             f"(make it with MultiViewEnv.for_encoder)")
+            raise ValueError(
+                f"env: renders ring positions {list(cameras)}, the encoder takes {encoder.input_views} "
+                f"(make it with MultiViewEnv.for_encoder)"
+            )
         self.encoder = encoder
         proprio = env.observation_space["proprio"].shape[0]
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (encoder.latent_dim + proprio,), np.float32)

@@ -12,7 +12,13 @@ fn main() {
         let mut idx: Vec<usize> = (0..n).collect();
         idx.sort_by(|&a, &b| sc.means[3 * a + 2].total_cmp(&sc.means[3 * b + 2]));
         let perm = |v: &Vec<f64>, k: usize| idx.iter().flat_map(|&i| v[k * i..k * i + k].to_vec()).collect::<Vec<f64>>();
-        sc = synthetic::Scene { means: perm(&sc.means, 3), quats: perm(&sc.quats, 4), scales: perm(&sc.scales, 3), opacities: perm(&sc.opacities, 1), features: perm(&sc.features, c) };
+        sc = synthetic::Scene {
+            means: perm(&sc.means, 3),
+            quats: perm(&sc.quats, 4),
+            scales: perm(&sc.scales, 3),
+            opacities: perm(&sc.opacities, 1),
+            features: perm(&sc.features, c),
+        };
     }
     let f32v = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
     let (m, q, s, o, f) = (f32v(&sc.means), f32v(&sc.quats), f32v(&sc.scales), f32v(&sc.opacities), f32v(&sc.features));

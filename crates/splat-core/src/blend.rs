@@ -352,14 +352,7 @@ fn backward_band_m<T: Real, M: MulAdd>(frame: &FrameView<T>, ty: usize, grad: Ba
 }
 
 #[inline(always)]
-fn backward_band_c<T: Real, M: MulAdd, C: Channels>(
-    frame: &FrameView<T>,
-    ty: usize,
-    grad: BandGrad<T>,
-    partials: &mut [T],
-    m: M,
-    ch: C,
-) {
+fn backward_band_c<T: Real, M: MulAdd, C: Channels>(frame: &FrameView<T>, ty: usize, grad: BandGrad<T>, partials: &mut [T], m: M, ch: C) {
     let c = ch.n();
     let stride = PAIR_HEAD + c;
     let bins = frame.bins;

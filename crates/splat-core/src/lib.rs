@@ -190,8 +190,7 @@ fn frame_view<'a, T: Real>(st: &'a FrameState<T>, channels: usize, s: &'a Settin
 pub fn forward<T: Real>(gs: &Gaussians<T>, cameras: &[Camera], s: &Settings<T>) -> (Rendered<T>, ForwardState<T>) {
     let (w, h, c) = (s.width, s.height, gs.channels);
     assert!(c > 0 && w > 0 && h > 0, "channels, width and height must be positive");
-    let mut frames: Vec<FrameState<T>> =
-        (0..gs.batch).into_par_iter().map(|b| project_frame(gs, b, &cameras[b], s)).collect();
+    let mut frames: Vec<FrameState<T>> = (0..gs.batch).into_par_iter().map(|b| project_frame(gs, b, &cameras[b], s)).collect();
     let mut out = Rendered {
         features: vec![T::zero(); gs.batch * h * w * c],
         alpha: vec![T::zero(); gs.batch * h * w],
@@ -281,30 +280,33 @@ pub fn backward<T: Real>(
         .zip(grads.opacities.par_iter_mut())
         .zip(grads.features.par_chunks_mut(c))
         .enumerate()
-        .for_each_init(|| vec![0.0f64; stride], |sum, (i, ((((g_mean, g_quat), g_scale), g_op), g_feat))| {
-            let (b, g) = (i / n, i % n);
-            let bins = &state.frames[b].bins;
-            let partials = &per_frame[b];
-            sum.fill(0.0);
-            for &slot in &bins.slots[bins.slot_offsets[g]..bins.slot_offsets[g + 1]] {
-                let p = &partials[slot as usize * stride..(slot as usize + 1) * stride];
-                for (acc, v) in sum.iter_mut().zip(p) {
-                    *acc += v.to64();
+        .for_each_init(
+            || vec![0.0f64; stride],
+            |sum, (i, ((((g_mean, g_quat), g_scale), g_op), g_feat))| {
+                let (b, g) = (i / n, i % n);
+                let bins = &state.frames[b].bins;
+                let partials = &per_frame[b];
+                sum.fill(0.0);
+                for &slot in &bins.slots[bins.slot_offsets[g]..bins.slot_offsets[g + 1]] {
+                    let p = &partials[slot as usize * stride..(slot as usize + 1) * stride];
+                    for (acc, v) in sum.iter_mut().zip(p) {
+                        *acc += v.to64();
+                    }
                 }
-            }
-            if bins.slot_offsets[g] == bins.slot_offsets[g + 1] {
-                return;
-            }
-            *g_op = T::of(sum[5]);
-            for (o, v) in g_feat.iter_mut().zip(&sum[PAIR_HEAD..]) {
-                *o = T::of(*v);
-            }
-            let pg = ProjectionGrad { u: sum[0], v: sum[1], conic: [sum[2], sum[3], sum[4]], z: sum[6] };
-            let gg = project::project_backward(gs.mean(b, g), gs.quat(b, g), gs.scale(b, g), &cams[b], s.eps2d, s.near, &pg);
-            let cast = |dst: &mut [T], src: &[f64]| dst.iter_mut().zip(src).for_each(|(d, &s)| *d = T::of(s));
-            cast(g_mean, &gg.mean);
-            cast(g_scale, &gg.scale);
-            cast(g_quat, &gg.quat);
-        });
+                if bins.slot_offsets[g] == bins.slot_offsets[g + 1] {
+                    return;
+                }
+                *g_op = T::of(sum[5]);
+                for (o, v) in g_feat.iter_mut().zip(&sum[PAIR_HEAD..]) {
+                    *o = T::of(*v);
+                }
+                let pg = ProjectionGrad { u: sum[0], v: sum[1], conic: [sum[2], sum[3], sum[4]], z: sum[6] };
+                let gg = project::project_backward(gs.mean(b, g), gs.quat(b, g), gs.scale(b, g), &cams[b], s.eps2d, s.near, &pg);
+                let cast = |dst: &mut [T], src: &[f64]| dst.iter_mut().zip(src).for_each(|(d, &s)| *d = T::of(s));
+                cast(g_mean, &gg.mean);
+                cast(g_scale, &gg.scale);
+                cast(g_quat, &gg.quat);
+            },
+        );
     grads
 }

@@ -66,21 +66,12 @@ fn rotation_backward(q: DVec4, g: DMat3) -> DVec4 {
     // g.col(j)[i] is dL/dR_ij.
     let e = |i: usize, j: usize| g.col(j)[i];
     let gw = 2.0 * (-z * e(0, 1) + y * e(0, 2) + z * e(1, 0) - x * e(1, 2) - y * e(2, 0) + x * e(2, 1));
-    let gx = 2.0
-        * (y * e(0, 1) + z * e(0, 2) + y * e(1, 0) - 2.0 * x * e(1, 1) - w * e(1, 2)
-            + z * e(2, 0)
-            + w * e(2, 1)
-            - 2.0 * x * e(2, 2));
-    let gy = 2.0
-        * (-2.0 * y * e(0, 0) + x * e(0, 1) + w * e(0, 2) + x * e(1, 0) + z * e(1, 2)
-            - w * e(2, 0)
-            + z * e(2, 1)
-            - 2.0 * y * e(2, 2));
-    let gz = 2.0
-        * (-2.0 * z * e(0, 0) - w * e(0, 1) + x * e(0, 2) + w * e(1, 0) - 2.0 * z * e(1, 1)
-            + y * e(1, 2)
-            + x * e(2, 0)
-            + y * e(2, 1));
+    let gx =
+        2.0 * (y * e(0, 1) + z * e(0, 2) + y * e(1, 0) - 2.0 * x * e(1, 1) - w * e(1, 2) + z * e(2, 0) + w * e(2, 1) - 2.0 * x * e(2, 2));
+    let gy =
+        2.0 * (-2.0 * y * e(0, 0) + x * e(0, 1) + w * e(0, 2) + x * e(1, 0) + z * e(1, 2) - w * e(2, 0) + z * e(2, 1) - 2.0 * y * e(2, 2));
+    let gz =
+        2.0 * (-2.0 * z * e(0, 0) - w * e(0, 1) + x * e(0, 2) + w * e(1, 0) - 2.0 * z * e(1, 1) + y * e(1, 2) + x * e(2, 0) + y * e(2, 1));
     DVec4::new(gw, gx, gy, gz)
 }
 
@@ -135,15 +126,7 @@ fn geometry(mean: DVec3, quat: DVec4, scale: DVec3, cam: &Camera, eps2d: f64, ne
 
 /// Projects one Gaussian; `None` if it cannot reach any pixel (behind `near`, degenerate
 /// covariance, zero quaternion, or opacity below 1/255).
-pub fn project(
-    mean: DVec3,
-    quat: DVec4,
-    scale: DVec3,
-    opacity: f64,
-    cam: &Camera,
-    eps2d: f64,
-    near: f64,
-) -> Option<Projection> {
+pub fn project(mean: DVec3, quat: DVec4, scale: DVec3, opacity: f64, cam: &Camera, eps2d: f64, near: f64) -> Option<Projection> {
     if !(opacity >= ALPHA_MIN) {
         return None;
     }
@@ -203,7 +186,8 @@ pub fn project_backward(
     let g_p = DVec3::new(
         grad.u * fx * iz + g_j0.z * (-fx * iz2),
         grad.v * fy * iz + g_j1.z * (-fy * iz2),
-        grad.z - grad.u * fx * p.x * iz2 - grad.v * fy * p.y * iz2 + g_j0.x * (-fx * iz2)
+        grad.z - grad.u * fx * p.x * iz2 - grad.v * fy * p.y * iz2
+            + g_j0.x * (-fx * iz2)
             + g_j0.z * (2.0 * fx * p.x * iz3)
             + g_j1.y * (-fy * iz2)
             + g_j1.z * (2.0 * fy * p.y * iz3),
@@ -212,18 +196,10 @@ pub fn project_backward(
 
     // M = R diag(s).
     let g_rot = DMat3::from_cols(g_m.x_axis * scale.x, g_m.y_axis * scale.y, g_m.z_axis * scale.z);
-    let g_scale = DVec3::new(
-        g_m.x_axis.dot(g.rot.x_axis),
-        g_m.y_axis.dot(g.rot.y_axis),
-        g_m.z_axis.dot(g.rot.z_axis),
-    );
+    let g_scale = DVec3::new(g_m.x_axis.dot(g.rot.x_axis), g_m.y_axis.dot(g.rot.y_axis), g_m.z_axis.dot(g.rot.z_axis));
     let g_unit = rotation_backward(g.q_unit, g_rot);
     let g_quat = (g_unit - g.q_unit * g.q_unit.dot(g_unit)) / g.q_norm;
-    GaussianGrad {
-        mean: g_mean.to_array(),
-        quat: g_quat.to_array(),
-        scale: g_scale.to_array(),
-    }
+    GaussianGrad { mean: g_mean.to_array(), quat: g_quat.to_array(), scale: g_scale.to_array() }
 }
 
 #[cfg(test)]

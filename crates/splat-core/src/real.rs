@@ -6,9 +6,7 @@ use std::ops::{AddAssign, MulAssign, SubAssign};
 
 /// A float the rasterizer can run in. Per-Gaussian projection always runs in `f64`
 /// (it is O(N) and keeps tiny covariances invertible); blending runs in `Self`.
-pub trait Real:
-    Float + AddAssign + SubAssign + MulAssign + Default + Debug + Send + Sync + 'static
-{
+pub trait Real: Float + AddAssign + SubAssign + MulAssign + Default + Debug + Send + Sync + 'static {
     fn of(x: f64) -> Self;
     fn to64(self) -> f64;
     /// `exp(self)` for the blending loops: inline (no call, so no register spills) where a

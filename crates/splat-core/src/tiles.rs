@@ -25,12 +25,7 @@ pub struct Rect {
 
 impl Rect {
     pub fn intersect(&self, other: &Rect) -> Rect {
-        Rect {
-            x0: self.x0.max(other.x0),
-            x1: self.x1.min(other.x1),
-            y0: self.y0.max(other.y0),
-            y1: self.y1.min(other.y1),
-        }
+        Rect { x0: self.x0.max(other.x0), x1: self.x1.min(other.x1), y0: self.y0.max(other.y0), y1: self.y1.min(other.y1) }
     }
     pub fn is_empty(&self) -> bool {
         self.x0 >= self.x1 || self.y0 >= self.y1
@@ -80,12 +75,7 @@ pub struct TileBins {
 impl TileBins {
     pub fn tile_rect(&self, tile: usize, width: usize, height: usize) -> Rect {
         let (tx, ty) = (tile % self.tiles_x, tile / self.tiles_x);
-        Rect {
-            x0: tx * TILE,
-            x1: ((tx + 1) * TILE).min(width),
-            y0: ty * TILE,
-            y1: ((ty + 1) * TILE).min(height),
-        }
+        Rect { x0: tx * TILE, x1: ((tx + 1) * TILE).min(width), y0: ty * TILE, y1: ((ty + 1) * TILE).min(height) }
     }
 }
 
@@ -183,12 +173,12 @@ mod tests {
     #[test]
     fn lists_are_depth_sorted_and_slots_point_back() {
         let projections = vec![
-            splat(8.0, 8.0, 3.0, 3.0),      // tile 0 only
-            splat(16.0, 16.0, 2.0, 1.0),    // tiles 0, 1, 3, 4 (3x2 grid of 16px tiles)
-            None,                           // skipped
-            splat(40.0, 20.0, 1.0, 2.0),    // tile 5
-            splat(20.0, 8.0, 1.0, 1.0),     // tile 1, same depth as 1: tie by index
-            splat(-50.0, 8.0, 1.0, 0.5),    // outside
+            splat(8.0, 8.0, 3.0, 3.0),   // tile 0 only
+            splat(16.0, 16.0, 2.0, 1.0), // tiles 0, 1, 3, 4 (3x2 grid of 16px tiles)
+            None,                        // skipped
+            splat(40.0, 20.0, 1.0, 2.0), // tile 5
+            splat(20.0, 8.0, 1.0, 1.0),  // tile 1, same depth as 1: tie by index
+            splat(-50.0, 8.0, 1.0, 0.5), // outside
         ];
         let bins = bin(&projections, 48, 32);
         assert_eq!((bins.tiles_x, bins.tiles_y), (3, 2));

@@ -17,7 +17,8 @@ fn single_isotropic_gaussian_matches_closed_form() {
     let scales = [s, s, s];
     let opac = [o];
     let feats = [0.25, 1.0];
-    let gs = Gaussians { means: &means, quats: &quats, scales: &scales, opacities: &opac, features: &feats, batch: 1, count: 1, channels: 2 };
+    let gs =
+        Gaussians { means: &means, quats: &quats, scales: &scales, opacities: &opac, features: &feats, batch: 1, count: 1, channels: 2 };
     let (w, h) = (21, 17);
     let (cx, cy) = (10.3, 8.6);
     let cams = [Camera::looking_forward(f, f, cx, cy)];
@@ -51,7 +52,16 @@ fn case(n: usize, c: usize, seed: u64) -> Case {
 }
 
 fn gaussians<'a>(s: &'a synthetic::Scene, n: usize, c: usize) -> Gaussians<'a, f64> {
-    Gaussians { means: &s.means, quats: &s.quats, scales: &s.scales, opacities: &s.opacities, features: &s.features, batch: 1, count: n, channels: c }
+    Gaussians {
+        means: &s.means,
+        quats: &s.quats,
+        scales: &s.scales,
+        opacities: &s.opacities,
+        features: &s.features,
+        batch: 1,
+        count: n,
+        channels: c,
+    }
 }
 
 /// Loss = sum of outputs weighted by fixed pseudo-random weights.
@@ -72,6 +82,9 @@ fn loss(cs: &Case, scene: &synthetic::Scene, wts: &Rendered<f64>) -> f64 {
     dot(&img.features, &wts.features) + dot(&img.alpha, &wts.alpha) + dot(&img.depth, &wts.depth)
 }
 
+/// Which parameter array of a scene a finite difference perturbs.
+type FieldOf = fn(&mut synthetic::Scene) -> &mut Vec<f64>;
+
 #[test]
 fn gradients_match_central_differences() {
     for seed in 0..3 {
@@ -83,7 +96,7 @@ fn gradients_match_central_differences() {
         let (_, state) = forward(&gs, &cams, &st);
         let g = backward(&gs, &cams, &st, &state, &wts.view());
         let h = 1e-6;
-        let fields: [(&str, fn(&mut synthetic::Scene) -> &mut Vec<f64>, &Vec<f64>); 5] = [
+        let fields: [(&str, FieldOf, &Vec<f64>); 5] = [
             ("means", |s| &mut s.means, &g.means),
             ("quats", |s| &mut s.quats, &g.quats),
             ("scales", |s| &mut s.scales, &g.scales),
@@ -91,16 +104,15 @@ fn gradients_match_central_differences() {
             ("features", |s| &mut s.features, &g.features),
         ];
         for (name, field, analytic) in fields {
-            for i in 0..analytic.len() {
+            for (i, &value) in analytic.iter().enumerate() {
                 let mut plus = cs.scene.clone();
                 field(&mut plus)[i] += h;
                 let mut minus = cs.scene.clone();
                 field(&mut minus)[i] -= h;
                 let numeric = (loss(&cs, &plus, &wts) - loss(&cs, &minus, &wts)) / (2.0 * h);
                 assert!(
-                    (analytic[i] - numeric).abs() <= 1e-5 * (1.0 + numeric.abs()),
-                    "seed {seed} {name}[{i}]: analytic {} vs numeric {numeric}",
-                    analytic[i]
+                    (value - numeric).abs() <= 1e-5 * (1.0 + numeric.abs()),
+                    "seed {seed} {name}[{i}]: analytic {value} vs numeric {numeric}"
                 );
             }
         }
@@ -110,7 +122,16 @@ fn gradients_match_central_differences() {
 #[test]
 fn gradients_are_identical_across_thread_counts() {
     let sc = synthetic::random_scene(3000, 6, 0.01, 0.05, 5);
-    let gs = Gaussians { means: &sc.means, quats: &sc.quats, scales: &sc.scales, opacities: &sc.opacities, features: &sc.features, batch: 2, count: 1500, channels: 6 };
+    let gs = Gaussians {
+        means: &sc.means,
+        quats: &sc.quats,
+        scales: &sc.scales,
+        opacities: &sc.opacities,
+        features: &sc.features,
+        batch: 2,
+        count: 1500,
+        channels: 6,
+    };
     let cams = [Camera::looking_forward(64.0, 64.0, 32.0, 32.0), Camera::looking_forward(50.0, 70.0, 30.0, 28.0)];
     let st = Settings { width: 64, height: 56, near: 0.01, eps2d: 0.3, background: vec![0.0; 6] };
     let mut r = synthetic::SplitMix::new(1);

@@ -47,7 +47,11 @@ fn get_num_threads() -> PyResult<usize> {
 }
 
 fn dtype_name<T: Real>() -> &'static str {
-    if std::mem::size_of::<T>() == 4 { "float32" } else { "float64" }
+    if std::mem::size_of::<T>() == 4 {
+        "float32"
+    } else {
+        "float64"
+    }
 }
 
 /// Borrows `obj` as a C-contiguous array of `T` whose shape matches `shape` (None: any).
@@ -303,21 +307,13 @@ fn backward_typed<'py, T: Real + Element>(
     }
     let (b, h, w, c, n) = (st.batch, st.height, st.width, st.channels, st.count);
     let dims = format!("(B, H, W) = ({b}, {h}, {w})");
-    let gf = borrow::<T>(grads[0], "grad_features", &[Some(b), Some(h), Some(w), Some(c)], &format!("(B, H, W, C) = ({b}, {h}, {w}, {c})"))?;
+    let gf =
+        borrow::<T>(grads[0], "grad_features", &[Some(b), Some(h), Some(w), Some(c)], &format!("(B, H, W, C) = ({b}, {h}, {w}, {c})"))?;
     let ga = borrow::<T>(grads[1], "grad_alpha", &[Some(b), Some(h), Some(w)], &dims)?;
     let gd = borrow::<T>(grads[2], "grad_depth", &[Some(b), Some(h), Some(w)], &dims)?;
-    let upstream = Upstream {
-        features: slice(&gf, "grad_features")?,
-        alpha: slice(&ga, "grad_alpha")?,
-        depth: slice(&gd, "grad_depth")?,
-    };
-    let settings = Settings {
-        width: w,
-        height: h,
-        near: st.near,
-        eps2d: st.eps2d,
-        background: st.background.iter().map(|&x| T::of(x)).collect(),
-    };
+    let upstream = Upstream { features: slice(&gf, "grad_features")?, alpha: slice(&ga, "grad_alpha")?, depth: slice(&gd, "grad_depth")? };
+    let settings =
+        Settings { width: w, height: h, near: st.near, eps2d: st.eps2d, background: st.background.iter().map(|&x| T::of(x)).collect() };
     let gs = inputs.gaussians()?;
     let pool = pool()?;
     let g = py.detach(|| pool.install(|| splat_core::backward(&gs, &st.cameras, &settings, state, &upstream)));

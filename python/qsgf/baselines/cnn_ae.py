@@ -33,9 +33,12 @@ class CNNAE(nn.Module):
         c, v = config.channels, encoder.views
         self.fc = nn.Linear(encoder.latent, 4 * c * 16)
         self.up = nn.Sequential(
-            nn.ConvTranspose2d(4 * c, 2 * c, 4, stride=2, padding=1), nn.ReLU(),
-            nn.ConvTranspose2d(2 * c, c, 4, stride=2, padding=1), nn.ReLU(),
-            nn.ConvTranspose2d(c, c, 4, stride=2, padding=1), nn.ReLU(),
+            nn.ConvTranspose2d(4 * c, 2 * c, 4, stride=2, padding=1),
+            nn.ReLU(),
+            nn.ConvTranspose2d(2 * c, c, 4, stride=2, padding=1),
+            nn.ReLU(),
+            nn.ConvTranspose2d(c, c, 4, stride=2, padding=1),
+            nn.ReLU(),
             nn.Conv2d(c, 4 * v, 3, padding=1),
         )
 
@@ -54,8 +57,12 @@ class CNNAE(nn.Module):
         target_depth = torch.where(valid, batch["depth"], torch.zeros_like(batch["depth"]))
         rgb_loss = ((rgb - batch["rgb"]) ** 2).mean()
         depth_loss = (((depth - target_depth) / self.encoder.config.depth_scale) ** 2 * valid).sum() / valid.sum().clamp_min(1)
-        return {"total": rgb_loss + self.config.depth_weight * depth_loss, "rgb": rgb_loss, "depth": depth_loss,
-                "psnr": torch.tensor(psnr(rgb.detach(), batch["rgb"]))}
+        return {
+            "total": rgb_loss + self.config.depth_weight * depth_loss,
+            "rgb": rgb_loss,
+            "depth": depth_loss,
+            "psnr": torch.tensor(psnr(rgb.detach(), batch["rgb"])),
+        }
 
     @torch.no_grad()
     def metrics(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:

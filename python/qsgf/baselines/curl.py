@@ -46,6 +46,8 @@ def random_shift(batch: dict[str, torch.Tensor], shift: int, generator: torch.Ge
 
 
 class CURL(nn.Module):
+    needs_pairs = True  # its matching accuracy needs >= 2 samples (each is the others' negative)
+
     def __init__(self, encoder: EncoderConfig, config: CURLConfig = CURLConfig()):
         super().__init__()
         self.encoder = MultiViewEncoder(encoder)

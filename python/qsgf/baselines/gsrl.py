@@ -28,15 +28,17 @@ import dataclasses
 import torch
 from torch import nn
 
-from qsgf.model.qgfs import QGFS, QGFSConfig, Views
+from qsgf.model.qgfs import QGFS, QGFSConfig
+from qsgf.model.views import Views
 
 POINT_FEATURES = 14  # centre 3, colour 3, opacity 1, log scale 3, quaternion 4
 
 
 def gsrl_model_config(model: QGFSConfig) -> QGFSConfig:
     """QGFS's configuration without the latent code and the semantic head."""
-    return dataclasses.replace(model, encoder=dataclasses.replace(model.encoder, latent=0),
-                               decoder=dataclasses.replace(model.decoder, feature_dim=0))
+    return dataclasses.replace(
+        model, encoder=dataclasses.replace(model.encoder, latent=0), decoder=dataclasses.replace(model.decoder, feature_dim=0)
+    )
 
 
 @torch.no_grad()
@@ -45,16 +47,27 @@ def gaussian_points(qgfs: QGFS, views: Views, count: int, seed: int = 0) -> torc
     scene_scale, colours, opacities, log scales, quaternions. Padding Gaussians (no depth, or
     outside the workspace) are never drawn; a sample without any gives zeros."""
     splats = qgfs.splats(views, qgfs.encode(views))
-    per_point = torch.cat([(splats.means - qgfs.scene_center) / qgfs.config.scene_scale, splats.colours,
-                           splats.opacities[..., None], splats.scales.log(), splats.quats], dim=-1)
+    per_point = torch.cat(
+        [
+            (splats.means - qgfs.scene_center) / qgfs.config.scene_scale,
+            splats.colours,
+            splats.opacities[..., None],
+            splats.scales.log(),
+            splats.quats,
+        ],
+        dim=-1,
+    )
     out = per_point.new_zeros(len(per_point), count, POINT_FEATURES)
     generator = torch.Generator().manual_seed(seed)
     for b in range(len(per_point)):
         candidates = torch.nonzero(splats.opacities[b] > 0).squeeze(-1)
         if len(candidates) == 0:
             continue
-        pick = torch.randint(len(candidates), (count,), generator=generator) if len(candidates) < count else \
-            torch.randperm(len(candidates), generator=generator)[:count]
+        pick = (
+            torch.randint(len(candidates), (count,), generator=generator)
+            if len(candidates) < count
+            else torch.randperm(len(candidates), generator=generator)[:count]
+        )
         out[b] = per_point[b, candidates[pick]]
     return out
 

@@ -129,7 +129,9 @@ class NeRFRL(nn.Module):
         self.register_buffer("center", torch.tensor(scene_center, dtype=torch.float32))
         self.scale = float(scene_scale)
 
-    def render_rays(self, z: torch.Tensor, origins: torch.Tensor, dirs: torch.Tensor, generator: torch.Generator | None) -> dict[str, torch.Tensor]:
+    def render_rays(
+        self, z: torch.Tensor, origins: torch.Tensor, dirs: torch.Tensor, generator: torch.Generator | None
+    ) -> dict[str, torch.Tensor]:
         """z (R, L) per ray; returns coarse and fine (R, C) values, zero for rays that miss the workspace."""
         near, far, hit = box_interval(origins, dirs, self.workspace)
         near, far = torch.where(hit, near, torch.zeros_like(near)), torch.where(hit, far, torch.ones_like(far))
@@ -137,7 +139,9 @@ class NeRFRL(nn.Module):
         t = stratified(near, far, self.config.coarse, generator)
         for name, field, t_s in (("coarse", self.coarse, t), ("fine", self.fine, None)):
             if t_s is None:
-                t_s = torch.sort(torch.cat([t, importance(t, out["coarse_weights"].detach(), self.config.fine, generator).detach()], 1), 1).values
+                t_s = torch.sort(
+                    torch.cat([t, importance(t, out["coarse_weights"].detach(), self.config.fine, generator).detach()], 1), 1
+                ).values
             x = (origins[:, None] + t_s[..., None] * dirs[:, None] - self.center) / self.scale
             sigma, values = field(x, z[:, None].expand(-1, t_s.shape[1], -1))
             value, weights = composite(sigma, values, t_s, far)
@@ -185,7 +189,10 @@ class NeRFRL(nn.Module):
         H, W = batch["target_rgb"].shape[1:3]
         z = self.encoder(batch["rgb"][i : i + 1], batch["depth"][i : i + 1], batch["K"][i : i + 1], batch["cam2world"][i : i + 1])
         o, d = camera_rays(batch["target_K"][i], batch["target_cam2world"][i], H, W)
-        parts = [self.render_rays(z.expand(len(o[j : j + chunk]), -1), o[j : j + chunk], d[j : j + chunk], None)["fine"] for j in range(0, len(o), chunk)]
+        parts = [
+            self.render_rays(z.expand(len(o[j : j + chunk]), -1), o[j : j + chunk], d[j : j + chunk], None)["fine"]
+            for j in range(0, len(o), chunk)
+        ]
         return torch.cat(parts).reshape(H, W, -1)
 
     @torch.no_grad()

@@ -25,6 +25,7 @@ import numpy as np
 
 from qsgf.data.dataset import DatasetWriter, stack_observations
 from qsgf.envs import make_env
+from qsgf.envs.registry import simulator_of
 
 POLICIES = ("random", "scripted", "demo")
 
@@ -104,11 +105,22 @@ def _scripted_episode(env, scripted, cfg: CollectConfig, seed: int, bar) -> _Epi
                 return episode
             if terminated or truncated:
                 break
-    raise RuntimeError(f"the scripted {env.env_id} demonstrator failed {cfg.max_attempts} attempts in a row (seed {seed}, "
-                       f"{cfg.steps} steps, noise {cfg.action_noise}): allow more --steps or less --noise")
+    raise RuntimeError(
+        f"the scripted {env.env_id} demonstrator failed {cfg.max_attempts} attempts in a row (seed {seed}, "
+        f"{cfg.steps} steps, noise {cfg.action_noise}): allow more --steps or less --noise"
+    )
 
 
 def collect(cfg: CollectConfig, progress: bool = True) -> dict:
+    """Rolls `cfg.policy` in `cfg.env` and writes the dataset `cfg.out` (resuming an interrupted
+    collection of the same settings); one collection per output at a time."""
+    from qsgf.atomic import exclusive
+
+    with exclusive(cfg.out, "out"):
+        return _collect(cfg, progress)
+
+
+def _collect(cfg: CollectConfig, progress: bool) -> dict:
     if cfg.policy not in POLICIES:
         raise ValueError(f"policy must be one of {POLICIES}, got {cfg.policy!r}")
     for name in ("episodes", "steps", "max_attempts"):
@@ -116,7 +128,7 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict:
             raise ValueError(f"{name} must be >= 1, got {getattr(cfg, name)}")
     if cfg.action_noise < 0:
         raise ValueError(f"action_noise must be >= 0, got {cfg.action_noise}")
-    maniskill = cfg.env.startswith("maniskill:")
+    maniskill = simulator_of(cfg.env) == "maniskill"
     if cfg.policy == "demo" and not maniskill:
         raise ValueError("--policy demo replays ManiSkill motion-planning solutions; for robosuite use --policy scripted")
     t_start = time.perf_counter()
@@ -154,9 +166,9 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict:
             meta["object_layout"] = [list(piece) for piece in env.object_layout]
         writer = DatasetWriter(cfg.out, meta, overwrite=cfg.overwrite)
         done = set(writer.completed())
-        todo = [e for e in range(cfg.episodes) if e not in done]
+        remaining = cfg.episodes - sum(1 for e in done if e < cfg.episodes)  # counted, not listed: episodes may be many
         demos = []
-        if cfg.policy == "demo" and todo:
+        if cfg.policy == "demo" and remaining:
             from qsgf.data.demos import generate_maniskill_demos, load_maniskill_demos
 
             task = env.env_id.split(":", 1)[1]
@@ -165,10 +177,12 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict:
         if progress:
             from tqdm import tqdm
 
-            total = sum(len(demos[e].actions) for e in todo) if demos else len(todo) * cfg.steps
+            total = sum(len(d.actions) for e, d in enumerate(demos) if e not in done) if demos else remaining * cfg.steps
             bar = tqdm(total=total, desc=f"collect {env.env_id} ({cfg.policy})", unit="step")
         successes = 0
-        for ep in todo:
+        for ep in range(cfg.episodes):
+            if ep in done:
+                continue
             seed = cfg.seed * 100_003 + ep
             rng = np.random.default_rng(seed)
             if demos:
@@ -200,7 +214,7 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict:
         "path": str(path),
         "episodes": cfg.episodes,
         "resumed": len(done),
-        "new_episodes": len(todo),
+        "new_episodes": remaining,
         "successes_new": successes,
         "seconds": time.perf_counter() - t_start,
     }

@@ -27,11 +27,12 @@ import os
 import shutil
 import tempfile
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 
 from qsgf.atomic import atomic_path
+from qsgf.envs.base import ring_camera_names
 
 FORMAT = "qsgf-multiview-1"
 OBSERVATION_KEYS = ("rgb", "depth", "K", "cam2world", "segmentation", "proprio")
@@ -64,6 +65,10 @@ def _check_episode(arrays: dict[str, np.ndarray]) -> None:
     for k in STEP_KEYS:
         if len(arrays[k]) != n_steps:
             raise ValueError(f"{k} has {len(arrays[k])} entries, expected {n_steps}")
+    for k, a in arrays.items():
+        a = np.asarray(a)
+        if a.dtype.kind == "f" and not np.isfinite(a).all():
+            raise ValueError(f"{k} holds NaN or infinite values (first at index {np.argwhere(~np.isfinite(a))[0].tolist()})")
 
 
 class DatasetWriter:
@@ -161,6 +166,20 @@ class MultiViewDataset:
                 v = json.loads(v)
             out[k] = v
         return out
+
+    def ring_columns(self, positions: Sequence[int], ring_views: int) -> list[int]:
+        """The columns of this dataset's cameras that hold ring positions `positions` (of a
+        ring of `ring_views`), in that order; a one-line error saying how to collect them when
+        some are missing."""
+        names = list(self.attrs["cameras"])
+        wanted = ring_camera_names(positions)
+        missing = [n for n in wanted if n not in names]
+        if missing:
+            raise DatasetError(
+                f"dataset: {self.path} has cameras {names}, not ring positions {list(positions)} (collect with "
+                f"--views {ring_views} --ring-subset {','.join(map(str, positions))})"
+            )
+        return [names.index(n) for n in wanted]
 
     @property
     def segmentation_table(self) -> dict[int, tuple[str, str]]:

@@ -46,8 +46,20 @@ def generate_maniskill_demos(task: str, count: int, folder: Path, timeout_s: flo
     # it writes into a fresh temporary folder; the files are moved here when complete.
     with tempfile.TemporaryDirectory(prefix="qsgf-motionplanning-") as tmp:
         cmd = [
-            sys.executable, "-m", "mani_skill.examples.motionplanning.panda.run", "-e", f"{task}-v1", "-n", str(count),
-            "--only-count-success", "-b", "cpu", "--record-dir", tmp, "--traj-name", "demos",
+            sys.executable,
+            "-m",
+            "mani_skill.examples.motionplanning.panda.run",
+            "-e",
+            f"{task}-v1",
+            "-n",
+            str(count),
+            "--only-count-success",
+            "-b",
+            "cpu",
+            "--record-dir",
+            tmp,
+            "--traj-name",
+            "demos",
         ]
         proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s)
         made = Path(tmp) / f"{task}-v1" / "motionplanning" / "demos.h5"

@@ -26,6 +26,7 @@ import numpy as np
 
 from qsgf.atomic import atomic_path
 from qsgf.data.dataset import DatasetError, MultiViewDataset, stack_observations
+from qsgf.envs.registry import simulator_of
 from qsgf.envs.robosuite_adapter import proprio_keys
 
 
@@ -42,7 +43,7 @@ def export_robomimic(source: str | os.PathLike, out: str | os.PathLike, valid_fr
     with MultiViewDataset(source) as ds:
         attrs = ds.attrs
         env_id = str(attrs.get("env_id", ""))
-        if not env_id.startswith("robosuite:"):
+        if simulator_of(env_id) != "robosuite":
             raise DatasetError(f"{source} holds {env_id!r}; robomimic export is for robosuite datasets")
         cameras = list(attrs["cameras"])
         env_args = {
@@ -75,7 +76,7 @@ def export_robomimic(source: str | os.PathLike, out: str | os.PathLike, valid_fr
                     full[f"{cam}_depth"] = ep["depth"][:, v, ..., None]
                 for key, series in full.items():
                     g.create_dataset(f"obs/{key}", data=series[:T])
-                    g.create_dataset(f"next_obs/{key}", data=series[1:T + 1])
+                    g.create_dataset(f"next_obs/{key}", data=series[1 : T + 1])
                 g.create_dataset("actions", data=ep["actions"])
                 g.create_dataset("rewards", data=ep["rewards"])
                 dones = (ep["terminated"] | ep["success"]).astype(np.int64)
@@ -89,7 +90,7 @@ def export_robomimic(source: str | os.PathLike, out: str | os.PathLike, valid_fr
             data.attrs["env_args"] = json.dumps(env_args)
             mask = f.create_group("mask")
             mask.create_dataset("train", data=np.array(names[: len(names) - n_valid], dtype="S"))
-            mask.create_dataset("valid", data=np.array(names[len(names) - n_valid:], dtype="S"))
+            mask.create_dataset("valid", data=np.array(names[len(names) - n_valid :], dtype="S"))
     return out
 
 
@@ -101,8 +102,9 @@ def _rerender(env, states: np.ndarray, steps: dict[str, np.ndarray]) -> dict[str
     return episode
 
 
-def _rerender_all(env, out, meta: dict, episodes: list[Callable[[], tuple[np.ndarray, dict]]], overwrite: bool, progress: bool,
-                  desc: str) -> Path:
+def _rerender_all(
+    env, out, meta: dict, episodes: list[Callable[[], tuple[np.ndarray, dict]]], overwrite: bool, progress: bool, desc: str
+) -> Path:
     from qsgf.data.dataset import DatasetWriter
 
     writer = DatasetWriter(out, meta, overwrite=overwrite)
@@ -123,13 +125,31 @@ def _rerender_all(env, out, meta: dict, episodes: list[Callable[[], tuple[np.nda
 
 
 def _meta(env, width: int, height: int, policy: str, **extra) -> dict:
-    return {"env_id": env.env_id, "seed": 0, "policy": policy, "steps": 0, "cameras": env.camera_names, "width": width, "height": height,
-            "segmentation_table": {str(k): list(v) for k, v in env.segmentation_table.items()}, "versions": env.versions(),
-            **({"object_layout": [list(piece) for piece in env.object_layout]} if getattr(env, "object_layout", None) else {}), **extra}
+    return {
+        "env_id": env.env_id,
+        "seed": 0,
+        "policy": policy,
+        "steps": 0,
+        "cameras": env.camera_names,
+        "width": width,
+        "height": height,
+        "segmentation_table": {str(k): list(v) for k, v in env.segmentation_table.items()},
+        "versions": env.versions(),
+        **({"object_layout": [list(piece) for piece in env.object_layout]} if getattr(env, "object_layout", None) else {}),
+        **extra,
+    }
 
 
-def import_robomimic(source: str | os.PathLike, out: str | os.PathLike, cameras: list[str] | None = None, views: int | None = None,
-                     width: int = 128, height: int = 128, overwrite: bool = False, progress: bool = True) -> Path:
+def import_robomimic(
+    source: str | os.PathLike,
+    out: str | os.PathLike,
+    cameras: list[str] | None = None,
+    views: int | None = None,
+    width: int = 128,
+    height: int = 128,
+    overwrite: bool = False,
+    progress: bool = True,
+) -> Path:
     """Re-renders every demo of a robomimic file from its `states`. A demo of T states gives T
     observations and its first T - 1 actions (the state after the last action is not stored)."""
     import h5py
@@ -155,20 +175,41 @@ def import_robomimic(source: str | os.PathLike, out: str | os.PathLike, cameras:
                 states = g["states"][()]
                 T = len(states) - 1
                 dones = g["dones"][()].astype(bool) if "dones" in g else np.zeros(T + 1, bool)
-                return states, {"actions": g["actions"][:T].astype(np.float32), "rewards": g["rewards"][:T].astype(np.float32),
-                                "terminated": np.zeros(T, bool), "truncated": np.zeros(T, bool), "success": dones[:T]}
+                return states, {
+                    "actions": g["actions"][:T].astype(np.float32),
+                    "rewards": g["rewards"][:T].astype(np.float32),
+                    "terminated": np.zeros(T, bool),
+                    "truncated": np.zeros(T, bool),
+                    "success": dones[:T],
+                }
+
             return read
 
         env = make_env(f"robosuite:{env_name}", cameras=cameras, views=views, width=width, height=height)
         try:
-            return _rerender_all(env, out, _meta(env, width, height, f"robomimic:{source.name}"), [reader(n) for n in demos], overwrite,
-                                 progress, f"re-render {source.name}")
+            return _rerender_all(
+                env,
+                out,
+                _meta(env, width, height, f"robomimic:{source.name}"),
+                [reader(n) for n in demos],
+                overwrite,
+                progress,
+                f"re-render {source.name}",
+            )
         finally:
             env.close()
 
 
-def rerender_dataset(source: str | os.PathLike, out: str | os.PathLike, views: int, ring_subset: list[int] | None = None, width: int = 64,
-                     height: int = 64, overwrite: bool = False, progress: bool = True) -> Path:
+def rerender_dataset(
+    source: str | os.PathLike,
+    out: str | os.PathLike,
+    views: int,
+    ring_subset: list[int] | None = None,
+    width: int = 64,
+    height: int = 64,
+    overwrite: bool = False,
+    progress: bool = True,
+) -> Path:
     """A qsgf robosuite dataset seen by other cameras: every stored simulator state rendered
     again (e.g. a fast low-dimensional collection, `collect --views 0`, rendered for the
     encoders' ring later), with its actions, rewards and flags kept."""
@@ -180,7 +221,7 @@ def rerender_dataset(source: str | os.PathLike, out: str | os.PathLike, views: i
     with MultiViewDataset(source) as ds:
         attrs = ds.attrs
         env_id = str(attrs.get("env_id", ""))
-        if not env_id.startswith("robosuite:"):
+        if simulator_of(env_id) != "robosuite":
             raise DatasetError(f"{source} holds {env_id!r}; re-rendering from states is for robosuite datasets")
 
         def reader(i: int) -> Callable[[], tuple[np.ndarray, dict]]:
@@ -189,12 +230,22 @@ def rerender_dataset(source: str | os.PathLike, out: str | os.PathLike, views: i
                 if "states" not in ep:
                     raise DatasetError(f"{source} episode {i} stores no simulator states to re-render")
                 return ep["states"], {k: ep[k] for k in ("actions", "rewards", "terminated", "truncated", "success")}
+
             return read
 
         env = make_env(env_id, views=views, ring_subset=ring_subset, width=width, height=height)
         try:
-            meta = _meta(env, width, height, str(attrs.get("policy", "")), seed=int(attrs.get("seed", 0)), ring_views=views,
-                         rendered_from=str(source), workspace=list(env.workspace), action_noise=attrs.get("action_noise", 0.0))
+            meta = _meta(
+                env,
+                width,
+                height,
+                str(attrs.get("policy", "")),
+                seed=int(attrs.get("seed", 0)),
+                ring_views=views,
+                rendered_from=str(source),
+                workspace=list(env.workspace),
+                action_noise=attrs.get("action_noise", 0.0),
+            )
             return _rerender_all(env, out, meta, [reader(i) for i in range(len(ds))], overwrite, progress, f"re-render {source.name}")
         finally:
             env.close()

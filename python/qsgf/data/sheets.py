@@ -49,9 +49,11 @@ def contact_sheet(path: str | Path, out: str | Path, episode: int = 0, frames: i
     for t in sorted({0, T // 2, T - 1})[:frames]:
         for v in range(ep["rgb"].shape[1]):
             depth = torch.from_numpy(ep["depth"][t, v])
-            rows.append([
-                ep["rgb"][t, v].astype(np.float32) / 255.0,
-                depth_to_gray(depth, (depth > 0).float()),
-                segmentation_colours(ep["segmentation"][t, v]),
-            ])
+            rows.append(
+                [
+                    ep["rgb"][t, v].astype(np.float32) / 255.0,
+                    depth_to_gray(depth, (depth > 0).float()),
+                    segmentation_colours(ep["segmentation"][t, v]),
+                ]
+            )
     return save_grid(rows, out)

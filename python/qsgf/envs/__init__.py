@@ -1,6 +1,13 @@
 """Simulator adapters: every simulator's conventions converted once, here, into one
-multi-view observation type (docs/DESIGN.md, "Conventions")."""
+multi-view observation type (docs/DESIGN.md, "Conventions").
 
-from qsgf.envs.base import EnvAdapter, MultiViewObservation, SegmentationTable, make_env, known_envs
+- `base`: the observation type, the adapter Protocol, the ring cameras' names;
+- `registry`: env id "simulator:Task" -> adapter (`make_env`);
+- `robosuite_adapter`, `maniskill_adapter`: the two simulators;
+- `gym_env`: an adapter as a gymnasium environment (`MultiViewEnv`).
+"""
 
-__all__ = ["EnvAdapter", "MultiViewObservation", "SegmentationTable", "make_env", "known_envs"]
+from qsgf.envs.base import EnvAdapter, MultiViewObservation, SegmentationTable, ring_camera_names
+from qsgf.envs.registry import make_env, simulator_of
+
+__all__ = ["EnvAdapter", "MultiViewObservation", "SegmentationTable", "make_env", "ring_camera_names", "simulator_of"]

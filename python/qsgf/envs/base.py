@@ -64,35 +64,6 @@ class EnvAdapter(Protocol):
     def close(self) -> None: ...
 
 
-_SIMULATORS = {
-    "robosuite": ("qsgf.envs.robosuite_adapter", "RobosuiteAdapter"),
-    "maniskill": ("qsgf.envs.maniskill_adapter", "ManiSkillAdapter"),
-}
-
-
-def ring_camera_names(env_id: str, positions: list[int]) -> list[str]:
-    """The adapters' names of ring positions: robosuite ring{i}, ManiSkill view{i}."""
-    prefix = "view" if env_id.startswith("maniskill:") else "ring"
-    return [f"{prefix}{p}" for p in positions]
-
-
-def known_envs() -> dict[str, list[str]]:
-    """Task names per simulator that `make_env` accepts."""
-    from qsgf.envs.maniskill_adapter import TASKS as maniskill_tasks
-    from qsgf.envs.robosuite_adapter import TASKS as robosuite_tasks
-
-    return {"maniskill": sorted(maniskill_tasks), "robosuite": sorted(robosuite_tasks)}
-
-
-def make_env(env_id: str, **kwargs) -> EnvAdapter:
-    """Creates an adapter from an id "simulator:Task", e.g. "robosuite:Lift" or
-    "maniskill:StackCube" (ManiSkill's own "StackCube-v1" is accepted too)."""
-    simulator, _, task = env_id.partition(":")
-    if simulator not in _SIMULATORS or not task:
-        raise ValueError(f"unknown env id {env_id!r}: use 'simulator:Task' with simulator one of {sorted(_SIMULATORS)}")
-    if simulator == "maniskill" and task.endswith("-v1"):
-        task = task[: -len("-v1")]
-    module, cls = _SIMULATORS[simulator]
-    import importlib
-
-    return getattr(importlib.import_module(module), cls)(task, **kwargs)
+def ring_camera_names(positions: list[int]) -> list[str]:
+    """The adapters' camera names of ring positions (both simulators): ring{i}."""
+    return [f"ring{p}" for p in positions]

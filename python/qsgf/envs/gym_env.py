@@ -10,7 +10,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from qsgf.envs.base import MultiViewObservation, make_env
+from qsgf.envs.base import MultiViewObservation
+from qsgf.envs.registry import make_env
 
 
 class MultiViewEnv(gym.Env):
@@ -19,8 +20,17 @@ class MultiViewEnv(gym.Env):
 
     metadata = {"render_modes": []}
 
-    def __init__(self, env_id: str, views: int = 2, ring_subset: list[int] | None = None, width: int = 64, height: int = 64,
-                 horizon: int = 0, control_mode: str = "", seed: int = 0):
+    def __init__(
+        self,
+        env_id: str,
+        views: int = 2,
+        ring_subset: list[int] | None = None,
+        width: int = 64,
+        height: int = 64,
+        horizon: int = 0,
+        control_mode: str = "",
+        seed: int = 0,
+    ):
         options: dict[str, Any] = {"width": width, "height": height, "views": views}
         if ring_subset is not None:
             options["ring_subset"] = list(ring_subset)
@@ -57,8 +67,13 @@ class MultiViewEnv(gym.Env):
 
     @staticmethod
     def arrays(obs: MultiViewObservation) -> dict[str, np.ndarray]:
-        out = {"rgb": obs.rgb, "depth": obs.depth.astype(np.float32), "K": obs.K.astype(np.float64), "cam2world": obs.cam2world.astype(np.float64),
-               "proprio": obs.proprio.astype(np.float32)}
+        out = {
+            "rgb": obs.rgb,
+            "depth": obs.depth.astype(np.float32),
+            "K": obs.K.astype(np.float64),
+            "cam2world": obs.cam2world.astype(np.float64),
+            "proprio": obs.proprio.astype(np.float32),
+        }
         if "object" in obs.extras:
             out["object"] = np.asarray(obs.extras["object"], np.float32)
         return out

@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from qsgf.envs.base import MultiViewObservation, SegmentationTable
+from qsgf.envs.base import MultiViewObservation, SegmentationTable, ring_camera_names
 
 LAVAPIPE_ICD = Path("/usr/share/vulkan/icd.d/lvp_icd.json")
 if LAVAPIPE_ICD.exists() and "VK_ICD_FILENAMES" not in os.environ and "VK_DRIVER_FILES" not in os.environ:
@@ -66,7 +66,9 @@ def ring_poses(views: int, radius: float = 0.6, height: float = 0.4, target=(-0.
         angles = [-40.0, 40.0]
     else:
         angles = [(i - 0.5) * 360.0 / views for i in range(views)]
-    eyes = [[target[0] + radius * math.cos(math.radians(a)), target[1] + radius * math.sin(math.radians(a)), target[2] + height] for a in angles]
+    eyes = [
+        [target[0] + radius * math.cos(math.radians(a)), target[1] + radius * math.sin(math.radians(a)), target[2] + height] for a in angles
+    ]
     return [(eye, list(target)) for eye in eyes]
 
 
@@ -148,7 +150,7 @@ class ManiSkillAdapter:
         if any(not 0 <= i < views for i in positions):
             raise ValueError(f"ring_subset must index the {views} ring views, got {ring_subset}")
         poses = [ring_poses(views)[i] for i in positions]
-        names = [f"view{i}" for i in positions]
+        names = ring_camera_names(positions)
 
         base = registry[ms_id].cls
 
@@ -258,7 +260,13 @@ class ManiSkillAdapter:
         success = bool(np.asarray(info["success"]).reshape(-1)[0])
         truncated = bool(np.asarray(truncated).reshape(-1)[0]) or self._steps >= self.horizon
         clean = {k: (v.cpu().numpy().reshape(-1)[0].item() if hasattr(v, "cpu") and v.numel() == 1 else v) for k, v in info.items()}
-        return self._convert(obs), float(np.asarray(reward).reshape(-1)[0]), bool(np.asarray(terminated).reshape(-1)[0]), truncated, {**clean, "success": success}
+        return (
+            self._convert(obs),
+            float(np.asarray(reward).reshape(-1)[0]),
+            bool(np.asarray(terminated).reshape(-1)[0]),
+            truncated,
+            {**clean, "success": success},
+        )
 
     def sample_action(self, rng: np.random.Generator) -> np.ndarray:
         return rng.uniform(self._low, self._high)

@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from qsgf.envs.base import MultiViewObservation, SegmentationTable
+from qsgf.envs.base import MultiViewObservation, SegmentationTable, ring_camera_names
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -58,6 +58,8 @@ def proprio_keys(proprio: np.ndarray) -> dict[str, np.ndarray]:
             out[f"robot{r}_{key}"] = proprio[..., i : i + size]
             i += size
     return out
+
+
 DEFAULT_CAMERAS = ["agentview", "frontview"]
 MUJOCO_RANGE = ((3, 3), (3, 10))  # robosuite 1.5.2 loads models with 3.3 <= mujoco < 3.10
 
@@ -125,7 +127,7 @@ class RobosuiteAdapter:
             if not views or any(not 0 <= i < views for i in ring_subset):
                 raise ValueError(f"ring_subset must index the {views} ring views, got {ring_subset}")
             self._ring_positions = list(ring_subset)
-        self.camera_names = [f"ring{i}" for i in self._ring_positions] if views is not None else list(cameras or DEFAULT_CAMERAS)
+        self.camera_names = ring_camera_names(self._ring_positions) if views is not None else list(cameras or DEFAULT_CAMERAS)
         self.horizon = horizon or HORIZONS[task]
         self.width, self.height = width, height
         try:
@@ -185,8 +187,11 @@ class RobosuiteAdapter:
         self._robot_prefixes = [r.robot_model.naming_prefix for r in self._env.robots]
         # The pieces of extras["object"] (robosuite's object-state), in order: name and length.
         first = self._env._get_observations(force_update=True)
-        self.object_layout = [(name, int(np.asarray(first[name]).size)) for name, o in self._env._observables.items()
-                              if o.modality == "object" and o.is_enabled() and o.is_active()]
+        self.object_layout = [
+            (name, int(np.asarray(first[name]).size))
+            for name, o in self._env._observables.items()
+            if o.modality == "object" and o.is_enabled() and o.is_active()
+        ]
 
     def _segmentation_table(self) -> SegmentationTable:
         sim = self._env.sim
@@ -316,6 +321,13 @@ class RobosuiteAdapter:
     @property
     def action_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         return self._action_low, self._action_high
+
+    @property
+    def task(self):
+        """The robosuite environment itself (its `sim`, robots and task geometry), for code
+        that reads what the adapter does not convert, such as the scripted demonstrators'
+        fixed targets (qsgf.data.scripted)."""
+        return self._env
 
     def sample_action(self, rng: np.random.Generator) -> np.ndarray:
         return rng.uniform(self._action_low, self._action_high)

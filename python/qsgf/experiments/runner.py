@@ -24,10 +24,18 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
+from qsgf.envs.registry import simulator_of
 from qsgf.rl.encoders import LOWDIM  # the privileged-state method: no pretraining
 
-PAPER_TASKS_ALGORITHMS = {"Lift": ["bcq", "iql"], "PickPlaceCan": ["bcq", "iql"], "Can": ["bcq", "iql"],
-                          "NutAssemblySquare": ["bcq", "iql"], "Square": ["bcq", "iql"], "TwoArmTransport": ["iris"], "Transport": ["iris"]}
+PAPER_TASKS_ALGORITHMS = {
+    "Lift": ["bcq", "iql"],
+    "PickPlaceCan": ["bcq", "iql"],
+    "Can": ["bcq", "iql"],
+    "NutAssemblySquare": ["bcq", "iql"],
+    "Square": ["bcq", "iql"],
+    "TwoArmTransport": ["iris"],
+    "Transport": ["iris"],
+}
 
 
 @dataclass
@@ -83,7 +91,7 @@ def algorithms_for(cfg: ExperimentConfig, task: str) -> list[str]:
     name = task.split(":", 1)[-1]
     if name in cfg.algorithms:
         return list(cfg.algorithms[name])
-    return ["dapg"] if task.startswith("maniskill:") else PAPER_TASKS_ALGORITHMS.get(name, ["bcq", "iql"])
+    return ["dapg"] if simulator_of(task) == "maniskill" else PAPER_TASKS_ALGORITHMS.get(name, ["bcq", "iql"])
 
 
 def cells(cfg: ExperimentConfig) -> list[Cell]:
@@ -112,8 +120,9 @@ class Paths:
         return self.root / "data" / f"{slug(task)}-ring{c.views}-{c.size}.h5"
 
     def semantics(self, task: str, mode: str) -> Path:
-        d = self.pretrain_data(task)
-        return d.with_name(f"{d.stem}.semantics-text-{mode.replace('+', '_')}.h5")
+        from qsgf.semantics.maps import default_output
+
+        return default_output(self.pretrain_data(task), "sim", "text", mode)
 
     @property
     def rl_cameras(self) -> bool:
@@ -134,8 +143,9 @@ class Paths:
 
 # --- stages -----------------------------------------------------------------------------
 
+
 def _policy(task: str) -> str:
-    return "demo" if task.startswith("maniskill:") else "scripted"
+    return "demo" if simulator_of(task) == "maniskill" else "scripted"
 
 
 def stage_data(cfg: ExperimentConfig, task: str) -> None:
@@ -145,8 +155,20 @@ def stage_data(cfg: ExperimentConfig, task: str) -> None:
     p = Paths(cfg).pretrain_data(task)
     if not p.exists():
         c = cfg.collect
-        collect(CollectConfig(env=task, out=p, episodes=c.pretrain_episodes, steps=c.pretrain_steps, views=c.views, width=c.size,
-                              height=c.size, policy=_policy(task), seed=0), progress=False)
+        collect(
+            CollectConfig(
+                env=task,
+                out=p,
+                episodes=c.pretrain_episodes,
+                steps=c.pretrain_steps,
+                views=c.views,
+                width=c.size,
+                height=c.size,
+                policy=_policy(task),
+                seed=0,
+            ),
+            progress=False,
+        )
 
 
 def stage_semantics(cfg: ExperimentConfig, task: str, mode: str) -> None:
@@ -154,20 +176,32 @@ def stage_semantics(cfg: ExperimentConfig, task: str, mode: str) -> None:
     from qsgf.semantics.maps import compute_maps
 
     paths = Paths(cfg)
-    compute_maps(paths.pretrain_data(task), mode=mode, out=paths.semantics(task, mode), train=TrainConfig(epochs=cfg.semantics_epochs),
-                 progress=False)
+    compute_maps(
+        paths.pretrain_data(task),
+        mode=mode,
+        out=paths.semantics(task, mode),
+        train=TrainConfig(epochs=cfg.semantics_epochs),
+        progress=False,
+    )
 
 
 def stage_pretrain(cfg: ExperimentConfig, cell: Cell) -> Path:
     from qsgf import config as config_io
-    from qsgf.pretrain import PretrainConfig, pretrain
+    from qsgf.pretraining import PretrainConfig
+    from qsgf.pretraining.train import pretrain
 
     paths = Paths(cfg)
     run = paths.pretrain_run(cell)
     if (run / "model.pt").exists():
         return run / "model.pt"
-    overrides = {**cfg.pretrain, "method": cell.method, "data.dataset": str(paths.pretrain_data(cell.task)), "data.semantics": str(paths.semantics(cell.task, cell.mode)),
-                 "data.inputs": cell.inputs, "train.out": str(run)}
+    overrides = {
+        **cfg.pretrain,
+        "method": cell.method,
+        "data.dataset": str(paths.pretrain_data(cell.task)),
+        "data.semantics": str(paths.semantics(cell.task, cell.mode)),
+        "data.inputs": cell.inputs,
+        "train.out": str(run),
+    }
     pretrain(config_io.load(PretrainConfig, cfg.pretrain_config, overrides), progress=False)
     return run / "model.pt"
 
@@ -182,9 +216,21 @@ def stage_rl_data(cfg: ExperimentConfig, task: str, inputs: int) -> None:
     if not p.exists():
         c = cfg.collect
         cameras = {"views": c.views, "ring_subset": tuple(range(inputs))} if paths.rl_cameras else {"views": 0}
-        collect(CollectConfig(env=task, out=p, episodes=c.rl_episodes, steps=c.rl_steps, width=c.size, height=c.size,
-                              policy=_policy(task), seed=1, action_noise=c.noise if _policy(task) == "scripted" else 0.0, **cameras),
-                progress=False)
+        collect(
+            CollectConfig(
+                env=task,
+                out=p,
+                episodes=c.rl_episodes,
+                steps=c.rl_steps,
+                width=c.size,
+                height=c.size,
+                policy=_policy(task),
+                seed=1,
+                action_noise=c.noise if _policy(task) == "scripted" else 0.0,
+                **cameras,
+            ),
+            progress=False,
+        )
 
 
 def stage_probe(cfg: ExperimentConfig, cell: Cell) -> dict:
@@ -208,13 +254,22 @@ def stage_rl(cfg: ExperimentConfig, cell: Cell) -> dict:
 
     paths = Paths(cfg)
     encoder = {"encoder.method": LOWDIM} if cell.method == LOWDIM else {"encoder.checkpoint": str(paths.pretrain_run(cell) / "model.pt")}
-    overrides = {**cfg.rl, "algorithm": cell.algorithm, "out": str(paths.rl_run(cell)), "dataset": str(paths.rl_data(cell.task, cell.inputs)),
-                 "seeds": list(cfg.seeds), **encoder, "env.id": cell.task,
-                 "env.size": cfg.collect.size, **({"env.control_mode": "pd_joint_pos"} if cell.task.startswith("maniskill:") else {})}
+    overrides = {
+        **cfg.rl,
+        "algorithm": cell.algorithm,
+        "out": str(paths.rl_run(cell)),
+        "dataset": str(paths.rl_data(cell.task, cell.inputs)),
+        "seeds": list(cfg.seeds),
+        **encoder,
+        "env.id": cell.task,
+        "env.size": cfg.collect.size,
+        **({"env.control_mode": "pd_joint_pos"} if simulator_of(cell.task) == "maniskill" else {}),
+    }
     return train_rl(config_io.load(RLConfig, cfg.rl_config, overrides), progress=False)
 
 
 # --- running ----------------------------------------------------------------------------
+
 
 def _guarded(fn: Callable, *args) -> dict:
     try:
@@ -249,7 +304,9 @@ def _map(jobs: list[tuple[Callable, tuple]], use_ray: bool, workers: int = 1) ->
     return ray.get([remote.remote(fn, *args) for fn, args in jobs])
 
 
-def run_experiment(cfg: ExperimentConfig, use_ray: bool = False, ray_address: str | None = None, log: Callable[[str], None] = print) -> dict:
+def run_experiment(
+    cfg: ExperimentConfig, use_ray: bool = False, ray_address: str | None = None, log: Callable[[str], None] = print
+) -> dict:
     if use_ray:
         import ray
 
@@ -286,37 +343,54 @@ def run_experiment(cfg: ExperimentConfig, use_ray: bool = False, ray_address: st
     rl_data = list(dict.fromkeys((c.task, c.inputs) for c in grid))
     run_stage("collect pretraining views", {("data", t): (stage_data, (cfg, t)) for t in tasks})
     run_stage("semantics", {("sem", t, m): (stage_semantics, (cfg, t, m)) for t, m in modes}, lambda k: [("data", k[1])])
-    run_stage("pretrain", {("pre", *p): (stage_pretrain, (cfg, Cell(p[0], p[1], "", p[2], p[3]))) for p in pre},
-              lambda k: [("sem", k[1], k[3])])
+    run_stage(
+        "pretrain", {("pre", *p): (stage_pretrain, (cfg, Cell(p[0], p[1], "", p[2], p[3]))) for p in pre}, lambda k: [("sem", k[1], k[3])]
+    )
     run_stage("collect RL data", {("rldata", t, i): (stage_rl_data, (cfg, t, i)) for t, i in rl_data})
     # Probed: every pretrained encoder that has a z of its own (not GSRL's), on robosuite tasks
     # (whose data stores the object pose with its layout).
-    probed = [p for p in pre if p[1] != "gsrl" and not p[0].startswith("maniskill:") and paths.rl_cameras]
-    probes = run_stage("linear probe", {("probe", *p): (stage_probe, (cfg, Cell(p[0], p[1], "", p[2], p[3]))) for p in probed},
-                       lambda k: [("pre", *k[1:]), ("rldata", k[1], k[4])])
-    outcomes = run_stage("RL and evaluation", {("rl", c): (stage_rl, (cfg, c)) for c in grid},
-                         lambda k: [*([("pre", k[1].task, k[1].method, k[1].mode, k[1].inputs)] if k[1].method != LOWDIM else []),
-                                    ("rldata", k[1].task, k[1].inputs)])
+    probed = [p for p in pre if p[1] != "gsrl" and simulator_of(p[0]) != "maniskill" and paths.rl_cameras]
+    probes = run_stage(
+        "linear probe",
+        {("probe", *p): (stage_probe, (cfg, Cell(p[0], p[1], "", p[2], p[3]))) for p in probed},
+        lambda k: [("pre", *k[1:]), ("rldata", k[1], k[4])],
+    )
+    outcomes = run_stage(
+        "RL and evaluation",
+        {("rl", c): (stage_rl, (cfg, c)) for c in grid},
+        lambda k: [
+            *([("pre", k[1].task, k[1].method, k[1].mode, k[1].inputs)] if k[1].method != LOWDIM else []),
+            ("rldata", k[1].task, k[1].inputs),
+        ],
+    )
     results: dict[str, dict] = {}
     curves = paths.root / "curves"
     curves.mkdir(exist_ok=True)
     for c in grid:
         r = outcomes.get(("rl", c))
         if r is not None:
-            results[c.key] = {"cell": asdict(c), "ok": True, "task": c.task, "method": c.method, "algorithm": c.algorithm,
-                              **{x: r[x] for x in ("mean", "std", "success_rates", "episodes", "horizon", "curve_png")}}
+            results[c.key] = {
+                "cell": asdict(c),
+                "ok": True,
+                "task": c.task,
+                "method": c.method,
+                "algorithm": c.algorithm,
+                **{x: r[x] for x in ("mean", "std", "success_rates", "episodes", "horizon", "curve_png")},
+            }
             shutil.copyfile(r["curve_png"], curves / f"{c.key}.png")
         else:
             results[c.key] = {"cell": asdict(c), "ok": False, "error": failed[("rl", c)]}
     (paths.root / "cells.json").write_text(json.dumps(results, indent=2))
     probe_rows = {(k[1], k[2], k[3], k[4]): v for k, v in probes.items()}
-    (paths.root / "probes.json").write_text(json.dumps([{"task": t, "method": m, "mode": mode, "inputs": i, **v}
-                                                        for (t, m, mode, i), v in probe_rows.items()], indent=2))
+    (paths.root / "probes.json").write_text(
+        json.dumps([{"task": t, "method": m, "mode": mode, "inputs": i, **v} for (t, m, mode, i), v in probe_rows.items()], indent=2)
+    )
     tables = write_tables(cfg, results, paths.root, wall_s=time.perf_counter() - t0, probes=probe_rows)
     return {"root": str(paths.root), "tables": tables, "cells": results}
 
 
 # --- tables -----------------------------------------------------------------------------
+
 
 def _fmt(r: dict | None) -> str:
     if r is None:
@@ -331,29 +405,42 @@ def _probe_cell(row: dict, key: str) -> str:
     return f"{r['position_mm']:.1f}" + (f" / {r['orientation_deg']:.1f}°" if "orientation_deg" in r else "")
 
 
-def write_tables(cfg: ExperimentConfig, results: dict[str, dict], root: Path, wall_s: float | None = None,
-                 probes: dict[tuple, dict] | None = None) -> list[Path]:
+def write_tables(
+    cfg: ExperimentConfig, results: dict[str, dict], root: Path, wall_s: float | None = None, probes: dict[tuple, dict] | None = None
+) -> list[Path]:
     """results.md (all tables, failures listed with their errors) and one CSV per table;
     `probes` ((task, method, mode, inputs) -> qsgf.probe result) make a table of their own."""
     main_mode, main_inputs = cfg.semantic_modes[0], cfg.input_views[0]
-    by = {(r["cell"]["task"], r["cell"]["method"], r["cell"]["algorithm"], r["cell"]["mode"], r["cell"]["inputs"]): r for r in results.values()}
+    by = {
+        (r["cell"]["task"], r["cell"]["method"], r["cell"]["algorithm"], r["cell"]["mode"], r["cell"]["inputs"]): r
+        for r in results.values()
+    }
     tables = []  # (title, header, rows)
-    ms = [t for t in cfg.tasks if t.startswith("maniskill:")]
-    rm = [t for t in cfg.tasks if not t.startswith("maniskill:")]
+    ms = [t for t in cfg.tasks if simulator_of(t) == "maniskill"]
+    rm = [t for t in cfg.tasks if simulator_of(t) != "maniskill"]
     if ms:
         rows = [[t.split(":")[1], *[_fmt(by.get((t, m, "dapg", main_mode, main_inputs))) for m in cfg.methods]] for t in ms]
         tables.append(("Table I: ManiSkill tasks, DAPG (success rate, mean ± std over seeds)", ["task", *cfg.methods], rows))
     if rm:
-        rows = [[t.split(":")[1], a.upper(), *[_fmt(by.get((t, m, a, main_mode, main_inputs))) for m in cfg.methods]]
-                for t in rm for a in algorithms_for(cfg, t)]
+        rows = [
+            [t.split(":")[1], a.upper(), *[_fmt(by.get((t, m, a, main_mode, main_inputs))) for m in cfg.methods]]
+            for t in rm
+            for a in algorithms_for(cfg, t)
+        ]
         tables.append(("Table II: robomimic tasks (success rate, mean ± std over seeds)", ["task", "algorithm", *cfg.methods], rows))
     if len(cfg.semantic_modes) > 1:
-        rows = [[t.split(":")[1], a, *[_fmt(by.get((t, cfg.methods[0], a, mode, main_inputs))) for mode in cfg.semantic_modes]]
-                for t in cfg.tasks for a in algorithms_for(cfg, t)]
+        rows = [
+            [t.split(":")[1], a, *[_fmt(by.get((t, cfg.methods[0], a, mode, main_inputs))) for mode in cfg.semantic_modes]]
+            for t in cfg.tasks
+            for a in algorithms_for(cfg, t)
+        ]
         tables.append(("Ablation: semantic levels", ["task", "algorithm", *cfg.semantic_modes], rows))
     if len(cfg.input_views) > 1:
-        rows = [[t.split(":")[1], a, *[_fmt(by.get((t, cfg.methods[0], a, main_mode, i))) for i in cfg.input_views]]
-                for t in cfg.tasks for a in algorithms_for(cfg, t)]
+        rows = [
+            [t.split(":")[1], a, *[_fmt(by.get((t, cfg.methods[0], a, main_mode, i))) for i in cfg.input_views]]
+            for t in cfg.tasks
+            for a in algorithms_for(cfg, t)
+        ]
         tables.append(("Ablation: number of input views", ["task", "algorithm", *[f"{i} views" for i in cfg.input_views]], rows))
     probed = [m for m in cfg.methods if any(k[1] == m for k in (probes or {}))]
     if probed:
@@ -362,18 +449,36 @@ def write_tables(cfg: ExperimentConfig, results: dict[str, dict], root: Path, wa
             mine = {k[1]: v for k, v in probes.items() if k[0] == t and k[2] == main_mode and k[3] == main_inputs}
             if mine:
                 first = next(iter(mine.values()))
-                rows.append([t.split(":")[1], _probe_cell(first, "proprio"),
-                             *[f"{_probe_cell(mine[m], 'encoder')} (random {_probe_cell(mine[m], 'random_encoder')})" if m in mine else "-"
-                               for m in probed]])
-        tables.append(("Linear probe: the object's pose from the state, on held-out RL episodes (position error mm / orientation "
-                       "error °; lower is better; in brackets the same architecture untrained)", ["task", "proprio", *probed], rows))
+                rows.append(
+                    [
+                        t.split(":")[1],
+                        _probe_cell(first, "proprio"),
+                        *[
+                            f"{_probe_cell(mine[m], 'encoder')} (random {_probe_cell(mine[m], 'random_encoder')})" if m in mine else "-"
+                            for m in probed
+                        ],
+                    ]
+                )
+        tables.append(
+            (
+                "Linear probe: the object's pose from the state, on held-out RL episodes (position error mm / orientation "
+                "error °; lower is better; in brackets the same architecture untrained)",
+                ["task", "proprio", *probed],
+                rows,
+            )
+        )
     done = [r for r in results.values() if r["ok"]]
     evaluation = sorted({(r.get("episodes"), r.get("horizon")) for r in done}, key=str)
-    lines = [f"# {cfg.name}: results", "",
-             f"Success rate, mean ± std over seeds {list(cfg.seeds)}; each seed evaluated over "
-             + ", ".join(f"{e} episodes at horizon {h}" for e, h in evaluation) + " (an episode ends at its first success)."
-             + (f" Wall time of this run: {wall_s / 60:.1f} min (products found from earlier runs not redone)." if wall_s is not None else "")
-             + " Curves: curves/*.png. Every cell: cells.json.", ""]
+    lines = [
+        f"# {cfg.name}: results",
+        "",
+        f"Success rate, mean ± std over seeds {list(cfg.seeds)}; each seed evaluated over "
+        + ", ".join(f"{e} episodes at horizon {h}" for e, h in evaluation)
+        + " (an episode ends at its first success)."
+        + (f" Wall time of this run: {wall_s / 60:.1f} min (products found from earlier runs not redone)." if wall_s is not None else "")
+        + " Curves: curves/*.png. Every cell: cells.json.",
+        "",
+    ]
     written = []
     for i, (title, header, rows) in enumerate(tables):
         lines += [f"## {title}", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]

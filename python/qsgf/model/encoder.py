@@ -33,8 +33,11 @@ class ResidualBlock(nn.Module):
     def __init__(self, channels: int):
         super().__init__()
         self.body = nn.Sequential(
-            nn.Conv2d(channels, channels, 3, padding=1), nn.GroupNorm(8, channels), nn.ReLU(),
-            nn.Conv2d(channels, channels, 3, padding=1), nn.GroupNorm(8, channels),
+            nn.Conv2d(channels, channels, 3, padding=1),
+            nn.GroupNorm(8, channels),
+            nn.ReLU(),
+            nn.Conv2d(channels, channels, 3, padding=1),
+            nn.GroupNorm(8, channels),
         )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -58,8 +61,12 @@ class MultiViewEncoder(nn.Module):
         c = config.channels
         self.stem = nn.Sequential(nn.Conv2d(4 * config.views, c, 4, stride=2, padding=1), nn.ReLU())
         self.features = nn.Sequential(
-            nn.Conv2d(c, 2 * c, 3, stride=2, padding=1), nn.GroupNorm(8, 2 * c), nn.ReLU(),
-            nn.Conv2d(2 * c, 4 * c, 3, stride=2, padding=1), nn.GroupNorm(8, 4 * c), nn.ReLU(),
+            nn.Conv2d(c, 2 * c, 3, stride=2, padding=1),
+            nn.GroupNorm(8, 2 * c),
+            nn.ReLU(),
+            nn.Conv2d(2 * c, 4 * c, 3, stride=2, padding=1),
+            nn.GroupNorm(8, 4 * c),
+            nn.ReLU(),
         )
         self.residual = nn.Sequential(ResidualBlock(4 * c), ResidualBlock(4 * c))
         self.pool = nn.AdaptiveAvgPool2d(4)

@@ -9,11 +9,13 @@ import torch
 from torch import nn
 
 from qsgf.model.losses import LossWeights, psnr, ssim, total_loss
-from qsgf.model.qgfs import QGFS, QGFSConfig, Views
+from qsgf.model.qgfs import QGFS, QGFSConfig
+from qsgf.model.views import Views
 
 
 def batch_views(batch: dict[str, torch.Tensor]) -> Views:
-    return Views(batch["rgb"], batch["depth"], batch["K"], batch["cam2world"])
+    """The input views of a collated batch of pretraining samples."""
+    return Views.of_steps(batch)
 
 
 class QGFSObjective(nn.Module):

@@ -14,17 +14,8 @@ from torch import nn
 from qsgf.geometry import inside_box, unproject_depth
 from qsgf.model.decoder import DecoderConfig, GaussianMaps, QueryDecoder
 from qsgf.model.encoder import EncoderConfig, MultiViewEncoder
+from qsgf.model.views import Views
 from qsgf.render import RenderOutput, rasterize
-
-
-class Views(NamedTuple):
-    """A batch of posed RGBD views: rgb (B,V,H,W,3) float in [0,1], depth (B,V,H,W) metres,
-    K (B,V,3,3), cam2world (B,V,4,4) (OpenCV axes)."""
-
-    rgb: torch.Tensor
-    depth: torch.Tensor
-    K: torch.Tensor
-    cam2world: torch.Tensor
 
 
 @dataclass
@@ -60,7 +51,7 @@ class QGFS(nn.Module):
         self.encoder = MultiViewEncoder(config.encoder) if config.encoder.latent > 0 else None
         self.decoder = QueryDecoder(config.encoder.latent, config.decoder)
         if config.scene_center is None or config.scene_scale <= 0:
-            raise ValueError("QGFSConfig: scene_center and scene_scale must be set (see qsgf.pretrain.scene_bounds)")
+            raise ValueError("QGFSConfig: scene_center and scene_scale must be set (see qsgf.pretraining.scene_bounds)")
         self.register_buffer("scene_center", torch.tensor(config.scene_center, dtype=torch.float32))
 
     def encode(self, views: Views) -> torch.Tensor:
@@ -87,8 +78,18 @@ class QGFS(nn.Module):
         viewmats = torch.linalg.inv(cam2world.to(torch.float64)).to(splats.means.dtype)
         features = torch.cat([splats.colours, splats.features], dim=-1)
         bg = torch.tensor(self.config.background, dtype=features.dtype) if self.config.background else None
-        return rasterize(splats.means, splats.quats, splats.scales, splats.opacities, features, viewmats, K.to(features.dtype),
-                         width, height, background=bg)
+        return rasterize(
+            splats.means,
+            splats.quats,
+            splats.scales,
+            splats.opacities,
+            features,
+            viewmats,
+            K.to(features.dtype),
+            width,
+            height,
+            background=bg,
+        )
 
     def forward(self, views: Views, K: torch.Tensor, cam2world: torch.Tensor, width: int, height: int) -> tuple[torch.Tensor, RenderOutput]:
         z = self.encode(views)

@@ -9,8 +9,8 @@ demonstration term on a first-order optimiser; NPG's conjugate-gradient step buy
 small networks and costs a Fisher solve per iteration).
 
 Read top to bottom: config, networks, behaviour cloning, the PPO loop with the demonstration
-term (evaluated by `qsgf.rl.envs.rollout_success`). Observations are vectors: for ManiSkill they
-are [encoder input, proprio] from `qsgf.rl.envs.LatentEnv`, mapped to [z, proprio] by the agent's
+term (evaluated by `qsgf.rl.latent_env.rollout_success`). Observations are vectors: for ManiSkill they
+are [encoder input, proprio] from `qsgf.rl.latent_env.LatentEnv`, mapped to [z, proprio] by the agent's
 `ObservationState` (so a fine-tuned encoder learns through the PPO loss); any gymnasium env with
 a Box observation works (tests use qsgf.rl.toy). A run checkpoints after every iteration and
 resumes from it (environments restart their episodes).
@@ -18,7 +18,6 @@ resumes from it (environments restart their episodes).
 
 from __future__ import annotations
 
-import csv
 import os
 import time
 from dataclasses import asdict, dataclass
@@ -31,8 +30,10 @@ import torch
 from torch import nn
 
 from qsgf.atomic import atomic_save, load_checkpoint
-from qsgf.rl.envs import rollout_success
+from qsgf.rl.latent_env import rollout_success
+from qsgf.rl.nets import mlp
 from qsgf.rl.state import ObservationState
+from qsgf.runs import check_same_run, tensorboard, write_curve
 
 
 @dataclass
@@ -67,17 +68,6 @@ def demo_weight(cfg: DAPGConfig, iteration: int) -> float:
     return cfg.demo_coef * cfg.demo_decay**iteration
 
 
-def mlp(sizes: list[int], out_gain: float = 1.0) -> nn.Sequential:
-    layers: list[nn.Module] = []
-    for i in range(len(sizes) - 1):
-        linear = nn.Linear(sizes[i], sizes[i + 1])
-        last = i == len(sizes) - 2
-        nn.init.orthogonal_(linear.weight, out_gain if last else np.sqrt(2))
-        nn.init.zeros_(linear.bias)
-        layers += [linear] if last else [linear, nn.Tanh()]
-    return nn.Sequential(*layers)
-
-
 class Agent(nn.Module):
     """Gaussian policy (state-independent log std) and a value function, separate MLPs, over
     the state of `qsgf.rl.state.ObservationState` (the observation's z, standardised)."""
@@ -85,8 +75,8 @@ class Agent(nn.Module):
     def __init__(self, state: ObservationState, act_dim: int, hidden: tuple[int, ...], init_log_std: float):
         super().__init__()
         self.state = state
-        self.actor = mlp([state.dim, *hidden, act_dim], out_gain=0.01)
-        self.critic = mlp([state.dim, *hidden, 1], out_gain=1.0)
+        self.actor = mlp([state.dim, *hidden, act_dim], nn.Tanh, out_gain=0.01)
+        self.critic = mlp([state.dim, *hidden, 1], nn.Tanh, out_gain=1.0)
         self.log_std = nn.Parameter(torch.full((act_dim,), init_log_std))
 
     def policy(self, state: torch.Tensor) -> torch.distributions.Normal:
@@ -134,14 +124,19 @@ def vector_envs(fns: list[Callable[[], gym.Env]], asynchronous: bool = False) ->
     return gym.vector.AsyncVectorEnv(fns, autoreset_mode=mode) if asynchronous else gym.vector.SyncVectorEnv(fns, autoreset_mode=mode)
 
 
-def rollout(envs: gym.vector.VectorEnv, agent: Agent, steps: int, next_obs: torch.Tensor, next_done: torch.Tensor) -> dict[str, torch.Tensor]:
+def rollout(
+    envs: gym.vector.VectorEnv, agent: Agent, steps: int, next_obs: torch.Tensor, next_done: torch.Tensor
+) -> dict[str, torch.Tensor]:
     """`steps` steps of every env with actions sampled from `agent`'s policy: buffers (steps,
     num_envs, ...) of obs, actions, logp, rewards, values and dones (dones[t]: obs[t] starts
     an episode after one ended), and the next_obs / next_done to continue from."""
     n = envs.num_envs
     low, high = envs.single_action_space.low, envs.single_action_space.high
-    buf = {"obs": torch.zeros(steps, n, envs.single_observation_space.shape[0]), "actions": torch.zeros(steps, n, envs.single_action_space.shape[0]),
-           **{k: torch.zeros(steps, n) for k in ("logp", "rewards", "dones", "values")}}
+    buf = {
+        "obs": torch.zeros(steps, n, envs.single_observation_space.shape[0]),
+        "actions": torch.zeros(steps, n, envs.single_action_space.shape[0]),
+        **{k: torch.zeros(steps, n) for k in ("logp", "rewards", "dones", "values")},
+    }
     for t in range(steps):
         buf["obs"][t], buf["dones"][t] = next_obs, next_done
         with torch.no_grad():
@@ -156,13 +151,18 @@ def rollout(envs: gym.vector.VectorEnv, agent: Agent, steps: int, next_obs: torc
     return {**buf, "next_obs": next_obs, "next_done": next_done}
 
 
-def train(cfg: DAPGConfig, make_env: Callable[[int], gym.Env], out: str | os.PathLike, demos: tuple[np.ndarray, np.ndarray] | None = None,
-          progress: bool = True, encoder: nn.Module | None = None) -> dict:
+def train(
+    cfg: DAPGConfig,
+    make_env: Callable[[int], gym.Env],
+    out: str | os.PathLike,
+    demos: tuple[np.ndarray, np.ndarray] | None = None,
+    progress: bool = True,
+    encoder: nn.Module | None = None,
+) -> dict:
     """Train (or resume) a run in `out`; `demos` = (observations (N, obs_dim), actions (N, act_dim)).
     Observations are [encoder input, proprio] for `encoder` (a qsgf.rl.encoders scene encoder,
     which learns with the policy at its own `lr` when that is > 0), or states already (None).
     Writes out/checkpoint.pt, out/curve.csv (env steps, success rate, return) and TensorBoard."""
-    from torch.utils.tensorboard import SummaryWriter
     from tqdm import tqdm
 
     out = Path(out)
@@ -186,8 +186,7 @@ def train(cfg: DAPGConfig, make_env: Callable[[int], gym.Env], out: str | os.Pat
     iteration, global_step, curve, bc_losses = 0, 0, [], []
     if ckpt.exists():
         state = load_checkpoint(ckpt, "resume checkpoint")
-        if {**state["config"], "total_steps": 0} != {**asdict(cfg), "total_steps": 0}:
-            raise ValueError(f"{ckpt} was written with another DAPG config; use another output folder")
+        check_same_run({**state["config"], "total_steps": 0}, {**asdict(cfg), "total_steps": 0}, ckpt, "DAPG config")
         agent.load_state_dict(state["agent"])
         optimiser.load_state_dict(state["optimizer"])
         iteration, global_step, curve, bc_losses = state["iteration"], state["global_step"], state["curve"], state["bc_losses"]
@@ -200,11 +199,22 @@ def train(cfg: DAPGConfig, make_env: Callable[[int], gym.Env], out: str | os.Pat
             curve.append({"env_steps": 0, "iteration": 0, **rollout_success(agent, eval_env, cfg.eval_episodes, cfg.seed)})
 
     def checkpoint() -> None:
-        atomic_save({"agent": agent.state_dict(), "optimizer": optimiser.state_dict(), "iteration": iteration,
-                      "global_step": global_step, "curve": curve, "bc_losses": bc_losses, "config": asdict(cfg),
-                      "obs_dim": obs_dim, "act_dim": act_dim}, ckpt)
+        atomic_save(
+            {
+                "agent": agent.state_dict(),
+                "optimizer": optimiser.state_dict(),
+                "iteration": iteration,
+                "global_step": global_step,
+                "curve": curve,
+                "bc_losses": bc_losses,
+                "config": asdict(cfg),
+                "obs_dim": obs_dim,
+                "act_dim": act_dim,
+            },
+            ckpt,
+        )
 
-    tb = SummaryWriter(str(out / "tb"))
+    tb = tensorboard(out)
     batch = cfg.num_envs * cfg.rollout_steps
     iterations = max(1, cfg.total_steps // batch)
     bar = tqdm(total=iterations, initial=iteration, desc="dapg", disable=not progress, dynamic_ncols=True)
@@ -261,11 +271,18 @@ def train(cfg: DAPGConfig, make_env: Callable[[int], gym.Env], out: str | os.Pat
                 stats.append((float(pg_loss.detach()), float(v_loss.detach()), float(demo_loss.detach())))
         iteration += 1
         pg, vl, dl = np.mean(stats, axis=0)
-        for k, v in {"loss/policy": pg, "loss/value": vl, "loss/demo_nll": dl, "demo_weight": lam,
-                     "steps_per_s": (global_step - steps_at_start) / (time.perf_counter() - t0)}.items():
+        for k, v in {
+            "loss/policy": pg,
+            "loss/value": vl,
+            "loss/demo_nll": dl,
+            "demo_weight": lam,
+            "steps_per_s": (global_step - steps_at_start) / (time.perf_counter() - t0),
+        }.items():
             tb.add_scalar(k, v, global_step)
         if cfg.eval_episodes > 0 and (iteration % cfg.eval_every == 0 or iteration == iterations):
-            curve.append({"env_steps": global_step, "iteration": iteration, **rollout_success(agent, eval_env, cfg.eval_episodes, cfg.seed)})
+            curve.append(
+                {"env_steps": global_step, "iteration": iteration, **rollout_success(agent, eval_env, cfg.eval_episodes, cfg.seed)}
+            )
             tb.add_scalar("eval/success_rate", curve[-1]["success_rate"], global_step)
             bar.set_postfix(success=f"{curve[-1]['success_rate']:.2f}")
         checkpoint()
@@ -276,12 +293,11 @@ def train(cfg: DAPGConfig, make_env: Callable[[int], gym.Env], out: str | os.Pat
     tb.close()
     if curve:
         write_curve(curve, out / "curve.csv")
-    return {"iterations": iteration, "env_steps": global_step, "curve": curve, "bc_losses": bc_losses,
-            "steps_per_s": (global_step - steps_at_start) / max(time.perf_counter() - t0, 1e-9), "agent": agent}
-
-
-def write_curve(curve: list[dict], path: Path) -> None:
-    with open(path, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(curve[0]))
-        w.writeheader()
-        w.writerows(curve)
+    return {
+        "iterations": iteration,
+        "env_steps": global_step,
+        "curve": curve,
+        "bc_losses": bc_losses,
+        "steps_per_s": (global_step - steps_at_start) / max(time.perf_counter() - t0, 1e-9),
+        "agent": agent,
+    }

@@ -34,7 +34,7 @@ import torch
 from torch import nn
 
 from qsgf.atomic import load_checkpoint
-from qsgf.model.qgfs import Views
+from qsgf.model.views import Views
 
 # Encoder methods that need no `qsgf pretrain` checkpoint.
 LOWDIM = "lowdim"
@@ -98,26 +98,20 @@ class LowDimEncoder(nn.Module):
     def prepare_steps(self, steps: dict[str, np.ndarray]) -> np.ndarray:
         obj = steps.get("object")
         if obj is None or obj.ndim != 2 or obj.shape[1] != self.input_dim:
-            raise ValueError(f"steps: the low-dimensional encoder needs object states (T, {self.input_dim}), "
-                             f"got {None if obj is None else obj.shape}")
+            raise ValueError(
+                f"steps: the low-dimensional encoder needs object states (T, {self.input_dim}), got {None if obj is None else obj.shape}"
+            )
         return np.asarray(obj, dtype=np.float32)
 
     def forward(self, inputs: torch.Tensor) -> torch.Tensor:
         return inputs
 
 
-def views_of(steps: dict[str, np.ndarray]) -> Views:
-    """The Views of a run of steps' camera arrays (rgb uint8 -> [0, 1])."""
-    return Views(torch.from_numpy(np.asarray(steps["rgb"], dtype=np.float32) / 255.0), torch.from_numpy(np.asarray(steps["depth"], dtype=np.float32)),
-                 torch.from_numpy(np.asarray(steps["K"])).float(), torch.from_numpy(np.asarray(steps["cam2world"])))
-
-
 class _ViewEncoder(nn.Module):
     """Encoders whose input is the views: `prepare_steps` runs `prepare` in chunks."""
 
     def prepare_steps(self, steps: dict[str, np.ndarray], chunk: int = 64) -> np.ndarray:
-        views = views_of(steps)
-        return torch.cat([self.prepare(Views(*(t[j : j + chunk] for t in views))) for j in range(0, len(views.rgb), chunk)]).numpy()
+        return torch.cat([self.prepare(piece) for piece in Views.of_steps(steps).chunks(chunk)]).numpy()
 
 
 class PretrainedSceneEncoder(_ViewEncoder):
@@ -137,7 +131,7 @@ class PretrainedSceneEncoder(_ViewEncoder):
 
     @torch.no_grad()
     def prepare(self, views: Views) -> torch.Tensor:
-        return self.omega(views.rgb, views.depth, views.K.float(), views.cam2world)
+        return self.omega(*views)
 
     def forward(self, inputs: torch.Tensor) -> torch.Tensor:
         return inputs
@@ -168,8 +162,10 @@ class FineTunedSceneEncoder(PretrainedSceneEncoder):
 def pack_views(views: Views) -> torch.Tensor:
     """(B, V*H*W*4 + V*25): RGB, depth, K and cam2world of each view, flattened."""
     B = views.rgb.shape[0]
-    return torch.cat([views.rgb.reshape(B, -1), views.depth.reshape(B, -1), views.K.float().reshape(B, -1),
-                      views.cam2world.float().reshape(B, -1)], dim=1)
+    return torch.cat(
+        [views.rgb.reshape(B, -1), views.depth.reshape(B, -1), views.K.float().reshape(B, -1), views.cam2world.float().reshape(B, -1)],
+        dim=1,
+    )
 
 
 def unpack_views(packed: torch.Tensor, V: int, H: int, W: int) -> Views:
@@ -186,8 +182,7 @@ class GSRLSceneEncoder(_ViewEncoder):
     def __init__(self, checkpoint: str | os.PathLike, section: GSRLSection):
         super().__init__()
         from qsgf.baselines.gsrl import POINT_FEATURES, PointNetEncoder
-        from qsgf.data.views import view_groups
-        from qsgf.pretrain import load_model
+        from qsgf.pretraining import input_positions, load_model
 
         model, cfg = load_model(checkpoint)
         if cfg.method != "gsrl":
@@ -199,14 +194,13 @@ class GSRLSceneEncoder(_ViewEncoder):
         self.latent_dim = section.latent
         self.input_dim = section.points * POINT_FEATURES
         self.ring_views = int(cfg.data.ring_views)
-        self.input_views = list(view_groups(self.ring_views, cfg.data.inputs, cfg.data.input_views)[0][:-1])
+        self.input_views = input_positions(cfg.data)
 
     @torch.no_grad()
     def prepare(self, views: Views) -> torch.Tensor:
         from qsgf.baselines.gsrl import gaussian_points
 
-        v = Views(views.rgb, views.depth, views.K.float(), views.cam2world)
-        return gaussian_points(self.gaussians, v, self.points).reshape(len(views.rgb), -1)
+        return gaussian_points(self.gaussians, views, self.points).reshape(len(views.rgb), -1)
 
     def forward(self, inputs: torch.Tensor) -> torch.Tensor:
         return self.pointnet(inputs.reshape(len(inputs), self.points, -1))

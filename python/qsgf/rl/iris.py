@@ -42,14 +42,29 @@ class IRIS(nn.Module):
     def __init__(self, obs_dim: int, act_dim: int, cfg: IRISConfig):
         super().__init__()
         self.cfg = cfg
-        self.planner = BCQ(obs_dim, obs_dim, BCQConfig(lr=cfg.lr, gamma=cfg.gamma**cfg.horizon, samples=cfg.proposals,
-                                                       rollout_samples=cfg.proposals, hidden=cfg.hidden, vae_hidden=cfg.vae_hidden,
-                                                       actor=True, phi=0.05, latent_clip=0.5, kl_weight=0.5 / (2 * obs_dim)))
+        self.planner = BCQ(
+            obs_dim,
+            obs_dim,
+            BCQConfig(
+                lr=cfg.lr,
+                gamma=cfg.gamma**cfg.horizon,
+                samples=cfg.proposals,
+                rollout_samples=cfg.proposals,
+                hidden=cfg.hidden,
+                vae_hidden=cfg.vae_hidden,
+                actor=True,
+                phi=0.05,
+                latent_clip=0.5,
+                kl_weight=0.5 / (2 * obs_dim),
+            ),
+        )
         self.controller = mlp([2 * obs_dim, *cfg.hidden, act_dim])
         self.register_buffer("goal_low", torch.zeros(obs_dim))
         self.register_buffer("goal_high", torch.ones(obs_dim))
-        self.optimizers = {**{f"planner_{k}": o for k, o in self.planner.optimizers.items()},
-                           "controller": adam(self.controller.parameters(), cfg.lr)}
+        self.optimizers = {
+            **{f"planner_{k}": o for k, o in self.planner.optimizers.items()},
+            "controller": adam(self.controller.parameters(), cfg.lr),
+        }
         self._future = None
 
     def scale(self, g: torch.Tensor) -> torch.Tensor:
@@ -81,12 +96,20 @@ class IRIS(nn.Module):
         idx = rng.integers(0, len(data), batch)
         j = self._future[idx]
         t = lambda a: torch.from_numpy(np.ascontiguousarray(a))
-        return {"obs": t(data.obs[idx]), "actions": t(data.actions[idx]), "goal": t(data.next_obs[j]),
-                "returns": t(self._returns[idx]), "goal_next": t(data.next_obs[j]), "dones": t(self._dones[idx])}
+        return {
+            "obs": t(data.obs[idx]),
+            "actions": t(data.actions[idx]),
+            "goal": t(data.next_obs[j]),
+            "returns": t(self._returns[idx]),
+            "goal_next": t(data.next_obs[j]),
+            "dones": t(self._dones[idx]),
+        }
 
     def update(self, b: dict[str, torch.Tensor]) -> dict[str, float]:
         goal = self.scale(b["goal"]).clamp(-1, 1)
-        stats = self.planner.update({"obs": b["obs"], "actions": goal, "rewards": b["returns"], "next_obs": b["goal_next"], "dones": b["dones"]})
+        stats = self.planner.update(
+            {"obs": b["obs"], "actions": goal, "rewards": b["returns"], "next_obs": b["goal_next"], "dones": b["dones"]}
+        )
         pred = torch.tanh(self.controller(torch.cat([b["obs"].detach(), b["goal"]], -1)))
         bc_loss = ((pred - b["actions"]) ** 2).mean()
         self.optimizers["controller"].zero_grad()

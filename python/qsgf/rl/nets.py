@@ -5,17 +5,23 @@ from __future__ import annotations
 
 from typing import Iterable
 
+import numpy as np
 import torch
 from torch import nn
 
 
-def mlp(sizes: list[int]) -> nn.Sequential:
-    """Linear layers of the given sizes with ReLU between them (none after the last)."""
+def mlp(sizes: list[int], activation: type[nn.Module] = nn.ReLU, out_gain: float | None = None) -> nn.Sequential:
+    """Linear layers of the given sizes with `activation` between them (none after the last).
+    With `out_gain`, PPO's initialisation: orthogonal weights (gain sqrt(2), the last layer
+    `out_gain`) and zero biases; otherwise torch's default."""
     layers: list[nn.Module] = []
     for i in range(len(sizes) - 1):
-        layers.append(nn.Linear(sizes[i], sizes[i + 1]))
-        if i < len(sizes) - 2:
-            layers.append(nn.ReLU())
+        linear = nn.Linear(sizes[i], sizes[i + 1])
+        last = i == len(sizes) - 2
+        if out_gain is not None:
+            nn.init.orthogonal_(linear.weight, out_gain if last else np.sqrt(2))
+            nn.init.zeros_(linear.bias)
+        layers += [linear] if last else [linear, activation()]
     return nn.Sequential(*layers)
 
 

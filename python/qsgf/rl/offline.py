@@ -1,10 +1,9 @@
-"""Offline training of BCQ / IQL / IRIS on `Transitions`, found by name (robomimic's habit of
-an algorithm registry, so that configs name them): resumable checkpoints, an evaluation
-callback for learning curves (success vs gradient steps), CSV and TensorBoard."""
+"""The offline training loop of BCQ / IQL / IRIS on `Transitions` (qsgf.rl.algorithms finds
+them by name): resumable checkpoints, an evaluation callback for learning curves (success vs
+gradient steps), CSV and TensorBoard."""
 
 from __future__ import annotations
 
-import csv
 import os
 import time
 from dataclasses import asdict
@@ -15,25 +14,9 @@ import numpy as np
 import torch
 
 from qsgf.atomic import atomic_save, load_checkpoint
-from qsgf.rl import bcq, iql, iris
 from qsgf.rl.offline_data import Transitions
 from qsgf.rl.state import ObservationState
-
-# name -> (config dataclass, agent class built as Agent(obs_dim, act_dim, config))
-ALGORITHMS = {
-    "bcq": (bcq.BCQConfig, bcq.BCQ),
-    "iql": (iql.IQLConfig, iql.IQL),
-    "iris": (iris.IRISConfig, iris.IRIS),
-}
-
-
-def config_for(name: str, values: dict | None = None):
-    if name not in ALGORITHMS:
-        raise ValueError(f"algorithm must be one of {sorted(ALGORITHMS)}, got {name!r}")
-    from qsgf import config as config_io
-
-    return config_io.from_dict(ALGORITHMS[name][0], values or {}, name)
-
+from qsgf.runs import check_same_run, tensorboard, write_curve
 
 # Batch entries that are observations; "obs" carries the encoder's gradient, the rest do not.
 OBSERVATION_KEYS = ("obs", "next_obs", "goal", "goal_next")
@@ -51,26 +34,40 @@ class StatePolicy:
 
 
 def encoder_identity(encoder) -> dict:
-    return {} if encoder is None else {"checkpoint": getattr(encoder, "checkpoint", ""), "lr": float(encoder.lr), "input_dim": encoder.input_dim}
+    return (
+        {}
+        if encoder is None
+        else {"checkpoint": getattr(encoder, "checkpoint", ""), "lr": float(encoder.lr), "input_dim": encoder.input_dim}
+    )
 
 
-def train_offline(name: str, cfg, data: Transitions, out: str | os.PathLike, encoder=None, evaluate: Callable | None = None,
-                  eval_every: int = 1000, checkpoint_every: int = 1000, progress: bool = True) -> dict:
-    """Train (or resume) `name` on `data`, whose observations are [encoder input, proprio] for
+def fit_offline(
+    name: str,
+    agent_cls: type,
+    cfg,
+    data: Transitions,
+    out: str | os.PathLike,
+    encoder=None,
+    evaluate: Callable | None = None,
+    eval_every: int = 1000,
+    checkpoint_every: int = 1000,
+    progress: bool = True,
+) -> dict:
+    """Train (or resume) the agent `agent_cls(state_dim, act_dim, cfg)`, called `name` in its
+    checkpoint, on `data`, whose observations are [encoder input, proprio] for
     `encoder` (a qsgf.rl.encoders scene encoder; None: they are the states already). The agent
     learns on `ObservationState` states; an encoder with `lr` > 0 learns with it, through the
     loss that receives `obs` with its gradient (the critic's). `evaluate(policy) ->
     {"success_rate": ..., ...}` is called every `eval_every` steps and at the end. Returns the
     policy (acting on observations), the learning curve and the speed in gradient steps per
     second."""
-    from torch.utils.tensorboard import SummaryWriter
     from tqdm import tqdm
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
     state = ObservationState(data.obs.shape[1], encoder)
-    agent = ALGORITHMS[name][1](state.dim, data.actions.shape[1], cfg)
+    agent = agent_cls(state.dim, data.actions.shape[1], cfg)
     policy = StatePolicy(agent, state)
     optimizers = dict(agent.optimizers)
     if state.trainable_parameters():
@@ -80,9 +77,12 @@ def train_offline(name: str, cfg, data: Transitions, out: str | os.PathLike, enc
     ckpt = out / "checkpoint.pt"
     if ckpt.exists():
         stored = load_checkpoint(ckpt, "resume checkpoint")
-        if stored["algorithm"] != name or {**stored["config"], "steps": 0} != {**asdict(cfg), "steps": 0} \
-                or stored["encoder"] != encoder_identity(encoder):
-            raise ValueError(f"{ckpt} was written by another algorithm, config or encoder; use another output folder")
+        check_same_run(
+            {"algorithm": stored["algorithm"], "encoder": stored["encoder"], **{**stored["config"], "steps": 0}},
+            {"algorithm": name, "encoder": encoder_identity(encoder), **{**asdict(cfg), "steps": 0}},
+            ckpt,
+            "algorithm, config or encoder",
+        )
         agent.load_state_dict(stored["agent"])
         state.load_state_dict(stored["state"])
         for k, o in optimizers.items():
@@ -94,10 +94,23 @@ def train_offline(name: str, cfg, data: Transitions, out: str | os.PathLike, enc
         state.fit(data.obs)
 
     def checkpoint() -> None:
-        atomic_save({"algorithm": name, "config": asdict(cfg), "encoder": encoder_identity(encoder), "agent": agent.state_dict(),
-                     "state": state.state_dict(), "step": step, "curve": curve, "optimizers": {k: o.state_dict() for k, o in optimizers.items()},
-                     "rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(), "obs_dim": data.obs.shape[1],
-                     "act_dim": data.actions.shape[1]}, ckpt)
+        atomic_save(
+            {
+                "algorithm": name,
+                "config": asdict(cfg),
+                "encoder": encoder_identity(encoder),
+                "agent": agent.state_dict(),
+                "state": state.state_dict(),
+                "step": step,
+                "curve": curve,
+                "optimizers": {k: o.state_dict() for k, o in optimizers.items()},
+                "rng": rng.bit_generator.state,
+                "torch_rng": torch.get_rng_state(),
+                "obs_dim": data.obs.shape[1],
+                "act_dim": data.actions.shape[1],
+            },
+            ckpt,
+        )
 
     def states(batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         mapped = dict(batch)
@@ -107,7 +120,7 @@ def train_offline(name: str, cfg, data: Transitions, out: str | os.PathLike, enc
                     mapped[k] = state(batch[k])
         return mapped
 
-    tb = SummaryWriter(str(out / "tb"))
+    tb = tensorboard(out)
     bar = tqdm(total=cfg.steps, initial=step, desc=name, disable=not progress, dynamic_ncols=True)
     t0, start = time.perf_counter(), step
     if hasattr(agent, "prepare"):
@@ -133,9 +146,11 @@ def train_offline(name: str, cfg, data: Transitions, out: str | os.PathLike, enc
     bar.close()
     tb.close()
     if curve:
-        with open(out / "curve.csv", "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=list(curve[0]))
-            w.writeheader()
-            w.writerows(curve)
-    return {"agent": policy, "curve": curve, "steps": step, "resumed_from": start,
-            "steps_per_s": (step - start) / max(time.perf_counter() - t0, 1e-9)}
+        write_curve(curve, out / "curve.csv")
+    return {
+        "agent": policy,
+        "curve": curve,
+        "steps": step,
+        "resumed_from": start,
+        "steps_per_s": (step - start) / max(time.perf_counter() - t0, 1e-9),
+    }

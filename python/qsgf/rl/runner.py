@@ -5,7 +5,7 @@ tables) and learning curves (CSV per seed, one PNG with the mean and spread).
 Offline algorithms (bcq, iql, iris) train on `dataset`, whose views are turned once into the
 encoder's input (`prepare`: z for a frozen encoder, the views for a fine-tuned one, Gaussians
 for GSRL) and cached in `out`; DAPG behaviour-clones `dataset`'s episodes and then interacts
-with the simulator through `qsgf.rl.envs.LatentEnv`. `encoder.lr` > 0 fine-tunes the
+with the simulator through `qsgf.rl.latent_env.LatentEnv`. `encoder.lr` > 0 fine-tunes the
 pretrained encoder with the RL loss (the paper: 1e-7); GSRL's PointNet always learns. Every
 seed starts from the pretrained encoder. Evaluation always rolls the policy out in the
 simulator. Every seed's run resumes from its checkpoint; a finished seed is skipped.
@@ -22,15 +22,14 @@ import numpy as np
 import torch
 
 from qsgf.atomic import atomic_path, atomic_save, load_checkpoint
-from qsgf.envs.base import ring_camera_names
 from qsgf.rl import dapg
-from qsgf.rl.encoders import EncoderSection, load_scene_encoder
-from qsgf.rl.envs import rollout_success
+from qsgf.rl.algorithms import SeedRun, algorithm
 from qsgf.rl.bcq import BCQConfig
+from qsgf.rl.encoders import EncoderSection, load_scene_encoder
 from qsgf.rl.iql import IQLConfig
 from qsgf.rl.iris import IRISConfig
-
-OFFLINE = ("bcq", "iql", "iris")
+from qsgf.rl.latent_env import rollout_success
+from qsgf.runs import check_same_run
 
 
 @dataclass
@@ -77,58 +76,105 @@ def dataset_object_dim(dataset: str | os.PathLike) -> int:
     return int(ep["object"].shape[1]) if "object" in ep else 0
 
 
-def encode_dataset(dataset: str | os.PathLike, encoder, env_id: str, cache: Path | None = None) -> list[dict[str, np.ndarray]]:
+def encode_dataset(dataset: str | os.PathLike, encoder, cache: Path | None = None) -> list[dict[str, np.ndarray]]:
     """Episodes of [encoder input, proprio] observations (`encoder.prepare_steps` of the
     encoder's input cameras and the object state), actions, rewards and dones (success or
     termination) of a qsgf dataset."""
     from qsgf.data.dataset import MultiViewDataset
 
     checkpoint = Path(encoder.checkpoint)
-    key = {"dataset": str(Path(dataset).resolve()), "mtime": os.path.getmtime(dataset), "encoder": encoder.checkpoint,
-           "encoder_mtime": os.path.getmtime(checkpoint) if checkpoint.is_file() else 0.0, "kind": type(encoder).__name__,
-           "input_dim": encoder.input_dim}
+    key = {
+        "dataset": str(Path(dataset).resolve()),
+        "mtime": os.path.getmtime(dataset),
+        "encoder": encoder.checkpoint,
+        "encoder_mtime": os.path.getmtime(checkpoint) if checkpoint.is_file() else 0.0,
+        "kind": type(encoder).__name__,
+        "input_dim": encoder.input_dim,
+    }
     if cache is not None and cache.exists():
         stored = load_checkpoint(cache, "encoded-dataset cache")
         if stored["key"] == key:
             return [{k: v.numpy() if isinstance(v, torch.Tensor) else v for k, v in ep.items()} for ep in stored["episodes"]]
     episodes = []
     with MultiViewDataset(dataset) as ds:
-        names = list(ds.attrs["cameras"])
-        wanted = ring_camera_names(env_id, encoder.input_views)
-        missing = [n for n in wanted if n not in names]
-        if missing:
-            raise ValueError(f"dataset: {dataset} has cameras {names}, the encoder needs {wanted} (collect with "
-                             f"--views {encoder.ring_views} --ring-subset {','.join(map(str, encoder.input_views))})")
-        cols = [names.index(n) for n in wanted]
+        cols = ds.ring_columns(encoder.input_views, encoder.ring_views)
         for i in range(len(ds)):
             ep = ds.episode(i)
             steps = {k: ep[k][:, cols] for k in ("rgb", "depth", "K", "cam2world")}
             if "object" in ep:
                 steps["object"] = ep["object"]
             scene = encoder.prepare_steps(steps)
-            episodes.append({"obs": np.concatenate([scene, ep["proprio"]], 1).astype(np.float32), "actions": ep["actions"].astype(np.float32),
-                             "rewards": ep["rewards"].astype(np.float32), "dones": ep["terminated"] | ep["success"],
-                             "success": bool(ep["success"].any())})
+            episodes.append(
+                {
+                    "obs": np.concatenate([scene, ep["proprio"]], 1).astype(np.float32),
+                    "actions": ep["actions"].astype(np.float32),
+                    "rewards": ep["rewards"].astype(np.float32),
+                    "dones": ep["terminated"] | ep["success"],
+                    "success": bool(ep["success"].any()),
+                }
+            )
     if cache is not None:  # tensors, so that it loads without unpickling arrays
-        atomic_save({"key": key, "episodes": [{k: torch.from_numpy(v) if isinstance(v, np.ndarray) else v for k, v in ep.items()}
-                                              for ep in episodes]}, cache)
+        atomic_save(
+            {
+                "key": key,
+                "episodes": [{k: torch.from_numpy(v) if isinstance(v, np.ndarray) else v for k, v in ep.items()} for ep in episodes],
+            },
+            cache,
+        )
     return episodes
 
 
 def _make_env(cfg: RLConfig, encoder, seed: int):
-    from qsgf.rl.envs import LatentEnv
+    from qsgf.rl.latent_env import LatentEnv
 
-    return LatentEnv(cfg.env.id, encoder, cfg.env.size, cfg.env.size, seed=seed, horizon=cfg.env.horizon or None,
-                     control_mode=cfg.env.control_mode)
+    return LatentEnv(
+        cfg.env.id, encoder, cfg.env.size, cfg.env.size, seed=seed, horizon=cfg.env.horizon or None, control_mode=cfg.env.control_mode
+    )
+
+
+def run_identity(cfg: dict) -> dict:
+    """What every seed of a run folder shares: the algorithm and its hyperparameters (how long
+    it trains aside), the data, the encoder and the env. Seeds, threads and the evaluation
+    may change between calls into the same folder."""
+    name = cfg.get("algorithm")
+    section = {k: v for k, v in cfg.get(name, {}).items() if k not in ("steps", "total_steps")}
+    return {
+        "algorithm": name,
+        "dataset": cfg.get("dataset"),
+        "encoder": cfg.get("encoder"),
+        "env": cfg.get("env"),
+        "hyperparameters": section,
+    }
+
+
+def claim_run_folder(out: Path, cfg: RLConfig) -> None:
+    """Refuses a folder that holds a run of another config (`run_identity`); then records
+    `cfg` as its config.json."""
+    stored_file = out / "config.json"
+    if stored_file.exists():
+        check_same_run(
+            run_identity(json.loads(stored_file.read_text())),
+            run_identity(json.loads(json.dumps(asdict(cfg)))),
+            out,
+            "train-rl config",
+            "give another `out`, or delete the folder to start over",
+        )
+    out.mkdir(parents=True, exist_ok=True)
+    with atomic_path(stored_file) as tmp:
+        Path(tmp).write_text(json.dumps(asdict(cfg), indent=2))
 
 
 def train_rl(cfg: RLConfig, progress: bool = True) -> dict:
-    """Every seed of `cfg`; returns the summary also written to out/results.json."""
-    from qsgf.rl.offline import train_offline
-    from qsgf.rl.offline_data import Transitions
+    """Every seed of `cfg`; returns the summary also written to out/results.json. One run per
+    `out` at a time."""
+    from qsgf.atomic import exclusive
 
-    if cfg.algorithm not in (*OFFLINE, "dapg"):
-        raise ValueError(f"algorithm must be one of {['dapg', *OFFLINE]}, got {cfg.algorithm!r}")
+    with exclusive(Path(cfg.out), "out", folder=True):
+        return _train_rl(cfg, progress)
+
+
+def _train_rl(cfg: RLConfig, progress: bool) -> dict:
+    spec = algorithm(cfg.algorithm)
     if not cfg.dataset:
         raise ValueError("dataset: give the qsgf dataset to learn from (offline data, or DAPG's demonstrations)")
     if cfg.threads < 0:
@@ -136,11 +182,10 @@ def train_rl(cfg: RLConfig, progress: bool = True) -> dict:
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "config.json").write_text(json.dumps(asdict(cfg), indent=2))
+    claim_run_folder(out, cfg)
     object_dim = dataset_object_dim(cfg.dataset)
     encoder = load_scene_encoder(cfg.encoder, cfg.env.size, cfg.env.size, object_dim)
-    episodes = encode_dataset(cfg.dataset, encoder, cfg.env.id, out / "encoder-inputs.pt")
+    episodes = encode_dataset(cfg.dataset, encoder, out / "encoder-inputs.pt")
     finals, curves = {}, {}
     for seed in cfg.seeds:
         run = out / f"seed_{seed}"
@@ -151,38 +196,41 @@ def train_rl(cfg: RLConfig, progress: bool = True) -> dict:
             continue
         torch.manual_seed(seed)
         encoder = load_scene_encoder(cfg.encoder, cfg.env.size, cfg.env.size, object_dim)  # every seed from the pretrained weights
-        if cfg.algorithm == "dapg":
-            demo_obs = np.concatenate([e["obs"][:-1] for e in episodes])
-            demo_act = np.concatenate([e["actions"] for e in episodes])
-            algo_cfg = dapg.DAPGConfig(**{**asdict(cfg.dapg), "seed": seed})
-            r = dapg.train(algo_cfg, lambda s: _make_env(cfg, encoder, s), run, (demo_obs, demo_act), progress=progress, encoder=encoder)
-            curve = [{"steps": c["env_steps"], "success_rate": c["success_rate"]} for c in r["curve"]]
-            env = _make_env(cfg, encoder, 50_000 + seed)
-            final = rollout_success(r["agent"], env, cfg.eval.episodes, seed)
-            if r["curve"] and r["curve"][0]["env_steps"] == 0:
-                final["warm_start"] = r["curve"][0]["success_rate"]  # behaviour cloning alone, before PPO
-            env.close()
-        else:
-            algo_cfg = type(getattr(cfg, cfg.algorithm))(**{**asdict(getattr(cfg, cfg.algorithm)), "seed": seed})
-            env = _make_env(cfg, encoder, 50_000 + seed)
-            r = train_offline(cfg.algorithm, algo_cfg, Transitions.from_episodes(episodes), run, encoder=encoder,
-                              evaluate=lambda agent: rollout_success(agent, env, cfg.eval.episodes, seed), eval_every=cfg.eval.every,
-                              checkpoint_every=cfg.eval.every, progress=progress)
-            curve = [{"steps": c["gradient_steps"], "success_rate": c["success_rate"]} for c in r["curve"]]
-            final = r["curve"][-1]
-            env.close()
-        finals[seed], curves[seed] = final, curve
-        done_file.write_text(json.dumps({"final": final, "curve": curve}))
+        section = getattr(cfg, cfg.algorithm)
+        seed_run = SeedRun(
+            type(section)(**{**asdict(section), "seed": seed}),
+            episodes,
+            run,
+            encoder,
+            lambda s, encoder=encoder: _make_env(cfg, encoder, s),
+            cfg.eval.episodes,
+            cfg.eval.every,
+            seed,
+            progress,
+        )
+        finals[seed], curves[seed] = spec.train_seed(cfg.algorithm, seed_run)
+        with atomic_path(done_file) as tmp:
+            Path(tmp).write_text(json.dumps({"final": finals[seed], "curve": curves[seed]}))
     rates = [finals[s]["success_rate"] for s in cfg.seeds]
-    summary = {"algorithm": cfg.algorithm, "env": cfg.env.id, "task": cfg.env.id, "method": encoder.method, "seeds": list(cfg.seeds),
-               "success_rates": rates, "mean": float(np.mean(rates)), "std": float(np.std(rates)), "episodes": cfg.eval.episodes,
-               "horizon": finals[cfg.seeds[0]].get("horizon"), "dataset_success": float(np.mean([e["success"] for e in episodes])),
-               "curve_png": str(plot_curves(curves, out / "curve.png", f"{cfg.algorithm} on {cfg.env.id}",
-                                            "env steps" if cfg.algorithm == "dapg" else "gradient steps"))}
+    summary = {
+        "algorithm": cfg.algorithm,
+        "env": cfg.env.id,
+        "task": cfg.env.id,
+        "method": encoder.method,
+        "seeds": list(cfg.seeds),
+        "success_rates": rates,
+        "mean": float(np.mean(rates)),
+        "std": float(np.std(rates)),
+        "episodes": cfg.eval.episodes,
+        "horizon": finals[cfg.seeds[0]].get("horizon"),
+        "dataset_success": float(np.mean([e["success"] for e in episodes])),
+        "curve_png": str(plot_curves(curves, out / "curve.png", f"{cfg.algorithm} on {cfg.env.id}", spec.steps)),
+    }
     if all("warm_start" in finals[s] for s in cfg.seeds):
         warm = [finals[s]["warm_start"] for s in cfg.seeds]
         summary.update(warm_start_rates=warm, warm_start_mean=float(np.mean(warm)), warm_start_std=float(np.std(warm)))
-    (out / "results.json").write_text(json.dumps(summary, indent=2))
+    with atomic_path(out / "results.json") as tmp:
+        Path(tmp).write_text(json.dumps(summary, indent=2))
     return summary
 
 
@@ -214,7 +262,6 @@ def plot_curves(curves: dict[int, list[dict]], path: Path, title: str, xlabel: s
 def evaluate_checkpoint(run_dir: str | os.PathLike, episodes: int = 10, seed: int = 0) -> dict[str, float]:
     """`qsgf eval RUN/seed_S`: load the agent of one seed's run and roll it out."""
     from qsgf import config as config_io
-    from qsgf.rl.offline import ALGORITHMS, StatePolicy
     from qsgf.rl.state import ObservationState
 
     run = Path(run_dir)
@@ -225,17 +272,7 @@ def evaluate_checkpoint(run_dir: str | os.PathLike, episodes: int = 10, seed: in
     cfg = config_io.from_dict(RLConfig, json.loads(cfg_file.read_text()))
     stored = load_checkpoint(ckpt, "run")
     encoder = load_scene_encoder(cfg.encoder, cfg.env.size, cfg.env.size, dataset_object_dim(cfg.dataset))
-    state = ObservationState(stored["obs_dim"], encoder)
-    if cfg.algorithm == "dapg":
-        c = dapg.DAPGConfig(**stored["config"])
-        agent = dapg.Agent(state, stored["act_dim"], c.hidden, c.init_log_std)
-        agent.load_state_dict(stored["agent"])
-    else:
-        config_cls, agent_cls = ALGORITHMS[cfg.algorithm]
-        trained = agent_cls(state.dim, stored["act_dim"], config_io.from_dict(config_cls, stored["config"]))
-        trained.load_state_dict(stored["agent"])
-        state.load_state_dict(stored["state"])  # the encoder as trained, if it learnt
-        agent = StatePolicy(trained, state)
+    agent = algorithm(cfg.algorithm).load_policy(stored, ObservationState(stored["obs_dim"], encoder))
     env = _make_env(cfg, encoder, 90_000 + seed)
     try:
         return rollout_success(agent, env, episodes, seed)

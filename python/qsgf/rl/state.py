@@ -1,5 +1,5 @@
 """The state the RL networks see: an observation [encoder input, proprio] (what
-`qsgf.rl.envs.LatentEnv` returns and the offline data stores) -> [z, proprio], standardised.
+`qsgf.rl.latent_env.LatentEnv` returns and the offline data stores) -> [z, proprio], standardised.
 
 Standardisation uses the mean and std of the training data's states, measured once before
 training and then fixed: a pretrained latent varies across states far less than its offset

@@ -20,7 +20,7 @@ import torch
 
 from qsgf.semantics.checkpoints import CLIP_MODELS, LOAD_ERRORS, ModelOptions, require_file, wrong_weights
 from qsgf.semantics.crops import masked_crops
-from qsgf.semantics.masks import MaskHierarchy
+from qsgf.semantics.hierarchy import MaskHierarchy
 
 
 def load_clip(checkpoint: str | os.PathLike | None, model_name: str = "ViT-B-32") -> torch.nn.Module:

@@ -13,7 +13,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from qsgf.semantics.masks import MaskHierarchy
+from qsgf.semantics.hierarchy import MaskHierarchy
 from qsgf.semantics.pooling import Level
 
 

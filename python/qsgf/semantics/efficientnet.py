@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from qsgf.semantics.crops import masked_crops
-from qsgf.semantics.masks import MaskHierarchy
+from qsgf.semantics.hierarchy import MaskHierarchy
 
 INPUT_SIZE = 224
 

@@ -20,14 +20,12 @@ from __future__ import annotations
 import os
 import re
 from functools import lru_cache
-from typing import Protocol
+from typing import Callable, Protocol
 
 import numpy as np
 
 from qsgf.semantics.checkpoints import ModelOptions
-from qsgf.semantics.masks import MaskHierarchy
-
-EMBEDDERS = ("clip", "text", "image")
+from qsgf.semantics.hierarchy import MaskHierarchy
 
 
 def readable(name: str) -> str:
@@ -76,17 +74,24 @@ class NameEmbedder:
         return self.embed_names(hierarchy.names)
 
 
+def _clip(options: ModelOptions) -> Embedder:
+    from qsgf.semantics.clip import ClipEmbedder
+
+    return ClipEmbedder.from_options(options)
+
+
+def _image(options: ModelOptions) -> Embedder:
+    from qsgf.semantics.efficientnet import EfficientNetEmbedder
+
+    return EfficientNetEmbedder()
+
+
+EMBEDDERS: dict[str, Callable[[ModelOptions], Embedder]] = {"clip": _clip, "text": lambda options: NameEmbedder(), "image": _image}
+
+
 @lru_cache(maxsize=None)
 def make_embedder(name: str, options: ModelOptions = ModelOptions()) -> Embedder:
-    """The embedder called `name` (one of EMBEDDERS), loaded once per process and options."""
-    if name == "text":
-        return NameEmbedder()
-    if name == "clip":
-        from qsgf.semantics.clip import ClipEmbedder
-
-        return ClipEmbedder.from_options(options)
-    if name == "image":
-        from qsgf.semantics.efficientnet import EfficientNetEmbedder
-
-        return EfficientNetEmbedder()
-    raise ValueError(f"embedder must be one of {list(EMBEDDERS)}, got {name!r}")
+    """The embedder called `name` (a key of EMBEDDERS), loaded once per process and options."""
+    if name not in EMBEDDERS:
+        raise ValueError(f"embedder must be one of {list(EMBEDDERS)}, got {name!r}")
+    return EMBEDDERS[name](options)

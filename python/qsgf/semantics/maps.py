@@ -26,12 +26,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from qsgf.atomic import atomic_path
+from qsgf.atomic import atomic_path, exclusive
 from qsgf.data.dataset import MultiViewDataset
 from qsgf.semantics.autoencoder import AutoencoderConfig, TrainConfig, save_autoencoder, train_autoencoder
 from qsgf.semantics.checkpoints import ModelOptions
-from qsgf.semantics.masks import SimulatorMasks, make_mask_source
+from qsgf.semantics.masks import make_mask_source
 from qsgf.semantics.pooling import MODES, pooled_regions
+from qsgf.semantics.simulator_masks import SimulatorMasks
 
 
 def id_features(table: dict[int, tuple[str, str]], embed_names, mode: str) -> np.ndarray:
@@ -40,8 +41,9 @@ def id_features(table: dict[int, tuple[str, str]], embed_names, mode: str) -> np
     ids = sorted(i for i in table if i != 0)
     one_pixel_each = np.array([ids], dtype=np.int64)
     hierarchy = SimulatorMasks(table).hierarchy(None, one_pixel_each).select(MODES[mode])
-    index, pooled = pooled_regions(torch.from_numpy(hierarchy.masks), torch.from_numpy(embed_names(hierarchy.names)),
-                                   torch.from_numpy(hierarchy.levels), mode)
+    index, pooled = pooled_regions(
+        torch.from_numpy(hierarchy.masks), torch.from_numpy(embed_names(hierarchy.names)), torch.from_numpy(hierarchy.levels), mode
+    )
     out = np.zeros((max(table) + 1, pooled.shape[1]), dtype=np.float32)
     out[ids] = pooled[index[0]].numpy()
     return out
@@ -54,12 +56,21 @@ def default_output(dataset: Path, masks: str, embedder: str, mode: str) -> Path:
 
 
 def _settings(dataset: Path, masks: str, embedder: str, mode: str, options: ModelOptions) -> dict:
-    settings = {"dataset": dataset.name, "masks": masks, "embedder": embedder, "mode": mode}
+    stat = dataset.stat()  # the file the maps were made from: re-collected at the same path, it is another dataset
+    settings = {
+        "dataset": dataset.name,
+        "dataset_bytes": stat.st_size,
+        "dataset_mtime_ns": stat.st_mtime_ns,
+        "masks": masks,
+        "embedder": embedder,
+        "mode": mode,
+    }
     if embedder == "clip":
         settings.update(clip_model=options.clip_model, clip_checkpoint=str(options.clip_checkpoint))
     if masks == "sam":
-        settings.update(sam_model=options.sam_model, sam_checkpoint=str(options.sam_checkpoint),
-                        sam_points_per_side=options.sam_points_per_side)
+        settings.update(
+            sam_model=options.sam_model, sam_checkpoint=str(options.sam_checkpoint), sam_points_per_side=options.sam_points_per_side
+        )
     return settings
 
 
@@ -83,8 +94,9 @@ def _regions_per_view(ds: MultiViewDataset, source, embedder, mode: str, progres
             for v in range(rgb.shape[1]):
                 hierarchy = source.hierarchy(rgb[t, v], seg[t, v]).select(MODES[mode])
                 emb = embedder.embed(rgb[t, v], hierarchy)
-                view_index, pooled = pooled_regions(torch.from_numpy(hierarchy.masks), torch.from_numpy(emb),
-                                                    torch.from_numpy(hierarchy.levels), mode)
+                view_index, pooled = pooled_regions(
+                    torch.from_numpy(hierarchy.masks), torch.from_numpy(emb), torch.from_numpy(hierarchy.levels), mode
+                )
                 view_index = view_index.numpy()
                 index[t, v] = np.where(view_index > 0, view_index + offset - 1, 0)
                 tables.append(pooled[1:].numpy())
@@ -97,16 +109,25 @@ def _regions_per_view(ds: MultiViewDataset, source, embedder, mode: str, progres
     return np.concatenate(tables), indices
 
 
-def compute_maps(dataset: str | os.PathLike, embedder: str = "text", mode: str = "clip+mask+part", out: str | os.PathLike | None = None,
-                 train: TrainConfig | None = None, samples: int = 20_000, overwrite: bool = False, progress: bool = True,
-                 masks: str = "sim", models: ModelOptions | None = None) -> dict:
+def compute_maps(
+    dataset: str | os.PathLike,
+    embedder: str = "text",
+    mode: str = "clip+mask+part",
+    out: str | os.PathLike | None = None,
+    train: TrainConfig | None = None,
+    samples: int = 20_000,
+    overwrite: bool = False,
+    progress: bool = True,
+    masks: str = "sim",
+    models: ModelOptions | None = None,
+) -> dict:
     """Writes the HSE maps of `dataset` (and the autoencoder beside them); returns what was done.
 
     masks: "sim" or "sam" (`qsgf.semantics.masks`); embedder: "text", "clip" or "image"
-    (`qsgf.semantics.embedders`); models: the checkpoint files CLIP and SAM need.
+    (`qsgf.semantics.embedders`); models: the checkpoint files CLIP and SAM need. Maps already
+    written from the same dataset file (same size and modification time) and settings are
+    kept; other maps at `out` are replaced only with `overwrite`.
     """
-    from qsgf.semantics.embedders import make_embedder
-
     if mode not in MODES:
         raise ValueError(f"mode must be one of {sorted(MODES)}, got {mode!r}")
     if masks == "sam" and embedder == "text":
@@ -114,13 +135,33 @@ def compute_maps(dataset: str | os.PathLike, embedder: str = "text", mode: str =
     models = models or ModelOptions()
     dataset = Path(dataset)
     out = Path(out) if out else default_output(dataset, masks, embedder, mode)
+    if out.resolve() == dataset.resolve():
+        raise ValueError(f"out: {out} is the dataset itself; give another output file")
+    MultiViewDataset(dataset).close()  # a one-line error for a missing or foreign file, before anything else
+    with exclusive(out, "out"):
+        return _compute_maps(dataset, embedder, mode, out, train, samples, overwrite, progress, masks, models)
+
+
+def _compute_maps(
+    dataset: Path,
+    embedder: str,
+    mode: str,
+    out: Path,
+    train: TrainConfig | None,
+    samples: int,
+    overwrite: bool,
+    progress: bool,
+    masks: str,
+    models: ModelOptions,
+) -> dict:
+    from qsgf.semantics.embedders import make_embedder
+
     settings = _settings(dataset, masks, embedder, mode, models)
     if out.exists() and not overwrite:
         import h5py
 
         with h5py.File(out, "r") as f:
             written = json.loads(f.attrs.get("settings", "{}"))
-        written.setdefault("masks", "sim")  # files written before mask sources were selectable
         if written == settings:
             return {"path": str(out), "cached": True}
         raise FileExistsError(f"{out} exists with other settings; pass --overwrite")
@@ -161,5 +202,26 @@ def compute_maps(dataset: str | os.PathLike, embedder: str = "text", mode: str =
             for name, index in zip(ds.episode_names, indices):
                 f.create_dataset(f"episodes/{name}", data=codes[index].astype(np.float16), compression="lzf", chunks=True)
     ae_path = save_autoencoder(autoencoder, out.with_suffix(".autoencoder.pt"))
-    return {"path": str(out), "cached": False, "autoencoder": str(ae_path), "loss_first": history[0], "loss_last": history[-1],
-            "regions": int((covered > 0).sum()), "dim": int(features.shape[1]), "seconds": time.perf_counter() - t0}
+    return {
+        "path": str(out),
+        "cached": False,
+        "autoencoder": str(ae_path),
+        "loss_first": history[0],
+        "loss_last": history[-1],
+        "regions": int((covered > 0).sum()),
+        "dim": int(features.shape[1]),
+        "seconds": time.perf_counter() - t0,
+    }
+
+
+def preview(dataset: str | os.PathLike, maps: str | os.PathLike) -> Path:
+    """A PNG beside the maps file: the first state's views (rows: RGB | 3-d code as colour)."""
+    import h5py
+
+    from qsgf.viz import codes_to_rgb, save_grid
+
+    with MultiViewDataset(dataset) as ds, h5py.File(maps, "r") as f:
+        rgb = ds.episode(0)["rgb"][0]
+        codes = f["episodes"][ds.episode_names[0]][0].astype(np.float32)
+    rows = [[rgb[v] / 255.0, codes_to_rgb(torch.from_numpy(codes[v]).float())] for v in range(len(rgb))]
+    return save_grid(rows, Path(maps).with_suffix(".png"))

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from qsgf.semantics.checkpoints import LOAD_ERRORS, SAM_MODELS, ModelOptions, require_file, wrong_weights
-from qsgf.semantics.masks import MaskHierarchy
+from qsgf.semantics.hierarchy import MaskHierarchy
 from qsgf.semantics.pooling import Level
 
 
@@ -77,8 +77,14 @@ class SamMasks:
 
     name = "sam"
 
-    def __init__(self, model: torch.nn.Module, points_per_side: int = 32, containment: float = 0.9,
-                 max_object_fraction: float = 0.9, **generator_options):
+    def __init__(
+        self,
+        model: torch.nn.Module,
+        points_per_side: int = 32,
+        containment: float = 0.9,
+        max_object_fraction: float = 0.9,
+        **generator_options,
+    ):
         """`generator_options` go to segment_anything's SamAutomaticMaskGenerator (its own
         defaults otherwise: pred_iou_thresh 0.88, stability_score_thresh 0.95, box NMS 0.7)."""
         from segment_anything import SamAutomaticMaskGenerator

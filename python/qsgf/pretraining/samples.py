@@ -46,8 +46,15 @@ class PretrainSamples(torch.utils.data.Dataset):
     Files are opened lazily per process (safe with DataLoader workers).
     """
 
-    def __init__(self, dataset: str | os.PathLike, episodes: Sequence[int], inputs: int = 2, input_views: Sequence[int] = (),
-                 semantics: str | os.PathLike | None = None, workspace: Sequence[float] = ()):
+    def __init__(
+        self,
+        dataset: str | os.PathLike,
+        episodes: Sequence[int],
+        inputs: int = 2,
+        input_views: Sequence[int] = (),
+        semantics: str | os.PathLike | None = None,
+        workspace: Sequence[float] = (),
+    ):
         self.workspace = tuple(workspace)
         self.dataset_path = Path(dataset)
         self.semantics_path = Path(semantics) if semantics else None
@@ -90,10 +97,21 @@ class PretrainSamples(torch.utils.data.Dataset):
         depth = torch.from_numpy(ep["depth"][t][views].astype(np.float32))
         K = torch.from_numpy(ep["K"][t][views].astype(np.float32))
         c2w = torch.from_numpy(ep["cam2world"][t][views].astype(np.float64))
+        for array, tensor in (("depth", depth), ("K", K), ("cam2world", c2w)):
+            if not torch.isfinite(tensor).all():
+                raise ValueError(f"dataset: {self.dataset_path} episode {e} step {t} has NaN or infinite values in {array}")
         seg = ep["segmentation"][t][views[-1]]
-        item = {"rgb": rgb[:-1], "depth": depth[:-1], "K": K[:-1], "cam2world": c2w[:-1],
-                "target_rgb": rgb[-1], "target_depth": depth[-1], "target_K": K[-1], "target_cam2world": c2w[-1],
-                "target_object": torch.from_numpy(self.id_to_object[np.clip(seg, 0, len(self.id_to_object) - 1)])}
+        item = {
+            "rgb": rgb[:-1],
+            "depth": depth[:-1],
+            "K": K[:-1],
+            "cam2world": c2w[:-1],
+            "target_rgb": rgb[-1],
+            "target_depth": depth[-1],
+            "target_K": K[-1],
+            "target_cam2world": c2w[-1],
+            "target_object": torch.from_numpy(self.id_to_object[np.clip(seg, 0, len(self.id_to_object) - 1)]),
+        }
         if sem is not None:
             item["target_semantics"] = torch.from_numpy(sem["episodes"][name][t][views[-1]].astype(np.float32))
         if self.workspace:

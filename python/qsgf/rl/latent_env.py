@@ -17,8 +17,18 @@ class LatentEnv(gym.ObservationWrapper):
     def __init__(self, env_id: str, encoder, width: int, height: int, seed: int = 0, horizon: int | None = None, control_mode: str = ""):
         from qsgf.envs.gym_env import MultiViewEnv
 
-        super().__init__(MultiViewEnv(env_id, views=encoder.ring_views, ring_subset=list(encoder.input_views) or None, width=width, height=height,
-                                      horizon=horizon or 0, control_mode=control_mode, seed=seed))
+        super().__init__(
+            MultiViewEnv(
+                env_id,
+                views=encoder.ring_views,
+                ring_subset=list(encoder.input_views) or None,
+                width=width,
+                height=height,
+                horizon=horizon or 0,
+                control_mode=control_mode,
+                seed=seed,
+            )
+        )
         self.encoder = encoder
         dim = encoder.input_dim + self.env.observation_space["proprio"].shape[0]
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (dim,), np.float32)
@@ -51,5 +61,10 @@ def rollout_success(policy, env: gym.Env, episodes: int, seed: int) -> dict[str,
         wins.append(ok)
         returns.append(ret)
         lengths.append(t)
-    return {"success_rate": float(np.mean(wins)), "return": float(np.mean(returns)), "length": float(np.mean(lengths)), "episodes": episodes,
-            "horizon": getattr(env, "horizon", None)}
+    return {
+        "success_rate": float(np.mean(wins)),
+        "return": float(np.mean(returns)),
+        "length": float(np.mean(lengths)),
+        "episodes": episodes,
+        "horizon": getattr(env, "horizon", None),
+    }

@@ -1,6 +1,7 @@
-"""Dense PyTorch twin of the renderer contract (docs/DESIGN.md): every pixel against every
-Gaussian, blended one Gaussian at a time in depth order. Slow and obviously correct; the
-tests differentiate it with torch autograd and compare with qsgf.rasterize."""
+"""The dense PyTorch twin of `qsgf.rasterize` (the renderer contract of docs/DESIGN.md): every
+pixel against every Gaussian, blended one Gaussian at a time in depth order. Slow and plainly
+correct: the tests differentiate it with torch autograd and compare it with the Rust
+rasterizer's images and gradients; benches/bench_rasterizer.py times it beside the rasterizer."""
 
 from __future__ import annotations
 
@@ -16,9 +17,15 @@ def quat_to_rotmat(q: torch.Tensor) -> torch.Tensor:
     w, x, y, z = q.unbind(-1)
     return torch.stack(
         [
-            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+            1 - 2 * (y * y + z * z),
+            2 * (x * y - w * z),
+            2 * (x * z + w * y),
+            2 * (x * y + w * z),
+            1 - 2 * (x * x + z * z),
+            2 * (y * z - w * x),
+            2 * (x * z - w * y),
+            2 * (y * z + w * x),
+            1 - 2 * (x * x + y * y),
         ],
         dim=-1,
     ).reshape(-1, 3, 3)

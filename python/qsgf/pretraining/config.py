@@ -1,0 +1,142 @@
+"""The config of `qsgf pretrain` and `resolve`, which fills what the dataset decides (ring size,
+workspace, scene bounds, input-view count, SNeRL's classes, the HSE maps file) in one read.
+
+A config file leaves those fields unset; `resolve` returns a filled copy and never changes the
+config it is given, so what a run stores in its checkpoint is exactly what built its model.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from qsgf.baselines.cnn_ae import CNNAEConfig
+from qsgf.baselines.curl import CURLConfig
+from qsgf.baselines.nerf import NeRFConfig
+from qsgf.model.losses import LossWeights
+from qsgf.model.qgfs import QGFSConfig
+from qsgf.pretraining.samples import split_episodes, view_groups
+
+
+@dataclass
+class DataSection:
+    dataset: str = ""
+    # HSE maps: "auto" = the file `qsgf semantics DATASET` writes by default, if present;
+    # "" = none (RGB only); or a path.
+    semantics: str = "auto"
+    inputs: int = 2
+    input_views: tuple[int, ...] = ()
+    holdout_episodes: int = 1
+    # World box (xmin, ymin, zmin, xmax, ymax, zmax) of the scene to represent; () = the
+    # dataset's "workspace" attribute (written by `qsgf collect`).
+    workspace: tuple[float, ...] = ()
+    ring_views: int = 0  # set from the dataset: how many cameras each state has
+
+
+@dataclass
+class TrainSection:
+    out: str = "runs/pretrain"
+    epochs: int = 10
+    max_steps: int = 0  # > 0: stop after this many steps (whatever epochs says)
+    lr: float = 5e-5
+    batch_size: int = 4
+    seed: int = 0
+    threads: int = 0  # rasterizer threads per process; 0 = all cores / processes
+    log_every: int = 10
+    image_every: int = 200
+    checkpoint_every: int = 200
+    eval_every: int = 200
+    eval_samples: int = 16
+
+
+@dataclass
+class PretrainConfig:
+    method: str = "qgfs"  # a name of qsgf.pretraining.methods.METHODS
+    data: DataSection = field(default_factory=DataSection)
+    # QGFS; its `encoder` section is the encoder Omega of every method.
+    model: QGFSConfig = field(default_factory=QGFSConfig)
+    loss: LossWeights = field(default_factory=LossWeights)
+    cnn_ae: CNNAEConfig = field(default_factory=CNNAEConfig)
+    curl: CURLConfig = field(default_factory=CURLConfig)
+    nerf: NeRFConfig = field(default_factory=NeRFConfig)  # NeRF-RL
+    snerl: NeRFConfig = field(default_factory=NeRFConfig)  # SNeRL (its semantic fields are always on)
+    train: TrainSection = field(default_factory=TrainSection)
+
+
+@dataclass
+class Resolved:
+    """A config filled from its dataset, the HSE maps file it uses and the episode split."""
+
+    config: PretrainConfig
+    semantics: Path | None
+    train_episodes: list[int]
+    eval_episodes: list[int]
+
+
+def input_count(data: DataSection) -> int:
+    """How many views the encoder takes: len(input_views) when fixed, else `inputs`."""
+    return len(data.input_views) if data.input_views else data.inputs
+
+
+def input_positions(data: DataSection) -> list[int]:
+    """The ring positions the encoder takes, in order (the first view group's inputs)."""
+    return [int(v) for v in view_groups(data.ring_views, data.inputs, data.input_views)[0][:-1]]
+
+
+def scene_bounds(workspace: tuple[float, ...]) -> tuple[tuple[float, float, float], float]:
+    """Centre and half-diagonal of the workspace box: positions enter gamma(x) within [-1, 1]."""
+    lo, hi = np.asarray(workspace[:3]), np.asarray(workspace[3:])
+    return tuple(float(c) for c in (lo + hi) / 2), float(np.linalg.norm(hi - lo) / 2)
+
+
+def _workspace(given: tuple[float, ...], attrs: dict, dataset: str) -> tuple[float, ...]:
+    box = tuple(float(v) for v in (given or attrs.get("workspace", ())))
+    if not box:
+        raise ValueError(
+            f"data.workspace: {dataset} has no workspace attribute (collected by an older qsgf); "
+            "give the box as [xmin, ymin, zmin, xmax, ymax, zmax] in metres"
+        )
+    if len(box) != 6 or any(lo >= hi for lo, hi in zip(box[:3], box[3:])):
+        raise ValueError(f"data.workspace must be [xmin, ymin, zmin, xmax, ymax, zmax] with min < max, got {list(box)}")
+    return box
+
+
+def _semantics(data: DataSection, dataset: Path) -> Path | None:
+    from qsgf.semantics.maps import default_output
+
+    if data.semantics != "auto":
+        path = Path(data.semantics) if data.semantics else None
+        if path is not None and not path.exists():
+            raise FileNotFoundError(f"data.semantics: {path} does not exist (run `qsgf semantics {dataset}`)")
+        return path
+    path = default_output(dataset, "sim", "text", "clip+mask+part")
+    return path if path.exists() else None
+
+
+def resolve(cfg: PretrainConfig) -> Resolved:
+    """`cfg` filled from its dataset (read once): ring size, workspace, scene centre and scale,
+    the encoder's view count and SNeRL's class count where the config leaves them unset."""
+    from qsgf.data.dataset import MultiViewDataset
+
+    if not cfg.data.dataset:
+        raise ValueError("data.dataset: give the multi-view dataset to pretrain on (qsgf collect writes one)")
+    dataset = Path(cfg.data.dataset)
+    with MultiViewDataset(dataset) as ds:
+        attrs, episodes, table = ds.attrs, len(ds), ds.segmentation_table
+    out = copy.deepcopy(cfg)
+    out.data.ring_views = out.data.ring_views or len(attrs["cameras"])
+    if not out.model.workspace:
+        out.model.workspace = _workspace(out.data.workspace, attrs, cfg.data.dataset)
+    if out.model.scene_center is None or out.model.scene_scale <= 0:
+        out.model.scene_center, out.model.scene_scale = scene_bounds(out.model.workspace)
+    out.model.encoder.views = input_count(out.data)
+    semantics = _semantics(out.data, dataset)
+    if out.method == "snerl":
+        if semantics is None:
+            raise FileNotFoundError(f"data.semantics: SNeRL distils the HSE maps; run `qsgf semantics {dataset}` first")
+        out.snerl.classes = out.snerl.classes or 1 + len({o for i, (o, _) in table.items() if i != 0})
+    train_eps, eval_eps = split_episodes(episodes, out.data.holdout_episodes)
+    return Resolved(out, semantics, train_eps, eval_eps)

@@ -1,0 +1,57 @@
+"""`qsgf render MODEL DATASET`: a QGFS model's renders of every camera of a dataset state
+(RGB, semantics, depth) beside the ground truth, as PNG grids."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import torch
+
+from qsgf.data.dataset import MultiViewDataset
+from qsgf.model.views import Views
+from qsgf.pretraining.checkpoint import load_model
+from qsgf.pretraining.config import input_positions
+
+
+def render_novel_views(
+    model_path: str | os.PathLike, dataset: str | os.PathLike, out: str | os.PathLike, episode: int = 0, steps: tuple[int, ...] = (0,)
+) -> list[Path]:
+    """`qsgf render`: encode a state's input views (the first group's inputs of the model's
+    config) and render every view of the dataset's cameras; one PNG per state with rows
+    ground truth | rendered RGB | rendered semantics | rendered depth, one column per view."""
+    from qsgf.viz import codes_to_rgb, depth_to_gray, save_grid
+
+    method, cfg = load_model(model_path)
+    if cfg.method != "qgfs":
+        raise ValueError(f"qsgf render draws QGFS models; {model_path} was pretrained with method {cfg.method!r}")
+    model = method.qgfs
+    out = Path(out)
+    written = []
+    with MultiViewDataset(dataset) as ds:
+        if not 0 <= episode < len(ds):
+            raise ValueError(f"episode: {dataset} has episodes 0..{len(ds) - 1}, got {episode}")
+        ep = ds.episode(episode)
+    num_views, H, W = ep["rgb"].shape[1:4]
+    if num_views != cfg.data.ring_views:
+        raise ValueError(
+            f"dataset: {dataset} has {num_views} cameras per state, the model was pretrained on a ring of {cfg.data.ring_views}"
+        )
+    inputs = input_positions(cfg.data)
+    for t in steps:
+        if not 0 <= t < len(ep["rgb"]):
+            raise ValueError(f"steps: episode {episode} has observations 0..{len(ep['rgb']) - 1}, got {t}")
+        state = Views.of_steps({k: ep[k][t : t + 1] for k in Views._fields})
+        views = state.select(inputs)
+        with torch.no_grad():
+            z = model.encode(views)
+            splats = model.splats(views, z)
+            rows = [[], [], [], []]
+            for v in range(num_views):
+                r = model.render(splats, state.K[:, v], state.cam2world[:, v], W, H)
+                rows[0].append(state.rgb[0, v])
+                rows[1].append(r.features[0, ..., :3].clamp(0, 1))
+                rows[2].append(codes_to_rgb(r.features[0, ..., 3:]))
+                rows[3].append(depth_to_gray(r.depth[0], r.alpha[0]))
+        written.append(save_grid(rows, out / f"episode{episode:03d}_step{t:04d}.png"))
+    return written

@@ -1,0 +1,223 @@
+"""`qsgf pretrain CONFIG`: the training loop of every pretraining method (paper,
+"Implementation details": Adam, lr 5e-5, 10 epochs; the HSE autoencoder is trained beforehand
+by `qsgf semantics`).
+
+The loop is written so that a run can be killed at any moment and resumed exactly: the batch
+of step k is a function of (seed, k) only, and a checkpoint (weights, optimiser, step) is
+written atomically every `checkpoint_every` steps and at the end. Under torchrun every process
+takes its own slice of each batch and DDP averages the gradients.
+
+Outputs in `train.out`: the resolved config `config.json`, `checkpoints/last.pt`, `model.pt`
+(weights and config, for `qsgf render`, `qsgf.load_encoder` and the RL encoders),
+`metrics.csv`, TensorBoard scalars in `tb/`, and PNG grids in `images/`.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from qsgf import config as config_io
+from qsgf.atomic import atomic_path, atomic_save, exclusive, load_checkpoint
+from qsgf.pretraining.checkpoint import run_identity, save_model
+from qsgf.pretraining.config import PretrainConfig, resolve
+from qsgf.pretraining.methods import build_model
+from qsgf.pretraining.samples import PretrainSamples
+from qsgf.runs import check_same_run, tensorboard
+
+
+def collate(items: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
+    return {k: torch.stack([it[k] for it in items]) for k in items[0]}
+
+
+def batch_indices(step: int, steps_per_epoch: int, num_samples: int, batch_size: int, seed: int, rank: int, world: int) -> list[int]:
+    """This process's sample indices for global step `step` (a fresh permutation per epoch)."""
+    epoch, k = divmod(step, steps_per_epoch)
+    perm = torch.randperm(num_samples, generator=torch.Generator().manual_seed(seed * 100_003 + epoch))
+    start = (k * world + rank) * batch_size
+    return perm[start : start + batch_size].tolist()
+
+
+class _Logger:
+    """metrics.csv and TensorBoard scalars. A run resumed at step k keeps what was logged up to
+    k and drops the rest (it is logged again); a run from step 0 starts both afresh."""
+
+    def __init__(self, out: Path, step: int):
+        self.csv_path = out / "metrics.csv"
+        if step == 0:
+            self.csv_path.unlink(missing_ok=True)
+            shutil.rmtree(out / "tb", ignore_errors=True)
+        elif self.csv_path.exists():
+            rows = list(csv.reader(self.csv_path.read_text().splitlines()))
+            kept = [rows[0], *(r for r in rows[1:] if int(r[0]) <= step)] if rows else []
+            with atomic_path(self.csv_path) as tmp:
+                with open(tmp, "w", newline="") as f:
+                    csv.writer(f).writerows(kept)
+        self.tb = tensorboard(out, purge_step=step + 1 if step else None)
+
+    def scalars(self, step: int, values: dict[str, float]) -> None:
+        new = not self.csv_path.exists()
+        with open(self.csv_path, "a", newline="") as f:
+            w = csv.writer(f)
+            if new:
+                w.writerow(["step", "name", "value"])
+            for k, v in values.items():
+                w.writerow([step, k, f"{v:.6g}"])
+                self.tb.add_scalar(k, v, step)
+        self.tb.flush()
+
+    def close(self) -> None:
+        self.tb.close()
+
+
+def render_sample_grid(model: nn.Module, batch: dict[str, torch.Tensor], path: Path, count: int = 4) -> Path:
+    from qsgf.viz import save_grid
+
+    return save_grid(model.picture_rows({k: v[:count] for k, v in batch.items()}), path)
+
+
+def evaluate(model: nn.Module, samples: PretrainSamples, count: int) -> dict[str, float]:
+    """The method's metrics on up to `count` held-out samples, evenly spread, as one batch
+    (QGFS: novel-view PSNR / SSIM; CNN-AE: reconstruction PSNR; CURL: matching accuracy)."""
+    if len(samples) == 0:
+        return {}
+    picks = np.linspace(0, len(samples) - 1, min(count, len(samples))).round().astype(int)
+    batch = collate([samples[int(i)] for i in sorted(set(picks.tolist()))])
+    if len(batch["rgb"]) < 2 and getattr(model, "needs_pairs", False):
+        return {}
+    return {f"eval/{k}": v for k, v in model.metrics(batch).items()}
+
+
+def pretrain(cfg: PretrainConfig, resume: bool = True, progress: bool = True) -> dict:
+    """Train (or resume) the run described by `cfg`; returns a summary. One run per `train.out`
+    at a time (under torchrun, rank 0 holds the folder)."""
+    if int(os.environ.get("RANK", "0")) != 0:
+        return _pretrain(cfg, resume, progress)
+    with exclusive(Path(cfg.train.out), "train.out", folder=True):
+        return _pretrain(cfg, resume, progress)
+
+
+def _pretrain(cfg: PretrainConfig, resume: bool, progress: bool) -> dict:
+    from qsgf._splat import set_num_threads
+
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    if world > 1 and not torch.distributed.is_initialized():
+        torch.distributed.init_process_group("gloo")
+    threads = cfg.train.threads or max(1, (os.cpu_count() or 1) // world)
+    set_num_threads(threads)
+    torch.set_num_threads(threads)
+
+    resolved = resolve(cfg)
+    cfg, semantics = resolved.config, resolved.semantics
+    dataset = Path(cfg.data.dataset)
+    train_set = PretrainSamples(dataset, resolved.train_episodes, cfg.data.inputs, cfg.data.input_views, semantics, cfg.model.workspace)
+    eval_set = (
+        PretrainSamples(dataset, resolved.eval_episodes, cfg.data.inputs, cfg.data.input_views, semantics, cfg.model.workspace)
+        if resolved.eval_episodes
+        else None
+    )
+
+    global_batch = cfg.train.batch_size * world
+    steps_per_epoch = len(train_set) // global_batch
+    if steps_per_epoch == 0:
+        raise ValueError(f"train.batch_size: {global_batch} samples per step, but the training split has only {len(train_set)}")
+    total_steps = cfg.train.max_steps if cfg.train.max_steps > 0 else cfg.train.epochs * steps_per_epoch
+
+    torch.manual_seed(cfg.train.seed)
+    model = build_model(cfg)
+    optimiser = torch.optim.Adam(model.parameters(), lr=cfg.train.lr)
+    out = Path(cfg.train.out)
+    ckpt_path = out / "checkpoints" / "last.pt"
+    step = 0
+    if resume and ckpt_path.exists():
+        state = load_checkpoint(ckpt_path, "resume checkpoint")
+        check_same_run(
+            run_identity(state["config"]),
+            run_identity(config_io.to_dict(cfg)),
+            ckpt_path,
+            "config",
+            "use another train.out, or --restart to start over",
+        )
+        model.load_state_dict(state["model"])
+        optimiser.load_state_dict(state["optimizer"])
+        step = state["step"]
+    train_model = torch.nn.parallel.DistributedDataParallel(model) if world > 1 else model
+    is_main = rank == 0
+    logger = None
+    if is_main:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "config.json").write_text(json.dumps(config_io.to_dict(cfg), indent=2))
+        logger = _Logger(out, step)
+
+    def checkpoint() -> None:
+        bad = [name for name, p in model.named_parameters() if not torch.isfinite(p).all()]
+        if bad:
+            raise RuntimeError(
+                f"train: parameters {', '.join(bad[:3])} became NaN or infinite by step {step}; the run stops, "
+                f"keeping the last good checkpoint ({ckpt_path}); check the data for non-finite values or lower train.lr"
+            )
+        if is_main:
+            atomic_save(
+                {"model": model.state_dict(), "optimizer": optimiser.state_dict(), "step": step, "config": config_io.to_dict(cfg)},
+                ckpt_path,
+            )
+
+    from tqdm import tqdm
+
+    bar = tqdm(total=total_steps, initial=step, desc="pretrain", disable=not (progress and is_main), dynamic_ncols=True)
+    start_step, t0, last = step, time.perf_counter(), {}
+    while step < total_steps:
+        idx = batch_indices(step, steps_per_epoch, len(train_set), cfg.train.batch_size, cfg.train.seed, rank, world)
+        batch = collate([train_set[i] for i in idx])
+        losses = train_model(batch, step)
+        if not torch.isfinite(losses["total"]):
+            bad = [k for k, v in losses.items() if not torch.isfinite(v).all()]
+            raise RuntimeError(
+                f"train: the loss is {float(losses['total'].detach())} at step {step + 1} ({', '.join(bad)}); the run stops, "
+                f"keeping the last good checkpoint ({ckpt_path}); check the data for non-finite values or lower train.lr"
+            )
+        optimiser.zero_grad(set_to_none=True)
+        losses["total"].backward()
+        optimiser.step()
+        step += 1
+        bar.update(1)
+        if not is_main:
+            continue
+        if step % cfg.train.log_every == 0 or step == total_steps:
+            last = {f"train/{k}": float(v.detach()) for k, v in losses.items()}
+            last["train/steps_per_s"] = (step - start_step) / (time.perf_counter() - t0)
+            logger.scalars(step, last)
+            bar.set_postfix(loss=f"{last['train/total']:.4f}")
+        if step % cfg.train.image_every == 0 or step == total_steps:
+            render_sample_grid(model, batch, out / "images" / f"step_{step:07d}.png")
+        if eval_set is not None and (step % cfg.train.eval_every == 0 or step == total_steps):
+            logger.scalars(step, evaluate(model, eval_set, cfg.train.eval_samples))
+        if step % cfg.train.checkpoint_every == 0 or step == total_steps:
+            checkpoint()
+    bar.close()
+    summary = {
+        "out": str(out),
+        "steps": step,
+        "resumed_from": start_step,
+        "semantics": str(semantics) if semantics else None,
+        "train_samples": len(train_set),
+        "seconds": time.perf_counter() - t0,
+        **last,
+    }
+    if is_main:
+        if eval_set is not None:
+            summary.update(evaluate(model, eval_set, cfg.train.eval_samples))
+        save_model(model, cfg, out / "model.pt")
+        logger.close()
+    if world > 1:
+        torch.distributed.destroy_process_group()
+    return summary

@@ -1,0 +1,159 @@
+"""Faults a careful or hostile user meets, one case per class: a second writer, stale inputs,
+non-finite data and training, logs after a resume, interrupts, file modes. Each case asserts
+the one-line message (or exit code) and that nothing was written or changed."""
+
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from qsgf.atomic import atomic_path, exclusive
+from qsgf.cli import main
+from qsgf.data.dataset import DatasetWriter, MultiViewDataset
+from qsgf.pretraining import DataSection, PretrainConfig, TrainSection
+from qsgf.pretraining.train import pretrain
+from synthetic_data import write_tabletop_dataset
+
+
+@pytest.fixture(scope="module")
+def tabletop(tmp_path_factory):
+    return write_tabletop_dataset(tmp_path_factory.mktemp("data") / "tabletop.h5")
+
+
+def tiny(dataset: Path, out: Path, **train) -> PretrainConfig:
+    cfg = PretrainConfig(
+        data=DataSection(dataset=str(dataset), holdout_episodes=1, semantics=""),
+        train=TrainSection(
+            out=str(out), batch_size=2, lr=1e-3, log_every=1, image_every=100, eval_every=100, checkpoint_every=1, threads=1, **train
+        ),
+    )
+    cfg.model.encoder.latent, cfg.model.encoder.channels = 8, 8
+    cfg.model.decoder.frequencies, cfg.model.decoder.hidden, cfg.model.decoder.head_hidden = 2, 8, 8
+    return cfg
+
+
+@pytest.mark.parametrize("folder", [False, True])
+def test_a_second_writer_of_the_same_output_is_refused(tmp_path, folder):
+    out = tmp_path / ("run" if folder else "data.h5")
+    with exclusive(out, "out", folder=folder):
+        with pytest.raises(FileExistsError, match=rf"out: {out} is being written by another process \(pid {os.getpid()}\)"):
+            with exclusive(out, "out", folder=folder):
+                pass
+    with exclusive(out, "out", folder=folder):  # released: the next writer gets it
+        pass
+
+
+def test_cli_refuses_a_collection_into_an_output_being_written(tmp_path, capsys):
+    out = tmp_path / "lift.h5"
+    with exclusive(out, "out"):
+        assert main(["collect", "--env", "robosuite:Lift", "--out", str(out), "--views", "0", "--episodes", "1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("qsgf collect: out:") and "another process" in err and "\n" not in err
+    assert not out.exists() and not out.with_name(out.name + ".partial").exists()
+
+
+def test_pretraining_into_a_folder_being_trained_is_refused(tabletop, tmp_path):
+    dataset, _ = tabletop
+    with exclusive(tmp_path / "run", "train.out", folder=True):
+        with pytest.raises(FileExistsError, match="train.out: .* is being written by another process"):
+            pretrain(tiny(dataset, tmp_path / "run", max_steps=1), progress=False)
+    assert not (tmp_path / "run" / "model.pt").exists()
+
+
+def test_non_finite_data_is_refused_at_the_dataset_boundary(tabletop, tmp_path):
+    dataset, _ = tabletop
+    with MultiViewDataset(dataset) as ds:
+        episode = ds.episode(0)
+    meta = {"env_id": "synthetic", "cameras": ["ring0", "ring1"]}
+    episode["cam2world"][1, 2, 0, 3] = np.nan
+    writer = DatasetWriter(tmp_path / "bad.h5", meta)
+    with pytest.raises(ValueError, match=r"cam2world holds NaN or infinite values \(first at index \[1, 2, 0, 3\]\)"):
+        writer.write_episode(0, episode)
+    assert writer.completed() == []
+
+
+def test_a_non_finite_loss_stops_pretraining_and_keeps_the_last_good_checkpoint(tabletop, tmp_path, monkeypatch):
+    from qsgf.pretraining import samples
+    from qsgf.pretraining.checkpoint import load_model
+
+    dataset, _ = tabletop
+    real = samples.PretrainSamples.__getitem__
+    calls = {"n": 0}
+
+    def poisoned(self, i):  # the third step's batch carries a NaN pixel (batch size 2)
+        calls["n"] += 1
+        item = real(self, i)
+        if calls["n"] > 4:
+            item["target_rgb"][0, 0, 0] = float("nan")
+        return item
+
+    monkeypatch.setattr(samples.PretrainSamples, "__getitem__", poisoned)
+    with pytest.raises(RuntimeError, match=r"train: the loss is nan at step 3 \(.*\); the run stops, keeping the last good checkpoint"):
+        pretrain(tiny(dataset, tmp_path / "run", max_steps=5), progress=False)
+    model, _ = load_model(tmp_path / "run" / "checkpoints" / "last.pt")
+    assert all(torch.isfinite(p).all() for p in model.parameters())
+    assert not (tmp_path / "run" / "model.pt").exists()
+
+
+def test_resumed_logs_hold_each_step_once_and_restart_starts_them_afresh(tabletop, tmp_path):
+    dataset, _ = tabletop
+    run = tmp_path / "run"
+    pretrain(tiny(dataset, run, max_steps=2), progress=False)
+    metrics = run / "metrics.csv"
+    # Steps logged after the last checkpoint by a run that was then killed:
+    metrics.write_text(metrics.read_text() + "3,train/total,9.9\n4,train/total,9.9\n")
+    pretrain(tiny(dataset, run, max_steps=4), progress=False)
+    rows = [line.split(",") for line in metrics.read_text().splitlines()[1:]]
+    totals = [int(step) for step, name, _ in rows if name == "train/total"]
+    assert totals == [1, 2, 3, 4] and "9.9" not in metrics.read_text()
+    pretrain(tiny(dataset, run, max_steps=1), resume=False, progress=False)
+    assert [int(r.split(",")[0]) for r in metrics.read_text().splitlines()[1:] if ",train/total," in r] == [1]
+
+
+def test_semantic_maps_of_a_dataset_collected_again_at_the_same_path_are_not_reused(tabletop, tmp_path):
+    from qsgf.semantics.checkpoints import ModelOptions
+    from qsgf.semantics.maps import _settings
+
+    dataset, _ = tabletop
+    copy = tmp_path / "tabletop.h5"
+    copy.write_bytes(dataset.read_bytes())
+    before = _settings(copy, "sim", "text", "clip+mask+part", ModelOptions())
+    os.utime(copy, ns=(0, 10**18))  # "collected again": same name, another file
+    assert _settings(copy, "sim", "text", "clip+mask+part", ModelOptions()) != before
+
+
+def test_written_files_follow_the_umask(tmp_path):
+    old = os.umask(0o022)
+    try:
+        with atomic_path(tmp_path / "a.txt") as tmp:
+            Path(tmp).write_text("x")
+    finally:
+        os.umask(old)
+    assert (tmp_path / "a.txt").stat().st_mode & 0o777 == 0o644
+
+
+def test_ctrl_c_ends_with_one_line_and_no_traceback(tmp_path):
+    """SIGINT during a long command: exit 130 and one line saying what is kept."""
+    # `qsgf info` made long: build_parser reads the module's handlers when main() runs.
+    script = (
+        "import sys, time\nimport qsgf.cli as cli\n"
+        "cli._info = lambda args: (print('started', flush=True), time.sleep(60))\n"
+        "sys.exit(cli.main(['info']))\n"
+    )
+    proc = subprocess.Popen(
+        [sys.executable, "-c", script],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)},
+    )
+    assert proc.stdout.readline().strip() == "started"
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130
+    assert err.strip().startswith("qsgf info: interrupted;") and "Traceback" not in err and len(err.strip().splitlines()) == 1
