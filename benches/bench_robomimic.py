@@ -31,10 +31,11 @@ import torch
 LOW_DIM_KEYS = ["robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", "object"]
 
 
-def robomimic_model(algo: str, data: str, seed: int, lr: float | None = None, normalize: bool = False):
+def robomimic_model(algo: str, data: str, seed: int, lr: float | None = None, normalize: bool = False, std_floor: float | None = None):
     """robomimic's algorithm `algo` with its default config for low-dim data on `data` (every
     network's learning rate `lr` if given; observations standardised by the dataset's mean and
-    std if `normalize`, robomimic's `hdf5_normalize_obs`, as qsgf's agents always do)."""
+    std if `normalize`, robomimic's `hdf5_normalize_obs`, as qsgf's agents always do; the
+    Gaussian actor's std clamped from below at `std_floor` if given, robomimic's default 0.007)."""
     from robomimic.algo import algo_factory
     from robomimic.config import config_factory
     from robomimic.utils import file_utils, obs_utils, torch_utils
@@ -45,6 +46,9 @@ def robomimic_model(algo: str, data: str, seed: int, lr: float | None = None, no
         config.train.seed = seed
         config.train.batch_size = 100
         config.train.hdf5_normalize_obs = normalize
+    if std_floor is not None:
+        with config.unlocked():
+            config.algo.actor.net.gaussian.std_limits = (std_floor, 7.5)
         config.observation.modalities.obs.low_dim = LOW_DIM_KEYS
         config.observation.modalities.obs.rgb = []
         if lr is not None:
@@ -79,11 +83,13 @@ def _forever(loader):
         yield from loader
 
 
-def train_robomimic(algo: str, data: str, seed: int, steps: int, lr: float | None, normalize: bool) -> tuple[object, float]:
+def train_robomimic(
+    algo: str, data: str, seed: int, steps: int, lr: float | None, normalize: bool, std_floor: float | None = None
+) -> tuple[object, float]:
     """The trained RolloutPolicy and gradient steps per second."""
     from robomimic.algo import RolloutPolicy
 
-    config, model, shape = robomimic_model(algo, data, seed, lr, normalize)
+    config, model, shape = robomimic_model(algo, data, seed, lr, normalize, std_floor)
     stats, batches = robomimic_batches(config, shape)
     first = next(batches)  # loads and caches the dataset: not a gradient step's cost
     t0 = time.perf_counter()
@@ -215,6 +221,12 @@ def main() -> int:
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--lr", type=float, default=None, help="every network's learning rate, both sides (default: robomimic's)")
     ap.add_argument(
+        "--std-floor",
+        type=float,
+        default=None,
+        help="robomimic's Gaussian actor std clamped from below here (its default 0.007; qsgf's IQL adds a floor of 0.05)",
+    )
+    ap.add_argument(
         "--raw-obs",
         action="store_true",
         help="robomimic's default: observations not standardised (qsgf's agents "
@@ -253,7 +265,7 @@ def main() -> int:
                 if algo != "bc" and not args.robomimic_only:
                     r = train_ours(algo, args.dataset, seed, args.steps, args.episodes, Path(tmp) / f"ours-{algo}-{seed}", args.lr)
                     ours.append(r["success_rate"])
-                policy, sps = train_robomimic(algo, exported, seed, args.steps, args.lr, not args.raw_obs)
+                policy, sps = train_robomimic(algo, exported, seed, args.steps, args.lr, not args.raw_obs, args.std_floor)
                 theirs.append(rollout_robomimic(policy, task, args.episodes, seed)["success_rate"])
                 print(
                     f"{task} {algo} seed {seed}: ours {ours[-1] if ours else '-'}, robomimic {theirs[-1]:.2f} ({sps:.0f} steps/s)",
@@ -268,11 +280,13 @@ def main() -> int:
         f"--seeds {' '.join(map(str, args.seeds))} --episodes {args.episodes}"
         + (f" --lr {args.lr}" if args.lr else "")
         + (" --raw-obs" if args.raw_obs else "")
+        + (f" --std-floor {args.std_floor}" if args.std_floor is not None else "")
         + (" --robomimic-only" if args.robomimic_only else "")
         + "`",
         "",
         f"{args.steps} gradient steps at batch 100, robomimic's default hyperparameters on both sides"
         + (f" but lr {args.lr}" if args.lr else "")
+        + (f", robomimic's actor std clamped at >= {args.std_floor}" if args.std_floor is not None else "")
         + (", robomimic's observations raw (qsgf standardises)" if args.raw_obs else ", observations standardised on both sides")
         + f", {len(args.seeds)} seeds x "
         f"{args.episodes} episodes (success mean ± std over seeds).",

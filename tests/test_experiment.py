@@ -9,19 +9,19 @@ import pytest
 
 pytest.importorskip("robosuite")
 
-from qsgf.experiments.runner import CollectSection, ExperimentConfig, run_experiment  # noqa: E402
+from qsgf.experiments.runner import CollectSection, ExperimentConfig, SemanticsSection, run_experiment  # noqa: E402
 
 
 def toy_config(tmp_path) -> ExperimentConfig:
     return ExperimentConfig(
         name="toy",
         out=str(tmp_path / "results"),
-        tasks=("robosuite:Lift",),
-        methods=("qgfs", "cnn-ae", "gsrl", "lowdim", "nosuch"),
+        tasks=("robosuite:Lift", "maniskill:PickSingleYCB"),  # YCB's assets are not here: its cells fail
+        methods=("qgfs", "cnn-ae", "gsrl", "lowdim"),
         seeds=(0, 1),
         algorithms={"Lift": ["bcq"]},
         collect=CollectSection(views=4, size=16, pretrain_episodes=1, pretrain_steps=80, rl_episodes=2, rl_steps=80, noise=0.3),
-        semantics_epochs=2,
+        semantics=SemanticsSection(epochs=2),
         pretrain={
             "train.max_steps": 2,
             "train.batch_size": 1,
@@ -41,32 +41,57 @@ def test_toy_grid_table_failure_and_resume(tmp_path):
     r = run_experiment(cfg, log=logs.append)
     root = tmp_path / "results" / "toy"
     cells = r["cells"]
-    ours = cells["robosuite-Lift__qgfs__bcq__clip_mask_part__in2"]
+    ours = cells["robosuite-Lift__qgfs__bcq__clip_mask_part-sim-text__in2"]
     assert ours["ok"] and len(ours["success_rates"]) == 2, ours
-    assert cells["robosuite-Lift__cnn-ae__bcq__clip_mask_part__in2"]["ok"]
-    assert cells["robosuite-Lift__gsrl__bcq__clip_mask_part__in2"]["ok"]
+    assert cells["robosuite-Lift__cnn-ae__bcq__clip_mask_part-sim-text__in2"]["ok"]
+    assert cells["robosuite-Lift__gsrl__bcq__clip_mask_part-sim-text__in2"]["ok"]
     lowdim = cells["robosuite-Lift__lowdim__bcq__clip_mask_part__in2"]  # the privileged state, on the same RL data, no pretraining
     assert lowdim["ok"] and lowdim["episodes"] == 1 and lowdim["horizon"] == 3 and lowdim["method"] == "lowdim", lowdim
     assert not (root / "pretrain" / "robosuite-Lift__lowdim__clip_mask_part__in2").exists()
-    failed = cells["robosuite-Lift__nosuch__bcq__clip_mask_part__in2"]  # an unknown method: reported, the rest goes on
-    assert not failed["ok"] and "method must be one of" in failed["error"]
+    failed = cells["maniskill-PickSingleYCB__qgfs__dapg__clip_mask_part-sim-text__in2"]  # reported, the rest goes on
+    assert not failed["ok"] and "needs the ManiSkill assets" in failed["error"], failed
     table = (root / "results.md").read_text()
     assert "Table II" in table and "| Lift | BCQ | " in table and "failed" in table and "gsrl" in table
-    assert (root / "table1.csv").exists() and list((root / "curves").glob("*.png"))
+    assert (root / "robomimic.csv").exists() and list((root / "curves").glob("*.png"))
     # Resume: every product is found, nothing is trained again.
-    model = root / "pretrain" / "robosuite-Lift__qgfs__clip_mask_part__in2" / "model.pt"
-    seed_file = root / "rl" / "robosuite-Lift__qgfs__bcq__clip_mask_part__in2" / "seed_1" / "final.json"
+    model = root / "pretrain" / "robosuite-Lift__qgfs__clip_mask_part-sim-text__in2" / "model.pt"
+    seed_file = root / "rl" / "robosuite-Lift__qgfs__bcq__clip_mask_part-sim-text__in2" / "seed_1" / "final.json"
     stamps = (model.stat().st_mtime_ns, seed_file.stat().st_mtime_ns)
     t0 = time.perf_counter()
     again = run_experiment(cfg, log=logs.append)
     assert (model.stat().st_mtime_ns, seed_file.stat().st_mtime_ns) == stamps
-    assert again["cells"]["robosuite-Lift__qgfs__bcq__clip_mask_part__in2"]["mean"] == ours["mean"]
+    assert again["cells"]["robosuite-Lift__qgfs__bcq__clip_mask_part-sim-text__in2"]["mean"] == ours["mean"]
     assert json.loads((root / "cells.json").read_text()).keys() == cells.keys()
     assert time.perf_counter() - t0 < 60
     # `qsgf eval` on one seed of the grid's RL run.
     from qsgf.cli import main
 
     assert main(["eval", str(seed_file.parent), "--episodes", "1"]) == 0
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        ({"methods": ("qgfs", "nosuch")}, "methods: 'nosuch' is not one of"),
+        ({"tasks": ("robosuite:Lift", "mujoco:Lift")}, "tasks: unknown env id 'mujoco:Lift'"),
+        ({"algorithms": {"Lift": ["bcq", "sac"]}}, "algorithms.Lift: 'sac' is not one of"),
+        ({"algorithms": {"Can": ["bcq"]}}, "algorithms.Can: no task of that name"),
+        ({"semantic_modes": ("clip+mask+part", "mask")}, "semantic_modes: 'mask' is not one of"),
+        ({"semantics": SemanticsSection(masks="sam", embedder="text")}, "semantics.embedder: SAM masks have no names"),
+    ],
+)
+def test_the_whole_grid_is_checked_before_anything_runs(tmp_path, change, message):
+    from dataclasses import replace
+
+    from qsgf.cli import main
+
+    cfg = replace(toy_config(tmp_path), **{"tasks": ("robosuite:Lift",), **change})
+    with pytest.raises(ValueError, match=message):
+        run_experiment(cfg, log=lambda line: None)
+    assert not (tmp_path / "results").exists()
+    config = tmp_path / "grid.toml"
+    config.write_text('name = "bad"\nout = "%s"\nmethods = ["qgfs", "nosuch"]\n' % (tmp_path / "results"))
+    assert main(["experiment", str(config)]) == 2 and not (tmp_path / "results").exists()
 
 
 def test_stage_jobs_run_as_ray_tasks():

@@ -50,6 +50,39 @@ class CollectSection:
 
 
 @dataclass
+class SemanticsSection:
+    """HSE for the grid's pretraining data (`qsgf semantics`): the mask source (sim: the
+    simulator's segmentation; sam: Segment Anything, the paper's) and the embedder (text: the
+    simulator's names; image: EfficientNet-Lite0; clip: the paper's), with the checkpoint files
+    SAM and CLIP need (nothing is downloaded), and the autoencoder's epochs."""
+
+    masks: str = "sim"
+    embedder: str = "text"
+    epochs: int = 200
+    clip_checkpoint: str = ""
+    clip_model: str = "ViT-B-32"
+    sam_checkpoint: str = ""
+    sam_model: str = "vit_b"
+    sam_points_per_side: int = 32
+
+    @property
+    def tag(self) -> str:
+        """What the cell names of learned methods say about their semantics, e.g. "sim-text"."""
+        return f"{self.masks}-{self.embedder}"
+
+    def options(self):
+        from qsgf.semantics.checkpoints import ModelOptions
+
+        return ModelOptions(
+            clip_checkpoint=self.clip_checkpoint or None,
+            clip_model=self.clip_model,
+            sam_checkpoint=self.sam_checkpoint or None,
+            sam_model=self.sam_model,
+            sam_points_per_side=self.sam_points_per_side,
+        )
+
+
+@dataclass
 class ExperimentConfig:
     name: str = "quickstart"
     out: str = "results"
@@ -62,7 +95,7 @@ class ExperimentConfig:
     semantic_modes: tuple[str, ...] = ("clip+mask+part",)
     input_views: tuple[int, ...] = (2,)
     collect: CollectSection = field(default_factory=CollectSection)
-    semantics_epochs: int = 200
+    semantics: SemanticsSection = field(default_factory=SemanticsSection)
     pretrain_config: str = "configs/pretrain-quickstart.toml"
     pretrain: dict[str, Any] = field(default_factory=dict)  # dotted overrides, e.g. {"train.epochs" = 2}
     rl_config: str = "configs/rl-quickstart.toml"
@@ -77,10 +110,16 @@ class Cell:
     algorithm: str
     mode: str
     inputs: int
+    semantics: str = ""  # SemanticsSection.tag for learned methods; "" for lowdim, which has none
+
+    @property
+    def variant(self) -> str:
+        """The semantic mode, the semantics' source and the input views, as names say them."""
+        return f"{self.mode.replace('+', '_')}{'-' + self.semantics if self.semantics else ''}__in{self.inputs}"
 
     @property
     def key(self) -> str:
-        return f"{slug(self.task)}__{self.method}__{self.algorithm}__{self.mode.replace('+', '_')}__in{self.inputs}"
+        return f"{slug(self.task)}__{self.method}__{self.algorithm}__{self.variant}"
 
 
 def slug(task: str) -> str:
@@ -99,14 +138,15 @@ def cells(cfg: ExperimentConfig) -> list[Cell]:
     first method (ours)."""
     out = []
     main_mode, main_inputs = cfg.semantic_modes[0], cfg.input_views[0]
+    tag = lambda method: "" if method == LOWDIM else cfg.semantics.tag
     for task in cfg.tasks:
         for algo in algorithms_for(cfg, task):
             for method in cfg.methods:
-                out.append(Cell(task, method, algo, main_mode, main_inputs))
+                out.append(Cell(task, method, algo, main_mode, main_inputs, tag(method)))
             for mode in cfg.semantic_modes[1:]:
-                out.append(Cell(task, cfg.methods[0], algo, mode, main_inputs))
+                out.append(Cell(task, cfg.methods[0], algo, mode, main_inputs, tag(cfg.methods[0])))
             for inputs in cfg.input_views[1:]:
-                out.append(Cell(task, cfg.methods[0], algo, main_mode, inputs))
+                out.append(Cell(task, cfg.methods[0], algo, main_mode, inputs, tag(cfg.methods[0])))
     return out
 
 
@@ -122,7 +162,7 @@ class Paths:
     def semantics(self, task: str, mode: str) -> Path:
         from qsgf.semantics.maps import default_output
 
-        return default_output(self.pretrain_data(task), "sim", "text", mode)
+        return default_output(self.pretrain_data(task), self.cfg.semantics.masks, self.cfg.semantics.embedder, mode)
 
     @property
     def rl_cameras(self) -> bool:
@@ -135,7 +175,7 @@ class Paths:
         return self.root / "data" / f"{slug(task)}-rl-in{inputs}-{self.cfg.collect.size}.h5"
 
     def pretrain_run(self, cell: Cell) -> Path:
-        return self.root / "pretrain" / f"{slug(cell.task)}__{cell.method}__{cell.mode.replace('+', '_')}__in{cell.inputs}"
+        return self.root / "pretrain" / f"{slug(cell.task)}__{cell.method}__{cell.variant}"
 
     def rl_run(self, cell: Cell) -> Path:
         return self.root / "rl" / cell.key
@@ -178,9 +218,12 @@ def stage_semantics(cfg: ExperimentConfig, task: str, mode: str) -> None:
     paths = Paths(cfg)
     compute_maps(
         paths.pretrain_data(task),
+        embedder=cfg.semantics.embedder,
         mode=mode,
         out=paths.semantics(task, mode),
-        train=TrainConfig(epochs=cfg.semantics_epochs),
+        masks=cfg.semantics.masks,
+        models=cfg.semantics.options(),
+        train=TrainConfig(epochs=cfg.semantics.epochs),
         progress=False,
     )
 
@@ -304,6 +347,48 @@ def _map(jobs: list[tuple[Callable, tuple]], use_ray: bool, workers: int = 1) ->
     return ray.get([remote.remote(fn, *args) for fn, args in jobs])
 
 
+def validate(cfg: ExperimentConfig) -> None:
+    """The whole grid checked before anything runs: every task, method, algorithm, semantic
+    mode and semantics setting known; one-line ValueError naming the key otherwise."""
+    from qsgf.pretraining.methods import METHODS
+    from qsgf.rl.algorithms import ALGORITHMS
+    from qsgf.semantics.embedders import EMBEDDERS
+    from qsgf.semantics.masks import MASK_SOURCES
+    from qsgf.semantics.pooling import MODES
+
+    if not cfg.tasks or not cfg.methods or not cfg.seeds:
+        raise ValueError("tasks, methods and seeds must each name at least one")
+    for task in cfg.tasks:
+        try:
+            simulator_of(task)
+        except ValueError as err:
+            raise ValueError(f"tasks: {err}") from None
+    for method in cfg.methods:
+        if method != LOWDIM and method not in METHODS:
+            raise ValueError(f"methods: {method!r} is not one of {[LOWDIM, *METHODS]}")
+    names = {t.split(":", 1)[1] for t in cfg.tasks}
+    for name in cfg.algorithms:
+        if name not in names:
+            raise ValueError(f"algorithms.{name}: no task of that name in tasks {list(cfg.tasks)}")
+    for task in cfg.tasks:
+        for algo in algorithms_for(cfg, task):
+            if algo not in ALGORITHMS:
+                raise ValueError(f"algorithms.{task.split(':', 1)[1]}: {algo!r} is not one of {sorted(ALGORITHMS)}")
+    for mode in cfg.semantic_modes:
+        if mode not in MODES:
+            raise ValueError(f"semantic_modes: {mode!r} is not one of {sorted(MODES)}")
+    if not cfg.semantic_modes or not cfg.input_views or any(i < 1 for i in cfg.input_views):
+        raise ValueError(f"semantic_modes and input_views need at least one entry, input views >= 1; got {list(cfg.input_views)}")
+    if cfg.semantics.masks not in MASK_SOURCES:
+        raise ValueError(f"semantics.masks: {cfg.semantics.masks!r} is not one of {sorted(MASK_SOURCES)}")
+    if cfg.semantics.embedder not in EMBEDDERS:
+        raise ValueError(f"semantics.embedder: {cfg.semantics.embedder!r} is not one of {sorted(EMBEDDERS)}")
+    if cfg.semantics.masks == "sam" and cfg.semantics.embedder == "text":
+        raise ValueError("semantics.embedder: SAM masks have no names for the text embedder; use clip or image")
+    if cfg.workers < 1:
+        raise ValueError(f"workers must be >= 1, got {cfg.workers}")
+
+
 def run_experiment(
     cfg: ExperimentConfig, use_ray: bool = False, ray_address: str | None = None, log: Callable[[str], None] = print
 ) -> dict:
@@ -313,6 +398,7 @@ def run_experiment(
         ray.init(address=ray_address, ignore_reinit_error=True, log_to_driver=False)
     import time
 
+    validate(cfg)
     t0 = time.perf_counter()
     paths = Paths(cfg)
     paths.root.mkdir(parents=True, exist_ok=True)
@@ -344,7 +430,9 @@ def run_experiment(
     run_stage("collect pretraining views", {("data", t): (stage_data, (cfg, t)) for t in tasks})
     run_stage("semantics", {("sem", t, m): (stage_semantics, (cfg, t, m)) for t, m in modes}, lambda k: [("data", k[1])])
     run_stage(
-        "pretrain", {("pre", *p): (stage_pretrain, (cfg, Cell(p[0], p[1], "", p[2], p[3]))) for p in pre}, lambda k: [("sem", k[1], k[3])]
+        "pretrain",
+        {("pre", *p): (stage_pretrain, (cfg, Cell(p[0], p[1], "", p[2], p[3], cfg.semantics.tag))) for p in pre},
+        lambda k: [("sem", k[1], k[3])],
     )
     run_stage("collect RL data", {("rldata", t, i): (stage_rl_data, (cfg, t, i)) for t, i in rl_data})
     # Probed: every pretrained encoder that has a z of its own (not GSRL's), on robosuite tasks
@@ -352,7 +440,7 @@ def run_experiment(
     probed = [p for p in pre if p[1] != "gsrl" and simulator_of(p[0]) != "maniskill" and paths.rl_cameras]
     probes = run_stage(
         "linear probe",
-        {("probe", *p): (stage_probe, (cfg, Cell(p[0], p[1], "", p[2], p[3]))) for p in probed},
+        {("probe", *p): (stage_probe, (cfg, Cell(p[0], p[1], "", p[2], p[3], cfg.semantics.tag))) for p in probed},
         lambda k: [("pre", *k[1:]), ("rldata", k[1], k[4])],
     )
     outcomes = run_stage(
@@ -415,33 +503,38 @@ def write_tables(
         (r["cell"]["task"], r["cell"]["method"], r["cell"]["algorithm"], r["cell"]["mode"], r["cell"]["inputs"]): r
         for r in results.values()
     }
-    tables = []  # (title, header, rows)
+    tables = []  # (title, header, rows, CSV name)
     ms = [t for t in cfg.tasks if simulator_of(t) == "maniskill"]
     rm = [t for t in cfg.tasks if simulator_of(t) != "maniskill"]
     if ms:
         rows = [[t.split(":")[1], *[_fmt(by.get((t, m, "dapg", main_mode, main_inputs))) for m in cfg.methods]] for t in ms]
-        tables.append(("Table I: ManiSkill tasks, DAPG (success rate, mean ± std over seeds)", ["task", *cfg.methods], rows))
+        tables.append(
+            ("Table I: ManiSkill tasks, DAPG (success rate, mean ± std over seeds)", ["task", *cfg.methods], rows, "maniskill-dapg")
+        )
     if rm:
         rows = [
             [t.split(":")[1], a.upper(), *[_fmt(by.get((t, m, a, main_mode, main_inputs))) for m in cfg.methods]]
             for t in rm
             for a in algorithms_for(cfg, t)
         ]
-        tables.append(("Table II: robomimic tasks (success rate, mean ± std over seeds)", ["task", "algorithm", *cfg.methods], rows))
+        tables.append(
+            ("Table II: robomimic tasks (success rate, mean ± std over seeds)", ["task", "algorithm", *cfg.methods], rows, "robomimic")
+        )
     if len(cfg.semantic_modes) > 1:
         rows = [
             [t.split(":")[1], a, *[_fmt(by.get((t, cfg.methods[0], a, mode, main_inputs))) for mode in cfg.semantic_modes]]
             for t in cfg.tasks
             for a in algorithms_for(cfg, t)
         ]
-        tables.append(("Ablation: semantic levels", ["task", "algorithm", *cfg.semantic_modes], rows))
+        tables.append(("Ablation: semantic levels", ["task", "algorithm", *cfg.semantic_modes], rows, "ablation-semantic-levels"))
     if len(cfg.input_views) > 1:
         rows = [
             [t.split(":")[1], a, *[_fmt(by.get((t, cfg.methods[0], a, main_mode, i))) for i in cfg.input_views]]
             for t in cfg.tasks
             for a in algorithms_for(cfg, t)
         ]
-        tables.append(("Ablation: number of input views", ["task", "algorithm", *[f"{i} views" for i in cfg.input_views]], rows))
+        views = [f"{i} views" for i in cfg.input_views]
+        tables.append(("Ablation: number of input views", ["task", "algorithm", *views], rows, "ablation-input-views"))
     probed = [m for m in cfg.methods if any(k[1] == m for k in (probes or {}))]
     if probed:
         rows = []
@@ -465,6 +558,7 @@ def write_tables(
                 "error °; lower is better; in brackets the same architecture untrained)",
                 ["task", "proprio", *probed],
                 rows,
+                "linear-probe",
             )
         )
     done = [r for r in results.values() if r["ok"]]
@@ -476,14 +570,15 @@ def write_tables(
         + ", ".join(f"{e} episodes at horizon {h}" for e, h in evaluation)
         + " (an episode ends at its first success)."
         + (f" Wall time of this run: {wall_s / 60:.1f} min (products found from earlier runs not redone)." if wall_s is not None else "")
+        + f" Semantics of the learned methods: {cfg.semantics.masks} masks, {cfg.semantics.embedder} embedder."
         + " Curves: curves/*.png. Every cell: cells.json.",
         "",
     ]
     written = []
-    for i, (title, header, rows) in enumerate(tables):
+    for title, header, rows, name in tables:
         lines += [f"## {title}", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
         lines += ["| " + " | ".join(r) + " |" for r in rows] + [""]
-        path = root / f"table{i + 1}.csv"
+        path = root / f"{name}.csv"
         with open(path, "w", newline="") as f:
             w = csv.writer(f)
             w.writerow(header)
