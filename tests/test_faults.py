@@ -3,6 +3,7 @@ non-finite data and training, logs after a resume, interrupts, file modes. Each 
 the one-line message (or exit code) and that nothing was written or changed."""
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -157,3 +158,40 @@ def test_ctrl_c_ends_with_one_line_and_no_traceback(tmp_path):
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130
     assert err.strip().startswith("qsgf info: interrupted;") and "Traceback" not in err and len(err.strip().splitlines()) == 1
+
+
+def _user_files(root: Path) -> dict[str, Path]:
+    import h5py
+
+    (root / "adir").mkdir()
+    (root / "bad.toml").write_text("not toml [[[")
+    (root / "text.pt").write_text("a text file, not a checkpoint")
+    with h5py.File(root / "bare.h5", "w") as f:
+        f.attrs["format"] = "qsgf-multiview-1"
+    return {"adir": root / "adir", "bad.toml": root / "bad.toml", "text.pt": root / "text.pt", "bare.h5": root / "bare.h5"}
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["pretrain", "adir"], r"qsgf pretrain: config file .*adir is a directory, not a TOML file"),
+        (["train-rl", "bad.toml"], r"qsgf train-rl: .*bad.toml is not valid TOML"),
+        (["render", "text.pt", "bare.h5"], r"qsgf render: model: .*text.pt is not a checkpoint: not a torch file"),
+        (["probe", "adir", "bare.h5"], r"qsgf probe: model: no file at .*adir"),
+        (["dataset", "info", "bare.h5"], r"qsgf dataset info: .*bare.h5 has the qsgf-multiview-1 format attribute but no episodes"),
+        (["dataset", "info", "adir"], r"qsgf dataset info: .*adir is a directory, not a dataset file"),
+        (["semantics", "bare.h5"], r"qsgf semantics: .*bare.h5 has the qsgf-multiview-1 format attribute but no episodes"),
+        (["collect", "--views", "0", "--out", "adir", "--overwrite"], r"qsgf collect: out: .*adir is a directory"),
+        (["dataset", "export-robomimic", "bare.h5", "out.h5"], r"qsgf dataset export-robomimic: .*bare.h5 has the qsgf"),
+        (["eval", "adir"], r"qsgf eval: .*adir is not a seed folder"),
+    ],
+)
+def test_user_mistakes_get_one_line_and_exit_2(tmp_path, capsys, argv, message):
+    """A directory, a text or truncated file where a checkpoint, config or dataset belongs:
+    exit 2, one line naming it, and nothing written beside the inputs."""
+    files = _user_files(tmp_path)
+    before = sorted(p.name for p in tmp_path.iterdir())
+    assert main([str(files.get(a, a)) for a in argv]) == 2
+    err = capsys.readouterr().err.strip()
+    assert re.match(message, err) and "\n" not in err and "Traceback" not in err, err
+    assert sorted(p.name for p in tmp_path.iterdir()) == before and not any(files["adir"].iterdir())

@@ -78,12 +78,15 @@ def load_checkpoint(path: str | os.PathLike, what: str = "checkpoint") -> dict:
     someone else cannot run code when loaded. Every checkpoint qsgf writes is of that kind; a
     file that is not gets a one-line error naming `what` and the path."""
     import pickle
+    import zipfile
 
     import torch
 
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{what}: no file at {path}")
+    if not zipfile.is_zipfile(path):  # torch.save writes a zip archive
+        raise ValueError(f"{what}: {path} is not a checkpoint: not a torch file (truncated, or another kind of file)")
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except (pickle.UnpicklingError, RuntimeError, EOFError, OSError, ValueError, AttributeError) as e:

@@ -436,7 +436,14 @@ def main(argv: list[str] | None = None) -> int:
     name = " ".join(n for n in (args.command, getattr(args, "dataset_command", None)) if n)
     try:
         return args.run(args)
-    except (CommandError, ConfigError, DatasetError, ValueError, FileNotFoundError, FileExistsError, PermissionError, RuntimeError) as err:
+    except (
+        CommandError,
+        ConfigError,
+        DatasetError,
+        ValueError,
+        OSError,
+        RuntimeError,
+    ) as err:  # OSError: missing, existing, unwritable paths
         print(f"qsgf {name}: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -48,10 +48,12 @@ def load(cls: type[T], path: str | os.PathLike, overrides: dict[str, Any] | None
     path = Path(path)
     if not path.exists():
         raise ConfigError(f"config file {path} does not exist")
+    if not path.is_file():
+        raise ConfigError(f"config file {path} is a directory, not a TOML file")
     try:
         values = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as err:
-        raise ConfigError(f"{path} is not valid TOML: {err}") from err
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
+        raise ConfigError(f"{path} is not valid TOML: {str(err).splitlines()[0]}") from None
     for dotted, value in (overrides or {}).items():
         node = values
         *parents, leaf = dotted.split(".")

@@ -26,6 +26,7 @@ import numpy as np
 from qsgf.data.dataset import DatasetWriter, stack_observations
 from qsgf.envs import make_env
 from qsgf.envs.registry import simulator_of
+from qsgf.progress import bar as progress_bar
 
 POLICIES = ("random", "scripted", "demo")
 
@@ -100,7 +101,7 @@ def _scripted_episode(env, scripted, cfg: CollectConfig, seed: int, bar) -> _Epi
                 action = action.copy()
                 action[noisy] = np.clip(action[noisy] + rng.normal(0.0, cfg.action_noise, len(noisy)), -1.0, 1.0)
             _, terminated, truncated, success = episode.step(action)
-            bar is not None and bar.update()
+            bar.update()
             if success:
                 return episode
             if terminated or truncated:
@@ -116,6 +117,8 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict:
     collection of the same settings); one collection per output at a time."""
     from qsgf.atomic import exclusive
 
+    if Path(cfg.out).is_dir():
+        raise IsADirectoryError(f"out: {cfg.out} is a directory; give the dataset's file name, e.g. {Path(cfg.out) / 'data.h5'}")
     with exclusive(cfg.out, "out"):
         return _collect(cfg, progress)
 
@@ -173,12 +176,8 @@ def _collect(cfg: CollectConfig, progress: bool) -> dict:
 
             task = env.env_id.split(":", 1)[1]
             demos = load_maniskill_demos(generate_maniskill_demos(task, cfg.episodes, writer.partial / "motionplanning"))
-        bar = None
-        if progress:
-            from tqdm import tqdm
-
-            total = sum(len(d.actions) for e, d in enumerate(demos) if e not in done) if demos else remaining * cfg.steps
-            bar = tqdm(total=total, desc=f"collect {env.env_id} ({cfg.policy})", unit="step")
+        total = sum(len(d.actions) for e, d in enumerate(demos) if e not in done) if demos else remaining * cfg.steps
+        bar = progress_bar(total, f"collect {env.env_id} ({cfg.policy})", progress)
         successes = 0
         for ep in range(cfg.episodes):
             if ep in done:
@@ -192,21 +191,20 @@ def _collect(cfg: CollectConfig, progress: bool) -> dict:
                 for t, action in enumerate(demo.actions):
                     obs, reward, success = env.observe_state(demo.state(t + 1), action)
                     episode.record(action, obs, reward, False, False, success)
-                    bar is not None and bar.update()
+                    bar.update()
             elif scripted is not None:
                 episode = _scripted_episode(env, scripted, cfg, seed, bar)
             else:
                 episode = _Episode(env, env.reset(seed=seed))
                 for _ in range(cfg.steps):
                     _, terminated, truncated, _ = episode.step(env.sample_action(rng))
-                    bar is not None and bar.update()
+                    bar.update()
                     if terminated or truncated:
                         break
             arrays = episode.arrays()
             writer.write_episode(ep, arrays)
             successes += int(arrays["success"].any())
-        if bar is not None:
-            bar.close()
+        bar.close()
         path = writer.finalize(cfg.episodes)
     finally:
         env.close()

@@ -77,6 +77,8 @@ class DatasetWriter:
     def __init__(self, path: str | os.PathLike, meta: dict[str, Any], overwrite: bool = False):
         self.path = Path(path)
         self.partial = self.path.with_name(self.path.name + ".partial")
+        if self.path.is_dir():
+            raise IsADirectoryError(f"out: {self.path} is a directory; give the dataset's file name, e.g. {self.path / 'data.h5'}")
         if self.path.exists() and not overwrite:
             raise FileExistsError(f"{self.path} already exists; choose another output or pass --overwrite")
         try:
@@ -144,6 +146,8 @@ class MultiViewDataset:
         import h5py
 
         self.path = Path(path)
+        if self.path.is_dir():
+            raise DatasetError(f"{self.path} is a directory, not a dataset file")
         if not self.path.exists():
             partial = self.path.with_name(self.path.name + ".partial")
             hint = f" ({partial} holds an interrupted collection: re-run the same collect command to finish it)" if partial.exists() else ""
@@ -151,11 +155,14 @@ class MultiViewDataset:
         try:
             self._file = h5py.File(self.path, "r")
         except OSError as err:
-            raise DatasetError(f"{self.path} is not a readable HDF5 file (truncated or corrupted?): {err}") from err
+            raise DatasetError(f"{self.path} is not a readable HDF5 file (truncated or corrupted?): {str(err).splitlines()[0]}") from None
         fmt = self._file.attrs.get("format")
-        if fmt != FORMAT or "episodes" not in self._file:
+        if fmt != FORMAT:
             self._file.close()
             raise DatasetError(f"{self.path} is not a {FORMAT} dataset (format attribute: {fmt!r})")
+        if "episodes" not in self._file:
+            self._file.close()
+            raise DatasetError(f"{self.path} has the {FORMAT} format attribute but no episodes (a foreign or unfinished file)")
         self.episode_names = sorted(self._file["episodes"].keys())
 
     @property

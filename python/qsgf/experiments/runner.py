@@ -207,7 +207,7 @@ def stage_data(cfg: ExperimentConfig, task: str) -> None:
                 policy=_policy(task),
                 seed=0,
             ),
-            progress=False,
+            progress=slug(task),
         )
 
 
@@ -224,7 +224,7 @@ def stage_semantics(cfg: ExperimentConfig, task: str, mode: str) -> None:
         masks=cfg.semantics.masks,
         models=cfg.semantics.options(),
         train=TrainConfig(epochs=cfg.semantics.epochs),
-        progress=False,
+        progress=f"{slug(task)} {mode}",
     )
 
 
@@ -245,7 +245,7 @@ def stage_pretrain(cfg: ExperimentConfig, cell: Cell) -> Path:
         "data.inputs": cell.inputs,
         "train.out": str(run),
     }
-    pretrain(config_io.load(PretrainConfig, cfg.pretrain_config, overrides), progress=False)
+    pretrain(config_io.load(PretrainConfig, cfg.pretrain_config, overrides), progress=run.name)
     return run / "model.pt"
 
 
@@ -272,7 +272,7 @@ def stage_rl_data(cfg: ExperimentConfig, task: str, inputs: int) -> None:
                 action_noise=c.noise if _policy(task) == "scripted" else 0.0,
                 **cameras,
             ),
-            progress=False,
+            progress=slug(task),
         )
 
 
@@ -308,7 +308,7 @@ def stage_rl(cfg: ExperimentConfig, cell: Cell) -> dict:
         "env.size": cfg.collect.size,
         **({"env.control_mode": "pd_joint_pos"} if simulator_of(cell.task) == "maniskill" else {}),
     }
-    return train_rl(config_io.load(RLConfig, cfg.rl_config, overrides), progress=False)
+    return train_rl(config_io.load(RLConfig, cfg.rl_config, overrides), progress=cell.key)
 
 
 # --- running ----------------------------------------------------------------------------
@@ -413,7 +413,8 @@ def run_experiment(
         for k in jobs:
             if k not in todo:
                 failed[k] = next(failed[n] for n in needs(k) if n in failed)
-        log(f"qsgf experiment {cfg.name}: {title} ({len(todo)} job(s))")
+        log(f"qsgf experiment {cfg.name}: {title} ({len(todo)} job(s); progress lines every 30 s)")
+        started = time.perf_counter()
         values = {}
         for k, r in zip(todo, _map(list(todo.values()), use_ray, cfg.workers)):
             if r["ok"]:
@@ -421,6 +422,7 @@ def run_experiment(
             else:
                 failed[k] = r["error"]
                 log(f"  failed: {k}: {r['error']}")
+        log(f"  {title}: {time.perf_counter() - started:.0f} s, {time.perf_counter() - t0:.0f} s since the start")
         return values
 
     tasks = list(dict.fromkeys(c.task for c in grid if c.method != LOWDIM))

@@ -31,6 +31,7 @@ from qsgf.pretraining.checkpoint import run_identity, save_model
 from qsgf.pretraining.config import PretrainConfig, resolve
 from qsgf.pretraining.methods import build_model
 from qsgf.pretraining.samples import PretrainSamples
+from qsgf.progress import bar as progress_bar
 from qsgf.runs import check_same_run, tensorboard
 
 
@@ -171,9 +172,7 @@ def _pretrain(cfg: PretrainConfig, resume: bool, progress: bool) -> dict:
                 ckpt_path,
             )
 
-    from tqdm import tqdm
-
-    bar = tqdm(total=total_steps, initial=step, desc="pretrain", disable=not (progress and is_main), dynamic_ncols=True)
+    bar = progress_bar(total_steps, f"pretrain {cfg.method}", progress if is_main else False, initial=step)
     start_step, t0, last = step, time.perf_counter(), {}
     while step < total_steps:
         idx = batch_indices(step, steps_per_epoch, len(train_set), cfg.train.batch_size, cfg.train.seed, rank, world)

@@ -30,6 +30,7 @@ import torch
 from torch import nn
 
 from qsgf.atomic import atomic_save, load_checkpoint
+from qsgf.progress import bar as progress_bar
 from qsgf.rl.latent_env import rollout_success
 from qsgf.rl.nets import mlp
 from qsgf.rl.state import ObservationState
@@ -163,8 +164,6 @@ def train(
     Observations are [encoder input, proprio] for `encoder` (a qsgf.rl.encoders scene encoder,
     which learns with the policy at its own `lr` when that is > 0), or states already (None).
     Writes out/checkpoint.pt, out/curve.csv (env steps, success rate, return) and TensorBoard."""
-    from tqdm import tqdm
-
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
@@ -217,7 +216,7 @@ def train(
     tb = tensorboard(out)
     batch = cfg.num_envs * cfg.rollout_steps
     iterations = max(1, cfg.total_steps // batch)
-    bar = tqdm(total=iterations, initial=iteration, desc="dapg", disable=not progress, dynamic_ncols=True)
+    bar = progress_bar(iterations, "dapg", progress, initial=iteration, unit="iteration")
     next_obs, _ = envs.reset(seed=cfg.seed * 1000 + iteration)
     next_obs = torch.as_tensor(next_obs, dtype=torch.float32)
     next_done = torch.zeros(cfg.num_envs)

@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 from qsgf.atomic import atomic_save, load_checkpoint
+from qsgf.progress import bar as progress_bar
 from qsgf.rl.offline_data import Transitions
 from qsgf.rl.state import ObservationState
 from qsgf.runs import check_same_run, tensorboard, write_curve
@@ -61,8 +62,6 @@ def fit_offline(
     {"success_rate": ..., ...}` is called every `eval_every` steps and at the end. Returns the
     policy (acting on observations), the learning curve and the speed in gradient steps per
     second."""
-    from tqdm import tqdm
-
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
@@ -121,7 +120,7 @@ def fit_offline(
         return mapped
 
     tb = tensorboard(out)
-    bar = tqdm(total=cfg.steps, initial=step, desc=name, disable=not progress, dynamic_ncols=True)
+    bar = progress_bar(cfg.steps, name, progress, initial=step)
     t0, start = time.perf_counter(), step
     if hasattr(agent, "prepare"):
         agent.prepare(data, state.states)

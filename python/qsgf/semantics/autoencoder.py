@@ -18,6 +18,7 @@ import torch
 from torch import nn
 
 from qsgf.atomic import atomic_save
+from qsgf.progress import bar as progress_bar
 
 
 @dataclass
@@ -82,13 +83,9 @@ def train_autoencoder(
     model = SemanticAutoencoder(config)
     opt = torch.optim.Adam(model.parameters(), lr=train.lr)
     data = features.float()
-    epochs = range(train.epochs)
-    if progress:
-        from tqdm import tqdm
-
-        epochs = tqdm(epochs, desc="autoencoder", unit="epoch")
+    bar = progress_bar(train.epochs, "autoencoder", progress, unit="epoch")
     history = []
-    for _ in epochs:
+    for _ in range(train.epochs):
         order = torch.randperm(len(data), generator=gen)
         total = 0.0
         for start in range(0, len(data), train.batch_size):
@@ -100,6 +97,8 @@ def train_autoencoder(
             opt.step()
             total += loss.item() * len(batch)
         history.append(total / len(data))
+        bar.update()
+    bar.close()
     return model, history
 
 

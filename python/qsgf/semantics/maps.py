@@ -28,6 +28,7 @@ import torch
 
 from qsgf.atomic import atomic_path, exclusive
 from qsgf.data.dataset import MultiViewDataset
+from qsgf.progress import bar as progress_bar
 from qsgf.semantics.autoencoder import AutoencoderConfig, TrainConfig, save_autoencoder, train_autoencoder
 from qsgf.semantics.checkpoints import ModelOptions
 from qsgf.semantics.masks import make_mask_source
@@ -81,11 +82,7 @@ def _regions_per_view(ds: MultiViewDataset, source, embedder, mode: str, progres
     offset = 1
     indices = []
     views = sum(ds.observations(i) for i in range(len(ds))) * len(ds.attrs["cameras"])
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=views, desc=f"{source.name} masks + {embedder.name}", unit="view")
+    bar = progress_bar(views, f"{source.name} masks + {embedder.name}", progress, unit="view")
     for i in range(len(ds)):
         episode = ds.episode(i)
         rgb, seg = episode["rgb"], episode["segmentation"]
@@ -101,11 +98,9 @@ def _regions_per_view(ds: MultiViewDataset, source, embedder, mode: str, progres
                 index[t, v] = np.where(view_index > 0, view_index + offset - 1, 0)
                 tables.append(pooled[1:].numpy())
                 offset += len(pooled) - 1
-                if bar is not None:
-                    bar.update()
+                bar.update()
         indices.append(index)
-    if bar is not None:
-        bar.close()
+    bar.close()
     return np.concatenate(tables), indices
 
 
