@@ -188,27 +188,21 @@ def _policy(task: str) -> str:
     return "demo" if simulator_of(task) == "maniskill" else "scripted"
 
 
-def stage_data(cfg: ExperimentConfig, task: str) -> None:
-    """Pretraining views (the full ring) of one task; its RL data comes with stage_rl_data."""
+def _collect_once(cfg: ExperimentConfig, task: str, out: Path, **options) -> None:
+    """`qsgf collect` of `task` into `out` at the grid's image size with the task's
+    demonstrator, unless `out` is there already; `options` are the CollectConfig fields that
+    differ between the pretraining and the RL data."""
     from qsgf.data.collect import CollectConfig, collect
 
-    p = Paths(cfg).pretrain_data(task)
-    if not p.exists():
+    if not out.exists():
         c = cfg.collect
-        collect(
-            CollectConfig(
-                env=task,
-                out=p,
-                episodes=c.pretrain_episodes,
-                steps=c.pretrain_steps,
-                views=c.views,
-                width=c.size,
-                height=c.size,
-                policy=_policy(task),
-                seed=0,
-            ),
-            progress=slug(task),
-        )
+        collect(CollectConfig(env=task, out=out, width=c.size, height=c.size, policy=_policy(task), **options), progress=slug(task))
+
+
+def stage_data(cfg: ExperimentConfig, task: str) -> None:
+    """Pretraining views (the full ring) of one task; its RL data comes with stage_rl_data."""
+    c = cfg.collect
+    _collect_once(cfg, task, Paths(cfg).pretrain_data(task), episodes=c.pretrain_episodes, steps=c.pretrain_steps, views=c.views, seed=0)
 
 
 def stage_semantics(cfg: ExperimentConfig, task: str, mode: str) -> None:
@@ -252,28 +246,10 @@ def stage_pretrain(cfg: ExperimentConfig, cell: Cell) -> Path:
 def stage_rl_data(cfg: ExperimentConfig, task: str, inputs: int) -> None:
     """Offline / demonstration data seen by the encoder's input cameras (ring positions of the
     first group, 0..inputs-1)."""
-    from qsgf.data.collect import CollectConfig, collect
-
-    paths = Paths(cfg)
-    p = paths.rl_data(task, inputs)
-    if not p.exists():
-        c = cfg.collect
-        cameras = {"views": c.views, "ring_subset": tuple(range(inputs))} if paths.rl_cameras else {"views": 0}
-        collect(
-            CollectConfig(
-                env=task,
-                out=p,
-                episodes=c.rl_episodes,
-                steps=c.rl_steps,
-                width=c.size,
-                height=c.size,
-                policy=_policy(task),
-                seed=1,
-                action_noise=c.noise if _policy(task) == "scripted" else 0.0,
-                **cameras,
-            ),
-            progress=slug(task),
-        )
+    paths, c = Paths(cfg), cfg.collect
+    cameras = {"views": c.views, "ring_subset": tuple(range(inputs))} if paths.rl_cameras else {"views": 0}
+    noise = c.noise if _policy(task) == "scripted" else 0.0
+    _collect_once(cfg, task, paths.rl_data(task, inputs), episodes=c.rl_episodes, steps=c.rl_steps, seed=1, action_noise=noise, **cameras)
 
 
 def stage_probe(cfg: ExperimentConfig, cell: Cell) -> dict:
