@@ -46,7 +46,7 @@ def _collect(args: argparse.Namespace) -> int:
         policy=args.policy,
         seed=args.seed,
         overwrite=args.overwrite,
-        ring_subset=_positions(args.ring_subset, "--ring-subset"),
+        ring_subset=_integers(args.ring_subset, "--ring-subset"),
         action_noise=args.noise,
     )
     r = collect(cfg, progress=not args.quiet)
@@ -101,7 +101,7 @@ def _dataset_rerender(args: argparse.Namespace) -> int:
         args.file,
         args.out,
         views=args.views,
-        ring_subset=_positions(args.ring_subset, "--ring-subset"),
+        ring_subset=_integers(args.ring_subset, "--ring-subset"),
         width=args.size,
         height=args.size,
         overwrite=args.overwrite,
@@ -168,7 +168,7 @@ def _pretrain(args: argparse.Namespace) -> int:
 def _render(args: argparse.Namespace) -> int:
     from qsgf.pretraining.render import render_novel_views
 
-    steps = tuple(_positions(args.steps, "--steps") or ())
+    steps = tuple(_integers(args.steps, "--steps") or ())
     for p in render_novel_views(args.checkpoint, args.dataset, args.out, episode=args.episode, steps=steps):
         print(f"qsgf render: {p} (rows: ground truth | RGB | semantics | depth; one column per camera)")
     return 0
@@ -237,7 +237,7 @@ def _info(args: argparse.Namespace) -> int:
     return 0
 
 
-def _positions(text: str, flag: str) -> tuple[int, ...] | None:
+def _integers(text: str, flag: str) -> tuple[int, ...] | None:
     """ "0,1,2" -> (0, 1, 2); "" -> None."""
     if not text:
         return None

@@ -133,7 +133,7 @@ def rasterize(
             raise ValueError(f"{name} must be a positive int, got {value!r}")
     if width * height > MAX_PIXELS:
         raise ValueError(f"width x height = {width} x {height} exceeds the renderer's limit of {MAX_PIXELS} pixels per image (8192 x 8192)")
-    batch, channels = features.shape[0] if features.dim() else 1, features.shape[-1] if features.dim() else 1
+    batch, channels = (features.shape[0], features.shape[-1]) if features.dim() == 3 else (1, 1)  # shapes: checked by the core
     out_bytes = batch * width * height * (channels + 2) * features.element_size()
     if out_bytes > MAX_OUTPUT_BYTES:
         raise ValueError(
