@@ -4,6 +4,7 @@ that finds every finished product and redoes nothing."""
 
 import json
 import time
+from pathlib import Path
 
 import pytest
 
@@ -75,7 +76,7 @@ def test_toy_grid_table_failure_and_resume(tmp_path):
         ({"methods": ("qgfs", "nosuch")}, "methods: 'nosuch' is not one of"),
         ({"tasks": ("robosuite:Lift", "mujoco:Lift")}, "tasks: unknown env id 'mujoco:Lift'"),
         ({"algorithms": {"Lift": ["bcq", "sac"]}}, "algorithms.Lift: 'sac' is not one of"),
-        ({"algorithms": {"Can": ["bcq"]}}, "algorithms.Can: no task of that name"),
+        ({"algorithms": {"Lfit": ["bcq"]}}, "algorithms.Lfit: no task of that name"),
         ({"semantic_modes": ("clip+mask+part", "mask")}, "semantic_modes: 'mask' is not one of"),
         ({"semantics": SemanticsSection(masks="sam", embedder="text")}, "semantics.embedder: SAM masks have no names"),
     ],
@@ -110,3 +111,16 @@ def test_stage_jobs_run_as_ray_tasks():
         ray.shutdown()
     assert [o["ok"] for o in out] == [True, False, True]
     assert out[0]["value"] == 9 and out[2]["value"] == 16 and "negative" in out[1]["error"]
+
+
+@pytest.mark.parametrize("path", sorted((Path(__file__).parents[1] / "configs").glob("experiment*.toml")), ids=lambda p: p.name)
+def test_each_shipped_grid_runs_one_of_its_tasks_alone(path, monkeypatch):
+    """`--set 'tasks=[...]' --set 'seeds=[N]'` picks a subset of a shipped grid: its
+    algorithm lists for the tasks left out are no error."""
+    from qsgf import config as config_io
+    from qsgf.experiments.runner import validate
+
+    monkeypatch.chdir(path.parents[1])  # the grids name their stage configs from the repository root
+    whole = config_io.load(ExperimentConfig, path)
+    for task in whole.tasks:
+        validate(config_io.load(ExperimentConfig, path, config_io.parse_overrides([f'tasks=["{task}"]', "seeds=[1]"])))

@@ -353,10 +353,14 @@ def validate(cfg: ExperimentConfig) -> None:
     for method in cfg.methods:
         if method != LOWDIM and method not in METHODS:
             raise ValueError(f"methods: {method!r} is not one of {[LOWDIM, *METHODS]}")
-    names = {t.split(":", 1)[1] for t in cfg.tasks}
+    # A key may name a task the grid does not run (so `--set tasks=[...]` picks a subset of a
+    # config), but it must name a task some simulator knows: a typo is caught, not ignored.
+    from qsgf.envs.registry import SIMULATORS
+
+    known = {name for simulator in SIMULATORS for name in task_names(simulator)}
     for name in cfg.algorithms:
-        if name not in names:
-            raise ValueError(f"algorithms.{name}: no task of that name in tasks {list(cfg.tasks)}")
+        if name not in known and name.removesuffix("-v1") not in known:
+            raise ValueError(f"algorithms.{name}: no task of that name in any simulator")
     for task in cfg.tasks:
         for algo in algorithms_for(cfg, task):
             if algo not in ALGORITHMS:
