@@ -29,17 +29,24 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 
 
-def stage_times(model, batch, cfg) -> dict[str, float]:
+def autocast(precision: str):
+    """The autocast context `qsgf pretrain` runs the networks in at `train.precision`."""
+    return torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16")
+
+
+def stage_times(model, batch, cfg, precision: str) -> dict[str, float]:
     from qsgf.model.losses import total_loss
     from qsgf.model.objective import batch_views
 
     H, W = batch["target_rgb"].shape[1:3]
 
     t0 = time.perf_counter()
-    z = model.encode(batch_views(batch))
+    with autocast(precision):
+        z = model.encode(batch_views(batch))
     t1 = time.perf_counter()
     z_cut = z.detach().requires_grad_()
-    splats = model.splats(batch_views(batch), z_cut)
+    with autocast(precision):
+        splats = model.splats(batch_views(batch), z_cut)
     t2 = time.perf_counter()
     cut = [s.detach().requires_grad_(s.requires_grad) for s in splats]
     out = model.render(type(splats)(*cut), batch["target_K"], batch["target_cam2world"], W, H)
@@ -60,6 +67,16 @@ def stage_times(model, batch, cfg) -> dict[str, float]:
         "decoder backward": t5 - t4,
         "encoder backward": t6 - t5,
     }
+
+
+def bf16_units() -> str:
+    """The CPU's bfloat16 instruction sets, from /proc/cpuinfo ("none" where it names none)."""
+    try:
+        flags = next(line for line in Path("/proc/cpuinfo").read_text().splitlines() if line.startswith("flags")).split()
+    except (OSError, StopIteration):
+        return "unknown"
+    found = [f for f in ("amx_bf16", "avx512_bf16") if f in flags]
+    return ", ".join(found) or "none"
 
 
 def main() -> None:
@@ -96,8 +113,11 @@ def main() -> None:
     batch = collate([samples[i % len(samples)] for i in range(cfg.train.batch_size)])
     H, W = batch["target_rgb"].shape[1:3]
 
-    def full_step():
-        _, out = model(batch_views(batch), batch["target_K"], batch["target_cam2world"], W, H)
+    def full_step(precision: str):
+        with autocast(precision):
+            z = model.encode(batch_views(batch))
+            splats = model.splats(batch_views(batch), z)
+        out = model.render(splats, batch["target_K"], batch["target_cam2world"], W, H)
         losses = total_loss(
             batch["target_rgb"], out.features[..., :3], batch.get("target_semantics"), out.features[..., 3:], 10**9, cfg.loss
         )
@@ -105,44 +125,57 @@ def main() -> None:
         losses["total"].backward()
         opt.step()
 
+    precisions = ("fp32", "bf16")
     for _ in range(3):
-        full_step()
-    step_times, stages = [], []
+        for p in precisions:
+            full_step(p)
+    step_times = {p: [] for p in precisions}
+    stages = {p: [] for p in precisions}
     for _ in range(args.steps):
-        t0 = time.perf_counter()
-        full_step()
-        step_times.append(time.perf_counter() - t0)
-        opt.zero_grad(set_to_none=True)
-        stages.append(stage_times(model, batch, cfg))
-    med = float(np.median(step_times))
-    stage_med = {k: float(np.median([s[k] for s in stages])) for k in stages[0]}
-    total = sum(stage_med.values())
+        for p in precisions:  # interleaved, so that the machine's noise falls on both alike
+            t0 = time.perf_counter()
+            full_step(p)
+            step_times[p].append(time.perf_counter() - t0)
+            opt.zero_grad(set_to_none=True)
+            stages[p].append(stage_times(model, batch, cfg, p))
+    med = {p: float(np.median(step_times[p])) for p in precisions}
+    stage_med = {p: {k: float(np.median([s[k] for s in stages[p]])) for k in stages[p][0]} for p in precisions}
+    total = {p: sum(stage_med[p].values()) for p in precisions}
     n_gauss = cfg.train.batch_size * cfg.data.inputs * H * W
     lines = [
         "# QGFS pretraining speed (benches/bench_pretrain.py)",
         "",
         f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, "
-        f"rasterizer threads {qsgf.get_num_threads()}, torch threads {torch.get_num_threads()}.",
+        f"rasterizer threads {qsgf.get_num_threads()}, torch threads {torch.get_num_threads()}, "
+        f"CPU bf16 units (AMX / AVX-512 BF16): {bf16_units()}.",
         f"Config: configs/pretrain-quickstart.toml (latent {cfg.model.encoder.latent}, batch {cfg.train.batch_size}, "
         f"{cfg.data.inputs} input views + 1 target at {W}x{H}: {n_gauss} Gaussians per step, RGB + 3-d semantics), "
         f"data: {'synthetic tabletop (tests/synthetic_data.py)' if not args.dataset else Path(args.dataset).name}; "
-        f"median of {args.steps} steps.",
+        f"median of {args.steps} steps per precision, the two precisions' steps interleaved in one run. "
+        '`train.precision = "bf16"` runs the encoder and decoder under torch.autocast (bfloat16); '
+        "rendering, losses, weights and Adam stay in float32.",
         "",
-        f"**{1 / med:.2f} iterations/s** ({med * 1000:.0f} ms per optimiser step, Adam included).",
+        f"**fp32: {1 / med['fp32']:.2f} iterations/s** ({med['fp32'] * 1000:.0f} ms per optimiser step, Adam included); "
+        f"**bf16: {1 / med['bf16']:.2f} iterations/s** ({med['bf16'] * 1000:.0f} ms): "
+        f"**{med['fp32'] / med['bf16']:.2f}x**.",
         "",
-        "| stage | ms (median) | share |",
-        "|---|---:|---:|",
+        "| stage | fp32 ms (median) | share | bf16 ms (median) | share | fp32 / bf16 |",
+        "|---|---:|---:|---:|---:|---:|",
     ]
-    for k, v in stage_med.items():
-        lines.append(f"| {k} | {v * 1000:.1f} | {v / total:.0%} |")
+    for k in stage_med["fp32"]:
+        a, b = stage_med["fp32"][k], stage_med["bf16"][k]
+        lines.append(f"| {k} | {a * 1000:.1f} | {a / total['fp32']:.0%} | {b * 1000:.1f} | {b / total['bf16']:.0%} | {a / b:.2f}x |")
     groups = {
         "encoder": ("encoder forward", "encoder backward"),
         "decoder": ("decoder forward", "decoder backward"),
         "rendering (+ losses)": ("render + loss forward", "render + loss backward"),
     }
-    lines += ["", "| part | share of the step's stages |", "|---|---:|"]
+    lines += ["", "| part | fp32 share of the step's stages | bf16 share |", "|---|---:|---:|"]
     for name, keys in groups.items():
-        lines.append(f"| {name} | {sum(stage_med[k] for k in keys) / total:.0%} |")
+        lines.append(
+            f"| {name} | {sum(stage_med['fp32'][k] for k in keys) / total['fp32']:.0%} "
+            f"| {sum(stage_med['bf16'][k] for k in keys) / total['bf16']:.0%} |"
+        )
     # Every method's optimiser step on the same batch (the paper's argument: splatting from
     # surface queries is cheaper than NeRF's ray sampling).
     lines += [
@@ -150,7 +183,8 @@ def main() -> None:
         "## One optimiser step of each method on the same batch",
         "",
         f"Batch as above; NeRF-RL / SNeRL sample {cfg.nerf.rays} rays per sample with {cfg.nerf.coarse} + {cfg.nerf.fine} "
-        "points (coarse + fine); CNN-AE reconstructs the input views; CURL encodes two crops; GSRL renders the target "
+        "points (coarse + fine); CNN-AE (Finn's spatial autoencoder) reconstructs the input views in grayscale at "
+        f"{cfg.cnn_ae.target_size}x{cfg.cnn_ae.target_size}; CURL encodes two crops; GSRL renders the target "
         "from QGFS's per-pixel Gaussians without z or semantics (its PointNet trains in RL: benches/RESULTS-rl.md).",
         "",
         "| method | ms per step (median) | vs QGFS | supervised pixels per step | ms per 1000 supervised pixels |",
@@ -159,7 +193,7 @@ def main() -> None:
     B = cfg.train.batch_size
     pixels = {
         "qgfs": B * H * W,
-        "cnn-ae": B * cfg.data.inputs * H * W,
+        "cnn-ae": B * cfg.data.inputs * cfg.cnn_ae.target_size**2,
         "curl": 0,
         "nerf-rl": B * cfg.nerf.rays,
         "snerl": B * cfg.snerl.rays,

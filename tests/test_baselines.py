@@ -121,3 +121,52 @@ def test_baselines_pretrain_through_the_cli_and_report_their_own_metrics(method,
     r = subprocess.run([sys.executable, "-m", "qsgf", "pretrain", str(config), "--quiet"], capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     assert "held-out" in r.stdout and (tmp_path / "run" / "model.pt").exists()
+
+
+def test_spatial_softmax_points_sit_on_synthetic_peaks():
+    """Finn et al.'s feature point of a map with one sharp peak is the peak's image position:
+    x from -1 (left column) to 1 (right), y from -1 (top row) to 1 (bottom)."""
+    from qsgf.baselines.cnn_ae import spatial_softmax
+
+    H, W = 9, 13
+    maps = torch.full((2, 3, H, W), -50.0)
+    peaks = [[(0, 0), (4, 6), (8, 12)], [(2, 11), (7, 1), (5, 5)]]  # (row, column)
+    for b, row in enumerate(peaks):
+        for c, (i, j) in enumerate(row):
+            maps[b, c, i, j] = 50.0
+    points = spatial_softmax(maps, torch.tensor(1.0))
+    expected = torch.tensor([[[-1 + 2 * j / (W - 1), -1 + 2 * i / (H - 1)] for i, j in row] for row in peaks])
+    torch.testing.assert_close(points, expected, atol=1e-6, rtol=0)
+    # A flat map's point is the image centre; a high temperature flattens any map.
+    torch.testing.assert_close(spatial_softmax(torch.zeros(1, 1, H, W), torch.tensor(1.0)), torch.zeros(1, 1, 2), atol=1e-6, rtol=0)
+    assert spatial_softmax(maps, torch.tensor(1e6)).abs().max() < 1e-3
+
+
+def test_cnn_ae_latent_is_the_feature_points_and_it_overfits_one_batch(batch):
+    """z is (x, y) per feature point per view, in [-1, 1]; one batch is reconstructed (the
+    downsampled grayscale views) far below the error of predicting their mean image."""
+    from qsgf.baselines.cnn_ae import CNNAE, CNNAEConfig
+    from qsgf.model.encoder import EncoderConfig
+
+    torch.manual_seed(0)
+    model = CNNAE(EncoderConfig(views=2, latent=32), CNNAEConfig(channels=16, target_size=16))
+    z = model.encoder(batch["rgb"], batch["depth"], batch["K"], batch["cam2world"])
+    assert z.shape == (4, 32) and z.abs().max() <= 1
+    # View 1's points depend on view 1 alone.
+    other = batch["rgb"].clone()
+    other[:, 1] = other[:, 1].flip(-2)
+    z_other = model.encoder(other, batch["depth"], batch["K"], batch["cam2world"])
+    torch.testing.assert_close(z_other[:, :16], z[:, :16])
+    assert (z_other[:, 16:] - z[:, 16:]).abs().max() > 1e-3
+    target = model.target(batch)
+    assert target.shape == (4, 2, 16, 16)
+    mean_image_error = float(((target - target.mean(0)) ** 2).mean())
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    for step in range(500):
+        loss = model(batch, step)["total"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert float(loss) < 0.1 * mean_image_error, (float(loss), mean_image_error)  # measured: 0.04x
+    with pytest.raises(ValueError, match="model.encoder.latent"):
+        CNNAE(EncoderConfig(views=2, latent=30))

@@ -241,3 +241,46 @@ def test_total_loss_warm_up_leaves_out_the_feature_term():
     b.requires_grad_(True)
     total_loss(a, b, fa, fb, 9, w)["total"].backward()
     assert fb.grad is None and b.grad is not None
+
+
+def test_distractors_are_the_next_scene_decoded_with_this_scene_z():
+    """`loss.distractors`: each scene's target is splatted with the next scene's Gaussians
+    beside its own, every one decoded with this scene's z. Scene 0 has surfaces only in the
+    left half of its input images and scene 1 only in the right half (both input views and the
+    target share one camera): scene 0's plain render is empty on the right, its render with
+    distractors is not, and what appears there changes when only scene 0's own images (hence
+    its z) change."""
+    from qsgf.model.objective import QGFSObjective
+
+    torch.manual_seed(0)
+    v = _views()
+    W = v.depth.shape[-1]
+    depth = v.depth.clone()
+    depth[0, :, :, W // 2 :] = 0.0
+    depth[1, :, :, : W // 2] = 0.0
+    cam2world = v.cam2world[:, :1].expand(-1, 2, -1, -1)
+    model = _small_qgfs()
+    objective = QGFSObjective(model.config, LossWeights(distractors=True, warmup_iterations=0))
+    objective.qgfs.load_state_dict(model.state_dict())
+
+    def batch(rgb):
+        cams = {"K": v.K, "cam2world": cam2world, "target_K": v.K[:, 0], "target_cam2world": cam2world[:, 0]}
+        return {"rgb": rgb, "depth": depth, **cams, "target_rgb": torch.rand(2, 24, 32, 3)}
+
+    with torch.no_grad():
+        plain = objective.render_target(batch(v.rgb))
+        distracted = objective.render_with_distractors(batch(v.rgb))
+    right = (slice(6, None), slice(W // 2 + 2, None))  # away from the halves' border
+    assert float(plain.alpha[0][right].max()) < 1e-3
+    assert float(distracted.alpha[0][right].min()) > 0.05
+    changed = v.rgb.clone()
+    changed[0, :, :, : W // 2] = 1.0 - changed[0, :, :, : W // 2]
+    with torch.no_grad():
+        moved = objective.render_with_distractors(batch(changed))
+    assert (moved.features[0][right] - distracted.features[0][right]).abs().max() > 1e-5
+    # Without distractors the same change leaves scene 0's right half empty.
+    with torch.no_grad():
+        assert float(objective.render_target(batch(changed)).alpha[0][right].max()) < 1e-3
+    # The training loss runs through them, and back to the encoder.
+    objective(batch(v.rgb), step=1)["total"].backward()
+    assert all(p.grad is not None and p.grad.abs().max() > 0 for p in objective.qgfs.encoder.parameters())

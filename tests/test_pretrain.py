@@ -215,3 +215,49 @@ def test_config_errors_name_the_key(tmp_path, tabletop):
         pretrain(too_big, progress=False)
     cfg = config_io.load(PretrainConfig, Path(__file__).parent.parent / "configs" / "pretrain-paper.toml", {"train.epochs": 1})
     assert cfg.train.epochs == 1 and cfg.train.lr == 5e-5 and cfg.loss.warmup_iterations == 5000
+
+
+def test_bf16_training_renders_and_scores_in_float32_close_to_fp32(tabletop, tmp_path):
+    """`train.precision = "bf16"`: the networks run under autocast, the Gaussians reach the
+    renderer and the losses are computed in float32, the loss is within bf16's rounding of
+    the fp32 loss on the same batch and weights, and a run trains with float32 weights."""
+    dataset, semantics = tabletop
+    torch.manual_seed(0)
+    cfg = small_config(dataset, Path("unused"))
+    cfg.model.workspace = WORKSPACE
+    cfg.model.scene_center, cfg.model.scene_scale = scene_bounds(WORKSPACE)
+    model = build_model(cfg)
+    samples = PretrainSamples(dataset, [0], inputs=2, semantics=semantics, workspace=WORKSPACE)
+    batch = collate([samples[0], samples[1]])
+    fp32 = model(batch, step=10)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        z = model.qgfs.encode(batch_views(batch))
+        splats = model.qgfs.splats(batch_views(batch), z)
+        bf16 = model(batch, step=10)
+    assert z.dtype == torch.bfloat16
+    assert all(t.dtype == torch.float32 for t in splats)
+    assert bf16["total"].dtype == torch.float32
+    a, b = float(fp32["total"].detach()), float(bf16["total"].detach())
+    assert abs(b - a) < 0.03 * a and b != a  # bf16's rounding, and it did run in bf16
+    r = pretrain(small_config(dataset, tmp_path / "run", max_steps=3, precision="bf16"), progress=False)
+    assert r["steps"] == 3 and torch.isfinite(torch.tensor(r["train/total"]))
+    trained, _ = load_model(tmp_path / "run" / "model.pt")
+    assert all(p.dtype == torch.float32 for p in trained.parameters())
+
+
+def test_a_checkpoint_loads_and_resumes_when_another_method_settings_change(tabletop, tmp_path):
+    """A QGFS model.pt whose stored config holds a baseline section of an older qsgf (a key
+    that no longer exists) still loads, and its run still resumes: only the method's own
+    sections are read."""
+    dataset, _ = tabletop
+    pretrain(small_config(dataset, tmp_path / "run", max_steps=2), progress=False)
+    for name in ("model.pt", "checkpoints/last.pt"):
+        path = tmp_path / "run" / name
+        state = torch.load(path, weights_only=True)
+        state["config"]["cnn_ae"] = {"channels": 32, "depth_weight": 1.0}  # CNN-AE's settings before the spatial autoencoder
+        del state["config"]["loss"]["distractors"]  # a setting added since
+        torch.save(state, path)
+    model, cfg = load_model(tmp_path / "run" / "model.pt")
+    assert cfg.method == "qgfs" and not cfg.loss.distractors
+    resumed = pretrain(small_config(dataset, tmp_path / "run", max_steps=3), progress=False)
+    assert resumed["resumed_from"] == 2 and resumed["steps"] == 3

@@ -1,77 +1,127 @@
-"""CNN-AE baseline (Finn et al. 2016, as the paper uses it): a convolutional autoencoder that
-reconstructs its input views from z.
+"""CNN-AE baseline: the deep spatial autoencoder of Finn et al. 2016 ("Deep Spatial Autoencoders
+for Visuomotor Learning"), the CNN-AE the paper compares with, in its multi-view form.
 
-Decisions: the encoder is QGFS's Omega (same input, same latent size); the decoder mirrors
-it: a linear layer to a 4x4 map, transposed convolutions up to the input size, and one
-output per input view of RGB (sigmoid) and depth (metres / depth_scale); the loss is the
-mean squared error of RGB plus that of depth over pixels with a surface.
+Per view, three convolutions (7x7 stride 2, then 5x5, 5x5; ReLU) give C feature maps; a
+spatial softmax turns each map into the expected image position of its activation, a
+feature point (x, y) in [-1, 1]:
+
+    s_cij = exp(a_cij / alpha) / sum_i'j' exp(a_ci'j' / alpha),   f_c = (sum_ij s_cij x_j, sum_ij s_cij y_i)
+
+with a learned temperature alpha. z, the RL state, is the feature points of every view, (x, y)
+of channel 0, 1, ... of view 0, then view 1, ...: `latent` = 2 * C * views numbers. A single
+linear layer decodes z to each view's image, downsampled (area averaging) to `target_size`
+square and in grayscale, and the loss is the squared reconstruction error (Finn's L_rec).
+
+Departures, each for a reason:
+  * the views share one convolution stack (the same feature detectors in every camera);
+  * the input is RGB only, as in Finn's paper; depth and cameras are not used;
+  * Finn's smoothness penalty on the points' acceleration needs three consecutive frames per
+    sample; the pretraining samples are single time steps, so it is left out;
+  * Finn prunes feature points of low presence after training; all are kept here (the RL
+    networks standardise and weigh them).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Annotated
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from qsgf.model.encoder import EncoderConfig, MultiViewEncoder
+from qsgf.config import Range
+from qsgf.model.encoder import EncoderConfig
 from qsgf.model.losses import psnr
 
 
 @dataclass
 class CNNAEConfig:
-    channels: int = 32
-    depth_weight: float = 1.0
+    channels: Annotated[int, Range(ge=1)] = 32  # width of the first two convolutions (Finn: 64, 32)
+    target_size: Annotated[int, Range(ge=1)] = 32  # the reconstruction target's side in pixels (Finn: 60, from 240)
+
+
+def spatial_softmax(maps: torch.Tensor, temperature: torch.Tensor) -> torch.Tensor:
+    """(B, C, H, W) activations -> (B, C, 2) expected (x, y) of each channel's softmax over
+    pixels, x from -1 (left column) to 1 (right), y from -1 (top row) to 1 (bottom)."""
+    B, C, H, W = maps.shape
+    weights = torch.softmax(maps.reshape(B, C, H * W) / temperature, dim=-1).reshape(B, C, H, W)
+    xs = torch.linspace(-1.0, 1.0, W, dtype=maps.dtype, device=maps.device)
+    ys = torch.linspace(-1.0, 1.0, H, dtype=maps.dtype, device=maps.device)
+    return torch.stack([(weights.sum(2) * xs).sum(-1), (weights.sum(3) * ys).sum(-1)], dim=-1)
+
+
+def grayscale(rgb: torch.Tensor) -> torch.Tensor:
+    """(..., 3) in [0, 1] -> (...) luma (ITU-R BT.601)."""
+    return rgb @ rgb.new_tensor([0.299, 0.587, 0.114])
+
+
+class SpatialEncoder(nn.Module):
+    """(rgb (B,V,H,W,3), depth, K, cam2world) -> z (B, latent): the feature points of every
+    view. depth and the cameras are accepted (the interface every scene encoder has) and unused."""
+
+    def __init__(self, encoder: EncoderConfig, channels: int = 32):
+        super().__init__()
+        points = encoder.latent // (2 * encoder.views)
+        if points < 1 or points * 2 * encoder.views != encoder.latent:
+            raise ValueError(
+                f"model.encoder.latent: CNN-AE's z is 2 numbers per feature point per view; "
+                f"{encoder.latent} is not a multiple of 2 x {encoder.views} views"
+            )
+        self.config = encoder
+        self.points = points
+        self.convs = nn.Sequential(
+            nn.Conv2d(3, 2 * channels, 7, stride=2, padding=3),
+            nn.ReLU(),
+            nn.Conv2d(2 * channels, channels, 5, padding=2),
+            nn.ReLU(),
+            nn.Conv2d(channels, points, 5, padding=2),
+        )
+        self.log_temperature = nn.Parameter(torch.zeros(()))
+
+    def forward(self, rgb: torch.Tensor, depth: torch.Tensor, K: torch.Tensor, cam2world: torch.Tensor) -> torch.Tensor:
+        B, V, H, W, _ = rgb.shape
+        if V != self.config.views:
+            raise ValueError(f"rgb: the encoder was built for {self.config.views} views, got {V}")
+        maps = self.convs(rgb.reshape(B * V, H, W, 3).permute(0, 3, 1, 2))
+        return spatial_softmax(maps, self.log_temperature.exp()).reshape(B, V * self.points * 2)
 
 
 class CNNAE(nn.Module):
     def __init__(self, encoder: EncoderConfig, config: CNNAEConfig = CNNAEConfig()):
         super().__init__()
-        self.encoder = MultiViewEncoder(encoder)
+        self.encoder = SpatialEncoder(encoder, config.channels)
         self.config = config
-        c, v = config.channels, encoder.views
-        self.fc = nn.Linear(encoder.latent, 4 * c * 16)
-        self.up = nn.Sequential(
-            nn.ConvTranspose2d(4 * c, 2 * c, 4, stride=2, padding=1),
-            nn.ReLU(),
-            nn.ConvTranspose2d(2 * c, c, 4, stride=2, padding=1),
-            nn.ReLU(),
-            nn.ConvTranspose2d(c, c, 4, stride=2, padding=1),
-            nn.ReLU(),
-            nn.Conv2d(c, 4 * v, 3, padding=1),
-        )
+        self.decoder = nn.Linear(encoder.latent, encoder.views * config.target_size**2)
 
-    def reconstruct(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
-        """(rgb (B,V,H,W,3), depth (B,V,H,W) metres) decoded from z."""
-        rgb = batch["rgb"]
-        B, V, H, W, _ = rgb.shape
-        z = self.encoder(rgb, batch["depth"], batch["K"], batch["cam2world"])
-        x = self.up(self.fc(z).view(B, -1, 4, 4))
-        x = F.interpolate(x, size=(H, W), mode="bilinear", align_corners=False).view(B, V, 4, H, W).permute(0, 1, 3, 4, 2)
-        return torch.sigmoid(x[..., :3]), x[..., 3] * self.encoder.config.depth_scale
+    def target(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        """(B, V, s, s), s = target_size: each input view in grayscale, area-averaged to s x s."""
+        gray = grayscale(batch["rgb"])
+        B, V, H, W = gray.shape
+        s = self.config.target_size
+        return F.adaptive_avg_pool2d(gray.reshape(B * V, 1, H, W), s).reshape(B, V, s, s)
+
+    def reconstruct(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        """(B, V, s, s) decoded from z by one linear layer."""
+        B, V = batch["rgb"].shape[:2]
+        s = self.config.target_size
+        z = self.encoder(batch["rgb"], batch["depth"], batch["K"], batch["cam2world"])
+        return self.decoder(z).reshape(B, V, s, s)
 
     def forward(self, batch: dict[str, torch.Tensor], step: int) -> dict[str, torch.Tensor]:
-        rgb, depth = self.reconstruct(batch)
-        valid = torch.isfinite(batch["depth"]) & (batch["depth"] > 0)
-        target_depth = torch.where(valid, batch["depth"], torch.zeros_like(batch["depth"]))
-        rgb_loss = ((rgb - batch["rgb"]) ** 2).mean()
-        depth_loss = (((depth - target_depth) / self.encoder.config.depth_scale) ** 2 * valid).sum() / valid.sum().clamp_min(1)
-        return {
-            "total": rgb_loss + self.config.depth_weight * depth_loss,
-            "rgb": rgb_loss,
-            "depth": depth_loss,
-            "psnr": torch.tensor(psnr(rgb.detach(), batch["rgb"])),
-        }
+        rec, target = self.reconstruct(batch), self.target(batch)
+        loss = ((rec - target) ** 2).mean()
+        return {"total": loss, "rec": loss, "psnr": torch.tensor(psnr(rec.detach().clamp(0, 1), target))}
 
     @torch.no_grad()
     def metrics(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
-        """Reconstruction PSNR of the input views' RGB."""
-        rgb, _ = self.reconstruct(batch)
-        return {"psnr": sum(psnr(rgb[i], batch["rgb"][i]) for i in range(len(rgb))) / len(rgb)}
+        """PSNR of the downsampled grayscale reconstruction of the input views."""
+        rec, target = self.reconstruct(batch).clamp(0, 1), self.target(batch)
+        return {"psnr": sum(psnr(rec[i], target[i]) for i in range(len(rec))) / len(rec)}
 
     @torch.no_grad()
     def picture_rows(self, batch: dict[str, torch.Tensor]) -> list[list[torch.Tensor]]:
-        """Per sample: the input views, then their reconstructions."""
-        rgb, _ = self.reconstruct(batch)
-        return [[*batch["rgb"][i], *rgb[i]] for i in range(len(rgb))]
+        """Per sample: the input views, their grayscale targets, then their reconstructions."""
+        rec, target = self.reconstruct(batch).clamp(0, 1), self.target(batch)
+        gray = lambda t: t[..., None].expand(*t.shape, 3)  # noqa: E731
+        return [[*batch["rgb"][i], *gray(target[i]), *gray(rec[i])] for i in range(len(rec))]

@@ -81,8 +81,8 @@ class QueryDecoder(nn.Module):
             x = x + self.query_latent(z).repeat_interleave(V, dim=0)[:, :, None, None]
         f_local = self.query(x)
 
-        def grid(t: torch.Tensor) -> torch.Tensor:
-            return t.permute(0, 2, 3, 1).reshape(B, V, H, W, -1)
+        def grid(t: torch.Tensor) -> torch.Tensor:  # activated in the points' precision, whatever autocast ran the heads in
+            return t.permute(0, 2, 3, 1).reshape(B, V, H, W, -1).to(points.dtype)
 
         quats = torch.nn.functional.normalize(grid(self.rotation(f_local)), dim=-1)
         scales = torch.exp(grid(self.scale(f_local)))

@@ -76,6 +76,9 @@ class LossWeights:
     eta: float = 0.99
     lam: float = 0.8
     warmup_iterations: int = 5000
+    # A departure from the paper, off by default: splat the Gaussians of another scene of the
+    # batch beside each scene's own, decoded with this scene's z (QGFSObjective.forward).
+    distractors: bool = False
 
 
 def total_loss(rgb_target, rgb_rendered, feat_target, feat_rendered, iteration: int, w: LossWeights) -> dict[str, torch.Tensor]:

@@ -9,7 +9,7 @@ import torch
 from torch import nn
 
 from qsgf.model.losses import LossWeights, psnr, ssim, total_loss
-from qsgf.model.qgfs import QGFS, QGFSConfig
+from qsgf.model.qgfs import QGFS, QGFSConfig, Splats
 from qsgf.model.views import Views
 
 
@@ -38,10 +38,31 @@ class QGFSObjective(nn.Module):
         """Whether the Gaussians carry semantic codes (not for GSRL, whose config has none)."""
         return self.qgfs.config.decoder.feature_dim > 0
 
+    def render_with_distractors(self, batch: dict[str, torch.Tensor]):
+        """The target view of each scene splatted with its own Gaussians and, beside them, those
+        of the next scene of the batch, every Gaussian decoded with this scene's z.
+
+        A departure from the paper, `loss.distractors`. In the paper's objective the decoder
+        sees each point's position and colour, which already say what the point is (a red
+        point at the table's height is the cube), so z need not say where anything is. A
+        foreign scene's points are true surfaces somewhere else (the cube where it lay in
+        another episode, the arm in another pose); the rendering loss is only met when they
+        turn transparent, and only z can tell them apart from this scene's own.
+        """
+        views = batch_views(batch)
+        z = self.qgfs.encode(views)
+        own = self.qgfs.splats(views, z)
+        foreign = self.qgfs.splats(Views(*(t.roll(1, dims=0) for t in views)), z)
+        splats = Splats(*(torch.cat(pair, dim=1) for pair in zip(own, foreign)))
+        H, W = batch["target_rgb"].shape[1:3]
+        return self.qgfs.render(splats, batch["target_K"], batch["target_cam2world"], W, H)
+
     def forward(self, batch: dict[str, torch.Tensor], step: int) -> dict[str, torch.Tensor]:
-        out = self.render_target(batch)
+        distract = self.weights.distractors and len(batch["rgb"]) > 1
+        out = self.render_with_distractors(batch) if distract else self.render_target(batch)
         target_semantics = batch.get("target_semantics") if self.semantic else None
-        losses = total_loss(batch["target_rgb"], out.features[..., :3], target_semantics, out.features[..., 3:], step, self.weights)
+        with torch.autocast(out.features.device.type, enabled=False):  # SSIM's windows in float32 under bf16 training
+            losses = total_loss(batch["target_rgb"], out.features[..., :3], target_semantics, out.features[..., 3:], step, self.weights)
         losses["psnr"] = torch.tensor(psnr(out.features[..., :3].detach().clamp(0, 1), batch["target_rgb"]))
         return losses
 

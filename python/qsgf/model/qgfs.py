@@ -63,7 +63,7 @@ class QGFS(nn.Module):
         points, valid = unproject_depth(views.depth, views.K, views.cam2world)
         if self.config.workspace:
             valid = valid & inside_box(points, self.config.workspace)
-        points = points.to(z.dtype)
+        points = points.to(self.scene_center.dtype)  # the model's precision (z may be bf16 under autocast)
         normalised = torch.where(valid[..., None], (points - self.scene_center) / self.config.scene_scale, torch.zeros_like(points))
         maps: GaussianMaps = self.decoder(normalised, views.rgb, valid, z)
 

@@ -13,7 +13,7 @@ from torch import nn
 from qsgf import config as config_io
 from qsgf.atomic import atomic_save, load_checkpoint
 from qsgf.devices import resolve_device
-from qsgf.pretraining.config import PretrainConfig
+from qsgf.pretraining.config import METHOD_SECTIONS, PretrainConfig, own_sections
 from qsgf.pretraining.methods import build_model
 
 
@@ -30,7 +30,7 @@ def load_model(path: str | os.PathLike, device: str | torch.device = "auto") -> 
     if not path.exists():
         raise FileNotFoundError(f"no checkpoint at {path} (give a run's model.pt or checkpoints/last.pt)")
     state = load_checkpoint(path, "model")
-    cfg = config_io.from_dict(PretrainConfig, state["config"])
+    cfg = config_io.from_dict(PretrainConfig, own_sections(state["config"]))
     model = build_model(cfg)
     model.load_state_dict(state["model"])
     return model.to(target).eval(), cfg
@@ -38,8 +38,11 @@ def load_model(path: str | os.PathLike, device: str | torch.device = "auto") -> 
 
 def run_identity(cfg: dict) -> dict:
     """The settings a resumed run must share with its checkpoint; how long to train and how
-    often to log may change."""
+    often to log may change. Read through PretrainConfig, so that a setting added since the
+    checkpoint was written compares as its default."""
+    cfg = config_io.to_dict(config_io.from_dict(PretrainConfig, own_sections(cfg)))
     t = cfg["train"]
-    return {k: cfg[k] for k in ("method", "data", "model", "loss", "cnn_ae", "curl", "nerf", "snerl")} | {
+    own = METHOD_SECTIONS.get(cfg["method"])
+    return {k: cfg[k] for k in ("method", "data", "model", "loss") + ((own,) if own else ())} | {
         k: t[k] for k in ("lr", "batch_size", "seed")
     }

@@ -10,7 +10,7 @@ from __future__ import annotations
 import copy
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import numpy as np
 
@@ -50,6 +50,10 @@ class TrainSection:
     # Where the model and batches live: "auto" (CUDA if torch sees a GPU, else CPU), "cpu",
     # "cuda" or "cuda:N" (qsgf.devices). Not part of the run's identity: a run may resume elsewhere.
     device: str = "auto"
+    # Arithmetic of the networks' forward and backward: "fp32", or "bf16" (torch.autocast;
+    # the rendering and the losses stay in float32, and so do the weights and the optimiser).
+    # bf16 pays where the CPU has AMX or AVX-512 BF16 units, or on a GPU (benches/RESULTS-pretrain.md).
+    precision: Literal["fp32", "bf16"] = "fp32"
     log_every: Annotated[int, Range(ge=1)] = 10
     image_every: Annotated[int, Range(ge=1)] = 200
     checkpoint_every: Annotated[int, Range(ge=1)] = 200
@@ -69,6 +73,18 @@ class PretrainConfig:
     nerf: NeRFConfig = field(default_factory=NeRFConfig)  # NeRF-RL
     snerl: NeRFConfig = field(default_factory=NeRFConfig)  # SNeRL (its semantic fields are always on)
     train: TrainSection = field(default_factory=TrainSection)
+
+
+# The section of the config each baseline reads its own settings from; every method also
+# reads data, model (its `encoder` is Omega), loss and train.
+METHOD_SECTIONS = {"cnn-ae": "cnn_ae", "curl": "curl", "nerf-rl": "nerf", "snerl": "snerl"}
+
+
+def own_sections(cfg: dict) -> dict:
+    """A stored config (a dict) without the sections of methods other than its own: a QGFS
+    checkpoint stays loadable, and a run resumable, when a baseline's settings change."""
+    own = METHOD_SECTIONS.get(cfg.get("method", ""))
+    return {k: v for k, v in cfg.items() if k not in METHOD_SECTIONS.values() or k == own}
 
 
 @dataclass

@@ -194,7 +194,8 @@ def _pretrain(cfg: PretrainConfig, resume: bool, progress: bool) -> dict:
     while step < total_steps:
         idx = batch_indices(step, steps_per_epoch, len(train_set), cfg.train.batch_size, cfg.train.seed, rank, world)
         batch = collate([train_set[i] for i in idx], device)
-        losses = train_model(batch, step)
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.train.precision == "bf16"):
+            losses = train_model(batch, step)
         if not torch.isfinite(losses["total"]):
             bad = [k for k, v in losses.items() if not torch.isfinite(v).all()]
             raise RuntimeError(
