@@ -269,14 +269,14 @@ def test_distractors_are_the_next_scene_decoded_with_this_scene_z():
 
     with torch.no_grad():
         plain = objective.render_target(batch(v.rgb))
-        distracted = objective.render_with_distractors(batch(v.rgb))
+        distracted = objective.render_with_distractors(batch(v.rgb))[0]
     right = (slice(6, None), slice(W // 2 + 2, None))  # away from the halves' border
     assert float(plain.alpha[0][right].max()) < 1e-3
     assert float(distracted.alpha[0][right].min()) > 0.05
     changed = v.rgb.clone()
     changed[0, :, :, : W // 2] = 1.0 - changed[0, :, :, : W // 2]
     with torch.no_grad():
-        moved = objective.render_with_distractors(batch(changed))
+        moved = objective.render_with_distractors(batch(changed))[0]
     assert (moved.features[0][right] - distracted.features[0][right]).abs().max() > 1e-5
     # Without distractors the same change leaves scene 0's right half empty.
     with torch.no_grad():
@@ -284,3 +284,50 @@ def test_distractors_are_the_next_scene_decoded_with_this_scene_z():
     # The training loss runs through them, and back to the encoder.
     objective(batch(v.rgb), step=1)["total"].backward()
     assert all(p.grad is not None and p.grad.abs().max() > 0 for p in objective.qgfs.encoder.parameters())
+
+
+def test_away_from_marks_points_beyond_the_gap_from_every_surface_point():
+    """`away_from` against the brute-force distances: points nearer than the gap to some valid
+    surface point are never away, points farther than 2 * sqrt(3) gaps always are, invalid
+    points never are, and invalid surface points do not count."""
+    from qsgf.model.losses import away_from
+
+    g = torch.Generator().manual_seed(0)
+    gap = 0.01
+    surface = torch.rand(2, 300, 3, generator=g) * 0.3
+    surface_valid = torch.rand(2, 300, generator=g) > 0.2
+    points = torch.rand(2, 500, 3, generator=g) * 0.4 - 0.05
+    valid = torch.rand(2, 500, generator=g) > 0.1
+    away = away_from(points, valid, surface, surface_valid, gap)
+    for b in range(2):
+        d = torch.cdist(points[b], surface[b][surface_valid[b]]).min(dim=1).values
+        assert not away[b][d < gap].any()
+        assert away[b][(d > 2 * math.sqrt(3) * gap) & valid[b]].all()
+        assert not away[b][~valid[b]].any()
+        assert away[b].any() and (~away[b] & valid[b]).any()  # both kinds occur in this draw
+    # A point on an invalid surface point is away when nothing valid is near.
+    lone = torch.tensor([[[5.0, 5.0, 5.0]]])
+    assert away_from(lone, torch.tensor([[True]]), lone.clone(), torch.tensor([[False]]), gap).item()
+
+
+def test_distractors_add_the_away_term_on_foreign_opacities():
+    """L_away = mean -log(1 - o) over the foreign Gaussians away from this scene's surfaces;
+    with two identical scenes none is away and the term is zero."""
+    from qsgf.model.objective import QGFSObjective
+
+    torch.manual_seed(0)
+    v = _views()
+    model = _small_qgfs()
+    objective = QGFSObjective(model.config, LossWeights(distractors=True, warmup_iterations=0))
+    batch = {"rgb": v.rgb, "depth": v.depth, "K": v.K, "cam2world": v.cam2world, "target_K": v.K[:, 0]}
+    batch |= {"target_cam2world": v.cam2world[:, 0], "target_rgb": torch.rand(2, 24, 32, 3)}
+    losses = objective(batch, step=1)
+    _, away = objective.render_with_distractors(batch)
+    assert away.numel() > 0
+    torch.testing.assert_close(losses["away"], -torch.log1p(-away).mean())
+    plain = QGFSObjective(model.config, LossWeights(warmup_iterations=0))
+    plain.load_state_dict(objective.state_dict())
+    rest = float((losses["total"] - losses["away"]).detach())
+    assert rest != pytest.approx(float(plain(batch, step=1)["total"].detach()))  # the render itself includes the distractors too
+    same = {k: (t[:1].expand_as(t).clone() if k != "target_rgb" else t) for k, t in batch.items()}
+    assert float(objective(same, step=1)["away"].detach()) == 0.0

@@ -33,6 +33,12 @@ from qsgf.envs.base import MultiViewObservation, SegmentationTable, ring_camera_
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 # Task -> robots; the paper's names as aliases.
+# How far the ring cameras stand from the table's centre, metres (1.0 where not listed). On
+# Lift the whole task happens within a few centimetres of the centre: at 1.0 m the cube is 3
+# pixels wide at 64x64 and its start positions differ by 1-2 pixels; at 0.7 m it is 4-5 pixels
+# wide, with the arm seen from the moment it comes down to the cube.
+RING_DISTANCE = {"Lift": 0.7}
+
 TASKS: dict[str, Any] = {
     "Lift": "Panda",
     "PickPlaceCan": "Panda",
@@ -225,8 +231,9 @@ class RobosuiteAdapter:
         return (ox - hx - 0.4, oy - hy - 0.1, oz - 0.05, ox + hx + 0.1, oy + hy + 0.1, oz + 0.8)
 
     def _ring_camera(self, i: int, views: int):
-        """A free MuJoCo camera on a ring around the table: 1.0 m from its centre, 40 degrees
-        above it, facing the robot from the table's far side as robomimic's agentview does.
+        """A free MuJoCo camera on a ring around the table: RING_DISTANCE from its centre (1.0 m,
+        0.7 m on Lift), 40 degrees above it, facing the robot from the table's far side as
+        robomimic's agentview does.
         Two views look from front-left and front-right; a larger ring starts with the pair
         either side of the front (positions 0 and 1: the encoder's input cameras) and goes round.
         MuJoCo's azimuth is the direction the camera looks in: 180 looks along -x, at the robot."""
@@ -235,7 +242,7 @@ class RobosuiteAdapter:
         cam = mujoco.MjvCamera()
         cam.type = mujoco.mjtCamera.mjCAMERA_FREE
         cam.lookat[:] = np.asarray(getattr(self._env, "table_offset", (0.0, 0.0, 0.8))) + [0.0, 0.0, 0.05]
-        cam.distance = 1.0
+        cam.distance = RING_DISTANCE.get(self.env_id.partition(":")[2], 1.0)
         cam.elevation = -40.0
         cam.azimuth = {1: [180.0], 2: [145.0, 215.0]}.get(views, [180.0 + 360.0 * (k - 0.5) / views for k in range(views)])[i]
         return cam

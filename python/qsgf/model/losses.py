@@ -79,6 +79,31 @@ class LossWeights:
     # A departure from the paper, off by default: splat the Gaussians of another scene of the
     # batch beside each scene's own, decoded with this scene's z (QGFSObjective.forward).
     distractors: bool = False
+    # With distractors: the weight of L_away, which asks every foreign Gaussian farther than
+    # `distractor_gap` metres from this scene's surfaces to be transparent.
+    distractor_weight: float = 0.1  # at 1.0 the quickstart's opacities all collapsed to 0 within 10 steps
+    distractor_gap: float = 0.01
+
+
+def away_from(points: torch.Tensor, valid: torch.Tensor, surface: torch.Tensor, surface_valid: torch.Tensor, gap: float) -> torch.Tensor:
+    """(B, N) bool: which valid `points` (B, N, 3) lie in no cell of a `gap`-metre grid that
+    holds or touches (26-neighbourhood) a valid `surface` point (B, M, 3) of the same sample,
+    i.e. farther than `gap` from every surface point (up to the grid: at most 2 * sqrt(3) gap)."""
+
+    def keys(cells: torch.Tensor) -> torch.Tensor:
+        c = cells + (1 << 20)  # non-negative for any workspace within 10 km of the origin at 1 cm
+        return (c[..., 0] << 42) | (c[..., 1] << 21) | c[..., 2]
+
+    offsets = torch.stack(torch.meshgrid(*[torch.arange(-1, 2, device=points.device)] * 3, indexing="ij"), -1).reshape(27, 3)
+    out = torch.zeros(points.shape[:2], dtype=torch.bool, device=points.device)
+    for b in range(len(points)):
+        occupied = keys(torch.floor(surface[b][surface_valid[b]] / gap).long())
+        cells = torch.floor(points[b] / gap).long()
+        near = torch.zeros(len(cells), dtype=torch.bool, device=points.device)
+        for offset in offsets:
+            near |= torch.isin(keys(cells + offset), occupied)
+        out[b] = valid[b] & ~near
+    return out
 
 
 def total_loss(rgb_target, rgb_rendered, feat_target, feat_rendered, iteration: int, w: LossWeights) -> dict[str, torch.Tensor]:

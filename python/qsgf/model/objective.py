@@ -8,7 +8,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from qsgf.model.losses import LossWeights, psnr, ssim, total_loss
+from qsgf.model.losses import LossWeights, away_from, psnr, ssim, total_loss
 from qsgf.model.qgfs import QGFS, QGFSConfig, Splats
 from qsgf.model.views import Views
 
@@ -40,7 +40,8 @@ class QGFSObjective(nn.Module):
 
     def render_with_distractors(self, batch: dict[str, torch.Tensor]):
         """The target view of each scene splatted with its own Gaussians and, beside them, those
-        of the next scene of the batch, every Gaussian decoded with this scene's z.
+        of the next scene of the batch, every Gaussian decoded with this scene's z; and which
+        foreign Gaussians lie away from this scene's surfaces (`away_from`), with their opacities.
 
         A departure from the paper, `loss.distractors`. In the paper's objective the decoder
         sees each point's position and colour, which already say what the point is (a red
@@ -50,19 +51,29 @@ class QGFSObjective(nn.Module):
         turn transparent, and only z can tell them apart from this scene's own.
         """
         views = batch_views(batch)
+        other = Views(*(t.roll(1, dims=0) for t in views))
         z = self.qgfs.encode(views)
-        own = self.qgfs.splats(views, z)
-        foreign = self.qgfs.splats(Views(*(t.roll(1, dims=0) for t in views)), z)
+        own, foreign = self.qgfs.splats(views, z), self.qgfs.splats(other, z)
         splats = Splats(*(torch.cat(pair, dim=1) for pair in zip(own, foreign)))
         H, W = batch["target_rgb"].shape[1:3]
-        return self.qgfs.render(splats, batch["target_K"], batch["target_cam2world"], W, H)
+        with torch.no_grad():
+            (p, pv), (q, qv) = self.qgfs.surface_points(views), self.qgfs.surface_points(other)
+            away = away_from(q.flatten(1, -2), qv.flatten(1), p.flatten(1, -2), pv.flatten(1), self.weights.distractor_gap)
+        return self.qgfs.render(splats, batch["target_K"], batch["target_cam2world"], W, H), foreign.opacities[away]
 
     def forward(self, batch: dict[str, torch.Tensor], step: int) -> dict[str, torch.Tensor]:
+        """L of the paper (`total_loss`); with `loss.distractors`, the render includes the next
+        scene's Gaussians and, after the warm-up (like L_feat: the geometry is learnt first),
+        L_away = mean -log(1 - o) over those away from this scene's surfaces is added with
+        weight `distractor_weight`."""
         distract = self.weights.distractors and len(batch["rgb"]) > 1
-        out = self.render_with_distractors(batch) if distract else self.render_target(batch)
+        out, away = self.render_with_distractors(batch) if distract else (self.render_target(batch), None)
         target_semantics = batch.get("target_semantics") if self.semantic else None
         with torch.autocast(out.features.device.type, enabled=False):  # SSIM's windows in float32 under bf16 training
             losses = total_loss(batch["target_rgb"], out.features[..., :3], target_semantics, out.features[..., 3:], step, self.weights)
+            if away is not None and step >= self.weights.warmup_iterations:
+                losses["away"] = -torch.log1p(-away.float().clamp(max=1 - 1e-6)).mean() if away.numel() else away.new_zeros(())
+                losses["total"] = losses["total"] + self.weights.distractor_weight * losses["away"]
         losses["psnr"] = torch.tensor(psnr(out.features[..., :3].detach().clamp(0, 1), batch["target_rgb"]))
         return losses
 

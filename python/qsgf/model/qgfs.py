@@ -59,11 +59,16 @@ class QGFS(nn.Module):
             return views.rgb.new_zeros(views.rgb.shape[0], 0)
         return self.encoder(views.rgb, views.depth, views.K, views.cam2world)
 
-    def splats(self, views: Views, z: torch.Tensor) -> Splats:
+    def surface_points(self, views: Views) -> tuple[torch.Tensor, torch.Tensor]:
+        """The views' unprojected pixels (B, V, H, W, 3) in the model's precision, and which of
+        them become Gaussians (B, V, H, W): a surface there, inside the workspace."""
         points, valid = unproject_depth(views.depth, views.K, views.cam2world)
         if self.config.workspace:
             valid = valid & inside_box(points, self.config.workspace)
-        points = points.to(self.scene_center.dtype)  # the model's precision (z may be bf16 under autocast)
+        return points.to(self.scene_center.dtype), valid  # the model's precision (z may be bf16 under autocast)
+
+    def splats(self, views: Views, z: torch.Tensor) -> Splats:
+        points, valid = self.surface_points(views)
         normalised = torch.where(valid[..., None], (points - self.scene_center) / self.config.scene_scale, torch.zeros_like(points))
         maps: GaussianMaps = self.decoder(normalised, views.rgb, valid, z)
 
