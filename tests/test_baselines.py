@@ -42,6 +42,7 @@ def test_baseline_loss_falls_and_latent_has_the_interface_shape(method, batch):
     cfg.model.scene_center, cfg.model.scene_scale = scene_bounds(WORKSPACE)
     for nerf in (cfg.nerf, cfg.snerl):
         nerf.rays, nerf.coarse, nerf.fine, nerf.width, nerf.classes = 128, 16, 16, 64, 2
+    cfg.cnn_ae.target_size = 16  # smaller than the 32x32 views: its pictures are enlarged to theirs
     model = build_model(cfg)
     losses = fit(model, batch, 30)
     assert sum(losses[-5:]) / 5 < 0.8 * sum(losses[:5]) / 5, losses[::5]
@@ -49,7 +50,8 @@ def test_baseline_loss_falls_and_latent_has_the_interface_shape(method, batch):
     assert z.shape == (4, 24)
     metrics = model.metrics(batch)
     assert metrics and all(isinstance(v, float) for v in metrics.values())
-    assert len(model.picture_rows(batch)) == 4
+    rows = model.picture_rows(batch)
+    assert len(rows) == 4 and all(p.shape == batch["rgb"].shape[2:] for row in rows for p in row)  # one size: save_grid needs it
 
 
 def test_gsrl_pretraining_loss_falls_without_latent_or_semantics(batch):

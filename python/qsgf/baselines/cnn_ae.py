@@ -121,7 +121,12 @@ class CNNAE(nn.Module):
 
     @torch.no_grad()
     def picture_rows(self, batch: dict[str, torch.Tensor]) -> list[list[torch.Tensor]]:
-        """Per sample: the input views, their grayscale targets, then their reconstructions."""
+        """Per sample: the input views, their grayscale targets, then their reconstructions,
+        the last two enlarged (nearest) to the input size so that every picture has one size."""
         rec, target = self.reconstruct(batch).clamp(0, 1), self.target(batch)
-        gray = lambda t: t[..., None].expand(*t.shape, 3)  # noqa: E731
+        H, W = batch["rgb"].shape[2:4]
+
+        def gray(t: torch.Tensor) -> torch.Tensor:  # (V, s, s) -> (V, H, W, 3)
+            return F.interpolate(t[:, None], size=(H, W), mode="nearest")[:, 0, ..., None].expand(-1, H, W, 3)
+
         return [[*batch["rgb"][i], *gray(target[i]), *gray(rec[i])] for i in range(len(rec))]
