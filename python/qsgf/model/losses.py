@@ -14,9 +14,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Annotated
 
 import torch
 import torch.nn.functional as F
+
+from qsgf.config import Range
 
 
 def _gaussian_window(size: int, sigma: float, dtype: torch.dtype) -> torch.Tensor:
@@ -81,8 +84,8 @@ class LossWeights:
     distractors: bool = False
     # With distractors: the weight of L_away, which asks every foreign Gaussian farther than
     # `distractor_gap` metres from this scene's surfaces to be transparent.
-    distractor_weight: float = 0.1  # at 1.0 the quickstart's opacities all collapsed to 0 within 10 steps
-    distractor_gap: float = 0.01
+    distractor_weight: Annotated[float, Range(ge=0)] = 0.1  # at 1.0 the quickstart's opacities all collapsed to 0 within 10 steps
+    distractor_gap: Annotated[float, Range(gt=0)] = 0.01
 
 
 def away_from(points: torch.Tensor, valid: torch.Tensor, surface: torch.Tensor, surface_valid: torch.Tensor, gap: float) -> torch.Tensor:
