@@ -32,13 +32,13 @@ from qsgf.envs.base import MultiViewObservation, SegmentationTable, ring_camera_
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-# Task -> robots; the paper's names as aliases.
 # How far the ring cameras stand from the table's centre, metres (1.0 where not listed). On
 # Lift the whole task happens within a few centimetres of the centre: at 1.0 m the cube is 3
 # pixels wide at 64x64 and its start positions differ by 1-2 pixels; at 0.7 m it is 4-5 pixels
 # wide, with the arm seen from the moment it comes down to the cube.
 RING_DISTANCE = {"Lift": 0.7}
 
+# Task -> robots; the paper's names as aliases.
 TASKS: dict[str, Any] = {
     "Lift": "Panda",
     "PickPlaceCan": "Panda",
