@@ -100,12 +100,8 @@ def away_from(points: torch.Tensor, valid: torch.Tensor, surface: torch.Tensor, 
     offsets = torch.stack(torch.meshgrid(*[torch.arange(-1, 2, device=points.device)] * 3, indexing="ij"), -1).reshape(27, 3)
     out = torch.zeros(points.shape[:2], dtype=torch.bool, device=points.device)
     for b in range(len(points)):
-        occupied = keys(torch.floor(surface[b][surface_valid[b]] / gap).long())
-        cells = torch.floor(points[b] / gap).long()
-        near = torch.zeros(len(cells), dtype=torch.bool, device=points.device)
-        for offset in offsets:
-            near |= torch.isin(keys(cells + offset), occupied)
-        out[b] = valid[b] & ~near
+        near_surface = keys(torch.floor(surface[b][surface_valid[b]] / gap).long()[:, None] + offsets).unique()  # dilated once
+        out[b] = valid[b] & ~torch.isin(keys(torch.floor(points[b] / gap).long()), near_surface)
     return out
 
 

@@ -53,12 +53,11 @@ class QGFSObjective(nn.Module):
         views = batch_views(batch)
         other = Views(*(t.roll(1, dims=0) for t in views))
         z = self.qgfs.encode(views)
-        own, foreign = self.qgfs.splats(views, z), self.qgfs.splats(other, z)
+        (p, pv), (q, qv) = self.qgfs.surface_points(views), self.qgfs.surface_points(other)
+        own, foreign = self.qgfs.splats(views, z, (p, pv)), self.qgfs.splats(other, z, (q, qv))
         splats = Splats(*(torch.cat(pair, dim=1) for pair in zip(own, foreign)))
         H, W = batch["target_rgb"].shape[1:3]
-        with torch.no_grad():
-            (p, pv), (q, qv) = self.qgfs.surface_points(views), self.qgfs.surface_points(other)
-            away = away_from(q.flatten(1, -2), qv.flatten(1), p.flatten(1, -2), pv.flatten(1), self.weights.distractor_gap)
+        away = away_from(q.flatten(1, -2), qv.flatten(1), p.flatten(1, -2), pv.flatten(1), self.weights.distractor_gap)
         return self.qgfs.render(splats, batch["target_K"], batch["target_cam2world"], W, H), foreign.opacities[away]
 
     def forward(self, batch: dict[str, torch.Tensor], step: int) -> dict[str, torch.Tensor]:

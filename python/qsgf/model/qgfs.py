@@ -67,8 +67,10 @@ class QGFS(nn.Module):
             valid = valid & inside_box(points, self.config.workspace)
         return points.to(self.scene_center.dtype), valid  # the model's precision (z may be bf16 under autocast)
 
-    def splats(self, views: Views, z: torch.Tensor) -> Splats:
-        points, valid = self.surface_points(views)
+    def splats(self, views: Views, z: torch.Tensor, surface: tuple[torch.Tensor, torch.Tensor] | None = None) -> Splats:
+        """The Gaussians of `views` decoded with z; `surface` = `surface_points(views)` when the
+        caller has it already."""
+        points, valid = surface if surface is not None else self.surface_points(views)
         normalised = torch.where(valid[..., None], (points - self.scene_center) / self.config.scene_scale, torch.zeros_like(points))
         maps: GaussianMaps = self.decoder(normalised, views.rgb, valid, z)
 
