@@ -229,3 +229,34 @@ def test_robomimic_round_trip_rerenders_the_same_images(tmp_path):
     assert (eb["segmentation"] != ea["segmentation"][:T]).mean() < 0.001
     assert np.median(np.abs(eb["depth"] - ea["depth"][:T])) == 0
     assert np.abs(eb["rgb"].astype(int) - ea["rgb"][:T].astype(int)).mean() < 0.5
+
+
+@pytest.mark.parametrize("task,views", [("Lift", None), ("Can", 6)])
+def test_two_pass_camera_equals_mujoco_renderer(task, views):
+    """The adapter's two render passes give exactly mujoco.Renderer's three images (colour,
+    depth, geom ids), on the named cameras and on a ring that sees Can's transparent bins,
+    whose depth the lit pass does not hold."""
+    import mujoco
+
+    env = make_env(f"robosuite:{task}", width=48, height=40, views=views)
+    try:
+        obs = env.reset(seed=2)
+        sim = env._env.sim
+        model, data = sim.model._model, sim.data._data
+        with mujoco.Renderer(model, 40, 48) as r:
+            for v, cam in enumerate(env._cameras):
+                r.update_scene(data, camera=cam, scene_option=env._scene_option)
+                rgb = r.render()
+                r.enable_depth_rendering()
+                depth = r.render()
+                r.disable_depth_rendering()
+                r.enable_segmentation_rendering()
+                ids = r.render()
+                r.disable_segmentation_rendering()
+                seg = np.where(ids[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM), ids[..., 0] + 1, 0)
+                np.testing.assert_array_equal(obs.rgb[v], rgb)
+                np.testing.assert_array_equal(obs.depth[v], depth)
+                np.testing.assert_array_equal(obs.segmentation[v], seg)
+                assert len(np.unique(seg)) > 3
+    finally:
+        env.close()

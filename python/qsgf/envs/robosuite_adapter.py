@@ -1,10 +1,10 @@
 """robosuite (MuJoCo) tasks as multi-view RGBD observations: Lift, Can, Square, Transport.
 
-The cameras are rendered here with `mujoco.Renderer` (RGB, metric depth and geom
-segmentation from one renderer) rather than through robosuite's camera observations: with
-MuJoCo 3.x, robosuite 1.5.2's `get_real_depth_map` misreads the depth buffer by ~0.5 % (the
-table top at 0.8 m unprojects to 0.805 m from the front view), while mujoco.Renderer's depth
-puts it at 0.8000 m from every camera. Images come top row first; `get_camera_extrinsic_matrix`
+The cameras are rendered here with `qsgf.envs.mujoco_camera` (RGB, metric depth and geom
+segmentation in two passes, equal to mujoco.Renderer's three) rather than through robosuite's
+camera observations: with MuJoCo 3.x, robosuite 1.5.2's `get_real_depth_map` misreads the
+depth buffer by ~0.5 % (the table top at 0.8 m unprojects to 0.805 m from the front view),
+while mujoco.Renderer's depth puts it at 0.8000 m from every camera. Images come top row first; `get_camera_extrinsic_matrix`
 gives camera->world in OpenCV axes; segmentation stores geom id + 1, so 0 is background. The
 table names each id's object (the robosuite model instance owning the geom - Panda0,
 PandaGripper0_right, cube, ... - or, for arena geoms, the top-level body) and part (the
@@ -171,14 +171,16 @@ class RobosuiteAdapter:
             raise ValueError(f"{self.env_id} has no camera {unknown}; its cameras: {known}")
         import mujoco
 
-        self._renderer = None  # no cameras (views=0): low-dimensional state only, nothing rendered
+        self._camera = None  # no cameras (views=0): low-dimensional state only, nothing rendered
         if self.camera_names:
             model.vis.quality.offsamples = 0
             model.mat_reflectance[:] = 0
             model.vis.global_.offwidth = max(model.vis.global_.offwidth, width)
             model.vis.global_.offheight = max(model.vis.global_.offheight, height)
             try:
-                self._renderer = mujoco.Renderer(model, height, width)
+                from qsgf.envs.mujoco_camera import MujocoCamera
+
+                self._camera = MujocoCamera(model, height, width)
             except Exception as err:
                 raise RuntimeError(
                     f"MuJoCo cannot render (MUJOCO_GL={os.environ.get('MUJOCO_GL')}): {err}. "
@@ -188,8 +190,9 @@ class RobosuiteAdapter:
         self._scene_option = mujoco.MjvOption()
         self._scene_option.sitegroup[:] = 0
         self._scene_option.geomgroup[0] = 0  # robosuite's collision geoms; its visual geoms are group 1
-        self._geom_type = int(mujoco.mjtObj.mjOBJ_GEOM)
-        self._free_cameras = [self._ring_camera(i, views) for i in self._ring_positions] if views else []
+        self._cameras = (
+            [self._ring_camera(i, views) for i in self._ring_positions] if views else [self._fixed_camera(c) for c in self.camera_names]
+        )
         low, high = self._env.action_spec
         self._action_low, self._action_high = np.asarray(low), np.asarray(high)
         self.action_dim = int(self._action_low.shape[0])
@@ -247,10 +250,19 @@ class RobosuiteAdapter:
         cam.azimuth = {1: [180.0], 2: [145.0, 215.0]}.get(views, [180.0 + 360.0 * (k - 0.5) / views for k in range(views)])[i]
         return cam
 
+    def _fixed_camera(self, name: str):
+        """The model's camera `name` as a MuJoCo camera to render from."""
+        import mujoco
+
+        cam = mujoco.MjvCamera()
+        cam.type = mujoco.mjtCamera.mjCAMERA_FIXED
+        cam.fixedcamid = self._env.sim.model.camera_name2id(name)
+        return cam
+
     def _free_camera_matrices(self) -> tuple[np.ndarray, np.ndarray]:
         """K and OpenCV cam2world of the camera the renderer's scene was last built for, read
         from MuJoCo's own GL camera (position, forward and up), with the model's free-camera fovy."""
-        gl = self._renderer.scene.camera[0]
+        gl = self._camera.scene.camera[0]
         forward, up = np.asarray(gl.forward, dtype=np.float64), np.asarray(gl.up, dtype=np.float64)
         down = -up
         right = np.cross(down, forward)
@@ -262,19 +274,6 @@ class RobosuiteAdapter:
         K = np.array([[f, 0.0, self.width / 2], [0.0, f, self.height / 2], [0.0, 0.0, 1.0]])
         return K, c2w
 
-    def _render(self, cam) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        r, data = self._renderer, self._env.sim.data._data
-        r.update_scene(data, camera=cam, scene_option=self._scene_option)
-        rgb = r.render().copy()
-        r.enable_depth_rendering()
-        depth = r.render().astype(np.float32)
-        r.disable_depth_rendering()
-        r.enable_segmentation_rendering()
-        ids = r.render()
-        r.disable_segmentation_rendering()
-        seg = np.where(ids[..., 1] == self._geom_type, ids[..., 0] + 1, 0).astype(np.int32)
-        return rgb, depth, seg
-
     def privileged_state(self) -> dict[str, np.ndarray]:
         """robosuite's low-dimensional observations of the last step (object and end-effector
         poses): for scripted demonstration policies, not for the learning agents."""
@@ -284,16 +283,16 @@ class RobosuiteAdapter:
         self._last_obs = {k: np.asarray(v) for k, v in obs.items()}
         sim = self._env.sim
         rgb, depth, seg, K, c2w = [], [], [], [], []
-        for i, cam in enumerate(self.camera_names):
-            r, d, s = self._render(self._free_cameras[i] if self._ring else cam)
+        for cam, name in zip(self._cameras, self.camera_names):
+            r, d, s = self._camera.render(sim.data._data, cam, self._scene_option)
             rgb.append(r)
             depth.append(d)
             seg.append(s)
             if self._ring:
                 k, c = self._free_camera_matrices()
             else:
-                k = self._cu.get_camera_intrinsic_matrix(sim, cam, self.height, self.width)
-                c = self._cu.get_camera_extrinsic_matrix(sim, cam)
+                k = self._cu.get_camera_intrinsic_matrix(sim, name, self.height, self.width)
+                c = self._cu.get_camera_extrinsic_matrix(sim, name)
             K.append(k)
             c2w.append(c)
         proprio = np.concatenate([obs[f"{p}{k}"] for p in self._robot_prefixes for k in PROPRIO_KEYS]).astype(np.float32)
@@ -370,6 +369,6 @@ class RobosuiteAdapter:
         return {"robosuite": robosuite.__version__, "mujoco": mujoco.__version__}
 
     def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
+        if self._camera is not None:
+            self._camera.close()
         self._env.close()
