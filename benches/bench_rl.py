@@ -3,8 +3,9 @@ point-mass toy, where the simulator costs nothing, and on robosuite Lift seen th
 encoder at the quickstart's 2 cameras of 64x64), and the gradient steps per second of BCQ,
 IQL and IRIS on transitions shaped like the quickstart's ([z (128), proprio (50)], 7-d
 actions), and BCQ's with the encoder in the loop: frozen (the latent stored), fine-tuned at
-1e-7 (the views stored, Omega run on every batch), GSRL (a PointNet over 512 Gaussians),
-with their ratios to the frozen encoder measured in the same run. Writes benches/RESULTS-rl.md.
+1e-7 (the views stored, Omega run on every batch), CURL (Omega learning with the critic and
+its contrastive loss on two random shifts of the batch, keys from the momentum encoder), GSRL
+(a PointNet over 512 Gaussians), with their ratios to the frozen encoder measured in the same run. Writes benches/RESULTS-rl.md.
 
     python benches/bench_rl.py [--skip-sim]
 """
@@ -76,10 +77,11 @@ def encoder_in_the_loop(tmp: Path, steps: int = 30) -> list[tuple[str, float, st
     views = Views(
         torch.rand(n, 2, H, H, 3, generator=g), 0.8 + 0.7 * torch.rand(n, 2, H, H, generator=g), K, torch.eye(4).expand(n, 2, 4, 4)
     )
-    qgfs, gsrl = str(quickstart_model(tmp, "qgfs")), str(quickstart_model(tmp, "gsrl"))
+    qgfs, curl, gsrl = (str(quickstart_model(tmp, m)) for m in ("qgfs", "curl", "gsrl"))
     settings = [
         ("frozen QGFS encoder (z stored)", EncoderSection(checkpoint=qgfs)),
         ("QGFS encoder fine-tuned at 1e-7 (views stored)", EncoderSection(checkpoint=qgfs, lr=1e-7)),
+        ("CURL: Omega learning with the critic and its contrastive loss (views stored)", EncoderSection(checkpoint=curl)),
         ("GSRL: PointNet over 512 Gaussians, learning", EncoderSection(checkpoint=gsrl)),
     ]
     rows, reference = [], None

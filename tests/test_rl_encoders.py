@@ -13,7 +13,16 @@ from qsgf.baselines.gsrl import gaussian_points
 from qsgf.geometry import unproject_depth
 from qsgf.rl import dapg
 from qsgf.rl.algorithms import config_for, train_offline
-from qsgf.rl.encoders import EncoderSection, FineTunedSceneEncoder, GSRLSceneEncoder, PretrainedSceneEncoder, load_scene_encoder
+from qsgf.rl.encoders import (
+    CURLSceneEncoder,
+    CURLSection,
+    EncoderSection,
+    FineTunedSceneEncoder,
+    GSRLSceneEncoder,
+    PretrainedSceneEncoder,
+    load_scene_encoder,
+    unpack_views,
+)
 from qsgf.rl.offline_data import Transitions
 from qsgf.rl.state import ObservationState
 from qsgf.rl.toy import PointMassReach, rollouts
@@ -122,6 +131,47 @@ def test_dapg_with_a_learning_encoder_trains_it_and_resumes(tmp_path):
     assert not torch.equal(resumed_encoder.net.weight.detach(), after_two)  # loaded, then trained on
 
 
+class ShrinkingEncoder(LinearEncoder):
+    """A toy encoder with a loss of its own (weight decay towards 0, strength `pull`), counting
+    the steps it is told of."""
+
+    def __init__(self, pull: float):
+        super().__init__(lr=1e-2)
+        self.pull, self.steps, self.seen = pull, 0, []
+
+    def auxiliary_loss(self, inputs, generator):
+        self.seen.append(inputs.shape)
+        return self.pull * self.net.weight.pow(2).sum(), {"loss/shrink": 0.0}
+
+    def after_step(self):
+        self.steps += 1
+
+
+@pytest.mark.parametrize("algorithm", ["bcq", "dapg"])
+def test_an_encoders_own_loss_trains_beside_the_rl_loss(algorithm, tmp_path):
+    """The mechanism CURL uses: the encoder's `auxiliary_loss` on the batch's encoder inputs is
+    added to the RL loss before its optimiser steps, and `after_step` follows every step."""
+    demos = mixed_rollouts(10, seed=1, noise=0.3)
+    norms = {}
+    for pull in (0.0, 10.0):
+        encoder = ShrinkingEncoder(pull)
+        if algorithm == "bcq":
+            cfg = config_for("bcq", {"steps": 40, "hidden": [16, 16], "vae_hidden": [16, 16], "batch_size": 32})
+            train_offline("bcq", cfg, Transitions.from_episodes(demos), tmp_path / f"{pull}", encoder=encoder, progress=False)
+            expected_steps, batch = 40, 32
+        else:
+            obs = np.concatenate([e["obs"][:-1] for e in demos])
+            act = np.concatenate([e["actions"] for e in demos])
+            cfg = dapg.DAPGConfig(
+                total_steps=800, num_envs=2, rollout_steps=50, update_epochs=2, minibatches=2, bc_epochs=0, hidden=(16, 16), eval_episodes=0
+            )
+            dapg.train(cfg, lambda s: Mixed(), tmp_path / f"{pull}", (obs, act), progress=False, encoder=encoder)
+            expected_steps, batch = 32, 50  # 8 iterations x 2 epochs x 2 minibatches
+        assert encoder.steps == expected_steps and all(s == (batch, 8) for s in encoder.seen)  # the encoder's 8 inputs only
+        norms[pull] = float(encoder.net.weight.norm())
+    assert norms[10.0] < 0.5 * norms[0.0], norms
+
+
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     """A QGFS and a GSRL pretraining run (two steps each) on the synthetic tabletop."""
@@ -188,3 +238,75 @@ def test_observation_state_centres_but_does_not_scale_a_constant_entry():
     state.fit(obs)
     out = state(torch.tensor([[3.0, 1.0]]))
     assert abs(float(out[0, 0])) < 0.1 and float(out[0, 1]) == pytest.approx(1.0)  # not ~1e6
+
+
+def test_curl_trains_its_contrastive_loss_during_rl_beside_the_critic(tmp_path):
+    """A CURL checkpoint in RL is CURL: BCQ's critic and the contrastive loss both train Omega
+    (and W); the key encoder follows the momentum update; after training on a toy set of 12
+    scenes (warm-started by a 2-step pretraining, W still near its small initialisation: the
+    loss starts falling after ~300 steps), each scene's own shifted key scores above the other
+    scenes' keys on average (their
+    differences, objects moved by a few pixels, are the size of the +-4 px shifts: the top-1
+    match stays hard)."""
+    import copy
+
+    from qsgf.baselines.curl import contrastive_logits, contrastive_loss
+
+    dataset, _ = write_tabletop_dataset(tmp_path / "tabletop.h5", episodes=4, steps=3)
+    models = tiny_pretraining_runs(tmp_path, dataset, methods=("curl",))
+    off = load_scene_encoder(EncoderSection(checkpoint=str(models["curl"]), curl=CURLSection(auxiliary=False)), 32, 32)
+    assert type(off) is PretrainedSceneEncoder
+    encoder = load_scene_encoder(EncoderSection(checkpoint=str(models["curl"])), 32, 32)
+    assert isinstance(encoder, CURLSceneEncoder) and encoder.lr == 1e-3
+    with pytest.raises(ValueError, match="encoder.curl"):
+        load_scene_encoder(EncoderSection(checkpoint=str(models["curl"]), curl=CURLSection(momentum=0.0)), 32, 32)
+
+    from qsgf.data.dataset import MultiViewDataset
+    from qsgf.model.views import Views
+
+    episodes = []
+    with MultiViewDataset(dataset) as ds:
+        for e in range(4):
+            ep = ds.episode(e)
+            # Reward: the objects' x position, so that the critic needs z to tell the scenes apart
+            # (with no reward, the critic's own optimum is a z that says nothing).
+            rewards = 10 * ep["object"][:3, 0].astype(np.float32)
+            t = lambda a: torch.from_numpy(np.ascontiguousarray(a[:, encoder.input_views]))
+            views = Views(t(ep["rgb"]).float() / 255.0, t(ep["depth"]), t(ep["K"]).float(), t(ep["cam2world"]))
+            obs = torch.cat([encoder.prepare(views), torch.zeros(4, 1)], 1).numpy()
+            actions = np.random.default_rng(e).uniform(-1, 1, (3, 2)).astype(np.float32)
+            episodes.append({"obs": obs, "actions": actions, "rewards": rewards, "dones": np.zeros(3, bool)})
+    data = Transitions.from_episodes(episodes)
+    scenes = torch.from_numpy(data.obs[:, : encoder.input_dim])  # 12 distinct scenes
+
+    def margin(enc) -> tuple[float, float]:
+        """Mean own-key logit minus mean other-key logit, and the matching accuracy, on fixed shifts."""
+        v = unpack_views(scenes, *enc.shape)
+        batch = {"rgb": v.rgb, "depth": v.depth, "K": v.K, "cam2world": v.cam2world}
+        with torch.no_grad():
+            logits, _, _ = contrastive_logits(enc.omega, enc.key_omega, enc.W, batch, 4, torch.Generator().manual_seed(7))
+        own = logits.diag().mean()
+        others = (logits.sum() - logits.diag().sum()) / (len(logits) ** 2 - len(logits))
+        return float(own - others), float(contrastive_loss(logits)[1])
+
+    # The momentum update: key <- key + 0.05 (query - key), parameter by parameter.
+    probe = copy.deepcopy(encoder)
+    with torch.no_grad():
+        for p in probe.omega.parameters():
+            p.add_(torch.randn_like(p))
+    keys = [k.clone() for k in probe.key_omega.parameters()]
+    probe.after_step()
+    for k0, k1, q in zip(keys, probe.key_omega.parameters(), probe.omega.parameters()):
+        torch.testing.assert_close(k1, k0 + 0.05 * (q - k0))
+    # The contrastive loss alone reaches Omega and W, not the key encoder.
+    loss, stats = probe.auxiliary_loss(scenes[:6], torch.Generator().manual_seed(0))
+    loss.backward()
+    assert probe.W.grad.abs().sum() > 0 and all(p.grad is not None for p in probe.omega.parameters() if p.ndim > 1)
+    assert all(k.grad is None for k in probe.key_omega.parameters()) and 0 <= stats["curl/accuracy"] <= 1
+
+    before, key_before = margin(encoder), [k.clone() for k in encoder.key_omega.parameters()]
+    cfg = config_for("bcq", {"steps": 600, "batch_size": 12, "hidden": [16, 16], "vae_hidden": [16, 16]})
+    train_offline("bcq", cfg, data, tmp_path / "rl", encoder=encoder, progress=False)
+    after = margin(encoder)
+    assert any(not torch.equal(k0, k1) for k0, k1 in zip(key_before, encoder.key_omega.parameters()))
+    assert abs(before[0]) < 0.2 and after[0] > 0.5, (before, after)

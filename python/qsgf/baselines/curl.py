@@ -5,6 +5,9 @@ a contrastive objective between two random crops of the same multi-view observat
 
 The key encoder is a momentum (EMA, tau = 0.05 as CURL's code) copy of the query encoder,
 W a learnt bilinear similarity; the other states of the batch are the negatives.
+CURL is defined by this loss trained *during RL*, beside the critic's: `contrastive_loss` and
+`momentum_update` are shared by this pretraining module (the warm start) and the RL encoder
+`qsgf.rl.encoders.CURLSceneEncoder`.
 Decisions: the crop is CURL's random crop written as a random shift (pad by `shift` pixels
 with the border, crop back to the input size; 84 of 100 px in CURL, +-4 of 64 px here), drawn
 for every view independently with the camera's principal point moved with it; the encoder is
@@ -46,6 +49,35 @@ def random_shift(batch: dict[str, torch.Tensor], shift: int, generator: torch.Ge
     return {**batch, "rgb": crops[..., :3], "depth": crops[..., 3], "K": K}
 
 
+def contrastive_logits(
+    encoder: nn.Module, key_encoder: nn.Module, W: torch.Tensor, batch: dict[str, torch.Tensor], shift: int, generator: torch.Generator
+) -> tuple[torch.Tensor, dict, dict]:
+    """CURL's bilinear similarities q W k^T (B, B) between the query encoder's latents of one
+    random shift of each sample and the key encoder's (no gradient) of another, shifted by their
+    row maximum (CURL's code; the loss is unchanged), with the two augmented batches."""
+    anchor = random_shift(batch, shift, generator)
+    positive = random_shift(batch, shift, generator)
+    q = encoder(anchor["rgb"], anchor["depth"], anchor["K"], anchor["cam2world"])
+    with torch.no_grad():
+        k = key_encoder(positive["rgb"], positive["depth"], positive["K"], positive["cam2world"])
+    logits = q @ W @ k.T
+    return logits - logits.max(dim=1, keepdim=True).values.detach(), anchor, positive
+
+
+def contrastive_loss(logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """InfoNCE: cross-entropy of each row's own sample (the diagonal) against the batch's others;
+    and the top-1 matching accuracy."""
+    labels = torch.arange(len(logits), device=logits.device)
+    return F.cross_entropy(logits, labels), (logits.argmax(1) == labels).float().mean()
+
+
+@torch.no_grad()
+def momentum_update(encoder: nn.Module, key_encoder: nn.Module, momentum: float) -> None:
+    """key <- (1 - momentum) key + momentum query, parameter by parameter."""
+    for p, kp in zip(encoder.parameters(), key_encoder.parameters()):
+        kp.lerp_(p, momentum)
+
+
 class CURL(nn.Module):
     needs_pairs = True  # its matching accuracy needs >= 2 samples (each is the others' negative)
 
@@ -57,31 +89,22 @@ class CURL(nn.Module):
         self.config = config
 
     def logits(self, batch: dict[str, torch.Tensor], generator: torch.Generator) -> tuple[torch.Tensor, dict, dict]:
-        anchor = random_shift(batch, self.config.shift, generator)
-        positive = random_shift(batch, self.config.shift, generator)
-        q = self.encoder(anchor["rgb"], anchor["depth"], anchor["K"], anchor["cam2world"])
-        with torch.no_grad():
-            k = self.key_encoder(positive["rgb"], positive["depth"], positive["K"], positive["cam2world"])
-        logits = q @ self.W @ k.T
-        return logits - logits.max(dim=1, keepdim=True).values.detach(), anchor, positive
+        return contrastive_logits(self.encoder, self.key_encoder, self.W, batch, self.config.shift, generator)
 
     def forward(self, batch: dict[str, torch.Tensor], step: int) -> dict[str, torch.Tensor]:
         if len(batch["rgb"]) < 2:
             raise ValueError("train.batch_size: CURL needs at least 2 samples per batch (the others are its negatives)")
-        with torch.no_grad():  # the momentum update, with the weights of the last optimiser step
-            for p, kp in zip(self.encoder.parameters(), self.key_encoder.parameters()):
-                kp.lerp_(p, self.config.momentum)
+        momentum_update(self.encoder, self.key_encoder, self.config.momentum)  # with the last optimiser step's weights
         g = torch.Generator().manual_seed(self.config.seed * 1_000_003 + step)
         logits, _, _ = self.logits(batch, g)
-        labels = torch.arange(len(logits), device=logits.device)
-        loss = F.cross_entropy(logits, labels)
-        return {"total": loss, "contrastive": loss, "accuracy": (logits.argmax(1) == labels).float().mean()}
+        loss, accuracy = contrastive_loss(logits)
+        return {"total": loss, "contrastive": loss, "accuracy": accuracy}
 
     @torch.no_grad()
     def metrics(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
         """Top-1 accuracy of matching each crop to its own state among the batch's states."""
         logits, _, _ = self.logits(batch, torch.Generator().manual_seed(12345))
-        return {"accuracy": float((logits.argmax(1) == torch.arange(len(logits), device=logits.device)).float().mean())}
+        return {"accuracy": float(contrastive_loss(logits)[1])}
 
     @torch.no_grad()
     def picture_rows(self, batch: dict[str, torch.Tensor]) -> list[list[torch.Tensor]]:

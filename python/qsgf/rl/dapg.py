@@ -192,6 +192,9 @@ def train(
     if state.trainable_parameters():
         groups.append({"params": state.trainable_parameters(), "lr": state.lr})
     optimiser = torch.optim.Adam(groups, lr=cfg.lr, eps=1e-5)
+    # An encoder trained by a loss of its own during RL (CURL's contrastive loss) adds it to
+    # every minibatch's; its augmentation draws come from (seed, iteration, minibatch).
+    auxiliary = getattr(encoder, "auxiliary_loss", None) if state.trainable_parameters() else None
     demo_obs = torch.as_tensor(demos[0], dtype=torch.float32, device=device) if demos is not None else None
     demo_act = torch.as_tensor(demos[1], dtype=torch.float32, device=device) if demos is not None else None
 
@@ -277,10 +280,15 @@ def train(
                     j = torch.randint(len(demo_obs), (mb,)).to(device)
                     demo_loss = -agent.dist(demo_obs[j]).log_prob(demo_act[j]).sum(-1).mean()
                     loss = loss + lam * demo_loss
+                if auxiliary is not None:
+                    generator = torch.Generator().manual_seed((cfg.seed * 1_000_003 + iteration) * 1009 + i)
+                    loss = loss + auxiliary(b_obs[idx][:, : state.split], generator)[0]
                 optimiser.zero_grad()
                 loss.backward()
                 nn.utils.clip_grad_norm_(agent.parameters(), cfg.max_grad_norm)
                 optimiser.step()
+                if auxiliary is not None:
+                    encoder.after_step()
                 stats.append((float(pg_loss.detach()), float(v_loss.detach()), float(demo_loss.detach())))
         iteration += 1
         pg, vl, dl = np.mean(stats, axis=0)

@@ -15,6 +15,10 @@ those vectors to z (differentiable where the encoder learns during RL, at `lr`).
   * `FineTunedSceneEncoder`: the same Omega fine-tuned by the RL loss at a small learning rate
     (the paper: "we set the learning rate of the pretrained 3D-aware encoder to be a very small
     value, i.e. 1e-7"): `prepare` packs the views, `forward` runs Omega on them.
+  * `CURLSceneEncoder`: a CURL checkpoint's Omega as CURL trains it (Srinivas et al. 2020):
+    learning from the critic's loss and, beside it, from CURL's contrastive loss between two
+    random shifts of the batch's views, the keys from a momentum copy (`auxiliary_loss` and
+    `after_step`, called by the offline loop). The pretraining is its warm start.
   * `GSRLSceneEncoder`: the GSRL baseline: `prepare` turns the views into Gaussians with the
     pretrained (frozen) GSRL network, `forward` is a PointNet trained from scratch by RL.
 
@@ -64,6 +68,11 @@ class SceneEncoder(Protocol):
     def forward(self, inputs: torch.Tensor) -> torch.Tensor:
         """(B, input_dim) -> z (B, latent_dim); differentiable in the parameters that learn."""
 
+    # Optional, for encoders trained by a loss of their own during RL (CURL):
+    #   auxiliary_loss(inputs (B, input_dim), generator) -> (loss, stats), its gradient added
+    #     to the critic's before the encoder's optimiser steps;
+    #   after_step(), called after that step (CURL's momentum update).
+
 
 @dataclass
 class GSRLSection:
@@ -74,6 +83,17 @@ class GSRLSection:
 
 
 @dataclass
+class CURLSection:
+    """CURL during RL, for an encoder pretrained with `method = "curl"` (CURL's paper's values)."""
+
+    auxiliary: bool = True  # train the contrastive loss beside the critic's (false: as any other checkpoint)
+    lr: float = 1e-3  # the encoder's and W's learning rate, as CURL's for most DMControl tasks
+    weight: float = 1.0  # of the contrastive loss against the critic's
+    momentum: float = 0.05  # the key encoder's EMA rate (CURL's encoder_tau)
+    shift: int = 4  # random-shift augmentation, pixels (pretraining's default)
+
+
+@dataclass
 class EncoderSection:
     # "lowdim": the privileged low-dimensional state, no checkpoint; "": the checkpoint's method.
     method: str = ""
@@ -81,6 +101,7 @@ class EncoderSection:
     # Learning rate of a pretrained encoder during RL: 0 = frozen; the paper fine-tunes at 1e-7.
     lr: float = 0.0
     gsrl: GSRLSection = field(default_factory=GSRLSection)
+    curl: CURLSection = field(default_factory=CURLSection)
 
 
 class LowDimEncoder(nn.Module):
@@ -166,6 +187,40 @@ class FineTunedSceneEncoder(PretrainedSceneEncoder):
         return self.omega(v.rgb, v.depth, v.K, v.cam2world)
 
 
+class CURLSceneEncoder(FineTunedSceneEncoder):
+    """A CURL checkpoint's Omega (the query encoder), its momentum key encoder and bilinear W,
+    all warm-started from the pretraining; Omega and W learn at `section.lr`."""
+
+    def __init__(self, checkpoint: str | os.PathLike, section: CURLSection, width: int, height: int):
+        from qsgf.pretraining import load_model
+
+        if section.lr <= 0 or section.weight < 0 or not 0 < section.momentum <= 1 or section.shift < 0:
+            raise ValueError(
+                f"encoder.curl: lr must be > 0, weight >= 0, momentum in (0, 1] and shift >= 0, got lr {section.lr}, "
+                f"weight {section.weight}, momentum {section.momentum}, shift {section.shift}"
+            )
+        super().__init__(checkpoint, section.lr, width, height)
+        model, _ = load_model(checkpoint, "cpu")
+        self.key_omega = model.key_encoder.requires_grad_(False)
+        self.W = nn.Parameter(model.W.detach().clone())
+        self.section = section
+
+    def auxiliary_loss(self, inputs: torch.Tensor, generator: torch.Generator) -> tuple[torch.Tensor, dict[str, float]]:
+        """CURL's InfoNCE on the batch's packed views, times `section.weight`."""
+        from qsgf.baselines.curl import contrastive_logits, contrastive_loss
+
+        v = unpack_views(inputs, *self.shape)
+        batch = {"rgb": v.rgb, "depth": v.depth, "K": v.K, "cam2world": v.cam2world}
+        logits, _, _ = contrastive_logits(self.omega, self.key_omega, self.W, batch, self.section.shift, generator)
+        loss, accuracy = contrastive_loss(logits)
+        return self.section.weight * loss, {"loss/contrastive": float(loss.detach()), "curl/accuracy": float(accuracy)}
+
+    def after_step(self) -> None:
+        from qsgf.baselines.curl import momentum_update
+
+        momentum_update(self.omega, self.key_omega, self.section.momentum)
+
+
 def pack_views(views: Views) -> torch.Tensor:
     """(B, V*H*W*4 + V*25): RGB, depth, K and cam2world of each view, flattened."""
     B = views.rgb.shape[0]
@@ -237,8 +292,11 @@ def _load_scene_encoder(section: EncoderSection, width: int, height: int, object
     method = load_checkpoint(section.checkpoint, "encoder.checkpoint")["config"]["method"]
     if method == "gsrl":
         return GSRLSceneEncoder(section.checkpoint, section.gsrl)
+    curl = method == "curl" and section.curl.auxiliary
+    if (section.lr > 0 or curl) and (width <= 0 or height <= 0):
+        raise ValueError("an encoder that learns during RL needs the image size (env.size)")
+    if curl:
+        return CURLSceneEncoder(section.checkpoint, section.curl, width, height)
     if section.lr > 0:
-        if width <= 0 or height <= 0:
-            raise ValueError("a fine-tuned encoder needs the image size (env.size)")
         return FineTunedSceneEncoder(section.checkpoint, section.lr, width, height)
     return PretrainedSceneEncoder(section.checkpoint)

@@ -66,7 +66,8 @@ def fit_offline(
     checkpoint, on `data`, whose observations are [encoder input, proprio] for
     `encoder` (a qsgf.rl.encoders scene encoder; None: they are the states already). The agent
     learns on `ObservationState` states; an encoder with `lr` > 0 learns with it, through the
-    loss that receives `obs` with its gradient (the critic's). `evaluate(policy) ->
+    loss that receives `obs` with its gradient (the critic's), and with its own
+    `auxiliary_loss` if it has one (CURL's, on the same batch). `evaluate(policy) ->
     {"success_rate": ..., ...}` is called every `eval_every` steps and at the end. Returns the
     policy (acting on observations), the learning curve and the speed in gradient steps per
     second. Everything learns on `device` (a qsgf.devices spec); the networks are
@@ -133,18 +134,29 @@ def fit_offline(
                     mapped[k] = state(mapped[k])
         return mapped
 
+    auxiliary = getattr(encoder, "auxiliary_loss", None) if "encoder" in optimizers else None
+
     tb = tensorboard(out)
     bar = progress_bar(cfg.steps, name, progress, initial=step)
     t0, start = time.perf_counter(), step
     if hasattr(agent, "prepare"):
         agent.prepare(data, state.states)
     while step < cfg.steps:
-        batch = states(agent.sample(data, cfg.batch_size, rng) if hasattr(agent, "sample") else data.sample(cfg.batch_size, rng))
+        raw = agent.sample(data, cfg.batch_size, rng) if hasattr(agent, "sample") else data.sample(cfg.batch_size, rng)
+        batch = states(raw)
         if "encoder" in optimizers:
             optimizers["encoder"].zero_grad()
         stats = agent.update(batch)
+        if auxiliary is not None:
+            # Augmentation draws from (seed, step): a resumed run repeats them.
+            generator = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step)
+            loss, extra = auxiliary(raw["obs"][:, : state.split].to(device), generator)
+            loss.backward()
+            stats = {**stats, **extra}
         if "encoder" in optimizers:
             optimizers["encoder"].step()
+        if auxiliary is not None:
+            encoder.after_step()
         step += 1
         bar.update(1)
         if step % 100 == 0:
