@@ -13,7 +13,7 @@ import pytest
 import torch
 
 import qsgf
-from qsgf.data.dataset import MultiViewDataset
+from qsgf.data.dataset import DatasetError, MultiViewDataset
 from qsgf.probe import angle_between, canonical_quaternions, choose_alpha, pose_slices, probe, probe_features, ridge_fit, ridge_predict
 from synthetic_data import tiny_pretraining_runs, write_tabletop_dataset
 
@@ -168,3 +168,37 @@ def test_probe_command_on_a_pretraining_run(runs, tmp_path):
         text=True,
     )
     assert r.returncode == 2 and "holdout" in r.stderr and len(r.stderr.strip().splitlines()) == 1 and not (tmp_path / "x.json").exists()
+
+
+def test_pretraining_logs_the_probe_at_every_evaluation(runs, tmp_path):
+    """`train.probe_dataset`: the probe's held-out error of the current z at every evaluation,
+    in metrics.csv; the last one is the probe of the saved model (qsgf probe, same split). A
+    dataset without the object state, or a method without z, is refused before training."""
+    import csv
+
+    from qsgf.pretraining import DataSection, PretrainConfig, TrainSection
+    from qsgf.pretraining.train import pretrain
+
+    dataset, _ = runs
+
+    def config(out, method="qgfs", probe_dataset=str(dataset)):
+        cfg = PretrainConfig(
+            method=method,
+            data=DataSection(dataset=str(dataset), holdout_episodes=0),
+            train=TrainSection(out=str(out), batch_size=2, max_steps=4, eval_every=2, lr=1e-3, threads=1, probe_dataset=probe_dataset),
+        )
+        cfg.model.encoder.latent, cfg.model.encoder.channels = 16, 16
+        cfg.model.decoder.frequencies, cfg.model.decoder.hidden, cfg.model.decoder.head_hidden = 3, 16, 8
+        return cfg
+
+    summary = pretrain(config(tmp_path / "run"), progress=False)
+    with open(tmp_path / "run" / "metrics.csv") as f:
+        logged = [(int(r["step"]), float(r["value"])) for r in csv.DictReader(f) if r["name"] == "probe/position_mm"]
+    assert [s for s, _ in logged] == [2, 4]
+    final = probe(tmp_path / "run" / "model.pt", dataset)["encoder"]
+    assert logged[-1][1] == pytest.approx(final["position_mm"], rel=1e-4)
+    assert summary["probe/position_mm"] == pytest.approx(final["position_mm"], rel=1e-4)
+    with pytest.raises(ValueError, match="train.probe_dataset: method 'gsrl'"):
+        pretrain(config(tmp_path / "gsrl", method="gsrl"), progress=False)
+    with pytest.raises(DatasetError, match="train.probe_dataset: no dataset at"):
+        pretrain(config(tmp_path / "missing", probe_dataset=str(tmp_path / "none.h5")), progress=False)

@@ -108,8 +108,73 @@ def probe_features(
 
 
 def _encode(omega, views: Views, device: torch.device, chunk: int = 64) -> np.ndarray:
-    with torch.no_grad():
-        return torch.cat([omega(*piece.to(device)).cpu() for piece in views.chunks(chunk)]).numpy()
+    with torch.no_grad(), torch.autocast(device.type, enabled=False):
+        return torch.cat([omega(*piece.to(device)).float().cpu() for piece in views.chunks(chunk)]).numpy()
+
+
+class ProbeData:
+    """The episodes of a probe dataset, read once: the views of an encoder's input cameras, the
+    object's position and orientation, the proprioception, and which rows are held out (the
+    last `holdout` fraction of the episodes). `score(omega)` probes any encoder of those
+    cameras on them: the pretraining calls it at every evaluation."""
+
+    def __init__(
+        self, dataset: str | os.PathLike, input_views: list[int], ring_views: int, holdout: float = 0.2, argument: str = "dataset"
+    ):
+        from qsgf.data.dataset import DatasetError, MultiViewDataset
+
+        if not 0.0 < holdout < 1.0:
+            raise ValueError(f"holdout must be a fraction in (0, 1), got {holdout}")
+        self.dataset = str(dataset)
+        try:
+            ds = MultiViewDataset(dataset)
+        except DatasetError as err:
+            raise DatasetError(f"{argument}: {err}") from None
+        with ds:
+            self.attrs = ds.attrs
+            layout = [tuple(piece) for piece in self.attrs.get("object_layout", [])]
+            if not layout:
+                raise ValueError(f"{argument}: {dataset} has no object_layout (collect it with this qsgf from a robosuite task)")
+            episodes = len(ds)
+            if episodes < 3:
+                raise ValueError(f"{argument}: the probe needs >= 3 episodes (train folds and held-out ones), {dataset} has {episodes}")
+            cols = ds.ring_columns(input_views, ring_views)
+            # The cameras' arrays as stored (uint8 colours): made into float views per episode when scored.
+            self.steps, proprio, objects, episode = [], [], [], []
+            for i in range(episodes):
+                ep = ds.episode(i)
+                if "object" not in ep:
+                    raise ValueError(f"{argument}: episode {i} of {dataset} stores no object state")
+                self.steps.append({k: ep[k][:, cols] for k in Views._fields})
+                proprio.append(ep["proprio"])
+                objects.append(ep["object"])
+                episode.append(np.full(len(ep["object"]), i))
+        self.episode = np.concatenate(episode)
+        self.proprio = np.concatenate(proprio).astype(np.float64)
+        obj = np.concatenate(objects).astype(np.float64)
+        pos_slice, quat_slice = pose_slices(layout)
+        self.position, self.orientation = obj[:, pos_slice], (obj[:, quat_slice] if quat_slice is not None else None)
+        self.episodes, self.held = episodes, max(1, int(round(holdout * episodes)))
+        self.train = self.episode < episodes - self.held
+
+    def score(self, omega, device: torch.device) -> dict[str, float]:
+        """The probe of the features z = omega(views) of every step."""
+        z = np.concatenate([_encode(omega, Views.of_steps(steps), device) for steps in self.steps]).astype(np.float64)
+        return self.score_features(z)
+
+    def score_features(self, features: np.ndarray) -> dict[str, float]:
+        return probe_features(features, self.position, self.orientation, self.episode, self.train)
+
+    def info(self) -> dict:
+        test = ~self.train
+        return {
+            "dataset": self.dataset,
+            "env_id": self.attrs["env_id"],
+            "train_episodes": self.episodes - self.held,
+            "heldout_episodes": self.held,
+            "heldout_steps": int(test.sum()),
+            "object_position_std_mm": float(1000.0 * np.linalg.norm(self.position[test] - self.position[test].mean(0), axis=1).mean()),
+        }
 
 
 def probe(
@@ -119,7 +184,6 @@ def probe(
     input cameras and the object state with its layout): errors of z, of a random encoder's z
     and of proprioception, on the last `holdout` fraction of the episodes. Both encoders run
     on `device` (a qsgf.devices spec); the ridge fits run in numpy."""
-    from qsgf.data.dataset import MultiViewDataset
     from qsgf.devices import resolve_device
     from qsgf.pretraining import build_model, load_model
     from qsgf.representation import encoder_of
@@ -129,48 +193,19 @@ def probe(
     device = resolve_device(device)
     model, cfg = load_model(checkpoint, device)
     encoder = encoder_of(model, cfg, checkpoint)
-    with MultiViewDataset(dataset) as ds:
-        attrs = ds.attrs
-        layout = [tuple(piece) for piece in attrs.get("object_layout", [])]
-        if not layout:
-            raise ValueError(f"dataset: {dataset} has no object_layout (collect it with this qsgf from a robosuite task)")
-        episodes = len(ds)
-        if episodes < 3:
-            raise ValueError(f"dataset: the probe needs >= 3 episodes (train folds and held-out ones), {dataset} has {episodes}")
-        cols = ds.ring_columns(encoder.input_views, encoder.ring_views)
-        torch.manual_seed(seed)
-        random_omega = build_model(cfg).encoder.to(device).eval()  # initialised on the CPU, as the seed fixes it
-        z, z_random, proprio, objects, episode = [], [], [], [], []
-        for i in range(episodes):
-            ep = ds.episode(i)
-            if "object" not in ep:
-                raise ValueError(f"dataset: episode {i} of {dataset} stores no object state")
-            views = Views.of_steps(ep, cols)
-            z.append(_encode(encoder.omega, views, device))
-            z_random.append(_encode(random_omega, views, device))
-            proprio.append(ep["proprio"])
-            objects.append(ep["object"])
-            episode.append(np.full(len(ep["object"]), i))
-    episode = np.concatenate(episode)
-    obj = np.concatenate(objects).astype(np.float64)
-    pos_slice, quat_slice = pose_slices(layout)
-    position, orientation = obj[:, pos_slice], (obj[:, quat_slice] if quat_slice is not None else None)
-    held = max(1, int(round(holdout * episodes)))
-    train = episode < episodes - held
-    rows = {
-        name: probe_features(np.concatenate(f).astype(np.float64), position, orientation, episode, train)
-        for name, f in (("encoder", z), ("random_encoder", z_random), ("proprio", proprio))
-    }
+    data = ProbeData(dataset, encoder.input_views, encoder.ring_views, holdout)
+    torch.manual_seed(seed)
+    random_omega = build_model(cfg).encoder.to(device).eval()  # initialised on the CPU, as the seed fixes it
+    info = data.info()
     return {
         "checkpoint": str(checkpoint),
-        "dataset": str(dataset),
+        "dataset": info.pop("dataset"),
         "method": encoder.method,
-        "env_id": attrs["env_id"],
-        "train_episodes": episodes - held,
-        "heldout_episodes": held,
-        "heldout_steps": int((~train).sum()),
-        "object_position_std_mm": float(1000.0 * np.linalg.norm(position[~train] - position[~train].mean(0), axis=1).mean()),
-        **rows,
+        "env_id": info.pop("env_id"),
+        **info,
+        "encoder": data.score(encoder.omega, device),
+        "random_encoder": data.score(random_omega, device),
+        "proprio": data.score_features(data.proprio),
     }
 
 

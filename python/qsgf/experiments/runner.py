@@ -242,6 +242,11 @@ def stage_pretrain(cfg: ExperimentConfig, cell: Cell) -> Path:
         "data.inputs": cell.inputs,
         "train.out": str(run),
     }
+    probe_data = paths.rl_data(cell.task, cell.inputs)
+    # The probe's curve over training, where the probe stage can run (it needs >= 3 episodes);
+    # where it cannot, the pretraining runs without it and the probe stage reports why.
+    if probed(cfg, cell.task, cell.method) and probe_data.exists() and cfg.collect.rl_episodes >= 3:
+        overrides["train.probe_dataset"] = str(probe_data)
     pretrain(config_io.load(PretrainConfig, cfg.pretrain_config, overrides), progress=run.name)
     return run / "model.pt"
 
@@ -256,6 +261,12 @@ def stage_rl_data(cfg: ExperimentConfig, task: str, inputs: int) -> None:
     _collect_once(
         cfg, task, paths.rl_data(task, inputs), episodes=c.rl_episodes, steps=c.rl_steps, seed=1, action_noise=noise, **cameras, **options
     )
+
+
+def probed(cfg: ExperimentConfig, task: str, method: str) -> bool:
+    """Whether a pretrained encoder is probed: every one with a z of its own (not GSRL's), on
+    robosuite tasks (whose data stores the object pose with its layout) seen by cameras."""
+    return method not in ("gsrl", LOWDIM) and simulator_of(task) != "maniskill" and Paths(cfg).rl_cameras
 
 
 def stage_probe(cfg: ExperimentConfig, cell: Cell) -> dict:
@@ -439,18 +450,16 @@ def run_experiment(
     rl_data = list(dict.fromkeys((c.task, c.inputs) for c in grid))
     run_stage("collect pretraining views", {("data", t): (stage_data, (cfg, t)) for t in tasks})
     run_stage("semantics", {("sem", t, m): (stage_semantics, (cfg, t, m)) for t, m in modes}, lambda k: [("data", k[1])])
+    # The RL data before the pretraining: its episodes are the probe's, logged during pretraining.
+    run_stage("collect RL data", {("rldata", t, i): (stage_rl_data, (cfg, t, i)) for t, i in rl_data})
     run_stage(
         "pretrain",
         {("pre", *p): (stage_pretrain, (cfg, Cell(p[0], p[1], "", p[2], p[3], cfg.semantics.tag))) for p in pre},
         lambda k: [("sem", k[1], k[3])],
     )
-    run_stage("collect RL data", {("rldata", t, i): (stage_rl_data, (cfg, t, i)) for t, i in rl_data})
-    # Probed: every pretrained encoder that has a z of its own (not GSRL's), on robosuite tasks
-    # (whose data stores the object pose with its layout).
-    probed = [p for p in pre if p[1] != "gsrl" and simulator_of(p[0]) != "maniskill" and paths.rl_cameras]
     probes = run_stage(
         "linear probe",
-        {("probe", *p): (stage_probe, (cfg, Cell(p[0], p[1], "", p[2], p[3], cfg.semantics.tag))) for p in probed},
+        {("probe", *p): (stage_probe, (cfg, Cell(p[0], p[1], "", p[2], p[3], cfg.semantics.tag))) for p in pre if probed(cfg, p[0], p[1])},
         lambda k: [("pre", *k[1:]), ("rldata", k[1], k[4])],
     )
     outcomes = run_stage(
@@ -545,8 +554,8 @@ def write_tables(
         ]
         views = [f"{i} views" for i in cfg.input_views]
         tables.append(("Ablation: number of input views", ["task", "algorithm", *views], rows, "ablation-input-views"))
-    probed = [m for m in cfg.methods if any(k[1] == m for k in (probes or {}))]
-    if probed:
+    probed_methods = [m for m in cfg.methods if any(k[1] == m for k in (probes or {}))]
+    if probed_methods:
         rows = []
         for t in cfg.tasks:
             mine = {k[1]: v for k, v in probes.items() if k[0] == t and k[2] == main_mode and k[3] == main_inputs}
@@ -558,7 +567,7 @@ def write_tables(
                         _probe_cell(first, "proprio"),
                         *[
                             f"{_probe_cell(mine[m], 'encoder')} (random {_probe_cell(mine[m], 'random_encoder')})" if m in mine else "-"
-                            for m in probed
+                            for m in probed_methods
                         ],
                     ]
                 )
@@ -566,7 +575,7 @@ def write_tables(
             (
                 "Linear probe: the object's pose from the state, on held-out RL episodes (position error mm / orientation "
                 "error °; lower is better; in brackets the same architecture untrained)",
-                ["task", "proprio", *probed],
+                ["task", "proprio", *probed_methods],
                 rows,
                 "linear-probe",
             )

@@ -59,6 +59,11 @@ class TrainSection:
     checkpoint_every: Annotated[int, Range(ge=1)] = 200
     eval_every: Annotated[int, Range(ge=1)] = 200
     eval_samples: Annotated[int, Range(ge=1)] = 16
+    # A dataset of the task seen by the encoder's input cameras, with the object state (e.g. the
+    # RL data, episodes the pretraining never sees): at every evaluation, the linear probe's
+    # held-out error of z (qsgf.probe) is logged beside the held-out PSNR (probe/position_mm,
+    # probe/orientation_deg). "" = no probe during training. Not part of the run's identity.
+    probe_dataset: str = ""
 
 
 @dataclass

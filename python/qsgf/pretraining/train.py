@@ -33,7 +33,7 @@ from qsgf import config as config_io
 from qsgf.atomic import atomic_path, atomic_save, exclusive, load_checkpoint
 from qsgf.devices import resolve_device
 from qsgf.pretraining.checkpoint import run_identity, save_model
-from qsgf.pretraining.config import PretrainConfig, resolve
+from qsgf.pretraining.config import PretrainConfig, input_positions, resolve
 from qsgf.pretraining.methods import METHODS, build_model
 from qsgf.pretraining.samples import PretrainSamples
 from qsgf.progress import bar as progress_bar
@@ -170,6 +170,20 @@ def _pretrain(cfg: PretrainConfig, resume: bool, progress: bool) -> dict:
     else:
         train_model = model
     is_main = rank == 0
+    probe_data = None
+    if is_main and cfg.train.probe_dataset:
+        if model.encoder is None:
+            raise ValueError(f"train.probe_dataset: method {cfg.method!r} has no encoder z to probe")
+        from qsgf.probe import ProbeData
+
+        probe_data = ProbeData(cfg.train.probe_dataset, input_positions(cfg.data), int(cfg.data.ring_views), argument="train.probe_dataset")
+
+    def probe_scalars() -> dict[str, float]:
+        if probe_data is None:
+            return {}
+        result = probe_data.score(model.encoder, device)
+        return {f"probe/{k}": v for k, v in result.items() if k != "alpha"}
+
     logger = None
     if is_main:
         out.mkdir(parents=True, exist_ok=True)
@@ -216,8 +230,10 @@ def _pretrain(cfg: PretrainConfig, resume: bool, progress: bool) -> dict:
             bar.set_postfix(loss=f"{last['train/total']:.4f}")
         if step % cfg.train.image_every == 0 or step == total_steps:
             render_sample_grid(model, batch, out / "images" / f"step_{step:07d}.png")
-        if eval_set is not None and (step % cfg.train.eval_every == 0 or step == total_steps):
-            logger.scalars(step, evaluate(model, eval_set, cfg.train.eval_samples, device))
+        if step % cfg.train.eval_every == 0 or step == total_steps:
+            logger.scalars(
+                step, {**(evaluate(model, eval_set, cfg.train.eval_samples, device) if eval_set is not None else {}), **probe_scalars()}
+            )
         if step % cfg.train.checkpoint_every == 0 or step == total_steps:
             checkpoint()
     bar.close()
@@ -234,6 +250,7 @@ def _pretrain(cfg: PretrainConfig, resume: bool, progress: bool) -> dict:
     if is_main:
         if eval_set is not None:
             summary.update(evaluate(model, eval_set, cfg.train.eval_samples, device))
+        summary.update(probe_scalars())
         save_model(model, cfg, out / "model.pt")
         logger.close()
     if world > 1:
