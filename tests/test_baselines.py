@@ -172,3 +172,45 @@ def test_cnn_ae_latent_is_the_feature_points_and_it_overfits_one_batch(batch):
     assert float(loss) < 0.1 * mean_image_error, (float(loss), mean_image_error)  # measured: 0.04x
     with pytest.raises(ValueError, match="model.encoder.latent"):
         CNNAE(EncoderConfig(views=2, latent=30))
+
+
+def nerf_config(method: str) -> PretrainConfig:
+    cfg = PretrainConfig(method=method, data=DataSection(inputs=2))
+    cfg.model.encoder.latent, cfg.model.encoder.channels = 24, 16
+    cfg.model.workspace = WORKSPACE
+    cfg.model.scene_center, cfg.model.scene_scale = scene_bounds(WORKSPACE)
+    for nerf in (cfg.nerf, cfg.snerl):
+        nerf.rays, nerf.coarse, nerf.fine, nerf.width, nerf.classes = 128, 16, 16, 64, 2
+    return cfg
+
+
+def test_curl_overfits_a_batch_whose_positives_are_its_anchors(batch):
+    """Without the random shift a sample's key is its own query's image: CURL matches every
+    sample of the batch to itself within 60 steps (loss measured at 0.0). With the default
+    +-4 px shifts this batch's loss stays near ln 2: its two states differ by objects moved
+    about as far as the shifts, so each sample stays confused with the other state seen by
+    the same cameras (docs/BASELINES.md)."""
+    torch.manual_seed(0)
+    cfg = nerf_config("curl")
+    cfg.curl.shift = 0
+    model = build_model(cfg)
+    fit(model, batch, 60)
+    out = model(batch, 10**6)
+    assert float(out["contrastive"]) < 0.01 and float(out["accuracy"]) == 1.0
+
+
+@pytest.mark.parametrize("method", ["nerf-rl", "snerl"])
+def test_nerf_baselines_overfit_one_batch(method, batch):
+    """150 steps on one batch: the RGB error of the coarse + fine renders of random rays below
+    0.6 of predicting the batch's mean colour with both (measured: 0.48 NeRF-RL, 0.43 SNeRL),
+    and SNeRL's semantic cross-entropy below 0.5 (ln 2 = 0.69 at chance over its 2 classes;
+    measured 0.30)."""
+    torch.manual_seed(0)
+    model = build_model(nerf_config(method))
+    fit(model, batch, 150)
+    out = model(batch, 10**6)
+    target = batch["target_rgb"]
+    mean_colour = float(((target - target.mean((0, 1, 2))) ** 2).mean())
+    assert float(out["rgb"]) < 0.6 * 2 * mean_colour, (float(out["rgb"]), mean_colour)
+    if method == "snerl":
+        assert float(out["ce"]) < 0.5
