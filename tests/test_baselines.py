@@ -202,15 +202,41 @@ def test_curl_overfits_a_batch_whose_positives_are_its_anchors(batch):
 @pytest.mark.parametrize("method", ["nerf-rl", "snerl"])
 def test_nerf_baselines_overfit_one_batch(method, batch):
     """150 steps on one batch: the RGB error of the coarse + fine renders of random rays below
-    0.6 of predicting the batch's mean colour with both (measured: 0.48 NeRF-RL, 0.43 SNeRL),
-    and SNeRL's semantic cross-entropy below 0.5 (ln 2 = 0.69 at chance over its 2 classes;
-    measured 0.30)."""
+    0.5 of predicting the batch's mean colour with both (measured: 0.38 for each), and SNeRL's
+    semantic cross-entropy, whose weight is 0.004, below 0.65 (ln 2 = 0.69 at chance over its
+    2 classes; measured 0.57)."""
     torch.manual_seed(0)
     model = build_model(nerf_config(method))
     fit(model, batch, 150)
     out = model(batch, 10**6)
     target = batch["target_rgb"]
     mean_colour = float(((target - target.mean((0, 1, 2))) ** 2).mean())
-    assert float(out["rgb"]) < 0.6 * 2 * mean_colour, (float(out["rgb"]), mean_colour)
+    assert float(out["rgb"]) < 0.5 * 2 * mean_colour, (float(out["rgb"]), mean_colour)
     if method == "snerl":
-        assert float(out["ce"]) < 0.5
+        assert float(out["ce"]) < 0.65
+
+
+@pytest.mark.parametrize("method", ["nerf-rl", "snerl"])
+def test_nerf_encoders_read_rgb_only_and_only_colour_depends_on_the_view(method, batch):
+    """As in their papers: z does not read the depth (QGFS's Omega does), and the field's
+    density and semantic outputs depend on the point and z, its colour also on the viewing
+    direction."""
+    from qsgf.model.encoder import MultiViewEncoder
+
+    torch.manual_seed(0)
+    cfg = nerf_config(method)
+    model = build_model(cfg)
+    other = batch["depth"] * 1.5 + 0.1
+    views = (batch["rgb"], batch["K"], batch["cam2world"])
+    z = model.encoder(views[0], batch["depth"], *views[1:])
+    torch.testing.assert_close(model.encoder(views[0], other, *views[1:]), z)
+    rgbd = MultiViewEncoder(cfg.model.encoder)
+    assert not torch.allclose(rgbd(views[0], batch["depth"], *views[1:]), rgbd(views[0], other, *views[1:]))
+    x = torch.rand(5, 3)
+    zs = z[:1].expand(5, -1)
+    d1 = torch.nn.functional.normalize(torch.randn(5, 3), dim=-1)
+    sigma1, values1 = model.fine(x, d1, zs)
+    sigma2, values2 = model.fine(x, -d1, zs)
+    torch.testing.assert_close(sigma1, sigma2)
+    assert (values1[:, :3] - values2[:, :3]).abs().max() > 1e-4
+    torch.testing.assert_close(values1[:, 3:], values2[:, 3:])

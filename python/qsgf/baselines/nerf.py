@@ -4,7 +4,10 @@ conditions a NeRF that is rendered at the target view by volumetric rendering.
     C(r) = sum_i T_i (1 - exp(-sigma_i delta_i)) c_i,   T_i = exp(-sum_{j<i} sigma_j delta_j)
 
 with stratified coarse samples and importance-sampled fine samples along each ray (two MLPs,
-as NeRF). SNeRL adds, on the fine network, a semantic field (the simulator's object labels,
+as NeRF). As in NeRF, the density (and SNeRL's semantic outputs) depend on the point and z
+only, the colour also on the viewing direction (gamma(d), `direction_frequencies`). The
+encoder sees RGB only, as both papers' (`depth_input` = false; true gives it the depth every
+other method here reads). SNeRL adds, on the fine network, a semantic field (the simulator's object labels,
 cross-entropy) and a distilled feature field (the HSE codes), with its loss weights
 (rgb MSE + 0.004 CE + 0.04 feature). Decisions: the encoder is QGFS's Omega; each ray is
 sampled only inside the workspace box (rays that miss it are background, as the targets are);
@@ -33,6 +36,8 @@ class NeRFConfig:
     layers: int = 4
     width: int = 128
     frequencies: int = 6
+    direction_frequencies: int = 4  # NeRF's L for the viewing direction
+    depth_input: bool = False  # the encoder reads RGB only, as the NeRF-RL and SNeRL papers
     semantic: bool = False  # SNeRL's semantic and feature fields
     classes: int = 0  # semantic classes (objects + background); set from the dataset
     feature_dim: int = 3
@@ -94,7 +99,8 @@ def box_interval(origins: torch.Tensor, dirs: torch.Tensor, box) -> tuple[torch.
 
 
 class FieldMLP(nn.Module):
-    """(gamma(x) (+) x, z) -> density (softplus) and values (sigmoid RGB [, class logits, tanh features])."""
+    """(gamma(x) (+) x, z) -> density (softplus) [and SNeRL's class logits, tanh features];
+    with gamma(d) (+) d of the viewing direction also, the colour (sigmoid RGB), as NeRF."""
 
     def __init__(self, latent: int, cfg: NeRFConfig):
         super().__init__()
@@ -105,14 +111,18 @@ class FieldMLP(nn.Module):
             layers += [nn.Linear(inp if i == 0 else cfg.width, cfg.width), nn.ReLU()]
         self.body = nn.Sequential(*layers)
         self.extra = (cfg.classes + cfg.feature_dim) if cfg.semantic else 0
-        self.head = nn.Linear(cfg.width, 4 + self.extra)
+        self.head = nn.Linear(cfg.width, 1 + self.extra)
+        view = 3 + 6 * cfg.direction_frequencies
+        self.colour = nn.Sequential(nn.Linear(cfg.width + view, cfg.width // 2), nn.ReLU(), nn.Linear(cfg.width // 2, 3))
 
-    def forward(self, x: torch.Tensor, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, x: torch.Tensor, d: torch.Tensor, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """x points (..., 3), d unit viewing directions (..., 3), z (..., L) -> density (...), values (..., C)."""
         h = self.body(torch.cat([x, positional_encoding(x, self.cfg.frequencies), z], -1))
         out = self.head(h)
-        values = [torch.sigmoid(out[..., 1:4])]
+        rgb = self.colour(torch.cat([h, d, positional_encoding(d, self.cfg.direction_frequencies)], -1))
+        values = [torch.sigmoid(rgb)]
         if self.extra:
-            values += [out[..., 4 : 4 + self.cfg.classes], torch.tanh(out[..., 4 + self.cfg.classes :])]
+            values += [out[..., 1 : 1 + self.cfg.classes], torch.tanh(out[..., 1 + self.cfg.classes :])]
         return F.softplus(out[..., 0]), torch.cat(values, -1)
 
 
@@ -145,7 +155,8 @@ class NeRFRL(nn.Module):
                     torch.cat([t, importance(t, out["coarse_weights"].detach(), self.config.fine, generator).detach()], 1), 1
                 ).values
             x = (origins[:, None] + t_s[..., None] * dirs[:, None] - self.center) / self.scale
-            sigma, values = field(x, z[:, None].expand(-1, t_s.shape[1], -1))
+            view = F.normalize(dirs, dim=-1)[:, None].expand(-1, t_s.shape[1], -1)
+            sigma, values = field(x, view, z[:, None].expand(-1, t_s.shape[1], -1))
             value, weights = composite(sigma, values, t_s, far)
             out[name] = value * hit[:, None]
             out[f"{name}_weights"] = weights

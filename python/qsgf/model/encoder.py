@@ -27,6 +27,9 @@ class EncoderConfig:
     latent: int = 256
     channels: int = 32
     depth_scale: float = 2.0
+    # Whether the views' depth enters the network; False: RGB only (the NeRF baselines, as
+    # their papers), and the depth given is not read.
+    depth: bool = True
 
 
 class ResidualBlock(nn.Module):
@@ -59,7 +62,8 @@ class MultiViewEncoder(nn.Module):
         super().__init__()
         self.config = config
         c = config.channels
-        self.stem = nn.Sequential(nn.Conv2d(4 * config.views, c, 4, stride=2, padding=1), nn.ReLU())
+        self.inputs = 4 if config.depth else 3  # channels per view
+        self.stem = nn.Sequential(nn.Conv2d(self.inputs * config.views, c, 4, stride=2, padding=1), nn.ReLU())
         self.features = nn.Sequential(
             nn.Conv2d(c, 2 * c, 3, stride=2, padding=1),
             nn.GroupNorm(8, 2 * c),
@@ -76,9 +80,11 @@ class MultiViewEncoder(nn.Module):
         B, V, H, W, _ = rgb.shape
         if V != self.config.views:
             raise ValueError(f"rgb: the encoder was built for {self.config.views} views, got {V}")
-        d = torch.where(torch.isfinite(depth) & (depth > 0), depth, torch.zeros_like(depth)) / self.config.depth_scale
-        x = torch.cat([rgb, d[..., None]], dim=-1)  # (B, V, H, W, 4)
-        x = x.permute(0, 1, 4, 2, 3).reshape(B, 4 * V, H, W)
+        x = rgb
+        if self.config.depth:
+            d = torch.where(torch.isfinite(depth) & (depth > 0), depth, torch.zeros_like(depth)) / self.config.depth_scale
+            x = torch.cat([rgb, d[..., None]], dim=-1)  # (B, V, H, W, 4)
+        x = x.permute(0, 1, 4, 2, 3).reshape(B, self.inputs * V, H, W)
         x = self.pool(self.residual(self.features(self.stem(x))))
         cams = camera_features(K.to(x.dtype), cam2world.to(x.dtype), W, H).flatten(1)
         return self.fc(torch.cat([x.flatten(1), cams], dim=1))

@@ -50,7 +50,8 @@ def _nerf(semantic: bool) -> Callable[[PretrainConfig], nn.Module]:
         from qsgf.baselines.nerf import NeRFRL
 
         nerf = dataclasses.replace(cfg.snerl, semantic=True) if semantic else cfg.nerf
-        return NeRFRL(cfg.model.encoder, nerf, cfg.model.workspace, cfg.model.scene_center, cfg.model.scene_scale)
+        encoder = dataclasses.replace(cfg.model.encoder, depth=nerf.depth_input)
+        return NeRFRL(encoder, nerf, cfg.model.workspace, cfg.model.scene_center, cfg.model.scene_scale)
 
     return build
 
