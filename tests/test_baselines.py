@@ -33,15 +33,21 @@ def fit(model, batch, steps: int) -> list[float]:
     return losses
 
 
-@pytest.mark.parametrize("method", ["cnn-ae", "curl", "nerf-rl", "snerl"])
-def test_baseline_loss_falls_and_latent_has_the_interface_shape(method, batch):
-    torch.manual_seed(0)
+def small_config(method: str) -> PretrainConfig:
+    """A baseline's config at the size of these tests (latent 24, small NeRF fields)."""
     cfg = PretrainConfig(method=method, data=DataSection(inputs=2))
     cfg.model.encoder.latent, cfg.model.encoder.channels = 24, 16
     cfg.model.workspace = WORKSPACE
     cfg.model.scene_center, cfg.model.scene_scale = scene_bounds(WORKSPACE)
     for nerf in (cfg.nerf, cfg.snerl):
         nerf.rays, nerf.coarse, nerf.fine, nerf.width, nerf.classes = 128, 16, 16, 64, 2
+    return cfg
+
+
+@pytest.mark.parametrize("method", ["cnn-ae", "curl", "nerf-rl", "snerl"])
+def test_baseline_loss_falls_and_latent_has_the_interface_shape(method, batch):
+    torch.manual_seed(0)
+    cfg = small_config(method)
     cfg.cnn_ae.target_size = 16  # smaller than the 32x32 views: its pictures are enlarged to theirs
     model = build_model(cfg)
     losses = fit(model, batch, 30)
@@ -174,16 +180,6 @@ def test_cnn_ae_latent_is_the_feature_points_and_it_overfits_one_batch(batch):
         CNNAE(EncoderConfig(views=2, latent=30))
 
 
-def nerf_config(method: str) -> PretrainConfig:
-    cfg = PretrainConfig(method=method, data=DataSection(inputs=2))
-    cfg.model.encoder.latent, cfg.model.encoder.channels = 24, 16
-    cfg.model.workspace = WORKSPACE
-    cfg.model.scene_center, cfg.model.scene_scale = scene_bounds(WORKSPACE)
-    for nerf in (cfg.nerf, cfg.snerl):
-        nerf.rays, nerf.coarse, nerf.fine, nerf.width, nerf.classes = 128, 16, 16, 64, 2
-    return cfg
-
-
 def test_curl_overfits_a_batch_whose_positives_are_its_anchors(batch):
     """Without the random shift a sample's key is its own query's image: CURL matches every
     sample of the batch to itself within 60 steps (loss measured at 0.0). With the default
@@ -191,7 +187,7 @@ def test_curl_overfits_a_batch_whose_positives_are_its_anchors(batch):
     about as far as the shifts, so each sample stays confused with the other state seen by
     the same cameras (docs/BASELINES.md)."""
     torch.manual_seed(0)
-    cfg = nerf_config("curl")
+    cfg = small_config("curl")
     cfg.curl.shift = 0
     model = build_model(cfg)
     fit(model, batch, 60)
@@ -206,7 +202,7 @@ def test_nerf_baselines_overfit_one_batch(method, batch):
     semantic cross-entropy, whose weight is 0.004, below 0.65 (ln 2 = 0.69 at chance over its
     2 classes; measured 0.57)."""
     torch.manual_seed(0)
-    model = build_model(nerf_config(method))
+    model = build_model(small_config(method))
     fit(model, batch, 150)
     out = model(batch, 10**6)
     target = batch["target_rgb"]
@@ -224,7 +220,7 @@ def test_nerf_encoders_read_rgb_only_and_only_colour_depends_on_the_view(method,
     from qsgf.model.encoder import MultiViewEncoder
 
     torch.manual_seed(0)
-    cfg = nerf_config(method)
+    cfg = small_config(method)
     model = build_model(cfg)
     other = batch["depth"] * 1.5 + 0.1
     views = (batch["rgb"], batch["K"], batch["cam2world"])
