@@ -183,7 +183,10 @@ def main() -> None:
             "## Beside robomimic 0.3's algorithm classes",
             "",
             "One gradient step on the same random batch (Lift's 19-d low-dim state, 7-d actions, batch 100), both with "
-            "robomimic's default networks (300-400), one torch thread, interleaved; median of 200.",
+            "robomimic's default networks (300-400), one torch thread, interleaved; median of 200. IRIS: robomimic's "
+            "with an MLP actor of 300-400 (its default is a BC-RNN) on a batch of 10-step sequences, ours on the same "
+            "observations, actions and subgoals; robomimic's planner adds a goal VAE, ours a perturbation actor, and "
+            "both sample 10 subgoals per critic target.",
             "",
             *robomimic_speed(),
         ]

@@ -160,51 +160,96 @@ def task_of(dataset: str) -> str:
         return str(ds.attrs["env_id"])
 
 
-def robomimic_speed(repeats: int = 200) -> list[str]:
-    """One gradient step of ours and robomimic's on the same random batch (Lift's 19-d state,
-    7-d actions, batch 100, robomimic's default networks), interleaved, one thread."""
+def _robomimic_algo(name: str, shapes: dict[str, int]):
+    """robomimic's `name` at its default config for Lift's low-dim keys; IRIS with an MLP actor
+    of our controller's size (robomimic's default is a 1024-1024 BC-RNN over 10 steps; ours is
+    an MLP), its value critic and both VAEs at their default 300-400."""
     from robomimic.algo import algo_factory
     from robomimic.config import config_factory
     from robomimic.utils import obs_utils
 
+    config = config_factory(name)
+    with config.values_unlocked():
+        if name == "iris":
+            groups = (config.observation.value_planner.planner, config.observation.value_planner.value, config.observation.actor)
+            for group in groups:
+                group.modalities.obs.low_dim = LOW_DIM_KEYS
+            config.observation.value_planner.planner.modalities.subgoal.low_dim = LOW_DIM_KEYS
+            config.observation.actor.modalities.goal.low_dim = LOW_DIM_KEYS  # the planner's subgoal
+            config.algo.actor.rnn.enabled = False
+            config.algo.actor.actor_layer_dims = (300, 400)
+            config.train.seq_length = config.algo.value_planner.planner.subgoal_horizon
+        else:
+            config.observation.modalities.obs.low_dim = LOW_DIM_KEYS
+    obs_utils.initialize_obs_utils_with_config(config)
+    return algo_factory(name, config, obs_key_shapes={k: (n,) for k, n in shapes.items()}, ac_dim=7, device=torch.device("cpu"))
+
+
+def robomimic_speed(repeats: int = 200) -> list[str]:
+    """One gradient step of ours and robomimic's on the same random batch (Lift's 19-d state,
+    7-d actions, batch 100, robomimic's default networks), interleaved, one thread. IRIS's
+    batch is robomimic's sequence of 10 steps, whose last next observation is the subgoal;
+    ours gets the same observations, subgoals and actions as its flat batch."""
     from qsgf.rl.bcq import BCQ, BCQConfig
     from qsgf.rl.iql import IQL, IQLConfig
+    from qsgf.rl.iris import IRIS, IRISConfig
 
     torch.set_num_threads(1)
     rng = np.random.default_rng(0)
-    B, shapes = 100, {"robot0_eef_pos": 3, "robot0_eef_quat": 4, "robot0_gripper_qpos": 2, "object": 10}
-    obs = {k: torch.from_numpy(rng.standard_normal((B, n)).astype(np.float32)) for k, n in shapes.items()}
-    nxt = {k: torch.from_numpy(rng.standard_normal((B, n)).astype(np.float32)) for k, n in shapes.items()}
-    act = torch.from_numpy(rng.uniform(-1, 1, (B, 7)).astype(np.float32))
-    ours_batch = {
-        "obs": torch.cat(list(obs.values()), 1),
-        "next_obs": torch.cat(list(nxt.values()), 1),
-        "actions": act,
-        "rewards": torch.zeros(B),
-        "dones": torch.zeros(B),
+    B, T, shapes = 100, 10, {"robot0_eef_pos": 3, "robot0_eef_quat": 4, "robot0_gripper_qpos": 2, "object": 10}
+    normal = lambda *shape: torch.from_numpy(rng.standard_normal(shape).astype(np.float32))
+    obs = {k: normal(B, T, n) for k, n in shapes.items()}
+    nxt = {k: normal(B, T, n) for k, n in shapes.items()}
+    act = torch.from_numpy(rng.uniform(-1, 1, (B, T, 7)).astype(np.float32))
+    flat = lambda d, t: torch.cat([v[:, t] for v in d.values()], 1)
+    step_batch = {"obs": flat(obs, 0), "next_obs": flat(nxt, 0), "actions": act[:, 0], "rewards": torch.zeros(B), "dones": torch.zeros(B)}
+    ours_batches = {
+        "bcq": step_batch,
+        "iql": step_batch,
+        "iris": {
+            "obs": flat(obs, 0),
+            "actions": act[:, 0],
+            "goal": flat(nxt, T - 1),
+            "returns": torch.zeros(B),
+            "goal_next": flat(nxt, T - 1),
+            "dones": torch.zeros(B),
+        },
+    }
+    ours_algos = {
+        "bcq": BCQ(19, 7, BCQConfig()),
+        "iql": IQL(19, 7, IQLConfig()),
+        "iris": IRIS(19, 7, IRISConfig(hidden=(300, 400), vae_hidden=(300, 400))),
     }
     lines = ["| algorithm | ours (steps/s) | robomimic 0.3 (steps/s) | ours / robomimic |", "|---|---:|---:|---:|"]
-    for name, ours in (("bcq", BCQ(19, 7, BCQConfig())), ("iql", IQL(19, 7, IQLConfig()))):
-        config = config_factory(name)
-        with config.values_unlocked():
-            config.observation.modalities.obs.low_dim = LOW_DIM_KEYS
-        obs_utils.initialize_obs_utils_with_config(config)
-        theirs = algo_factory(name, config, obs_key_shapes={k: (n,) for k, n in shapes.items()}, ac_dim=7, device=torch.device("cpu"))
-        # as each algorithm's process_batch_for_training leaves them: BCQ's scalars (B, 1), IQL's (B,)
-        scalar = (B, 1) if name == "bcq" else (B,)
-        rm_batch = {
-            "obs": obs,
-            "next_obs": nxt,
-            "goal_obs": None,
-            "actions": act,
-            "rewards": torch.zeros(scalar),
-            "dones": torch.zeros(scalar),
-        }
+    for name, ours in ours_algos.items():
+        theirs = _robomimic_algo(name, shapes)
+        if name == "iris":
+            sequences = {
+                "obs": obs,
+                "next_obs": nxt,
+                "goal_obs": None,
+                "actions": act,
+                "rewards": torch.zeros(B, T),
+                "dones": torch.zeros(B, T),
+            }
+            rm_batch = theirs.process_batch_for_training(sequences)
+        else:
+            # as each algorithm's process_batch_for_training leaves them: BCQ's scalars (B, 1), IQL's (B,)
+            scalar = (B, 1) if name == "bcq" else (B,)
+            first = {k: v[:, 0] for k, v in obs.items()}, {k: v[:, 0] for k, v in nxt.items()}
+            rm_batch = {
+                "obs": first[0],
+                "next_obs": first[1],
+                "goal_obs": None,
+                "actions": act[:, 0],
+                "rewards": torch.zeros(scalar),
+                "dones": torch.zeros(scalar),
+            }
         times = {"ours": [], "robomimic": []}
         for i in range(repeats + 10):
             for side in ("ours", "robomimic"):
                 t = time.perf_counter()
-                ours.update(ours_batch) if side == "ours" else theirs.train_on_batch(rm_batch, epoch=1, validate=False)
+                ours.update(ours_batches[name]) if side == "ours" else theirs.train_on_batch(rm_batch, epoch=1, validate=False)
                 if i >= 10:
                     times[side].append(time.perf_counter() - t)
         o, r = 1 / np.median(times["ours"]), 1 / np.median(times["robomimic"])

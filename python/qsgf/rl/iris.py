@@ -4,7 +4,8 @@ robomimic Transport task: a high-level planner picks a subgoal, a low-level cont
   * Subgoals are observations `horizon` steps ahead in the dataset.
   * High level = BCQ in subgoal space: its VAE proposes subgoals g ~ p(g | s) seen in the data,
     its critic Q(s, g) is trained on H-step transitions (s_t, g = s_{t+H}, R = sum of the
-    discounted rewards in between, s_{t+H}), and the planner takes the best of n proposals
+    discounted rewards in between, s_{t+H}) with `target_samples` subgoals per target as
+    robomimic's, and the planner takes the best of `proposals`
     (qsgf.rl.bcq with goals scaled to [-1, 1] by the dataset's range).
   * Low level = goal-conditioned behaviour cloning pi(a | s, g) on (s_t, s_{t+H}, a_t).
 Decisions: the low-level controller is an MLP (the paper's is an RNN over sub-trajectories) and
@@ -36,7 +37,10 @@ class IRISConfig:
     lr: Annotated[float, Range(gt=0)] = 1e-3
     gamma: Annotated[float, Range(ge=0, le=1)] = 0.99
     horizon: Annotated[int, Range(ge=1)] = 10  # subgoal horizon H
-    proposals: Annotated[int, Range(ge=1)] = 100  # subgoals sampled by the planner
+    proposals: Annotated[int, Range(ge=1)] = 100  # subgoals sampled by the planner when acting
+    # subgoals sampled per H-step-ahead state for the critic's target (robomimic's IRIS:
+    # value_planner.value.critic.num_action_samples = 10; sampling `proposals` here cost 10x)
+    target_samples: Annotated[int, Range(ge=1)] = 10
     hidden: Annotated[tuple[int, ...], NonEmpty(), Range(ge=1)] = (400, 300)
     vae_hidden: Annotated[tuple[int, ...], NonEmpty(), Range(ge=1)] = (750, 750)
     seed: Annotated[int, Range(ge=0)] = 0
@@ -52,7 +56,7 @@ class IRIS(nn.Module):
             BCQConfig(
                 lr=cfg.lr,
                 gamma=cfg.gamma**cfg.horizon,
-                samples=cfg.proposals,
+                samples=cfg.target_samples,
                 rollout_samples=cfg.proposals,
                 hidden=cfg.hidden,
                 vae_hidden=cfg.vae_hidden,
