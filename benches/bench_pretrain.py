@@ -203,12 +203,8 @@ def main() -> None:
     for method in ("qgfs", "cnn-ae", "curl", "nerf-rl", "snerl", "gsrl"):
         mcfg = config_io.load(PretrainConfig, ROOT / "configs" / "pretrain-quickstart.toml")
         mcfg.method = method
-        mcfg.model.workspace, mcfg.model.scene_center, mcfg.model.scene_scale = (
-            cfg.model.workspace,
-            cfg.model.scene_center,
-            cfg.model.scene_scale,
-        )
-        mcfg.snerl.classes = 2
+        mcfg.data.dataset, mcfg.data.semantics = cfg.data.dataset, cfg.data.semantics
+        mcfg = resolve(mcfg).config  # from the dataset: the scene's box, NeRF-RL's object slots, SNeRL's classes
         torch.manual_seed(0)
         m = build_model(mcfg)
         o = torch.optim.Adam(m.parameters(), lr=1e-4)

@@ -117,6 +117,30 @@ def test_decoder_heads_activations_and_initialisation():
     assert (maps.features.abs() < 0.2).all()
 
 
+@pytest.mark.parametrize("feature_dim", [3, 0])
+def test_decoder_heads_run_together_as_each_head_alone(feature_dim):
+    """`QueryDecoder.heads` runs the heads as one stacked and one grouped convolution; each head
+    called on its own (its two convolutions in nn.Sequential) is the reference, in value and in
+    the gradients of every head's weights and of the input."""
+    torch.manual_seed(0)
+    dec = QueryDecoder(latent=8, config=DecoderConfig(frequencies=2, hidden=16, head_hidden=8, feature_dim=feature_dim))
+    for p in dec.parameters():  # away from the near-zero initialisation of the last layers
+        p.data.normal_(0, 0.3)
+    f_local = torch.randn(3, 16, 9, 11, requires_grad=True)
+    heads = [h for h in (dec.rotation, dec.scale, dec.opacity, dec.feature) if h is not None]
+    together = dec.heads(f_local)
+    alone = [h(f_local) for h in heads]
+    assert [t.shape for t in together] == [a.shape for a in alone] == [(3, n, 9, 11) for n in (4, 3, 1, 3)[: len(heads)]]
+    for t, a in zip(together, alone):
+        torch.testing.assert_close(t, a, rtol=1e-5, atol=1e-5)
+    weights = torch.randn(sum(a.numel() for a in alone))
+    loss = lambda outs: (torch.cat([o.flatten() for o in outs]) * weights).sum()
+    params = [f_local, *(p for h in heads for p in h.parameters())]
+    reference = torch.autograd.grad(loss(alone), params)
+    for g, r in zip(torch.autograd.grad(loss(together), params), reference):
+        torch.testing.assert_close(g, r, rtol=1e-4, atol=1e-5)
+
+
 def _small_qgfs() -> QGFS:
     return QGFS(
         QGFSConfig(

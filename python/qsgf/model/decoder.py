@@ -84,8 +84,34 @@ class QueryDecoder(nn.Module):
         def grid(t: torch.Tensor) -> torch.Tensor:  # activated in the points' precision, whatever autocast ran the heads in
             return t.permute(0, 2, 3, 1).reshape(B, V, H, W, -1).to(points.dtype)
 
-        quats = torch.nn.functional.normalize(grid(self.rotation(f_local)), dim=-1)
-        scales = torch.exp(grid(self.scale(f_local)))
-        opacities = torch.sigmoid(grid(self.opacity(f_local))) * valid[..., None].to(points.dtype)
-        features = torch.tanh(grid(self.feature(f_local))) if self.feature is not None else points.new_zeros(B, V, H, W, 0)
+        rotation, scale, opacity, *feature = self.heads(f_local)
+        quats = torch.nn.functional.normalize(grid(rotation), dim=-1)
+        scales = torch.exp(grid(scale))
+        opacities = torch.sigmoid(grid(opacity)) * valid[..., None].to(points.dtype)
+        features = torch.tanh(grid(feature[0])) if feature else points.new_zeros(B, V, H, W, 0)
         return GaussianMaps(quats, scales, opacities, features)
+
+    def heads(self, f_local: torch.Tensor) -> list[torch.Tensor]:
+        """The heads' outputs on `f_local` (rotation, scale, opacity, then the feature head's if
+        there is one) through two convolutions instead of one pair per head: the heads' first
+        layers read the same input, so their filters are stacked into one convolution; each
+        second layer reads only its own head's hidden channels, so they run as one grouped
+        convolution, each head's filters padded with zero filters (constants, never trained) to
+        the widest head's outputs. The same function as running the heads one by one (to
+        float rounding), faster on a CPU, where narrow convolutions leave the vector and matrix
+        units idle (benches/RESULTS-pretrain.md)."""
+        heads = [h for h in (self.rotation, self.scale, self.opacity, self.feature) if h is not None]
+        first = torch.cat([h[0].weight for h in heads]), torch.cat([h[0].bias for h in heads])
+        hidden = torch.relu(torch.nn.functional.conv2d(f_local, *first, padding=1))
+        sizes = [h[2].out_channels for h in heads]
+        widest = max(sizes)
+
+        def padded(t: torch.Tensor, n: int) -> torch.Tensor:  # zero filters (or biases) up to `widest`
+            return torch.nn.functional.pad(t, [0, 0] * (t.dim() - 1) + [0, widest - n])
+
+        second = (
+            torch.cat([padded(h[2].weight, n) for h, n in zip(heads, sizes)]),
+            torch.cat([padded(h[2].bias, n) for h, n in zip(heads, sizes)]),
+        )
+        out = torch.nn.functional.conv2d(hidden, *second, padding=1, groups=len(heads))
+        return [o[:, :n] for o, n in zip(out.split(widest, dim=1), sizes)]
