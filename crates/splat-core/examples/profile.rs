@@ -4,6 +4,10 @@
 use splat_core::{backward, forward, synthetic, Camera, Gaussians, Rendered, Settings};
 use std::time::Instant;
 
+/// As the Python extension's (`QSGF_BLOCK_CACHE=0` to time the system allocator alone).
+#[global_allocator]
+static ALLOCATOR: splat_core::BlockCache = splat_core::BlockCache::new();
+
 fn main() {
     let arg = |i: usize, d: usize| std::env::args().nth(i).and_then(|s| s.parse().ok()).unwrap_or(d);
     let (n, size, c, iters) = (arg(1, 20_000), arg(2, 128), arg(3, 6), arg(4, 50));

@@ -11,6 +11,7 @@
 //! and thread counts.
 
 pub mod blend;
+pub mod block_cache;
 pub mod camera;
 pub mod project;
 pub mod real;
@@ -18,6 +19,7 @@ pub mod synthetic;
 pub mod tiles;
 
 pub use blend::{Splat, ALPHA_MAX, T_MIN};
+pub use block_cache::BlockCache;
 pub use camera::Camera;
 pub use project::{ProjectionGrad, ALPHA_MIN};
 pub use real::Real;
