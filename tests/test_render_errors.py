@@ -121,6 +121,23 @@ def test_negative_scales_and_opacities_outside_unit_interval_rejected():
             call(opacities=opacities)
 
 
+def test_values_of_tensors_off_the_cpu_are_checked_before_they_leave_python():
+    # CPU inputs are checked by the extension as it borrows them (the tests above); CUDA
+    # inputs go to gsplat, which checks nothing, so rasterize checks them itself.
+    from qsgf.render import _check_values
+
+    _check_values(good())
+    for name, index, bad, message in (
+        ("features", 5, float("inf"), "features holds NaN"),
+        ("scales", 2, -0.5, "scales must be >= 0"),
+        ("opacities", 1, 1.01, r"opacities must lie in \[0, 1\]"),
+    ):
+        args = good()
+        args[name].view(-1)[index] = bad
+        with pytest.raises(ValueError, match=message):
+            _check_values(args)
+
+
 @pytest.mark.parametrize("width, height, batch", [(100_000, 100_000, 1), (2**40, 1, 1), (4096, 4096, 64)])
 def test_sizes_over_the_limit_are_refused_before_allocating(width, height, batch):
     """The process would abort (100000^2: ~40 GB) or the core panic (2^40): a ValueError instead."""

@@ -78,6 +78,17 @@ def _check_tensor(name: str, value) -> torch.Tensor:
     return value
 
 
+def _check_values(tensors: dict[str, torch.Tensor]) -> None:
+    """What the core checks of CPU inputs (crates/splat-py: check_values), for the others."""
+    for name in _GAUSSIAN_ARGS:  # cameras are checked per camera by the core
+        if not torch.isfinite(tensors[name]).all():
+            raise ValueError(f"{name} holds NaN or infinite values")
+    if (tensors["scales"] < 0).any():
+        raise ValueError("scales must be >= 0 (standard deviations, already activated)")
+    if ((tensors["opacities"] < 0) | (tensors["opacities"] > 1)).any():
+        raise ValueError("opacities must lie in [0, 1] (already activated; 0 marks padding)")
+
+
 def rasterize(
     means: torch.Tensor,
     quats: torch.Tensor,
@@ -142,13 +153,8 @@ def rasterize(
             f"width, height: {batch} images of {width} x {height} x {channels + 2} channels need {out_bytes / 2**30:.1f} GiB, "
             f"over the renderer's limit of {MAX_OUTPUT_BYTES >> 30} GiB; render fewer or smaller images per call"
         )
-    for name in _GAUSSIAN_ARGS:  # cameras are checked per camera by the core
-        if not torch.isfinite(tensors[name]).all():
-            raise ValueError(f"{name} holds NaN or infinite values")
-    if (scales < 0).any():
-        raise ValueError("scales must be >= 0 (standard deviations, already activated)")
-    if ((opacities < 0) | (opacities > 1)).any():
-        raise ValueError("opacities must lie in [0, 1] (already activated; 0 marks padding)")
+    if means.device.type != "cpu":  # on the CPU the core checks the values as it borrows them
+        _check_values(tensors)
     if background is not None:
         background = np.ascontiguousarray(
             background.detach().cpu().to(torch.float64).numpy()

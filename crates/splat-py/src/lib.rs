@@ -201,6 +201,24 @@ impl<'py, T: Real + Element> Inputs<'py, T> {
     }
 }
 
+/// The values the renderer contract requires: all finite, scales >= 0, opacities in [0, 1]
+/// (one pass over the inputs, cheaper than the torch reductions it replaces).
+fn check_values<T: Real>(gs: &Gaussians<'_, T>) -> PyResult<()> {
+    let named = [("means", gs.means), ("quats", gs.quats), ("scales", gs.scales), ("opacities", gs.opacities), ("features", gs.features)];
+    for (name, values) in named {
+        if !values.iter().all(|x| x.to64().is_finite()) {
+            return Err(PyValueError::new_err(format!("{name} holds NaN or infinite values")));
+        }
+    }
+    if gs.scales.iter().any(|x| x.to64() < 0.0) {
+        return Err(PyValueError::new_err("scales must be >= 0 (standard deviations, already activated)"));
+    }
+    if gs.opacities.iter().any(|x| !(0.0..=1.0).contains(&x.to64())) {
+        return Err(PyValueError::new_err("opacities must lie in [0, 1] (already activated; 0 marks padding)"));
+    }
+    Ok(())
+}
+
 fn to_array<'py, T: Element>(py: Python<'py>, v: Vec<T>, shape: &[usize]) -> PyResult<Bound<'py, PyAny>> {
     Ok(v.into_pyarray(py).reshape(shape.to_vec())?.into_any())
 }
@@ -236,6 +254,7 @@ fn forward_typed<'py, T: Real + Element>(
     };
     let settings = Settings { width, height, near, eps2d, background: background.iter().map(|&x| T::of(x)).collect() };
     let gs = inputs.gaussians()?;
+    py.detach(|| check_values(&gs))?;
     let pool = pool()?;
     let (img, state) =
         py.detach(|| pool.install(|| splat_core::forward(&gs, &cams, &settings))).map_err(|e| PyMemoryError::new_err(e.to_string()))?;
