@@ -1,7 +1,7 @@
 """Side-by-side timings of qsgf.rasterize, in one run, against references measured in the
 same run; writes benches/RESULTS.md.
 
-    python benches/bench_rasterizer.py [--quick] [--out benches/RESULTS.md]
+    python benches/bench_rasterizer.py [--quick] [--out benches/RESULTS.md] [--baseline OTHER/python]
 
 Rows:
 - qsgf over N x image size x C (float32, one image, forward and forward+backward);
@@ -129,10 +129,42 @@ def criterion_rows():
     return rows
 
 
+TIMING_CHILD = """
+import sys, json
+sys.path.insert(0, {benches!r})
+from bench_rasterizer import time_qsgf
+print(json.dumps([time_qsgf(n, c, size, {repeats}) for n, size, c in {cases!r}]))
+"""
+
+
+def beside(baseline: str, cases, rounds: int, repeats: int) -> list[tuple[tuple, tuple, tuple]]:
+    """Best forward and forward+backward of each case in this checkout and in `baseline` (a
+    checkout's python/ folder with its extension built), each side in its own processes,
+    alternating A B A B over `rounds` so that the machine's drift falls on both alike."""
+    import subprocess
+
+    code = TIMING_CHILD.format(benches=str(ROOT / "benches"), repeats=repeats, cases=list(cases))
+    best = {side: [[math.inf, math.inf] for _ in cases] for side in ("this", "baseline")}
+    for _ in range(rounds):
+        for side, path in (("this", str(ROOT / "python")), ("baseline", baseline)):
+            env = {**os.environ, "PYTHONPATH": path}
+            out = subprocess.run([sys.executable, "-c", code], env=env, check=True, capture_output=True, text=True).stdout
+            for i, (f, fb) in enumerate(json.loads(out.strip().splitlines()[-1])):
+                best[side][i] = [min(best[side][i][0], f), min(best[side][i][1], fb)]
+    return [(case, tuple(best["this"][i]), tuple(best["baseline"][i])) for i, case in enumerate(cases)]
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="fewer cases and repeats")
     ap.add_argument("--out", default=str(ROOT / "benches" / "RESULTS.md"))
+    ap.add_argument(
+        "--baseline",
+        default="",
+        help="another checkout's python/ folder, its extension built (e.g. a `git worktree` of the commit before): "
+        "the issue's two cases timed beside it, in alternating processes",
+    )
+    ap.add_argument("--baseline-name", default="", help="what the baseline is, for the table (e.g. its commit)")
     args = ap.parse_args()
     repeats = 3 if args.quick else 7
     threads = qsgf.get_num_threads()
@@ -164,6 +196,19 @@ def main() -> int:
     emit()
     emit("Target of the rasterizer issue: 20k Gaussians, 128², C = 6, forward+backward under 10 ms.")
     emit()
+
+    if args.baseline:
+        name = args.baseline_name or args.baseline
+        emit(f"## Beside {name}")
+        emit()
+        emit(f"The same scenes through the torch API in this checkout and in {name}, each side in its own processes, ")
+        emit("alternating over 5 rounds; best of each side, milliseconds.")
+        emit()
+        emit("| N | image | C | forward | baseline | ratio | forward+backward | baseline | ratio |")
+        emit("|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+        for (n, size, c), (f, fb), (bf, bfb) in beside(args.baseline, [(20_000, 128, 6), (100_000, 256, 16)], 5, repeats):
+            emit(f"| {n} | {size}² | {c} | {f:.2f} | {bf:.2f} | {bf / f:.2f}x | {fb:.2f} | {bfb:.2f} | {bfb / fb:.2f}x |")
+        emit()
 
     emit("## Against the dense PyTorch reference (qsgf.render_dense), C = 6")
     emit()

@@ -73,6 +73,9 @@ pub struct Record<T> {
 pub struct BandRecords<T> {
     pub offsets: Vec<u32>,
     pub items: Vec<Record<T>>,
+    /// Pixels the band's Gaussians visited (inside their row spans), blended or not: the
+    /// forward pass's Gaussian-pixel evaluations, for cost per evaluation.
+    pub visited: usize,
 }
 
 /// Mutable outputs of one band (tile row `ty`): rows `ty*TILE ..` of each image-sized array.
@@ -244,6 +247,7 @@ fn forward_band_c<T: Real, M: MulAdd, C: Channels>(frame: &FrameView<T>, ty: usi
     records.offsets.clear();
     records.offsets.resize(band_pairs + 1, 0);
     records.items.clear();
+    records.visited = 0;
     // A Gaussian of the QGFS scenes blends ~10 pixels per tile it touches.
     records.items.reserve(band_pairs * 16);
     for tx in 0..bins.tiles_x {
@@ -266,6 +270,7 @@ fn forward_band_c<T: Real, M: MulAdd, C: Channels>(frame: &FrameView<T>, ty: usi
             let r = s.rect.intersect(&rect);
             for py in r.y0..r.y1 {
                 let Some(rw) = row(s, &r, &rect, py) else { continue };
+                records.visited += rw.hi - rw.lo;
                 let mut dx = rw.dx;
                 let pixels = trans[rw.lo..rw.hi]
                     .iter_mut()

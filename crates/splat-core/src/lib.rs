@@ -156,6 +156,16 @@ impl<T> ForwardState<T> {
     pub fn pairs(&self) -> usize {
         self.frames.iter().map(|f| f.bins.entries.len()).sum()
     }
+
+    /// Gaussian-pixel evaluations of the forward pass (pixels visited inside row spans).
+    pub fn visits(&self) -> usize {
+        self.frames.iter().flat_map(|f| &f.records).map(|r| r.visited).sum()
+    }
+
+    /// Blends of the forward pass, which the backward pass replays one by one.
+    pub fn blends(&self) -> usize {
+        self.frames.iter().flat_map(|f| &f.records).map(|r| r.items.len()).sum()
+    }
 }
 
 /// Gradients with respect to the inputs, shaped as the inputs.
