@@ -4,7 +4,7 @@ goes: encoder, decoder (query MLP + heads) and rendering, each forward and backw
 inside the same steps by cutting the autograd graph between the stages. Writes
 benches/RESULTS-pretrain.md.
 
-    python benches/bench_pretrain.py [--steps 20] [--dataset FILE.h5]
+    python benches/bench_pretrain.py [--steps 20] [--dataset FILE.h5] [--baseline OTHER/python]
 
 Without --dataset the batch comes from the synthetic tabletop of the tests rendered at 64x64
 from 12 ring views (no simulator needed).
@@ -13,6 +13,7 @@ from 12 ring views (no simulator needed).
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import platform
 import sys
@@ -79,10 +80,49 @@ def bf16_units() -> str:
     return ", ".join(found) or "none"
 
 
+def beside(args, rounds: int) -> list[str]:
+    """QGFS's full step at the quickstart config in this checkout (float32, bfloat16) and in
+    `args.baseline` (float32), each a process of its own running this script with
+    --step-only, alternating over `rounds`; the median of each side's per-process medians."""
+    import subprocess
+
+    sides = {"this fp32": (ROOT / "python", "fp32"), "this bf16": (ROOT / "python", "bf16"), "baseline fp32": (args.baseline, "fp32")}
+    ms = {k: [] for k in sides}
+    extra = ["--dataset", args.dataset] if args.dataset else []
+    for _ in range(rounds):
+        for name, (path, precision) in sides.items():
+            env = {**os.environ, "PYTHONPATH": str(path)}
+            cmd = [sys.executable, __file__, "--step-only", precision, "--steps", str(args.steps), *extra]
+            out = subprocess.run(cmd, env=env, check=True, capture_output=True, text=True).stdout
+            ms[name].append(json.loads(out.strip().splitlines()[-1])["ms"])
+    med = {k: float(np.median(v)) for k, v in ms.items()}
+    base = med["baseline fp32"]
+    name = args.baseline_name or args.baseline
+    return [
+        "",
+        f"## Beside {name}",
+        "",
+        f"One QGFS optimiser step as above, each side in processes of its own ({args.steps} steps each), "
+        f"alternating over {rounds} rounds; median over the rounds.",
+        "",
+        "| checkout, precision | ms per step | iterations/s | vs the baseline's float32 |",
+        "|---|---:|---:|---:|",
+        *(f"| {k} | {v:.0f} | {1000 / v:.2f} | {base / v:.2f}x |" for k, v in med.items()),
+    ]
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--steps", type=int, default=20)
     parser.add_argument("--dataset", default="")
+    parser.add_argument(
+        "--baseline",
+        default="",
+        help="another checkout's python/ folder (e.g. a `git worktree` of the commit before): its float32 step "
+        "timed beside this checkout's two precisions, in alternating processes",
+    )
+    parser.add_argument("--baseline-name", default="", help="what the baseline is, for the table (e.g. its commit)")
+    parser.add_argument("--step-only", choices=("fp32", "bf16"), default="", help=argparse.SUPPRESS)  # a child of --baseline
     args = parser.parse_args()
 
     import qsgf
@@ -124,6 +164,17 @@ def main() -> None:
         opt.zero_grad(set_to_none=True)
         losses["total"].backward()
         opt.step()
+
+    if args.step_only:  # one precision's median step, for the --baseline comparison of a parent process
+        for _ in range(3):
+            full_step(args.step_only)
+        times = []
+        for _ in range(args.steps):
+            t0 = time.perf_counter()
+            full_step(args.step_only)
+            times.append(time.perf_counter() - t0)
+        print(json.dumps({"ms": 1000 * float(np.median(times))}))
+        return
 
     precisions = ("fp32", "bf16")
     for _ in range(3):
@@ -220,6 +271,8 @@ def main() -> None:
     for method, ms in method_ms.items():
         per = f"{1000 * ms / pixels[method]:.1f}" if pixels[method] else "n/a (contrastive)"
         lines.append(f"| {method} | {ms:.0f} | {ms / method_ms['qgfs']:.2f}x | {pixels[method] or '-'} | {per} |")
+    if args.baseline:
+        lines += beside(args, rounds=5)
     text = "\n".join(lines) + "\n"
     print(text)
     (ROOT / "benches" / "RESULTS-pretrain.md").write_text(text)
