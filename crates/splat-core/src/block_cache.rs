@@ -279,6 +279,25 @@ mod tests {
     }
 
     #[test]
+    fn threads_taking_and_keeping_blocks_never_share_one() {
+        use rayon::prelude::*;
+        let cache = BlockCache::always_on();
+        (0..1500usize).into_par_iter().for_each(|i| {
+            let size = LARGE + (i % 7) * 40_000;
+            let l = layout(size, 16);
+            unsafe {
+                let p = cache.alloc(l);
+                let tag = (i % 251) as u8;
+                p.write_bytes(tag, size);
+                std::thread::yield_now();
+                assert!(std::slice::from_raw_parts(p, size).iter().all(|&x| x == tag), "block {i} written by another");
+                cache.dealloc(p, l);
+            }
+        });
+        assert!(cache.kept().0 <= SLOTS);
+    }
+
+    #[test]
     fn the_cache_holds_at_most_its_slots_and_bytes() {
         let cache = BlockCache::always_on();
         unsafe {
