@@ -88,7 +88,7 @@ def encoder_in_the_loop(tmp: Path, steps: int = 30) -> list[tuple[str, float, st
     for what, section in settings:
         encoder = load_scene_encoder(section, H, H)
         t0 = time.perf_counter()
-        scene = torch.cat([encoder.prepare(Views(*(t[i : i + 50] for t in views))) for i in range(0, n, 50)]).numpy()
+        scene = torch.cat([encoder.prepare(views.apply(lambda t, i=i: t[i : i + 50])) for i in range(0, n, 50)]).numpy()
         rows.append((f"`prepare` of one observation (what every env step costs), {what}", 1000 * (time.perf_counter() - t0) / n, "ms"))
         obs = np.concatenate([scene, np.zeros((n, 50), np.float32)], 1)
         episodes = [
