@@ -4,7 +4,7 @@
 //! Each rasterizer call allocates its work lists, records and outputs afresh (a few MB at
 //! 20k Gaussians / 128²) and frees them when the backward pass is done. The system allocator
 //! serves blocks that large with `mmap` and returns them with `munmap`, so every call pays a
-//! page fault, and the kernel's zeroing, for each 4 KiB it touches: a quarter of the CPU time
+//! page fault, and the kernel's zeroing, for each 4 KiB it touches: a fifth of the CPU time
 //! of a forward+backward call at 20k / 128² (benches/RESULTS.md). This allocator keeps up to
 //! [`SLOTS`] freed blocks of at least [`LARGE`] bytes, [`KEPT_BYTES`] in all, and serves a
 //! later request from the smallest kept block that fits it without wasting more than half;

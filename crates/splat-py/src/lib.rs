@@ -10,7 +10,7 @@ use splat_core::{Camera, ForwardState, Gaussians, Real, Settings, Upstream};
 use std::sync::{Arc, Mutex};
 
 /// Large freed blocks are kept for the next call (splat_core::block_cache: the page faults of
-/// fresh work lists were a quarter of a call's CPU time); `QSGF_BLOCK_CACHE=0` turns it off.
+/// fresh work lists were a fifth of a call's CPU time); `QSGF_BLOCK_CACHE=0` turns it off.
 #[global_allocator]
 static ALLOCATOR: splat_core::BlockCache = splat_core::BlockCache::new();
 
