@@ -136,3 +136,21 @@ def test_each_shipped_grid_runs_one_of_its_tasks_alone(path, monkeypatch):
     whole = config_io.load(ExperimentConfig, path)
     for task in whole.tasks:
         validate(config_io.load(ExperimentConfig, path, config_io.parse_overrides([f'tasks=["{task}"]', "seeds=[1]"])))
+
+
+def test_rl_data_with_recoveries_is_a_file_of_its_own(tmp_path, monkeypatch):
+    """Lift's RL data with recoveries is named for them and collected with them; Can's, whose
+    demonstrator makes none, is the plain file."""
+    import qsgf.data.collect as collect_module
+    from qsgf.experiments.runner import Paths, stage_rl_data
+
+    cfg = toy_config(tmp_path)
+    cfg.collect = CollectSection(views=4, size=16, rl_episodes=2, rl_steps=80, recoveries=0.25)
+    paths = Paths(cfg)
+    assert paths.rl_data("robosuite:Lift", 2).name == "robosuite-Lift-rl-in2-16-rec0.25.h5"
+    assert paths.rl_data("robosuite:Can", 2).name == "robosuite-Can-rl-in2-16.h5"
+    seen = []
+    monkeypatch.setattr(collect_module, "collect", lambda c, progress: seen.append(c))
+    stage_rl_data(cfg, "robosuite:Lift", 2)
+    stage_rl_data(cfg, "robosuite:Can", 2)
+    assert [c.recoveries for c in seen] == [0.25, 0.0] and seen[0].out == paths.rl_data("robosuite:Lift", 2)

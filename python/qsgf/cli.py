@@ -49,6 +49,7 @@ def _collect(args: argparse.Namespace) -> int:
         ring_subset=_integers(args.ring_subset, "--ring-subset"),
         action_noise=args.noise,
         demo_replays=args.replays,
+        recoveries=args.recoveries,
         **({"control_mode": args.control_mode} if args.control_mode else {}),
     )
     r = collect(cfg, progress=not args.quiet)
@@ -315,6 +316,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="demo: the ManiSkill controller the motion planner's demonstrations are converted to (default: pd_ee_delta_pos)",
     )
     p.add_argument("--replays", type=int, default=0, help="demo: noisy replays (DART) after each demonstration, with --noise (default: 0)")
+    p.add_argument(
+        "--recoveries",
+        type=float,
+        default=0.0,
+        help="scripted Lift: fraction of episodes whose first grasp misses beside the cube and is recovered from (default: 0)",
+    )
     p.add_argument("--overwrite", action="store_true", help="replace an existing output file")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(run=_collect)

@@ -10,7 +10,10 @@ Policies:
               the count asked for is the count delivered. `action_noise` perturbs the arms'
               translation and rotation commands, which every demonstrator corrects (so the
               data holds deviations and their corrections), not the gripper's: a noisy
-              gripper command flips sign near the object, which robosuite's gripper follows;
+              gripper command flips sign near the object, which robosuite's gripper follows.
+              `recoveries` is the fraction of episodes whose first grasp the demonstrator aims
+              2.5-3.5 cm beside the object (a random direction) and recovers from: it sees the
+              fingers closed on nothing, opens them while rising, and grasps again (Lift);
   demo      - ManiSkill's motion-planning solutions converted to `control_mode`
               (qsgf.data.demos), generated once into the partial folder and replayed by
               stepping from their first states; `steps` is unused. `demo_replays` > 0 follows
@@ -59,6 +62,10 @@ class CollectConfig:
     max_attempts: int = 20  # scripted and noisy replays: attempts per kept (successful) episode before giving up
     control_mode: str = DEFAULT_CONTROL_MODE  # demo: the ManiSkill controller the demonstrations are converted to
     demo_replays: int = 0  # demo: noisy replays after each demonstration
+    recoveries: float = 0.0  # scripted: fraction of episodes whose first grasp misses and is recovered from
+
+
+MISS_DISTANCE = (0.025, 0.035)  # metres beside the object that a recovery episode's first grasp is aimed
 
 
 class _DemoSlots:
@@ -139,7 +146,11 @@ def _scripted_episode(env, scripted, cfg: CollectConfig, seed: int, bar) -> _Epi
         attempt_seed = seed + attempt * 1_000_003
         rng = np.random.default_rng(attempt_seed)
         episode = _Episode(env, env.reset(seed=attempt_seed))
-        scripted.reset()
+        if cfg.recoveries > 0 and rng.uniform() < cfg.recoveries:  # no draw without recoveries: old files stay as they were
+            angle, distance = rng.uniform(0.0, 2 * np.pi), rng.uniform(*MISS_DISTANCE)
+            scripted.reset(miss=distance * np.array([np.cos(angle), np.sin(angle)]))
+        else:
+            scripted.reset()
         for _ in range(cfg.steps):
             action = scripted(env.privileged_state())
             if cfg.action_noise > 0:
@@ -217,6 +228,10 @@ def _collect(cfg: CollectConfig, progress: bool) -> dict:
         raise ValueError(f"seed must be >= 0, got {cfg.seed}")
     if not np.isfinite(cfg.action_noise) or cfg.action_noise < 0:
         raise ValueError(f"action_noise must be a finite number >= 0, got {cfg.action_noise}")
+    if not 0.0 <= cfg.recoveries <= 1.0:  # also rejects NaN
+        raise ValueError(f"recoveries must be a fraction in [0, 1], got {cfg.recoveries}")
+    if cfg.recoveries > 0 and cfg.policy != "scripted":
+        raise ValueError(f"recoveries needs policy 'scripted', got {cfg.policy!r}")
     if cfg.demo_replays < 0:
         raise ValueError(f"demo_replays must be >= 0, got {cfg.demo_replays}")
     if cfg.demo_replays and (cfg.policy != "demo" or cfg.action_noise <= 0):
@@ -249,6 +264,8 @@ def _collect(cfg: CollectConfig, progress: bool) -> dict:
             from qsgf.data.scripted import make_policy
 
             scripted = make_policy(env)
+        if cfg.recoveries > 0 and not getattr(scripted, "supports_recovery", False):
+            raise ValueError(f"recoveries: the scripted {env.env_id} demonstrator does not recover from a missed grasp (Lift's does)")
         meta = {
             "env_id": env.env_id,
             "seed": cfg.seed,
@@ -263,6 +280,8 @@ def _collect(cfg: CollectConfig, progress: bool) -> dict:
             "ring_views": cfg.views,
             "action_noise": cfg.action_noise,
         }
+        if cfg.recoveries > 0:
+            meta["recoveries"] = cfg.recoveries
         if cfg.policy == "demo":
             meta.update(control_mode=cfg.control_mode, demo_replays=cfg.demo_replays)
         if getattr(env, "object_layout", None):

@@ -50,6 +50,7 @@ class CollectSection:
     rl_steps: Annotated[int, Range(ge=1)] = 60
     noise: Annotated[float, Range(ge=0)] = 0.1  # std on the demonstrators' translation commands (qsgf.data.collect)
     demo_replays: Annotated[int, Range(ge=0)] = 6  # ManiSkill: noisy replays after each motion-planning demonstration
+    recoveries: Annotated[float, Range(ge=0, le=1)] = 0.0  # robosuite Lift: RL episodes whose first grasp misses and recovers
 
 
 @dataclass
@@ -173,9 +174,14 @@ class Paths:
         return any(m != LOWDIM for m in self.cfg.methods)
 
     def rl_data(self, task: str, inputs: int) -> Path:
+        recoveries = f"-rec{self.cfg.collect.recoveries:g}" if self.recovering(task) else ""
         if not self.rl_cameras:
-            return self.root / "data" / f"{slug(task)}-rl-lowdim.h5"
-        return self.root / "data" / f"{slug(task)}-rl-in{inputs}-{self.cfg.collect.size}.h5"
+            return self.root / "data" / f"{slug(task)}-rl-lowdim{recoveries}.h5"
+        return self.root / "data" / f"{slug(task)}-rl-in{inputs}-{self.cfg.collect.size}{recoveries}.h5"
+
+    def recovering(self, task: str) -> bool:
+        """Whether `task`'s RL data holds recoveries: Lift's scripted demonstrator is the one that makes them."""
+        return self.cfg.collect.recoveries > 0 and task == "robosuite:Lift"
 
     def pretrain_run(self, cell: Cell) -> Path:
         return self.root / "pretrain" / f"{slug(cell.task)}__{cell.method}__{cell.variant}"
@@ -258,6 +264,8 @@ def stage_rl_data(cfg: ExperimentConfig, task: str, inputs: int) -> None:
     cameras = {"views": c.views, "ring_subset": tuple(range(inputs))} if paths.rl_cameras else {"views": 0}
     options = {"demo_replays": c.demo_replays} if _policy(task) == "demo" else {}
     noise = c.noise if _policy(task) == "scripted" or c.demo_replays else 0.0
+    if paths.recovering(task):
+        options["recoveries"] = c.recoveries
     _collect_once(
         cfg, task, paths.rl_data(task, inputs), episodes=c.rl_episodes, steps=c.rl_steps, seed=1, action_noise=noise, **cameras, **options
     )

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from qsgf.data.scripted.motion import CLOSED, Grip, funnel, reach, yaw_of
+from qsgf.data.scripted.motion import CLOSED, OPEN, Grip, funnel, reach, yaw_of
 
 
 class LiftPolicy:
@@ -22,9 +22,16 @@ class LiftPolicy:
     ends at a vanishing speed, and a policy that fits it a little short stops just outside the
     distance at which the gripper closes. It holds the
     gripper pointing down at its starting heading, so that noise on its rotation commands is
-    corrected as noise on its translation commands is."""
+    corrected as noise on its translation commands is.
+
+    A recovery (`reset(miss=offset)`): the first grasp is aimed `offset` (horizontal, metres)
+    beside the cube, so the fingers close on nothing. Seeing them closed (their gap under
+    `empty_gap`), it opens them while rising `hover` above where it missed, and once they are
+    open approaches the cube again. These are the states a learned policy reaches after its
+    own missed grasp, which demonstrations that never miss do not show."""
 
     corrects_rotation = True
+    supports_recovery = True
 
     def __init__(
         self,
@@ -33,23 +40,37 @@ class LiftPolicy:
         grasp_height: float = 0.01,
         close_within: float = 0.015,
         approach_speed: float = 0.25,
+        empty_gap: float = 0.02,
+        open_gap: float = 0.07,
     ):
         self.hover, self.funnel, self.grasp_height, self.approach_speed = hover, funnel, grasp_height, approach_speed
+        self.empty_gap, self.open_gap = empty_gap, open_gap
         self.grip = Grip(close_within)
         self.reset()
 
-    def reset(self) -> None:
+    def reset(self, miss: np.ndarray | None = None) -> None:
+        """A new episode; `miss`: the horizontal offset (x, y) of a first grasp that misses."""
         self.grip.reset()
-        self.lift_target, self.heading = None, None
+        self.lift_target, self.heading, self.reopen_at = None, None, None
+        self.miss = None if miss is None else np.array([miss[0], miss[1], 0.0])
 
     def __call__(self, state: dict[str, np.ndarray]) -> np.ndarray:
         eef, cube, quat = state["robot0_eef_pos"], state["cube_pos"], state["robot0_eef_quat"]
         self.heading = yaw_of(quat) if self.heading is None else self.heading  # held pointing down at its start heading
+        qpos = state["robot0_gripper_qpos"]
+        if self.reopen_at is not None:  # after the miss: open while rising, until the fingers are open
+            if float(qpos[0] - qpos[1]) < self.open_gap:
+                return reach(eef, self.reopen_at, OPEN, quat, self.heading)
+            self.reopen_at = None
         if self.lift_target is None:
-            grasp = cube + [0.0, 0.0, self.grasp_height]
-            gripper, held = self.grip(float(np.linalg.norm(grasp - eef)), state["robot0_gripper_qpos"])
+            grasp = cube + [0.0, 0.0, self.grasp_height] + (self.miss if self.miss is not None else 0.0)
+            gripper, held = self.grip(float(np.linalg.norm(grasp - eef)), qpos)
             if not held:
                 speed = 0.0 if self.grip.closing else self.approach_speed
                 return reach(eef, funnel(eef, grasp, self.hover, self.funnel), gripper, quat, self.heading, speed)
+            if float(qpos[0] - qpos[1]) < self.empty_gap:  # closed on nothing
+                self.miss, self.reopen_at = None, eef + [0.0, 0.0, self.hover]
+                self.grip.reset()
+                return reach(eef, self.reopen_at, OPEN, quat, self.heading)
             self.lift_target = eef + [0.0, 0.0, 0.2]
         return reach(eef, self.lift_target, CLOSED, quat, self.heading)
