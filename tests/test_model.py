@@ -121,24 +121,26 @@ def test_decoder_heads_activations_and_initialisation():
 def test_decoder_heads_run_together_as_each_head_alone(feature_dim):
     """`QueryDecoder.heads` runs the heads as one stacked and one grouped convolution; each head
     called on its own (its two convolutions in nn.Sequential) is the reference, in value and in
-    the gradients of every head's weights and of the input."""
+    the gradients of every head's weights and of the input. In float64: in float32 the two
+    summation orders differ by up to ~2e-5 in a weight's gradient (seen once in CI), which a
+    tolerance loose enough for that would not tell from a small mistake."""
     torch.manual_seed(0)
-    dec = QueryDecoder(latent=8, config=DecoderConfig(frequencies=2, hidden=16, head_hidden=8, feature_dim=feature_dim))
+    dec = QueryDecoder(latent=8, config=DecoderConfig(frequencies=2, hidden=16, head_hidden=8, feature_dim=feature_dim)).double()
     for p in dec.parameters():  # away from the near-zero initialisation of the last layers
         p.data.normal_(0, 0.3)
-    f_local = torch.randn(3, 16, 9, 11, requires_grad=True)
+    f_local = torch.randn(3, 16, 9, 11, dtype=torch.float64, requires_grad=True)
     heads = [h for h in (dec.rotation, dec.scale, dec.opacity, dec.feature) if h is not None]
     together = dec.heads(f_local)
     alone = [h(f_local) for h in heads]
     assert [t.shape for t in together] == [a.shape for a in alone] == [(3, n, 9, 11) for n in (4, 3, 1, 3)[: len(heads)]]
     for t, a in zip(together, alone):
-        torch.testing.assert_close(t, a, rtol=1e-5, atol=1e-5)
-    weights = torch.randn(sum(a.numel() for a in alone))
+        torch.testing.assert_close(t, a, rtol=1e-12, atol=1e-12)
+    weights = torch.randn(sum(a.numel() for a in alone), dtype=torch.float64)
     loss = lambda outs: (torch.cat([o.flatten() for o in outs]) * weights).sum()
     params = [f_local, *(p for h in heads for p in h.parameters())]
     reference = torch.autograd.grad(loss(alone), params)
     for g, r in zip(torch.autograd.grad(loss(together), params), reference):
-        torch.testing.assert_close(g, r, rtol=1e-4, atol=1e-5)
+        torch.testing.assert_close(g, r, rtol=1e-10, atol=1e-12)
 
 
 def _small_qgfs() -> QGFS:
