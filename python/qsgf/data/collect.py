@@ -146,7 +146,7 @@ def _scripted_episode(env, scripted, cfg: CollectConfig, seed: int, bar) -> _Epi
         attempt_seed = seed + attempt * 1_000_003
         rng = np.random.default_rng(attempt_seed)
         episode = _Episode(env, env.reset(seed=attempt_seed))
-        if cfg.recoveries > 0 and rng.uniform() < cfg.recoveries:  # no draw without recoveries: old files stay as they were
+        if cfg.recoveries > 0 and rng.uniform() < cfg.recoveries:  # no draw without recoveries: the noise is as it was
             angle, distance = rng.uniform(0.0, 2 * np.pi), rng.uniform(*MISS_DISTANCE)
             scripted.reset(miss=distance * np.array([np.cos(angle), np.sin(angle)]))
         else:

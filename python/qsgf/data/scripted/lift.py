@@ -24,11 +24,11 @@ class LiftPolicy:
     gripper pointing down at its starting heading, so that noise on its rotation commands is
     corrected as noise on its translation commands is.
 
-    A recovery (`reset(miss=offset)`): the first grasp is aimed `offset` (horizontal, metres)
-    beside the cube, so the fingers close on nothing. Seeing them closed (their gap under
-    `empty_gap`), it opens them while rising `hover` above where it missed, and once they are
-    open approaches the cube again. These are the states a learned policy reaches after its
-    own missed grasp, which demonstrations that never miss do not show."""
+    Recoveries: whenever the fingers close on nothing (their gap under `empty_gap`), it opens
+    them while rising towards `hover` above where it missed, and once they are open approaches
+    the cube again. `reset(miss=offset)` makes the first grasp miss on purpose, aimed `offset`
+    (horizontal, metres) beside the cube. These are the states a learned policy reaches after
+    its own missed grasp, which demonstrations that never miss do not show."""
 
     corrects_rotation = True
     supports_recovery = True
