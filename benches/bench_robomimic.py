@@ -31,14 +31,12 @@ import torch
 LOW_DIM_KEYS = ["robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", "object"]
 
 
-def robomimic_model(algo: str, data: str, seed: int, lr: float | None = None, normalize: bool = False, std_floor: float | None = None):
-    """robomimic's algorithm `algo` with its default config for low-dim data on `data` (every
-    network's learning rate `lr` if given; observations standardised by the dataset's mean and
-    std if `normalize`, robomimic's `hdf5_normalize_obs`, as qsgf's agents always do; the
-    Gaussian actor's std clamped from below at `std_floor` if given, robomimic's default 0.007)."""
-    from robomimic.algo import algo_factory
+def robomimic_config(algo: str, data: str, seed: int, lr: float | None = None, normalize: bool = False, std_floor: float | None = None):
+    """robomimic's default config of `algo` for low-dim data on `data` (every network's learning
+    rate `lr` if given; observations standardised by the dataset's mean and std if `normalize`,
+    robomimic's `hdf5_normalize_obs`, as qsgf's agents always do; the Gaussian actor's std
+    clamped from below at `std_floor` if given, robomimic's default 0.007)."""
     from robomimic.config import config_factory
-    from robomimic.utils import file_utils, obs_utils, torch_utils
 
     config = config_factory(algo)
     with config.values_unlocked():
@@ -46,14 +44,23 @@ def robomimic_model(algo: str, data: str, seed: int, lr: float | None = None, no
         config.train.seed = seed
         config.train.batch_size = 100
         config.train.hdf5_normalize_obs = normalize
-    if std_floor is not None:
-        with config.unlocked():
-            config.algo.actor.net.gaussian.std_limits = (std_floor, 7.5)
         config.observation.modalities.obs.low_dim = LOW_DIM_KEYS
         config.observation.modalities.obs.rgb = []
         if lr is not None:
             for net in config.algo.optim_params:
                 config.algo.optim_params[net].learning_rate.initial = lr
+    if std_floor is not None:
+        with config.unlocked():
+            config.algo.actor.net.gaussian.std_limits = (std_floor, 7.5)
+    return config
+
+
+def robomimic_model(algo: str, data: str, seed: int, lr: float | None = None, normalize: bool = False, std_floor: float | None = None):
+    """robomimic's algorithm `algo` at robomimic_config(...) on `data`: (config, model, shapes)."""
+    from robomimic.algo import algo_factory
+    from robomimic.utils import file_utils, obs_utils, torch_utils
+
+    config = robomimic_config(algo, data, seed, lr, normalize, std_floor)
     obs_utils.initialize_obs_utils_with_config(config)
     shape = file_utils.get_shape_metadata_from_dataset(dataset_path=data, all_obs_keys=config.all_obs_keys, verbose=False)
     torch.manual_seed(seed)

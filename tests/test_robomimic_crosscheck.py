@@ -61,3 +61,27 @@ def test_robomimic_and_qsgf_iql_reach_the_same_advantage_weighted_mean(tmp_path)
     ours = train_offline("iql", cfg, data, tmp_path, progress=False)["agent"].act(np.zeros((1, 2), np.float32))[0]
     assert np.all(np.abs(theirs - expected) < 0.05), (theirs, expected)
     assert np.all(np.abs(ours - expected) < 0.05), (ours, expected)
+
+
+def test_the_cross_check_gives_robomimic_the_learning_rate_asked_for_with_or_without_a_std_floor():
+    """benches/bench_robomimic.py's `--lr` reaches every robomimic optimiser whether or not
+    `--std-floor` is given (it once reached them only with it), and the low-dim keys are ours."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).parents[1] / "benches" / "bench_robomimic.py"
+    spec = importlib.util.spec_from_file_location("bench_robomimic", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    for std_floor in (None, 0.05):
+        config = bench.robomimic_config("iql", "data.hdf5", 0, lr=1e-3, std_floor=std_floor)
+        assert {n: config.algo.optim_params[n].learning_rate.initial for n in config.algo.optim_params} == {
+            "critic": 1e-3,
+            "vf": 1e-3,
+            "actor": 1e-3,
+        }
+        assert list(config.observation.modalities.obs.low_dim) == bench.LOW_DIM_KEYS
+        assert list(config.observation.modalities.obs.rgb) == []
+    assert tuple(bench.robomimic_config("iql", "data.hdf5", 0, std_floor=0.05).algo.actor.net.gaussian.std_limits) == (0.05, 7.5)
+    default = bench.robomimic_config("iql", "data.hdf5", 0)
+    assert default.algo.optim_params.critic.learning_rate.initial == 1e-4  # robomimic's own when no --lr is given
