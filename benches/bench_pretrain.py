@@ -200,7 +200,7 @@ def main() -> None:
         f"rasterizer threads {qsgf.get_num_threads()}, torch threads {torch.get_num_threads()}, "
         f"CPU bf16 units (AMX / AVX-512 BF16): {bf16_units()}.",
         f"Config: configs/pretrain-quickstart.toml (latent {cfg.model.encoder.latent}, batch {cfg.train.batch_size}, "
-        f"{cfg.data.inputs} input views + 1 target at {W}x{H}: {n_gauss} Gaussians per step, RGB + 3-d semantics), "
+        f"{cfg.data.inputs} input views + 1 target at {W}x{H}: {n_gauss} Gaussians per step, RGB{' + 3-d semantics' if semantics else ' only'}), "
         f"data: {'synthetic tabletop (tests/synthetic_data.py)' if not args.dataset else Path(args.dataset).name}; "
         f"median of {args.steps} steps per precision, the two precisions' steps interleaved in one run. "
         '`train.precision = "bf16"` runs the encoder and decoder under torch.autocast (bfloat16); '

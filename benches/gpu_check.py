@@ -38,28 +38,32 @@ def device_tests() -> tuple[int, str]:
 
 
 def pretraining_steps(dataset: Path, device: str, steps: int, out: Path) -> float:
-    """Seconds per step of `steps` QGFS steps at configs/pretrain-paper.toml on `device`
-    (the first step, which builds kernels and caches, excluded)."""
+    """Seconds per step of QGFS pretraining at configs/pretrain-paper.toml on `device`: the
+    difference between a run of 1 + `steps` steps and a run of 1, both after a warm-up run
+    that builds the kernels and caches, divided by `steps`. What every run does once (loading
+    the data, the final picture, evaluation and checkpoint) cancels out."""
     from qsgf import config as config_io
     from qsgf.pretraining import PretrainConfig
     from qsgf.pretraining.train import pretrain
 
-    overrides = {
-        "data.dataset": str(dataset),
-        "data.inputs": 2,
-        "data.holdout_episodes": 1,
-        "train.out": str(out),
-        "train.device": device,
-        "train.max_steps": steps + 1,
-        "train.batch_size": 2,
-        "train.log_every": 1,
-        "train.image_every": 10**6,
-        "train.eval_every": 10**6,
-        "train.checkpoint_every": 10**6,
-    }
-    cfg = config_io.load(PretrainConfig, ROOT / "configs" / "pretrain-paper.toml", overrides)
-    summary = pretrain(cfg, progress=False)
-    return summary["seconds"] / max(1, steps + 1)
+    def seconds(n: int, name: str) -> float:
+        overrides = {
+            "data.dataset": str(dataset),
+            "data.inputs": 2,
+            "data.holdout_episodes": 1,
+            "train.out": str(out / name),
+            "train.device": device,
+            "train.max_steps": n,
+            "train.batch_size": 2,
+            "train.log_every": 1,
+            "train.image_every": 10**6,
+            "train.eval_every": 10**6,
+            "train.checkpoint_every": 10**6,
+        }
+        return pretrain(config_io.load(PretrainConfig, ROOT / "configs" / "pretrain-paper.toml", overrides), progress=False)["seconds"]
+
+    seconds(1, "warm-up")
+    return (seconds(1 + steps, "long") - seconds(1, "short")) / max(1, steps)
 
 
 def compare_renders(size: int = 256, n: int = 20_000) -> dict[str, float]:

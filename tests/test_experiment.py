@@ -154,3 +154,27 @@ def test_rl_data_with_recoveries_is_a_file_of_its_own(tmp_path, monkeypatch):
     stage_rl_data(cfg, "robosuite:Lift", 2)
     stage_rl_data(cfg, "robosuite:Can", 2)
     assert [c.recoveries for c in seen] == [0.25, 0.0] and seen[0].out == paths.rl_data("robosuite:Lift", 2)
+
+
+def test_a_dataset_collected_otherwise_is_not_reused(tmp_path):
+    """The grid's file names say the task, cameras and size; a dataset at that name collected
+    with other episodes, noise or length is refused in one line instead of reused (changing
+    `collect.noise` under the same experiment name once trained on the old data without a word)."""
+    from dataclasses import replace
+
+    from qsgf.data.collect import CollectConfig, collect
+    from qsgf.experiments.runner import _check_collected
+
+    asked = CollectConfig(
+        env="robosuite:Lift", out=tmp_path / "lift.h5", episodes=1, steps=200, views=0, policy="scripted", seed=1, action_noise=0.1
+    )
+    collect(asked, progress=False)
+    _check_collected(asked)  # as asked: reused
+    for change, message in (
+        ({"action_noise": 0.2}, "collected with action_noise 0.1; this grid asks for action_noise 0.2"),
+        ({"episodes": 2}, "collected with episodes 1; this grid asks for episodes 2"),
+        ({"steps": 120, "seed": 2}, "collected with steps 200, seed 1; this grid asks for steps 120, seed 2"),
+        ({"recoveries": 0.25}, "collected with recoveries 0; this grid asks for recoveries 0.25"),
+    ):
+        with pytest.raises(ValueError, match=message):
+            _check_collected(replace(asked, **change))

@@ -111,21 +111,23 @@ def test_resumed_logs_hold_each_step_once_and_restart_starts_them_afresh(tableto
     pretrain(tiny(dataset, run, max_steps=4), progress=False)
     rows = [line.split(",") for line in metrics.read_text().splitlines()[1:]]
     totals = [int(step) for step, name, _ in rows if name == "train/total"]
-    assert totals == [1, 2, 3, 4] and "9.9" not in metrics.read_text()
+    # (the killed run's rows gone, not merely outnumbered; a value such as steps_per_s 19.97 may contain "9.9")
+    assert totals == [1, 2, 3, 4] and all(value != "9.9" for _, name, value in rows if name == "train/total")
     pretrain(tiny(dataset, run, max_steps=1), resume=False, progress=False)
     assert [int(r.split(",")[0]) for r in metrics.read_text().splitlines()[1:] if ",train/total," in r] == [1]
 
 
 def test_semantic_maps_of_a_dataset_collected_again_at_the_same_path_are_not_reused(tabletop, tmp_path):
+    from qsgf.semantics.autoencoder import TrainConfig
     from qsgf.semantics.checkpoints import ModelOptions
     from qsgf.semantics.maps import _settings
 
     dataset, _ = tabletop
     copy = tmp_path / "tabletop.h5"
     copy.write_bytes(dataset.read_bytes())
-    before = _settings(copy, "sim", "text", "clip+mask+part", ModelOptions())
+    before = _settings(copy, "sim", "text", "clip+mask+part", ModelOptions(), TrainConfig(), 20_000)
     os.utime(copy, ns=(0, 10**18))  # "collected again": same name, another file
-    assert _settings(copy, "sim", "text", "clip+mask+part", ModelOptions()) != before
+    assert _settings(copy, "sim", "text", "clip+mask+part", ModelOptions(), TrainConfig(), 20_000) != before
 
 
 def test_written_files_follow_the_umask(tmp_path):
@@ -216,6 +218,14 @@ OUT_KEYS = {"collect": "--out", "experiment": "out", "pretrain": "train.out", "t
         (
             ["collect", "--policy", "demo", "--env", "maniskill:PickCube", "--replays", "2"],
             r"qsgf collect: demo_replays needs policy 'demo' and",
+        ),
+        (
+            ["collect", "--views", "0", "--noise", "0.1"],
+            r"qsgf collect: action_noise perturbs a scripted demonstrator's .* policy 'random'",
+        ),
+        (
+            ["collect", "--policy", "demo", "--env", "maniskill:PickCube", "--noise", "0.1"],
+            r"qsgf collect: action_noise on demonstrations perturbs their replays: give demo_replays > 0",
         ),
         (["experiment", QUICKSTART, "--set", 'tasks=["robosuite:Nope"]'], r"qsgf experiment: tasks: unknown robosuite task 'Nope'"),
         (["experiment", QUICKSTART, "--set", "collect.rl_episodes=0"], r"qsgf experiment: collect.rl_episodes must be >= 1, got 0"),

@@ -148,17 +148,27 @@ def test_lowdim_runs_through_train_rl_and_eval(tmp_path):
     assert r["method"] == "lowdim" and r["episodes"] == 2 and r["horizon"] == 5 and len(r["success_rates"]) == 2
     assert json.loads((tmp_path / "rl" / "results.json").read_text())["task"] == "robosuite:Lift"
     assert main(["eval", str(tmp_path / "rl" / "seed_0"), "--episodes", "1"]) == 0
-    # The same folder takes more seeds and another evaluation, but not another algorithm: the
-    # finished seeds would be reported under its name.
-    more = config_io.from_dict(
-        RLConfig, {**json.loads((tmp_path / "rl" / "config.json").read_text()), "seeds": [0, 1], "eval": {"episodes": 1}}
-    )
-    assert train_rl(more, progress=False)["success_rates"] == r["success_rates"]
-    other = config_io.from_dict(RLConfig, {**json.loads((tmp_path / "rl" / "config.json").read_text()), "algorithm": "bcq"})
+    # The same folder takes more seeds and longer training, but neither another algorithm nor
+    # another evaluation: the finished seeds would be reported under settings they were not
+    # measured with.
+    stored = json.loads((tmp_path / "rl" / "config.json").read_text())
+    more = config_io.from_dict(RLConfig, {**stored, "seeds": [0, 1, 2]})
+    assert train_rl(more, progress=False)["success_rates"][:2] == r["success_rates"]
     before = (tmp_path / "rl" / "config.json").read_text()
-    with pytest.raises(ValueError, match="another train-rl config .*algorithm"):
-        train_rl(other, progress=False)
-    assert (tmp_path / "rl" / "config.json").read_text() == before
+    for change, message in (
+        ({"algorithm": "bcq"}, "another train-rl config .*algorithm"),
+        ({"eval": {**stored["eval"], "episodes": 1}}, "finished with other settings \\(eval"),
+    ):
+        with pytest.raises(ValueError, match=message):
+            train_rl(config_io.from_dict(RLConfig, {**stored, **change}), progress=False)
+        assert (tmp_path / "rl" / "config.json").read_text() == before
+    longer = train_rl(config_io.from_dict(RLConfig, {**stored, "iql": {**stored["iql"], "steps": 8}}), progress=False)
+    for seed in (0, 1):
+        final = json.loads((tmp_path / "rl" / f"seed_{seed}" / "final.json").read_text())
+        assert final["settings"]["steps"] == 8 and [p["steps"] for p in final["curve"]] == [4, 8]
+    assert len(longer["success_rates"]) == 2
+    with pytest.raises(ValueError, match="finished with other settings \\(steps"):
+        train_rl(config_io.from_dict(RLConfig, {**stored, "iql": {**stored["iql"], "steps": 4}}), progress=False)
 
 
 def test_a_lowdim_collection_renders_again_with_cameras(tmp_path):

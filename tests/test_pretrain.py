@@ -217,6 +217,31 @@ def test_config_errors_name_the_key(tmp_path, tabletop):
     assert cfg.train.epochs == 1 and cfg.train.lr == 5e-5 and cfg.loss.warmup_iterations == 5000
 
 
+def test_an_override_given_as_a_table_merges_into_the_files_table(tmp_path):
+    """`--set pretrain.train.epochs=2` on an experiment reaches the pretraining config as
+    {"train": {"epochs": 2}}: it sets that one key and keeps the file's other [train] keys
+    (it once replaced the whole table, so lr, batch size and every interval fell back to the
+    defaults without a word)."""
+    from qsgf.experiments.runner import ExperimentConfig
+
+    quickstart = Path(__file__).parent.parent / "configs" / "pretrain-quickstart.toml"
+    file = config_io.load(PretrainConfig, quickstart)
+    for overrides in ({"train": {"epochs": 2}}, {"train.epochs": 2}, {"train": {}, "train.epochs": 2}):
+        cfg = config_io.load(PretrainConfig, quickstart, overrides)
+        assert cfg.train.epochs == 2
+        assert (cfg.train.lr, cfg.train.batch_size, cfg.train.eval_every) == (file.train.lr, file.train.batch_size, file.train.eval_every)
+        assert (cfg.train.lr, cfg.train.batch_size) == (5e-4, 2) != (PretrainConfig().train.lr, PretrainConfig().train.batch_size)
+    experiment = config_io.load(
+        ExperimentConfig,
+        Path(__file__).parent.parent / "configs" / "experiment-quickstart.toml",
+        config_io.parse_overrides(["pretrain.train.epochs=2"]),
+    )
+    cfg = config_io.load(PretrainConfig, quickstart, experiment.pretrain)
+    assert cfg.train.epochs == 2 and cfg.train.lr == 5e-4
+    with pytest.raises(config_io.ConfigError, match="train.epochs is a value"):
+        config_io.load(PretrainConfig, quickstart, {"train.epochs.x": 1})
+
+
 def test_bf16_training_renders_and_scores_in_float32_close_to_fp32(tabletop, tmp_path):
     """`train.precision = "bf16"`: the networks run under autocast, the Gaussians reach the
     renderer and the losses are computed in float32, the loss is within bf16's rounding of

@@ -172,6 +172,22 @@ def test_an_encoders_own_loss_trains_beside_the_rl_loss(algorithm, tmp_path):
     assert norms[10.0] < 0.5 * norms[0.0], norms
 
 
+def test_dapg_with_an_encoders_own_loss_resumes(tmp_path):
+    """A DAPG run whose encoder has its own loss (CURL's mechanism) continues from its
+    checkpoint, the auxiliary loss still reading the batch's encoder inputs (the resume once
+    put the checkpoint where the observation state was and failed on its first update)."""
+    demos = mixed_rollouts(10, seed=1, noise=0.3)
+    obs = np.concatenate([e["obs"][:-1] for e in demos])
+    act = np.concatenate([e["actions"] for e in demos])
+    base = dict(num_envs=2, rollout_steps=50, update_epochs=2, minibatches=2, bc_epochs=0, hidden=(16, 16), eval_episodes=0)
+    dapg.train(
+        dapg.DAPGConfig(total_steps=200, **base), lambda s: Mixed(), tmp_path, (obs, act), progress=False, encoder=ShrinkingEncoder(1.0)
+    )
+    resumed = ShrinkingEncoder(1.0)
+    r = dapg.train(dapg.DAPGConfig(total_steps=400, **base), lambda s: Mixed(), tmp_path, (obs, act), progress=False, encoder=resumed)
+    assert r["env_steps"] == 400 and resumed.steps == 8 and all(s == (50, 8) for s in resumed.seen)  # 2 more iterations x 2 x 2
+
+
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     """A QGFS and a GSRL pretraining run (two steps each) on the synthetic tabletop."""

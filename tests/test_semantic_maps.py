@@ -100,7 +100,13 @@ def test_compute_maps_writes_consistent_codes(tmp_path):
         seg = ds.episode(1)["segmentation"]
     assert maps.shape == seg.shape + (3,)
     np.testing.assert_allclose(maps.astype(np.float32), codes[seg], atol=1e-3)
-    assert compute_maps(data, progress=False)["cached"]
+    same = TrainConfig(epochs=5, batch_size=512)
+    assert compute_maps(data, train=same, samples=2000, progress=False)["cached"]
+    # Other training of the autoencoder makes other codes: the maps are not reused for it.
+    with pytest.raises(FileExistsError, match="autoencoder_samples, autoencoder_training"):
+        compute_maps(data, progress=False)
+    with pytest.raises(FileExistsError, match="\\(autoencoder_training\\)"):
+        compute_maps(data, train=TrainConfig(epochs=6, batch_size=512), samples=2000, progress=False)
     with pytest.raises(ValueError, match="mode"):
         compute_maps(data, mode="parts", progress=False)
     bare = _dataset(tmp_path / "bare.h5", table={0: ("background", "background")})

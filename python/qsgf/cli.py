@@ -308,7 +308,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--noise",
         type=float,
         default=0.0,
-        help="std of Gaussian noise on the scripted arms' or replayed demonstrations' translation commands (default: 0)",
+        help="std of Gaussian noise on a scripted demonstrator's arm commands (translation, and rotation where it corrects its "
+        "heading, as Lift's does) or on the --replays of ManiSkill demonstrations' translation (default: 0)",
     )
     p.add_argument(
         "--control-mode",

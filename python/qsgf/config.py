@@ -116,7 +116,8 @@ def to_dict(obj) -> dict[str, Any]:
 
 
 def load(cls: type[T], path: str | os.PathLike, overrides: dict[str, Any] | None = None) -> T:
-    """Read a TOML file into `cls`; `overrides` maps dotted keys ("train.epochs") to values."""
+    """Read a TOML file into `cls`; `overrides` maps dotted keys ("train.epochs") to values, or
+    keys to tables of them, which merge into the file's tables key by key."""
     path = Path(path)
     if not path.exists():
         raise ConfigError(f"config file {path} does not exist")
@@ -126,13 +127,27 @@ def load(cls: type[T], path: str | os.PathLike, overrides: dict[str, Any] | None
         values = tomllib.loads(path.read_text())
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
         raise ConfigError(f"{path} is not valid TOML: {str(err).splitlines()[0]}") from None
-    for dotted, value in (overrides or {}).items():
+    for dotted, value in _dotted(overrides or {}):
         node = values
         *parents, leaf = dotted.split(".")
-        for p in parents:
+        for i, p in enumerate(parents):
             node = node.setdefault(p, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"override {dotted}: {'.'.join(parents[: i + 1])} is a value, not a table")
         node[leaf] = value
     return from_dict(cls, values)
+
+
+def _dotted(overrides: dict[str, Any], prefix: str = ""):
+    """(dotted key, value) of every leaf of `overrides`: a table given as a value merges into the
+    config's table key by key ({"train": {"epochs": 2}} sets train.epochs alone, as
+    "train.epochs" = 2 does) instead of replacing the whole table; an empty table changes nothing."""
+    for key, value in overrides.items():
+        dotted = f"{prefix}.{key}" if prefix else key
+        if isinstance(value, dict):
+            yield from _dotted(value, dotted)  # an empty table merges nothing
+        else:
+            yield dotted, value
 
 
 def parse_override(text: str) -> tuple[str, Any]:

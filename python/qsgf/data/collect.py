@@ -236,6 +236,8 @@ def _collect(cfg: CollectConfig, progress: bool) -> dict:
         raise ValueError(f"demo_replays must be >= 0, got {cfg.demo_replays}")
     if cfg.demo_replays and (cfg.policy != "demo" or cfg.action_noise <= 0):
         raise ValueError("demo_replays needs policy 'demo' and action_noise > 0 (the replays' perturbation)")
+    if cfg.action_noise > 0 and cfg.policy == "random":
+        raise ValueError("action_noise perturbs a scripted demonstrator's or a demonstration replay's actions; policy 'random' has neither")
     if cfg.policy == "demo":
         from qsgf.data.demos import DEMO_CONTROL_MODES, TRANSLATION_MODES
 
@@ -243,6 +245,10 @@ def _collect(cfg: CollectConfig, progress: bool) -> dict:
             raise ValueError(f"control_mode: demonstrations convert to one of {DEMO_CONTROL_MODES}, got {cfg.control_mode!r}")
         if cfg.action_noise > 0 and cfg.control_mode not in TRANSLATION_MODES:
             raise ValueError(f"action_noise on demonstrations perturbs ee translation: control_mode must be one of {TRANSLATION_MODES}")
+        if cfg.action_noise > 0 and not cfg.demo_replays:
+            raise ValueError(
+                "action_noise on demonstrations perturbs their replays: give demo_replays > 0 (each demonstration itself is stored as planned)"
+            )
     maniskill = simulator_of(cfg.env) == "maniskill"
     if cfg.policy == "demo" and not maniskill:
         raise ValueError("--policy demo replays ManiSkill motion-planning solutions; for robosuite use --policy scripted")

@@ -199,13 +199,41 @@ def _policy(task: str) -> str:
 
 def _collect_once(cfg: ExperimentConfig, task: str, out: Path, **options) -> None:
     """`qsgf collect` of `task` into `out` at the grid's image size with the task's
-    demonstrator, unless `out` is there already; `options` are the CollectConfig fields that
-    differ between the pretraining and the RL data."""
+    demonstrator, unless `out` is there already (collected as asked: `_check_collected`);
+    `options` are the CollectConfig fields that differ between the pretraining and the RL data."""
     from qsgf.data.collect import CollectConfig, collect
 
-    if not out.exists():
-        c = cfg.collect
-        collect(CollectConfig(env=task, out=out, width=c.size, height=c.size, policy=_policy(task), **options), progress=slug(task))
+    c = cfg.collect
+    config = CollectConfig(env=task, out=out, width=c.size, height=c.size, policy=_policy(task), **options)
+    if out.exists():
+        _check_collected(config)
+    else:
+        collect(config, progress=slug(task))
+
+
+def _check_collected(config) -> None:
+    """Refuses a dataset the grid would reuse that was collected otherwise than `config` asks
+    (its file name says the task, cameras and size, not the episodes, their length, the seed or
+    the noise), in one line naming what differs."""
+    from qsgf.data.dataset import MultiViewDataset
+
+    with MultiViewDataset(config.out) as ds:
+        meta, episodes = ds.attrs, len(ds)
+    wanted = {
+        "episodes": config.episodes * (1 + config.demo_replays),
+        "steps": config.steps,
+        "seed": config.seed,
+        "action_noise": config.action_noise,
+        "recoveries": config.recoveries,
+        "demo_replays": config.demo_replays,
+    }
+    stored = {**{k: meta.get(k, 0) for k in wanted}, "episodes": episodes}
+    differ = [k for k in wanted if stored[k] != wanted[k]]
+    if differ:
+        raise ValueError(
+            f"{config.out} was collected with {', '.join(f'{k} {stored[k]}' for k in differ)}; this grid asks for "
+            f"{', '.join(f'{k} {wanted[k]}' for k in differ)}: give the experiment another name, or delete the file"
+        )
 
 
 def stage_data(cfg: ExperimentConfig, task: str) -> None:

@@ -201,11 +201,11 @@ def train(
     ckpt = out / "checkpoint.pt"
     iteration, global_step, curve, bc_losses = 0, 0, [], []
     if ckpt.exists():
-        state = load_checkpoint(ckpt, "resume checkpoint")
-        check_same_run({**state["config"], "total_steps": 0}, {**asdict(cfg), "total_steps": 0}, ckpt, "DAPG config")
-        agent.load_state_dict(state["agent"])
-        optimiser.load_state_dict(state["optimizer"])
-        iteration, global_step, curve, bc_losses = state["iteration"], state["global_step"], state["curve"], state["bc_losses"]
+        stored = load_checkpoint(ckpt, "resume checkpoint")
+        check_same_run({**stored["config"], "total_steps": 0}, {**asdict(cfg), "total_steps": 0}, ckpt, "DAPG config")
+        agent.load_state_dict(stored["agent"])
+        optimiser.load_state_dict(stored["optimizer"])
+        iteration, global_step, curve, bc_losses = stored["iteration"], stored["global_step"], stored["curve"], stored["bc_losses"]
     else:
         if demo_obs is not None:
             state.fit(demos[0])  # standardisation from the demonstrations, fixed afterwards

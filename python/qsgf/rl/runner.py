@@ -154,7 +154,8 @@ def _make_env(cfg: RLConfig, encoder, seed: int):
 def run_identity(cfg: dict) -> dict:
     """What every seed of a run folder shares: the algorithm and its hyperparameters (how long
     it trains aside), the data, the encoder and the env. Seeds, threads and the evaluation
-    may change between calls into the same folder."""
+    may change between calls into the same folder; a finished seed is reused only under the
+    same `seed_settings`."""
     name = cfg.get("algorithm")
     section = {k: v for k, v in cfg.get(name, {}).items() if k not in ("steps", "total_steps")}
     return {
@@ -164,6 +165,31 @@ def run_identity(cfg: dict) -> dict:
         "env": cfg.get("env"),
         "hyperparameters": section,
     }
+
+
+def seed_settings(cfg: RLConfig) -> dict:
+    """What a finished seed's results depend on beyond `run_identity`: how long it trained and
+    how it was evaluated; kept in its final.json."""
+    section = asdict(getattr(cfg, cfg.algorithm))
+    return {**{k: section[k] for k in ("steps", "total_steps") if k in section}, "eval": asdict(cfg.eval)}
+
+
+def _check_resumable(stored: dict | None, wanted: dict, run: Path) -> None:
+    """A finished seed is trained further when only its step budget grew; one evaluated
+    otherwise, trained for longer, or finished before its settings were recorded is refused,
+    since its results would be reported under settings they were not measured with."""
+    grows = (
+        stored is not None
+        and stored["eval"] == wanted["eval"]
+        and all(wanted[k] >= stored.get(k, wanted[k]) for k in wanted if k != "eval")
+    )
+    if not grows:
+        differ = sorted(k for k in (stored or {}).keys() | wanted.keys() if (stored or {}).get(k) != wanted.get(k))
+        raise ValueError(
+            f"{run} finished with other settings ({', '.join(differ)}: {'nothing recorded' if stored is None else {k: stored.get(k) for k in differ}}, "
+            f"this config: {{{', '.join(f'{k!r}: {wanted.get(k)!r}' for k in differ)}}}); only a longer training continues a finished seed: "
+            "give another `out`, or delete that seed's folder to run it again"
+        )
 
 
 def claim_run_folder(out: Path, cfg: RLConfig) -> None:
@@ -206,6 +232,11 @@ def _check(cfg: RLConfig) -> tuple[torch.device, int]:
     simulator = simulator_of(cfg.env.id)
     if cfg.env.id.partition(":")[2].removesuffix("-v1") not in task_names(simulator):
         raise ValueError(f"env.id: unknown {simulator} task in {cfg.env.id!r}; known: {sorted(task_names(simulator))}")
+    settings = seed_settings(cfg)
+    for seed in cfg.seeds:
+        done_file = Path(cfg.out) / f"seed_{seed}" / "final.json"
+        if done_file.exists() and (stored := json.loads(done_file.read_text()).get("settings")) != settings:
+            _check_resumable(stored, settings, done_file.parent)
     device = resolve_device(cfg.device)
     object_dim = dataset_object_dim(cfg.dataset)
     load_scene_encoder(cfg.encoder, cfg.env.size, cfg.env.size, object_dim, device)
@@ -221,13 +252,15 @@ def _train_rl(cfg: RLConfig, progress: bool, device: torch.device, object_dim: i
     encoder = load_scene_encoder(cfg.encoder, cfg.env.size, cfg.env.size, object_dim, device)
     episodes = encode_dataset(cfg.dataset, encoder, out / "encoder-inputs.pt")
     finals, curves = {}, {}
+    settings = seed_settings(cfg)
     for seed in cfg.seeds:
         run = out / f"seed_{seed}"
         done_file = run / "final.json"
         if done_file.exists():
             stored = json.loads(done_file.read_text())
-            finals[seed], curves[seed] = stored["final"], stored["curve"]
-            continue
+            if stored.get("settings") == settings:
+                finals[seed], curves[seed] = stored["final"], stored["curve"]
+                continue  # otherwise it trains on to the longer budget (_check refused other changes)
         torch.manual_seed(seed)
         encoder = load_scene_encoder(cfg.encoder, cfg.env.size, cfg.env.size, object_dim, device)  # every seed from the pretrained weights
         section = getattr(cfg, cfg.algorithm)
@@ -246,7 +279,7 @@ def _train_rl(cfg: RLConfig, progress: bool, device: torch.device, object_dim: i
         )
         finals[seed], curves[seed] = spec.train_seed(cfg.algorithm, seed_run)
         with atomic_path(done_file) as tmp:
-            Path(tmp).write_text(json.dumps({"final": finals[seed], "curve": curves[seed]}))
+            Path(tmp).write_text(json.dumps({"final": finals[seed], "curve": curves[seed], "settings": settings}))
     rates = [finals[s]["success_rate"] for s in cfg.seeds]
     summary = {
         "algorithm": cfg.algorithm,

@@ -58,7 +58,10 @@ def default_output(dataset: Path, masks: str, embedder: str, mode: str) -> Path:
     return dataset.with_name(f"{dataset.stem}.semantics-{source}{embedder}-{mode.replace('+', '_')}.h5")
 
 
-def _settings(dataset: Path, masks: str, embedder: str, mode: str, options: ModelOptions) -> dict:
+def _settings(dataset: Path, masks: str, embedder: str, mode: str, options: ModelOptions, train: TrainConfig, samples: int) -> dict:
+    """What the maps depend on; maps written under other settings are not reused."""
+    from dataclasses import asdict
+
     stat = dataset.stat()  # the file the maps were made from: re-collected at the same path, it is another dataset
     settings = {
         "dataset": dataset.name,
@@ -67,6 +70,8 @@ def _settings(dataset: Path, masks: str, embedder: str, mode: str, options: Mode
         "masks": masks,
         "embedder": embedder,
         "mode": mode,
+        "autoencoder_training": asdict(train),  # the codes are the autoencoder's: trained otherwise, they differ
+        "autoencoder_samples": samples,
     }
     if embedder == "clip":
         settings.update(clip_model=options.clip_model, clip_checkpoint=str(options.clip_checkpoint))
@@ -153,7 +158,8 @@ def _compute_maps(
 ) -> dict:
     from qsgf.semantics.embedders import make_embedder
 
-    settings = _settings(dataset, masks, embedder, mode, models)
+    train = train or TrainConfig()
+    settings = _settings(dataset, masks, embedder, mode, models, train, samples)
     device = resolve_device(models.device)
     if out.exists() and not overwrite:
         import h5py
@@ -162,7 +168,8 @@ def _compute_maps(
             written = json.loads(f.attrs.get("settings", "{}"))
         if written == settings:
             return {"path": str(out), "cached": True}
-        raise FileExistsError(f"{out} exists with other settings; pass --overwrite")
+        differ = sorted(k for k in written.keys() | settings.keys() if written.get(k) != settings.get(k))
+        raise FileExistsError(f"{out} exists with other settings ({', '.join(differ)}); pass --overwrite to make it again")
     t0 = time.perf_counter()
     with MultiViewDataset(dataset) as ds:
         table = ds.segmentation_table
@@ -184,7 +191,7 @@ def _compute_maps(
             raise ValueError(f"no pixel of {dataset} lies in a mask selected by mode {mode!r}")
         draws = np.random.default_rng(0).choice(len(features), size=samples, p=covered / covered.sum())
         autoencoder, history = train_autoencoder(
-            torch.from_numpy(features[draws]), AutoencoderConfig(dim=features.shape[1]), train or TrainConfig(), progress, device
+            torch.from_numpy(features[draws]), AutoencoderConfig(dim=features.shape[1]), train, progress, device
         )
         with torch.no_grad():
             codes = autoencoder.encode(torch.from_numpy(features).to(device)).cpu().numpy()
