@@ -348,7 +348,7 @@ def test_maps_per_view_with_image_crops(tmp_path):
             for i in (1, 2, 3):  # one code per segment id within a view
                 codes = maps[t, v][seg[t, v] == i]
                 assert np.ptp(codes, axis=0).max() == 0
-    assert compute_maps(data, embedder="image", progress=False)["cached"]
+    assert compute_maps(data, embedder="image", train=TrainConfig(epochs=3, batch_size=512), samples=1000, progress=False)["cached"]
 
 
 def test_maps_with_sam_masks(tmp_path, monkeypatch):
