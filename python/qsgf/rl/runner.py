@@ -176,7 +176,7 @@ def seed_settings(cfg: RLConfig) -> dict:
 
 def _check_resumable(stored: dict | None, wanted: dict, run: Path) -> None:
     """A finished seed is trained further when only its step budget grew; one evaluated
-    otherwise, trained for longer, or finished before its settings were recorded is refused,
+    otherwise, trained for longer than now asked, or finished before its settings were recorded is refused,
     since its results would be reported under settings they were not measured with."""
     grows = (
         stored is not None
