@@ -91,6 +91,11 @@ def test_toy_grid_table_failure_and_resume(tmp_path):
         ({"algorithms": {"Lfit": ["bcq"]}}, "algorithms.Lfit: no task of that name"),
         ({"semantic_modes": ("clip+mask+part", "mask")}, "semantic_modes: 'mask' is not one of"),
         ({"semantics": SemanticsSection(masks="sam", embedder="text")}, "semantics.embedder: SAM masks have no names"),
+        ({"collect_per_task": {"Cna": {"rl_episodes": 5}}}, "collect_per_task.Cna: no task of that name"),
+        ({"collect_per_task": {"Lift": {"size": 32}}}, r"collect_per_task.Lift: \['size'\] cannot differ between tasks"),
+        ({"collect_per_task": {"Lift": {"rl_episodes": 0}}}, "collect_per_task.Lift.rl_episodes must be >= 1"),
+        ({"collect_per_task": {"Lift": 5}}, "collect_per_task.Lift: expected a table, got 5"),
+        ({"rl_per_task": {"Lift": {"bcq.stpes": 5}}}, "rl_config .* with rl overrides: bcq: unknown key"),
     ],
 )
 def test_the_whole_grid_is_checked_before_anything_runs(tmp_path, change, message):
@@ -154,6 +159,43 @@ def test_rl_data_with_recoveries_is_a_file_of_its_own(tmp_path, monkeypatch):
     stage_rl_data(cfg, "robosuite:Lift", 2)
     stage_rl_data(cfg, "robosuite:Can", 2)
     assert [c.recoveries for c in seen] == [0.25, 0.0] and seen[0].out == paths.rl_data("robosuite:Lift", 2)
+
+
+def test_a_task_collects_and_trains_with_its_own_settings(tmp_path, monkeypatch):
+    """`collect_per_task`, `pretrain_per_task` and `rl_per_task`: Can's data is collected with
+    its own episodes, length and noise while Lift keeps [collect]'s; Can's pretraining and RL
+    cells get its own overrides on top of [pretrain]'s and [rl]'s, Lift's only those."""
+    from dataclasses import replace
+
+    import qsgf.data.collect as collect_module
+    import qsgf.rl.runner as rl_runner
+    from qsgf.experiments.runner import Cell, stage_data, stage_pretrain, stage_rl, stage_rl_data
+
+    cfg = replace(
+        toy_config(tmp_path),
+        collect_per_task={"Can": {"rl_episodes": 7, "rl_steps": 300, "pretrain_episodes": 3, "noise": 0.05}},
+        pretrain_per_task={"Can": {"train.epochs": 3}},
+        rl_per_task={"Can": {"env.horizon": 400, "eval.episodes": 2}},
+    )
+    seen = []
+    monkeypatch.setattr(collect_module, "collect", lambda c, progress: seen.append(c))
+    for task in ("robosuite:Lift", "robosuite:Can"):
+        stage_data(cfg, task)
+        stage_rl_data(cfg, task, 2)
+    assert [(c.episodes, c.steps, c.action_noise) for c in seen] == [(1, 80, 0.0), (2, 80, 0.3), (3, 80, 0.0), (7, 300, 0.05)]
+    assert {c.width for c in seen} == {16}
+    trained = []
+    monkeypatch.setattr(rl_runner, "train_rl", lambda config, progress: trained.append(config) or {})
+    for task in ("robosuite:Lift", "robosuite:Can"):
+        stage_rl(cfg, Cell(task, "lowdim", "bcq", "clip+mask+part", 2))
+    assert [(c.env.horizon, c.eval.episodes, c.bcq.steps) for c in trained] == [(3, 1, 3), (400, 2, 3)]
+    import qsgf.pretraining.train as pretrain_module
+
+    pretrained = []
+    monkeypatch.setattr(pretrain_module, "pretrain", lambda config, progress: pretrained.append(config))
+    for task in ("robosuite:Lift", "robosuite:Can"):
+        stage_pretrain(cfg, Cell(task, "qgfs", "", "clip+mask+part", 2))
+    assert [(c.train.epochs, c.train.max_steps) for c in pretrained] == [(1, 2), (3, 2)]
 
 
 def test_a_dataset_collected_otherwise_is_not_reused(tmp_path):

@@ -201,6 +201,38 @@ def test_decoder_output_depends_on_z():
     assert z_grad.grad.abs().max() > 0
 
 
+def test_semantic_field_codes_are_a_function_of_position_and_z_alone():
+    """`decoder.semantic_field` (a departure, off by default): each point's semantic code is
+    tanh(MLP([x, gamma(x)], z)) of its own position and z, computed here by hand point by point;
+    it does not change when the colours change or when a neighbouring pixel's point moves,
+    and it does change with z. The other heads still read colour."""
+    torch.manual_seed(0)
+    B, V, H, W = 2, 2, 6, 5
+    dec = QueryDecoder(7, DecoderConfig(frequencies=2, hidden=8, head_hidden=4, semantic_field=True))
+    with torch.no_grad():
+        dec.field.body[-1].weight.normal_()  # away from the near-zero start, so the codes vary
+    points = torch.rand(B, V, H, W, 3) - 0.5
+    colours, valid, z = torch.rand(B, V, H, W, 3), torch.ones(B, V, H, W, dtype=torch.bool), torch.randn(B, 7)
+    out = dec(points, colours, valid, z)
+    f = dec.field
+    for b, v, i, j in [(0, 0, 0, 0), (1, 1, 5, 4), (1, 0, 2, 3)]:
+        x = torch.cat([points[b, v, i, j], positional_encoding(points[b, v, i, j], 2)])
+        h = torch.relu(f.point.weight[:, :, 0, 0] @ x + f.point.bias + f.latent.weight @ z[b])
+        h = torch.relu(f.body[1].weight[:, :, 0, 0] @ h + f.body[1].bias)
+        code = torch.tanh(f.body[3].weight[:, :, 0, 0] @ h + f.body[3].bias)
+        torch.testing.assert_close(out.features[b, v, i, j], code)
+    recoloured = dec(points, torch.rand(B, V, H, W, 3), valid, z)
+    torch.testing.assert_close(recoloured.features, out.features)
+    assert (recoloured.opacities - out.opacities).abs().max() > 0  # the paper's heads read colour
+    moved = points.clone()
+    moved[:, :, 3, 3] += 0.2  # a neighbour of (2, 3): only (3, 3) itself may change
+    changed = (dec(moved, colours, valid, z).features - out.features).abs().amax(-1) > 0
+    assert changed[:, :, 3, 3].all() and changed.sum() == B * V
+    assert (dec(points, colours, valid, z + 1).features - out.features).abs().max() > 1e-3
+    with pytest.raises(ValueError, match="semantic_field"):
+        QueryDecoder(0, DecoderConfig(semantic_field=True))
+
+
 def _ssim_at(a: np.ndarray, b: np.ndarray, r: int, c: int) -> float:
     """SSIM of one 11x11 window (top-left corner r, c) of 2-d images, from the definition."""
     x = np.arange(11) - 5

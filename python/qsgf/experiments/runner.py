@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Annotated, Any, Callable
 
 from qsgf.config import NonEmpty, Range
+from qsgf.config import from_dict as config_from_dict
 from qsgf.data.demos import DEFAULT_CONTROL_MODE
 from qsgf.envs.registry import simulator_of
 from qsgf.rl.encoders import LOWDIM  # the privileged-state method: no pretraining
@@ -51,6 +52,11 @@ class CollectSection:
     noise: Annotated[float, Range(ge=0)] = 0.1  # std on the demonstrators' translation commands (qsgf.data.collect)
     demo_replays: Annotated[int, Range(ge=0)] = 6  # ManiSkill: noisy replays after each motion-planning demonstration
     recoveries: Annotated[float, Range(ge=0, le=1)] = 0.0  # robosuite Lift: RL episodes whose first grasp misses and recovers
+
+
+# The [collect] fields a task may set for itself (`[collect_per_task.Can]`): how much data is
+# made and how; the cameras (views, size) are the grid's, shared by every task's encoders.
+PER_TASK_COLLECT = ("pretrain_episodes", "pretrain_steps", "rl_episodes", "rl_steps", "noise", "demo_replays", "recoveries")
 
 
 @dataclass
@@ -104,6 +110,13 @@ class ExperimentConfig:
     pretrain: dict[str, Any] = field(default_factory=dict)  # dotted overrides, e.g. {"train.epochs" = 2}
     rl_config: str = "configs/rl-quickstart.toml"
     rl: dict[str, Any] = field(default_factory=dict)
+    # Per task name (as in `algorithms`): PER_TASK_COLLECT fields in place of [collect]'s for
+    # that task's data, e.g. {"Can": {"rl_episodes": 100}}; and dotted pretraining and RL
+    # overrides applied after [pretrain]'s and [rl]'s for that task's cells, e.g.
+    # {"Lift": {"train.epochs": 2}}, {"Lift": {"eval.every": 5000}}.
+    collect_per_task: dict[str, dict[str, Any]] = field(default_factory=dict)
+    pretrain_per_task: dict[str, dict[str, Any]] = field(default_factory=dict)
+    rl_per_task: dict[str, dict[str, Any]] = field(default_factory=dict)
     workers: Annotated[int, Range(ge=1)] = 1  # processes running a stage's independent jobs (RL cells) side by side
 
 
@@ -130,8 +143,19 @@ def slug(task: str) -> str:
     return task.replace(":", "-")
 
 
+def task_name(task: str) -> str:
+    """The name a config's per-task tables use: "Can" for "robosuite:Can"."""
+    return task.split(":", 1)[-1]
+
+
+def collect_for(cfg: ExperimentConfig, task: str) -> CollectSection:
+    """[collect] with `task`'s own `collect_per_task` fields, checked as [collect]'s are."""
+    own = cfg.collect_per_task.get(task_name(task), {})
+    return config_from_dict(CollectSection, {**asdict(cfg.collect), **own}, f"collect_per_task.{task_name(task)}")
+
+
 def algorithms_for(cfg: ExperimentConfig, task: str) -> list[str]:
-    name = task.split(":", 1)[-1]
+    name = task_name(task)
     if name in cfg.algorithms:
         return list(cfg.algorithms[name])
     return ["dapg"] if simulator_of(task) == "maniskill" else PAPER_TASKS_ALGORITHMS.get(name, ["bcq", "iql"])
@@ -174,14 +198,14 @@ class Paths:
         return any(m != LOWDIM for m in self.cfg.methods)
 
     def rl_data(self, task: str, inputs: int) -> Path:
-        recoveries = f"-rec{self.cfg.collect.recoveries:g}" if self.recovering(task) else ""
+        recoveries = f"-rec{collect_for(self.cfg, task).recoveries:g}" if self.recovering(task) else ""
         if not self.rl_cameras:
             return self.root / "data" / f"{slug(task)}-rl-lowdim{recoveries}.h5"
         return self.root / "data" / f"{slug(task)}-rl-in{inputs}-{self.cfg.collect.size}{recoveries}.h5"
 
     def recovering(self, task: str) -> bool:
         """Whether `task`'s RL data holds recoveries: Lift's scripted demonstrator is the one that makes them."""
-        return self.cfg.collect.recoveries > 0 and task == "robosuite:Lift"
+        return collect_for(self.cfg, task).recoveries > 0 and task == "robosuite:Lift"
 
     def pretrain_run(self, cell: Cell) -> Path:
         return self.root / "pretrain" / f"{slug(cell.task)}__{cell.method}__{cell.variant}"
@@ -238,7 +262,7 @@ def _check_collected(config) -> None:
 
 def stage_data(cfg: ExperimentConfig, task: str) -> None:
     """Pretraining views (the full ring) of one task; its RL data comes with stage_rl_data."""
-    c = cfg.collect
+    c = collect_for(cfg, task)
     _collect_once(cfg, task, Paths(cfg).pretrain_data(task), episodes=c.pretrain_episodes, steps=c.pretrain_steps, views=c.views, seed=0)
 
 
@@ -270,6 +294,7 @@ def stage_pretrain(cfg: ExperimentConfig, cell: Cell) -> Path:
         return run / "model.pt"
     overrides = {
         **cfg.pretrain,
+        **cfg.pretrain_per_task.get(task_name(cell.task), {}),
         "method": cell.method,
         "data.dataset": str(paths.pretrain_data(cell.task)),
         "data.semantics": str(paths.semantics(cell.task, cell.mode)),
@@ -279,7 +304,7 @@ def stage_pretrain(cfg: ExperimentConfig, cell: Cell) -> Path:
     probe_data = paths.rl_data(cell.task, cell.inputs)
     # The probe's curve over training, where the probe stage can run (it needs >= 3 episodes);
     # where it cannot, the pretraining runs without it and the probe stage reports why.
-    if probed(cfg, cell.task, cell.method) and probe_data.exists() and cfg.collect.rl_episodes >= 3:
+    if probed(cfg, cell.task, cell.method) and probe_data.exists() and collect_for(cfg, cell.task).rl_episodes >= 3:
         overrides["train.probe_dataset"] = str(probe_data)
     pretrain(config_io.load(PretrainConfig, cfg.pretrain_config, overrides), progress=run.name)
     return run / "model.pt"
@@ -288,7 +313,7 @@ def stage_pretrain(cfg: ExperimentConfig, cell: Cell) -> Path:
 def stage_rl_data(cfg: ExperimentConfig, task: str, inputs: int) -> None:
     """Offline / demonstration data seen by the encoder's input cameras (ring positions of the
     first group, 0..inputs-1)."""
-    paths, c = Paths(cfg), cfg.collect
+    paths, c = Paths(cfg), collect_for(cfg, task)
     cameras = {"views": c.views, "ring_subset": tuple(range(inputs))} if paths.rl_cameras else {"views": 0}
     options = {"demo_replays": c.demo_replays} if _policy(task) == "demo" else {}
     noise = c.noise if _policy(task) == "scripted" or c.demo_replays else 0.0
@@ -328,6 +353,7 @@ def stage_rl(cfg: ExperimentConfig, cell: Cell) -> dict:
     encoder = {"encoder.method": LOWDIM} if cell.method == LOWDIM else {"encoder.checkpoint": str(paths.pretrain_run(cell) / "model.pt")}
     overrides = {
         **cfg.rl,
+        **cfg.rl_per_task.get(task_name(cell.task), {}),
         "algorithm": cell.algorithm,
         "out": str(paths.rl_run(cell)),
         "dataset": str(paths.rl_data(cell.task, cell.inputs)),
@@ -405,9 +431,18 @@ def validate(cfg: ExperimentConfig) -> None:
     from qsgf.envs.registry import SIMULATORS
 
     known = {name for simulator in SIMULATORS for name in task_names(simulator)}
-    for name in cfg.algorithms:
-        if name not in known and name.removesuffix("-v1") not in known:
-            raise ValueError(f"algorithms.{name}: no task of that name in any simulator")
+    for table in ("algorithms", "collect_per_task", "pretrain_per_task", "rl_per_task"):
+        for name, value in getattr(cfg, table).items():
+            if not isinstance(value, list if table == "algorithms" else dict):
+                raise ValueError(f"{table}.{name}: expected {'a list' if table == 'algorithms' else 'a table'}, got {value!r}")
+            if name not in known and name.removesuffix("-v1") not in known:
+                raise ValueError(f"{table}.{name}: no task of that name in any simulator")
+    for name, own in cfg.collect_per_task.items():
+        shared = sorted(set(own) - set(PER_TASK_COLLECT))
+        if shared:
+            raise ValueError(f"collect_per_task.{name}: {shared} cannot differ between tasks; a task may set {list(PER_TASK_COLLECT)}")
+    for task in cfg.tasks:
+        collect_for(cfg, task)  # each task's collect settings in range
     for task in cfg.tasks:
         for algo in algorithms_for(cfg, task):
             if algo not in ALGORITHMS:
@@ -436,7 +471,9 @@ def validate(cfg: ExperimentConfig) -> None:
 
     for what, cls, path, overrides in (
         ("pretrain", PretrainConfig, cfg.pretrain_config, cfg.pretrain),
+        *(("pretrain", PretrainConfig, cfg.pretrain_config, {**cfg.pretrain, **own}) for own in cfg.pretrain_per_task.values()),
         ("rl", RLConfig, cfg.rl_config, cfg.rl),
+        *(("rl", RLConfig, cfg.rl_config, {**cfg.rl, **own}) for own in cfg.rl_per_task.values()),
     ):
         try:
             config_io.load(cls, path, dict(overrides))

@@ -15,6 +15,13 @@ span the workspace); the last layer of every head starts near zero with biases g
 rotations, scales of `init_scale` metres and opacities of `init_opacity`; pixels without depth
 become padding Gaussians (opacity 0). `latent = 0` (no z) and `feature_dim = 0` (no semantic
 head) give the per-pixel Gaussians of the GSRL baseline (qsgf.baselines.gsrl).
+
+`semantic_field` (off by default) is a departure from the paper: the semantic code comes from
+its own per-point MLP of gamma(x), x and z alone, pixel by pixel, instead of the feature head
+over f_local. In the paper's decoder a point's colour and its 3x3 neighbourhood already say what
+the point is (a red point is the cube), so the losses are met without z saying where anything
+is; when the code at x may depend only on x and z, the semantic loss is met only if z says which
+object is at x, i.e. where the movable objects are (docs/RESULTS.md, "What z carries").
 """
 
 from __future__ import annotations
@@ -37,6 +44,8 @@ class DecoderConfig:
     feature_dim: int = 3
     init_scale: float = 0.01
     init_opacity: float = 0.5
+    # A departure from the paper (module docstring): the semantic code as a field of (x, z).
+    semantic_field: bool = False
 
 
 class GaussianMaps(NamedTuple):
@@ -56,6 +65,25 @@ def _head(hidden: int, head_hidden: int, out: int, bias: list[float]) -> nn.Sequ
     return nn.Sequential(nn.Conv2d(hidden, head_hidden, 3, padding=1), nn.ReLU(), last)
 
 
+class SemanticField(nn.Module):
+    """The semantic code of `semantic_field`: a per-point MLP (1x1 convolutions) of the point's
+    position features [x, gamma(x)] and z, before tanh; its last layer starts near zero."""
+
+    def __init__(self, inputs: int, latent: int, hidden: int, out: int):
+        super().__init__()
+        self.inputs = inputs
+        self.point = nn.Conv2d(inputs, hidden, 1)
+        self.latent = nn.Linear(latent, hidden, bias=False)
+        self.body = nn.Sequential(nn.ReLU(), nn.Conv2d(hidden, hidden, 1), nn.ReLU(), nn.Conv2d(hidden, out, 1))
+        with torch.no_grad():
+            self.body[-1].weight.mul_(0.01)
+            self.body[-1].bias.zero_()
+
+    def forward(self, position: torch.Tensor, z: torch.Tensor, views: int) -> torch.Tensor:
+        """position (B*V, inputs, H, W), z (B, latent) -> (B*V, out, H, W)."""
+        return self.body(self.point(position) + self.latent(z).repeat_interleave(views, dim=0)[:, :, None, None])
+
+
 class QueryDecoder(nn.Module):
     def __init__(self, latent: int, config: DecoderConfig = DecoderConfig()):
         super().__init__()
@@ -70,7 +98,16 @@ class QueryDecoder(nn.Module):
         self.rotation = _head(c.hidden, c.head_hidden, 4, [1.0, 0.0, 0.0, 0.0])
         self.scale = _head(c.hidden, c.head_hidden, 3, [math.log(c.init_scale)] * 3)
         self.opacity = _head(c.hidden, c.head_hidden, 1, [math.log(c.init_opacity / (1 - c.init_opacity))])
-        self.feature = _head(c.hidden, c.head_hidden, c.feature_dim, [0.0] * c.feature_dim) if c.feature_dim > 0 else None
+        self.feature = None
+        self.field = None
+        if c.semantic_field:
+            if latent <= 0 or c.feature_dim <= 0:
+                raise ValueError(
+                    "model.decoder.semantic_field: needs a latent z (encoder.latent > 0) and a semantic code (feature_dim > 0)"
+                )
+            self.field = SemanticField(3 + 2 * 3 * c.frequencies, latent, c.hidden, c.feature_dim)
+        elif c.feature_dim > 0:
+            self.feature = _head(c.hidden, c.head_hidden, c.feature_dim, [0.0] * c.feature_dim)
 
     def forward(self, points: torch.Tensor, colours: torch.Tensor, valid: torch.Tensor, z: torch.Tensor) -> GaussianMaps:
         """points (B,V,H,W,3) normalised scene coordinates, colours (B,V,H,W,3), valid (B,V,H,W), z (B,L)."""
@@ -88,6 +125,8 @@ class QueryDecoder(nn.Module):
         quats = torch.nn.functional.normalize(grid(rotation), dim=-1)
         scales = torch.exp(grid(scale))
         opacities = torch.sigmoid(grid(opacity)) * valid[..., None].to(points.dtype)
+        if self.field is not None:
+            feature = [self.field(per_point[..., : self.field.inputs].reshape(B * V, H, W, -1).permute(0, 3, 1, 2), z, V)]
         features = torch.tanh(grid(feature[0])) if feature else points.new_zeros(B, V, H, W, 0)
         return GaussianMaps(quats, scales, opacities, features)
 
