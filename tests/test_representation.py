@@ -235,3 +235,26 @@ def test_pretraining_logs_the_probe_at_every_evaluation(runs, tmp_path):
         pretrain(config(tmp_path / "gsrl", method="gsrl"), progress=False)
     with pytest.raises(DatasetError, match="train.probe_dataset: no dataset at"):
         pretrain(config(tmp_path / "missing", probe_dataset=str(tmp_path / "none.h5")), progress=False)
+
+
+def test_the_probe_at_rest_reads_the_steps_before_the_object_moves():
+    """`at_rest` marks, episode by episode, the rows within 5 mm of the episode's first
+    position (here the first 10 of 25 steps, then the object is carried away), and
+    `at_rest_mm` is the probe of those rows alone: features that hold the position only while
+    the object rests give the feature noise there (~1.6 mm, as above) and a large error over all
+    rows."""
+    from qsgf.probe import at_rest, probe_scores
+
+    rng = np.random.default_rng(2)
+    episodes, steps, resting = 40, 25, 10
+    episode = np.repeat(np.arange(episodes), steps)
+    placed = rng.uniform(-0.1, 0.1, size=(episodes, 3))
+    carried = np.linspace(0.0, 0.3, steps - resting + 1)[1:]  # metres moved after the rest, from 2 cm
+    position = np.concatenate([np.vstack([np.repeat(p[None], resting, 0), p + carried[:, None] * [0, 0, 1]]) for p in placed])
+    position[resting - 1 :: steps, 0] += 0.004  # a 4 mm wobble is still at rest
+    rest = at_rest(position, episode)
+    assert rest.reshape(episodes, steps)[:, :resting].all() and not rest.reshape(episodes, steps)[:, resting:].any()
+    features = np.where(rest[:, None], position, 0.0) + rng.normal(scale=1e-3, size=position.shape)
+    scores = probe_scores(features, position, None, episode, episode < 32)
+    assert 1.2 < scores["at_rest_mm"] < 2.1 and scores["position_mm"] > 50
+    assert "at_rest_mm" not in probe_scores(features, position, None, episode, episode < 1)  # one training episode: no fit

@@ -9,6 +9,11 @@ way: z of the pretrained encoder, z of a randomly initialised encoder of the sam
 architecture (what the architecture alone gives), and the robot's proprioception (what the
 gripper's own pose says about the object it holds). The ridge strength is chosen per feature
 set by 5-fold cross-validation over training episodes.
+
+Each feature set is also fitted and measured on the steps where the object still lies where the
+episode placed it (`at_rest`: within 5 mm of its first position), reported as `at_rest_mm`: what
+a policy must read off z before the grasp, where proprioception says nothing of the object (once
+it is held, the gripper's position gives most of it away).
 """
 
 from __future__ import annotations
@@ -107,6 +112,32 @@ def probe_features(
     return out
 
 
+REST_TOLERANCE = 0.005  # metres: an object closer than this to its first position is at rest
+
+
+def at_rest(position: np.ndarray, episode: np.ndarray, tolerance: float = REST_TOLERANCE) -> np.ndarray:
+    """(N,) bool: the rows where the object lies within `tolerance` metres of its position at
+    the first row of the same episode (rows of an episode are consecutive steps)."""
+    first = np.zeros(len(episode), dtype=bool)
+    first[0] = True
+    first[1:] = episode[1:] != episode[:-1]
+    start = np.maximum.accumulate(np.where(first, np.arange(len(episode)), 0))
+    return np.linalg.norm(position - position[start], axis=1) < tolerance
+
+
+def probe_scores(
+    features: np.ndarray, position: np.ndarray, orientation: np.ndarray | None, episode: np.ndarray, train: np.ndarray
+) -> dict[str, float]:
+    """`probe_features` on every row, and `at_rest_mm`: the position error of the same probe
+    fitted and measured only on the rows `at_rest` (left out when fewer than 2 training or 1
+    held-out episode have such rows)."""
+    out = probe_features(features, position, orientation, episode, train)
+    rest = at_rest(position, episode)
+    if len(np.unique(episode[rest & train])) >= 2 and (rest & ~train).any():
+        out["at_rest_mm"] = probe_features(features[rest], position[rest], None, episode[rest], train[rest])["position_mm"]
+    return out
+
+
 def _encode(omega, views: Views, device: torch.device, chunk: int = 64) -> np.ndarray:
     with torch.no_grad(), torch.autocast(device.type, enabled=False):
         return torch.cat([omega(*piece.to(device)).float().cpu() for piece in views.chunks(chunk)]).numpy()
@@ -163,7 +194,7 @@ class ProbeData:
         return self.score_features(z)
 
     def score_features(self, features: np.ndarray) -> dict[str, float]:
-        return probe_features(features, self.position, self.orientation, self.episode, self.train)
+        return probe_scores(features, self.position, self.orientation, self.episode, self.train)
 
     def info(self) -> dict:
         test = ~self.train
@@ -213,7 +244,8 @@ def summary_line(result: dict) -> str:
     """One line: position (and orientation) error of each feature set."""
 
     def cell(r: dict) -> str:
-        return f"{r['position_mm']:.1f} mm" + (f" / {r['orientation_deg']:.1f} deg" if "orientation_deg" in r else "")
+        rest = f" (at rest {r['at_rest_mm']:.1f} mm)" if "at_rest_mm" in r else ""
+        return f"{r['position_mm']:.1f} mm" + (f" / {r['orientation_deg']:.1f} deg" if "orientation_deg" in r else "") + rest
 
     return (
         f"probe {result['method']} on {Path(result['dataset']).name} ({result['heldout_episodes']} held-out episodes): "

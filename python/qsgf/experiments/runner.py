@@ -589,7 +589,8 @@ def _fmt(r: dict | None, prefix: str = "") -> str:
 
 def _probe_cell(row: dict, key: str) -> str:
     r = row[key]
-    return f"{r['position_mm']:.1f}" + (f" / {r['orientation_deg']:.1f}°" if "orientation_deg" in r else "")
+    rest = f", at rest {r['at_rest_mm']:.1f}" if "at_rest_mm" in r else ""
+    return f"{r['position_mm']:.1f}" + (f" / {r['orientation_deg']:.1f}°" if "orientation_deg" in r else "") + rest
 
 
 def write_tables(
@@ -670,7 +671,8 @@ def write_tables(
         tables.append(
             (
                 "Linear probe: the object's pose from the state, on held-out RL episodes (position error mm / orientation "
-                "error °; lower is better; in brackets the same architecture untrained)",
+                "error °, then the position error on the steps before the object moves; lower is better; in brackets "
+                "the same architecture untrained)",
                 ["task", "proprio", *probed_methods],
                 rows,
                 "linear-probe",
