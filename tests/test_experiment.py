@@ -217,6 +217,7 @@ def test_a_dataset_collected_otherwise_is_not_reused(tmp_path):
         ({"episodes": 2}, "collected with episodes 1; this grid asks for episodes 2"),
         ({"steps": 120, "seed": 2}, "collected with steps 200, seed 1; this grid asks for steps 120, seed 2"),
         ({"recoveries": 0.25}, "collected with recoveries 0; this grid asks for recoveries 0.25"),
+        ({"successes_only": False}, "collected with successes_only True; this grid asks for successes_only False"),
     ):
         with pytest.raises(ValueError, match=message):
             _check_collected(replace(asked, **change))

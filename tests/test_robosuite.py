@@ -5,6 +5,7 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from types import SimpleNamespace
 
 import numpy as np
@@ -215,6 +216,32 @@ def test_scripted_can_demonstration_succeeds(tmp_path):
         progress=False,
     )
     assert r["successes_new"] == 1
+
+
+def test_short_pretraining_episodes_keep_their_first_attempt(tmp_path):
+    """`successes_only = False`: each episode is the first attempt as it ran for `steps` steps,
+    though 30 steps are too few for the Can demonstrator to succeed (with the default, collecting
+    them fails after max_attempts); the episodes start from the seeds a successful collection
+    would use, and the file says how it was made. Only the scripted policy takes it."""
+    from qsgf.data.collect import CollectConfig, collect
+    from qsgf.data.dataset import MultiViewDataset
+
+    short = CollectConfig(env="robosuite:Can", out=tmp_path / "short.h5", episodes=2, steps=30, views=0, policy="scripted", max_attempts=1)
+    with pytest.raises(RuntimeError, match="failed 1 attempts in a row"):
+        collect(short, progress=False)
+    r = collect(replace(short, out=tmp_path / "kept.h5", successes_only=False), progress=False)
+    assert r["successes_new"] == 0
+    full = collect(replace(short, out=tmp_path / "full.h5", steps=250), progress=False)
+    assert full["successes_new"] == 2
+    with MultiViewDataset(tmp_path / "kept.h5") as kept, MultiViewDataset(tmp_path / "full.h5") as done:
+        assert bool(kept.attrs["successes_only"]) is False and "successes_only" not in done.attrs
+        for i in range(2):
+            a, b = kept.episode(i), done.episode(i)
+            assert len(a["object"]) == 31 and not a["success"].any()  # the reset and 30 steps
+            np.testing.assert_allclose(a["object"][0], b["object"][0])  # the same placement
+    with pytest.raises(ValueError, match="successes_only: only the scripted policy"):
+        collect(replace(short, out=tmp_path / "x.h5", policy="random", successes_only=False), progress=False)
+    assert not (tmp_path / "x.h5").exists()
 
 
 def test_scripted_square_demonstration_puts_the_nut_on_its_peg(tmp_path):

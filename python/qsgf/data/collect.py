@@ -13,7 +13,11 @@ Policies:
               gripper command flips sign near the object, which robosuite's gripper follows.
               `recoveries` is the fraction of episodes whose first grasp the demonstrator aims
               2.5-3.5 cm beside the object (a random direction) and recovers from: it sees the
-              fingers closed on nothing, opens them while rising, and grasps again (Lift);
+              fingers closed on nothing, opens them while rising, and grasps again (Lift).
+              `successes_only = False` keeps every episode's first attempt as it ran, for
+              `steps` steps or to its success, whether it succeeded or not: for pretraining
+              views, where what the cameras see matters (the object's placement, the arm's
+              poses), not whether the task was done, so short episodes can show many placements;
   demo      - ManiSkill's motion-planning solutions converted to `control_mode`
               (qsgf.data.demos), generated once into the partial folder and replayed by
               stepping from their first states; `steps` is unused. `demo_replays` > 0 follows
@@ -63,6 +67,7 @@ class CollectConfig:
     control_mode: str = DEFAULT_CONTROL_MODE  # demo: the ManiSkill controller the demonstrations are converted to
     demo_replays: int = 0  # demo: noisy replays after each demonstration
     recoveries: float = 0.0  # scripted: fraction of episodes whose first grasp misses and is recovered from
+    successes_only: bool = True  # scripted: keep only successful attempts (False: every first attempt, module docstring)
 
 
 MISS_DISTANCE = (0.025, 0.035)  # metres beside the object that a recovery episode's first grasp is aimed
@@ -162,6 +167,8 @@ def _scripted_episode(env, scripted, cfg: CollectConfig, seed: int, bar) -> _Epi
                 return episode
             if terminated or truncated:
                 break
+        if not cfg.successes_only:
+            return episode
     raise RuntimeError(
         f"the scripted {env.env_id} demonstrator failed {cfg.max_attempts} attempts in a row (seed {seed}, "
         f"{cfg.steps} steps, noise {cfg.action_noise}): allow more --steps or less --noise"
@@ -232,6 +239,8 @@ def _collect(cfg: CollectConfig, progress: bool) -> dict:
         raise ValueError(f"recoveries must be a fraction in [0, 1], got {cfg.recoveries}")
     if cfg.recoveries > 0 and cfg.policy != "scripted":
         raise ValueError(f"recoveries needs policy 'scripted', got {cfg.policy!r}")
+    if not cfg.successes_only and cfg.policy != "scripted":
+        raise ValueError(f"successes_only: only the scripted policy discards failed attempts, got policy {cfg.policy!r}")
     if cfg.demo_replays < 0:
         raise ValueError(f"demo_replays must be >= 0, got {cfg.demo_replays}")
     if cfg.demo_replays and (cfg.policy != "demo" or cfg.action_noise <= 0):
@@ -288,6 +297,8 @@ def _collect(cfg: CollectConfig, progress: bool) -> dict:
         }
         if cfg.recoveries > 0:
             meta["recoveries"] = cfg.recoveries
+        if not cfg.successes_only:
+            meta["successes_only"] = False
         if cfg.policy == "demo":
             meta.update(control_mode=cfg.control_mode, demo_replays=cfg.demo_replays)
         if getattr(env, "object_layout", None):

@@ -52,11 +52,23 @@ class CollectSection:
     noise: Annotated[float, Range(ge=0)] = 0.1  # std on the demonstrators' translation commands (qsgf.data.collect)
     demo_replays: Annotated[int, Range(ge=0)] = 6  # ManiSkill: noisy replays after each motion-planning demonstration
     recoveries: Annotated[float, Range(ge=0, le=1)] = 0.0  # robosuite Lift: RL episodes whose first grasp misses and recovers
+    # robosuite: False keeps every pretraining episode as it ran for pretrain_steps, success or not
+    # (qsgf.data.collect), so that short episodes can show many placements; the RL data is always successes.
+    pretrain_successes_only: bool = True
 
 
 # The [collect] fields a task may set for itself (`[collect_per_task.Can]`): how much data is
 # made and how; the cameras (views, size) are the grid's, shared by every task's encoders.
-PER_TASK_COLLECT = ("pretrain_episodes", "pretrain_steps", "rl_episodes", "rl_steps", "noise", "demo_replays", "recoveries")
+PER_TASK_COLLECT = (
+    "pretrain_episodes",
+    "pretrain_steps",
+    "pretrain_successes_only",
+    "rl_episodes",
+    "rl_steps",
+    "noise",
+    "demo_replays",
+    "recoveries",
+)
 
 
 @dataclass
@@ -250,8 +262,9 @@ def _check_collected(config) -> None:
         "action_noise": config.action_noise,
         "recoveries": config.recoveries,
         "demo_replays": config.demo_replays,
+        "successes_only": config.successes_only,
     }
-    stored = {**{k: meta.get(k, 0) for k in wanted}, "episodes": episodes}
+    stored = {**{k: meta.get(k, 0) for k in wanted}, "episodes": episodes, "successes_only": meta.get("successes_only", True)}
     differ = [k for k in wanted if stored[k] != wanted[k]]
     if differ:
         raise ValueError(
@@ -263,7 +276,10 @@ def _check_collected(config) -> None:
 def stage_data(cfg: ExperimentConfig, task: str) -> None:
     """Pretraining views (the full ring) of one task; its RL data comes with stage_rl_data."""
     c = collect_for(cfg, task)
-    _collect_once(cfg, task, Paths(cfg).pretrain_data(task), episodes=c.pretrain_episodes, steps=c.pretrain_steps, views=c.views, seed=0)
+    options = {"successes_only": False} if not c.pretrain_successes_only and _policy(task) == "scripted" else {}
+    _collect_once(
+        cfg, task, Paths(cfg).pretrain_data(task), episodes=c.pretrain_episodes, steps=c.pretrain_steps, views=c.views, seed=0, **options
+    )
 
 
 def stage_semantics(cfg: ExperimentConfig, task: str, mode: str) -> None:
