@@ -227,6 +227,7 @@ OUT_KEYS = {"collect": "--out", "experiment": "out", "pretrain": "train.out", "t
             ["collect", "--policy", "demo", "--env", "maniskill:PickCube", "--noise", "0.1"],
             r"qsgf collect: action_noise on demonstrations perturbs their replays: give demo_replays > 0",
         ),
+        (["collect", "--views", "0", "--failures"], r"qsgf collect: successes_only: only the scripted policy discards failed attempts"),
         (["experiment", QUICKSTART, "--set", 'tasks=["robosuite:Nope"]'], r"qsgf experiment: tasks: unknown robosuite task 'Nope'"),
         (["experiment", QUICKSTART, "--set", "collect.rl_episodes=0"], r"qsgf experiment: collect.rl_episodes must be >= 1, got 0"),
         (["experiment", QUICKSTART, "--set", "collect.noise=-1"], r"qsgf experiment: collect.noise must be >= 0"),

@@ -50,6 +50,7 @@ def _collect(args: argparse.Namespace) -> int:
         action_noise=args.noise,
         demo_replays=args.replays,
         recoveries=args.recoveries,
+        successes_only=not args.failures,
         **({"control_mode": args.control_mode} if args.control_mode else {}),
     )
     r = collect(cfg, progress=not args.quiet)
@@ -322,6 +323,12 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=0.0,
         help="scripted Lift: fraction of episodes whose first grasp misses beside the cube and is recovered from (default: 0)",
+    )
+    p.add_argument(
+        "--failures",
+        action="store_true",
+        help="scripted: keep each episode's first attempt as it ran for --steps, successful or not (pretraining views from short "
+        "episodes); without it only successful attempts are kept, as in robomimic's datasets",
     )
     p.add_argument("--overwrite", action="store_true", help="replace an existing output file")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
