@@ -171,11 +171,14 @@ def test_a_task_collects_and_trains_with_its_own_settings(tmp_path, monkeypatch)
     import qsgf.rl.runner as rl_runner
     from qsgf.experiments.runner import Cell, stage_data, stage_pretrain, stage_rl, stage_rl_data
 
+    toy = toy_config(tmp_path)
+    evaluation = {k.split(".", 1)[1]: toy.rl.pop(k) for k in [k for k in toy.rl if k.startswith("eval.")]}
     cfg = replace(
-        toy_config(tmp_path),
+        toy,
+        rl={**toy.rl, "eval": evaluation},  # as a table: Can's own eval table merges into it leaf by leaf
         collect_per_task={"Can": {"rl_episodes": 7, "rl_steps": 300, "pretrain_episodes": 3, "noise": 0.05}},
         pretrain_per_task={"Can": {"train.epochs": 3}},
-        rl_per_task={"Can": {"env.horizon": 400, "eval.episodes": 2}},
+        rl_per_task={"Can": {"env.horizon": 400, "eval": {"episodes": 2}}},
     )
     seen = []
     monkeypatch.setattr(collect_module, "collect", lambda c, progress: seen.append(c))
@@ -188,7 +191,7 @@ def test_a_task_collects_and_trains_with_its_own_settings(tmp_path, monkeypatch)
     monkeypatch.setattr(rl_runner, "train_rl", lambda config, progress: trained.append(config) or {})
     for task in ("robosuite:Lift", "robosuite:Can"):
         stage_rl(cfg, Cell(task, "lowdim", "bcq", "clip+mask+part", 2))
-    assert [(c.env.horizon, c.eval.episodes, c.bcq.steps) for c in trained] == [(3, 1, 3), (400, 2, 3)]
+    assert [(c.env.horizon, c.eval.episodes, c.eval.every, c.bcq.steps) for c in trained] == [(3, 1, 3, 3), (400, 2, 3, 3)]
     import qsgf.pretraining.train as pretrain_module
 
     pretrained = []

@@ -138,6 +138,12 @@ def load(cls: type[T], path: str | os.PathLike, overrides: dict[str, Any] | None
     return from_dict(cls, values)
 
 
+def merge_overrides(*tables: dict[str, Any]) -> dict[str, Any]:
+    """One table of dotted overrides from several, leaf by leaf, a later table's value winning
+    ({"eval": {"every": 5}} after {"eval.episodes": 50} keeps both)."""
+    return {key: value for table in tables for key, value in _dotted(table)}
+
+
 def _dotted(overrides: dict[str, Any], prefix: str = ""):
     """(dotted key, value) of every leaf of `overrides`: a table given as a value merges into the
     config's table key by key ({"train": {"epochs": 2}} sets train.epochs alone, as

@@ -24,7 +24,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, Callable
 
-from qsgf.config import NonEmpty, Range
+from qsgf.config import NonEmpty, Range, merge_overrides
 from qsgf.config import from_dict as config_from_dict
 from qsgf.data.demos import DEFAULT_CONTROL_MODE
 from qsgf.envs.registry import simulator_of
@@ -276,9 +276,15 @@ def _check_collected(config) -> None:
 def stage_data(cfg: ExperimentConfig, task: str) -> None:
     """Pretraining views (the full ring) of one task; its RL data comes with stage_rl_data."""
     c = collect_for(cfg, task)
-    options = {"successes_only": False} if not c.pretrain_successes_only and _policy(task) == "scripted" else {}
     _collect_once(
-        cfg, task, Paths(cfg).pretrain_data(task), episodes=c.pretrain_episodes, steps=c.pretrain_steps, views=c.views, seed=0, **options
+        cfg,
+        task,
+        Paths(cfg).pretrain_data(task),
+        episodes=c.pretrain_episodes,
+        steps=c.pretrain_steps,
+        views=c.views,
+        seed=0,
+        successes_only=c.pretrain_successes_only or _policy(task) != "scripted",  # only scripted attempts can fail
     )
 
 
@@ -309,8 +315,7 @@ def stage_pretrain(cfg: ExperimentConfig, cell: Cell) -> Path:
     if (run / "model.pt").exists():
         return run / "model.pt"
     overrides = {
-        **cfg.pretrain,
-        **cfg.pretrain_per_task.get(task_name(cell.task), {}),
+        **merge_overrides(cfg.pretrain, cfg.pretrain_per_task.get(task_name(cell.task), {})),
         "method": cell.method,
         "data.dataset": str(paths.pretrain_data(cell.task)),
         "data.semantics": str(paths.semantics(cell.task, cell.mode)),
@@ -368,8 +373,7 @@ def stage_rl(cfg: ExperimentConfig, cell: Cell) -> dict:
     paths = Paths(cfg)
     encoder = {"encoder.method": LOWDIM} if cell.method == LOWDIM else {"encoder.checkpoint": str(paths.pretrain_run(cell) / "model.pt")}
     overrides = {
-        **cfg.rl,
-        **cfg.rl_per_task.get(task_name(cell.task), {}),
+        **merge_overrides(cfg.rl, cfg.rl_per_task.get(task_name(cell.task), {})),
         "algorithm": cell.algorithm,
         "out": str(paths.rl_run(cell)),
         "dataset": str(paths.rl_data(cell.task, cell.inputs)),
@@ -487,9 +491,9 @@ def validate(cfg: ExperimentConfig) -> None:
 
     for what, cls, path, overrides in (
         ("pretrain", PretrainConfig, cfg.pretrain_config, cfg.pretrain),
-        *(("pretrain", PretrainConfig, cfg.pretrain_config, {**cfg.pretrain, **own}) for own in cfg.pretrain_per_task.values()),
+        *(("pretrain", PretrainConfig, cfg.pretrain_config, merge_overrides(cfg.pretrain, own)) for own in cfg.pretrain_per_task.values()),
         ("rl", RLConfig, cfg.rl_config, cfg.rl),
-        *(("rl", RLConfig, cfg.rl_config, {**cfg.rl, **own}) for own in cfg.rl_per_task.values()),
+        *(("rl", RLConfig, cfg.rl_config, merge_overrides(cfg.rl, own)) for own in cfg.rl_per_task.values()),
     ):
         try:
             config_io.load(cls, path, dict(overrides))
