@@ -141,7 +141,7 @@ def test_baselines_pretrain_through_the_cli_and_report_their_own_metrics(method,
 def test_spatial_softmax_points_sit_on_synthetic_peaks():
     """Finn et al.'s feature point of a map with one sharp peak is the peak's image position:
     x from -1 (left column) to 1 (right), y from -1 (top row) to 1 (bottom)."""
-    from qsgf.baselines.cnn_ae import spatial_softmax
+    from qsgf.model.encoder import spatial_softmax
 
     H, W = 9, 13
     maps = torch.full((2, 3, H, W), -50.0)

@@ -100,6 +100,34 @@ def test_encoder_shapes_and_camera_dependence():
         enc(v.rgb[:, :1], v.depth[:, :1], v.K[:, :1], v.cam2world[:, :1])
 
 
+def test_encoder_keypoints_are_the_image_position_of_what_the_maps_see():
+    """With hand-set weights the first keypoint map is the red channel of view 0, so the first
+    feature point of z must sit on a bright red square wherever it is placed; z keeps its size."""
+    torch.manual_seed(0)
+    enc = MultiViewEncoder(EncoderConfig(views=2, latent=48, channels=16, keypoints=4))
+    with torch.no_grad():
+        for conv in (enc.stem[0], enc.keypoint_maps[0], enc.keypoint_maps[2]):
+            conv.weight.zero_()
+            conv.bias.zero_()
+        enc.stem[0].weight[0, 0] = 1.0 / 16  # stem channel 0: view 0's red, 4x4 mean (stride 2)
+        enc.keypoint_maps[0].weight[0, 0, 1, 1] = 1.0
+        enc.keypoint_maps[2].weight[0, 0, 1, 1] = 20.0  # a sharp softmax at temperature 1
+    H = W = 32
+    v = _views(B=1, V=2, H=H, W=W)
+    for row, col in [(4, 6), (20, 26)]:
+        rgb = torch.zeros(1, 2, H, W, 3)
+        rgb[0, 0, row : row + 4, col : col + 4, 0] = 1.0
+        z = enc(rgb, v.depth, v.K, v.cam2world)
+        assert z.shape == (1, 48)
+        # the square covers stem cells (row - 1) / 2 .. (row + 3) / 2 of a 16-cell grid; its
+        # centre at pixel row + 1.5 is cell (row + 1.5) / 2 - 0.25, mapped to [-1, 1]
+        expect_x = ((col + 1.5) / 2 - 0.25) / 15 * 2 - 1
+        expect_y = ((row + 1.5) / 2 - 0.25) / 15 * 2 - 1
+        assert abs(z[0, 0].item() - expect_x) < 0.08 and abs(z[0, 1].item() - expect_y) < 0.08
+    with pytest.raises(ValueError, match="model.encoder.keypoints"):
+        MultiViewEncoder(EncoderConfig(views=2, latent=8, channels=16, keypoints=4))
+
+
 def test_decoder_heads_activations_and_initialisation():
     B, V, H, W = 2, 2, 10, 12
     dec = QueryDecoder(latent=8, config=DecoderConfig(frequencies=3, hidden=16, head_hidden=8, init_scale=0.01, init_opacity=0.2))

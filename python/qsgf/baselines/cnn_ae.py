@@ -31,7 +31,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from qsgf.config import Range
-from qsgf.model.encoder import EncoderConfig
+from qsgf.model.encoder import EncoderConfig, spatial_softmax
 from qsgf.model.losses import psnr
 
 
@@ -39,16 +39,6 @@ from qsgf.model.losses import psnr
 class CNNAEConfig:
     channels: Annotated[int, Range(ge=1)] = 32  # width of the first two convolutions (Finn: 64, 32)
     target_size: Annotated[int, Range(ge=1)] = 32  # the reconstruction target's side in pixels (Finn: 60, from 240)
-
-
-def spatial_softmax(maps: torch.Tensor, temperature: torch.Tensor) -> torch.Tensor:
-    """(B, C, H, W) activations -> (B, C, 2) expected (x, y) of each channel's softmax over
-    pixels, x from -1 (left column) to 1 (right), y from -1 (top row) to 1 (bottom)."""
-    B, C, H, W = maps.shape
-    weights = torch.softmax(maps.reshape(B, C, H * W) / temperature, dim=-1).reshape(B, C, H, W)
-    xs = torch.linspace(-1.0, 1.0, W, dtype=maps.dtype, device=maps.device)
-    ys = torch.linspace(-1.0, 1.0, H, dtype=maps.dtype, device=maps.device)
-    return torch.stack([(weights.sum(2) * xs).sum(-1), (weights.sum(3) * ys).sum(-1)], dim=-1)
 
 
 def grayscale(rgb: torch.Tensor) -> torch.Tensor:

@@ -11,6 +11,15 @@ a fully connected layer. Decisions where the paper is silent:
     view's world->camera rotation and translation (12 numbers) and its intrinsics normalised by
     the image size (fx/W, fy/H, cx/W, cy/H), so that z knows where every view was taken from;
   * z is the output of the last linear layer, unbounded (RL heads normalise it themselves).
+
+`keypoints` (0, the paper's encoder, by default) is a departure: the first 2 * keypoints numbers
+of z become feature points, the expected image position (x, y) in [-1, 1] of each of `keypoints`
+maps computed from the stem's half-resolution features, under a spatial softmax with a learned
+temperature (Finn et al.'s points, `spatial_softmax`); the linear layer gives the remaining
+latent - 2 * keypoints numbers. The paper's head averages the last maps over a 4x4 grid before
+its linear layer, so where an object lies in the image reaches z only as far as a coarse pool
+keeps it; a feature point is an image position by construction (docs/RESULTS.md, "What z
+carries").
 """
 
 from __future__ import annotations
@@ -32,6 +41,19 @@ class EncoderConfig:
     depth: bool = True
     # An extra input channel per view, a mask (NeRF-RL's per-object encoder).
     mask: bool = False
+    # A departure from the paper (module docstring): feature points at the front of z.
+    keypoints: int = 0
+
+
+def spatial_softmax(maps: torch.Tensor, temperature: torch.Tensor) -> torch.Tensor:
+    """(B, C, H, W) activations -> (B, C, 2) expected (x, y) of each channel's softmax over
+    pixels, x from -1 (left column) to 1 (right), y from -1 (top row) to 1 (bottom):
+    s_cij = exp(a_cij / T) / sum_i'j' exp(a_ci'j' / T), f_c = (sum_ij s_cij x_j, sum_ij s_cij y_i)."""
+    B, C, H, W = maps.shape
+    weights = torch.softmax(maps.reshape(B, C, H * W) / temperature, dim=-1).reshape(B, C, H, W)
+    xs = torch.linspace(-1.0, 1.0, W, dtype=maps.dtype, device=maps.device)
+    ys = torch.linspace(-1.0, 1.0, H, dtype=maps.dtype, device=maps.device)
+    return torch.stack([(weights.sum(2) * xs).sum(-1), (weights.sum(3) * ys).sum(-1)], dim=-1)
 
 
 class ResidualBlock(nn.Module):
@@ -76,7 +98,15 @@ class MultiViewEncoder(nn.Module):
         )
         self.residual = nn.Sequential(ResidualBlock(4 * c), ResidualBlock(4 * c))
         self.pool = nn.AdaptiveAvgPool2d(4)
-        self.fc = nn.Linear(4 * c * 16 + 16 * config.views, config.latent)
+        points = 2 * config.keypoints
+        if config.keypoints < 0 or points >= config.latent:
+            raise ValueError(
+                f"model.encoder.keypoints: 2 x {config.keypoints} feature point coordinates must leave room in a latent of {config.latent}"
+            )
+        if config.keypoints:
+            self.keypoint_maps = nn.Sequential(nn.Conv2d(c, c, 3, padding=1), nn.ReLU(), nn.Conv2d(c, config.keypoints, 3, padding=1))
+            self.log_temperature = nn.Parameter(torch.zeros(()))
+        self.fc = nn.Linear(4 * c * 16 + 16 * config.views, config.latent - points)
 
     def forward(
         self,
@@ -102,6 +132,11 @@ class MultiViewEncoder(nn.Module):
         if mask is not None:
             x = torch.cat([x, mask[..., None].to(x.dtype)], dim=-1)
         x = x.permute(0, 1, 4, 2, 3).reshape(B, self.inputs * V, H, W)
-        x = self.pool(self.residual(self.features(self.stem(x))))
+        stem = self.stem(x)
+        x = self.pool(self.residual(self.features(stem)))
         cams = camera_features(K.to(x.dtype), cam2world.to(x.dtype), W, H).flatten(1)
-        return self.fc(torch.cat([x.flatten(1), cams], dim=1))
+        z = self.fc(torch.cat([x.flatten(1), cams], dim=1))
+        if not self.config.keypoints:
+            return z
+        points = spatial_softmax(self.keypoint_maps(stem), self.log_temperature.exp())
+        return torch.cat([points.flatten(1), z], dim=1)
