@@ -25,9 +25,12 @@ carries").
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Annotated
 
 import torch
 from torch import nn
+
+from qsgf.config import Range
 
 
 @dataclass
@@ -42,7 +45,7 @@ class EncoderConfig:
     # An extra input channel per view, a mask (NeRF-RL's per-object encoder).
     mask: bool = False
     # A departure from the paper (module docstring): feature points at the front of z.
-    keypoints: int = 0
+    keypoints: Annotated[int, Range(ge=0)] = 0
 
 
 def spatial_softmax(maps: torch.Tensor, temperature: torch.Tensor) -> torch.Tensor:
@@ -99,7 +102,7 @@ class MultiViewEncoder(nn.Module):
         self.residual = nn.Sequential(ResidualBlock(4 * c), ResidualBlock(4 * c))
         self.pool = nn.AdaptiveAvgPool2d(4)
         points = 2 * config.keypoints
-        if config.keypoints < 0 or points >= config.latent:
+        if points >= config.latent:
             raise ValueError(
                 f"model.encoder.keypoints: 2 x {config.keypoints} feature point coordinates must leave room in a latent of {config.latent}"
             )
