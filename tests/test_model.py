@@ -100,32 +100,38 @@ def test_encoder_shapes_and_camera_dependence():
         enc(v.rgb[:, :1], v.depth[:, :1], v.K[:, :1], v.cam2world[:, :1])
 
 
-def test_encoder_keypoints_are_the_image_position_of_what_the_maps_see():
-    """With hand-set weights the first keypoint map is the red channel of view 0, so the first
-    feature point of z must sit on a bright red square wherever it is placed; z keeps its size."""
+def test_encoder_keypoints_are_the_image_position_of_what_each_view_shows():
+    """With hand-set weights the first keypoint map of every view is that view's red channel, so
+    the first feature point of view 0 (z[0:2]) must sit on a red square placed in view 0, and the
+    first of view 1 (z[8:10], after view 0's 4 points) on another placed elsewhere in view 1;
+    z keeps its size. Stacking the views into one map, or pooling, fails this."""
     torch.manual_seed(0)
     enc = MultiViewEncoder(EncoderConfig(views=2, latent=48, channels=16, keypoints=4))
     with torch.no_grad():
-        for conv in (enc.stem[0], enc.keypoint_maps[0], enc.keypoint_maps[2]):
-            conv.weight.zero_()
-            conv.bias.zero_()
-        enc.stem[0].weight[0, 0] = 1.0 / 16  # stem channel 0: view 0's red, 4x4 mean (stride 2)
-        enc.keypoint_maps[0].weight[0, 0, 1, 1] = 1.0
-        enc.keypoint_maps[2].weight[0, 0, 1, 1] = 20.0  # a sharp softmax at temperature 1
+        for i in (0, 2, 4):
+            enc.keypoint_maps[i].weight.zero_()
+            enc.keypoint_maps[i].bias.zero_()
+        enc.keypoint_maps[0].weight[0, 0] = 1.0 / 16  # channel 0: the view's red, 4x4 mean (stride 2)
+        enc.keypoint_maps[2].weight[0, 0, 1, 1] = 1.0
+        enc.keypoint_maps[4].weight[0, 0, 1, 1] = 20.0  # a sharp softmax at temperature 1
     H = W = 32
     v = _views(B=1, V=2, H=H, W=W)
-    for row, col in [(4, 6), (20, 26)]:
+
+    def expected(row: int, col: int) -> tuple[float, float]:
+        # the square covers half-resolution cells (row - 1) / 2 .. (row + 3) / 2 of a 16-cell
+        # grid; its centre at pixel row + 1.5 is cell (row + 1.5) / 2 - 0.25, mapped to [-1, 1]
+        return ((col + 1.5) / 2 - 0.25) / 15 * 2 - 1, ((row + 1.5) / 2 - 0.25) / 15 * 2 - 1
+
+    for (r0, c0), (r1, c1) in [((4, 6), (20, 26)), ((20, 26), (8, 2))]:
         rgb = torch.zeros(1, 2, H, W, 3)
-        rgb[0, 0, row : row + 4, col : col + 4, 0] = 1.0
+        rgb[0, 0, r0 : r0 + 4, c0 : c0 + 4, 0] = 1.0
+        rgb[0, 1, r1 : r1 + 4, c1 : c1 + 4, 0] = 1.0
         z = enc(rgb, v.depth, v.K, v.cam2world)
         assert z.shape == (1, 48)
-        # the square covers stem cells (row - 1) / 2 .. (row + 3) / 2 of a 16-cell grid; its
-        # centre at pixel row + 1.5 is cell (row + 1.5) / 2 - 0.25, mapped to [-1, 1]
-        expect_x = ((col + 1.5) / 2 - 0.25) / 15 * 2 - 1
-        expect_y = ((row + 1.5) / 2 - 0.25) / 15 * 2 - 1
-        assert abs(z[0, 0].item() - expect_x) < 0.08 and abs(z[0, 1].item() - expect_y) < 0.08
+        for got, want in [(z[0, 0:2], expected(r0, c0)), (z[0, 8:10], expected(r1, c1))]:
+            assert abs(got[0].item() - want[0]) < 0.08 and abs(got[1].item() - want[1]) < 0.08
     with pytest.raises(ValueError, match="model.encoder.keypoints"):
-        MultiViewEncoder(EncoderConfig(views=2, latent=8, channels=16, keypoints=4))
+        MultiViewEncoder(EncoderConfig(views=2, latent=16, channels=16, keypoints=4))
 
 
 def test_decoder_heads_activations_and_initialisation():
@@ -336,7 +342,7 @@ def test_distractors_are_the_next_scene_decoded_with_this_scene_z():
     target share one camera): scene 0's plain render is empty on the right, its render with
     distractors is not, and what appears there changes when only scene 0's own images (hence
     its z) change."""
-    from qsgf.model.objective import QGFSObjective
+    from qsgf.model.objective import QGFSObjective, batch_views
 
     torch.manual_seed(0)
     v = _views()
@@ -353,16 +359,19 @@ def test_distractors_are_the_next_scene_decoded_with_this_scene_z():
         cams = {"K": v.K, "cam2world": cam2world, "target_K": v.K[:, 0], "target_cam2world": cam2world[:, 0]}
         return {"rgb": rgb, "depth": depth, **cams, "target_rgb": torch.rand(2, 24, 32, 3)}
 
+    def distract(b):
+        return objective.render_with_distractors(b, objective.qgfs.encode(batch_views(b)))[0]
+
     with torch.no_grad():
         plain = objective.render_target(batch(v.rgb))
-        distracted = objective.render_with_distractors(batch(v.rgb))[0]
+        distracted = distract(batch(v.rgb))
     right = (slice(6, None), slice(W // 2 + 2, None))  # away from the halves' border
     assert float(plain.alpha[0][right].max()) < 1e-3
     assert float(distracted.alpha[0][right].min()) > 0.05
     changed = v.rgb.clone()
     changed[0, :, :, : W // 2] = 1.0 - changed[0, :, :, : W // 2]
     with torch.no_grad():
-        moved = objective.render_with_distractors(batch(changed))[0]
+        moved = distract(batch(changed))
     assert (moved.features[0][right] - distracted.features[0][right]).abs().max() > 1e-5
     # Without distractors the same change leaves scene 0's right half empty.
     with torch.no_grad():
@@ -370,6 +379,50 @@ def test_distractors_are_the_next_scene_decoded_with_this_scene_z():
     # The training loss runs through them, and back to the encoder.
     objective(batch(v.rgb), step=1)["total"].backward()
     assert all(p.grad is not None and p.grad.abs().max() > 0 for p in objective.qgfs.encoder.parameters())
+
+
+def test_point_reconstruction_is_finn_l_rec_of_the_input_views_from_z_points():
+    """`loss.point_reconstruction`: L_points by hand on a known case. Input views of one grey
+    (0.25, 0.5, 0.75) have luma 0.299 / 4 + 0.587 / 2 + 0.114 * 3 / 4 everywhere, so with the
+    point decoder's weights zeroed and its bias 0.2 the error is (0.2 - luma)^2 exactly, and the
+    objective's total is the paper's total plus the weight times it. Only z's feature points
+    feed the decoder: its input is 2 x 3 points x 2 views wide. Without points in z the
+    option is refused, naming it."""
+    from qsgf.model.objective import QGFSObjective
+
+    torch.manual_seed(0)
+    v = _views()
+    config = QGFSConfig(
+        EncoderConfig(views=2, latent=16, channels=16, keypoints=3),
+        DecoderConfig(frequencies=2, hidden=16, head_hidden=8),
+        scene_center=(0, 0, 0),
+        scene_scale=1.0,
+        workspace=(-5, -5, -5, 5, 5, 5),
+    )
+    paper = QGFSObjective(config, LossWeights(warmup_iterations=0))
+    finn = QGFSObjective(config, LossWeights(warmup_iterations=0, point_reconstruction=0.5, point_target_size=8))
+    finn.qgfs.load_state_dict(paper.qgfs.state_dict())
+    assert finn.point_decoder.in_features == 12 and finn.point_decoder.out_features == 2 * 8 * 8
+    with torch.no_grad():
+        finn.point_decoder.weight.zero_()
+        finn.point_decoder.bias.fill_(0.2)
+    rgb = torch.tensor([0.25, 0.5, 0.75]).expand_as(v.rgb).clone()
+    batch = {
+        "rgb": rgb,
+        "depth": v.depth,
+        "K": v.K,
+        "cam2world": v.cam2world,
+        "target_K": v.K[:, 0],
+        "target_cam2world": v.cam2world[:, 0],
+        "target_rgb": torch.rand(2, 24, 32, 3),
+    }
+    luma = 0.299 * 0.25 + 0.587 * 0.5 + 0.114 * 0.75
+    with torch.no_grad():
+        with_points, without = finn(batch, step=1), paper(batch, step=1)
+    assert abs(float(with_points["points"]) - (0.2 - luma) ** 2) < 1e-6
+    assert abs(float(with_points["total"] - without["total"]) - 0.5 * (0.2 - luma) ** 2) < 1e-6
+    with pytest.raises(ValueError, match="loss.point_reconstruction"):
+        QGFSObjective(_small_qgfs().config, LossWeights(point_reconstruction=1.0))
 
 
 def test_away_from_marks_points_beyond_the_gap_from_every_surface_point():
@@ -399,7 +452,7 @@ def test_away_from_marks_points_beyond_the_gap_from_every_surface_point():
 def test_distractors_add_the_away_term_on_foreign_opacities():
     """L_away = mean -log(1 - o) over the foreign Gaussians away from this scene's surfaces;
     with two identical scenes none is away and the term is zero."""
-    from qsgf.model.objective import QGFSObjective
+    from qsgf.model.objective import QGFSObjective, batch_views
 
     torch.manual_seed(0)
     v = _views()
@@ -408,7 +461,7 @@ def test_distractors_add_the_away_term_on_foreign_opacities():
     batch = {"rgb": v.rgb, "depth": v.depth, "K": v.K, "cam2world": v.cam2world, "target_K": v.K[:, 0]}
     batch |= {"target_cam2world": v.cam2world[:, 0], "target_rgb": torch.rand(2, 24, 32, 3)}
     losses = objective(batch, step=1)
-    _, away = objective.render_with_distractors(batch)
+    _, away = objective.render_with_distractors(batch, objective.qgfs.encode(batch_views(batch)))
     assert away.numel() > 0
     torch.testing.assert_close(losses["away"], -torch.log1p(-away).mean())
     plain = QGFSObjective(model.config, LossWeights(warmup_iterations=0))

@@ -32,18 +32,13 @@ from torch import nn
 
 from qsgf.config import Range
 from qsgf.model.encoder import EncoderConfig, spatial_softmax
-from qsgf.model.losses import psnr
+from qsgf.model.losses import downsampled_gray, psnr
 
 
 @dataclass
 class CNNAEConfig:
     channels: Annotated[int, Range(ge=1)] = 32  # width of the first two convolutions (Finn: 64, 32)
     target_size: Annotated[int, Range(ge=1)] = 32  # the reconstruction target's side in pixels (Finn: 60, from 240)
-
-
-def grayscale(rgb: torch.Tensor) -> torch.Tensor:
-    """(..., 3) in [0, 1] -> (...) luma (ITU-R BT.601)."""
-    return rgb @ rgb.new_tensor([0.299, 0.587, 0.114])
 
 
 class SpatialEncoder(nn.Module):
@@ -89,10 +84,7 @@ class CNNAE(nn.Module):
 
     def target(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         """(B, V, s, s), s = target_size: each input view in grayscale, area-averaged to s x s."""
-        gray = grayscale(batch["rgb"])
-        B, V, H, W = gray.shape
-        s = self.config.target_size
-        return F.adaptive_avg_pool2d(gray.reshape(B * V, 1, H, W), s).reshape(B, V, s, s)
+        return downsampled_gray(batch["rgb"], self.config.target_size)
 
     def reconstruct(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         """(B, V, s, s) decoded from z by one linear layer."""

@@ -12,14 +12,16 @@ a fully connected layer. Decisions where the paper is silent:
     the image size (fx/W, fy/H, cx/W, cy/H), so that z knows where every view was taken from;
   * z is the output of the last linear layer, unbounded (RL heads normalise it themselves).
 
-`keypoints` (0, the paper's encoder, by default) is a departure: the first 2 * keypoints numbers
-of z become feature points, the expected image position (x, y) in [-1, 1] of each of `keypoints`
-maps computed from the stem's half-resolution features, under a spatial softmax with a learned
-temperature (Finn et al.'s points, `spatial_softmax`); the linear layer gives the remaining
-latent - 2 * keypoints numbers. The paper's head averages the last maps over a 4x4 grid before
-its linear layer, so where an object lies in the image reaches z only as far as a coarse pool
-keeps it; a feature point is an image position by construction (docs/RESULTS.md, "What z
-carries").
+`keypoints` (0, the paper's encoder, by default) is a departure: the first 2 * keypoints * views
+numbers of z become feature points, per view the expected image position (x, y) in [-1, 1] of
+each of `keypoints` maps, under a spatial softmax with a learned temperature (Finn et al.'s
+points, `spatial_softmax`). The maps come from a small convolution stack that every view goes
+through on its own, with the same weights (each camera's RGB-D alone: a position in one view's
+map is a position in that camera's image, which a map over the stacked views would not be). The
+linear layer gives the remaining latent - 2 * keypoints * views numbers. The paper's head
+averages the last maps over a 4x4 grid before its linear layer, so where an object lies in the
+image reaches z only as far as a coarse pool keeps it; a feature point is an image position by
+construction (docs/RESULTS.md, "What z carries").
 """
 
 from __future__ import annotations
@@ -44,7 +46,7 @@ class EncoderConfig:
     depth: bool = True
     # An extra input channel per view, a mask (NeRF-RL's per-object encoder).
     mask: bool = False
-    # A departure from the paper (module docstring): feature points at the front of z.
+    # A departure from the paper (module docstring): feature points per view at the front of z.
     keypoints: Annotated[int, Range(ge=0)] = 0
 
 
@@ -101,15 +103,26 @@ class MultiViewEncoder(nn.Module):
         )
         self.residual = nn.Sequential(ResidualBlock(4 * c), ResidualBlock(4 * c))
         self.pool = nn.AdaptiveAvgPool2d(4)
-        points = 2 * config.keypoints
+        points = self.point_numbers
         if points >= config.latent:
             raise ValueError(
-                f"model.encoder.keypoints: 2 x {config.keypoints} feature point coordinates must leave room in a latent of {config.latent}"
+                f"model.encoder.keypoints: 2 x {config.keypoints} feature points x {config.views} views must leave room in a latent of {config.latent}"
             )
         if config.keypoints:
-            self.keypoint_maps = nn.Sequential(nn.Conv2d(c, c, 3, padding=1), nn.ReLU(), nn.Conv2d(c, config.keypoints, 3, padding=1))
+            self.keypoint_maps = nn.Sequential(
+                nn.Conv2d(self.inputs, c, 4, stride=2, padding=1),
+                nn.ReLU(),
+                nn.Conv2d(c, c, 3, padding=1),
+                nn.ReLU(),
+                nn.Conv2d(c, config.keypoints, 3, padding=1),
+            )
             self.log_temperature = nn.Parameter(torch.zeros(()))
         self.fc = nn.Linear(4 * c * 16 + 16 * config.views, config.latent - points)
+
+    @property
+    def point_numbers(self) -> int:
+        """How many numbers at the front of z are feature point coordinates: 2 * keypoints * views."""
+        return 2 * self.config.keypoints * self.config.views
 
     def forward(
         self,
@@ -134,12 +147,12 @@ class MultiViewEncoder(nn.Module):
             x = torch.cat([rgb, d[..., None]], dim=-1)  # (B, V, H, W, 4)
         if mask is not None:
             x = torch.cat([x, mask[..., None].to(x.dtype)], dim=-1)
-        x = x.permute(0, 1, 4, 2, 3).reshape(B, self.inputs * V, H, W)
-        stem = self.stem(x)
-        x = self.pool(self.residual(self.features(stem)))
+        per_view = x.permute(0, 1, 4, 2, 3)  # (B, V, inputs, H, W)
+        x = self.pool(self.residual(self.features(self.stem(per_view.reshape(B, self.inputs * V, H, W)))))
         cams = camera_features(K.to(x.dtype), cam2world.to(x.dtype), W, H).flatten(1)
         z = self.fc(torch.cat([x.flatten(1), cams], dim=1))
         if not self.config.keypoints:
             return z
-        points = spatial_softmax(self.keypoint_maps(stem), self.log_temperature.exp())
-        return torch.cat([points.flatten(1), z], dim=1)
+        maps = self.keypoint_maps(per_view.reshape(B * V, self.inputs, H, W))
+        points = spatial_softmax(maps, self.log_temperature.exp())  # (B * V, keypoints, 2)
+        return torch.cat([points.reshape(B, self.point_numbers), z], dim=1)

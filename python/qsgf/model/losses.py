@@ -57,6 +57,19 @@ def psnr(a: torch.Tensor, b: torch.Tensor) -> float:
     return 10 * math.log10(1.0 / max(mse, 1e-12))
 
 
+def grayscale(rgb: torch.Tensor) -> torch.Tensor:
+    """(..., 3) in [0, 1] -> (...) luma (ITU-R BT.601)."""
+    return rgb @ rgb.new_tensor([0.299, 0.587, 0.114])
+
+
+def downsampled_gray(rgb: torch.Tensor, size: int) -> torch.Tensor:
+    """(B, V, H, W, 3) views -> (B, V, size, size): each view in grayscale, area-averaged to a
+    square of `size` pixels (the reconstruction target of Finn et al.'s L_rec)."""
+    gray = grayscale(rgb)
+    B, V, H, W = gray.shape
+    return F.adaptive_avg_pool2d(gray.reshape(B * V, 1, H, W), size).reshape(B, V, size, size)
+
+
 def gs_loss(target: torch.Tensor, rendered: torch.Tensor, lam: float = 0.8) -> torch.Tensor:
     """L_gs of (B, H, W, 3) images."""
     return lam * (target - rendered).abs().mean() + (1 - lam) * (1 - ssim(target, rendered))
@@ -86,6 +99,11 @@ class LossWeights:
     # `distractor_gap` metres from this scene's surfaces to be transparent.
     distractor_weight: Annotated[float, Range(ge=0)] = 0.1  # at 1.0 the quickstart's opacities all collapsed to 0 within 10 steps
     distractor_gap: Annotated[float, Range(gt=0)] = 0.01
+    # A departure from the paper, off by default: the weight of L_points, Finn et al.'s
+    # reconstruction of every input view (grayscale, `point_target_size` square) by one linear
+    # layer from the feature points of z (`model.encoder.keypoints`; QGFSObjective.forward).
+    point_reconstruction: Annotated[float, Range(ge=0)] = 0.0
+    point_target_size: Annotated[int, Range(ge=1)] = 32
 
 
 def away_from(points: torch.Tensor, valid: torch.Tensor, surface: torch.Tensor, surface_valid: torch.Tensor, gap: float) -> torch.Tensor:

@@ -8,7 +8,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from qsgf.model.losses import LossWeights, away_from, psnr, ssim, total_loss
+from qsgf.model.losses import LossWeights, away_from, downsampled_gray, psnr, ssim, total_loss
 from qsgf.model.qgfs import QGFS, QGFSConfig, Splats
 from qsgf.model.views import Views
 
@@ -23,22 +23,39 @@ class QGFSObjective(nn.Module):
         super().__init__()
         self.qgfs = QGFS(config)
         self.weights = weights
+        if weights.point_reconstruction > 0:
+            if self.qgfs.encoder is None or not config.encoder.keypoints:
+                raise ValueError("loss.point_reconstruction: needs feature points in z (model.encoder.keypoints > 0)")
+            s = weights.point_target_size
+            self.point_decoder = nn.Linear(self.qgfs.encoder.point_numbers, config.encoder.views * s * s)
 
     @property
     def encoder(self) -> nn.Module:
         """Omega (a property, so that its weights are stored once, under qgfs.encoder)."""
         return self.qgfs.encoder
 
-    def render_target(self, batch: dict[str, torch.Tensor]):
+    def render_target(self, batch: dict[str, torch.Tensor], z: torch.Tensor | None = None):
+        """The target view splatted with the Gaussians of the input views, decoded with z
+        (encoded here when not given)."""
+        views = batch_views(batch)
+        z = self.qgfs.encode(views) if z is None else z
         H, W = batch["target_rgb"].shape[1:3]
-        return self.qgfs(batch_views(batch), batch["target_K"], batch["target_cam2world"], W, H)[1]
+        return self.qgfs.render(self.qgfs.splats(views, z), batch["target_K"], batch["target_cam2world"], W, H)
+
+    def point_reconstruction(self, batch: dict[str, torch.Tensor], z: torch.Tensor) -> torch.Tensor:
+        """L_points = mean squared error of the input views (grayscale, point_target_size square)
+        decoded by one linear layer from z's feature points (Finn et al.'s L_rec)."""
+        B, V = batch["rgb"].shape[:2]
+        s = self.weights.point_target_size
+        decoded = self.point_decoder(z[:, : self.qgfs.encoder.point_numbers].float()).reshape(B, V, s, s)
+        return ((decoded - downsampled_gray(batch["rgb"].float(), s)) ** 2).mean()
 
     @property
     def semantic(self) -> bool:
         """Whether the Gaussians carry semantic codes (not for GSRL, whose config has none)."""
         return self.qgfs.config.decoder.feature_dim > 0
 
-    def render_with_distractors(self, batch: dict[str, torch.Tensor]):
+    def render_with_distractors(self, batch: dict[str, torch.Tensor], z: torch.Tensor):
         """The target view of each scene splatted with its own Gaussians and, beside them, those
         of the next scene of the batch, every Gaussian decoded with this scene's z; and which
         foreign Gaussians lie away from this scene's surfaces (`away_from`), with their opacities.
@@ -52,7 +69,6 @@ class QGFSObjective(nn.Module):
         """
         views = batch_views(batch)
         other = views.apply(lambda t: t.roll(1, dims=0))
-        z = self.qgfs.encode(views)
         (p, pv), (q, qv) = self.qgfs.surface_points(views), self.qgfs.surface_points(other)
         own, foreign = self.qgfs.splats(views, z, (p, pv)), self.qgfs.splats(other, z, (q, qv))
         splats = Splats(*(torch.cat(pair, dim=1) for pair in zip(own, foreign)))
@@ -64,15 +80,20 @@ class QGFSObjective(nn.Module):
         """L of the paper (`total_loss`); with `loss.distractors`, the render includes the next
         scene's Gaussians and, after the warm-up (like L_feat: the geometry is learnt first),
         L_away = mean -log(1 - o) over those away from this scene's surfaces is added with
-        weight `distractor_weight`."""
+        weight `distractor_weight`; with `loss.point_reconstruction`, that weight times
+        L_points (`point_reconstruction`) from the first step."""
+        z = self.qgfs.encode(batch_views(batch))
         distract = self.weights.distractors and len(batch["rgb"]) > 1
-        out, away = self.render_with_distractors(batch) if distract else (self.render_target(batch), None)
+        out, away = self.render_with_distractors(batch, z) if distract else (self.render_target(batch, z), None)
         target_semantics = batch.get("target_semantics") if self.semantic else None
         with torch.autocast(out.features.device.type, enabled=False):  # SSIM's windows in float32 under bf16 training
             losses = total_loss(batch["target_rgb"], out.features[..., :3], target_semantics, out.features[..., 3:], step, self.weights)
             if away is not None and step >= self.weights.warmup_iterations:
                 losses["away"] = -torch.log1p(-away.float().clamp(max=1 - 1e-6)).mean() if away.numel() else away.new_zeros(())
                 losses["total"] = losses["total"] + self.weights.distractor_weight * losses["away"]
+            if self.weights.point_reconstruction > 0:
+                losses["points"] = self.point_reconstruction(batch, z)
+                losses["total"] = losses["total"] + self.weights.point_reconstruction * losses["points"]
         losses["psnr"] = torch.tensor(psnr(out.features[..., :3].detach().clamp(0, 1), batch["target_rgb"]))
         return losses
 
