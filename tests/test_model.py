@@ -104,23 +104,25 @@ def test_encoder_keypoints_are_the_image_position_of_what_each_view_shows():
     """With hand-set weights the first keypoint map of every view is that view's red channel, so
     the first feature point of view 0 (z[0:2]) must sit on a red square placed in view 0, and the
     first of view 1 (z[8:10], after view 0's 4 points) on another placed elsewhere in view 1;
-    z keeps its size. Stacking the views into one map, or pooling, fails this."""
+    z keeps its size. Stacking the views into one map, or pooling, fails this. When the points
+    fill the latent, z is the points alone."""
     torch.manual_seed(0)
     enc = MultiViewEncoder(EncoderConfig(views=2, latent=48, channels=16, keypoints=4))
     with torch.no_grad():
         for i in (0, 2, 4):
             enc.keypoint_maps[i].weight.zero_()
             enc.keypoint_maps[i].bias.zero_()
-        enc.keypoint_maps[0].weight[0, 0] = 1.0 / 16  # channel 0: the view's red, 4x4 mean (stride 2)
-        enc.keypoint_maps[2].weight[0, 0, 1, 1] = 1.0
-        enc.keypoint_maps[4].weight[0, 0, 1, 1] = 20.0  # a sharp softmax at temperature 1
+        enc.keypoint_maps[0].weight[0, 0] = 1.0  # channel 0: how many red pixels a 7x7 window (stride 2) holds
+        enc.keypoint_maps[2].weight[0, 0, 2, 2] = 1.0
+        enc.keypoint_maps[4].weight[0, 0, 2, 2] = 20.0  # a sharp softmax at temperature 1
     H = W = 32
     v = _views(B=1, V=2, H=H, W=W)
 
     def expected(row: int, col: int) -> tuple[float, float]:
-        # the square covers half-resolution cells (row - 1) / 2 .. (row + 3) / 2 of a 16-cell
-        # grid; its centre at pixel row + 1.5 is cell (row + 1.5) / 2 - 0.25, mapped to [-1, 1]
-        return ((col + 1.5) / 2 - 0.25) / 15 * 2 - 1, ((row + 1.5) / 2 - 0.25) / 15 * 2 - 1
+        # cell i of the 16-cell half-resolution grid is centred on pixel 2i, so the square's
+        # centre, pixel row + 1.5, is cell (row + 1.5) / 2 (up to half a cell: the cells that
+        # hold all 16 red pixels are two), mapped to [-1, 1]
+        return (col + 1.5) / 2 / 15 * 2 - 1, (row + 1.5) / 2 / 15 * 2 - 1
 
     for (r0, c0), (r1, c1) in [((4, 6), (20, 26)), ((20, 26), (8, 2))]:
         rgb = torch.zeros(1, 2, H, W, 3)
@@ -130,8 +132,12 @@ def test_encoder_keypoints_are_the_image_position_of_what_each_view_shows():
         assert z.shape == (1, 48)
         for got, want in [(z[0, 0:2], expected(r0, c0)), (z[0, 8:10], expected(r1, c1))]:
             assert abs(got[0].item() - want[0]) < 0.08 and abs(got[1].item() - want[1]) < 0.08
+    points_only = MultiViewEncoder(EncoderConfig(views=2, latent=16, channels=16, keypoints=4))
+    points_only.keypoint_maps.load_state_dict(enc.keypoint_maps.state_dict())
+    assert not hasattr(points_only, "fc")
+    torch.testing.assert_close(points_only(rgb, v.depth, v.K, v.cam2world), z[:, :16])
     with pytest.raises(ValueError, match="model.encoder.keypoints"):
-        MultiViewEncoder(EncoderConfig(views=2, latent=16, channels=16, keypoints=4))
+        MultiViewEncoder(EncoderConfig(views=2, latent=12, channels=16, keypoints=4))
 
 
 def test_decoder_heads_activations_and_initialisation():

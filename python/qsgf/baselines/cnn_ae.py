@@ -31,7 +31,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from qsgf.config import Range
-from qsgf.model.encoder import EncoderConfig, spatial_softmax
+from qsgf.model.encoder import EncoderConfig, feature_point_maps, spatial_softmax
 from qsgf.model.losses import downsampled_gray, psnr
 
 
@@ -56,13 +56,7 @@ class SpatialEncoder(nn.Module):
             )
         self.config = encoder
         self.points = points
-        self.convs = nn.Sequential(
-            nn.Conv2d(3, 2 * channels, 7, stride=2, padding=3),
-            nn.ReLU(),
-            nn.Conv2d(2 * channels, channels, 5, padding=2),
-            nn.ReLU(),
-            nn.Conv2d(channels, points, 5, padding=2),
-        )
+        self.convs = feature_point_maps(3, channels, points)
         self.log_temperature = nn.Parameter(torch.zeros(()))
 
     def forward(

@@ -15,13 +15,15 @@ a fully connected layer. Decisions where the paper is silent:
 `keypoints` (0, the paper's encoder, by default) is a departure: the first 2 * keypoints * views
 numbers of z become feature points, per view the expected image position (x, y) in [-1, 1] of
 each of `keypoints` maps, under a spatial softmax with a learned temperature (Finn et al.'s
-points, `spatial_softmax`). The maps come from a small convolution stack that every view goes
-through on its own, with the same weights (each camera's RGB-D alone: a position in one view's
-map is a position in that camera's image, which a map over the stacked views would not be). The
-linear layer gives the remaining latent - 2 * keypoints * views numbers. The paper's head
-averages the last maps over a 4x4 grid before its linear layer, so where an object lies in the
-image reaches z only as far as a coarse pool keeps it; a feature point is an image position by
-construction (docs/RESULTS.md, "What z carries").
+points, `spatial_softmax`). The maps come from Finn's three convolutions (`feature_point_maps`),
+which every view goes through on its own, with the same weights (each camera's RGB-D alone: a
+position in one view's map is a position in that camera's image, which a map over the stacked
+views would not be). The paper's pooled head gives the remaining latent - 2 * keypoints * views
+numbers; when the points fill the latent there is no pooled head and z is the points alone
+(the cameras then do not enter z: the views must come from the cameras the encoder was
+trained with). The paper's head averages the last maps over a 4x4 grid before its linear
+layer, so where an object lies in the image reaches z only as far as a coarse pool keeps it; a
+feature point is an image position by construction (docs/RESULTS.md, "What z carries").
 """
 
 from __future__ import annotations
@@ -61,6 +63,19 @@ def spatial_softmax(maps: torch.Tensor, temperature: torch.Tensor) -> torch.Tens
     return torch.stack([(weights.sum(2) * xs).sum(-1), (weights.sum(3) * ys).sum(-1)], dim=-1)
 
 
+def feature_point_maps(inputs: int, channels: int, points: int) -> nn.Sequential:
+    """Finn et al.'s convolutions before the spatial softmax: (B, inputs, H, W) -> (B, points,
+    H/2, W/2) through a 7x7 stride-2 convolution of 2 * channels, then 5x5 of channels and 5x5
+    of points, ReLU between them."""
+    return nn.Sequential(
+        nn.Conv2d(inputs, 2 * channels, 7, stride=2, padding=3),
+        nn.ReLU(),
+        nn.Conv2d(2 * channels, channels, 5, padding=2),
+        nn.ReLU(),
+        nn.Conv2d(channels, points, 5, padding=2),
+    )
+
+
 class ResidualBlock(nn.Module):
     def __init__(self, channels: int):
         super().__init__()
@@ -92,32 +107,28 @@ class MultiViewEncoder(nn.Module):
         self.config = config
         c = config.channels
         self.inputs = 3 + int(config.depth) + int(config.mask)  # channels per view
-        self.stem = nn.Sequential(nn.Conv2d(self.inputs * config.views, c, 4, stride=2, padding=1), nn.ReLU())
-        self.features = nn.Sequential(
-            nn.Conv2d(c, 2 * c, 3, stride=2, padding=1),
-            nn.GroupNorm(8, 2 * c),
-            nn.ReLU(),
-            nn.Conv2d(2 * c, 4 * c, 3, stride=2, padding=1),
-            nn.GroupNorm(8, 4 * c),
-            nn.ReLU(),
-        )
-        self.residual = nn.Sequential(ResidualBlock(4 * c), ResidualBlock(4 * c))
-        self.pool = nn.AdaptiveAvgPool2d(4)
         points = self.point_numbers
-        if points >= config.latent:
+        if points > config.latent:
             raise ValueError(
-                f"model.encoder.keypoints: 2 x {config.keypoints} feature points x {config.views} views must leave room in a latent of {config.latent}"
+                f"model.encoder.keypoints: 2 x {config.keypoints} feature points x {config.views} views do not fit in a latent of {config.latent}"
             )
         if config.keypoints:
-            self.keypoint_maps = nn.Sequential(
-                nn.Conv2d(self.inputs, c, 4, stride=2, padding=1),
-                nn.ReLU(),
-                nn.Conv2d(c, c, 3, padding=1),
-                nn.ReLU(),
-                nn.Conv2d(c, config.keypoints, 3, padding=1),
-            )
+            self.keypoint_maps = feature_point_maps(self.inputs, c, config.keypoints)
             self.log_temperature = nn.Parameter(torch.zeros(()))
-        self.fc = nn.Linear(4 * c * 16 + 16 * config.views, config.latent - points)
+        self.pooled = config.latent - points  # how many numbers of z the paper's pooled head gives
+        if self.pooled:
+            self.stem = nn.Sequential(nn.Conv2d(self.inputs * config.views, c, 4, stride=2, padding=1), nn.ReLU())
+            self.features = nn.Sequential(
+                nn.Conv2d(c, 2 * c, 3, stride=2, padding=1),
+                nn.GroupNorm(8, 2 * c),
+                nn.ReLU(),
+                nn.Conv2d(2 * c, 4 * c, 3, stride=2, padding=1),
+                nn.GroupNorm(8, 4 * c),
+                nn.ReLU(),
+            )
+            self.residual = nn.Sequential(ResidualBlock(4 * c), ResidualBlock(4 * c))
+            self.pool = nn.AdaptiveAvgPool2d(4)
+            self.fc = nn.Linear(4 * c * 16 + 16 * config.views, self.pooled)
 
     @property
     def point_numbers(self) -> int:
@@ -148,11 +159,12 @@ class MultiViewEncoder(nn.Module):
         if mask is not None:
             x = torch.cat([x, mask[..., None].to(x.dtype)], dim=-1)
         per_view = x.permute(0, 1, 4, 2, 3)  # (B, V, inputs, H, W)
-        x = self.pool(self.residual(self.features(self.stem(per_view.reshape(B, self.inputs * V, H, W)))))
-        cams = camera_features(K.to(x.dtype), cam2world.to(x.dtype), W, H).flatten(1)
-        z = self.fc(torch.cat([x.flatten(1), cams], dim=1))
-        if not self.config.keypoints:
-            return z
-        maps = self.keypoint_maps(per_view.reshape(B * V, self.inputs, H, W))
-        points = spatial_softmax(maps, self.log_temperature.exp())  # (B * V, keypoints, 2)
-        return torch.cat([points.reshape(B, self.point_numbers), z], dim=1)
+        parts = []
+        if self.config.keypoints:
+            maps = self.keypoint_maps(per_view.reshape(B * V, self.inputs, H, W))
+            parts.append(spatial_softmax(maps, self.log_temperature.exp()).reshape(B, self.point_numbers))
+        if self.pooled:
+            x = self.pool(self.residual(self.features(self.stem(per_view.reshape(B, self.inputs * V, H, W)))))
+            cams = camera_features(K.to(x.dtype), cam2world.to(x.dtype), W, H).flatten(1)
+            parts.append(self.fc(torch.cat([x.flatten(1), cams], dim=1)))
+        return torch.cat(parts, dim=1) if len(parts) > 1 else parts[0]
