@@ -366,7 +366,8 @@ def test_distractors_are_the_next_scene_decoded_with_this_scene_z():
         return {"rgb": rgb, "depth": depth, **cams, "target_rgb": torch.rand(2, 24, 32, 3)}
 
     def distract(b):
-        return objective.render_with_distractors(b, objective.qgfs.encode(batch_views(b)))[0]
+        views = batch_views(b)
+        return objective.render_with_distractors(b, views, objective.qgfs.encode(views))[0]
 
     with torch.no_grad():
         plain = objective.render_target(batch(v.rgb))
@@ -467,7 +468,8 @@ def test_distractors_add_the_away_term_on_foreign_opacities():
     batch = {"rgb": v.rgb, "depth": v.depth, "K": v.K, "cam2world": v.cam2world, "target_K": v.K[:, 0]}
     batch |= {"target_cam2world": v.cam2world[:, 0], "target_rgb": torch.rand(2, 24, 32, 3)}
     losses = objective(batch, step=1)
-    _, away = objective.render_with_distractors(batch, objective.qgfs.encode(batch_views(batch)))
+    views = batch_views(batch)
+    _, away = objective.render_with_distractors(batch, views, objective.qgfs.encode(views))
     assert away.numel() > 0
     torch.testing.assert_close(losses["away"], -torch.log1p(-away).mean())
     plain = QGFSObjective(model.config, LossWeights(warmup_iterations=0))

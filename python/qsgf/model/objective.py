@@ -34,28 +34,28 @@ class QGFSObjective(nn.Module):
         """Omega (a property, so that its weights are stored once, under qgfs.encoder)."""
         return self.qgfs.encoder
 
-    def render_target(self, batch: dict[str, torch.Tensor], z: torch.Tensor | None = None):
-        """The target view splatted with the Gaussians of the input views, decoded with z
-        (encoded here when not given)."""
-        views = batch_views(batch)
+    def render_target(self, batch: dict[str, torch.Tensor], views: Views | None = None, z: torch.Tensor | None = None):
+        """The target view splatted with the Gaussians of the input views (`batch_views(batch)`
+        when not given), decoded with z (encoded here when not given)."""
+        views = batch_views(batch) if views is None else views
         z = self.qgfs.encode(views) if z is None else z
         H, W = batch["target_rgb"].shape[1:3]
         return self.qgfs.render(self.qgfs.splats(views, z), batch["target_K"], batch["target_cam2world"], W, H)
 
-    def point_reconstruction(self, batch: dict[str, torch.Tensor], z: torch.Tensor) -> torch.Tensor:
+    def point_reconstruction(self, views: Views, z: torch.Tensor) -> torch.Tensor:
         """L_points = mean squared error of the input views (grayscale, point_target_size square)
         decoded by one linear layer from z's feature points (Finn et al.'s L_rec)."""
-        B, V = batch["rgb"].shape[:2]
+        B, V = views.rgb.shape[:2]
         s = self.weights.point_target_size
         decoded = self.point_decoder(z[:, : self.qgfs.encoder.point_numbers].float()).reshape(B, V, s, s)
-        return ((decoded - downsampled_gray(batch["rgb"].float(), s)) ** 2).mean()
+        return ((decoded - downsampled_gray(views.rgb.float(), s)) ** 2).mean()
 
     @property
     def semantic(self) -> bool:
         """Whether the Gaussians carry semantic codes (not for GSRL, whose config has none)."""
         return self.qgfs.config.decoder.feature_dim > 0
 
-    def render_with_distractors(self, batch: dict[str, torch.Tensor], z: torch.Tensor):
+    def render_with_distractors(self, batch: dict[str, torch.Tensor], views: Views, z: torch.Tensor):
         """The target view of each scene splatted with its own Gaussians and, beside them, those
         of the next scene of the batch, every Gaussian decoded with this scene's z; and which
         foreign Gaussians lie away from this scene's surfaces (`away_from`), with their opacities.
@@ -67,7 +67,6 @@ class QGFSObjective(nn.Module):
         another episode, the arm in another pose); the rendering loss is only met when they
         turn transparent, and only z can tell them apart from this scene's own.
         """
-        views = batch_views(batch)
         other = views.apply(lambda t: t.roll(1, dims=0))
         (p, pv), (q, qv) = self.qgfs.surface_points(views), self.qgfs.surface_points(other)
         own, foreign = self.qgfs.splats(views, z, (p, pv)), self.qgfs.splats(other, z, (q, qv))
@@ -82,9 +81,10 @@ class QGFSObjective(nn.Module):
         L_away = mean -log(1 - o) over those away from this scene's surfaces is added with
         weight `distractor_weight`; with `loss.point_reconstruction`, that weight times
         L_points (`point_reconstruction`) from the first step."""
-        z = self.qgfs.encode(batch_views(batch))
+        views = batch_views(batch)
+        z = self.qgfs.encode(views)
         distract = self.weights.distractors and len(batch["rgb"]) > 1
-        out, away = self.render_with_distractors(batch, z) if distract else (self.render_target(batch, z), None)
+        out, away = self.render_with_distractors(batch, views, z) if distract else (self.render_target(batch, views, z), None)
         target_semantics = batch.get("target_semantics") if self.semantic else None
         with torch.autocast(out.features.device.type, enabled=False):  # SSIM's windows in float32 under bf16 training
             losses = total_loss(batch["target_rgb"], out.features[..., :3], target_semantics, out.features[..., 3:], step, self.weights)
@@ -92,7 +92,7 @@ class QGFSObjective(nn.Module):
                 losses["away"] = -torch.log1p(-away.float().clamp(max=1 - 1e-6)).mean() if away.numel() else away.new_zeros(())
                 losses["total"] = losses["total"] + self.weights.distractor_weight * losses["away"]
             if self.weights.point_reconstruction > 0:
-                losses["points"] = self.point_reconstruction(batch, z)
+                losses["points"] = self.point_reconstruction(views, z)
                 losses["total"] = losses["total"] + self.weights.point_reconstruction * losses["points"]
         losses["psnr"] = torch.tensor(psnr(out.features[..., :3].detach().clamp(0, 1), batch["target_rgb"]))
         return losses
