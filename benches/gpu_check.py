@@ -1,14 +1,16 @@
 """The short check to run when a CUDA machine is lent (about 10 minutes): the device-marked
 tests, 50 QGFS pretraining steps at the paper's config on the GPU beside the same steps on the
 host's CPU, one scene rendered by gsplat (if it imports and compiles) and by the Rust
-rasterizer through the CPU fallback, compared pixel by pixel and gradient by gradient.
-Writes RESULTS-gpu.md into --out (default benches/).
+rasterizer through the CPU fallback, compared pixel by pixel and gradient by gradient, and
+DAPG on StackCube in ManiSkill3's GPU simulation (`dapg.simulation = "batched"`) at 64 and 256
+envs on the privileged state and at 64 envs through the QGFS encoder of the pretraining steps
+(two 64x64 cameras rendered in one batch), beside 2 envs simulated one by one on the host;
+then benches/paper_cells.py on the GPU, the hours of each cell of the paper grid. Writes
+RESULTS-gpu.md and RESULTS-paper-cells-gpu.md into --out (default benches/).
 
-    python benches/gpu_check.py [--out DIR] [--steps 50] [--cpu-steps 10]
+    python benches/gpu_check.py [--out DIR] [--steps 50] [--cpu-steps 10] [--dapg-iterations 3]
 
-On a machine without CUDA it says so and exits 1 before doing anything else. Not covered:
-DAPG on ManiSkill3's GPU simulation, which the ManiSkill adapter does not support yet (CPU
-physics, one env per process).
+On a machine without CUDA it says so and exits 1 before doing anything else.
 """
 
 from __future__ import annotations
@@ -28,6 +30,9 @@ import torch  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
+sys.path.insert(0, str(ROOT / "benches"))
+
+from paper_cells import pretraining_step_seconds  # noqa: E402
 
 
 def device_tests() -> tuple[int, str]:
@@ -37,33 +42,36 @@ def device_tests() -> tuple[int, str]:
     return proc.returncode, (proc.stdout.strip().splitlines() or ["(no output)"])[-1]
 
 
-def pretraining_steps(dataset: Path, device: str, steps: int, out: Path) -> float:
-    """Seconds per step of QGFS pretraining at configs/pretrain-paper.toml on `device`: the
-    difference between a run of 1 + `steps` steps and a run of 1, both after a warm-up run
-    that builds the kernels and caches, divided by `steps`. What every run does once (loading
-    the data, the final picture, evaluation and checkpoint) cancels out."""
-    from qsgf import config as config_io
-    from qsgf.pretraining import PretrainConfig
-    from qsgf.pretraining.train import pretrain
+def dapg_steps_per_s(num_envs: int, iterations: int, out: Path, device: str, checkpoint: Path | None = None) -> float:
+    """Environment steps per second of DAPG's PPO iterations (no demonstrations, no evaluation)
+    on StackCube: `num_envs` envs simulated together on CUDA, or one by one in this process on
+    the CPU; observed through the privileged state, or through `checkpoint`'s encoder."""
+    from qsgf.envs.maniskill_adapter import ManiSkillAdapter
+    from qsgf.rl import dapg
+    from qsgf.rl.encoders import LowDimEncoder, PretrainedSceneEncoder
+    from qsgf.rl.latent_env import LatentEnv, LatentVectorEnv
 
-    def seconds(n: int, name: str) -> float:
-        overrides = {
-            "data.dataset": str(dataset),
-            "data.inputs": 2,
-            "data.holdout_episodes": 1,
-            "train.out": str(out / name),
-            "train.device": device,
-            "train.max_steps": n,
-            "train.batch_size": 2,
-            "train.log_every": 1,
-            "train.image_every": 10**6,
-            "train.eval_every": 10**6,
-            "train.checkpoint_every": 10**6,
-        }
-        return pretrain(config_io.load(PretrainConfig, ROOT / "configs" / "pretrain-paper.toml", overrides), progress=False)["seconds"]
-
-    seconds(1, "warm-up")
-    return (seconds(1 + steps, "long") - seconds(1, "short")) / max(1, steps)
+    if checkpoint is None:
+        probe = ManiSkillAdapter("StackCube", views=0)
+        encoder = LowDimEncoder(probe.reset(seed=0).extras["object"].shape[0])
+        probe.close()
+    else:
+        encoder = PretrainedSceneEncoder(checkpoint).to(device).eval()
+    cfg = dapg.DAPGConfig(
+        num_envs=num_envs, rollout_steps=50, total_steps=num_envs * 50 * iterations, eval_episodes=0, bc_epochs=0, minibatches=4
+    )
+    if device == "cpu":
+        r = dapg.train(cfg, lambda s: LatentEnv("maniskill:StackCube", encoder, 64, 64, seed=s), out, progress=False, device="cpu")
+    else:
+        r = dapg.train(
+            cfg,
+            None,
+            out,
+            progress=False,
+            device=device,
+            make_vector_env=lambda n, s: LatentVectorEnv("maniskill:StackCube", encoder, n, 64, 64, device=device, seed=s),
+        )
+    return float(r["steps_per_s"])
 
 
 def compare_renders(size: int = 256, n: int = 20_000) -> dict[str, float]:
@@ -101,6 +109,7 @@ def main() -> int:
     p.add_argument("--out", default=str(ROOT / "benches"))
     p.add_argument("--steps", type=int, default=50)
     p.add_argument("--cpu-steps", type=int, default=10)
+    p.add_argument("--dapg-iterations", type=int, default=3)
     args = p.parse_args()
     if not torch.cuda.is_available():
         print("gpu_check: torch sees no CUDA GPU here; run it on a machine with one")
@@ -118,21 +127,45 @@ def main() -> int:
     lines += [f"- tests/test_devices.py: {tail} (exit {rc})"]
     with tempfile.TemporaryDirectory() as tmp:
         dataset, _ = write_tabletop_dataset(Path(tmp) / "tabletop.h5", episodes=3, steps=2, views=12, size=128)
-        gpu = pretraining_steps(dataset, "cuda", args.steps, Path(tmp) / "gpu")
-        cpu = pretraining_steps(dataset, "cpu", args.cpu_steps, Path(tmp) / "cpu")
-    lines += [
-        f"- QGFS pretraining step, configs/pretrain-paper.toml at 128x128, batch 2: GPU {gpu * 1e3:.0f} ms ({args.steps} steps), "
-        f"host CPU {cpu * 1e3:.0f} ms ({args.cpu_steps} steps): {cpu / gpu:.1f}x",
-    ]
-    r = compare_renders()
-    lines += [
-        "- 20k Gaussians at 256x256, C = 6, CUDA path: " + ", ".join(f"{k} {v if isinstance(v, str) else f'{v:.3g}'}" for k, v in r.items())
-    ]
-    lines += ["- Not run: DAPG on ManiSkill3's GPU simulation (the adapter simulates on the CPU, one env per process)."]
+        gpu = pretraining_step_seconds(dataset, "cuda", args.steps, Path(tmp) / "gpu", batch=2)
+        cpu = pretraining_step_seconds(dataset, "cpu", args.cpu_steps, Path(tmp) / "cpu", batch=2)
+        lines += [
+            f"- QGFS pretraining step, configs/pretrain-paper.toml at 128x128, batch 2: GPU {gpu * 1e3:.0f} ms ({args.steps} steps), "
+            f"host CPU {cpu * 1e3:.0f} ms ({args.cpu_steps} steps): {cpu / gpu:.1f}x",
+        ]
+        r = compare_renders()
+        lines += [
+            "- 20k Gaussians at 256x256, C = 6, CUDA path: "
+            + ", ".join(f"{k} {v if isinstance(v, str) else f'{v:.3g}'}" for k, v in r.items())
+        ]
+        print("\n".join(lines), flush=True)  # what is measured so far, should ManiSkill fail
+        try:
+            runs = Path(tmp) / "dapg"
+            host = dapg_steps_per_s(2, args.dapg_iterations, runs / "cpu", "cpu")
+            rows = [("privileged state", n, dapg_steps_per_s(n, args.dapg_iterations, runs / f"state{n}", "cuda")) for n in (64, 256)]
+            model = Path(tmp) / "gpu" / "long" / "model.pt"
+            rows.append(("QGFS encoder, 2 x 64x64 cameras", 64, dapg_steps_per_s(64, args.dapg_iterations, runs / "qgfs", "cuda", model)))
+            lines += [
+                f"- DAPG on StackCube, {args.dapg_iterations} PPO iterations of 50 steps per env: host CPU, 2 envs one by one, privileged state: {host:.0f} env steps/s"
+            ]
+            lines += [f"  - GPU simulation, {n} envs, {what}: {v:.0f} env steps/s ({v / host:.1f}x)" for what, n, v in rows]
+        except Exception as err:  # ManiSkill missing or its GPU backend failing: say so, keep the rest
+            lines += [f"- DAPG on ManiSkill3's GPU simulation failed: {type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}"]
     out = Path(args.out) / "RESULTS-gpu.md"
     out.write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
-    return 0
+    print("\n".join(lines), flush=True)
+    # Hours per cell of the paper grid on this GPU (benches/RESULTS-paper-cells-gpu.md).
+    cells = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "benches" / "paper_cells.py"),
+            "--device",
+            "cuda",
+            "--out",
+            str(Path(args.out) / "RESULTS-paper-cells-gpu.md"),
+        ]
+    )
+    return cells.returncode
 
 
 if __name__ == "__main__":

@@ -1,4 +1,5 @@
-"""ManiSkill3 (SAPIEN) tasks as multi-view RGBD observations, on CPU.
+"""ManiSkill3 (SAPIEN) tasks as multi-view RGBD observations: one env on the CPU, or many in one
+GPU simulation.
 
 The paper's ManiSkill tasks: StackCube, PickSingleYCB, PlugCharger, OpenCabinetDrawer (the
 paper's OpenDrawer), TurnFaucet; PickSingleEGAD exists only in ManiSkill2, whose SAPIEN 2 cannot
@@ -17,6 +18,13 @@ cabinet) and their own name as part; rigid actors are objects of one part.
 observation is then `proprio` (qpos, qvel) and `extras["object"]`, ManiSkill's `extra`
 observation flattened (tcp pose, object poses, goal positions); together they are ManiSkill's
 flat `state` observation, the privileged low-dimensional state of the `lowdim` encoder.
+
+`device="cuda[:N]"` simulates `num_envs` copies of the task together on that GPU (ManiSkill3's
+PhysX GPU backend) and renders their cameras in one batch there; the CPU simulates one env
+(ManiSkill's CPU physics takes no more, so a CPU run vectorises over processes instead). The
+single-env methods (`reset`, `step`, ...) read env 0; `reset_batch` and `step_batch` give every
+env's arrays at once as tensors on the simulation's device (`qsgf.rl.latent_env.LatentVectorEnv`
+is the gymnasium vector env over them).
 
 Rendering needs a Vulkan driver with descriptor indexing: on Debian 12, Mesa 25's lavapipe
 from bookworm-backports (scripts/install-vulkan.sh); VK_ICD_FILENAMES points SAPIEN at it.
@@ -103,7 +111,8 @@ def missing_assets(ms_id: str) -> list[str]:
 
 
 class ManiSkillAdapter:
-    """One ManiSkill3 environment (CPU physics, CPU rendering, one env) with V ring cameras."""
+    """A ManiSkill3 environment with V ring cameras: one env with CPU physics and rendering, or
+    `num_envs` envs simulated and rendered together on a CUDA `device`."""
 
     # The table-top scene's table surface (z = 0) around the robot at x = -0.615, 0.8 m up.
     workspace = (-0.8, -0.6, -0.02, 0.5, 0.6, 0.8)
@@ -119,7 +128,11 @@ class ManiSkillAdapter:
         control_mode: str = "pd_joint_delta_pos",
         horizon: int | None = None,
         ring_subset: list[int] | None = None,
+        num_envs: int = 1,
+        device: str = "cpu",
     ):
+        import torch
+
         task = ALIASES.get(task, task)
         if task in NOT_IN_MANISKILL3:
             raise ValueError(
@@ -132,6 +145,15 @@ class ManiSkillAdapter:
             raise ValueError("ManiSkill tasks take `views` (ring cameras), not camera names")
         if views < 0:
             raise ValueError(f"views must be >= 0 (0: no cameras, the state observation only), got {views}")
+        if num_envs < 1:
+            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        self.device = torch.device(device)
+        if self.device.type not in ("cpu", "cuda"):
+            raise ValueError(f"device must be a CPU or CUDA torch device, got {device!r}")
+        if self.device.type == "cpu" and num_envs != 1:
+            raise ValueError(
+                f"num_envs = {num_envs} needs ManiSkill's GPU simulation (device cuda); its CPU physics simulates one env per process"
+            )
         registry = _import_maniskill()
         ms_id = TASKS[task]
         missing = missing_assets(ms_id)
@@ -170,13 +192,15 @@ class ManiSkillAdapter:
         self.camera_names = names
         self.width, self.height = width, height
         self.horizon = horizon or registry[ms_id].max_episode_steps or 100
+        self.num_envs = num_envs
+        on_gpu = "cpu" if self.device.type == "cpu" else f"cuda:{self.device.index or 0}"
         try:
             # views=0: the state observation only, nothing rendered (render_backend "none").
             self._env = WithRingCameras(
                 obs_mode="rgb+depth+segmentation" if names else "state_dict",
-                sim_backend="physx_cpu",
-                render_backend="cpu" if names else "none",
-                num_envs=1,
+                sim_backend="physx_cpu" if on_gpu == "cpu" else on_gpu,
+                render_backend=on_gpu if names else "none",
+                num_envs=num_envs,
                 control_mode=control_mode,
             )
         except RuntimeError as err:
@@ -200,35 +224,76 @@ class ManiSkillAdapter:
             table[int(i)] = (str(art.name), name) if art is not None else (name, name)
         return table
 
-    def _convert(self, obs: dict[str, Any]) -> MultiViewObservation:
-        rgb, depth, seg, K, c2w = [], [], [], [], []
-        for cam in self.camera_names:
-            d = obs["sensor_data"][cam]
-            p = obs["sensor_param"][cam]
-            rgb.append(d["rgb"][0].cpu().numpy())
-            depth.append(d["depth"][0, ..., 0].cpu().numpy().astype(np.float32) / 1000.0)
-            seg.append(d["segmentation"][0, ..., 0].cpu().numpy().astype(np.int32))
-            K.append(p["intrinsic_cv"][0].cpu().numpy().astype(np.float64))
-            ext = np.eye(4)
-            ext[:3] = p["extrinsic_cv"][0].cpu().numpy()
-            c2w.append(np.linalg.inv(ext))
+    def _arrays(self, obs: dict[str, Any]) -> dict[str, Any]:
+        """Every env's step as a qsgf dataset stores one, tensors on the simulation's device with
+        the envs first: rgb (N, V, H, W, 3) uint8, depth (N, V, H, W) float32 metres,
+        segmentation (N, V, H, W) int32, K (N, V, 3, 3) and cam2world (N, V, 4, 4) float64,
+        proprio (N, P) float32, and `object` (N, D) float32 when nothing is rendered."""
+        import torch
+
+        n, h, w = self.num_envs, self.height, self.width
+        data = [obs["sensor_data"][cam] for cam in self.camera_names]
+        params = [obs["sensor_param"][cam] for cam in self.camera_names]
+        empty = lambda *shape, dtype: torch.zeros((n, 0, *shape), dtype=dtype, device=self.device)  # noqa: E731
+        if data:
+            ext = torch.stack([p["extrinsic_cv"] for p in params], 1).to(torch.float64)
+            bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=torch.float64, device=ext.device).expand(*ext.shape[:2], 1, 4)
+            arrays = {
+                "rgb": torch.stack([d["rgb"] for d in data], 1),
+                "depth": torch.stack([d["depth"][..., 0] for d in data], 1).to(torch.float32) / 1000.0,
+                "segmentation": torch.stack([d["segmentation"][..., 0] for d in data], 1).to(torch.int32),
+                "K": torch.stack([p["intrinsic_cv"] for p in params], 1).to(torch.float64),
+                "cam2world": torch.linalg.inv(torch.cat([ext, bottom], 2)),
+            }
+        else:
+            arrays = {
+                "rgb": empty(h, w, 3, dtype=torch.uint8),
+                "depth": empty(h, w, dtype=torch.float32),
+                "segmentation": empty(h, w, dtype=torch.int32),
+                "K": empty(3, 3, dtype=torch.float64),
+                "cam2world": empty(4, 4, dtype=torch.float64),
+            }
         agent = obs["agent"]
-        proprio = np.concatenate([agent["qpos"][0].cpu().numpy(), agent["qvel"][0].cpu().numpy()]).astype(np.float32)
-        h, w = self.height, self.width
-        extras = {}
+        arrays["proprio"] = torch.cat([agent["qpos"], agent["qvel"]], 1).to(torch.float32)
         if not self.camera_names:
             # The task's privileged state: ManiSkill's `extra` observation (tcp pose, object
             # poses, goals), which with `proprio` makes up its flat `state` observation.
-            extras["object"] = np.concatenate([np.asarray(v[0].cpu().numpy(), np.float32).reshape(-1) for v in obs["extra"].values()])
+            arrays["object"] = torch.cat([v.reshape(n, -1).to(torch.float32) for v in obs["extra"].values()], 1)
+        return arrays
+
+    def _convert(self, obs: dict[str, Any]) -> MultiViewObservation:
+        """Env 0's step as numpy arrays."""
+        first = {k: v[0].cpu().numpy() for k, v in self._arrays(obs).items()}
+        extras = {"object": first.pop("object")} if "object" in first else {}
         return MultiViewObservation(
-            rgb=np.stack(rgb) if rgb else np.zeros((0, h, w, 3), np.uint8),
-            depth=np.stack(depth) if depth else np.zeros((0, h, w), np.float32),
-            K=np.stack(K) if K else np.zeros((0, 3, 3)),
-            cam2world=np.stack(c2w) if c2w else np.zeros((0, 4, 4)),
-            segmentation=np.stack(seg) if seg else np.zeros((0, h, w), np.int32),
-            proprio=proprio,
+            rgb=first["rgb"],
+            depth=first["depth"],
+            K=first["K"],
+            cam2world=first["cam2world"],
+            segmentation=first["segmentation"],
+            proprio=first["proprio"],
             extras=extras,
         )
+
+    def reset_batch(self, seed: int | None = None, env_idx=None) -> dict[str, Any]:
+        """Resets every env (`env_idx` None) or the envs `env_idx` (a tensor of indices; the
+        others keep their state) and returns every env's arrays (see `_arrays`). A seed resets
+        all envs, each from its own seed derived from it."""
+        obs, _ = self._env.reset(seed=seed, options={} if env_idx is None else {"env_idx": env_idx})
+        return self._arrays(obs)
+
+    def step_batch(self, actions) -> tuple[dict[str, Any], Any, Any, Any]:
+        """One step of every env with `actions` (N, action_dim): (arrays, reward (N,),
+        terminated (N,) bool, success (N,) bool), tensors on the simulation's device. Keeps no
+        horizon: the caller counts steps."""
+        import torch
+
+        actions = torch.as_tensor(actions, dtype=torch.float32, device=self.device)
+        if actions.shape != (self.num_envs, self.action_dim):
+            raise ValueError(f"actions must have shape ({self.num_envs}, {self.action_dim}), got {tuple(actions.shape)}")
+        obs, reward, terminated, _, info = self._env.step(actions)
+        flat = lambda t: torch.as_tensor(t, device=self.device).reshape(self.num_envs)  # noqa: E731
+        return self._arrays(obs), flat(reward).float(), flat(terminated).bool(), flat(info["success"]).bool()
 
     def reset(self, seed: int | None = None) -> MultiViewObservation:
         obs, _ = self._env.reset(seed=seed)
@@ -252,20 +317,24 @@ class ManiSkillAdapter:
         return self._convert(obs), reward, bool(np.asarray(info["success"]).reshape(-1)[0])
 
     def step(self, action: np.ndarray) -> tuple[MultiViewObservation, float, bool, bool, dict[str, Any]]:
+        import torch
+
+        if self.num_envs != 1:
+            raise ValueError(f"step is one env's; this adapter simulates {self.num_envs}: use step_batch")
         action = np.asarray(action, dtype=np.float32)
         if action.shape != (self.action_dim,):
             raise ValueError(f"action must have shape ({self.action_dim},), got {action.shape}")
-        obs, reward, terminated, truncated, info = self._env.step(action[None])
+        obs, reward, terminated, truncated, info = self._env.step(torch.as_tensor(action[None], device=self.device))
         self._steps += 1
-        success = bool(np.asarray(info["success"]).reshape(-1)[0])
-        truncated = bool(np.asarray(truncated).reshape(-1)[0]) or self._steps >= self.horizon
-        clean = {k: (v.cpu().numpy().reshape(-1)[0].item() if hasattr(v, "cpu") and v.numel() == 1 else v) for k, v in info.items()}
+        first = lambda v: torch.as_tensor(v).reshape(-1)[0].item()  # noqa: E731
+        truncated = bool(first(truncated)) or self._steps >= self.horizon
+        clean = {k: (first(v) if isinstance(v, torch.Tensor) and v.numel() == 1 else v) for k, v in info.items()}
         return (
             self._convert(obs),
-            float(np.asarray(reward).reshape(-1)[0]),
-            bool(np.asarray(terminated).reshape(-1)[0]),
+            float(first(reward)),
+            bool(first(terminated)),
             truncated,
-            {**clean, "success": success},
+            {**clean, "success": bool(first(info["success"]))},
         )
 
     def tcp_position(self) -> np.ndarray:

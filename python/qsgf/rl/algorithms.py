@@ -45,6 +45,8 @@ class SeedRun:
     progress: bool
     device: torch.device = torch.device("cpu")
     best_episodes: int = 0  # fresh episodes for the best-evaluated checkpoint of an offline run (0: none)
+    # DAPG's envs simulated together: (num_envs, seed) -> a vector env (qsgf.rl.dapg.train); None: make_env each
+    make_vector_env: Callable[[int, int], object] | None = None
 
 
 @dataclass(frozen=True)
@@ -103,8 +105,20 @@ def _offline_policy(name: str) -> Callable[[dict, ObservationState], object]:
 
 def _train_dapg_seed(name: str, run: SeedRun) -> tuple[dict, list[dict]]:
     demos = (np.concatenate([e["obs"][:-1] for e in run.episodes]), np.concatenate([e["actions"] for e in run.episodes]))
-    r = dapg.train(run.config, run.make_env, run.out, demos, progress=run.progress, encoder=run.encoder, device=run.device)
-    env = run.make_env(50_000 + run.seed)
+    r = dapg.train(
+        run.config,
+        run.make_env,
+        run.out,
+        demos,
+        progress=run.progress,
+        encoder=run.encoder,
+        device=run.device,
+        make_vector_env=run.make_vector_env,
+    )
+    if run.make_vector_env is not None:
+        env = run.make_vector_env(max(1, min(run.config.num_envs, run.eval_episodes)), 50_000 + run.seed)
+    else:
+        env = run.make_env(50_000 + run.seed)
     try:
         final = rollout_success(r["agent"], env, run.eval_episodes, run.seed)
     finally:

@@ -12,8 +12,10 @@ Read top to bottom: config, networks, behaviour cloning, the PPO loop with the d
 term (evaluated by `qsgf.rl.latent_env.rollout_success`). Observations are vectors: for ManiSkill they
 are [encoder input, proprio] from `qsgf.rl.latent_env.LatentEnv`, mapped to [z, proprio] by the agent's
 `ObservationState` (so a fine-tuned encoder learns through the PPO loss); any gymnasium env with
-a Box observation works (tests use qsgf.rl.toy). A run checkpoints after every iteration and
-resumes from it (environments restart their episodes).
+a Box observation works (tests use qsgf.rl.toy). The envs are one simulator each
+(`vector_envs`) or, for ManiSkill on a GPU, one simulation of them all
+(`qsgf.rl.latent_env.LatentVectorEnv`, `simulation`). A run checkpoints after every iteration
+and resumes from it (environments restart their episodes).
 
 The agent, the rollout buffers and the demonstrations live on the run's device; observations
 from the simulator are converted there and actions go back to it as arrays on the CPU. Random
@@ -27,7 +29,7 @@ import os
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Annotated, Callable
+from typing import Annotated, Callable, Literal
 
 import gymnasium as gym
 import numpy as np
@@ -69,6 +71,11 @@ class DAPGConfig:
     eval_every: Annotated[int, Range(ge=1)] = 5  # iterations
     eval_episodes: Annotated[int, Range(ge=0)] = 10  # 0: no evaluation
     async_envs: bool = False  # one process per env (gymnasium AsyncVectorEnv)
+    # How the envs are simulated: "batched" = all num_envs in one simulation on the run's device
+    # (ManiSkill3's GPU simulation and batched cameras; on the CPU it simulates one env),
+    # "per-env" = one simulator per env (in this process, or one process each with async_envs),
+    # "auto" = batched for ManiSkill tasks on a CUDA device, per-env otherwise.
+    simulation: Literal["auto", "batched", "per-env"] = "auto"
 
 
 def demo_weight(cfg: DAPGConfig, iteration: int) -> float:
@@ -171,8 +178,12 @@ def train(
     progress: bool = True,
     encoder: nn.Module | None = None,
     device: str | torch.device = "cpu",
+    make_vector_env: Callable[[int, int], gym.vector.VectorEnv] | None = None,
 ) -> dict:
     """Train (or resume) a run in `out`; `demos` = (observations (N, obs_dim), actions (N, act_dim)).
+    The envs are `make_env(seed)` each, or `make_vector_env(num_envs, seed)` when given: envs
+    simulated together (qsgf.rl.latent_env.LatentVectorEnv), which also evaluate, as many at
+    once as there are evaluation episodes, up to num_envs.
     Observations are [encoder input, proprio] for `encoder` (a qsgf.rl.encoders scene encoder,
     which learns with the policy at its own `lr` when that is > 0), or states already (None).
     Writes out/checkpoint.pt, out/curve.csv (env steps, success rate, return) and TensorBoard.
@@ -182,10 +193,14 @@ def train(
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
-    envs = vector_envs([(lambda i=i: make_env(cfg.seed * 1000 + i)) for i in range(cfg.num_envs)], cfg.async_envs)
+    if make_vector_env is not None:
+        envs = make_vector_env(cfg.num_envs, cfg.seed * 1000)
+        eval_env = make_vector_env(max(1, min(cfg.num_envs, cfg.eval_episodes)), 10_000 + cfg.seed)
+    else:
+        envs = vector_envs([(lambda i=i: make_env(cfg.seed * 1000 + i)) for i in range(cfg.num_envs)], cfg.async_envs)
+        eval_env = make_env(10_000 + cfg.seed)  # created once: simulators are slow to start
     obs_dim = envs.single_observation_space.shape[0]
     act_dim = envs.single_action_space.shape[0]
-    eval_env = make_env(10_000 + cfg.seed)  # created once: simulators are slow to start
     state = ObservationState(obs_dim, encoder)
     agent = Agent(state, act_dim, cfg.hidden, cfg.init_log_std).to(device)  # moves `state` with it
     groups = [{"params": [p for n, p in agent.named_parameters() if not n.startswith("state.")]}]
@@ -202,7 +217,9 @@ def train(
     iteration, global_step, curve, bc_losses = 0, 0, [], []
     if ckpt.exists():
         stored = load_checkpoint(ckpt, "resume checkpoint")
-        check_same_run({**stored["config"], "total_steps": 0}, {**asdict(cfg), "total_steps": 0}, ckpt, "DAPG config")
+        # How long it trains and how its envs are simulated may change on resume.
+        free = {"total_steps": 0, "simulation": "", "async_envs": False}
+        check_same_run({**stored["config"], **free}, {**asdict(cfg), **free}, ckpt, "DAPG config")
         agent.load_state_dict(stored["agent"])
         optimiser.load_state_dict(stored["optimizer"])
         iteration, global_step, curve, bc_losses = stored["iteration"], stored["global_step"], stored["curve"], stored["bc_losses"]

@@ -2,8 +2,10 @@
 renders the scene encoder's cameras (its ring positions only; qsgf.envs.gym_env) and the
 encoder's `prepare_steps` turns them into its input (z itself for a frozen encoder; see
 qsgf.rl.encoders). The agents map it to
-their state with `qsgf.rl.state.ObservationState`. Also: the evaluation of a policy by its
-success rate in any gymnasium env."""
+their state with `qsgf.rl.state.ObservationState`. `LatentVectorEnv` is the same observation
+for many envs simulated together (ManiSkill3's GPU simulation), the encoder applied to all of
+them at once. Also: the evaluation of a policy by its success rate in any gymnasium env or
+vector env."""
 
 from __future__ import annotations
 
@@ -47,13 +49,110 @@ class LatentEnv(gym.ObservationWrapper):
         return np.concatenate([scene, observation["proprio"]]).astype(np.float32)
 
 
-def rollout_success(policy, env: gym.Env, episodes: int, seed: int) -> dict[str, float]:
+class LatentVectorEnv(gym.vector.VectorEnv):
+    """`num_envs` copies of a ManiSkill task simulated and rendered together on `device`
+    (ManiSkill3's PhysX GPU backend and batched cameras on CUDA; the CPU simulates one), each
+    observed as `LatentEnv` observes one: [encoder input, proprio], the encoder's
+    `prepare_steps` run on every env's views in one batch on the encoder's device.
+
+    Episodes end at termination or at the horizon and restart in the same step, as
+    `qsgf.rl.dapg.vector_envs` does (gymnasium's same-step autoreset): an env whose episode
+    ended returns its next episode's first observation, the last one in info["final_obs"]
+    (rows where info["_final_obs"] holds). A seed given to `reset` seeds every env (ManiSkill
+    derives one seed per env from it); the restarts draw from the envs' own generators."""
+
+    def __init__(
+        self,
+        env_id: str,
+        encoder,
+        num_envs: int,
+        width: int,
+        height: int,
+        device: str = "cpu",
+        seed: int = 0,
+        horizon: int | None = None,
+        control_mode: str = "",
+    ):
+        import torch
+
+        from qsgf.envs.maniskill_adapter import ManiSkillAdapter
+        from qsgf.envs.registry import simulator_of
+
+        if simulator_of(env_id) != "maniskill":
+            raise ValueError(f"env id {env_id!r}: simulating envs together is ManiSkill3's GPU backend; it takes maniskill tasks only")
+        options = {"control_mode": control_mode} if control_mode else {}
+        self.adapter = ManiSkillAdapter(
+            env_id.partition(":")[2].removesuffix("-v1"),
+            views=encoder.ring_views,
+            ring_subset=list(encoder.input_views) or None,
+            width=width,
+            height=height,
+            horizon=horizon,
+            num_envs=num_envs,
+            device=device,
+            **options,
+        )
+        if getattr(encoder, "needs_segmentation", False):
+            encoder.check_segmentation_table(self.adapter.segmentation_table, env_id)
+        self.encoder, self.env_id = encoder, env_id
+        self.num_envs = num_envs
+        first = self.adapter.reset_batch(seed=seed)
+        dim = encoder.input_dim + first["proprio"].shape[1]
+        low, high = (np.asarray(b, np.float32) for b in self.adapter.action_bounds)
+        self.single_observation_space = gym.spaces.Box(-np.inf, np.inf, (dim,), np.float32)
+        self.single_action_space = gym.spaces.Box(low, high, dtype=np.float32)
+        self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, num_envs)
+        self.action_space = gym.vector.utils.batch_space(self.single_action_space, num_envs)
+        self._steps = torch.zeros(num_envs, dtype=torch.long, device=self.adapter.device)
+
+    @property
+    def horizon(self) -> int:
+        return int(self.adapter.horizon)
+
+    def _observe(self, arrays: dict) -> np.ndarray:
+        """(n, dim) float32 [encoder input, proprio] of `arrays` (n envs' tensors)."""
+        steps = {k: v for k, v in arrays.items() if k not in ("proprio", "object")}
+        if "object" in arrays:
+            steps["object"] = arrays["object"].cpu().numpy()
+        scene = self.encoder.prepare_steps(steps)
+        return np.concatenate([scene, arrays["proprio"].cpu().numpy()], 1).astype(np.float32)
+
+    def reset(self, *, seed: int | None = None, options=None):
+        self._steps.zero_()
+        return self._observe(self.adapter.reset_batch(seed=seed)), {}
+
+    def step(self, actions):
+        import torch
+
+        arrays, reward, terminated, success = self.adapter.step_batch(np.asarray(actions, np.float32))
+        self._steps += 1
+        truncated = (self._steps >= self.horizon) & ~terminated
+        done = terminated | truncated
+        obs = self._observe(arrays)
+        info = {"success": success.cpu().numpy()}
+        if bool(done.any()):
+            ended = done.cpu().numpy()
+            info["final_obs"], info["_final_obs"] = obs.copy(), ended
+            index = torch.nonzero(done).reshape(-1)
+            restarted = self.adapter.reset_batch(env_idx=index)
+            obs[ended] = self._observe({k: v[index] for k, v in restarted.items()})
+            self._steps[index] = 0
+        return obs, reward.cpu().numpy(), terminated.cpu().numpy(), truncated.cpu().numpy(), info
+
+    def close(self, **kwargs):
+        self.adapter.close()
+
+
+def rollout_success(policy, env: gym.Env | gym.vector.VectorEnv, episodes: int, seed: int) -> dict[str, float]:
     """Success rate, mean return and mean length of `policy.act` over `episodes` episodes,
     reset with seeds derived from `seed`. An episode is a success when info["success"] holds
     at any step, and ends there, as robomimic's rollouts do (terminate_on_success), or at
-    termination or the env's horizon."""
+    termination or the env's horizon. A vector env runs its envs' episodes side by side
+    (`_vector_rollout_success`)."""
     if episodes < 1:
         raise ValueError(f"eval.episodes must be >= 1, got {episodes}")
+    if isinstance(env, gym.vector.VectorEnv):
+        return _vector_rollout_success(policy, env, episodes, seed)
     wins, returns, lengths = [], [], []
     for e in range(episodes):
         obs, _ = env.reset(seed=100_000 + 1000 * seed + e)
@@ -72,3 +171,47 @@ def rollout_success(policy, env: gym.Env, episodes: int, seed: int) -> dict[str,
         "episodes": episodes,
         "horizon": getattr(env, "horizon", None),
     }
+
+
+def _vector_rollout_success(policy, envs: gym.vector.VectorEnv, episodes: int, seed: int) -> dict[str, float]:
+    """`rollout_success` on a same-step-autoresetting vector env: env j runs episodes j,
+    j + num_envs, ... one after another, and the episodes past the last one are stepped but
+    not counted, so that short (successful) episodes are not over-counted by finishing first.
+    Every env is reset with `seed` once, at the start. An episode is counted when its env ends
+    it (ManiSkill's tasks terminate at success); its return and length stop at its first
+    success."""
+    n = envs.num_envs
+    quota = [len(range(j, episodes, n)) for j in range(n)]
+    wins, returns, lengths = [], [], []
+    ok, ret, t = np.zeros(n, bool), np.zeros(n), np.zeros(n, int)
+    obs, _ = envs.reset(seed=100_000 + 1000 * seed)
+    while any(quota):
+        obs, r, term, trunc, info = envs.step(policy.act(obs))
+        running = ~ok  # an episode's return and length stop at its first success
+        ret, t = ret + r * running, t + running
+        ok |= _successes(info, n)
+        ended = np.asarray(term, bool) | np.asarray(trunc, bool)
+        for j in np.flatnonzero(ended):
+            if quota[j]:
+                quota[j] -= 1
+                wins.append(bool(ok[j]))
+                returns.append(float(ret[j]))
+                lengths.append(int(t[j]))
+        ok[ended], ret[ended], t[ended] = False, 0.0, 0
+    return {
+        "success_rate": float(np.mean(wins)),
+        "return": float(np.mean(returns)),
+        "length": float(np.mean(lengths)),
+        "episodes": episodes,
+        "horizon": getattr(envs, "horizon", None),
+    }
+
+
+def _successes(info: dict, n: int) -> np.ndarray:
+    """(n,) bool: info["success"] of a vector env's step, where it is given; for an env whose
+    episode ended, gymnasium's vector envs keep that step's info in info["final_info"]."""
+    found = np.zeros(n, bool)
+    for part in (info, info.get("final_info") or {}):
+        if "success" in part:
+            found |= np.asarray(part["success"], bool) & np.asarray(part.get("_success", True), bool)
+    return found

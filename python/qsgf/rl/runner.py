@@ -151,13 +151,50 @@ def _make_env(cfg: RLConfig, encoder, seed: int):
     )
 
 
+def batched_simulation(cfg: RLConfig, device: torch.device) -> bool:
+    """Whether DAPG's envs are simulated together (`dapg.simulation`; "auto": a ManiSkill task
+    on a CUDA device); a one-line error naming the key when "batched" cannot be."""
+    from qsgf.envs.registry import simulator_of
+
+    maniskill = simulator_of(cfg.env.id) == "maniskill"
+    if cfg.algorithm != "dapg" or cfg.dapg.simulation == "per-env":
+        return False
+    if cfg.dapg.simulation == "auto":
+        return maniskill and device.type == "cuda"
+    if not maniskill:
+        raise ValueError(f'dapg.simulation: "batched" is ManiSkill3\'s GPU simulation; env.id {cfg.env.id!r} is not a ManiSkill task')
+    if device.type == "cpu" and cfg.dapg.num_envs != 1:
+        raise ValueError(
+            f'dapg.simulation: "batched" on the CPU simulates one env (ManiSkill\'s CPU physics), but dapg.num_envs = {cfg.dapg.num_envs}; '
+            'run on a CUDA device, or use "per-env"'
+        )
+    return True
+
+
+def _make_vector_env(cfg: RLConfig, encoder, device: torch.device, num_envs: int, seed: int):
+    from qsgf.rl.latent_env import LatentVectorEnv
+
+    return LatentVectorEnv(
+        cfg.env.id,
+        encoder,
+        num_envs,
+        cfg.env.size,
+        cfg.env.size,
+        device=str(device),
+        seed=seed,
+        horizon=cfg.env.horizon or None,
+        control_mode=cfg.env.control_mode,
+    )
+
+
 def run_identity(cfg: dict) -> dict:
     """What every seed of a run folder shares: the algorithm and its hyperparameters (how long
     it trains aside), the data, the encoder and the env. Seeds, threads and the evaluation
     may change between calls into the same folder; a finished seed is reused only under the
     same `seed_settings`."""
     name = cfg.get("algorithm")
-    section = {k: v for k, v in cfg.get(name, {}).items() if k not in ("steps", "total_steps")}
+    # How long it trains aside, and how DAPG's envs are simulated (it runs on any device).
+    section = {k: v for k, v in cfg.get(name, {}).items() if k not in ("steps", "total_steps", "simulation", "async_envs")}
     return {
         "algorithm": name,
         "dataset": cfg.get("dataset"),
@@ -238,6 +275,7 @@ def _check(cfg: RLConfig) -> tuple[torch.device, int]:
         if done_file.exists() and (stored := json.loads(done_file.read_text()).get("settings")) != settings:
             _check_resumable(stored, settings, done_file.parent)
     device = resolve_device(cfg.device)
+    batched_simulation(cfg, device)
     object_dim = dataset_object_dim(cfg.dataset)
     load_scene_encoder(cfg.encoder, cfg.env.size, cfg.env.size, object_dim, device)
     return device, object_dim
@@ -276,6 +314,7 @@ def _train_rl(cfg: RLConfig, progress: bool, device: torch.device, object_dim: i
             progress,
             device,
             cfg.eval.best_episodes,
+            (lambda n, s, encoder=encoder: _make_vector_env(cfg, encoder, device, n, s)) if batched_simulation(cfg, device) else None,
         )
         finals[seed], curves[seed] = spec.train_seed(cfg.algorithm, seed_run)
         with atomic_path(done_file) as tmp:
