@@ -164,13 +164,7 @@ def rollout_success(policy, env: gym.Env | gym.vector.VectorEnv, episodes: int, 
         wins.append(ok)
         returns.append(ret)
         lengths.append(t)
-    return {
-        "success_rate": float(np.mean(wins)),
-        "return": float(np.mean(returns)),
-        "length": float(np.mean(lengths)),
-        "episodes": episodes,
-        "horizon": getattr(env, "horizon", None),
-    }
+    return _summary(wins, returns, lengths, env)
 
 
 def _vector_rollout_success(policy, envs: gym.vector.VectorEnv, episodes: int, seed: int) -> dict[str, float]:
@@ -198,13 +192,7 @@ def _vector_rollout_success(policy, envs: gym.vector.VectorEnv, episodes: int, s
                 returns.append(float(ret[j]))
                 lengths.append(int(t[j]))
         ok[ended], ret[ended], t[ended] = False, 0.0, 0
-    return {
-        "success_rate": float(np.mean(wins)),
-        "return": float(np.mean(returns)),
-        "length": float(np.mean(lengths)),
-        "episodes": episodes,
-        "horizon": getattr(envs, "horizon", None),
-    }
+    return _summary(wins, returns, lengths, envs)
 
 
 def _successes(info: dict, n: int) -> np.ndarray:
@@ -215,3 +203,13 @@ def _successes(info: dict, n: int) -> np.ndarray:
         if "success" in part:
             found |= np.asarray(part["success"], bool) & np.asarray(part.get("_success", True), bool)
     return found
+
+
+def _summary(wins: list, returns: list, lengths: list, env) -> dict[str, float]:
+    return {
+        "success_rate": float(np.mean(wins)),
+        "return": float(np.mean(returns)),
+        "length": float(np.mean(lengths)),
+        "episodes": len(wins),
+        "horizon": getattr(env, "horizon", None),
+    }
