@@ -26,6 +26,8 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
+from qsgf.devices import cpu_bf16_units  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 
@@ -68,16 +70,6 @@ def stage_times(model, batch, cfg, precision: str) -> dict[str, float]:
         "decoder backward": t5 - t4,
         "encoder backward": t6 - t5,
     }
-
-
-def bf16_units() -> str:
-    """The CPU's bfloat16 instruction sets, from /proc/cpuinfo ("none" where it names none)."""
-    try:
-        flags = next(line for line in Path("/proc/cpuinfo").read_text().splitlines() if line.startswith("flags")).split()
-    except (OSError, StopIteration):
-        return "unknown"
-    found = [f for f in ("amx_bf16", "avx512_bf16") if f in flags]
-    return ", ".join(found) or "none"
 
 
 def beside(args, rounds: int) -> list[str]:
@@ -198,7 +190,7 @@ def main() -> None:
         "",
         f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, "
         f"rasterizer threads {qsgf.get_num_threads()}, torch threads {torch.get_num_threads()}, "
-        f"CPU bf16 units (AMX / AVX-512 BF16): {bf16_units()}.",
+        f"CPU bf16 units (AMX / AVX-512 BF16): {', '.join(cpu_bf16_units()) or 'none'}.",
         f"Config: configs/pretrain-quickstart.toml (latent {cfg.model.encoder.latent}, batch {cfg.train.batch_size}, "
         f"{cfg.data.inputs} input views + 1 target at {W}x{H}: {n_gauss} Gaussians per step, RGB{' + 3-d semantics' if semantics else ' only'}), "
         f"data: {'synthetic tabletop (tests/synthetic_data.py)' if not args.dataset else Path(args.dataset).name}; "

@@ -270,6 +270,24 @@ def test_bf16_training_renders_and_scores_in_float32_close_to_fp32(tabletop, tmp
     assert all(p.dtype == torch.float32 for p in trained.parameters())
 
 
+def test_bf16_on_a_cpu_without_bfloat16_units_warns(tabletop, tmp_path, monkeypatch, recwarn):
+    """torch emulates bfloat16 autocast on CPUs without AMX or AVX-512 BF16, slower than fp32:
+    a run that asks for it there is told so, one where the units exist is not."""
+    from qsgf.devices import cpu_bf16_units
+    from qsgf.pretraining import train as train_module
+
+    assert cpu_bf16_units("processor\t: 0\nflags\t\t: fpu sse avx2 avx512f\n") == []
+    assert cpu_bf16_units("processor\t: 0\nflags\t\t: fpu avx512_bf16 amx_tile amx_bf16\n") == ["amx_bf16", "avx512_bf16"]
+    dataset, _ = tabletop
+    monkeypatch.setattr(train_module, "cpu_bf16_units", lambda: [])
+    with pytest.warns(UserWarning, match="train.precision = bf16 on a CPU without bfloat16 units"):
+        pretrain(small_config(dataset, tmp_path / "none", max_steps=1, precision="bf16"), progress=False)
+    recwarn.clear()
+    monkeypatch.setattr(train_module, "cpu_bf16_units", lambda: ["amx_bf16"])
+    pretrain(small_config(dataset, tmp_path / "amx", max_steps=1, precision="bf16"), progress=False)
+    assert not [w for w in recwarn if "bfloat16 units" in str(w.message)]
+
+
 def test_a_checkpoint_loads_and_resumes_when_another_method_settings_change(tabletop, tmp_path):
     """A QGFS model.pt whose stored config holds a baseline section of an older qsgf (a key
     that no longer exists) still loads, and its run still resumes: only the method's own

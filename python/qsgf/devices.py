@@ -15,6 +15,7 @@ that names the key (or flag) it came from. Nothing else is accepted: "gpu", "cud
 from __future__ import annotations
 
 import re
+from pathlib import Path
 
 import torch
 
@@ -55,3 +56,18 @@ def module_device(module: torch.nn.Module, default: torch.device | None = None) 
     for tensor in module.buffers():
         return tensor.device
     return default if default is not None else torch.device("cpu")
+
+
+def cpu_bf16_units(cpuinfo: str | None = None) -> list[str]:
+    """The bfloat16 instruction sets this CPU names in /proc/cpuinfo (or in the text
+    `cpuinfo`): "amx_bf16", "avx512_bf16". Without either, torch's CPU autocast to bfloat16
+    runs converted float32 kernels and is slower than float32, not faster (a QGFS step 5.7x
+    slower on an AMD EPYC without them, benches/RESULTS-pretrain.md). Empty where
+    /proc/cpuinfo cannot be read."""
+    if cpuinfo is None:
+        try:
+            cpuinfo = Path("/proc/cpuinfo").read_text()
+        except OSError:
+            return []
+    flags = next((line.split(":", 1)[-1].split() for line in cpuinfo.splitlines() if line.startswith("flags")), [])
+    return [f for f in ("amx_bf16", "avx512_bf16") if f in flags]

@@ -23,6 +23,7 @@ import json
 import os
 import shutil
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -31,7 +32,7 @@ from torch import nn
 
 from qsgf import config as config_io
 from qsgf.atomic import atomic_path, atomic_save, exclusive, load_checkpoint
-from qsgf.devices import resolve_device
+from qsgf.devices import cpu_bf16_units, resolve_device
 from qsgf.pretraining.checkpoint import run_identity, save_model
 from qsgf.pretraining.config import PretrainConfig, input_positions, resolve
 from qsgf.pretraining.methods import METHODS, build_model
@@ -150,6 +151,12 @@ def _pretrain(cfg: PretrainConfig, resume: bool, progress: bool) -> dict:
         raise ValueError(f"train.batch_size: {global_batch} samples per step, but the training split has only {len(train_set)}")
     total_steps = cfg.train.max_steps if cfg.train.max_steps > 0 else cfg.train.epochs * steps_per_epoch
 
+    if cfg.train.precision == "bf16" and device.type == "cpu" and not cpu_bf16_units():
+        warnings.warn(
+            "train.precision = bf16 on a CPU without bfloat16 units (AMX / AVX-512 BF16): autocast then runs slower than fp32 "
+            "(5.7x on an AMD EPYC, benches/RESULTS-pretrain.md); use fp32 here",
+            stacklevel=2,
+        )
     torch.manual_seed(cfg.train.seed)
     model = build_model(cfg).to(device)  # initialised on the CPU, then moved
     optimiser = torch.optim.Adam(model.parameters(), lr=cfg.train.lr)
