@@ -32,7 +32,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 sys.path.insert(0, str(ROOT / "benches"))
 
-from paper_cells import pretraining_step_seconds  # noqa: E402
+from paper_cells import dapg_steps_per_s, pretraining_step_seconds  # noqa: E402
 
 
 def device_tests() -> tuple[int, str]:
@@ -42,36 +42,19 @@ def device_tests() -> tuple[int, str]:
     return proc.returncode, (proc.stdout.strip().splitlines() or ["(no output)"])[-1]
 
 
-def dapg_steps_per_s(num_envs: int, iterations: int, out: Path, device: str, checkpoint: Path | None = None) -> float:
-    """Environment steps per second of DAPG's PPO iterations (no demonstrations, no evaluation)
-    on StackCube: `num_envs` envs simulated together on CUDA, or one by one in this process on
-    the CPU; observed through the privileged state, or through `checkpoint`'s encoder."""
+def dapg_on_stackcube(num_envs: int, iterations: int, device: str, checkpoint: Path | None = None) -> float:
+    """Environment steps per second of DAPG on StackCube (50 steps per env and iteration, 4
+    minibatches) through the privileged state, or through `checkpoint`'s frozen encoder at 64x64."""
     from qsgf.envs.maniskill_adapter import ManiSkillAdapter
-    from qsgf.rl import dapg
     from qsgf.rl.encoders import LowDimEncoder, PretrainedSceneEncoder
-    from qsgf.rl.latent_env import LatentEnv, LatentVectorEnv
 
     if checkpoint is None:
         probe = ManiSkillAdapter("StackCube", views=0)
         encoder = LowDimEncoder(probe.reset(seed=0).extras["object"].shape[0])
         probe.close()
     else:
-        encoder = PretrainedSceneEncoder(checkpoint).to(device).eval()
-    cfg = dapg.DAPGConfig(
-        num_envs=num_envs, rollout_steps=50, total_steps=num_envs * 50 * iterations, eval_episodes=0, bc_epochs=0, minibatches=4
-    )
-    if device == "cpu":
-        r = dapg.train(cfg, lambda s: LatentEnv("maniskill:StackCube", encoder, 64, 64, seed=s), out, progress=False, device="cpu")
-    else:
-        r = dapg.train(
-            cfg,
-            None,
-            out,
-            progress=False,
-            device=device,
-            make_vector_env=lambda n, s: LatentVectorEnv("maniskill:StackCube", encoder, n, 64, 64, device=device, seed=s),
-        )
-    return float(r["steps_per_s"])
+        encoder = PretrainedSceneEncoder(checkpoint).eval()
+    return dapg_steps_per_s(encoder.to(device), num_envs, 50, 4, iterations, 64, device)
 
 
 def compare_renders(size: int = 256, n: int = 20_000) -> dict[str, float]:
@@ -140,11 +123,10 @@ def main() -> int:
         ]
         print("\n".join(lines), flush=True)  # what is measured so far, should ManiSkill fail
         try:
-            runs = Path(tmp) / "dapg"
-            host = dapg_steps_per_s(2, args.dapg_iterations, runs / "cpu", "cpu")
-            rows = [("privileged state", n, dapg_steps_per_s(n, args.dapg_iterations, runs / f"state{n}", "cuda")) for n in (64, 256)]
+            host = dapg_on_stackcube(2, args.dapg_iterations, "cpu")
+            rows = [("privileged state", n, dapg_on_stackcube(n, args.dapg_iterations, "cuda")) for n in (64, 256)]
             model = Path(tmp) / "gpu" / "long" / "model.pt"
-            rows.append(("QGFS encoder, 2 x 64x64 cameras", 64, dapg_steps_per_s(64, args.dapg_iterations, runs / "qgfs", "cuda", model)))
+            rows.append(("QGFS encoder, 2 x 64x64 cameras", 64, dapg_on_stackcube(64, args.dapg_iterations, "cuda", model)))
             lines += [
                 f"- DAPG on StackCube, {args.dapg_iterations} PPO iterations of 50 steps per env: host CPU, 2 envs one by one, privileged state: {host:.0f} env steps/s"
             ]

@@ -135,29 +135,42 @@ def eval_step_seconds(model: Path, device: str, steps: int) -> float:
         env.close()
 
 
-def dapg_step_seconds(model: Path, device: str, rl: dict, iterations: int) -> float:
-    """Seconds per DAPG environment step on ManiSkill StackCube through the encoder fine-tuned
-    at `encoder.lr`, PPO's updates included: on CUDA the grid's envs simulated together and its
-    PPO sizes (dapg.num_envs, rollout_steps, minibatches); on the CPU 8 envs one by one, 25
-    steps each, 4 minibatches."""
+def dapg_steps_per_s(encoder, num_envs: int, rollout_steps: int, minibatches: int, iterations: int, size: int, device: str) -> float:
+    """Environment steps per second of DAPG's PPO iterations (no demonstrations, no evaluation)
+    on ManiSkill StackCube observed through `encoder` at size x size, its updates included:
+    the envs simulated together on CUDA, one by one in this process on the CPU."""
     from qsgf.rl import dapg
-    from qsgf.rl.encoders import EncoderSection, load_scene_encoder
     from qsgf.rl.latent_env import LatentEnv, LatentVectorEnv
+
+    cfg = dapg.DAPGConfig(
+        num_envs=num_envs,
+        rollout_steps=rollout_steps,
+        minibatches=minibatches,
+        total_steps=num_envs * rollout_steps * iterations,
+        eval_episodes=0,
+        bc_epochs=0,
+    )
+    with tempfile.TemporaryDirectory() as out:
+        if torch.device(device).type == "cuda":
+            vector = lambda k, s: LatentVectorEnv("maniskill:StackCube", encoder, k, size, size, device=device, seed=s)  # noqa: E731
+            r = dapg.train(cfg, None, out, progress=False, encoder=encoder, device=device, make_vector_env=vector)
+        else:
+            one = lambda s: LatentEnv("maniskill:StackCube", encoder, size, size, seed=s)  # noqa: E731
+            r = dapg.train(cfg, one, out, progress=False, encoder=encoder, device=device)
+    return float(r["steps_per_s"])
+
+
+def dapg_step_seconds(model: Path, device: str, rl: dict, iterations: int) -> float:
+    """Seconds per DAPG environment step at 128x128 through the encoder fine-tuned at
+    `encoder.lr`: on CUDA the grid's envs simulated together and its PPO sizes
+    (dapg.num_envs, rollout_steps, minibatches); on the CPU 8 envs one by one, 25 steps
+    each, 4 minibatches."""
+    from qsgf.rl.encoders import EncoderSection, load_scene_encoder
 
     encoder = load_scene_encoder(EncoderSection(checkpoint=str(model), lr=rl["encoder.lr"]), 128, 128, device=device)
     on_gpu = torch.device(device).type == "cuda"
     n, steps, minibatches = (rl["dapg.num_envs"], rl["dapg.rollout_steps"], rl["dapg.minibatches"]) if on_gpu else (8, 25, 4)
-    cfg = dapg.DAPGConfig(
-        num_envs=n, rollout_steps=steps, minibatches=minibatches, total_steps=n * steps * iterations, eval_episodes=0, bc_epochs=0
-    )
-    with tempfile.TemporaryDirectory() as out:
-        if on_gpu:
-            vector = lambda k, s: LatentVectorEnv("maniskill:StackCube", encoder, k, 128, 128, device=device, seed=s)  # noqa: E731
-            r = dapg.train(cfg, None, out, progress=False, encoder=encoder, device=device, make_vector_env=vector)
-        else:
-            one = lambda s: LatentEnv("maniskill:StackCube", encoder, 128, 128, seed=s)  # noqa: E731
-            r = dapg.train(cfg, one, out, progress=False, encoder=encoder, device=device)
-    return 1.0 / r["steps_per_s"]
+    return 1.0 / dapg_steps_per_s(encoder, n, steps, minibatches, iterations, 128, device)
 
 
 def cell_work(experiment: Path) -> list[dict]:

@@ -61,7 +61,7 @@ def module_device(module: torch.nn.Module, default: torch.device | None = None) 
 def cpu_bf16_units(cpuinfo: str | None = None) -> list[str]:
     """The bfloat16 instruction sets this CPU names in /proc/cpuinfo (or in the text
     `cpuinfo`): "amx_bf16", "avx512_bf16". Without either, torch's CPU autocast to bfloat16
-    runs converted float32 kernels and is slower than float32, not faster (a QGFS step 5.7x
+    runs converted float32 kernels and is slower than float32, not faster (a QGFS step about 5x
     slower on an AMD EPYC without them, benches/RESULTS-pretrain.md). Empty where
     /proc/cpuinfo cannot be read."""
     if cpuinfo is None:

@@ -154,7 +154,7 @@ def _pretrain(cfg: PretrainConfig, resume: bool, progress: bool) -> dict:
     if cfg.train.precision == "bf16" and device.type == "cpu" and not cpu_bf16_units():
         warnings.warn(
             "train.precision = bf16 on a CPU without bfloat16 units (AMX / AVX-512 BF16): autocast then runs slower than fp32 "
-            "(5.7x on an AMD EPYC, benches/RESULTS-pretrain.md); use fp32 here",
+            "(about 5x on an AMD EPYC, benches/RESULTS-pretrain.md); use fp32 here",
             stacklevel=2,
         )
     torch.manual_seed(cfg.train.seed)

@@ -116,7 +116,7 @@ def _train_dapg_seed(name: str, run: SeedRun) -> tuple[dict, list[dict]]:
         make_vector_env=run.make_vector_env,
     )
     if run.make_vector_env is not None:
-        env = run.make_vector_env(max(1, min(run.config.num_envs, run.eval_episodes)), 50_000 + run.seed)
+        env = run.make_vector_env(dapg.eval_env_count(run.config, run.eval_episodes), 50_000 + run.seed)
     else:
         env = run.make_env(50_000 + run.seed)
     try:

@@ -78,6 +78,11 @@ class DAPGConfig:
     simulation: Literal["auto", "batched", "per-env"] = "auto"
 
 
+def eval_env_count(cfg: DAPGConfig, episodes: int) -> int:
+    """Envs of a batched evaluation over `episodes` episodes: one per episode, up to num_envs."""
+    return max(1, min(cfg.num_envs, episodes))
+
+
 def demo_weight(cfg: DAPGConfig, iteration: int) -> float:
     """lambda_k of the demonstration NLL at PPO iteration k."""
     return cfg.demo_coef * cfg.demo_decay**iteration
@@ -195,7 +200,7 @@ def train(
     np.random.seed(cfg.seed)
     if make_vector_env is not None:
         envs = make_vector_env(cfg.num_envs, cfg.seed * 1000)
-        eval_env = make_vector_env(max(1, min(cfg.num_envs, cfg.eval_episodes)), 10_000 + cfg.seed)
+        eval_env = make_vector_env(eval_env_count(cfg, cfg.eval_episodes), 10_000 + cfg.seed)
     else:
         envs = vector_envs([(lambda i=i: make_env(cfg.seed * 1000 + i)) for i in range(cfg.num_envs)], cfg.async_envs)
         eval_env = make_env(10_000 + cfg.seed)  # created once: simulators are slow to start
