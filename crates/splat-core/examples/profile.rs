@@ -33,7 +33,7 @@ fn main() {
     let hw = size * size;
     let up = Rendered { features: vec![1.0f32; hw * c], alpha: vec![1.0; hw], depth: vec![1.0; hw] };
     let (mut tf, mut tb) = (f64::INFINITY, f64::INFINITY);
-    let (mut pairs, mut visits, mut blends) = (0, 0, 0);
+    let (mut pairs, mut visits, mut blends, mut chunks) = (0, 0, 0, 0);
     for _ in 0..iters {
         let t0 = Instant::now();
         let (_, state) = forward(&gs, &cams, &st).unwrap();
@@ -41,20 +41,27 @@ fn main() {
         let g = backward(&gs, &cams, &st, &state, &up.view());
         let t2 = Instant::now();
         std::hint::black_box(g);
-        (pairs, visits, blends) = (state.pairs(), state.visits(), state.blends());
+        (pairs, visits, blends, chunks) = (state.pairs(), state.visits(), state.blends(), state.chunks());
         tf = tf.min((t1 - t0).as_secs_f64());
         tb = tb.min((t2 - t1).as_secs_f64());
     }
-    println!("n={n} size={size} c={c} pairs={pairs}: best of {iters}: forward {:.3} ms, backward {:.3} ms", tf * 1e3, tb * 1e3);
-    // Floating-point operations of the blending loops, counted from blend.rs (an FMA is 2):
-    // per visited pixel, sigma (4), exp (22), alpha (1), the step of dx (1); per blend, the
-    // transmittance and weight (3), C channels and the depth (2 C + 2); the reverse pass per
-    // blend, 42 + 4 C. Projection, binning and the gradient reduction are not counted.
+    println!(
+        "n={n} size={size} c={c} pairs={pairs} chunks={chunks}: best of {iters}: forward {:.3} ms, backward {:.3} ms",
+        tf * 1e3,
+        tb * 1e3
+    );
+    // Floating-point operations of the blending loops, counted from blend.rs (an FMA is 2), per
+    // useful lane: per visited pixel (a pixel of a bounding box inside a tile), sigma (4), exp
+    // (22), alpha (1), the lane's offset (1); per blend, the transmittance and weight (3), C
+    // channels and the depth (2 C + 2); the reverse pass per blend, 42 + 4 C. The loops run
+    // `chunks` x LANES lanes, `visits` of them useful. Projection, binning and the gradient
+    // reduction are not counted.
     let fwd_flops = visits as f64 * 29.0 + blends as f64 * (5.0 + 2.0 * c as f64);
     let bwd_flops = blends as f64 * (42.0 + 4.0 * c as f64);
     println!(
-        "visits={visits} blends={blends}: forward {:.1} ns per visit, backward {:.1} ns per blend; \
+        "visits={visits} blends={blends} ({:.0} % of the lanes useful): forward {:.1} ns per visit, backward {:.1} ns per blend; \
          blending {:.1} + {:.1} MFLOP, {:.2} GFLOP/s over the whole forward+backward",
+        100.0 * visits as f64 / (chunks * splat_core::blend::LANES) as f64,
         tf * 1e9 / visits as f64,
         tb * 1e9 / blends as f64,
         fwd_flops / 1e6,

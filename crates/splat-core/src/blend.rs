@@ -1,31 +1,42 @@
 //! Front-to-back alpha blending of C channels over one band of tiles (paper eq. 4), and
 //! its exact reverse pass.
 //!
-//! Each tile walks its depth-sorted list once, Gaussian by Gaussian, and visits only the
-//! pixels of the Gaussian's ellipse inside the tile, row by row; every pixel keeps its own
-//! transmittance, so the result equals the per-pixel definition of the renderer contract:
-//! `a = min(o exp(-sigma), 0.99)` used iff `o exp(-sigma) >= 1/255`; stop before a Gaussian
-//! if `T (1 - a) < 1e-4`; `C = sum a_i T_i f_i + T_final bg`, `alpha = 1 - T_final`,
-//! `depth = sum a_i T_i z_i`.
+//! Each tile walks its depth-sorted list once, Gaussian by Gaussian. A Gaussian visits the
+//! pixels of its bounding box inside the tile, row by row, [`LANES`] neighbouring pixels at a
+//! time: the lanes of a chunk are independent pixels, so every step is one vector operation
+//! over fixed-size arrays that the compiler turns into SIMD instructions (AVX2 for `f32` and
+//! `f64`). Every pixel keeps its own transmittance, so the result equals the per-pixel
+//! definition of the renderer contract: `a = min(o exp(-sigma), 0.99)` used iff
+//! `o exp(-sigma) >= 1/255`; stop before a Gaussian if `T (1 - a) < 1e-4`;
+//! `C = sum a_i T_i f_i + T_final bg`, `alpha = 1 - T_final`, `depth = sum a_i T_i z_i`.
 //!
-//! The forward pass records, for every (tile, Gaussian) pair, the pixels it blended and their
-//! `exp(-sigma)`; the reverse pass walks those records back to front, rebuilding
-//! `T_i = T_{i+1} / (1 - a_i)` (well conditioned: `1 - a >= 0.01`) without evaluating any
-//! pixel again, and writes one partial gradient per pair; [`crate::backward`] reduces them
-//! per Gaussian in a fixed order.
+//! The forward pass records, for every chunk a (tile, Gaussian) pair visited, the bit mask
+//! of the lanes it blended; the reverse pass walks the pairs back to front, recomputes
+//! `exp(-sigma)` of those lanes with the same instructions (so the same bits), and rebuilds
+//! `T_i = T_{i+1} / (1 - a_i)` (well conditioned: `1 - a >= 0.01`). It writes one partial
+//! gradient per pair; [`crate::backward`] reduces them per Gaussian in a fixed order. Sums
+//! over the lanes of a pair are taken in lane order, so results are bit-identical across
+//! runs and thread counts.
 //!
 //! The Gaussians of each tile list are stored packed, one [`Splat`] and one feature row per
 //! (tile, Gaussian) pair in list order, so the loops stream through memory instead of
 //! waiting on a cache miss per pair.
 
+pub use crate::lanes::LANES;
+use crate::lanes::{Lanes, Portable};
 use crate::project::ALPHA_MIN;
-use crate::real::{MulAdd, Real, Separate};
+use crate::real::{Real, Separate};
 use crate::tiles::{Rect, TileBins, TILE};
+use num_traits::{One, Zero};
 
 /// Blending stops before a Gaussian that would take the transmittance below this.
 pub const T_MIN: f64 = 1e-4;
 /// Largest alpha a single Gaussian may have.
 pub const ALPHA_MAX: f64 = 0.99;
+
+/// Pixels of a tile: rows of `TILE / LANES` chunks.
+const PIXELS: usize = TILE * TILE;
+const _: () = assert!(TILE.is_multiple_of(LANES));
 
 /// A projected Gaussian in the blending precision.
 #[derive(Clone, Copy, Debug, Default)]
@@ -34,12 +45,7 @@ pub struct Splat<T> {
     pub v: T,
     pub conic: [T; 3],
     pub opacity: T,
-    /// Pixels with `sigma > sigma_max` cannot reach 1/255: the row spans come from it, and
-    /// the exact alpha test decides inside them.
-    pub sigma_max: T,
     pub z: T,
-    /// `1 / conic[0]`, for the row spans.
-    pub inv_conic_a: T,
     /// Pixel rectangle `[x0, x1) x [y0, y1)` of the bounding box, clipped to the image.
     pub rect: Rect,
 }
@@ -60,22 +66,22 @@ pub struct FrameView<'a, T> {
     pub height: usize,
 }
 
-/// A pixel a Gaussian blended into: its index inside the tile and `exp(-sigma)` there.
-#[derive(Clone, Copy, Debug, Default)]
-pub struct Record<T> {
-    pub e: T,
-    pub pixel: u8,
-}
-
 /// The blends of one band, grouped by pair: pair `j` of the band (in `entries` order) owns
-/// `items[offsets[j]..offsets[j + 1]]`.
+/// `masks[offsets[j]..offsets[j + 1]]`, one mask per chunk of its bounding box in the tile
+/// (rows top to bottom, chunks left to right; bit `i` set when lane `i` blended), or none
+/// when the tile stopped before it. The chunks with a blend keep the `exp(-sigma)` of their
+/// lanes for the reverse pass: pair `j`'s are `exps[LANES * exps_at[j]..LANES * exps_at[j + 1]]`.
 #[derive(Clone, Debug, Default)]
 pub struct BandRecords<T> {
     pub offsets: Vec<u32>,
-    pub items: Vec<Record<T>>,
-    /// Pixels the band's Gaussians visited (inside their row spans), blended or not: the
-    /// forward pass's Gaussian-pixel evaluations, for cost per evaluation.
+    pub masks: Vec<u8>,
+    pub exps_at: Vec<u32>,
+    pub exps: Vec<T>,
+    /// Pixels the band's Gaussians visited (inside their bounding boxes), blended or not:
+    /// the forward pass's Gaussian-pixel evaluations, for cost per evaluation.
     pub visited: usize,
+    /// Gaussian-pixel blends of the band.
+    pub blended: usize,
 }
 
 /// Mutable outputs of one band (tile row `ty`): rows `ty*TILE ..` of each image-sized array.
@@ -89,63 +95,60 @@ pub struct BandOut<'a, T> {
     pub records: &'a mut BandRecords<T>,
 }
 
-/// The columns of row `py` (within `r`) whose pixel centres can satisfy
-/// `sigma <= sigma_max`: the exact chord of the ellipse, widened by a small margin so that
-/// every pixel the exact alpha test accepts in precision `T` is visited.
-#[inline(always)]
-fn row_span<T: Real>(s: &Splat<T>, r: &Rect, py: usize) -> (usize, usize) {
-    let (a, b, c, tau) = (s.conic[0].to64(), s.conic[1].to64(), s.conic[2].to64(), s.sigma_max.to64());
-    let dy = py as f64 + 0.5 - s.v.to64();
-    // 0.5 a dx^2 + (b dy) dx + (0.5 c dy^2 - tau) <= 0.
-    let disc = (b * dy) * (b * dy) - a * (c * dy * dy - 2.0 * tau);
-    if disc < 0.0 {
-        return (0, 0);
-    }
-    let inv_a = s.inv_conic_a.to64();
-    let root = disc.sqrt() * inv_a;
-    let margin = 1e-3 + 1e-5 * root;
-    let centre = s.u.to64() - b * dy * inv_a - 0.5;
-    // Columns px with lo <= px <= hi, clipped to r; `as` truncates toward zero, so shift
-    // by the rect origin (>= 0 after clipping) before converting.
-    let lo = (centre - root - margin).max(r.x0 as f64);
-    let hi = (centre + root + margin).min(r.x1 as f64 - 0.5);
-    if hi < lo {
-        return (0, 0);
-    }
-    let x0 = lo as usize + usize::from(lo.fract() > 0.0);
-    let x1 = hi as usize + 1;
-    (x0, x1.max(x0))
+/// One chunk of a Gaussian's footprint: the `LANES` pixels of row `py` of the tile from
+/// tile column `c0` (a multiple of `LANES`), those inside its bounding box `valid`.
+#[derive(Clone, Copy)]
+struct Chunk<V: Lanes> {
+    /// Tile-local index of the first lane's pixel.
+    p0: usize,
+    valid: V::Mask,
+    /// Number of valid lanes.
+    n: usize,
+    /// Offsets of the lanes' pixel centres from the mean, and the row's.
+    x: V,
+    dy: V::T,
 }
 
-/// One row of a Gaussian's footprint in a tile: local pixel indices `lo..hi`, the offset
-/// `dx` of the first pixel centre from the mean, and `sigma(dx) = (ha dx + bdy) dx + cdy`.
-struct Row<T> {
-    lo: usize,
-    hi: usize,
-    dx: T,
-    ha: T,
-    bdy: T,
-    cdy: T,
+/// `exp(-sigma)` of a chunk's lanes, `sigma = 0.5 A dx^2 + B dx dy + 0.5 C dy^2`.
+#[inline(always)]
+fn chunk_exp<V: Lanes>(s: &Splat<V::T>, ch: &Chunk<V>) -> V {
+    let half = V::T::of(0.5);
+    let (ha, bdy, cdy) = (half * s.conic[0], s.conic[1] * ch.dy, half * s.conic[2] * ch.dy * ch.dy);
+    let sigma = V::splat(ha).madd(ch.x, V::splat(bdy)).madd(ch.x, V::splat(cdy));
+    V::splat(V::T::zero()).sub(sigma).exp()
 }
 
+/// Calls `f` on every chunk of pair `s` in tile `tile`, rows top to bottom. Chunks sit at
+/// fixed positions of the tile, so a later chunk's loads find the same addresses as an
+/// earlier chunk's stores (forwarded from the store buffer, not stalled on it).
 #[inline(always)]
-fn row<T: Real>(s: &Splat<T>, r: &Rect, tile: &Rect, py: usize) -> Option<Row<T>> {
-    let (x0, x1) = row_span(s, r, py);
-    if x0 >= x1 {
-        return None;
+fn for_chunks<V: Lanes>(s: &Splat<V::T>, tile: &Rect, mut f: impl FnMut(Chunk<V>)) {
+    let r = s.rect.intersect(tile);
+    if r.is_empty() {
+        return;
     }
-    let half = T::of(0.5);
-    let dy = T::of(py as f64 + 0.5) - s.v;
-    let base = (py - tile.y0) * TILE - tile.x0;
-    Some(Row {
-        lo: base + x0,
-        hi: base + x1,
-        dx: T::of(x0 as f64 + 0.5) - s.u,
-        ha: half * s.conic[0],
-        bdy: s.conic[1] * dy,
-        cdy: half * s.conic[2] * dy * dy,
-    })
+    let ramp = V::ramp();
+    let (lx0, lx1) = (r.x0 - tile.x0, r.x1 - tile.x0);
+    for py in r.y0..r.y1 {
+        let dy = V::T::of(py as f64 + 0.5) - s.v;
+        for c0 in (lx0 / LANES * LANES..lx1).step_by(LANES) {
+            let (lo, hi) = (lx0.max(c0) - c0, lx1.min(c0 + LANES) - c0);
+            let base = V::T::of((tile.x0 + c0) as f64 + 0.5) - s.u;
+            f(Chunk {
+                p0: (py - tile.y0) * TILE + c0,
+                valid: V::and_not(V::first(hi), V::first(lo)),
+                n: hi - lo,
+                x: V::splat(base).add(ramp),
+                dy,
+            });
+        }
+    }
 }
+
+/// A tile's worth of one quantity, aligned so that no chunk straddles a cache line.
+#[derive(Clone, Copy)]
+#[repr(C, align(64))]
+struct Plane<T>([T; PIXELS]);
 
 /// Channel count known at compile time for the common cases (so the per-pixel channel
 /// loops unroll), at run time otherwise.
@@ -170,7 +173,7 @@ impl Channels for Dynamic {
 }
 
 macro_rules! dispatch_channels {
-    ($c:expr, $f:ident($($arg:expr),*)) => {
+    ($c:expr, $f:path, $($arg:expr),*) => {
         match $c {
             1 => $f($($arg,)* Fixed::<1>),
             2 => $f($($arg,)* Fixed::<2>),
@@ -207,111 +210,121 @@ pub fn forward_band<T: Real>(frame: &FrameView<T>, ty: usize, out: BandOut<T>) {
         // SAFETY: the CPU supports AVX2 and FMA, checked just above.
         return unsafe { fma::forward_band(frame, ty, out) };
     }
-    forward_band_m(frame, ty, out, Separate)
+    forward_band_v::<Portable<T, Separate>>(frame, ty, out)
 }
 
-/// The loops compiled with AVX2 and FMA enabled (everything below is inlined into them).
+/// The loops compiled with AVX2 and FMA enabled, on the precision's fastest lanes
+/// (everything below is inlined into them).
 #[cfg(target_arch = "x86_64")]
 mod fma {
     use super::*;
-    use crate::real::Fused;
 
     #[target_feature(enable = "avx2,fma")]
     pub fn forward_band<T: Real>(frame: &FrameView<T>, ty: usize, out: BandOut<T>) {
-        forward_band_m(frame, ty, out, Fused)
+        forward_band_v::<T::Fast>(frame, ty, out)
     }
 
     #[target_feature(enable = "avx2,fma")]
     pub fn backward_band<T: Real>(frame: &FrameView<T>, ty: usize, grad: BandGrad<T>, partials: &mut [T]) {
-        backward_band_m(frame, ty, grad, partials, Fused)
+        backward_band_v::<T::Fast>(frame, ty, grad, partials)
     }
 }
 
 #[inline(always)]
-fn forward_band_m<T: Real, M: MulAdd>(frame: &FrameView<T>, ty: usize, out: BandOut<T>, m: M) {
-    dispatch_channels!(frame.channels, forward_band_c(frame, ty, out, m))
+fn forward_band_v<V: Lanes>(frame: &FrameView<V::T>, ty: usize, out: BandOut<V::T>) {
+    dispatch_channels!(frame.channels, forward_band_c::<V, _>, frame, ty, out)
 }
 
 #[inline(always)]
-fn forward_band_c<T: Real, M: MulAdd, C: Channels>(frame: &FrameView<T>, ty: usize, out: BandOut<T>, m: M, ch: C) {
+fn forward_band_c<V: Lanes, C: Channels>(frame: &FrameView<V::T>, ty: usize, out: BandOut<V::T>, ch: C) {
     let c = ch.n();
     let bins = frame.bins;
-    let (alpha_min, alpha_max, t_min) = (T::of(ALPHA_MIN), T::of(ALPHA_MAX), T::of(T_MIN));
-    let mut trans = [T::one(); TILE * TILE];
-    let mut depth = [T::zero(); TILE * TILE];
-    let mut stop = [0u32; TILE * TILE];
-    let mut acc = vec![T::zero(); TILE * TILE * c];
+    let one = V::T::one();
+    let (alpha_min, alpha_max, t_min) = (V::splat(V::T::of(ALPHA_MIN)), V::splat(V::T::of(ALPHA_MAX)), V::splat(V::T::of(T_MIN)));
+    let (zero_v, one_v, half_v) = (V::splat(V::T::zero()), V::splat(one), V::splat(V::T::of(0.5)));
+    // Tile-local planes (one per channel for the features); `live` is 1 until the pixel's
+    // transmittance stops.
+    let mut trans = Plane([one; PIXELS]);
+    let mut depth = Plane([V::T::zero(); PIXELS]);
+    let mut live = Plane([one; PIXELS]);
+    let mut acc = vec![Plane([V::T::zero(); PIXELS]); c];
     let band_first_pair = bins.offsets[ty * bins.tiles_x];
     let band_pairs = bins.offsets[(ty + 1) * bins.tiles_x] - band_first_pair;
     let records = out.records;
     records.offsets.clear();
     records.offsets.resize(band_pairs + 1, 0);
-    records.items.clear();
+    records.masks.clear();
+    records.exps_at.clear();
+    records.exps_at.resize(band_pairs + 1, 0);
+    records.exps.clear();
     records.visited = 0;
-    // A Gaussian of the QGFS scenes blends ~10 pixels per tile it touches.
-    records.items.reserve(band_pairs * 16);
+    records.blended = 0;
+    // A Gaussian of the QGFS scenes covers ~4 chunks of each tile it touches.
+    records.masks.reserve(band_pairs * 6);
+    records.exps.reserve(band_pairs * 6 * LANES);
     for tx in 0..bins.tiles_x {
         let tile = ty * bins.tiles_x + tx;
         let rect = bins.tile_rect(tile, frame.width, frame.height);
         let (first, end) = (bins.offsets[tile], bins.offsets[tile + 1]);
-        let list_len = (end - first) as u32;
         let pair0 = first - band_first_pair;
-        trans.fill(T::one());
-        depth.fill(T::zero());
-        stop.fill(list_len);
-        acc.fill(T::zero());
+        trans.0.fill(one);
+        depth.0.fill(V::T::zero());
+        live.0.fill(one);
+        acc.iter_mut().for_each(|a| a.0.fill(V::T::zero()));
         let mut active = tile_pixels(&rect);
         let splats = &frame.pairs[first..end];
         let features = frame.pair_features[first * c..end * c].chunks_exact(c);
         let mut processed = 0;
         for (k, (s, f)) in splats.iter().zip(features).enumerate() {
-            records.offsets[pair0 + k] = records.items.len() as u32;
+            records.offsets[pair0 + k] = records.masks.len() as u32;
+            records.exps_at[pair0 + k] = (records.exps.len() / LANES) as u32;
             processed = k + 1;
-            let r = s.rect.intersect(&rect);
-            for py in r.y0..r.y1 {
-                let Some(rw) = row(s, &r, &rect, py) else { continue };
-                records.visited += rw.hi - rw.lo;
-                let mut dx = rw.dx;
-                let pixels = trans[rw.lo..rw.hi]
-                    .iter_mut()
-                    .zip(&mut stop[rw.lo..rw.hi])
-                    .zip(&mut depth[rw.lo..rw.hi])
-                    .zip(acc[rw.lo * c..rw.hi * c].chunks_exact_mut(c));
-                for (p, (((t, st), d), a_px)) in (rw.lo..rw.hi).zip(pixels) {
-                    let x = dx;
-                    dx += T::one();
-                    if *st != list_len {
-                        continue;
-                    }
-                    let sigma = m.madd(m.madd(rw.ha, x, rw.bdy), x, rw.cdy);
-                    let e = (-sigma).exp_blend(m);
-                    let a_raw = s.opacity * e;
-                    if a_raw < alpha_min {
-                        continue;
-                    }
-                    let a = a_raw.min(alpha_max);
-                    let t_next = *t * (T::one() - a);
-                    if t_next < t_min {
-                        *st = k as u32;
-                        active -= 1;
-                        continue;
-                    }
-                    let w = a * *t;
-                    for (o, &fi) in a_px.iter_mut().zip(f) {
-                        *o = m.madd(w, fi, *o);
-                    }
-                    *d = m.madd(w, s.z, *d);
-                    *t = t_next;
-                    records.items.push(Record { e, pixel: p as u8 });
+            let (opacity, z) = (V::splat(s.opacity), V::splat(s.z));
+            for_chunks(s, &rect, |chunk: Chunk<V>| {
+                let p = chunk.p0;
+                let e = chunk_exp(s, &chunk);
+                let t = V::load(&trans.0[p..]);
+                let alive = V::load(&live.0[p..]);
+                let a_raw = opacity.mul(e);
+                let used = V::and(V::and(chunk.valid, alive.ge(half_v)), a_raw.ge(alpha_min));
+                let a = a_raw.min(alpha_max);
+                let t_next = t.mul(one_v.sub(a));
+                let stopped = V::and(used, t_next.lt(t_min));
+                let blend = V::and_not(used, stopped);
+                // The lanes that do not blend get a = 0, so every update below leaves them
+                // as they were (t (1 - 0) = t, x + 0 f = x: the inputs are finite) and each
+                // plane is written with a plain store.
+                let a_blend = V::select(blend, a, zero_v);
+                let w = a_blend.mul(t);
+                for (plane, &fc) in acc.iter_mut().zip(f) {
+                    let old = V::load(&plane.0[p..]);
+                    w.madd(V::splat(fc), old).store(&mut plane.0[p..]);
                 }
-            }
+                w.madd(z, V::load(&depth.0[p..])).store(&mut depth.0[p..]);
+                t.mul(one_v.sub(a_blend)).store(&mut trans.0[p..]);
+                alive.mul(V::select(stopped, zero_v, one_v)).store(&mut live.0[p..]);
+                let (b, st) = (V::bits(blend), V::bits(stopped));
+                active -= st.count_ones() as usize;
+                records.visited += chunk.n;
+                records.blended += b.count_ones() as usize;
+                records.masks.push(b);
+                if b != 0 {
+                    let mut lanes = [V::T::zero(); LANES];
+                    e.store(&mut lanes);
+                    records.exps.extend_from_slice(&lanes);
+                }
+            });
             if active == 0 {
                 break;
             }
         }
         // Pairs after an early exit blended nothing.
-        let len = records.items.len() as u32;
+        let len = records.masks.len() as u32;
         for o in &mut records.offsets[pair0 + processed..=pair0 + (end - first)] {
+            *o = len;
+        }
+        let len = (records.exps.len() / LANES) as u32;
+        for o in &mut records.exps_at[pair0 + processed..=pair0 + (end - first)] {
             *o = len;
         }
         let w = frame.width;
@@ -319,12 +332,12 @@ fn forward_band_c<T: Real, M: MulAdd, C: Channels>(frame: &FrameView<T>, ty: usi
             for px in rect.x0..rect.x1 {
                 let p = (py - rect.y0) * TILE + px - rect.x0;
                 let o = (py - ty * TILE) * w + px;
-                let t = trans[p];
-                for ch in 0..c {
-                    out.features[o * c + ch] = acc[p * c + ch] + t * frame.background[ch];
+                let t = trans.0[p];
+                for ((dst, plane), &bg) in out.features[o * c..(o + 1) * c].iter_mut().zip(&acc).zip(frame.background) {
+                    *dst = plane.0[p] + t * bg;
                 }
-                out.alpha[o] = T::one() - t;
-                out.depth[o] = depth[p];
+                out.alpha[o] = one - t;
+                out.depth[o] = depth.0[p];
                 out.transmittance[o] = t;
             }
         }
@@ -348,27 +361,30 @@ pub fn backward_band<T: Real>(frame: &FrameView<T>, ty: usize, grad: BandGrad<T>
         // SAFETY: the CPU supports AVX2 and FMA, checked just above.
         return unsafe { fma::backward_band(frame, ty, grad, partials) };
     }
-    backward_band_m(frame, ty, grad, partials, Separate)
+    backward_band_v::<Portable<T, Separate>>(frame, ty, grad, partials)
 }
 
 #[inline(always)]
-fn backward_band_m<T: Real, M: MulAdd>(frame: &FrameView<T>, ty: usize, grad: BandGrad<T>, partials: &mut [T], m: M) {
-    dispatch_channels!(frame.channels, backward_band_c(frame, ty, grad, partials, m))
+fn backward_band_v<V: Lanes>(frame: &FrameView<V::T>, ty: usize, grad: BandGrad<V::T>, partials: &mut [V::T]) {
+    dispatch_channels!(frame.channels, backward_band_c::<V, _>, frame, ty, grad, partials)
 }
 
 #[inline(always)]
-fn backward_band_c<T: Real, M: MulAdd, C: Channels>(frame: &FrameView<T>, ty: usize, grad: BandGrad<T>, partials: &mut [T], m: M, ch: C) {
+fn backward_band_c<V: Lanes, C: Channels>(frame: &FrameView<V::T>, ty: usize, grad: BandGrad<V::T>, partials: &mut [V::T], ch: C) {
     let c = ch.n();
     let stride = PAIR_HEAD + c;
     let bins = frame.bins;
-    let alpha_max = T::of(ALPHA_MAX);
-    let half = T::of(0.5);
+    let zero = V::T::zero();
+    let (zero_v, one_v, half_v, alpha_max) =
+        (V::splat(zero), V::splat(V::T::one()), V::splat(V::T::of(0.5)), V::splat(V::T::of(ALPHA_MAX)));
     let band_first_pair = bins.offsets[ty * bins.tiles_x];
-    let mut trans = [T::zero(); TILE * TILE];
-    let mut suffix = [T::zero(); TILE * TILE];
-    let mut g_out = vec![T::zero(); TILE * TILE * c];
-    let mut g_depth = [T::zero(); TILE * TILE];
-    let mut g_feat = vec![T::zero(); c];
+    // Per pixel: the transmittance in front of the Gaussian being replayed, the suffix sum of
+    // what lies behind it, and the upstream gradients (channel-major), padded as forward.
+    let mut trans = Plane([zero; PIXELS]);
+    let mut suffix = Plane([zero; PIXELS]);
+    let mut g_out = vec![Plane([zero; PIXELS]); c];
+    let mut g_depth = Plane([zero; PIXELS]);
+    let mut g_feat = vec![zero_v; c];
     let records = grad.records;
     let w = frame.width;
     for tx in 0..bins.tiles_x {
@@ -383,59 +399,173 @@ fn backward_band_c<T: Real, M: MulAdd, C: Channels>(frame: &FrameView<T>, ty: us
                 let go = &grad.features[o * c..(o + 1) * c];
                 // d out / d T_final = bg (features) and -1 (alpha).
                 let s = go.iter().zip(frame.background).fold(-grad.alpha[o], |acc, (&g, &bg)| acc + g * bg);
-                trans[p] = t;
-                suffix[p] = t * s;
-                g_out[p * c..(p + 1) * c].copy_from_slice(go);
-                g_depth[p] = grad.depth[o];
+                trans.0[p] = t;
+                suffix.0[p] = t * s;
+                for (plane, &g) in g_out.iter_mut().zip(go) {
+                    plane.0[p] = g;
+                }
+                g_depth.0[p] = grad.depth[o];
             }
         }
-        let (x_base, y_base) = (rect.x0 as f64 + 0.5, rect.y0 as f64 + 0.5);
         for pair in (first..end).rev() {
             let j = pair - band_first_pair;
-            let blends = &records.items[records.offsets[j] as usize..records.offsets[j + 1] as usize];
-            if blends.is_empty() {
+            let masks = &records.masks[records.offsets[j] as usize..records.offsets[j + 1] as usize];
+            if masks.iter().all(|&b| b == 0) {
                 continue;
             }
             let s = &frame.pairs[pair];
             let f = &frame.pair_features[pair * c..(pair + 1) * c];
-            let (mut gu, mut gv, mut ga, mut gb, mut gc, mut gop, mut gz) =
-                (T::zero(), T::zero(), T::zero(), T::zero(), T::zero(), T::zero(), T::zero());
-            g_feat.fill(T::zero());
-            for rec in blends {
-                let p = rec.pixel as usize;
-                let x = T::of(x_base + (p % TILE) as f64) - s.u;
-                let dy = T::of(y_base + (p / TILE) as f64) - s.v;
-                let e = rec.e;
-                let a_raw = s.opacity * e;
+            let (opacity, z) = (V::splat(s.opacity), V::splat(s.z));
+            let (conic_a, conic_b, conic_c) = (V::splat(s.conic[0]), V::splat(s.conic[1]), V::splat(s.conic[2]));
+            let (mut gu, mut gv, mut ga, mut gb, mut gc, mut gop, mut gz) = (zero_v, zero_v, zero_v, zero_v, zero_v, zero_v, zero_v);
+            g_feat.fill(zero_v);
+            let mut next = masks.iter();
+            let mut exps = records.exps[LANES * records.exps_at[j] as usize..LANES * records.exps_at[j + 1] as usize].chunks_exact(LANES);
+            for_chunks(s, &rect, |chunk: Chunk<V>| {
+                let mask = *next.next().expect("one mask per chunk");
+                if mask == 0 {
+                    return;
+                }
+                let p = chunk.p0;
+                let blend = V::from_bits(mask);
+                let e = V::load(exps.next().expect("one exp(-sigma) per chunk that blended"));
+                let a_raw = opacity.mul(e);
                 let a = a_raw.min(alpha_max);
-                let inv_one_minus = T::one() / (T::one() - a);
-                let t = trans[p] * inv_one_minus;
-                let w = a * t;
-                let gop_pix = &g_out[p * c..(p + 1) * c];
-                let mut dot = g_depth[p] * s.z;
-                for ((gf, &go_c), &f_c) in g_feat.iter_mut().zip(gop_pix).zip(f) {
-                    dot = m.madd(go_c, f_c, dot);
-                    *gf = m.madd(w, go_c, *gf);
+                let inv = one_v.div(one_v.sub(a));
+                let t_behind = V::load(&trans.0[p..]);
+                let t = t_behind.mul(inv);
+                // The lanes that did not blend get w = 0, g_alpha = 0 and 1 / (1 - a) = 1:
+                // every sum and plane below is left as it was (x + 0 y = x for finite y; a
+                // non-finite upstream gradient poisons the sums, as it does in autograd).
+                let wt = V::select(blend, a.mul(t), zero_v);
+                let gd = V::load(&g_depth.0[p..]);
+                let mut dot = gd.mul(z);
+                for ((gf, &fc), go) in g_feat.iter_mut().zip(f).zip(&g_out) {
+                    let go = V::load(&go.0[p..]);
+                    dot = go.madd(V::splat(fc), dot);
+                    *gf = wt.madd(go, *gf);
                 }
-                gz = m.madd(w, g_depth[p], gz);
-                let g_alpha = t * dot - suffix[p] * inv_one_minus;
-                suffix[p] = m.madd(w, dot, suffix[p]);
-                trans[p] = t;
-                if a_raw <= alpha_max {
-                    gop = m.madd(g_alpha, e, gop);
-                    let g_sigma = -g_alpha * a_raw;
-                    ga += g_sigma * half * x * x;
-                    gc += g_sigma * half * dy * dy;
-                    gb += g_sigma * x * dy;
-                    // d sigma / d u = -(A dx + B dy), d sigma / d v = -(B dx + C dy).
-                    gu -= g_sigma * m.madd(s.conic[0], x, s.conic[1] * dy);
-                    gv -= g_sigma * m.madd(s.conic[1], x, s.conic[2] * dy);
-                }
-            }
+                gz = wt.madd(gd, gz);
+                let suf = V::load(&suffix.0[p..]);
+                let g_alpha = t.mul(dot).sub(suf.mul(inv));
+                wt.madd(dot, suf).store(&mut suffix.0[p..]);
+                t_behind.mul(V::select(blend, inv, one_v)).store(&mut trans.0[p..]);
+                // Lanes at the 0.99 clamp pass no gradient to opacity and sigma.
+                let g_alpha = V::select(V::and(blend, a_raw.le(alpha_max)), g_alpha, zero_v);
+                gop = g_alpha.madd(e, gop);
+                let g_sigma = zero_v.sub(g_alpha).mul(a_raw);
+                let (x, dy) = (chunk.x, V::splat(chunk.dy));
+                ga = ga.add(g_sigma.mul(half_v).mul(x).mul(x));
+                gc = gc.add(g_sigma.mul(half_v).mul(dy).mul(dy));
+                gb = gb.add(g_sigma.mul(x).mul(dy));
+                // d sigma / d u = -(A dx + B dy), d sigma / d v = -(B dx + C dy).
+                gu = gu.sub(g_sigma.mul(conic_a.madd(x, conic_b.mul(dy))));
+                gv = gv.sub(g_sigma.mul(conic_b.madd(x, conic_c.mul(dy))));
+            });
             let at = (pair - band_first_pair) * stride;
             let dst = &mut partials[at..at + stride];
-            dst[..PAIR_HEAD].copy_from_slice(&[gu, gv, ga, gb, gc, gop, gz]);
-            dst[PAIR_HEAD..].copy_from_slice(&g_feat);
+            for (d, v) in dst[..PAIR_HEAD].iter_mut().zip([gu, gv, ga, gb, gc, gop, gz]) {
+                *d = v.sum();
+            }
+            for (d, v) in dst[PAIR_HEAD..].iter_mut().zip(&g_feat) {
+                *d = v.sum();
+            }
+        }
+    }
+}
+
+#[cfg(all(test, target_arch = "x86_64"))]
+mod tests {
+    use super::*;
+    use crate::lanes::F32x8;
+    use crate::real::Fused;
+    use crate::{project_frame, synthetic, Camera, FrameState, Gaussians, Settings};
+
+    /// Forward outputs, records and reverse-pass partials of every band of one image.
+    struct Bands {
+        outputs: Vec<f32>,
+        masks: Vec<u8>,
+        exps: Vec<f32>,
+        partials: Vec<f32>,
+    }
+
+    fn bands<V: Lanes<T = f32>>(st: &FrameState<f32>, s: &Settings<f32>, c: usize) -> Bands {
+        let (w, h) = (s.width, s.height);
+        let view = FrameView {
+            bins: &st.bins,
+            pairs: &st.pairs,
+            pair_features: &st.pair_features,
+            channels: c,
+            background: &s.background,
+            width: w,
+            height: h,
+        };
+        let bins = &st.bins;
+        let (mut outputs, mut masks, mut exps, mut partials) = (vec![], vec![], vec![], vec![]);
+        for ty in 0..bins.tiles_y {
+            let rows = (((ty + 1) * TILE).min(h) - ty * TILE) * w;
+            let (mut f, mut a, mut d, mut t) = (vec![0.0; rows * c], vec![0.0; rows], vec![0.0; rows], vec![0.0; rows]);
+            let mut records = BandRecords::default();
+            forward_band_v::<V>(
+                &view,
+                ty,
+                BandOut { features: &mut f, alpha: &mut a, depth: &mut d, transmittance: &mut t, records: &mut records },
+            );
+            // Upstream gradients that differ per pixel and channel.
+            let g_f: Vec<f32> = (0..rows * c).map(|i| ((i * 7919) % 101) as f32 / 50.0 - 1.0).collect();
+            let g_a: Vec<f32> = (0..rows).map(|i| ((i * 31) % 17) as f32 / 8.0 - 1.0).collect();
+            let g_d: Vec<f32> = (0..rows).map(|i| ((i * 13) % 11) as f32 / 5.0 - 1.0).collect();
+            let pairs = bins.offsets[(ty + 1) * bins.tiles_x] - bins.offsets[ty * bins.tiles_x];
+            let mut part = vec![0.0; pairs * (PAIR_HEAD + c)];
+            let grad = BandGrad { features: &g_f, alpha: &g_a, depth: &g_d, transmittance: &t, records: &records };
+            backward_band_v::<V>(&view, ty, grad, &mut part);
+            outputs.extend(f.iter().chain(&a).chain(&d));
+            masks.extend(&records.masks);
+            exps.extend(&records.exps);
+            partials.extend(part);
+        }
+        Bands { outputs, masks, exps, partials }
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    fn avx_bands(st: &FrameState<f32>, s: &Settings<f32>, c: usize) -> Bands {
+        bands::<F32x8>(st, s, c)
+    }
+
+    /// The AVX2 loops give the portable loops' bits (same blends, same outputs, same
+    /// partial gradients), over partial tiles and every channel-count dispatch; the portable
+    /// loops without FMA, as CPUs without it run them, agree to float32 rounding.
+    #[test]
+    fn avx_loops_equal_the_portable_loops() {
+        if !has_fma() {
+            eprintln!("skipped: this CPU has no AVX2 + FMA");
+            return;
+        }
+        for (c, n) in [(1, 800), (6, 1500), (5, 600), (16, 400)] {
+            let sc = synthetic::random_scene(n, c, 0.005, 0.06, c as u64);
+            let f32v = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
+            let (m, q, sc_, o, f) = (f32v(&sc.means), f32v(&sc.quats), f32v(&sc.scales), f32v(&sc.opacities), f32v(&sc.features));
+            let gs = Gaussians { means: &m, quats: &q, scales: &sc_, opacities: &o, features: &f, batch: 1, count: n, channels: c };
+            let (w, h) = (61, 45);
+            let cam = Camera::looking_forward(50.0, 50.0, 30.0, 22.0);
+            let s = Settings { width: w, height: h, near: 0.01, eps2d: 0.3, background: (0..c).map(|i| 0.1 * i as f32).collect() };
+            let st = project_frame(&gs, 0, &cam, &s).unwrap();
+            // SAFETY: the CPU has AVX2 and FMA, checked above.
+            let avx = unsafe { avx_bands(&st, &s, c) };
+            let fused = bands::<Portable<f32, Fused>>(&st, &s, c);
+            assert!(avx.masks.iter().any(|&b| b != 0), "C = {c}: the scene blends nothing");
+            assert_eq!(avx.masks, fused.masks, "C = {c}: masks");
+            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&avx.exps), bits(&fused.exps), "C = {c}: exp(-sigma)");
+            assert_eq!(bits(&avx.outputs), bits(&fused.outputs), "C = {c}: outputs");
+            assert_eq!(bits(&avx.partials), bits(&fused.partials), "C = {c}: partial gradients");
+            let separate = bands::<Portable<f32, Separate>>(&st, &s, c);
+            assert_eq!(avx.masks, separate.masks, "C = {c}: masks without FMA");
+            for (what, a, b) in [("outputs", &avx.outputs, &separate.outputs), ("partials", &avx.partials, &separate.partials)] {
+                let scale = a.iter().fold(1e-3f32, |m, x| m.max(x.abs()));
+                let worst = a.iter().zip(b.iter()).fold(0.0f32, |m, (x, y)| m.max((x - y).abs()));
+                assert!(worst <= 1e-4 * scale, "C = {c}: {what} without FMA differ by {worst} (scale {scale})");
+            }
         }
     }
 }

@@ -6,13 +6,15 @@
 //! front-to-back blending (paper eq. 4) of C channels, alpha and expected depth outputs,
 //! a background, and the 1e-4 transmittance stop.
 //!
-//! Work is split over (image, tile row) with rayon. Gradients are written per (tile, Gaussian)
+//! Work is split over (image, tile row) with rayon; inside a tile the blending loops run on
+//! eight pixels of a row at once (`lanes`, `blend`). Gradients are written per (tile, Gaussian)
 //! pair and summed per Gaussian in ascending tile order, so they are bit-identical across runs
 //! and thread counts.
 
 pub mod blend;
 pub mod block_cache;
 pub mod camera;
+pub mod lanes;
 pub mod project;
 pub mod real;
 pub mod synthetic;
@@ -157,14 +159,20 @@ impl<T> ForwardState<T> {
         self.frames.iter().map(|f| f.bins.entries.len()).sum()
     }
 
-    /// Gaussian-pixel evaluations of the forward pass (pixels visited inside row spans).
+    /// Gaussian-pixel evaluations of the forward pass (pixels of the bounding boxes visited).
     pub fn visits(&self) -> usize {
         self.frames.iter().flat_map(|f| &f.records).map(|r| r.visited).sum()
     }
 
-    /// Blends of the forward pass, which the backward pass replays one by one.
+    /// Chunks of `blend::LANES` pixels the forward pass evaluated (`visits` of their lanes
+    /// inside the bounding boxes).
+    pub fn chunks(&self) -> usize {
+        self.frames.iter().flat_map(|f| &f.records).map(|r| r.masks.len()).sum()
+    }
+
+    /// Blends of the forward pass, which the backward pass replays.
     pub fn blends(&self) -> usize {
-        self.frames.iter().flat_map(|f| &f.records).map(|r| r.items.len()).sum()
+        self.frames.iter().flat_map(|f| &f.records).map(|r| r.blended).sum()
     }
 }
 
@@ -201,9 +209,7 @@ fn project_frame<T: Real>(gs: &Gaussians<T>, b: usize, cam: &Camera, s: &Setting
                 v: T::of(p.v),
                 conic: p.conic.map(T::of),
                 opacity: gs.opacities[b * gs.count + g],
-                sigma_max: T::of(p.sigma_max * (1.0 + 1e-5) + 1e-6),
                 z: T::of(p.z),
-                inv_conic_a: T::of(1.0 / p.conic[0]),
                 rect: bins.rects[g],
             }
         })

@@ -1,5 +1,6 @@
 //! The scalar type of the per-pixel loops: `f32` or `f64`, the dtype of the caller's arrays.
 
+use crate::lanes::{Lanes, Portable};
 use num_traits::Float;
 use std::fmt::Debug;
 use std::ops::{AddAssign, MulAssign, SubAssign};
@@ -12,16 +13,18 @@ pub trait Real: Float + AddAssign + SubAssign + MulAssign + Default + Debug + Se
     /// `exp(self)` for the blending loops: inline (no call, so no register spills) where a
     /// fast accurate version exists, `std` otherwise.
     fn exp_blend<M: MulAdd>(self, m: M) -> Self;
+    /// The lanes of the blending loops inside their AVX2 + FMA builds.
+    type Fast: Lanes<T = Self>;
 }
 
 /// How `a * b + c` is computed: fused where the CPU has FMA (the blending loops are
 /// compiled twice and picked at run time), separately otherwise.
-pub trait MulAdd: Copy {
+pub trait MulAdd: Copy + Default {
     fn madd<T: Real>(self, a: T, b: T, c: T) -> T;
 }
 
 /// One rounding, one instruction; only used inside `#[target_feature(enable = "fma")]` code.
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Copy, Debug, Default)]
 pub struct Fused;
 impl MulAdd for Fused {
     #[inline(always)]
@@ -31,7 +34,7 @@ impl MulAdd for Fused {
 }
 
 /// A multiply then an add, for CPUs without FMA.
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Copy, Debug, Default)]
 pub struct Separate;
 impl MulAdd for Separate {
     #[inline(always)]
@@ -41,6 +44,10 @@ impl MulAdd for Separate {
 }
 
 impl Real for f32 {
+    #[cfg(target_arch = "x86_64")]
+    type Fast = crate::lanes::F32x8;
+    #[cfg(not(target_arch = "x86_64"))]
+    type Fast = Portable<f32, Fused>;
     #[inline(always)]
     fn of(x: f64) -> Self {
         x as f32
@@ -72,6 +79,7 @@ impl Real for f32 {
 }
 
 impl Real for f64 {
+    type Fast = Portable<f64, Fused>;
     #[inline(always)]
     fn of(x: f64) -> Self {
         x
