@@ -194,7 +194,9 @@ def main() -> int:
                 f, fb = time_qsgf(n, c, size, repeats)
                 emit(f"| {n} | {size}² | {c} | {f:.2f} | {fb:.2f} |")
     emit()
-    emit("Target of the rasterizer issue: 20k Gaussians, 128², C = 6, forward+backward under 10 ms.")
+    emit(
+        "Targets of the speed issue, on the Rust API (examples/profile; PROFILE.md below): 20k / 128² / C = 6 forward+backward at most 8 ms, 100k / 256² / C = 16 at most 60 ms."
+    )
     emit()
 
     if args.baseline:
@@ -202,11 +204,13 @@ def main() -> int:
         emit(f"## Beside {name}")
         emit()
         emit(f"The same scenes through the torch API in this checkout and in {name}, each side in its own processes, ")
-        emit("alternating over 5 rounds; best of each side, milliseconds.")
+        emit(
+            f"alternating over 5 rounds of {4 * repeats} calls (the first calls of a process fill the allocator's cache); best of each side, milliseconds."
+        )
         emit()
         emit("| N | image | C | forward | baseline | ratio | forward+backward | baseline | ratio |")
         emit("|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
-        for (n, size, c), (f, fb), (bf, bfb) in beside(args.baseline, [(20_000, 128, 6), (100_000, 256, 16)], 5, repeats):
+        for (n, size, c), (f, fb), (bf, bfb) in beside(args.baseline, [(20_000, 128, 6), (100_000, 256, 16)], 5, 4 * repeats):
             emit(f"| {n} | {size}² | {c} | {f:.2f} | {bf:.2f} | {bf / f:.2f}x | {fb:.2f} | {bfb:.2f} | {bfb / fb:.2f}x |")
         emit()
 
