@@ -409,10 +409,11 @@ fn backward_band_c<V: Lanes, C: Channels>(frame: &FrameView<V::T>, ty: usize, gr
         }
         for pair in (first..end).rev() {
             let j = pair - band_first_pair;
-            let masks = &records.masks[records.offsets[j] as usize..records.offsets[j + 1] as usize];
-            if masks.iter().all(|&b| b == 0) {
+            // A pair without a chunk that blended has no exps: nothing to replay.
+            if records.exps_at[j] == records.exps_at[j + 1] {
                 continue;
             }
+            let masks = &records.masks[records.offsets[j] as usize..records.offsets[j + 1] as usize];
             let s = &frame.pairs[pair];
             let f = &frame.pair_features[pair * c..(pair + 1) * c];
             let (opacity, z) = (V::splat(s.opacity), V::splat(s.z));
