@@ -18,9 +18,10 @@
 //! over the lanes of a pair are taken in lane order, so results are bit-identical across
 //! runs and thread counts.
 //!
-//! The Gaussians of each tile list are stored packed, one [`Splat`] and one feature row per
-//! (tile, Gaussian) pair in list order, so the loops stream through memory instead of
-//! waiting on a cache miss per pair.
+//! A tile list names its Gaussians by index; the loops read each one's [`Splat`] and feature
+//! row where they lie (one array per image, in input order) and ask for the Gaussian
+//! [`PREFETCH_PAIRS`] places further down the list while they blend this one, so the reads
+//! of a depth-sorted list do not wait on memory.
 
 pub use crate::lanes::LANES;
 use crate::lanes::{Lanes, Portable};
@@ -53,17 +54,37 @@ pub struct Splat<T> {
 /// Per-pair partial gradient layout: u, v, conic (3), opacity, z, then the C channels.
 pub const PAIR_HEAD: usize = 7;
 
+/// How far down a tile list the blending loops prefetch.
+pub const PREFETCH_PAIRS: usize = 4;
+
 /// What one image's blending reads.
 pub struct FrameView<'a, T> {
     pub bins: &'a TileBins,
-    /// One splat per (tile, Gaussian) pair, in `bins.entries` order.
-    pub pairs: &'a [Splat<T>],
-    /// (pairs, C) row-major features, in the same order.
-    pub pair_features: &'a [T],
+    /// One splat per Gaussian of the image, in input order (`bins.entries` index it).
+    pub splats: &'a [Splat<T>],
+    /// (N, C) row-major features, in the same order.
+    pub features: &'a [T],
     pub channels: usize,
     pub background: &'a [T],
     pub width: usize,
     pub height: usize,
+}
+
+impl<T> FrameView<'_, T> {
+    /// Splat and feature row of Gaussian `g`.
+    #[inline(always)]
+    fn gaussian(&self, g: u32, c: usize) -> (&Splat<T>, &[T]) {
+        let g = g as usize;
+        (&self.splats[g], &self.features[g * c..(g + 1) * c])
+    }
+
+    /// Asks for Gaussian `g`'s splat and feature row ahead of their use.
+    #[inline(always)]
+    fn prefetch(&self, g: u32, c: usize) {
+        let (s, f) = self.gaussian(g, c);
+        crate::prefetch(std::slice::from_ref(s));
+        crate::prefetch(f);
+    }
 }
 
 /// The blends of one band, grouped by pair: pair `j` of the band (in `entries` order) owns
@@ -272,10 +293,13 @@ fn forward_band_c<V: Lanes, C: Channels>(frame: &FrameView<V::T>, ty: usize, out
         live.0.fill(one);
         acc.iter_mut().for_each(|a| a.0.fill(V::T::zero()));
         let mut active = tile_pixels(&rect);
-        let splats = &frame.pairs[first..end];
-        let features = frame.pair_features[first * c..end * c].chunks_exact(c);
+        let entries = &bins.entries[first..end];
         let mut processed = 0;
-        for (k, (s, f)) in splats.iter().zip(features).enumerate() {
+        for (k, &g) in entries.iter().enumerate() {
+            if let Some(&ahead) = entries.get(k + PREFETCH_PAIRS) {
+                frame.prefetch(ahead, c);
+            }
+            let (s, f) = frame.gaussian(g, c);
             records.offsets[pair0 + k] = records.masks.len() as u32;
             records.exps_at[pair0 + k] = (records.exps.len() / LANES) as u32;
             processed = k + 1;
@@ -408,14 +432,16 @@ fn backward_band_c<V: Lanes, C: Channels>(frame: &FrameView<V::T>, ty: usize, gr
             }
         }
         for pair in (first..end).rev() {
+            if pair >= first + PREFETCH_PAIRS {
+                frame.prefetch(bins.entries[pair - PREFETCH_PAIRS], c);
+            }
             let j = pair - band_first_pair;
             // A pair without a chunk that blended has no exps: nothing to replay.
             if records.exps_at[j] == records.exps_at[j + 1] {
                 continue;
             }
             let masks = &records.masks[records.offsets[j] as usize..records.offsets[j + 1] as usize];
-            let s = &frame.pairs[pair];
-            let f = &frame.pair_features[pair * c..(pair + 1) * c];
+            let (s, f) = frame.gaussian(bins.entries[pair], c);
             let (opacity, z) = (V::splat(s.opacity), V::splat(s.z));
             let (conic_a, conic_b, conic_c) = (V::splat(s.conic[0]), V::splat(s.conic[1]), V::splat(s.conic[2]));
             let (mut gu, mut gv, mut ga, mut gb, mut gc, mut gop, mut gz) = (zero_v, zero_v, zero_v, zero_v, zero_v, zero_v, zero_v);
@@ -490,17 +516,9 @@ mod tests {
         partials: Vec<f32>,
     }
 
-    fn bands<V: Lanes<T = f32>>(st: &FrameState<f32>, s: &Settings<f32>, c: usize) -> Bands {
+    fn bands<V: Lanes<T = f32>>(st: &FrameState<f32>, features: &[f32], s: &Settings<f32>, c: usize) -> Bands {
         let (w, h) = (s.width, s.height);
-        let view = FrameView {
-            bins: &st.bins,
-            pairs: &st.pairs,
-            pair_features: &st.pair_features,
-            channels: c,
-            background: &s.background,
-            width: w,
-            height: h,
-        };
+        let view = FrameView { bins: &st.bins, splats: &st.splats, features, channels: c, background: &s.background, width: w, height: h };
         let bins = &st.bins;
         let (mut outputs, mut masks, mut exps, mut partials) = (vec![], vec![], vec![], vec![]);
         for ty in 0..bins.tiles_y {
@@ -529,8 +547,8 @@ mod tests {
     }
 
     #[target_feature(enable = "avx2,fma")]
-    fn avx_bands(st: &FrameState<f32>, s: &Settings<f32>, c: usize) -> Bands {
-        bands::<F32x8>(st, s, c)
+    fn avx_bands(st: &FrameState<f32>, features: &[f32], s: &Settings<f32>, c: usize) -> Bands {
+        bands::<F32x8>(st, features, s, c)
     }
 
     /// The AVX2 loops give the portable loops' bits (same blends, same outputs, same
@@ -552,15 +570,15 @@ mod tests {
             let s = Settings { width: w, height: h, near: 0.01, eps2d: 0.3, background: (0..c).map(|i| 0.1 * i as f32).collect() };
             let st = project_frame(&gs, 0, &cam, &s).unwrap();
             // SAFETY: the CPU has AVX2 and FMA, checked above.
-            let avx = unsafe { avx_bands(&st, &s, c) };
-            let fused = bands::<Portable<f32, Fused>>(&st, &s, c);
+            let avx = unsafe { avx_bands(&st, &f, &s, c) };
+            let fused = bands::<Portable<f32, Fused>>(&st, &f, &s, c);
             assert!(avx.masks.iter().any(|&b| b != 0), "C = {c}: the scene blends nothing");
             assert_eq!(avx.masks, fused.masks, "C = {c}: masks");
             let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
             assert_eq!(bits(&avx.exps), bits(&fused.exps), "C = {c}: exp(-sigma)");
             assert_eq!(bits(&avx.outputs), bits(&fused.outputs), "C = {c}: outputs");
             assert_eq!(bits(&avx.partials), bits(&fused.partials), "C = {c}: partial gradients");
-            let separate = bands::<Portable<f32, Separate>>(&st, &s, c);
+            let separate = bands::<Portable<f32, Separate>>(&st, &f, &s, c);
             assert_eq!(avx.masks, separate.masks, "C = {c}: masks without FMA");
             for (what, a, b) in [("outputs", &avx.outputs, &separate.outputs), ("partials", &avx.partials, &separate.partials)] {
                 let scale = a.iter().fold(1e-3f32, |m, x| m.max(x.abs()));

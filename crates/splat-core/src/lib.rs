@@ -36,10 +36,10 @@ use tiles::TileBins;
 /// `pair_bytes`); a call over it is refused before they are allocated.
 pub const MAX_PAIR_BYTES: usize = 8 << 30;
 
-/// Bytes the forward state holds per (tile, Gaussian) pair: the pair's splat and feature row,
-/// its sort key and its two index entries.
+/// Bytes a call holds per (tile, Gaussian) pair: its sort key and its two index entries, and
+/// the partial gradient row the backward pass writes for it.
 pub fn pair_bytes<T>(channels: usize) -> usize {
-    std::mem::size_of::<Splat<T>>() + channels * std::mem::size_of::<T>() + 16 + 4 + 4
+    16 + 4 + 4 + (PAIR_HEAD + channels) * std::mem::size_of::<T>()
 }
 
 /// A call whose Gaussians cover more (tile, Gaussian) pairs than `MAX_PAIR_BYTES` allows.
@@ -139,9 +139,8 @@ impl<T> Rendered<T> {
 #[derive(Clone, Debug)]
 pub struct FrameState<T> {
     pub bins: TileBins,
-    /// Splat and feature row of every (tile, Gaussian) pair, in `bins.entries` order.
-    pub pairs: Vec<Splat<T>>,
-    pub pair_features: Vec<T>,
+    /// Every Gaussian's splat (a default one where it was culled), in input order.
+    pub splats: Vec<Splat<T>>,
     pub transmittance: Vec<T>,
     /// One record list per band (tile row).
     pub records: Vec<BandRecords<T>>,
@@ -196,39 +195,26 @@ fn project_frame<T: Real>(gs: &Gaussians<T>, b: usize, cam: &Camera, s: &Setting
         .collect();
     let limit = MAX_PAIR_BYTES / pair_bytes::<T>(gs.channels) / gs.batch.max(1);
     let bins = tiles::bin(&projections, s.width, s.height, limit).map_err(|pairs| TooManyPairs { image: b, pairs, limit })?;
-    let features = gs.frame_features(b);
-    let c = gs.channels;
-    let pairs = bins
-        .entries
+    let splats = projections
         .par_iter()
-        .map(|&g| {
-            let g = g as usize;
-            let p = projections[g].as_ref().expect("binned Gaussians are projected");
-            Splat {
-                u: T::of(p.u),
-                v: T::of(p.v),
-                conic: p.conic.map(T::of),
-                opacity: gs.opacities[b * gs.count + g],
-                z: T::of(p.z),
-                rect: bins.rects[g],
-            }
+        .zip(bins.rects.par_iter())
+        .zip(gs.opacities[b * gs.count..(b + 1) * gs.count].par_iter())
+        .map(|((p, &rect), &opacity)| match p {
+            Some(p) => Splat { u: T::of(p.u), v: T::of(p.v), conic: p.conic.map(T::of), opacity, z: T::of(p.z), rect },
+            None => Splat::default(),
         })
         .collect();
-    let mut pair_features = vec![T::zero(); bins.entries.len() * c];
-    pair_features.par_chunks_mut(c).zip(bins.entries.par_iter()).for_each(|(dst, &g)| {
-        dst.copy_from_slice(&features[g as usize * c..(g as usize + 1) * c]);
-    });
     let hw = s.width * s.height;
     let records = (0..bins.tiles_y).map(|_| BandRecords::default()).collect();
-    Ok(FrameState { bins, pairs, pair_features, transmittance: vec![T::one(); hw], records })
+    Ok(FrameState { bins, splats, transmittance: vec![T::one(); hw], records })
 }
 
-fn frame_view<'a, T: Real>(st: &'a FrameState<T>, channels: usize, s: &'a Settings<T>) -> FrameView<'a, T> {
+fn frame_view<'a, T: Real>(gs: &Gaussians<'a, T>, b: usize, st: &'a FrameState<T>, s: &'a Settings<T>) -> FrameView<'a, T> {
     FrameView {
         bins: &st.bins,
-        pairs: &st.pairs,
-        pair_features: &st.pair_features,
-        channels,
+        splats: &st.splats,
+        features: gs.frame_features(b),
+        channels: gs.channels,
         background: &s.background,
         width: s.width,
         height: s.height,
@@ -258,9 +244,11 @@ pub fn forward<T: Real>(gs: &Gaussians<T>, cameras: &[Camera], s: &Settings<T>) 
         .zip(out.alpha.par_chunks_mut(h * w))
         .zip(out.depth.par_chunks_mut(h * w))
         .zip(frames.par_iter_mut())
-        .for_each(|(((feat, alpha), depth), st)| {
-            let FrameState { bins, pairs, pair_features, transmittance, records } = st;
-            let view = FrameView { bins, pairs, pair_features, channels: c, background: &s.background, width: w, height: h };
+        .enumerate()
+        .for_each(|(b, (((feat, alpha), depth), st))| {
+            let FrameState { bins, splats, transmittance, records } = st;
+            let view =
+                FrameView { bins, splats, features: gs.frame_features(b), channels: c, background: &s.background, width: w, height: h };
             feat.par_chunks_mut(band * c)
                 .zip(alpha.par_chunks_mut(band))
                 .zip(depth.par_chunks_mut(band))
@@ -272,6 +260,33 @@ pub fn forward<T: Real>(gs: &Gaussians<T>, cameras: &[Camera], s: &Settings<T>) 
                 });
         });
     Ok((out, ForwardState { frames }))
+}
+
+/// How many Gaussians ahead the gradient reduction asks for its partials: each Gaussian's
+/// pairs lie in different bands of a buffer far larger than the caches, so waiting for each
+/// load in turn would leave the core idle on memory.
+const PREFETCH_AHEAD: usize = 8;
+
+/// Hints that `values` will be read soon (every cache line it spans).
+#[inline(always)]
+pub(crate) fn prefetch<T>(values: &[T]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+        let bytes = std::mem::size_of_val(values);
+        let start = values.as_ptr() as *const i8;
+        // SAFETY: a prefetch reads nothing and cannot fault; SSE is in every x86_64 target.
+        unsafe {
+            let mut at = 0;
+            while at < bytes {
+                _mm_prefetch::<_MM_HINT_T0>(start.wrapping_add(at));
+                at += 64;
+            }
+            if bytes > 0 {
+                _mm_prefetch::<_MM_HINT_T0>(start.wrapping_add(bytes - 1));
+            }
+        }
+    }
 }
 
 /// Gradients of a loss with respect to the inputs of [`forward`], given its gradients with
@@ -297,7 +312,7 @@ pub fn backward<T: Real>(
         .par_iter()
         .enumerate()
         .map(|(b, st)| {
-            let view = frame_view(st, c, s);
+            let view = frame_view(gs, b, st, s);
             let bins = &st.bins;
             let mut partials = vec![T::zero(); bins.entries.len() * stride];
             // Split the pair buffer at band boundaries: band ty owns its tiles' pairs.
@@ -342,6 +357,12 @@ pub fn backward<T: Real>(
                 let (b, g) = (i / n, i % n);
                 let bins = &state.frames[b].bins;
                 let partials = &per_frame[b];
+                if g + PREFETCH_AHEAD < n {
+                    let ahead = g + PREFETCH_AHEAD;
+                    for &slot in &bins.slots[bins.slot_offsets[ahead]..bins.slot_offsets[ahead + 1]] {
+                        prefetch(&partials[slot as usize * stride..(slot as usize + 1) * stride]);
+                    }
+                }
                 sum.fill(0.0);
                 for &slot in &bins.slots[bins.slot_offsets[g]..bins.slot_offsets[g + 1]] {
                     let p = &partials[slot as usize * stride..(slot as usize + 1) * stride];
