@@ -1,9 +1,10 @@
 //! Tile binning: which Gaussians can touch which 16x16 tile, in front-to-back order.
 //!
-//! Every Gaussian is appended to each tile its opacity-aware bounding box overlaps, then each
-//! tile's list is sorted by (camera-space depth, index), tiles in parallel. A last pass
-//! records, for every Gaussian, the positions of its entries in ascending tile order, which
-//! the backward pass uses to reduce per-tile gradients in a fixed order.
+//! The Gaussians that reach the image are sorted once by (camera-space depth, index), then
+//! appended in that order to each tile their opacity-aware bounding box overlaps, so every
+//! tile's list comes out front to back. The same pass records, for every Gaussian, the
+//! positions of its entries in ascending tile order, which the backward pass uses to reduce
+//! per-tile gradients in a fixed order.
 
 // `!(x >= y)` is meant: it is also true when x is NaN, which must be rejected too.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
@@ -95,76 +96,120 @@ pub fn bin(projections: &[Option<Projection>], width: usize, height: usize, max_
         .collect();
     let tile_span = |r: &Rect| (r.x0 / TILE, (r.x1 - 1) / TILE + 1, r.y0 / TILE, (r.y1 - 1) / TILE + 1);
 
-    // Each Gaussian's pair count (its slots) first: the total is checked against `max_pairs`
-    // before any per-pair list is allocated.
-    let mut slot_offsets = vec![0usize; projections.len() + 1];
-    for (g, r) in rects.iter().enumerate() {
-        let n = if r.is_empty() {
-            0
-        } else {
+    // Each Gaussian's pair count (its slots) and each tile's, beside the front-to-back order of
+    // the Gaussians: the total is checked against `max_pairs` before any per-pair list is
+    // allocated.
+    let count = || {
+        let mut slot_offsets = vec![0usize; projections.len() + 1];
+        for (g, r) in rects.iter().enumerate() {
+            let n = if r.is_empty() {
+                0
+            } else {
+                let (tx0, tx1, ty0, ty1) = tile_span(r);
+                (tx1 - tx0) * (ty1 - ty0)
+            };
+            slot_offsets[g + 1] = slot_offsets[g] + n;
+        }
+        let mut offsets = vec![0usize; n_tiles + 1];
+        for r in rects.iter().filter(|r| !r.is_empty()) {
             let (tx0, tx1, ty0, ty1) = tile_span(r);
-            (tx1 - tx0) * (ty1 - ty0)
-        };
-        slot_offsets[g + 1] = slot_offsets[g] + n;
-    }
+            for ty in ty0..ty1 {
+                for c in &mut offsets[ty * tiles_x + tx0 + 1..ty * tiles_x + tx1 + 1] {
+                    *c += 1;
+                }
+            }
+        }
+        for t in 0..n_tiles {
+            offsets[t + 1] += offsets[t];
+        }
+        (slot_offsets, offsets)
+    };
+    // Depths are positive (>= near), so their IEEE bit patterns order like the numbers; the
+    // stable sort of the Gaussians in index order orders them by (depth, index).
+    let depth_order = || {
+        let mut order: Vec<(u64, u32)> = projections
+            .par_iter()
+            .zip(rects.par_iter())
+            .enumerate()
+            .filter_map(|(g, (p, r))| p.as_ref().filter(|_| !r.is_empty()).map(|p| (p.z.to_bits(), g as u32)))
+            .collect();
+        radix_sort(&mut order);
+        order
+    };
+    let ((slot_offsets, offsets), order) = rayon::join(count, depth_order);
     let n_pairs = slot_offsets[projections.len()];
     if n_pairs > max_pairs {
         return Err(n_pairs);
     }
-    // Count and fill in index order (streaming through `rects`), then sort every tile's list
-    // by (depth, index) in parallel: small sorts that stay in cache.
-    let mut offsets = vec![0usize; n_tiles + 1];
-    for r in rects.iter().filter(|r| !r.is_empty()) {
-        let (tx0, tx1, ty0, ty1) = tile_span(r);
-        for ty in ty0..ty1 {
-            for c in &mut offsets[ty * tiles_x + tx0 + 1..ty * tiles_x + tx1 + 1] {
-                *c += 1;
-            }
-        }
-    }
-    for t in 0..n_tiles {
-        offsets[t + 1] += offsets[t];
-    }
     debug_assert_eq!(n_pairs, offsets[n_tiles]);
-    // Depths are positive (>= near), so their IEEE bit patterns order like the numbers.
-    let mut keyed = vec![(0u64, 0u32); n_pairs];
-    let mut fill = offsets.clone();
-    for (g, r) in rects.iter().enumerate() {
-        if r.is_empty() {
-            continue;
+    let mut entries = vec![0u32; n_pairs];
+    let mut slots = vec![0u32; n_pairs];
+    let mut fill = offsets[..n_tiles].to_vec();
+    for (k, &(_, g)) in order.iter().enumerate() {
+        // Depth order visits the Gaussians' rects and slots at random: ask for them ahead.
+        if let Some(&(_, ahead)) = order.get(k + 16) {
+            crate::prefetch(std::slice::from_ref(&rects[ahead as usize]));
+            crate::prefetch(std::slice::from_ref(&slot_offsets[ahead as usize]));
         }
-        let z = projections[g].as_ref().expect("a non-empty rect comes from a projection").z.to_bits();
-        let (tx0, tx1, ty0, ty1) = tile_span(r);
+        let (tx0, tx1, ty0, ty1) = tile_span(&rects[g as usize]);
+        let mut slot = slot_offsets[g as usize];
         for ty in ty0..ty1 {
             for t in ty * tiles_x + tx0..ty * tiles_x + tx1 {
-                keyed[fill[t]] = (z, g as u32);
+                entries[fill[t]] = g;
+                slots[slot] = fill[t] as u32;
                 fill[t] += 1;
+                slot += 1;
             }
         }
     }
-    let mut tile_lists = Vec::with_capacity(n_tiles);
-    let mut rest = keyed.as_mut_slice();
-    for t in 0..n_tiles {
-        let (head, tail) = rest.split_at_mut(offsets[t + 1] - offsets[t]);
-        tile_lists.push(head);
-        rest = tail;
-    }
-    // (depth, index) is a total order, so the unstable sort is deterministic.
-    tile_lists.into_par_iter().for_each(|list| list.sort_unstable());
-    let entries: Vec<u32> = keyed.iter().map(|&(_, g)| g).collect();
-    // Gaussian-major positions of every pair, in ascending tile order.
-    let mut slots = vec![0u32; n_pairs];
-    let mut next = slot_offsets.clone();
-    for (pos, &g) in entries.iter().enumerate() {
-        slots[next[g as usize]] = pos as u32;
-        next[g as usize] += 1;
-    }
     Ok(TileBins { tiles_x, tiles_y, offsets, entries, rects, slot_offsets, slots })
+}
+
+/// Sorts by the keys, keeping items with equal keys in their order (LSD radix sort, a byte
+/// per pass; bytes that all keys share are skipped).
+fn radix_sort(items: &mut Vec<(u64, u32)>) {
+    let mut counts = [[0usize; 256]; 8];
+    for &(key, _) in items.iter() {
+        for (d, c) in counts.iter_mut().enumerate() {
+            c[(key >> (8 * d)) as usize & 255] += 1;
+        }
+    }
+    let mut out = vec![(0u64, 0u32); items.len()];
+    for (d, c) in counts.iter().enumerate() {
+        if c.contains(&items.len()) {
+            continue;
+        }
+        let mut at = [0usize; 256];
+        for b in 1..256 {
+            at[b] = at[b - 1] + c[b - 1];
+        }
+        for &item in items.iter() {
+            let b = (item.0 >> (8 * d)) as usize & 255;
+            out[at[b]] = item;
+            at[b] += 1;
+        }
+        std::mem::swap(items, &mut out);
+    }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::synthetic::SplitMix;
+
+    #[test]
+    fn radix_sort_orders_by_key_then_position() {
+        let mut rng = SplitMix::new(3);
+        for n in [0, 1, 2, 255, 1000] {
+            // Few distinct keys (many ties) spread over all eight bytes, and one shared byte.
+            let mut items: Vec<(u64, u32)> =
+                (0..n).map(|i| (((rng.next_u64() % 37) * 0x0101_0101_0101_0101) & !0xff00, i as u32)).collect();
+            let mut expected = items.clone();
+            expected.sort_by_key(|&(k, i)| (k, i));
+            radix_sort(&mut items);
+            assert_eq!(items, expected, "n = {n}");
+        }
+    }
 
     fn splat(u: f64, v: f64, r: f64, z: f64) -> Option<Projection> {
         Some(Projection { u, v, conic: [1.0, 0.0, 1.0], z, radius: [r, r], sigma_max: 1.0 })
@@ -201,11 +246,15 @@ mod tests {
         assert_eq!(list(3), vec![1]);
         assert_eq!(list(4), vec![1]);
         assert_eq!(list(5), vec![3]);
+        let tile_of = |pos: usize| (0..6).find(|&t| bins.offsets[t] <= pos && pos < bins.offsets[t + 1]).unwrap();
         for g in 0..projections.len() {
-            for &slot in &bins.slots[bins.slot_offsets[g]..bins.slot_offsets[g + 1]] {
+            let slots = &bins.slots[bins.slot_offsets[g]..bins.slot_offsets[g + 1]];
+            for &slot in slots {
                 assert_eq!(bins.entries[slot as usize] as usize, g);
             }
+            assert!(slots.windows(2).all(|w| tile_of(w[0] as usize) < tile_of(w[1] as usize)), "slots of {g} in tile order");
         }
+        assert_eq!(bins.slots[bins.slot_offsets[1]..bins.slot_offsets[2]].len(), 4);
         assert_eq!(bins.slot_offsets[2], bins.slot_offsets[3]);
         assert_eq!(bins.slot_offsets[5], bins.slot_offsets[6]);
         assert_eq!(bins.slots.len(), bins.entries.len());
