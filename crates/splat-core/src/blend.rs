@@ -278,11 +278,15 @@ fn forward_band_c<V: Lanes, C: Channels>(frame: &FrameView<V::T>, ty: usize, out
     records.exps_at.clear();
     records.exps_at.resize(band_pairs + 1, 0);
     records.exps.clear();
+    // Chunks whose exps are kept: every chunk stores its lanes at slot `kept` of `exps`, and
+    // only one that blended moves `kept` on (no branch on the data); `exps` is cut to the
+    // kept slots at the end of the band.
+    let mut kept = 0usize;
     records.visited = 0;
     records.blended = 0;
     // A Gaussian of the QGFS scenes covers ~4 chunks of each tile it touches.
     records.masks.reserve(band_pairs * 6);
-    records.exps.reserve(band_pairs * 6 * LANES);
+    records.exps.resize(band_pairs * 6 * LANES + LANES, V::T::zero());
     for tx in 0..bins.tiles_x {
         let tile = ty * bins.tiles_x + tx;
         let rect = bins.tile_rect(tile, frame.width, frame.height);
@@ -301,7 +305,7 @@ fn forward_band_c<V: Lanes, C: Channels>(frame: &FrameView<V::T>, ty: usize, out
             }
             let (s, f) = frame.gaussian(g, c);
             records.offsets[pair0 + k] = records.masks.len() as u32;
-            records.exps_at[pair0 + k] = (records.exps.len() / LANES) as u32;
+            records.exps_at[pair0 + k] = kept as u32;
             processed = k + 1;
             let (opacity, z) = (V::splat(s.opacity), V::splat(s.z));
             for_chunks(s, &rect, |chunk: Chunk<V>| {
@@ -332,11 +336,11 @@ fn forward_band_c<V: Lanes, C: Channels>(frame: &FrameView<V::T>, ty: usize, out
                 records.visited += chunk.n;
                 records.blended += b.count_ones() as usize;
                 records.masks.push(b);
-                if b != 0 {
-                    let mut lanes = [V::T::zero(); LANES];
-                    e.store(&mut lanes);
-                    records.exps.extend_from_slice(&lanes);
+                if records.exps.len() < (kept + 1) * LANES {
+                    records.exps.resize(2 * records.exps.len() + LANES, V::T::zero());
                 }
+                e.store(&mut records.exps[kept * LANES..]);
+                kept += usize::from(b != 0);
             });
             if active == 0 {
                 break;
@@ -347,9 +351,8 @@ fn forward_band_c<V: Lanes, C: Channels>(frame: &FrameView<V::T>, ty: usize, out
         for o in &mut records.offsets[pair0 + processed..=pair0 + (end - first)] {
             *o = len;
         }
-        let len = (records.exps.len() / LANES) as u32;
         for o in &mut records.exps_at[pair0 + processed..=pair0 + (end - first)] {
-            *o = len;
+            *o = kept as u32;
         }
         let w = frame.width;
         for py in rect.y0..rect.y1 {
@@ -366,6 +369,7 @@ fn forward_band_c<V: Lanes, C: Channels>(frame: &FrameView<V::T>, ty: usize, out
             }
         }
     }
+    records.exps.truncate(kept * LANES);
 }
 
 /// Upstream gradients and saved forward state of one band.

@@ -30,7 +30,7 @@ pub use tiles::TILE;
 use blend::{BandGrad, BandOut, BandRecords, FrameView, PAIR_HEAD};
 use glam::{DVec3, DVec4};
 use rayon::prelude::*;
-use tiles::TileBins;
+use tiles::{Footprint, TileBins};
 
 /// The most memory the (tile, Gaussian) work lists of one call may take (their bytes per pair:
 /// `pair_bytes`); a call over it is refused before they are allocated.
@@ -186,24 +186,22 @@ pub struct Gradients<T> {
 }
 
 fn project_frame<T: Real>(gs: &Gaussians<T>, b: usize, cam: &Camera, s: &Settings<T>) -> Result<FrameState<T>, TooManyPairs> {
-    let projections: Vec<_> = (0..gs.count)
+    let (splats, footprints): (Vec<Splat<T>>, Vec<Footprint>) = (0..gs.count)
         .into_par_iter()
         .map(|g| {
-            let o = gs.opacities[b * gs.count + g].to64();
-            project::project(gs.mean(b, g), gs.quat(b, g), gs.scale(b, g), o, cam, s.eps2d, s.near)
+            let opacity = gs.opacities[b * gs.count + g];
+            match project::project(gs.mean(b, g), gs.quat(b, g), gs.scale(b, g), opacity.to64(), cam, s.eps2d, s.near) {
+                Some(p) => {
+                    let footprint = Footprint::of(&p, s.width, s.height);
+                    let (u, v, conic, z) = (T::of(p.u), T::of(p.v), p.conic.map(T::of), T::of(p.z));
+                    (Splat { u, v, conic, opacity, z, rect: footprint.rect }, footprint)
+                }
+                None => (Splat::default(), Footprint::default()),
+            }
         })
-        .collect();
+        .unzip();
     let limit = MAX_PAIR_BYTES / pair_bytes::<T>(gs.channels) / gs.batch.max(1);
-    let bins = tiles::bin(&projections, s.width, s.height, limit).map_err(|pairs| TooManyPairs { image: b, pairs, limit })?;
-    let splats = projections
-        .par_iter()
-        .zip(bins.rects.par_iter())
-        .zip(gs.opacities[b * gs.count..(b + 1) * gs.count].par_iter())
-        .map(|((p, &rect), &opacity)| match p {
-            Some(p) => Splat { u: T::of(p.u), v: T::of(p.v), conic: p.conic.map(T::of), opacity, z: T::of(p.z), rect },
-            None => Splat::default(),
-        })
-        .collect();
+    let bins = tiles::bin(&footprints, s.width, s.height, limit).map_err(|pairs| TooManyPairs { image: b, pairs, limit })?;
     let hw = s.width * s.height;
     let records = (0..bins.tiles_y).map(|_| BandRecords::default()).collect();
     Ok(FrameState { bins, splats, transmittance: vec![T::one(); hw], records })

@@ -65,8 +65,6 @@ pub struct TileBins {
     pub offsets: Vec<usize>,
     /// Gaussian index of each (tile, Gaussian) pair, depth-sorted within each tile.
     pub entries: Vec<u32>,
-    /// Pixel rectangle of every Gaussian (empty when it cannot reach the image).
-    pub rects: Vec<Rect>,
     /// `slot_offsets[g]..slot_offsets[g + 1]` indexes `slots`: the positions in `entries` of
     /// Gaussian `g`'s pairs, in ascending tile order.
     pub slot_offsets: Vec<usize>,
@@ -80,28 +78,37 @@ impl TileBins {
     }
 }
 
-/// Bins the Gaussians of one image. `projections[g]` is `None` for Gaussians that cannot
-/// contribute. Refuses, with the number of (tile, Gaussian) pairs the image would need, when
-/// that is over `max_pairs` (checked before the pair lists are allocated).
-pub fn bin(projections: &[Option<Projection>], width: usize, height: usize, max_pairs: usize) -> Result<TileBins, usize> {
+/// Where one Gaussian lands in an image.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Footprint {
+    /// Its pixels ([`pixel_rect`]); empty when it cannot reach the image.
+    pub rect: Rect,
+    /// Camera-space depth of its mean (positive).
+    pub z: f64,
+}
+
+impl Footprint {
+    pub fn of(p: &Projection, width: usize, height: usize) -> Self {
+        Footprint { rect: pixel_rect(p, width, height), z: p.z }
+    }
+}
+
+/// Bins the Gaussians of one image, one footprint each. Refuses, with the number of (tile,
+/// Gaussian) pairs the image would need, when that is over `max_pairs` (checked before the
+/// pair lists are allocated).
+pub fn bin(footprints: &[Footprint], width: usize, height: usize, max_pairs: usize) -> Result<TileBins, usize> {
     let tiles_x = width.div_ceil(TILE);
     let tiles_y = height.div_ceil(TILE);
     let n_tiles = tiles_x * tiles_y;
-    let rects: Vec<Rect> = projections
-        .par_iter()
-        .map(|p| match p {
-            Some(p) => pixel_rect(p, width, height),
-            None => Rect { x0: 0, x1: 0, y0: 0, y1: 0 },
-        })
-        .collect();
+    let rect = |g: usize| &footprints[g].rect;
     let tile_span = |r: &Rect| (r.x0 / TILE, (r.x1 - 1) / TILE + 1, r.y0 / TILE, (r.y1 - 1) / TILE + 1);
 
     // Each Gaussian's pair count (its slots) and each tile's, beside the front-to-back order of
     // the Gaussians: the total is checked against `max_pairs` before any per-pair list is
     // allocated.
     let count = || {
-        let mut slot_offsets = vec![0usize; projections.len() + 1];
-        for (g, r) in rects.iter().enumerate() {
+        let mut slot_offsets = vec![0usize; footprints.len() + 1];
+        for (g, r) in footprints.iter().map(|f| &f.rect).enumerate() {
             let n = if r.is_empty() {
                 0
             } else {
@@ -111,7 +118,7 @@ pub fn bin(projections: &[Option<Projection>], width: usize, height: usize, max_
             slot_offsets[g + 1] = slot_offsets[g] + n;
         }
         let mut offsets = vec![0usize; n_tiles + 1];
-        for r in rects.iter().filter(|r| !r.is_empty()) {
+        for r in footprints.iter().map(|f| &f.rect).filter(|r| !r.is_empty()) {
             let (tx0, tx1, ty0, ty1) = tile_span(r);
             for ty in ty0..ty1 {
                 for c in &mut offsets[ty * tiles_x + tx0 + 1..ty * tiles_x + tx1 + 1] {
@@ -127,17 +134,13 @@ pub fn bin(projections: &[Option<Projection>], width: usize, height: usize, max_
     // Depths are positive (>= near), so their IEEE bit patterns order like the numbers; the
     // stable sort of the Gaussians in index order orders them by (depth, index).
     let depth_order = || {
-        let mut order: Vec<(u64, u32)> = projections
-            .par_iter()
-            .zip(rects.par_iter())
-            .enumerate()
-            .filter_map(|(g, (p, r))| p.as_ref().filter(|_| !r.is_empty()).map(|p| (p.z.to_bits(), g as u32)))
-            .collect();
+        let mut order: Vec<(u64, u32)> =
+            footprints.par_iter().enumerate().filter(|(_, f)| !f.rect.is_empty()).map(|(g, f)| (f.z.to_bits(), g as u32)).collect();
         radix_sort(&mut order);
         order
     };
     let ((slot_offsets, offsets), order) = rayon::join(count, depth_order);
-    let n_pairs = slot_offsets[projections.len()];
+    let n_pairs = slot_offsets[footprints.len()];
     if n_pairs > max_pairs {
         return Err(n_pairs);
     }
@@ -148,10 +151,10 @@ pub fn bin(projections: &[Option<Projection>], width: usize, height: usize, max_
     for (k, &(_, g)) in order.iter().enumerate() {
         // Depth order visits the Gaussians' rects and slots at random: ask for them ahead.
         if let Some(&(_, ahead)) = order.get(k + 16) {
-            crate::prefetch(std::slice::from_ref(&rects[ahead as usize]));
+            crate::prefetch(std::slice::from_ref(rect(ahead as usize)));
             crate::prefetch(std::slice::from_ref(&slot_offsets[ahead as usize]));
         }
-        let (tx0, tx1, ty0, ty1) = tile_span(&rects[g as usize]);
+        let (tx0, tx1, ty0, ty1) = tile_span(rect(g as usize));
         let mut slot = slot_offsets[g as usize];
         for ty in ty0..ty1 {
             for t in ty * tiles_x + tx0..ty * tiles_x + tx1 {
@@ -162,7 +165,7 @@ pub fn bin(projections: &[Option<Projection>], width: usize, height: usize, max_
             }
         }
     }
-    Ok(TileBins { tiles_x, tiles_y, offsets, entries, rects, slot_offsets, slots })
+    Ok(TileBins { tiles_x, tiles_y, offsets, entries, slot_offsets, slots })
 }
 
 /// Sorts by the keys, keeping items with equal keys in their order (LSD radix sort, a byte
@@ -236,8 +239,9 @@ mod tests {
             splat(20.0, 8.0, 1.0, 1.0),  // tile 1, same depth as 1: tie by index
             splat(-50.0, 8.0, 1.0, 0.5), // outside
         ];
-        assert_eq!(bin(&projections, 48, 32, 6).err(), Some(7)); // 1 + 4 + 1 + 1 pairs
-        let bins = bin(&projections, 48, 32, 7).unwrap();
+        let footprints: Vec<Footprint> = projections.iter().map(|p| p.map(|p| Footprint::of(&p, 48, 32)).unwrap_or_default()).collect();
+        assert_eq!(bin(&footprints, 48, 32, 6).err(), Some(7)); // 1 + 4 + 1 + 1 pairs
+        let bins = bin(&footprints, 48, 32, 7).unwrap();
         assert_eq!((bins.tiles_x, bins.tiles_y), (3, 2));
         let list = |t: usize| bins.entries[bins.offsets[t]..bins.offsets[t + 1]].to_vec();
         assert_eq!(list(0), vec![1, 0]);
