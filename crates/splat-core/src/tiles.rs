@@ -231,7 +231,7 @@ mod tests {
 
     #[test]
     fn lists_are_depth_sorted_and_slots_point_back() {
-        let projections = vec![
+        let projections = [
             splat(8.0, 8.0, 3.0, 3.0),   // tile 0 only
             splat(16.0, 16.0, 2.0, 1.0), // tiles 0, 1, 3, 4 (3x2 grid of 16px tiles)
             None,                        // skipped
