@@ -269,6 +269,8 @@ fn forward_band_c<V: Lanes, C: Channels>(frame: &FrameView<V::T>, ty: usize, out
     let mut depth = Plane([V::T::zero(); PIXELS]);
     let mut live = Plane([one; PIXELS]);
     let mut acc = vec![Plane([V::T::zero(); PIXELS]); c];
+    // A pair has at most one chunk per `LANES` pixels of the tile.
+    let mut exps = [zero_v; PIXELS / LANES];
     let band_first_pair = bins.offsets[ty * bins.tiles_x];
     let band_pairs = bins.offsets[(ty + 1) * bins.tiles_x] - band_first_pair;
     let records = out.records;
@@ -308,9 +310,17 @@ fn forward_band_c<V: Lanes, C: Channels>(frame: &FrameView<V::T>, ty: usize, out
             records.exps_at[pair0 + k] = kept as u32;
             processed = k + 1;
             let (opacity, z) = (V::splat(s.opacity), V::splat(s.z));
+            // exp(-sigma) of all the pair's chunks first: they are independent, so the core
+            // overlaps their long dependency chains instead of waiting on each in the blend.
+            let mut n = 0;
+            for_chunks(s, &rect, |chunk: Chunk<V>| {
+                exps[n] = chunk_exp(s, &chunk);
+                n += 1;
+            });
+            let mut next = exps.iter();
             for_chunks(s, &rect, |chunk: Chunk<V>| {
                 let p = chunk.p0;
-                let e = chunk_exp(s, &chunk);
+                let e = *next.next().expect("one exp(-sigma) per chunk");
                 let t = V::load(&trans.0[p..]);
                 let alive = V::load(&live.0[p..]);
                 let a_raw = opacity.mul(e);
