@@ -4,15 +4,15 @@
 //! Each tile walks its depth-sorted list once, Gaussian by Gaussian. A Gaussian visits the
 //! pixels of its bounding box inside the tile, row by row, [`LANES`] neighbouring pixels at a
 //! time: the lanes of a chunk are independent pixels, so every step is one vector operation
-//! over fixed-size arrays that the compiler turns into SIMD instructions (AVX2 for `f32` and
-//! `f64`). Every pixel keeps its own transmittance, so the result equals the per-pixel
+//! ([`crate::lanes`]: AVX2 + FMA intrinsics for `f32`, one scalar per lane for `f64` and
+//! CPUs without FMA). Every pixel keeps its own transmittance, so the result equals the per-pixel
 //! definition of the renderer contract: `a = min(o exp(-sigma), 0.99)` used iff
 //! `o exp(-sigma) >= 1/255`; stop before a Gaussian if `T (1 - a) < 1e-4`;
 //! `C = sum a_i T_i f_i + T_final bg`, `alpha = 1 - T_final`, `depth = sum a_i T_i z_i`.
 //!
 //! The forward pass records, for every chunk a (tile, Gaussian) pair visited, the bit mask
-//! of the lanes it blended; the reverse pass walks the pairs back to front, recomputes
-//! `exp(-sigma)` of those lanes with the same instructions (so the same bits), and rebuilds
+//! of the lanes it blended, and the `exp(-sigma)` of the chunks that blended; the reverse pass
+//! walks the pairs back to front, replays those chunks from the records, and rebuilds
 //! `T_i = T_{i+1} / (1 - a_i)` (well conditioned: `1 - a >= 0.01`). It writes one partial
 //! gradient per pair; [`crate::backward`] reduces them per Gaussian in a fixed order. Sums
 //! over the lanes of a pair are taken in lane order, so results are bit-identical across
