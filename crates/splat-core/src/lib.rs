@@ -6,7 +6,8 @@
 //! front-to-back blending (paper eq. 4) of C channels, alpha and expected depth outputs,
 //! a background, and the 1e-4 transmittance stop.
 //!
-//! Work is split over (image, tile row) with rayon; inside a tile the blending loops run on
+//! Projection and its backward pass run on four Gaussians at once (`project4`). Work is split
+//! over (image, tile row) with rayon; inside a tile the blending loops run on
 //! eight pixels of a row at once (`lanes`, `blend`). Gradients are written per (tile, Gaussian)
 //! pair and summed per Gaussian in ascending tile order, so they are bit-identical across runs
 //! and thread counts.
@@ -16,6 +17,7 @@ pub mod block_cache;
 pub mod camera;
 pub mod lanes;
 pub mod project;
+pub mod project4;
 pub mod real;
 pub mod synthetic;
 pub mod tiles;
@@ -28,7 +30,7 @@ pub use real::Real;
 pub use tiles::TILE;
 
 use blend::{BandGrad, BandOut, BandRecords, FrameView, PAIR_HEAD};
-use glam::{DVec3, DVec4};
+use project4::Four;
 use rayon::prelude::*;
 use tiles::{Footprint, TileBins};
 
@@ -81,18 +83,18 @@ pub struct Gaussians<'a, T> {
 }
 
 impl<'a, T: Real> Gaussians<'a, T> {
-    fn mean(&self, b: usize, g: usize) -> DVec3 {
-        let i = (b * self.count + g) * 3;
-        DVec3::new(self.means[i].to64(), self.means[i + 1].to64(), self.means[i + 2].to64())
-    }
-    fn quat(&self, b: usize, g: usize) -> DVec4 {
-        let i = (b * self.count + g) * 4;
-        let q = &self.quats[i..i + 4];
-        DVec4::new(q[0].to64(), q[1].to64(), q[2].to64(), q[3].to64())
-    }
-    fn scale(&self, b: usize, g: usize) -> DVec3 {
-        let i = (b * self.count + g) * 3;
-        DVec3::new(self.scales[i].to64(), self.scales[i + 1].to64(), self.scales[i + 2].to64())
+    /// Gaussians `g0 .. g0 + WIDTH` of scene `b` as lanes, and their opacities; lanes past the
+    /// last Gaussian repeat it with opacity 0 (culled).
+    fn four(&self, b: usize, g0: usize) -> (Four, [f64; project4::WIDTH]) {
+        let at = |i: usize| b * self.count + (g0 + i).min(self.count - 1);
+        let lanes = |v: &[T], k: usize, d: usize| std::array::from_fn(|i| v[at(i) * d + k].to64());
+        let four = Four {
+            mean: std::array::from_fn(|k| lanes(self.means, k, 3)),
+            quat: std::array::from_fn(|k| lanes(self.quats, k, 4)),
+            scale: std::array::from_fn(|k| lanes(self.scales, k, 3)),
+        };
+        let opacity = std::array::from_fn(|i| if g0 + i < self.count { self.opacities[at(i)].to64() } else { 0.0 });
+        (four, opacity)
     }
     fn frame_features(&self, b: usize) -> &'a [T] {
         let n = self.count * self.channels;
@@ -186,20 +188,22 @@ pub struct Gradients<T> {
 }
 
 fn project_frame<T: Real>(gs: &Gaussians<T>, b: usize, cam: &Camera, s: &Settings<T>) -> Result<FrameState<T>, TooManyPairs> {
-    let (splats, footprints): (Vec<Splat<T>>, Vec<Footprint>) = (0..gs.count)
-        .into_par_iter()
-        .map(|g| {
-            let opacity = gs.opacities[b * gs.count + g];
-            match project::project(gs.mean(b, g), gs.quat(b, g), gs.scale(b, g), opacity.to64(), cam, s.eps2d, s.near) {
-                Some(p) => {
-                    let footprint = Footprint::of(&p, s.width, s.height);
+    let mut splats = vec![Splat::<T>::default(); gs.count];
+    let mut footprints = vec![Footprint::default(); gs.count];
+    splats.par_chunks_mut(project4::WIDTH).zip(footprints.par_chunks_mut(project4::WIDTH)).enumerate().for_each(
+        |(k, (splats, footprints))| {
+            let g0 = k * project4::WIDTH;
+            let (four, opacity) = gs.four(b, g0);
+            let projections = project4::project(&four, opacity, cam, s.eps2d, s.near);
+            for (i, (splat, footprint)) in splats.iter_mut().zip(footprints.iter_mut()).enumerate() {
+                if let Some(p) = &projections[i] {
+                    *footprint = Footprint::of(p, s.width, s.height);
                     let (u, v, conic, z) = (T::of(p.u), T::of(p.v), p.conic.map(T::of), T::of(p.z));
-                    (Splat { u, v, conic, opacity, z, rect: footprint.rect }, footprint)
+                    *splat = Splat { u, v, conic, opacity: gs.opacities[b * gs.count + g0 + i], z, rect: footprint.rect };
                 }
-                None => (Splat::default(), Footprint::default()),
             }
-        })
-        .unzip();
+        },
+    );
     let limit = MAX_PAIR_BYTES / pair_bytes::<T>(gs.channels) / gs.batch.max(1);
     let bins = tiles::bin(&footprints, s.width, s.height, limit).map_err(|pairs| TooManyPairs { image: b, pairs, limit })?;
     let hw = s.width * s.height;
@@ -340,48 +344,71 @@ pub fn backward<T: Real>(
         })
         .collect();
 
-    let cams = cameras;
+    // Per image, per four Gaussians: sum each one's pair partials in ascending tile order, then
+    // chain the four through the projection's backward pass at once.
+    let lanes = project4::WIDTH;
+    if n == 0 {
+        return grads;
+    }
     grads
         .means
-        .par_chunks_mut(3)
-        .zip(grads.quats.par_chunks_mut(4))
-        .zip(grads.scales.par_chunks_mut(3))
-        .zip(grads.opacities.par_iter_mut())
-        .zip(grads.features.par_chunks_mut(c))
+        .par_chunks_mut(3 * n)
+        .zip(grads.quats.par_chunks_mut(4 * n))
+        .zip(grads.scales.par_chunks_mut(3 * n))
+        .zip(grads.opacities.par_chunks_mut(n))
+        .zip(grads.features.par_chunks_mut(c * n))
         .enumerate()
-        .for_each_init(
-            || vec![0.0f64; stride],
-            |sum, (i, ((((g_mean, g_quat), g_scale), g_op), g_feat))| {
-                let (b, g) = (i / n, i % n);
-                let bins = &state.frames[b].bins;
-                let partials = &per_frame[b];
-                if g + PREFETCH_AHEAD < n {
-                    let ahead = g + PREFETCH_AHEAD;
-                    for &slot in &bins.slots[bins.slot_offsets[ahead]..bins.slot_offsets[ahead + 1]] {
-                        prefetch(&partials[slot as usize * stride..(slot as usize + 1) * stride]);
-                    }
-                }
-                sum.fill(0.0);
-                for &slot in &bins.slots[bins.slot_offsets[g]..bins.slot_offsets[g + 1]] {
-                    let p = &partials[slot as usize * stride..(slot as usize + 1) * stride];
-                    for (acc, v) in sum.iter_mut().zip(p) {
-                        *acc += v.to64();
-                    }
-                }
-                if bins.slot_offsets[g] == bins.slot_offsets[g + 1] {
-                    return;
-                }
-                *g_op = T::of(sum[5]);
-                for (o, v) in g_feat.iter_mut().zip(&sum[PAIR_HEAD..]) {
-                    *o = T::of(*v);
-                }
-                let pg = ProjectionGrad { u: sum[0], v: sum[1], conic: [sum[2], sum[3], sum[4]], z: sum[6] };
-                let gg = project::project_backward(gs.mean(b, g), gs.quat(b, g), gs.scale(b, g), &cams[b], s.eps2d, s.near, &pg);
-                let cast = |dst: &mut [T], src: &[f64]| dst.iter_mut().zip(src).for_each(|(d, &s)| *d = T::of(s));
-                cast(g_mean, &gg.mean);
-                cast(g_scale, &gg.scale);
-                cast(g_quat, &gg.quat);
-            },
-        );
+        .for_each(|(b, ((((g_mean, g_quat), g_scale), g_op), g_feat))| {
+            let bins = &state.frames[b].bins;
+            let partials = &per_frame[b];
+            let slots = |g: usize| &bins.slots[bins.slot_offsets[g]..bins.slot_offsets[g + 1]];
+            g_mean
+                .par_chunks_mut(3 * lanes)
+                .zip(g_quat.par_chunks_mut(4 * lanes))
+                .zip(g_scale.par_chunks_mut(3 * lanes))
+                .zip(g_op.par_chunks_mut(lanes))
+                .zip(g_feat.par_chunks_mut(c * lanes))
+                .enumerate()
+                .for_each_init(
+                    || vec![0.0f64; lanes * stride],
+                    |sums, (k, ((((g_mean, g_quat), g_scale), g_op), g_feat))| {
+                        let g0 = k * lanes;
+                        for g in g0 + PREFETCH_AHEAD..(g0 + PREFETCH_AHEAD + lanes).min(n) {
+                            for &slot in slots(g) {
+                                prefetch(&partials[slot as usize * stride..(slot as usize + 1) * stride]);
+                            }
+                        }
+                        sums.fill(0.0);
+                        let here = g_op.len();
+                        for (i, sum) in sums.chunks_exact_mut(stride).take(here).enumerate() {
+                            for &slot in slots(g0 + i) {
+                                let p = &partials[slot as usize * stride..(slot as usize + 1) * stride];
+                                for (acc, v) in sum.iter_mut().zip(p) {
+                                    *acc += v.to64();
+                                }
+                            }
+                        }
+                        let touched = |i: usize| !slots(g0 + i).is_empty();
+                        if !(0..here).any(touched) {
+                            return;
+                        }
+                        let pg: [ProjectionGrad; project4::WIDTH] = std::array::from_fn(|i| {
+                            let sum = &sums[i * stride..(i + 1) * stride];
+                            ProjectionGrad { u: sum[0], v: sum[1], conic: [sum[2], sum[3], sum[4]], z: sum[6] }
+                        });
+                        let (four, _) = gs.four(b, g0);
+                        let gg = project4::project_backward(&four, &cameras[b], s.eps2d, s.near, &pg);
+                        let cast = |dst: &mut [T], src: &[f64]| dst.iter_mut().zip(src).for_each(|(d, &s)| *d = T::of(s));
+                        for i in (0..here).filter(|&i| touched(i)) {
+                            let sum = &sums[i * stride..(i + 1) * stride];
+                            g_op[i] = T::of(sum[5]);
+                            cast(&mut g_feat[i * c..(i + 1) * c], &sum[PAIR_HEAD..]);
+                            cast(&mut g_mean[3 * i..3 * i + 3], &gg[i].mean);
+                            cast(&mut g_quat[4 * i..4 * i + 4], &gg[i].quat);
+                            cast(&mut g_scale[3 * i..3 * i + 3], &gg[i].scale);
+                        }
+                    },
+                );
+        });
     grads
 }
