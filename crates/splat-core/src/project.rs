@@ -203,12 +203,12 @@ pub fn project_backward(
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::synthetic::SplitMix;
 
-    fn camera() -> Camera {
-        // A rotated, translated camera so that W is not the identity.
+    /// A rotated, translated camera, so that W is not the identity.
+    pub(crate) fn camera() -> Camera {
         let (c, s) = (0.3f64.cos(), 0.3f64.sin());
         let viewmat = [c, 0.0, s, 0.1, 0.0, 1.0, 0.0, -0.2, -s, 0.0, c, 0.5, 0.0, 0.0, 0.0, 1.0];
         Camera::from_row_major(&viewmat, &[120.0, 0.0, 40.0, 0.0, 100.0, 30.0, 0.0, 0.0, 1.0])

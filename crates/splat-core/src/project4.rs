@@ -371,14 +371,9 @@ mod avx {
 mod tests {
     use super::*;
     use crate::project;
+    use crate::project::tests::camera;
     use crate::synthetic::SplitMix;
     use glam::{DVec3, DVec4};
-
-    fn camera() -> Camera {
-        let (c, s) = (0.3f64.cos(), 0.3f64.sin());
-        let viewmat = [c, 0.0, s, 0.1, 0.0, 1.0, 0.0, -0.2, -s, 0.0, c, 0.5, 0.0, 0.0, 0.0, 1.0];
-        Camera::from_row_major(&viewmat, &[120.0, 0.0, 40.0, 0.0, 100.0, 30.0, 0.0, 0.0, 1.0])
-    }
 
     fn close(a: f64, b: f64) -> bool {
         (a - b).abs() <= 1e-10 * (1.0 + a.abs().max(b.abs()))
