@@ -72,6 +72,131 @@ def stage_times(model, batch, cfg, precision: str) -> dict[str, float]:
     }
 
 
+def conv_flops(step) -> list[tuple[str, float, float, float]]:
+    """The multiply-adds (x 2) of every convolution in one call of `step`, per layer shape:
+    (name, forward, input gradient, weight gradient) in FLOP, the gradients counted only where
+    autograd computes them (an input or a weight that requires grad). Counted by wrapping
+    torch.nn.functional.conv2d, which nn.Conv2d and the fused heads both call."""
+    F = torch.nn.functional
+    plain = F.conv2d
+    counts: dict[str, list[float]] = {}
+
+    def counting(inp, weight, bias=None, stride=1, padding=0, dilation=1, groups=1):
+        out = plain(inp, weight, bias, stride, padding, dilation, groups)
+        o, i, kh, kw = weight.shape
+        flop = 2.0 * out.numel() * i * kh * kw
+        name = f"{tuple(inp.shape[1:])} -> {o} ch, {kh}x{kw}" + (f", {groups} groups" if groups > 1 else "")
+        c = counts.setdefault(name, [0.0, 0.0, 0.0])
+        c[0] += flop
+        c[1] += flop if inp.requires_grad else 0.0
+        c[2] += flop if weight.requires_grad else 0.0
+        return out
+
+    F.conv2d = counting
+    try:
+        step()
+    finally:
+        F.conv2d = plain
+    return sorted(((k, *v) for k, v in counts.items()), key=lambda r: -sum(r[1:]))
+
+
+def sgemm_rate() -> float:
+    """The best FLOP/s of float32 matrix products (1024^2 and 2048^2, best of 10 each) at this
+    process's torch threads: what this machine's convolutions could reach at most."""
+    best = 0.0
+    for n in (1024, 2048):
+        a, b = torch.randn(n, n), torch.randn(n, n)
+        for _ in range(10):
+            t0 = time.perf_counter()
+            torch.mm(a, b)
+            best = max(best, 2.0 * n**3 / (time.perf_counter() - t0))
+    return best
+
+
+def largest_conv_parts(shape: tuple[int, ...], weight: tuple[int, ...], padding: int, groups: int) -> dict[str, float]:
+    """Seconds (best of 10) of a convolution's forward, input gradient and weight gradient
+    alone, in the channels-last layout the decoder runs it in."""
+    x = torch.randn(*shape).contiguous(memory_format=torch.channels_last)
+    w = torch.randn(*weight)
+    with torch.no_grad():
+        y = torch.nn.functional.conv2d(x, w, padding=padding, groups=groups)
+    g = torch.randn_like(y)
+    conv_backward = torch.ops.aten.convolution_backward
+
+    def part(fn) -> float:
+        best = float("inf")
+        for _ in range(12):
+            t0 = time.perf_counter()
+            fn()
+            best = min(best, time.perf_counter() - t0)
+        return best
+
+    args = ([1, 1], [padding, padding], [1, 1], False, [0, 0], groups)
+    with torch.no_grad():
+        return {
+            "forward": part(lambda: torch.nn.functional.conv2d(x, w, padding=padding, groups=groups)),
+            "input gradient": part(lambda: conv_backward(g, x, w, None, *args, [True, False, False])),
+            "weight gradient": part(lambda: conv_backward(g, x, w, None, *args, [False, True, False])),
+        }
+
+
+def bound_section(step, step_s: float, render_s: float) -> list[str]:
+    """Why the step is as fast as it is: the convolutions' FLOP at the machine's matrix-product
+    rate, beside the measured step and rendering."""
+    rows = conv_flops(step)
+    total = [sum(r[i] for r in rows) for i in (1, 2, 3)]
+    rate = sgemm_rate()
+    conv_s = sum(total) / rate
+    floor_s = conv_s + render_s
+    name, *top = rows[0]
+    lines = [
+        "",
+        "## What bounds the step (float32)",
+        "",
+        f"Every convolution of one step, counted as it runs (the gradients only where autograd computes them): "
+        f"**{sum(total) / 1e9:.2f} GFLOP** ({total[0] / 1e9:.2f} forward, {total[1] / 1e9:.2f} input gradients, "
+        f"{total[2] / 1e9:.2f} weight gradients). torch's float32 matrix product reaches **{rate / 1e9:.0f} GFLOP/s** "
+        f"at its {torch.get_num_threads()} threads in this run (best of 1024² and 2048²), so the convolutions alone "
+        f"cannot take less than **{conv_s * 1000:.0f} ms**; with rendering and the losses (forward and backward "
+        f"above, {render_s * 1000:.0f} ms) a step cannot take less than **{floor_s * 1000:.0f} ms** without fewer "
+        f"FLOP, against the measured {step_s * 1000:.0f} ms ({step_s / floor_s:.2f}x that floor; twice the speed "
+        f"would be {step_s * 500:.0f} ms).",
+        "",
+        "| convolution (input C, H, W) | forward GFLOP | input-gradient GFLOP | weight-gradient GFLOP | share of the step's convolution FLOP |",
+        "|---|---:|---:|---:|---:|",
+        *(f"| {k} | {a / 1e9:.3f} | {b / 1e9:.3f} | {c / 1e9:.3f} | {(a + b + c) / sum(total):.0%} |" for k, a, b, c in rows[:6]),
+    ]
+    if len(rows) > 6:
+        rest = [sum(r[i] for r in rows[6:]) for i in (1, 2, 3)]
+        lines.append(
+            f"| {len(rows) - 6} others | {rest[0] / 1e9:.3f} | {rest[1] / 1e9:.3f} | {rest[2] / 1e9:.3f} | {sum(rest) / sum(total):.0%} |"
+        )
+    return lines
+
+
+def largest_conv_lines(model, batch) -> list[str]:
+    """The heads' first convolution (the largest) alone: each part's rate against its FLOP."""
+    from qsgf.model.objective import batch_views
+
+    views = batch_views(batch)
+    B, V, H, W = views.depth.shape
+    first = torch.cat(
+        [h[0].weight for h in (model.decoder.rotation, model.decoder.scale, model.decoder.opacity, model.decoder.feature) if h is not None]
+    )
+    shape = (B * V, first.shape[1], H, W)
+    parts = largest_conv_parts(shape, tuple(first.shape), padding=1, groups=1)
+    flop = 2.0 * B * V * H * W * first.shape[0] * first.shape[1] * 9
+    return [
+        "",
+        f"The heads' first 3x3 convolution ({shape[1]} -> {first.shape[0]} channels over {shape[0]} images of "
+        f"{H}x{W}, {flop / 1e9:.2f} GFLOP per part) alone, channels-last, best of 12:",
+        "",
+        "| part | ms | GFLOP/s |",
+        "|---|---:|---:|",
+        *(f"| {k} | {v * 1000:.1f} | {flop / v / 1e9:.0f} |" for k, v in parts.items()),
+    ]
+
+
 def beside(args, rounds: int) -> list[str]:
     """QGFS's full step at the quickstart config in this checkout (float32, bfloat16) and in
     `args.baseline` (float32), each a process of its own running this script with
@@ -219,6 +344,9 @@ def main() -> None:
             f"| {name} | {sum(stage_med['fp32'][k] for k in keys) / total['fp32']:.0%} "
             f"| {sum(stage_med['bf16'][k] for k in keys) / total['bf16']:.0%} |"
         )
+    render_s = stage_med["fp32"]["render + loss forward"] + stage_med["fp32"]["render + loss backward"]
+    lines += bound_section(lambda: full_step("fp32"), med["fp32"], render_s)
+    lines += largest_conv_lines(model, batch)
     # Every method's optimiser step on the same batch (the paper's argument: splatting from
     # surface queries is cheaper than NeRF's ray sampling).
     lines += [
