@@ -124,6 +124,12 @@ def test_evaluation_ends_each_episode_at_its_first_success():
         rollout_success(Zero(), SucceedsAtStep3(), episodes=0, seed=0)
 
 
+def test_evaluation_reports_its_episodes_and_success_so_far(capsys):
+    rollout_success(Zero(), SucceedsAtStep3(), episodes=4, seed=0, progress="cell")
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert lines[-1].startswith("cell: evaluation: 4/4 episodes (100%)") and lines[-1].endswith("success 1.00")
+
+
 def test_lowdim_runs_through_train_rl_and_eval(tmp_path):
     from qsgf import config as config_io
     from qsgf.cli import main

@@ -21,6 +21,7 @@ import torch
 
 from qsgf import config as config_io
 from qsgf.atomic import load_checkpoint
+from qsgf.progress import Progress
 from qsgf.rl import bcq, dapg, iql, iris
 from qsgf.rl.latent_env import rollout_success
 from qsgf.rl.offline import StatePolicy, fit_offline
@@ -42,7 +43,7 @@ class SeedRun:
     eval_episodes: int
     eval_every: int
     seed: int
-    progress: bool
+    progress: Progress  # qsgf.progress: a bar, nothing, or a cell's label for periodic lines
     device: torch.device = torch.device("cpu")
     best_episodes: int = 0  # fresh episodes for the best-evaluated checkpoint of an offline run (0: none)
     # DAPG's envs simulated together: (num_envs, seed) -> a vector env (qsgf.rl.dapg.train); None: make_env each
@@ -71,7 +72,7 @@ def _train_offline_seed(name: str, run: SeedRun) -> tuple[dict, list[dict]]:
             Transitions.from_episodes(run.episodes),
             run.out,
             encoder=run.encoder,
-            evaluate=lambda agent: rollout_success(agent, env, run.eval_episodes, run.seed),
+            evaluate=lambda agent: rollout_success(agent, env, run.eval_episodes, run.seed, run.progress),
             eval_every=run.eval_every,
             checkpoint_every=run.eval_every,
             progress=run.progress,
@@ -85,7 +86,7 @@ def _train_offline_seed(name: str, run: SeedRun) -> tuple[dict, list[dict]]:
             policy = _offline_policy(name)(stored, ObservationState(stored["obs_dim"], run.encoder).to(run.device))
             final["selected"] = {
                 "gradient_steps": stored["step"],
-                **rollout_success(policy, env, run.best_episodes, SELECTED_EVAL_SEED + run.seed),
+                **rollout_success(policy, env, run.best_episodes, SELECTED_EVAL_SEED + run.seed, run.progress),
             }
     finally:
         env.close()
@@ -120,7 +121,7 @@ def _train_dapg_seed(name: str, run: SeedRun) -> tuple[dict, list[dict]]:
     else:
         env = run.make_env(50_000 + run.seed)
     try:
-        final = rollout_success(r["agent"], env, run.eval_episodes, run.seed)
+        final = rollout_success(r["agent"], env, run.eval_episodes, run.seed, run.progress)
     finally:
         env.close()
     if r["curve"] and r["curve"][0]["env_steps"] == 0:

@@ -234,7 +234,7 @@ def train(
             if cfg.bc_epochs:
                 bc_losses = behaviour_cloning(agent, demo_obs, demo_act, cfg)
         if cfg.eval_episodes > 0:
-            curve.append({"env_steps": 0, "iteration": 0, **rollout_success(agent, eval_env, cfg.eval_episodes, cfg.seed)})
+            curve.append({"env_steps": 0, "iteration": 0, **rollout_success(agent, eval_env, cfg.eval_episodes, cfg.seed, progress)})
 
     def checkpoint() -> None:
         atomic_save(
@@ -324,7 +324,11 @@ def train(
             tb.add_scalar(k, v, global_step)
         if cfg.eval_episodes > 0 and (iteration % cfg.eval_every == 0 or iteration == iterations):
             curve.append(
-                {"env_steps": global_step, "iteration": iteration, **rollout_success(agent, eval_env, cfg.eval_episodes, cfg.seed)}
+                {
+                    "env_steps": global_step,
+                    "iteration": iteration,
+                    **rollout_success(agent, eval_env, cfg.eval_episodes, cfg.seed, progress),
+                }
             )
             tb.add_scalar("eval/success_rate", curve[-1]["success_rate"], global_step)
             bar.set_postfix(success=f"{curve[-1]['success_rate']:.2f}")

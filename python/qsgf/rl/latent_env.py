@@ -12,6 +12,9 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 
+from qsgf.progress import Progress
+from qsgf.progress import bar as progress_bar
+
 
 class LatentEnv(gym.ObservationWrapper):
     """`env_id` rendered by the encoder's input cameras only, observed as [encoder input, proprio].
@@ -143,31 +146,42 @@ class LatentVectorEnv(gym.vector.VectorEnv):
         self.adapter.close()
 
 
-def rollout_success(policy, env: gym.Env | gym.vector.VectorEnv, episodes: int, seed: int) -> dict[str, float]:
+def rollout_success(policy, env: gym.Env | gym.vector.VectorEnv, episodes: int, seed: int, progress: Progress = False) -> dict[str, float]:
     """Success rate, mean return and mean length of `policy.act` over `episodes` episodes,
     reset with seeds derived from `seed`. An episode is a success when info["success"] holds
     at any step, and ends there, as robomimic's rollouts do (terminate_on_success), or at
     termination or the env's horizon. A vector env runs its envs' episodes side by side
-    (`_vector_rollout_success`)."""
+    (`_vector_rollout_success`). `progress` (qsgf.progress): episodes done, with the success
+    rate so far."""
     if episodes < 1:
         raise ValueError(f"eval.episodes must be >= 1, got {episodes}")
-    if isinstance(env, gym.vector.VectorEnv):
-        return _vector_rollout_success(policy, env, episodes, seed)
-    wins, returns, lengths = [], [], []
-    for e in range(episodes):
-        obs, _ = env.reset(seed=100_000 + 1000 * seed + e)
-        done, ok, ret, t = False, False, 0.0, 0
-        while not done:
-            obs, r, term, trunc, info = env.step(policy.act(obs[None])[0])
-            ok, ret, t = ok or bool(info.get("success", False)), ret + r, t + 1
-            done = ok or term or trunc
-        wins.append(ok)
-        returns.append(ret)
-        lengths.append(t)
-    return _summary(wins, returns, lengths, env)
+    bar = progress_bar(episodes, "evaluation", progress, unit="episode")
+    try:
+        if isinstance(env, gym.vector.VectorEnv):
+            return _vector_rollout_success(policy, env, episodes, seed, bar)
+        wins, returns, lengths = [], [], []
+        for e in range(episodes):
+            obs, _ = env.reset(seed=100_000 + 1000 * seed + e)
+            done, ok, ret, t = False, False, 0.0, 0
+            while not done:
+                obs, r, term, trunc, info = env.step(policy.act(obs[None])[0])
+                ok, ret, t = ok or bool(info.get("success", False)), ret + r, t + 1
+                done = ok or term or trunc
+            wins.append(ok)
+            returns.append(ret)
+            lengths.append(t)
+            _counted(bar, wins)
+        return _summary(wins, returns, lengths, env)
+    finally:
+        bar.close()
 
 
-def _vector_rollout_success(policy, envs: gym.vector.VectorEnv, episodes: int, seed: int) -> dict[str, float]:
+def _counted(bar, wins: list) -> None:
+    bar.set_postfix(success=f"{np.mean(wins):.2f}")
+    bar.update(1)
+
+
+def _vector_rollout_success(policy, envs: gym.vector.VectorEnv, episodes: int, seed: int, bar) -> dict[str, float]:
     """`rollout_success` on a same-step-autoresetting vector env: env j runs episodes j,
     j + num_envs, ... one after another, and the episodes past the last one are stepped but
     not counted, so that short (successful) episodes are not over-counted by finishing first.
@@ -191,6 +205,7 @@ def _vector_rollout_success(policy, envs: gym.vector.VectorEnv, episodes: int, s
                 wins.append(bool(ok[j]))
                 returns.append(float(ret[j]))
                 lengths.append(int(t[j]))
+                _counted(bar, wins)
         ok[ended], ret[ended], t[ended] = False, 0.0, 0
     return _summary(wins, returns, lengths, envs)
 

@@ -400,6 +400,6 @@ def evaluate_checkpoint(
     agent = algorithm(cfg.algorithm).load_policy(stored, ObservationState(stored["obs_dim"], encoder).to(device))
     env = _make_env(cfg, encoder, 90_000 + seed)
     try:
-        return rollout_success(agent, env, episodes, seed)
+        return rollout_success(agent, env, episodes, seed, progress=True)
     finally:
         env.close()
