@@ -81,6 +81,39 @@ def test_gsrl_pretraining_loss_falls_without_latent_or_semantics(batch):
     assert model.metrics(batch)["psnr"] > 0 and len(model.picture_rows(batch)) == 4
 
 
+def test_pointnet_equals_its_plain_definition_with_tied_points():
+    """GSRL's PointNet, head(max over points of relu(MLP)), written out layer by layer with the
+    ReLU on every point and amax (which shares a tie's gradient): the same output and the same
+    parameter gradients, here with every point duplicated so that each max is a tie."""
+    from qsgf.baselines.gsrl import POINT_FEATURES, PointNetEncoder
+
+    torch.manual_seed(0)
+    net = PointNetEncoder(8, hidden=(16, 32)).double()
+    with torch.no_grad():
+        net.per_point[-2].bias[:16] -= 100.0  # half the features below zero at every point: their ReLU matters
+    half = torch.randn(3, 20, POINT_FEATURES, dtype=torch.float64)
+    points = torch.cat([half, half], dim=1)
+
+    def plain(points):
+        x = points
+        for layer in net.per_point:
+            x = torch.relu(torch.nn.functional.linear(x, layer.weight, layer.bias)) if isinstance(layer, torch.nn.Linear) else x
+        return net.head(x.amax(dim=1))
+
+    def output_and_grads(fn):
+        net.zero_grad()
+        out = fn(points)
+        (out * torch.arange(out.numel(), dtype=out.dtype).reshape(out.shape)).sum().backward()
+        return out.detach(), [p.grad.clone() for p in net.parameters()]
+
+    out, grads = output_and_grads(net)
+    ref, ref_grads = output_and_grads(plain)
+    torch.testing.assert_close(out, ref, rtol=1e-12, atol=1e-12)
+    for g, r in zip(grads, ref_grads):
+        torch.testing.assert_close(g, r, rtol=1e-10, atol=1e-12)
+    assert net(points[0]).shape == (8,)  # one observation without a batch dimension
+
+
 def test_curl_shift_moves_pixels_and_intrinsics_together(batch):
     shifted = random_shift(batch, 3, torch.Generator().manual_seed(1))
     before, _ = unproject_depth(batch["depth"], batch["K"], batch["cam2world"])
