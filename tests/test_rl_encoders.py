@@ -172,6 +172,50 @@ def test_an_encoders_own_loss_trains_beside_the_rl_loss(algorithm, tmp_path):
     assert norms[10.0] < 0.5 * norms[0.0], norms
 
 
+class AugmentingEncoder(ShrinkingEncoder):
+    """A toy encoder that augments its inputs (adding a per-batch draw, CURL's random shift in
+    miniature) and records what its forward and its loss were given."""
+
+    def __init__(self):
+        super().__init__(pull=1.0)
+        self.forwarded, self.augmented, self.anchors = [], [], []
+
+    def augment(self, inputs, generator):
+        out = inputs + 100.0 + torch.rand((), generator=generator)
+        self.augmented.append(out)
+        return out
+
+    def forward(self, x):
+        self.forwarded.append(x.detach().clone())
+        return super().forward(x)
+
+    def auxiliary_loss(self, inputs, generator, anchor=None):
+        self.anchors.append((inputs, anchor))
+        return super().auxiliary_loss(inputs, generator)
+
+
+def test_an_encoders_augmentation_is_what_the_offline_agents_learn_on(tmp_path):
+    """CURL's mechanism: with `augment`, every observation the agent's update sees (obs and
+    next_obs) is the augmented encoder input, the proprio part untouched, and the auxiliary
+    loss gets the stored inputs with the augmented "obs" as its anchor (the query)."""
+    demos = [
+        {**ep, "obs": np.concatenate([ep["obs"], np.full((len(ep["obs"]), 1), 7.0, np.float32)], 1)} for ep in mixed_rollouts(6, 1, 0.3)
+    ]
+    encoder = AugmentingEncoder()
+    cfg = config_for("bcq", {"steps": 5, "hidden": [16, 16], "vae_hidden": [16, 16], "batch_size": 16})
+    train_offline("bcq", cfg, Transitions.from_episodes(demos), tmp_path, encoder=encoder, progress=False)
+    assert len(encoder.anchors) == 5 and len(encoder.augmented) == 10  # obs and next_obs of every step
+    stored = np.concatenate([e["obs"][:, :8] for e in demos])
+    for step, (inputs, anchor) in enumerate(encoder.anchors):
+        assert anchor is not None and torch.equal(anchor, encoder.augmented[2 * step])
+        assert (anchor - inputs).min() >= 100.0  # the anchor is the augmented stored input
+        assert np.isin(inputs.numpy()[:, 0], stored[:, 0]).all()  # the loss's inputs are stored ones
+    # The agents' states came from augmented inputs: the encoder's forwards at batch size are
+    # all of augmented ones (values >= 100 - |stored|); others (the state's statistics) are not.
+    in_steps = [x for x in encoder.forwarded if len(x) == 16]
+    assert len(in_steps) == 10 and all(x.min() > 100.0 - np.abs(stored).max() for x in in_steps)
+
+
 def test_dapg_with_an_encoders_own_loss_resumes(tmp_path):
     """A DAPG run whose encoder has its own loss (CURL's mechanism) continues from its
     checkpoint, the auxiliary loss still reading the batch's encoder inputs (the resume once

@@ -50,12 +50,19 @@ def random_shift(batch: dict[str, torch.Tensor], shift: int, generator: torch.Ge
 
 
 def contrastive_logits(
-    encoder: nn.Module, key_encoder: nn.Module, W: torch.Tensor, batch: dict[str, torch.Tensor], shift: int, generator: torch.Generator
+    encoder: nn.Module,
+    key_encoder: nn.Module,
+    W: torch.Tensor,
+    batch: dict[str, torch.Tensor],
+    shift: int,
+    generator: torch.Generator,
+    anchor: dict[str, torch.Tensor] | None = None,
 ) -> tuple[torch.Tensor, dict, dict]:
     """CURL's bilinear similarities q W k^T (B, B) between the query encoder's latents of one
-    random shift of each sample and the key encoder's (no gradient) of another, shifted by their
-    row maximum (CURL's code; the loss is unchanged), with the two augmented batches."""
-    anchor = random_shift(batch, shift, generator)
+    random shift of each sample (`anchor`, drawn here when not given: in RL it is the shift the
+    agents learned on) and the key encoder's (no gradient) of another, shifted by their row
+    maximum (CURL's code; the loss is unchanged), with the two augmented batches."""
+    anchor = random_shift(batch, shift, generator) if anchor is None else anchor
     positive = random_shift(batch, shift, generator)
     q = encoder(anchor["rgb"], anchor["depth"], anchor["K"], anchor["cam2world"])
     with torch.no_grad():

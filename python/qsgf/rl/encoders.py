@@ -70,8 +70,11 @@ class SceneEncoder(Protocol):
         """(B, input_dim) -> z (B, latent_dim); differentiable in the parameters that learn."""
 
     # Optional, for encoders trained by a loss of their own during RL (CURL):
-    #   auxiliary_loss(inputs (B, input_dim), generator) -> (loss, stats), its gradient added
-    #     to the critic's before the encoder's optimiser steps;
+    #   augment(inputs (B, input_dim), generator) -> inputs: what the offline agents learn on
+    #     instead of the stored inputs (CURL's random shift; evaluation sees them unchanged);
+    #   auxiliary_loss(inputs (B, input_dim), generator, anchor=augment(inputs) where there is
+    #     one) -> (loss, stats), its gradient added to the critic's before the encoder's
+    #     optimiser steps;
     #   after_step(), called after that step (CURL's momentum update).
 
 
@@ -213,13 +216,27 @@ class CURLSceneEncoder(FineTunedSceneEncoder):
         self.W = nn.Parameter(model.W.detach().clone())
         self.section = section
 
-    def auxiliary_loss(self, inputs: torch.Tensor, generator: torch.Generator) -> tuple[torch.Tensor, dict[str, float]]:
-        """CURL's InfoNCE on the batch's packed views, times `section.weight`."""
+    def augment(self, inputs: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+        """A random shift of each of the packed views (qsgf.baselines.curl.random_shift): CURL's
+        agents learn on shifted observations, and the query of its loss is that shift."""
+        from qsgf.baselines.curl import random_shift
+
+        shifted = random_shift(self._batch(inputs), self.section.shift, generator)
+        return pack_views(Views(shifted["rgb"], shifted["depth"], shifted["K"], shifted["cam2world"]))
+
+    def _batch(self, inputs: torch.Tensor) -> dict[str, torch.Tensor]:
+        v = unpack_views(inputs, *self.shape)
+        return {"rgb": v.rgb, "depth": v.depth, "K": v.K, "cam2world": v.cam2world}
+
+    def auxiliary_loss(
+        self, inputs: torch.Tensor, generator: torch.Generator, anchor: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, dict[str, float]]:
+        """CURL's InfoNCE on the batch's packed views, times `section.weight`; `anchor`: the
+        packed shift of them the agents learned on (the query), drawn here when not given."""
         from qsgf.baselines.curl import contrastive_logits, contrastive_loss
 
-        v = unpack_views(inputs, *self.shape)
-        batch = {"rgb": v.rgb, "depth": v.depth, "K": v.K, "cam2world": v.cam2world}
-        logits, _, _ = contrastive_logits(self.omega, self.key_omega, self.W, batch, self.section.shift, generator)
+        query = self._batch(anchor) if anchor is not None else None
+        logits, _, _ = contrastive_logits(self.omega, self.key_omega, self.W, self._batch(inputs), self.section.shift, generator, query)
         loss, accuracy = contrastive_loss(logits)
         return self.section.weight * loss, {"loss/contrastive": float(loss.detach()), "curl/accuracy": float(accuracy)}
 

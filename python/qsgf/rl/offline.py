@@ -144,6 +144,13 @@ def fit_offline(
         return mapped
 
     auxiliary = getattr(encoder, "auxiliary_loss", None) if "encoder" in optimizers else None
+    augment = getattr(encoder, "augment", None) if "encoder" in optimizers else None
+
+    def augmented(raw: dict[str, torch.Tensor], generator: torch.Generator) -> dict[str, torch.Tensor]:
+        """The batch with every observation's encoder input replaced by `augment` of it (CURL's
+        random shift: its agents learn on shifted views, and the query is the shift of "obs")."""
+        split = state.split
+        return {k: torch.cat([augment(v[:, :split], generator), v[:, split:]], 1) if k in OBSERVATION_KEYS else v for k, v in raw.items()}
 
     tb = tensorboard(out)
     bar = progress_bar(cfg.steps, name, progress, initial=step)
@@ -152,14 +159,17 @@ def fit_offline(
         agent.prepare(data, state.states)
     while step < cfg.steps:
         raw = agent.sample(data, cfg.batch_size, rng) if hasattr(agent, "sample") else data.sample(cfg.batch_size, rng)
-        batch = states(raw)
+        # Augmentation draws from (seed, step): a resumed run repeats them.
+        generator = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step)
+        learned = augmented(raw, generator) if augment is not None else raw
+        batch = states(learned)
         if "encoder" in optimizers:
             optimizers["encoder"].zero_grad()
         stats = agent.update(batch)
         if auxiliary is not None:
-            # Augmentation draws from (seed, step): a resumed run repeats them.
-            generator = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step)
-            loss, extra = auxiliary(raw["obs"][:, : state.split].to(device), generator)
+            split = state.split
+            anchor = {"anchor": learned["obs"][:, :split].to(device)} if augment is not None else {}
+            loss, extra = auxiliary(raw["obs"][:, :split].to(device), generator, **anchor)
             loss.backward()
             stats = {**stats, **extra}
         if "encoder" in optimizers:
