@@ -174,11 +174,11 @@ def test_an_encoders_own_loss_trains_beside_the_rl_loss(algorithm, tmp_path):
 
 class AugmentingEncoder(ShrinkingEncoder):
     """A toy encoder that augments its inputs (adding a per-batch draw, CURL's random shift in
-    miniature) and records what its forward and its loss were given."""
+    miniature) and records what its forward returned and what its loss was given."""
 
     def __init__(self):
         super().__init__(pull=1.0)
-        self.forwarded, self.augmented, self.anchors = [], [], []
+        self.outputs, self.augmented, self.calls = [], [], []
 
     def augment(self, inputs, generator):
         out = inputs + 100.0 + torch.rand((), generator=generator)
@@ -186,34 +186,66 @@ class AugmentingEncoder(ShrinkingEncoder):
         return out
 
     def forward(self, x):
-        self.forwarded.append(x.detach().clone())
-        return super().forward(x)
+        z = super().forward(x)
+        self.outputs.append((x.detach().clone(), z))
+        return z
 
-    def auxiliary_loss(self, inputs, generator, anchor=None):
-        self.anchors.append((inputs, anchor))
-        return super().auxiliary_loss(inputs, generator)
+    def auxiliary_loss(self, inputs, generator, query=None):
+        self.calls.append((inputs, query))
+        loss, stats = super().auxiliary_loss(inputs, generator)
+        return loss + query.square().mean(), stats
 
 
 def test_an_encoders_augmentation_is_what_the_offline_agents_learn_on(tmp_path):
     """CURL's mechanism: with `augment`, every observation the agent's update sees (obs and
-    next_obs) is the augmented encoder input, the proprio part untouched, and the auxiliary
-    loss gets the stored inputs with the augmented "obs" as its anchor (the query)."""
+    next_obs) is the augmented encoder input, the proprio part untouched; the auxiliary loss
+    gets the stored inputs and, as its query, the very z the critic's state was made of (the
+    encoder's output on the augmented obs, with its gradient), not a second forward."""
     demos = [
         {**ep, "obs": np.concatenate([ep["obs"], np.full((len(ep["obs"]), 1), 7.0, np.float32)], 1)} for ep in mixed_rollouts(6, 1, 0.3)
     ]
     encoder = AugmentingEncoder()
     cfg = config_for("bcq", {"steps": 5, "hidden": [16, 16], "vae_hidden": [16, 16], "batch_size": 16})
     train_offline("bcq", cfg, Transitions.from_episodes(demos), tmp_path, encoder=encoder, progress=False)
-    assert len(encoder.anchors) == 5 and len(encoder.augmented) == 10  # obs and next_obs of every step
+    assert len(encoder.calls) == 5 and len(encoder.augmented) == 10  # obs and next_obs of every step
     stored = np.concatenate([e["obs"][:, :8] for e in demos])
-    for step, (inputs, anchor) in enumerate(encoder.anchors):
-        assert anchor is not None and torch.equal(anchor, encoder.augmented[2 * step])
-        assert (anchor - inputs).min() >= 100.0  # the anchor is the augmented stored input
+    in_steps = [(x, z) for x, z in encoder.outputs if len(x) == 16]  # the state's statistics run at other sizes
+    assert len(in_steps) == 10  # obs and next obs once each per step: the query is not encoded again
+    for step, (inputs, query) in enumerate(encoder.calls):
+        x, z = in_steps[2 * step]
+        assert query is z and query.requires_grad and torch.equal(x, encoder.augmented[2 * step])
+        assert (x - inputs).min() >= 100.0  # the agents' obs is the augmented stored input
         assert np.isin(inputs.numpy()[:, 0], stored[:, 0]).all()  # the loss's inputs are stored ones
-    # The agents' states came from augmented inputs: the encoder's forwards at batch size are
-    # all of augmented ones (values >= 100 - |stored|); others (the state's statistics) are not.
-    in_steps = [x for x in encoder.forwarded if len(x) == 16]
-    assert len(in_steps) == 10 and all(x.min() > 100.0 - np.abs(stored).max() for x in in_steps)
+        assert not in_steps[2 * step + 1][1].requires_grad  # next obs: no gradient
+
+
+def test_an_encoders_own_loss_and_the_critics_reach_it_in_one_backward_pass():
+    """BCQ's update with an encoder loss: the encoder's gradient is the critic's plus that
+    loss's, computed by one backward pass (equal to the two gradients taken separately)."""
+    from qsgf.rl.bcq import BCQ, BCQConfig
+
+    torch.manual_seed(0)
+    enc = nn.Linear(8, 4)
+    agent = BCQ(4, 2, BCQConfig(hidden=(16, 16), vae_hidden=(16, 16)))
+    x = torch.randn(32, 8)
+    b = {"actions": torch.rand(32, 2) * 2 - 1, "rewards": torch.randn(32), "dones": torch.zeros(32)}
+
+    def batch():
+        return {**b, "obs": enc(x), "next_obs": enc(x + 1).detach()}
+
+    def encoder_loss():
+        return enc.weight.square().sum()
+
+    state = {k: v.clone() for k, v in agent.state_dict().items()}
+    torch.manual_seed(1)  # BCQ's update samples: the same draws in both updates
+    agent.update(batch(), encoder_loss())
+    joint = enc.weight.grad.clone()
+    enc.weight.grad = None
+    agent.load_state_dict(state)
+    torch.manual_seed(1)
+    agent.update(batch())
+    critic_only = enc.weight.grad.clone()
+    torch.testing.assert_close(joint, critic_only + 2 * enc.weight.detach())
 
 
 def test_dapg_with_an_encoders_own_loss_resumes(tmp_path):

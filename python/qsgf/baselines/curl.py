@@ -56,15 +56,16 @@ def contrastive_logits(
     batch: dict[str, torch.Tensor],
     shift: int,
     generator: torch.Generator,
-    anchor: dict[str, torch.Tensor] | None = None,
-) -> tuple[torch.Tensor, dict, dict]:
-    """CURL's bilinear similarities q W k^T (B, B) between the query encoder's latents of one
-    random shift of each sample (`anchor`, drawn here when not given: in RL it is the shift the
-    agents learned on) and the key encoder's (no gradient) of another, shifted by their row
-    maximum (CURL's code; the loss is unchanged), with the two augmented batches."""
-    anchor = random_shift(batch, shift, generator) if anchor is None else anchor
+    query: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, dict | None, dict]:
+    """CURL's bilinear similarities q W k^T (B, B) between the query encoder's latents q of one
+    random shift of each sample (the anchor) and the key encoder's k (no gradient) of another,
+    shifted by their row maximum (CURL's code; the loss is unchanged), with the two augmented
+    batches. `query`: q when the caller has it (in RL, the latents of the shift the critic
+    learns on); the anchor is then not drawn here and comes back as None."""
+    anchor = random_shift(batch, shift, generator) if query is None else None
     positive = random_shift(batch, shift, generator)
-    q = encoder(anchor["rgb"], anchor["depth"], anchor["K"], anchor["cam2world"])
+    q = encoder(anchor["rgb"], anchor["depth"], anchor["K"], anchor["cam2world"]) if query is None else query
     with torch.no_grad():
         k = key_encoder(positive["rgb"], positive["depth"], positive["K"], positive["cam2world"])
     logits = q @ W @ k.T

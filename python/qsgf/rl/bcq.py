@@ -117,7 +117,9 @@ class BCQ(nn.Module):
     def act(self, obs: np.ndarray | torch.Tensor) -> np.ndarray:
         return self.best_actions(torch.as_tensor(obs, dtype=torch.float32, device=module_device(self))).cpu().numpy()
 
-    def update(self, b: dict[str, torch.Tensor]) -> dict[str, float]:
+    def update(self, b: dict[str, torch.Tensor], encoder_loss: torch.Tensor | None = None) -> dict[str, float]:
+        """One gradient step on batch `b`; `encoder_loss` (an encoder's own, CURL's) is added to
+        the critics' loss, the one loss whose gradient reaches the encoder."""
         obs_grad, act, rew, nxt, done = b["obs"], b["actions"], b["rewards"], b["next_obs"], b["dones"]
         obs = obs_grad.detach()
         opt = self.optimizers
@@ -139,7 +141,7 @@ class BCQ(nn.Module):
         sa = torch.cat([obs_grad, act], -1)
         critic_loss = ((self.q1(sa).squeeze(-1) - y) ** 2).mean() + ((self.q2(sa).squeeze(-1) - y) ** 2).mean()
         opt["critic"].zero_grad()
-        critic_loss.backward()
+        (critic_loss if encoder_loss is None else critic_loss + encoder_loss).backward()
         opt["critic"].step()
         stats = {"loss/vae": float(vae_loss.detach()), "loss/critic": float(critic_loss.detach())}
         pairs = [(self.q1, self.q1_target), (self.q2, self.q2_target)]

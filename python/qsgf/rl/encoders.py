@@ -72,10 +72,11 @@ class SceneEncoder(Protocol):
     # Optional, for encoders trained by a loss of their own during RL (CURL):
     #   augment(inputs (B, input_dim), generator) -> inputs: what the offline agents learn on
     #     instead of the stored inputs (CURL's random shift; evaluation sees them unchanged);
-    #   auxiliary_loss(inputs (B, input_dim), generator, anchor=augment(inputs) where there is
-    #     one) -> (loss, stats), its gradient added to the critic's before the encoder's
-    #     optimiser steps;
-    #   after_step(), called after that step (CURL's momentum update).
+    #   auxiliary_loss(inputs (B, input_dim), generator[, query]) -> (loss, stats): in offline
+    #     RL added to the critic's loss, so that both reach the encoder in one backward pass
+    #     (with `augment`, `query` is the encoder's z of augment(inputs), the critic's own);
+    #     in DAPG added to every PPO minibatch's loss;
+    #   after_step(), called after the encoder's optimiser step (CURL's momentum update).
 
 
 @dataclass
@@ -229,13 +230,13 @@ class CURLSceneEncoder(FineTunedSceneEncoder):
         return {"rgb": v.rgb, "depth": v.depth, "K": v.K, "cam2world": v.cam2world}
 
     def auxiliary_loss(
-        self, inputs: torch.Tensor, generator: torch.Generator, anchor: torch.Tensor | None = None
+        self, inputs: torch.Tensor, generator: torch.Generator, query: torch.Tensor | None = None
     ) -> tuple[torch.Tensor, dict[str, float]]:
-        """CURL's InfoNCE on the batch's packed views, times `section.weight`; `anchor`: the
-        packed shift of them the agents learned on (the query), drawn here when not given."""
+        """CURL's InfoNCE on the batch's packed views, times `section.weight`. `query`: Omega's
+        latents of the shift of them the agents learn on (the anchor), when the caller has
+        them; the anchor is drawn and encoded here otherwise."""
         from qsgf.baselines.curl import contrastive_logits, contrastive_loss
 
-        query = self._batch(anchor) if anchor is not None else None
         logits, _, _ = contrastive_logits(self.omega, self.key_omega, self.W, self._batch(inputs), self.section.shift, generator, query)
         loss, accuracy = contrastive_loss(logits)
         return self.section.weight * loss, {"loss/contrastive": float(loss.detach()), "curl/accuracy": float(accuracy)}

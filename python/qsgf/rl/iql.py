@@ -91,7 +91,9 @@ class IQL(nn.Module):
             o = torch.as_tensor(obs, dtype=torch.float32, device=module_device(self))
             return self.policy(o).mean.clamp(-1, 1).cpu().numpy()
 
-    def update(self, b: dict[str, torch.Tensor]) -> dict[str, float]:
+    def update(self, b: dict[str, torch.Tensor], encoder_loss: torch.Tensor | None = None) -> dict[str, float]:
+        """One gradient step on batch `b`; `encoder_loss` (an encoder's own, CURL's) is added to
+        L_Q, the one loss whose gradient reaches the encoder."""
         obs_grad, act, rew, nxt, done = b["obs"], b["actions"], b["rewards"], b["next_obs"], b["dones"]
         obs = obs_grad.detach()
         sa = torch.cat([obs, act], -1)
@@ -109,7 +111,7 @@ class IQL(nn.Module):
         sa_grad = torch.cat([obs_grad, act], -1)
         q_loss = ((self.q1(sa_grad).squeeze(-1) - backup) ** 2).mean() + ((self.q2(sa_grad).squeeze(-1) - backup) ** 2).mean()
         self.q_opt.zero_grad()
-        q_loss.backward()
+        (q_loss if encoder_loss is None else q_loss + encoder_loss).backward()
         self.q_opt.step()
         # Policy: advantage-weighted regression.
         with torch.no_grad():

@@ -113,10 +113,12 @@ class IRIS(nn.Module):
             "dones": t(self._dones[idx]),
         }
 
-    def update(self, b: dict[str, torch.Tensor]) -> dict[str, float]:
+    def update(self, b: dict[str, torch.Tensor], encoder_loss: torch.Tensor | None = None) -> dict[str, float]:
+        """One gradient step on batch `b`; `encoder_loss` (an encoder's own, CURL's) goes to the
+        planner's critics, whose loss is the one that reaches the encoder."""
         goal = self.scale(b["goal"]).clamp(-1, 1)
         stats = self.planner.update(
-            {"obs": b["obs"], "actions": goal, "rewards": b["returns"], "next_obs": b["goal_next"], "dones": b["dones"]}
+            {"obs": b["obs"], "actions": goal, "rewards": b["returns"], "next_obs": b["goal_next"], "dones": b["dones"]}, encoder_loss
         )
         pred = torch.tanh(self.controller(torch.cat([b["obs"].detach(), b["goal"]], -1)))
         bc_loss = ((pred - b["actions"]) ** 2).mean()

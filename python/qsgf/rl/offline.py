@@ -67,7 +67,9 @@ def fit_offline(
     `encoder` (a qsgf.rl.encoders scene encoder; None: they are the states already). The agent
     learns on `ObservationState` states; an encoder with `lr` > 0 learns with it, through the
     loss that receives `obs` with its gradient (the critic's), and with its own
-    `auxiliary_loss` if it has one (CURL's, on the same batch). `evaluate(policy) ->
+    `auxiliary_loss` if it has one (CURL's, on the same batch), which `agent.update(batch,
+    encoder_loss)` adds to that loss; an encoder with `augment` (CURL's random shift) has the
+    agent learn on augmented observations. `evaluate(policy) ->
     {"success_rate": ..., ...}` is called every `eval_every` steps and at the end; the policy of
     the best evaluation is kept in `out`/best.pt, as robomimic keeps its best-rollout checkpoint
     by default. Returns the
@@ -135,16 +137,21 @@ def fit_offline(
             ckpt,
         )
 
-    def states(batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        mapped = {k: v.to(device) for k, v in batch.items()}
+    auxiliary = getattr(encoder, "auxiliary_loss", None) if "encoder" in optimizers else None
+    augment = getattr(encoder, "augment", None) if "encoder" in optimizers else None
+    # CURL: the query of its loss is z of the augmented obs, the very z the critic learns on.
+    shared_query = auxiliary is not None and augment is not None
+
+    def states(batch: dict[str, torch.Tensor]) -> tuple[dict[str, torch.Tensor], torch.Tensor | None]:
+        """The batch with its observations mapped to states, and z of "obs" if `shared_query`."""
+        mapped, query = {k: v.to(device) for k, v in batch.items()}, None
         for k in OBSERVATION_KEYS:
             if k in batch:
                 with torch.set_grad_enabled(k == "obs" and "encoder" in optimizers):
-                    mapped[k] = state(mapped[k])
-        return mapped
-
-    auxiliary = getattr(encoder, "auxiliary_loss", None) if "encoder" in optimizers else None
-    augment = getattr(encoder, "augment", None) if "encoder" in optimizers else None
+                    if k == "obs" and shared_query:
+                        query = encoder(mapped[k][:, : state.split])
+                    mapped[k] = state(mapped[k], query if k == "obs" else None)
+        return mapped, query
 
     def augmented(raw: dict[str, torch.Tensor], generator: torch.Generator) -> dict[str, torch.Tensor]:
         """The batch with every observation's encoder input replaced by `augment` of it (CURL's
@@ -161,17 +168,15 @@ def fit_offline(
         raw = agent.sample(data, cfg.batch_size, rng) if hasattr(agent, "sample") else data.sample(cfg.batch_size, rng)
         # Augmentation draws from (seed, step): a resumed run repeats them.
         generator = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step)
-        learned = augmented(raw, generator) if augment is not None else raw
-        batch = states(learned)
         if "encoder" in optimizers:
             optimizers["encoder"].zero_grad()
-        stats = agent.update(batch)
+        batch, query = states(augmented(raw, generator) if augment is not None else raw)
+        encoder_loss, extra = None, {}
         if auxiliary is not None:
-            split = state.split
-            anchor = {"anchor": learned["obs"][:, :split].to(device)} if augment is not None else {}
-            loss, extra = auxiliary(raw["obs"][:, :split].to(device), generator, **anchor)
-            loss.backward()
-            stats = {**stats, **extra}
+            shared = {"query": query} if shared_query else {}
+            encoder_loss, extra = auxiliary(raw["obs"][:, : state.split].to(device), generator, **shared)
+        # The encoder's own loss joins the critic's: one backward pass through the encoder.
+        stats = {**agent.update(batch, encoder_loss), **extra}
         if "encoder" in optimizers:
             optimizers["encoder"].step()
         if auxiliary is not None:

@@ -47,13 +47,15 @@ class ObservationState(nn.Module):
             return []
         return [p for p in self.encoder.parameters() if p.requires_grad]
 
-    def unscaled(self, obs: torch.Tensor) -> torch.Tensor:
+    def unscaled(self, obs: torch.Tensor, latent: torch.Tensor | None = None) -> torch.Tensor:
         if self.encoder is None:
             return obs
-        return torch.cat([self.encoder(obs[..., : self.split]), obs[..., self.split :]], dim=-1)
+        z = self.encoder(obs[..., : self.split]) if latent is None else latent
+        return torch.cat([z, obs[..., self.split :]], dim=-1)
 
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return (self.unscaled(obs) - self.mean) / self.std
+    def forward(self, obs: torch.Tensor, latent: torch.Tensor | None = None) -> torch.Tensor:
+        """The states of `obs`; `latent`: the encoder's z of it, when the caller has it."""
+        return (self.unscaled(obs, latent) - self.mean) / self.std
 
     @torch.no_grad()
     def fit(self, obs: np.ndarray, chunk: int = 256) -> None:
