@@ -36,8 +36,7 @@ def small_config(dataset: Path, out: Path, **train) -> PretrainConfig:
             eval_every=2,
             checkpoint_every=2,
             eval_samples=2,
-            threads=1,
-            **train,
+            **{"threads": 1, **train},
         ),
     )
     cfg.model.encoder.latent, cfg.model.encoder.channels = 16, 16
@@ -105,6 +104,23 @@ def _overfit(dataset, sample: dict, steps: int, lr: float = 3e-3) -> list[float]
         opt.step()
         history.append(psnr(out.features[..., :3].detach().clamp(0, 1), b["target_rgb"]))
     return history
+
+
+def test_threads_0_keeps_the_share_the_process_was_given(tabletop, tmp_path):
+    """`train.threads = 0` uses torch's thread count of the process (a worker's share under
+    `qsgf experiment --set workers=N`, all cores for a command), for torch and the rasterizer
+    alike: two pretrainings side by side each on one core of two, not two threads each."""
+    import qsgf
+
+    dataset, _ = tabletop
+    before = torch.get_num_threads(), qsgf.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        pretrain(small_config(dataset, tmp_path / "run", max_steps=1, threads=0), progress=False)
+        assert (torch.get_num_threads(), qsgf.get_num_threads()) == (1, 1)
+    finally:
+        torch.set_num_threads(before[0])
+        qsgf.set_num_threads(before[1])
 
 
 def test_overfit_one_scene(tabletop):

@@ -46,7 +46,9 @@ class TrainSection:
     lr: Annotated[float, Range(gt=0)] = 5e-5
     batch_size: Annotated[int, Range(ge=1)] = 4
     seed: Annotated[int, Range(ge=0)] = 0
-    threads: Annotated[int, Range(ge=0)] = 0  # rasterizer threads per process; 0 = all cores / processes
+    # Rasterizer and torch threads per process; 0 = torch's count in this process (all cores
+    # for a command, a worker's share in `qsgf experiment`), divided among DDP processes.
+    threads: Annotated[int, Range(ge=0)] = 0
     # Where the model and batches live: "auto" (CUDA if torch sees a GPU, else CPU), "cpu",
     # "cuda" or "cuda:N" (qsgf.devices). Not part of the run's identity: a run may resume elsewhere.
     device: str = "auto"

@@ -128,7 +128,9 @@ def _pretrain(cfg: PretrainConfig, resume: bool, progress: bool) -> dict:
         torch.cuda.set_device(device)
     if world > 1 and not torch.distributed.is_initialized():
         torch.distributed.init_process_group("nccl" if device.type == "cuda" else "gloo")
-    threads = cfg.train.threads or max(1, (os.cpu_count() or 1) // world)
+    # 0: the threads this process was given (torch's intra-op count: all cores for a command,
+    # a worker's share under `qsgf experiment --set workers=N`), split among DDP processes.
+    threads = cfg.train.threads or max(1, torch.get_num_threads() // world)
     set_num_threads(threads)
     torch.set_num_threads(threads)
 
