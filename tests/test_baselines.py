@@ -114,6 +114,48 @@ def test_pointnet_equals_its_plain_definition_with_tied_points():
     assert net(points[0]).shape == (8,)  # one observation without a batch dimension
 
 
+@pytest.mark.parametrize("semantic", [False, True])
+def test_nerf_field_equals_its_plain_definition_on_broadcast_inputs(semantic):
+    """The field as NeRF writes it, each layer on the concatenation of its inputs repeated at
+    every point and object, against FieldMLP given a direction per ray and a latent per object
+    and ray (the shapes NeRF-RL's composition passes): the same densities, values and
+    parameter gradients."""
+    from qsgf.baselines.nerf import FieldMLP, NeRFConfig
+    from qsgf.geometry import positional_encoding
+
+    torch.manual_seed(0)
+    cfg = NeRFConfig(layers=3, width=16, frequencies=3, direction_frequencies=2, semantic=semantic, classes=3, feature_dim=2)
+    field = FieldMLP(5, cfg).double()
+    K, R, S = 3, 4, 6
+    x = torch.randn(R, S, 3, dtype=torch.float64)
+    d = torch.nn.functional.normalize(torch.randn(R, 1, 3, dtype=torch.float64), dim=-1)
+    z = torch.randn(K, R, 1, 5, dtype=torch.float64)
+
+    def plain():
+        xs, ds, zs = x.expand(K, R, S, 3), d.expand(K, R, S, 3), z.expand(K, R, S, 5)
+        h = torch.cat([xs, positional_encoding(xs, 3), zs], -1)
+        for layer in field.body:
+            h = torch.relu(torch.nn.functional.linear(h, layer.weight, layer.bias)) if isinstance(layer, torch.nn.Linear) else h
+        out = field.head(h)
+        c = torch.relu(field.colour[0](torch.cat([h, ds, positional_encoding(ds, 2)], -1)))
+        values = [torch.sigmoid(field.colour[2](c))] + ([out[..., 1:4], out[..., 4:]] if semantic else [])
+        return torch.nn.functional.softplus(out[..., 0]), torch.cat(values, -1)
+
+    def run(fn):
+        field.zero_grad()
+        sigma, values = fn()
+        (sigma.sum() + (values * torch.linspace(-1, 1, values.shape[-1], dtype=values.dtype)).sum()).backward()
+        return sigma.detach(), values.detach(), [p.grad.clone() for p in field.parameters()]
+
+    sigma, values, grads = run(lambda: field(x, d, z))
+    ref_sigma, ref_values, ref_grads = run(plain)
+    assert sigma.shape == (K, R, S) and values.shape == (K, R, S, 3 + (5 if semantic else 0))
+    torch.testing.assert_close(sigma, ref_sigma, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(values, ref_values, rtol=1e-12, atol=1e-12)
+    for g, r in zip(grads, ref_grads):
+        torch.testing.assert_close(g, r, rtol=1e-10, atol=1e-12)
+
+
 def test_curl_shift_moves_pixels_and_intrinsics_together(batch):
     shifted = random_shift(batch, 3, torch.Generator().manual_seed(1))
     before, _ = unproject_depth(batch["depth"], batch["K"], batch["cam2world"])

@@ -225,21 +225,34 @@ class FieldMLP(nn.Module):
     def __init__(self, latent: int, cfg: NeRFConfig):
         super().__init__()
         self.cfg = cfg
-        inp = 3 + 6 * cfg.frequencies + latent
+        self.point_inputs = 3 + 6 * cfg.frequencies
         layers: list[nn.Module] = []
         for i in range(cfg.layers):
-            layers += [nn.Linear(inp if i == 0 else cfg.width, cfg.width), nn.ReLU()]
+            # In place: nothing else reads a Linear's output.
+            layers += [nn.Linear(self.point_inputs + latent if i == 0 else cfg.width, cfg.width), nn.ReLU(inplace=True)]
         self.body = nn.Sequential(*layers)
         self.extra = (cfg.classes + cfg.feature_dim) if cfg.semantic else 0
         self.head = nn.Linear(cfg.width, 1 + self.extra)
         view = 3 + 6 * cfg.direction_frequencies
-        self.colour = nn.Sequential(nn.Linear(cfg.width + view, cfg.width // 2), nn.ReLU(), nn.Linear(cfg.width // 2, 3))
+        self.colour = nn.Sequential(nn.Linear(cfg.width + view, cfg.width // 2), nn.ReLU(inplace=True), nn.Linear(cfg.width // 2, 3))
 
     def forward(self, x: torch.Tensor, d: torch.Tensor, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """x points (..., 3), d unit viewing directions (..., 3), z (..., L) -> density (...), values (..., C)."""
-        h = self.body(torch.cat([x, positional_encoding(x, self.cfg.frequencies), z], -1))
+        """x points (..., 3), d unit viewing directions (..., 3), z (..., L), broadcastable against
+        each other -> density (...), values (..., C) at their broadcast shape.
+
+        The first layer of the body, W [x, gamma(x), z] + b, is computed as W_x [x, gamma(x)] + b
+        plus W_z z, and the colour layer's W [h, d, gamma(d)] as W_h h + W_d [d, gamma(d)]: the
+        same function, with each product taken at the shape its input has, so that a ray's
+        direction (R, 1, 3) and an object's latent (K, R, 1, L) are not repeated at every point
+        and object before the products (NeRF-RL's composition evaluates K fields at the same
+        points)."""
+        first, P = self.body[0], self.point_inputs
+        point = F.linear(torch.cat([x, positional_encoding(x, self.cfg.frequencies)], -1), first.weight[:, :P], first.bias)
+        h = self.body[2:](torch.relu(point + F.linear(z, first.weight[:, P:])))
         out = self.head(h)
-        rgb = self.colour(torch.cat([h, d, positional_encoding(d, self.cfg.direction_frequencies)], -1))
+        colour, W = self.colour[0], self.cfg.width
+        direction = F.linear(torch.cat([d, positional_encoding(d, self.cfg.direction_frequencies)], -1), colour.weight[:, W:])
+        rgb = self.colour[2](torch.relu(F.linear(h, colour.weight[:, :W], colour.bias) + direction))
         values = [torch.sigmoid(rgb)]
         if self.extra:
             values += [out[..., 1 : 1 + self.cfg.classes], out[..., 1 + self.cfg.classes :]]  # features: linear, as SNeRL's head
@@ -272,15 +285,12 @@ class NeRFRL(nn.Module):
         self.scale = float(scene_scale)
 
     def field(self, field: FieldMLP, x: torch.Tensor, view: torch.Tensor, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Density and values at points x (R, S, 3) seen along `view`, for rays' z (R, L): one
+        """Density and values at points x (R, S, 3) seen along `view` (R, 1, 3), for rays' z (R, L): one
         field of z, or with `per_object` the composition of the objects' fields (`compose`)."""
         if not self.config.per_object:
-            return field(x, view, z[:, None].expand(-1, x.shape[1], -1))
+            return field(x, view, z[:, None])
         zk = z.reshape(len(z), -1, self.config.object_latent).transpose(0, 1)  # (K, R, L_k)
-        K = len(zk)
-        sigmas, values = field(
-            x[None].expand(K, *x.shape), view[None].expand(K, *view.shape), zk[:, :, None].expand(-1, -1, x.shape[1], -1)
-        )
+        sigmas, values = field(x, view, zk[:, :, None])  # broadcast to (K, R, S)
         return compose(sigmas, values)
 
     def render_rays(
@@ -297,7 +307,7 @@ class NeRFRL(nn.Module):
                     torch.cat([t, importance(t, out["coarse_weights"].detach(), self.config.fine, generator).detach()], 1), 1
                 ).values
             x = (origins[:, None] + t_s[..., None] * dirs[:, None] - self.center) / self.scale
-            view = F.normalize(dirs, dim=-1)[:, None].expand(-1, t_s.shape[1], -1)
+            view = F.normalize(dirs, dim=-1)[:, None]  # (R, 1, 3): one direction per ray
             sigma, values = self.field(field, x, view, z)
             value, weights = composite(sigma, values, t_s, far)
             if values.shape[-1] > 3:
