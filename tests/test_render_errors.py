@@ -109,6 +109,23 @@ def test_non_finite_gaussians_rejected(name):
         call(**{name: t})
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])
+@pytest.mark.parametrize("name", ["means", "scales", "opacities", "features"])
+def test_a_bad_value_anywhere_in_a_large_array_is_found(name, bad, dtype):
+    """The extension checks values in blocks of 1024: one bad value in the last block, in a
+    middle one or at the very end is found."""
+    for index in (1500, -1025, -1):
+        args = good(N=2000, dtype=dtype)
+        args[name].view(-1)[index] = bad
+        with pytest.raises(ValueError, match=f"{name} holds NaN"):
+            rasterize(**args)
+    args = good(N=2000, dtype=dtype)
+    args["scales"].view(-1)[-1] = -1e-30
+    with pytest.raises(ValueError, match="scales must be >= 0"):
+        rasterize(**args)
+
+
 def test_negative_scales_and_opacities_outside_unit_interval_rejected():
     scales = good()["scales"].clone()
     scales[0, 1, 2] = -0.01

@@ -205,18 +205,27 @@ impl<'py, T: Real + Element> Inputs<'py, T> {
 /// (one pass over the inputs, cheaper than the torch reductions it replaces).
 fn check_values<T: Real>(gs: &Gaussians<'_, T>) -> PyResult<()> {
     let named = [("means", gs.means), ("quats", gs.quats), ("scales", gs.scales), ("opacities", gs.opacities), ("features", gs.features)];
+    let inf = T::infinity();
     for (name, values) in named {
-        if !values.iter().all(|x| x.to64().is_finite()) {
+        if !all_of(values, |x| x.abs() < inf) {
             return Err(PyValueError::new_err(format!("{name} holds NaN or infinite values")));
         }
     }
-    if gs.scales.iter().any(|x| x.to64() < 0.0) {
+    if !all_of(gs.scales, |x| x >= T::zero()) {
         return Err(PyValueError::new_err("scales must be >= 0 (standard deviations, already activated)"));
     }
-    if gs.opacities.iter().any(|x| !(0.0..=1.0).contains(&x.to64())) {
+    if !all_of(gs.opacities, |x| x >= T::zero() && x <= T::one()) {
         return Err(PyValueError::new_err("opacities must lie in [0, 1] (already activated; 0 marks padding)"));
     }
     Ok(())
+}
+
+/// Whether `ok` holds for every value (false for NaN when `ok` is a comparison): within
+/// blocks of 1024 without a branch per value, which the compiler vectorises, where an
+/// early-exit `all` compiles to one compare and branch per value (a quarter of a culled
+/// forward call at 100k Gaussians).
+fn all_of<T: Real>(values: &[T], ok: impl Fn(T) -> bool) -> bool {
+    values.chunks(1024).all(|block| block.iter().fold(true, |acc, &x| acc & ok(x)))
 }
 
 fn to_array<'py, T: Element>(py: Python<'py>, v: Vec<T>, shape: &[usize]) -> PyResult<Bound<'py, PyAny>> {
