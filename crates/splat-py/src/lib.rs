@@ -222,8 +222,8 @@ fn check_values<T: Real>(gs: &Gaussians<'_, T>) -> PyResult<()> {
 
 /// Whether `ok` holds for every value (false for NaN when `ok` is a comparison): within
 /// blocks of 1024 without a branch per value, which the compiler vectorises, where an
-/// early-exit `all` compiles to one compare and branch per value (a quarter of a culled
-/// forward call at 100k Gaussians).
+/// early-exit `all` compiles to one compare and branch per value (40 % of a forward call
+/// at 100k Gaussians that are all culled).
 fn all_of<T: Real>(values: &[T], ok: impl Fn(T) -> bool) -> bool {
     values.chunks(1024).all(|block| block.iter().fold(true, |acc, &x| acc & ok(x)))
 }
