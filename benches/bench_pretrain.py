@@ -19,6 +19,7 @@ import platform
 import sys
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
@@ -72,24 +73,49 @@ def stage_times(model, batch, cfg, precision: str) -> dict[str, float]:
     }
 
 
-def conv_flops(step) -> list[tuple[str, float, float, float]]:
-    """The multiply-adds (x 2) of every convolution in one call of `step`, per layer shape:
-    (name, forward, input gradient, weight gradient) in FLOP, the gradients counted only where
-    autograd computes them (an input or a weight that requires grad). Counted by wrapping
-    torch.nn.functional.conv2d, which nn.Conv2d and the fused heads both call."""
+@dataclass
+class ConvCount:
+    """One convolution shape of a step: its call's arguments and its FLOP (multiply-adds x 2),
+    the gradients counted only where autograd computes them."""
+
+    input: tuple[int, ...]
+    weight: tuple[int, ...]
+    stride: tuple[int, int]
+    padding: tuple[int, int]
+    groups: int
+    calls: int = 0
+    forward: float = 0.0
+    input_gradient: float = 0.0
+    weight_gradient: float = 0.0
+
+    @property
+    def name(self) -> str:
+        o, _, kh, kw = self.weight
+        return f"{self.input[1:]} -> {o} ch, {kh}x{kw}" + (f", {self.groups} groups" if self.groups > 1 else "")
+
+    @property
+    def total(self) -> float:
+        return self.forward + self.input_gradient + self.weight_gradient
+
+
+def conv_flops(step) -> list[ConvCount]:
+    """Every convolution shape in one call of `step`, the largest FLOP first. Counted by
+    wrapping torch.nn.functional.conv2d, which nn.Conv2d and the fused heads both call."""
     F = torch.nn.functional
     plain = F.conv2d
-    counts: dict[str, list[float]] = {}
+    counts: dict[tuple, ConvCount] = {}
 
     def counting(inp, weight, bias=None, stride=1, padding=0, dilation=1, groups=1):
         out = plain(inp, weight, bias, stride, padding, dilation, groups)
-        o, i, kh, kw = weight.shape
+        _, i, kh, kw = weight.shape
         flop = 2.0 * out.numel() * i * kh * kw
-        name = f"{tuple(inp.shape[1:])} -> {o} ch, {kh}x{kw}" + (f", {groups} groups" if groups > 1 else "")
-        c = counts.setdefault(name, [0.0, 0.0, 0.0])
-        c[0] += flop
-        c[1] += flop if inp.requires_grad else 0.0
-        c[2] += flop if weight.requires_grad else 0.0
+        pair = lambda v: tuple(v) if isinstance(v, (tuple, list)) else (v, v)  # noqa: E731 - nn.Conv2d passes pairs
+        key = (tuple(inp.shape), tuple(weight.shape), pair(stride), pair(padding), groups)
+        c = counts.setdefault(key, ConvCount(*key))
+        c.calls += 1
+        c.forward += flop
+        c.input_gradient += flop if inp.requires_grad else 0.0
+        c.weight_gradient += flop if weight.requires_grad else 0.0
         return out
 
     F.conv2d = counting
@@ -97,7 +123,7 @@ def conv_flops(step) -> list[tuple[str, float, float, float]]:
         step()
     finally:
         F.conv2d = plain
-    return sorted(((k, *v) for k, v in counts.items()), key=lambda r: -sum(r[1:]))
+    return sorted(counts.values(), key=lambda c: -c.total)
 
 
 def sgemm_rate() -> float:
@@ -113,13 +139,14 @@ def sgemm_rate() -> float:
     return best
 
 
-def largest_conv_parts(shape: tuple[int, ...], weight: tuple[int, ...], padding: int, groups: int) -> dict[str, float]:
-    """Seconds (best of 10) of a convolution's forward, input gradient and weight gradient
-    alone, in the channels-last layout the decoder runs it in."""
-    x = torch.randn(*shape).contiguous(memory_format=torch.channels_last)
-    w = torch.randn(*weight)
+def largest_conv_parts(conv: ConvCount) -> dict[str, float]:
+    """Seconds (best of 12) of `conv`'s forward, input gradient and weight gradient alone, in
+    the channels-last layout the decoder runs its convolutions in."""
+    x = torch.randn(*conv.input).contiguous(memory_format=torch.channels_last)
+    w = torch.randn(*conv.weight)
+    s, p = conv.stride, conv.padding
     with torch.no_grad():
-        y = torch.nn.functional.conv2d(x, w, padding=padding, groups=groups)
+        y = torch.nn.functional.conv2d(x, w, stride=s, padding=p, groups=conv.groups)
     g = torch.randn_like(y)
     conv_backward = torch.ops.aten.convolution_backward
 
@@ -131,24 +158,27 @@ def largest_conv_parts(shape: tuple[int, ...], weight: tuple[int, ...], padding:
             best = min(best, time.perf_counter() - t0)
         return best
 
-    args = ([1, 1], [padding, padding], [1, 1], False, [0, 0], groups)
+    args = (list(s), list(p), [1, 1], False, [0, 0], conv.groups)
     with torch.no_grad():
         return {
-            "forward": part(lambda: torch.nn.functional.conv2d(x, w, padding=padding, groups=groups)),
+            "forward": part(lambda: torch.nn.functional.conv2d(x, w, stride=s, padding=p, groups=conv.groups)),
             "input gradient": part(lambda: conv_backward(g, x, w, None, *args, [True, False, False])),
             "weight gradient": part(lambda: conv_backward(g, x, w, None, *args, [False, True, False])),
         }
 
 
-def bound_section(step, step_s: float, render_s: float) -> list[str]:
-    """Why the step is as fast as it is: the convolutions' FLOP at the machine's matrix-product
-    rate, beside the measured step and rendering."""
-    rows = conv_flops(step)
-    total = [sum(r[i] for r in rows) for i in (1, 2, 3)]
+def bound_section(rows: list[ConvCount], step_s: float, render_s: float) -> list[str]:
+    """Why the step is as fast as it is: the convolutions' FLOP (`conv_flops`) at the machine's
+    matrix-product rate, beside the measured step and rendering; then the largest convolution
+    timed alone."""
+    total = [sum(getattr(r, k) for r in rows) for k in ("forward", "input_gradient", "weight_gradient")]
     rate = sgemm_rate()
     conv_s = sum(total) / rate
     floor_s = conv_s + render_s
-    name, *top = rows[0]
+
+    def row(name: str, parts: list[float]) -> str:
+        return f"| {name} | {parts[0] / 1e9:.3f} | {parts[1] / 1e9:.3f} | {parts[2] / 1e9:.3f} | {sum(parts) / sum(total):.0%} |"
+
     lines = [
         "",
         "## What bounds the step (float32)",
@@ -164,37 +194,25 @@ def bound_section(step, step_s: float, render_s: float) -> list[str]:
         "",
         "| convolution (input C, H, W) | forward GFLOP | input-gradient GFLOP | weight-gradient GFLOP | share of the step's convolution FLOP |",
         "|---|---:|---:|---:|---:|",
-        *(f"| {k} | {a / 1e9:.3f} | {b / 1e9:.3f} | {c / 1e9:.3f} | {(a + b + c) / sum(total):.0%} |" for k, a, b, c in rows[:6]),
+        *(row(r.name, [r.forward, r.input_gradient, r.weight_gradient]) for r in rows[:6]),
     ]
     if len(rows) > 6:
-        rest = [sum(r[i] for r in rows[6:]) for i in (1, 2, 3)]
+        rest = rows[6:]
         lines.append(
-            f"| {len(rows) - 6} others | {rest[0] / 1e9:.3f} | {rest[1] / 1e9:.3f} | {rest[2] / 1e9:.3f} | {sum(rest) / sum(total):.0%} |"
+            row(f"{len(rest)} others", [sum(getattr(r, k) for r in rest) for k in ("forward", "input_gradient", "weight_gradient")])
         )
-    return lines
-
-
-def largest_conv_lines(model, batch) -> list[str]:
-    """The heads' first convolution (the largest) alone: each part's rate against its FLOP."""
-    from qsgf.model.objective import batch_views
-
-    views = batch_views(batch)
-    B, V, H, W = views.depth.shape
-    first = torch.cat(
-        [h[0].weight for h in (model.decoder.rotation, model.decoder.scale, model.decoder.opacity, model.decoder.feature) if h is not None]
-    )
-    shape = (B * V, first.shape[1], H, W)
-    parts = largest_conv_parts(shape, tuple(first.shape), padding=1, groups=1)
-    flop = 2.0 * B * V * H * W * first.shape[0] * first.shape[1] * 9
-    return [
+    largest = rows[0]
+    per_call = largest.forward / largest.calls
+    lines += [
         "",
-        f"The heads' first 3x3 convolution ({shape[1]} -> {first.shape[0]} channels over {shape[0]} images of "
-        f"{H}x{W}, {flop / 1e9:.2f} GFLOP per part) alone, channels-last, best of 12:",
+        f"The largest, {largest.name} over {largest.input[0]} images ({per_call / 1e9:.2f} GFLOP per part and call), "
+        "alone, channels-last, best of 12:",
         "",
         "| part | ms | GFLOP/s |",
         "|---|---:|---:|",
-        *(f"| {k} | {v * 1000:.1f} | {flop / v / 1e9:.0f} |" for k, v in parts.items()),
+        *(f"| {k} | {v * 1000:.1f} | {per_call / v / 1e9:.0f} |" for k, v in largest_conv_parts(largest).items()),
     ]
+    return lines
 
 
 def beside(args, rounds: int) -> list[str]:
@@ -345,8 +363,7 @@ def main() -> None:
             f"| {sum(stage_med['bf16'][k] for k in keys) / total['bf16']:.0%} |"
         )
     render_s = stage_med["fp32"]["render + loss forward"] + stage_med["fp32"]["render + loss backward"]
-    lines += bound_section(lambda: full_step("fp32"), med["fp32"], render_s)
-    lines += largest_conv_lines(model, batch)
+    lines += bound_section(conv_flops(lambda: full_step("fp32")), med["fp32"], render_s)
     # Every method's optimiser step on the same batch (the paper's argument: splatting from
     # surface queries is cheaper than NeRF's ray sampling).
     lines += [

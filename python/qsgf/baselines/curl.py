@@ -63,9 +63,12 @@ def contrastive_logits(
     shifted by their row maximum (CURL's code; the loss is unchanged), with the two augmented
     batches. `query`: q when the caller has it (in RL, the latents of the shift the critic
     learns on); the anchor is then not drawn here and comes back as None."""
-    anchor = random_shift(batch, shift, generator) if query is None else None
+    if query is None:
+        anchor = random_shift(batch, shift, generator)
+        q = encoder(anchor["rgb"], anchor["depth"], anchor["K"], anchor["cam2world"])
+    else:
+        anchor, q = None, query
     positive = random_shift(batch, shift, generator)
-    q = encoder(anchor["rgb"], anchor["depth"], anchor["K"], anchor["cam2world"]) if query is None else query
     with torch.no_grad():
         k = key_encoder(positive["rgb"], positive["depth"], positive["K"], positive["cam2world"])
     logits = q @ W @ k.T
