@@ -16,6 +16,7 @@ import argparse
 import json
 import os
 import platform
+import resource
 import sys
 import tempfile
 import time
@@ -246,6 +247,80 @@ def beside(args, rounds: int) -> list[str]:
     ]
 
 
+METHODS = ("qgfs", "cnn-ae", "curl", "nerf-rl", "snerl", "gsrl")
+
+
+def method_step(method: str, cfg, batch: dict, steps: int) -> tuple[float, int]:
+    """Median ms and page faults of one optimiser step of `method` (the quickstart config on
+    `cfg`'s data) on `batch`, after 3 steps not counted."""
+    from qsgf import config as config_io
+    from qsgf.pretraining import PretrainConfig, build_model, resolve
+
+    mcfg = config_io.load(PretrainConfig, ROOT / "configs" / "pretrain-quickstart.toml")
+    mcfg.method = method
+    mcfg.data.dataset, mcfg.data.semantics = cfg.data.dataset, cfg.data.semantics
+    mcfg = resolve(mcfg).config  # from the dataset: the scene's box, NeRF-RL's object slots, SNeRL's classes
+    torch.manual_seed(0)
+    m = build_model(mcfg)
+    o = torch.optim.Adam(m.parameters(), lr=1e-4)
+    times, faults = [], []
+    for i in range(3 + max(1, steps)):
+        f0, t0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt, time.perf_counter()
+        loss = m(batch, 10**9 + i)["total"]
+        o.zero_grad(set_to_none=True)
+        loss.backward()
+        o.step()
+        times.append(time.perf_counter() - t0)
+        faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0)
+    return float(np.median(times[3:])) * 1000, int(np.median(faults[3:]))
+
+
+def allocator_section(args, rounds: int) -> list[str]:
+    """Each method's step with freed memory kept in the process (what `qsgf pretrain` does:
+    qsgf.memory) and with glibc's default allocator, each a process of its own running this
+    script with --method-only, alternating over `rounds`; the median of the per-process medians."""
+    import subprocess
+
+    extra = ["--dataset", args.dataset] if args.dataset else []
+    steps = max(2, args.steps // 2)
+    runs = {(m, a): [] for m in METHODS for a in ("kept", "default")}
+    for _ in range(rounds):
+        for method, allocator in runs:
+            cmd = [
+                sys.executable,
+                __file__,
+                "--method-only",
+                method,
+                "--allocator",
+                allocator,
+                "--steps",
+                str(steps),
+                *extra,
+            ]
+            out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
+            runs[method, allocator].append(json.loads(out.strip().splitlines()[-1]))
+    med = {k: {q: float(np.median([r[q] for r in v])) for q in ("ms", "faults")} for k, v in runs.items()}
+    lines = [
+        "",
+        "## Freed memory kept, or glibc's default allocator",
+        "",
+        "glibc's malloc unmaps every freed block over its mmap threshold (at most 32 MiB), so a step whose "
+        "tensors are larger faults their pages in again, and the kernel zeroes each one. `qsgf pretrain` keeps "
+        "freed memory in the process instead (`train.retain_freed_memory`, qsgf.memory). Each method's step as "
+        f"above under each setting, in processes of their own ({steps} steps each after 3), "
+        f"alternating over {rounds} rounds; median over the rounds.",
+        "",
+        "| method | ms per step, kept | ms per step, glibc's default | default / kept | page faults per step, kept | default |",
+        "|---|---:|---:|---:|---:|---:|",
+    ]
+    for m in METHODS:
+        kept, default = med[m, "kept"], med[m, "default"]
+        lines.append(
+            f"| {m} | {kept['ms']:.0f} | {default['ms']:.0f} | {default['ms'] / kept['ms']:.2f}x | {kept['faults']:.0f} | {default['faults']:.0f} |"
+        )
+    return lines
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--steps", type=int, default=20)
@@ -258,6 +333,8 @@ def main() -> None:
     )
     parser.add_argument("--baseline-name", default="", help="what the baseline is, for the table (e.g. its commit)")
     parser.add_argument("--step-only", choices=("fp32", "bf16"), default="", help=argparse.SUPPRESS)  # a child of --baseline
+    parser.add_argument("--method-only", choices=METHODS, default="", help=argparse.SUPPRESS)  # a child of allocator_section
+    parser.add_argument("--allocator", choices=("kept", "default"), default="kept", help=argparse.SUPPRESS)
     args = parser.parse_args()
 
     import qsgf
@@ -269,6 +346,12 @@ def main() -> None:
     from qsgf.pretraining.train import collate
 
     cfg = config_io.load(PretrainConfig, ROOT / "configs" / "pretrain-quickstart.toml")
+    # As `qsgf pretrain` runs (a --baseline checkout from before qsgf.memory: glibc's default); a
+    # child of allocator_section as it was told (glibc's default: untouched).
+    if (args.allocator == "kept") if args.method_only else getattr(cfg.train, "retain_freed_memory", False):
+        from qsgf.memory import retain_freed_memory
+
+        retain_freed_memory()
     tmp = None
     if args.dataset:
         dataset = Path(args.dataset)
@@ -300,6 +383,10 @@ def main() -> None:
         losses["total"].backward()
         opt.step()
 
+    if args.method_only:  # one method's median step under one allocator setting, for allocator_section
+        ms, faults = method_step(args.method_only, cfg, batch, args.steps)
+        print(json.dumps({"ms": ms, "faults": faults}))
+        return
     if args.step_only:  # one precision's median step, for the --baseline comparison of a parent process
         for _ in range(3):
             full_step(args.step_only)
@@ -387,27 +474,11 @@ def main() -> None:
         "snerl": B * cfg.snerl.rays,
         "gsrl": B * H * W,
     }
-    method_ms = {}
-    for method in ("qgfs", "cnn-ae", "curl", "nerf-rl", "snerl", "gsrl"):
-        mcfg = config_io.load(PretrainConfig, ROOT / "configs" / "pretrain-quickstart.toml")
-        mcfg.method = method
-        mcfg.data.dataset, mcfg.data.semantics = cfg.data.dataset, cfg.data.semantics
-        mcfg = resolve(mcfg).config  # from the dataset: the scene's box, NeRF-RL's object slots, SNeRL's classes
-        torch.manual_seed(0)
-        m = build_model(mcfg)
-        o = torch.optim.Adam(m.parameters(), lr=1e-4)
-        times = []
-        for i in range(3 + args.steps // 2):
-            t0 = time.perf_counter()
-            loss = m(batch, 10**9 + i)["total"]
-            o.zero_grad(set_to_none=True)
-            loss.backward()
-            o.step()
-            times.append(time.perf_counter() - t0)
-        method_ms[method] = float(np.median(times[3:])) * 1000
+    method_ms = {method: method_step(method, cfg, batch, args.steps // 2)[0] for method in METHODS}
     for method, ms in method_ms.items():
         per = f"{1000 * ms / pixels[method]:.1f}" if pixels[method] else "n/a (contrastive)"
         lines.append(f"| {method} | {ms:.0f} | {ms / method_ms['qgfs']:.2f}x | {pixels[method] or '-'} | {per} |")
+    lines += allocator_section(args, rounds=3)
     if args.baseline:
         lines += beside(args, rounds=5)
     text = "\n".join(lines) + "\n"

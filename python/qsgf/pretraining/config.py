@@ -49,6 +49,9 @@ class TrainSection:
     # Rasterizer and torch threads per process; 0 = torch's count in this process (all cores
     # for a command, a worker's share in `qsgf experiment`), divided among DDP processes.
     threads: Annotated[int, Range(ge=0)] = 0
+    # Keep freed memory in the process for the next step's buffers instead of unmapping it
+    # (qsgf.memory): NeRF-RL's and SNeRL's steps 1.5x faster on a CPU, at a resident size near the peak.
+    retain_freed_memory: bool = True
     # Where the model and batches live: "auto" (CUDA if torch sees a GPU, else CPU), "cpu",
     # "cuda" or "cuda:N" (qsgf.devices). Not part of the run's identity: a run may resume elsewhere.
     device: str = "auto"

@@ -33,6 +33,7 @@ from torch import nn
 from qsgf import config as config_io
 from qsgf.atomic import atomic_path, atomic_save, exclusive, load_checkpoint
 from qsgf.devices import cpu_bf16_units, resolve_device
+from qsgf.memory import retain_freed_memory
 from qsgf.pretraining.checkpoint import run_identity, save_model
 from qsgf.pretraining.config import PretrainConfig, input_positions, resolve
 from qsgf.pretraining.methods import METHODS, build_model
@@ -133,6 +134,8 @@ def _pretrain(cfg: PretrainConfig, resume: bool, progress: bool) -> dict:
     threads = cfg.train.threads or max(1, torch.get_num_threads() // world)
     set_num_threads(threads)
     torch.set_num_threads(threads)
+    if cfg.train.retain_freed_memory:
+        retain_freed_memory()
 
     resolved = resolve(cfg)
     cfg, semantics = resolved.config, resolved.semantics
