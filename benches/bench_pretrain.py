@@ -1,8 +1,9 @@
 """Pretraining speed of QGFS at the quickstart config (configs/pretrain-quickstart.toml: 2
 input views + 1 target at 64x64, batch 2) on this machine, and where the time of one step
 goes: encoder, decoder (query MLP + heads) and rendering, each forward and backward, measured
-inside the same steps by cutting the autograd graph between the stages. Writes
-benches/RESULTS-pretrain.md.
+inside the same steps by cutting the autograd graph between the stages; then one step of every
+method, and the same with glibc's default allocator instead of the freed memory `qsgf pretrain`
+keeps (qsgf.memory), in processes of their own. Writes benches/RESULTS-pretrain.md.
 
     python benches/bench_pretrain.py [--steps 20] [--dataset FILE.h5] [--baseline OTHER/python]
 
@@ -346,9 +347,10 @@ def main() -> None:
     from qsgf.pretraining.train import collate
 
     cfg = config_io.load(PretrainConfig, ROOT / "configs" / "pretrain-quickstart.toml")
-    # As `qsgf pretrain` runs (a --baseline checkout from before qsgf.memory: glibc's default); a
-    # child of allocator_section as it was told (glibc's default: untouched).
-    if (args.allocator == "kept") if args.method_only else getattr(cfg.train, "retain_freed_memory", False):
+    # Freed memory kept as `qsgf pretrain` keeps it (a --baseline checkout from before qsgf.memory
+    # has no such setting: glibc's default); a child of allocator_section as it was told.
+    keep = args.allocator == "kept" if args.method_only else getattr(cfg.train, "retain_freed_memory", False)
+    if keep:
         from qsgf.memory import retain_freed_memory
 
         retain_freed_memory()

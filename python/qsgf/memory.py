@@ -35,7 +35,8 @@ def _glibc():
 
 def retain_freed_memory() -> bool:
     """Keep freed memory in this process for reuse (module docstring), for the whole process
-    from now on. Returns whether glibc took both settings."""
+    from now on (a `qsgf experiment` worker keeps it for the jobs it runs after a pretraining).
+    Returns whether glibc took both settings."""
     libc = _glibc()
     if libc is None:
         return False
