@@ -11,8 +11,8 @@ faults (benches/PROFILE.md, "Page faults").
 `retain_freed_memory()` has malloc serve every request from its heap (`M_MMAP_MAX` = 0) and keep
 up to 2 GiB of freed memory at the heap's top instead of returning it (`M_TRIM_THRESHOLD`), so
 that the next step reuses pages that are already mapped. The cost is a resident size that stays
-near the process's peak (NeRF-RL's step: 2.5 GB against 1.8 GB at most). It changes nothing on a C library
-other than glibc (macOS, musl, Windows), where it returns False.
+near the process's peak (NeRF-RL's step: 2.5 GB against 1.8 GB at most). It changes nothing on a
+C library other than glibc (macOS, musl, Windows), where it returns False.
 """
 
 from __future__ import annotations
