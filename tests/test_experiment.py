@@ -183,15 +183,16 @@ def test_a_task_collects_and_trains_with_its_own_settings(tmp_path, monkeypatch)
     seen = []
     monkeypatch.setattr(collect_module, "collect", lambda c, progress: seen.append(c))
     for task in ("robosuite:Lift", "robosuite:Can"):
-        stage_data(cfg, task)
-        stage_rl_data(cfg, task, 2)
+        stage_data(cfg, task, 2)
+        stage_rl_data(cfg, task, 2, 2)
     assert [(c.episodes, c.steps, c.action_noise) for c in seen] == [(1, 80, 0.0), (2, 80, 0.3), (3, 80, 0.0), (7, 300, 0.05)]
-    assert {c.width for c in seen} == {16}
+    assert {c.width for c in seen} == {16} and {c.workers for c in seen} == {2}
     trained = []
     monkeypatch.setattr(rl_runner, "train_rl", lambda config, progress: trained.append(config) or {})
     for task in ("robosuite:Lift", "robosuite:Can"):
-        stage_rl(cfg, Cell(task, "lowdim", "bcq", "clip+mask+part", 2))
+        stage_rl(cfg, Cell(task, "lowdim", "bcq", "clip+mask+part", 2), 2)
     assert [(c.env.horizon, c.eval.episodes, c.eval.every, c.bcq.steps) for c in trained] == [(3, 1, 3, 3), (400, 2, 3, 3)]
+    assert [c.workers for c in trained] == [2, 2]
     import qsgf.pretraining.train as pretrain_module
 
     pretrained = []
@@ -199,6 +200,24 @@ def test_a_task_collects_and_trains_with_its_own_settings(tmp_path, monkeypatch)
     for task in ("robosuite:Lift", "robosuite:Can"):
         stage_pretrain(cfg, Cell(task, "qgfs", "", "clip+mask+part", 2))
     assert [(c.train.epochs, c.train.max_steps) for c in pretrained] == [(1, 2), (3, 2)]
+
+
+def test_the_workers_go_where_a_stage_has_fewer_jobs_than_workers(tmp_path):
+    """Scripted datasets are collected one after another with every worker's process each;
+    a grid with ManiSkill's demonstration replays (one process each) or on Ray collects its
+    datasets side by side instead. An RL cell trains its seeds side by side with the workers'
+    share of the cells left, and one at a time when the cells fill the workers."""
+    from dataclasses import replace
+
+    from qsgf.experiments.runner import collection_workers, seed_workers
+
+    toy = toy_config(tmp_path)
+    scripted = replace(toy, tasks=("robosuite:Lift", "robosuite:Can"), workers=4)
+    assert collection_workers(scripted) == (4, 1)
+    assert collection_workers(scripted, use_ray=True) == (1, 4)
+    assert collection_workers(replace(scripted, tasks=("robosuite:Lift", "maniskill:PickCube"), algorithms={})) == (1, 4)
+    assert [seed_workers(scripted, left) for left in (0, 1, 2, 3, 4, 9)] == [4, 4, 2, 1, 1, 1]
+    assert seed_workers(scripted, 1, use_ray=True) == 1
 
 
 def test_a_dataset_collected_otherwise_is_not_reused(tmp_path):

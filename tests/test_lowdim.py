@@ -177,6 +177,52 @@ def test_lowdim_runs_through_train_rl_and_eval(tmp_path):
         train_rl(config_io.from_dict(RLConfig, {**stored, "iql": {**stored["iql"], "steps": 4}}), progress=False)
 
 
+def test_seeds_trained_side_by_side_equal_those_trained_one_after_another(tmp_path):
+    """`workers = 2` trains the two seeds in processes of their own; each seed's networks,
+    learning curve and final evaluation equal those of the seed trained in this process."""
+    import torch
+
+    from qsgf import config as config_io
+    from qsgf.atomic import load_checkpoint
+    from qsgf.rl.runner import RLConfig, train_rl
+
+    data = tmp_path / "lift.h5"
+    collect(CollectConfig(env="robosuite:Lift", out=data, episodes=2, steps=200, views=0, policy="scripted"), progress=False)
+    base = {
+        "algorithm": "bcq",
+        "dataset": str(data),
+        "seeds": [0, 1],
+        "encoder": {"method": "lowdim"},
+        "env": {"horizon": 5},
+        "eval": {"episodes": 2, "every": 6},
+        "bcq": {"steps": 6, "hidden": [16, 16], "vae_hidden": [16, 16]},
+    }
+    one = train_rl(config_io.from_dict(RLConfig, {**base, "out": str(tmp_path / "one")}), progress=False)
+    two = train_rl(config_io.from_dict(RLConfig, {**base, "out": str(tmp_path / "two"), "workers": 2}), progress=False)
+    assert one["success_rates"] == two["success_rates"]
+
+    def tensors(tree, prefix=""):
+        if isinstance(tree, torch.Tensor):
+            yield prefix, tree
+        elif isinstance(tree, dict):
+            for k, v in tree.items():
+                yield from tensors(v, f"{prefix}/{k}")
+
+    for seed in (0, 1):
+        a = json.loads((tmp_path / "one" / f"seed_{seed}" / "final.json").read_text())
+        b = json.loads((tmp_path / "two" / f"seed_{seed}" / "final.json").read_text())
+        assert a == b
+        weights_a = dict(tensors(load_checkpoint(tmp_path / "one" / f"seed_{seed}" / "checkpoint.pt", "run")))
+        weights_b = dict(tensors(load_checkpoint(tmp_path / "two" / f"seed_{seed}" / "checkpoint.pt", "run")))
+        assert len(weights_a) > 10 and weights_a.keys() == weights_b.keys()
+        for k in weights_a:
+            assert torch.equal(weights_a[k], weights_b[k]), f"seed {seed}: {k}"
+    # The seeds differ from each other: the comparison is not of two copies of one network.
+    s0 = dict(tensors(load_checkpoint(tmp_path / "one" / "seed_0" / "checkpoint.pt", "run")))
+    s1 = dict(tensors(load_checkpoint(tmp_path / "one" / "seed_1" / "checkpoint.pt", "run")))
+    assert any(not torch.equal(s0[k], s1[k]) for k in s0 if s0[k].dtype.is_floating_point)
+
+
 def test_a_lowdim_collection_renders_again_with_cameras(tmp_path):
     """The same episodes seen by the encoders' input cameras: images from the stored states,
     actions and low-dim state unchanged."""

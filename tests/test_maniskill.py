@@ -109,6 +109,8 @@ def test_demo_options_are_checked(tmp_path):
         )
     with pytest.raises(ValueError, match="control_mode: demonstrations convert"):
         collect(CollectConfig(env="maniskill:PickCube", out=out, policy="demo", control_mode="pd_joint_pos"), progress=False)
+    with pytest.raises(ValueError, match="workers: demonstration replays are collected in one process"):
+        collect(CollectConfig(env="maniskill:PickCube", out=out, policy="demo", workers=2), progress=False)
     assert not out.exists()
 
 

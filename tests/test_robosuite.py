@@ -208,6 +208,55 @@ def test_lift_recoveries_miss_the_first_grasp_and_then_lift(tmp_path):
     assert not (tmp_path / "x.h5").exists()
 
 
+def test_collection_in_workers_writes_the_episodes_of_one_process(tmp_path):
+    """`workers = 2` rolls the episodes in two processes, each with its own simulator, and the
+    file holds what one process writes: every array of every episode equal, in order (noisy
+    scripted episodes with recoveries, which draw from their seeds, and camera images). A
+    worker's failure is raised in one line naming it, and its finished episodes stay for the
+    resumed run."""
+    from qsgf.data.collect import CollectConfig, collect
+
+    one = CollectConfig(
+        env="robosuite:Lift", out=tmp_path / "one.h5", episodes=3, steps=120, width=24, height=24, policy="scripted",
+        action_noise=0.1, recoveries=0.5, seed=3,
+    )  # fmt: skip
+    serial = collect(one, progress=False)
+    parallel = collect(replace(one, out=tmp_path / "two.h5", workers=2), progress=False)
+    assert parallel["episodes"] == 3 and parallel["successes_new"] == serial["successes_new"] == 3
+    with MultiViewDataset(serial["path"]) as a, MultiViewDataset(parallel["path"]) as b:
+        assert a.attrs == b.attrs and len(a) == len(b) == 3
+        for i in range(3):
+            ea, eb = a.episode(i), b.episode(i)
+            assert sorted(ea) == sorted(eb)
+            for k in ea:
+                np.testing.assert_array_equal(ea[k], eb[k], err_msg=f"episode {i}: {k}")
+        assert a.episode(0)["rgb"].std() > 10  # images, not blanks
+    # 5 steps cannot lift the cube: the first worker to fail names the demonstrator's error.
+    failing = replace(one, out=tmp_path / "fail.h5", steps=5, max_attempts=1, workers=2)
+    with pytest.raises(RuntimeError, match="a worker failed: RuntimeError: the scripted robosuite:Lift demonstrator failed 1 attempts"):
+        collect(failing, progress=False)
+    assert not (tmp_path / "fail.h5").exists()
+    with pytest.raises(ValueError, match="workers must be >= 1"):
+        collect(replace(one, out=tmp_path / "x.h5", workers=0), progress=False)
+    assert not (tmp_path / "x.h5").exists()
+
+
+def test_a_script_without_a_main_guard_is_told_why_its_workers_stop(tmp_path):
+    """Each worker imports the calling script again (multiprocessing's spawn): a script without
+    `if __name__ == "__main__":` gets a one-line error saying so, instead of an exit code."""
+    script = tmp_path / "no_guard.py"
+    script.write_text(
+        "from qsgf.data.collect import CollectConfig, collect\n"
+        f"collect(CollectConfig(env='robosuite:Lift', out={str(tmp_path / 'x.h5')!r}, episodes=2, steps=3, views=0, workers=2), progress=False)\n"
+    )
+    r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300)
+    assert r.returncode != 0
+    last = r.stderr.strip().splitlines()[-1]
+    assert last.startswith("RuntimeError: collect: a worker failed: exit code 1; a worker process stopped before its first job")
+    assert 'if __name__ == "__main__":' in last
+    assert not (tmp_path / "x.h5").exists()
+
+
 def test_scripted_can_demonstration_succeeds(tmp_path):
     from qsgf.data.collect import CollectConfig, collect
 

@@ -51,6 +51,7 @@ def _collect(args: argparse.Namespace) -> int:
         demo_replays=args.replays,
         recoveries=args.recoveries,
         successes_only=not args.failures,
+        workers=args.workers,
         **({"control_mode": args.control_mode} if args.control_mode else {}),
     )
     r = collect(cfg, progress=not args.quiet)
@@ -329,6 +330,13 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="scripted: keep each episode's first attempt as it ran for --steps, successful or not (pretraining views from short "
         "episodes); without it only successful attempts are kept, as in robomimic's datasets",
+    )
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="processes rolling episodes side by side, each with its own simulator (random and scripted policies; the file "
+        "holds the same episodes as with 1; default: 1)",
     )
     p.add_argument("--overwrite", action="store_true", help="replace an existing output file")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -25,11 +25,18 @@ Policies:
               translation while executing, each step labelled with the command that returns to
               the demonstration, only successful replays kept. The file then holds
               `episodes` x (1 + `demo_replays`) episodes, demonstration k's at k x (1 + replays).
+
+`workers` > 1 rolls the scripted and random policies' episodes in that many processes, each with
+a simulator of its own, taking the next episode not yet taken. Every episode draws from its own
+seed and resets its simulator, so the file holds the same episodes, in the same order, as a
+collection in one process. Demonstration replays stay in one process: the slots they fill are
+shared state.
 """
 
 from __future__ import annotations
 
 import json
+import queue
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -41,6 +48,7 @@ from qsgf.data.dataset import DatasetWriter, stack_observations
 from qsgf.data.demos import DEFAULT_CONTROL_MODE
 from qsgf.envs import make_env
 from qsgf.envs.registry import simulator_of
+from qsgf.processes import MAIN_GUARD, spawn_context
 from qsgf.progress import bar as progress_bar
 
 POLICIES = ("random", "scripted", "demo")
@@ -68,6 +76,7 @@ class CollectConfig:
     demo_replays: int = 0  # demo: noisy replays after each demonstration
     recoveries: float = 0.0  # scripted: fraction of episodes whose first grasp misses and is recovered from
     successes_only: bool = True  # scripted: keep only successful attempts (False: every first attempt, module docstring)
+    workers: int = 1  # processes rolling episodes side by side (scripted and random policies; module docstring)
 
 
 MISS_DISTANCE = (0.025, 0.035)  # metres beside the object that a recovery episode's first grasp is aimed
@@ -210,6 +219,117 @@ def _demo_episode(env, demo, cfg: CollectConfig, seed: int, noisy: bool, bar) ->
     )
 
 
+def _env_options(cfg: CollectConfig) -> dict:
+    """The adapter options of `cfg`'s cameras and controller."""
+    options = {"cameras": list(cfg.cameras) if cfg.cameras else None, "width": cfg.width, "height": cfg.height}
+    if simulator_of(cfg.env) == "maniskill":
+        options["views"] = cfg.views
+        if cfg.policy == "demo":
+            options["control_mode"] = cfg.control_mode
+    elif not cfg.cameras and cfg.views != 2:
+        options["views"] = cfg.views  # robosuite: a ring instead of its named cameras (0: none)
+    if cfg.ring_subset:
+        options["ring_subset"] = list(cfg.ring_subset)
+    return options
+
+
+def _roll(env, scripted, demos, slots, cfg: CollectConfig, writer: DatasetWriter, episodes: list[int], bar) -> int:
+    """Rolls and writes `episodes` (indices into the file) in `env`; returns how many succeeded."""
+    per_demo = 1 + cfg.demo_replays
+    successes = 0
+    for ep in episodes:
+        seed = cfg.seed * 100_003 + ep
+        rng = np.random.default_rng(seed)
+        if demos:
+            slot, replay = divmod(ep, per_demo)
+            episode = _demo_episode(env, demos[slots.demo(slot)], cfg, seed, replay > 0, bar)
+            while episode is None:  # only a slot's first, clean replay returns None
+                slots.reject(slot)
+                episode = _demo_episode(env, demos[slots.demo(slot)], cfg, seed, False, bar)
+        elif scripted is not None:
+            episode = _scripted_episode(env, scripted, cfg, seed, bar)
+        else:
+            episode = _Episode(env, env.reset(seed=seed))
+            for _ in range(cfg.steps):
+                _, terminated, truncated, _ = episode.step(env.sample_action(rng))
+                bar.update()
+                if terminated or truncated:
+                    break
+        arrays = episode.arrays()
+        writer.write_episode(ep, arrays)
+        successes += int(arrays["success"].any())
+    return successes
+
+
+class _SharedCount:
+    """A progress bar's `update` that adds to a counter shared between processes."""
+
+    def __init__(self, value):
+        self.value = value
+
+    def update(self, n: int = 1) -> None:
+        with self.value.get_lock():
+            self.value.value += n
+
+
+def _worker(cfg: CollectConfig, writer: DatasetWriter, episodes, steps, successes, errors) -> None:
+    """One collection process: rolls the episodes it takes from the queue `episodes` until it
+    reads None, adding to the shared `steps` and `successes`; an error goes to `errors`."""
+    try:
+        env = make_env(cfg.env, **_env_options(cfg))
+        try:
+            scripted = None
+            if cfg.policy == "scripted":
+                from qsgf.data.scripted import make_policy
+
+                scripted = make_policy(env)
+            bar = _SharedCount(steps)
+            while (ep := episodes.get()) is not None:
+                won = _roll(env, scripted, [], None, cfg, writer, [ep], bar)
+                with successes.get_lock():
+                    successes.value += won
+        finally:
+            env.close()
+    except BaseException as err:
+        errors.put(f"{type(err).__name__}: {err}")
+        raise SystemExit(1) from None
+
+
+def _collect_in_workers(cfg: CollectConfig, writer: DatasetWriter, todo: list[int], bar) -> int:
+    """Rolls `todo` in `cfg.workers` processes (`_worker`), showing their steps on `bar`;
+    returns how many episodes succeeded. A worker's error stops the others and is raised here,
+    the episodes written so far kept for a resumed run."""
+    ctx = spawn_context()
+    episodes, errors = ctx.Queue(), ctx.Queue()
+    steps, successes = ctx.Value("q", 0), ctx.Value("q", 0)
+    n = min(cfg.workers, len(todo))
+    for ep in [*todo, *[None] * n]:
+        episodes.put(ep)
+    procs = [ctx.Process(target=_worker, args=(cfg, writer, episodes, steps, successes, errors)) for _ in range(n)]
+    shown = 0
+    try:
+        for p in procs:
+            p.start()
+        while any(p.is_alive() for p in procs) and not any(p.exitcode for p in procs):
+            time.sleep(0.5)
+            bar.update(steps.value - shown)
+            shown = steps.value
+        bar.update(steps.value - shown)
+        failed = [p.exitcode for p in procs if p.exitcode]
+        if failed:
+            try:
+                reason = errors.get(timeout=5.0)
+            except queue.Empty:  # it stopped before `_worker` ran
+                reason = f"exit code {failed[0]}; {MAIN_GUARD}"
+            raise RuntimeError(f"collect: a worker failed: {reason} (the episodes written so far are kept: the same command resumes)")
+    finally:
+        for p in procs:
+            if p.is_alive():
+                p.terminate()
+            p.join()
+    return successes.value
+
+
 def collect(cfg: CollectConfig, progress: bool = True) -> dict:
     """Rolls `cfg.policy` in `cfg.env` and writes the dataset `cfg.out` (resuming an interrupted
     collection of the same settings); one collection per output at a time."""
@@ -261,17 +381,12 @@ def _collect(cfg: CollectConfig, progress: bool) -> dict:
     maniskill = simulator_of(cfg.env) == "maniskill"
     if cfg.policy == "demo" and not maniskill:
         raise ValueError("--policy demo replays ManiSkill motion-planning solutions; for robosuite use --policy scripted")
+    if cfg.workers < 1:
+        raise ValueError(f"workers must be >= 1, got {cfg.workers}")
+    if cfg.workers > 1 and cfg.policy == "demo":
+        raise ValueError("workers: demonstration replays are collected in one process (the slots they fill are shared); give workers = 1")
     t_start = time.perf_counter()
-    options = {"cameras": list(cfg.cameras) if cfg.cameras else None, "width": cfg.width, "height": cfg.height}
-    if maniskill:
-        options["views"] = cfg.views
-        if cfg.policy == "demo":
-            options["control_mode"] = cfg.control_mode
-    elif not cfg.cameras and cfg.views != 2:
-        options["views"] = cfg.views  # robosuite: a ring instead of its named cameras (0: none)
-    if cfg.ring_subset:
-        options["ring_subset"] = list(cfg.ring_subset)
-    env = make_env(cfg.env, **options)
+    env = make_env(cfg.env, **_env_options(cfg))
     writer = None
     try:
         scripted = None
@@ -307,9 +422,9 @@ def _collect(cfg: CollectConfig, progress: bool) -> dict:
         per_demo = 1 + cfg.demo_replays if cfg.policy == "demo" else 1
         n_episodes = cfg.episodes * per_demo
         done = set(writer.completed())
-        remaining = n_episodes - sum(1 for e in done if e < n_episodes)  # counted, not listed: episodes may be many
-        demos = []
-        if cfg.policy == "demo" and remaining:
+        todo = [ep for ep in range(n_episodes) if ep not in done]
+        demos, slots = [], None
+        if cfg.policy == "demo" and todo:
             from qsgf.data.demos import generate_maniskill_demos, load_maniskill_demos
 
             task = env.env_id.split(":", 1)[1]
@@ -317,32 +432,13 @@ def _collect(cfg: CollectConfig, progress: bool) -> dict:
             demos = load_maniskill_demos(made)
             slots = _DemoSlots(writer.partial / "demo-slots.json", len(demos))
         steps_per_episode = np.mean([len(d.actions) for d in demos]) if demos else cfg.steps  # the bar's estimate
-        total = int(remaining * steps_per_episode)
-        bar = progress_bar(total, f"collect {env.env_id} ({cfg.policy})", progress)
-        successes = 0
-        for ep in range(n_episodes):
-            if ep in done:
-                continue
-            seed = cfg.seed * 100_003 + ep
-            rng = np.random.default_rng(seed)
-            if demos:
-                slot, replay = divmod(ep, per_demo)
-                episode = _demo_episode(env, demos[slots.demo(slot)], cfg, seed, replay > 0, bar)
-                while episode is None:  # only a slot's first, clean replay returns None
-                    slots.reject(slot)
-                    episode = _demo_episode(env, demos[slots.demo(slot)], cfg, seed, False, bar)
-            elif scripted is not None:
-                episode = _scripted_episode(env, scripted, cfg, seed, bar)
-            else:
-                episode = _Episode(env, env.reset(seed=seed))
-                for _ in range(cfg.steps):
-                    _, terminated, truncated, _ = episode.step(env.sample_action(rng))
-                    bar.update()
-                    if terminated or truncated:
-                        break
-            arrays = episode.arrays()
-            writer.write_episode(ep, arrays)
-            successes += int(arrays["success"].any())
+        bar = progress_bar(int(len(todo) * steps_per_episode), f"collect {env.env_id} ({cfg.policy})", progress)
+        if cfg.workers > 1 and len(todo) > 1:
+            env.close()  # each worker makes its own
+            env = None
+            successes = _collect_in_workers(cfg, writer, todo, bar)
+        else:
+            successes = _roll(env, scripted, demos, slots, cfg, writer, todo, bar)
         bar.close()
         path = writer.finalize(n_episodes)
     except BaseException:
@@ -350,12 +446,13 @@ def _collect(cfg: CollectConfig, progress: bool) -> dict:
             writer.discard_if_empty()  # a run that failed before its first episode leaves nothing behind
         raise
     finally:
-        env.close()
+        if env is not None:
+            env.close()
     return {
         "path": str(path),
         "episodes": n_episodes,
         "resumed": len(done),
-        "new_episodes": remaining,
+        "new_episodes": len(todo),
         "successes_new": successes,
         "seconds": time.perf_counter() - t_start,
     }

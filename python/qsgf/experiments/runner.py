@@ -273,13 +273,15 @@ def _check_collected(config) -> None:
         )
 
 
-def stage_data(cfg: ExperimentConfig, task: str) -> None:
-    """Pretraining views (the full ring) of one task; its RL data comes with stage_rl_data."""
+def stage_data(cfg: ExperimentConfig, task: str, workers: int = 1) -> None:
+    """Pretraining views (the full ring) of one task, collected by `workers` processes; its RL
+    data comes with stage_rl_data."""
     c = collect_for(cfg, task)
     _collect_once(
         cfg,
         task,
         Paths(cfg).pretrain_data(task),
+        workers=workers,
         episodes=c.pretrain_episodes,
         steps=c.pretrain_steps,
         views=c.views,
@@ -331,9 +333,9 @@ def stage_pretrain(cfg: ExperimentConfig, cell: Cell) -> Path:
     return run / "model.pt"
 
 
-def stage_rl_data(cfg: ExperimentConfig, task: str, inputs: int) -> None:
+def stage_rl_data(cfg: ExperimentConfig, task: str, inputs: int, workers: int = 1) -> None:
     """Offline / demonstration data seen by the encoder's input cameras (ring positions of the
-    first group, 0..inputs-1)."""
+    first group, 0..inputs-1), collected by `workers` processes."""
     paths, c = Paths(cfg), collect_for(cfg, task)
     cameras = {"views": c.views, "ring_subset": tuple(range(inputs))} if paths.rl_cameras else {"views": 0}
     options = {"demo_replays": c.demo_replays} if _policy(task) == "demo" else {}
@@ -341,7 +343,16 @@ def stage_rl_data(cfg: ExperimentConfig, task: str, inputs: int) -> None:
     if paths.recovering(task):
         options["recoveries"] = c.recoveries
     _collect_once(
-        cfg, task, paths.rl_data(task, inputs), episodes=c.rl_episodes, steps=c.rl_steps, seed=1, action_noise=noise, **cameras, **options
+        cfg,
+        task,
+        paths.rl_data(task, inputs),
+        episodes=c.rl_episodes,
+        steps=c.rl_steps,
+        seed=1,
+        action_noise=noise,
+        workers=workers,
+        **cameras,
+        **options,
     )
 
 
@@ -366,7 +377,8 @@ def stage_probe(cfg: ExperimentConfig, cell: Cell) -> dict:
     return result
 
 
-def stage_rl(cfg: ExperimentConfig, cell: Cell) -> dict:
+def stage_rl(cfg: ExperimentConfig, cell: Cell, seed_workers: int = 1) -> dict:
+    """The cell's seeds, `seed_workers` of them side by side (qsgf.rl.runner's workers)."""
     from qsgf import config as config_io
     from qsgf.rl.runner import RLConfig, train_rl
 
@@ -378,6 +390,7 @@ def stage_rl(cfg: ExperimentConfig, cell: Cell) -> dict:
         "out": str(paths.rl_run(cell)),
         "dataset": str(paths.rl_data(cell.task, cell.inputs)),
         "seeds": list(cfg.seeds),
+        "workers": seed_workers,
         **encoder,
         "env.id": cell.task,
         "env.size": cfg.collect.size,
@@ -387,6 +400,22 @@ def stage_rl(cfg: ExperimentConfig, cell: Cell) -> dict:
 
 
 # --- running ----------------------------------------------------------------------------
+
+
+def collection_workers(cfg: ExperimentConfig, use_ray: bool = False) -> tuple[int, int]:
+    """(processes per dataset, datasets side by side) of the collection stages: scripted
+    datasets one after another, each collected by all the workers (qsgf.data.collect's
+    workers); ManiSkill's demonstration replays, which collect in one process, side by side,
+    as Ray's tasks are."""
+    scripted = all(_policy(c.task) == "scripted" for c in cells(cfg))
+    return (cfg.workers, 1) if scripted and not use_ray else (1, cfg.workers)
+
+
+def seed_workers(cfg: ExperimentConfig, cells_left: int, use_ray: bool = False) -> int:
+    """Seeds each RL cell trains side by side (qsgf.rl.runner's workers): the workers' share
+    where fewer cells are left to train than there are workers (a part of a grid, or its last
+    cells), one otherwise and under Ray."""
+    return 1 if use_ray else max(1, cfg.workers // max(1, cells_left))
 
 
 def _guarded(fn: Callable, *args) -> dict:
@@ -518,9 +547,12 @@ def run_experiment(
     grid = cells(cfg)
     failed: dict[str, str] = {}  # what failed, by stage product, to blame the cells that needed it
 
-    def run_stage(title: str, jobs: dict[Any, tuple[Callable, tuple]], needs: Callable[[Any], list[Any]] = lambda k: []) -> dict[Any, Any]:
-        """Runs the jobs whose inputs did not fail; returns the values of those that succeeded
-        and records every failure (its own error, or the error of what it needed)."""
+    def run_stage(
+        title: str, jobs: dict[Any, tuple[Callable, tuple]], needs: Callable[[Any], list[Any]] = lambda k: [], workers: int = cfg.workers
+    ) -> dict[Any, Any]:
+        """Runs the jobs whose inputs did not fail, `workers` side by side; returns the values
+        of those that succeeded and records every failure (its own error, or the error of what
+        it needed)."""
         todo = {k: j for k, j in jobs.items() if not any(n in failed for n in needs(k))}
         for k in jobs:
             if k not in todo:
@@ -528,7 +560,7 @@ def run_experiment(
         log(f"qsgf experiment {cfg.name}: {title} ({len(todo)} job(s); progress lines every 30 s)")
         started = time.perf_counter()
         values = {}
-        for k, r in zip(todo, _map(list(todo.values()), use_ray, cfg.workers)):
+        for k, r in zip(todo, _map(list(todo.values()), use_ray, workers)):
             if r["ok"]:
                 values[k] = r["value"]
             else:
@@ -541,10 +573,11 @@ def run_experiment(
     modes = list(dict.fromkeys((c.task, c.mode) for c in grid if c.method != LOWDIM))
     pre = list(dict.fromkeys((c.task, c.method, c.mode, c.inputs) for c in grid if c.method != LOWDIM))
     rl_data = list(dict.fromkeys((c.task, c.inputs) for c in grid))
-    run_stage("collect pretraining views", {("data", t): (stage_data, (cfg, t)) for t in tasks})
+    by_dataset, side_by_side = collection_workers(cfg, use_ray)
+    run_stage("collect pretraining views", {("data", t): (stage_data, (cfg, t, by_dataset)) for t in tasks}, workers=side_by_side)
     run_stage("semantics", {("sem", t, m): (stage_semantics, (cfg, t, m)) for t, m in modes}, lambda k: [("data", k[1])])
     # The RL data before the pretraining: its episodes are the probe's, logged during pretraining.
-    run_stage("collect RL data", {("rldata", t, i): (stage_rl_data, (cfg, t, i)) for t, i in rl_data})
+    run_stage("collect RL data", {("rldata", t, i): (stage_rl_data, (cfg, t, i, by_dataset)) for t, i in rl_data}, workers=side_by_side)
     run_stage(
         "pretrain",
         {("pre", *p): (stage_pretrain, (cfg, Cell(p[0], p[1], "", p[2], p[3], cfg.semantics.tag))) for p in pre},
@@ -555,9 +588,11 @@ def run_experiment(
         {("probe", *p): (stage_probe, (cfg, Cell(p[0], p[1], "", p[2], p[3], cfg.semantics.tag))) for p in pre if probed(cfg, p[0], p[1])},
         lambda k: [("pre", *k[1:]), ("rldata", k[1], k[4])],
     )
+    left = [c for c in grid if not (paths.rl_run(c) / "results.json").exists()]
+    seeds_side_by_side = seed_workers(cfg, len(left), use_ray)
     outcomes = run_stage(
         "RL and evaluation",
-        {("rl", c): (stage_rl, (cfg, c)) for c in grid},
+        {("rl", c): (stage_rl, (cfg, c, seeds_side_by_side)) for c in grid},
         lambda k: [
             *([("pre", k[1].task, k[1].method, k[1].mode, k[1].inputs)] if k[1].method != LOWDIM else []),
             ("rldata", k[1].task, k[1].inputs),

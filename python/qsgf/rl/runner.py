@@ -9,6 +9,8 @@ with the simulator through `qsgf.rl.latent_env.LatentEnv`. `encoder.lr` > 0 fine
 pretrained encoder with the RL loss (the paper: 1e-7); GSRL's PointNet always learns. Every
 seed starts from the pretrained encoder. Evaluation always rolls the policy out in the
 simulator. Every seed's run resumes from its checkpoint; a finished seed is skipped.
+`workers` > 1 trains that many seeds side by side, each in a process of its own with `threads`
+torch threads; a seed's results do not depend on the process it ran in.
 
 `device` (qsgf.devices: "auto" = CUDA when torch sees a GPU) holds the encoder, the agents'
 networks and their batches; the simulators and the encoded dataset stay on the CPU. It is not
@@ -29,6 +31,7 @@ import torch
 from qsgf.atomic import atomic_path, atomic_save, load_checkpoint
 from qsgf.config import NonEmpty, Range
 from qsgf.devices import resolve_device
+from qsgf.progress import Progress
 from qsgf.rl import dapg
 from qsgf.rl.algorithms import SeedRun, algorithm
 from qsgf.rl.bcq import BCQConfig
@@ -67,6 +70,7 @@ class RLConfig:
     # runs a gradient step about twice as fast as two on a 2-core machine (per-op overheads);
     # 0 keeps torch's default. Run seeds or cells side by side instead (qsgf experiment's workers).
     threads: Annotated[int, Range(ge=0)] = 1
+    workers: Annotated[int, Range(ge=1)] = 1  # seeds trained side by side, each in a process of its own
     # Where the encoder and the networks run: "auto" (CUDA if torch sees a GPU, else CPU), "cpu",
     # "cuda" or "cuda:N".
     device: str = "auto"
@@ -246,7 +250,7 @@ def claim_run_folder(out: Path, cfg: RLConfig) -> None:
         Path(tmp).write_text(json.dumps(asdict(cfg), indent=2))
 
 
-def train_rl(cfg: RLConfig, progress: bool = True) -> dict:
+def train_rl(cfg: RLConfig, progress: Progress = True) -> dict:
     """Every seed of `cfg`; returns the summary also written to out/results.json. One run per
     `out` at a time."""
     from qsgf.atomic import exclusive
@@ -281,7 +285,7 @@ def _check(cfg: RLConfig) -> tuple[torch.device, int]:
     return device, object_dim
 
 
-def _train_rl(cfg: RLConfig, progress: bool, device: torch.device, object_dim: int) -> dict:
+def _train_rl(cfg: RLConfig, progress: Progress, device: torch.device, object_dim: int) -> dict:
     spec = algorithm(cfg.algorithm)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
@@ -291,34 +295,20 @@ def _train_rl(cfg: RLConfig, progress: bool, device: torch.device, object_dim: i
     episodes = encode_dataset(cfg.dataset, encoder, out / "encoder-inputs.pt")
     finals, curves = {}, {}
     settings = seed_settings(cfg)
+    pending = []
     for seed in cfg.seeds:
-        run = out / f"seed_{seed}"
-        done_file = run / "final.json"
-        if done_file.exists():
-            stored = json.loads(done_file.read_text())
-            if stored.get("settings") == settings:
-                finals[seed], curves[seed] = stored["final"], stored["curve"]
-                continue  # otherwise it trains on to the longer budget (_check refused other changes)
-        torch.manual_seed(seed)
-        encoder = load_scene_encoder(cfg.encoder, cfg.env.size, cfg.env.size, object_dim, device)  # every seed from the pretrained weights
-        section = getattr(cfg, cfg.algorithm)
-        seed_run = SeedRun(
-            type(section)(**{**asdict(section), "seed": seed}),
-            episodes,
-            run,
-            encoder,
-            lambda s, encoder=encoder: _make_env(cfg, encoder, s),
-            cfg.eval.episodes,
-            cfg.eval.every,
-            seed,
-            progress,
-            device,
-            cfg.eval.best_episodes,
-            (lambda n, s, encoder=encoder: _make_vector_env(cfg, encoder, device, n, s)) if batched_simulation(cfg, device) else None,
-        )
-        finals[seed], curves[seed] = spec.train_seed(cfg.algorithm, seed_run)
-        with atomic_path(done_file) as tmp:
-            Path(tmp).write_text(json.dumps({"final": finals[seed], "curve": curves[seed], "settings": settings}))
+        done_file = out / f"seed_{seed}" / "final.json"
+        stored = json.loads(done_file.read_text()) if done_file.exists() else None
+        if stored is not None and stored.get("settings") == settings:
+            finals[seed], curves[seed] = stored["final"], stored["curve"]
+        else:
+            pending.append(seed)  # not run, or trained on to a longer budget (_check refused other changes)
+    if cfg.workers > 1 and len(pending) > 1:
+        for seed, (final, curve) in zip(pending, _train_in_workers(cfg, pending, device, object_dim, progress)):
+            finals[seed], curves[seed] = final, curve
+    else:
+        for seed in pending:
+            finals[seed], curves[seed] = _train_seed(cfg, seed, episodes, device, object_dim, progress)
     rates = [finals[s]["success_rate"] for s in cfg.seeds]
     summary = {
         "algorithm": cfg.algorithm,
@@ -352,6 +342,70 @@ def _train_rl(cfg: RLConfig, progress: bool, device: torch.device, object_dim: i
     with atomic_path(out / "results.json") as tmp:
         Path(tmp).write_text(json.dumps(summary, indent=2))
     return summary
+
+
+def _train_seed(
+    cfg: RLConfig, seed: int, episodes: list[dict], device: torch.device, object_dim: int, progress: Progress
+) -> tuple[dict, list[dict]]:
+    """One seed from the pretrained encoder to its final evaluation (resuming its checkpoint);
+    writes and returns its final results and learning curve."""
+    spec = algorithm(cfg.algorithm)
+    run = Path(cfg.out) / f"seed_{seed}"
+    torch.manual_seed(seed)
+    encoder = load_scene_encoder(cfg.encoder, cfg.env.size, cfg.env.size, object_dim, device)  # every seed from the pretrained weights
+    section = getattr(cfg, cfg.algorithm)
+    seed_run = SeedRun(
+        type(section)(**{**asdict(section), "seed": seed}),
+        episodes,
+        run,
+        encoder,
+        lambda s: _make_env(cfg, encoder, s),
+        cfg.eval.episodes,
+        cfg.eval.every,
+        seed,
+        progress,
+        device,
+        cfg.eval.best_episodes,
+        (lambda n, s: _make_vector_env(cfg, encoder, device, n, s)) if batched_simulation(cfg, device) else None,
+    )
+    final, curve = spec.train_seed(cfg.algorithm, seed_run)
+    with atomic_path(run / "final.json") as tmp:
+        Path(tmp).write_text(json.dumps({"final": final, "curve": curve, "settings": seed_settings(cfg)}))
+    return final, curve
+
+
+def _seed_process(cfg: RLConfig, seed: int, device: str, object_dim: int, progress: Progress) -> tuple[dict, list[dict]]:
+    """`_train_seed` in a worker process: its threads, and the episodes from the run's cache."""
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    encoder = load_scene_encoder(cfg.encoder, cfg.env.size, cfg.env.size, object_dim, device)
+    episodes = encode_dataset(cfg.dataset, encoder, Path(cfg.out) / "encoder-inputs.pt")
+    return _train_seed(cfg, seed, episodes, torch.device(device), object_dim, progress)
+
+
+def _train_in_workers(cfg: RLConfig, seeds: list[int], device: torch.device, object_dim: int, progress: Progress) -> list[tuple]:
+    """`seeds` trained in `cfg.workers` processes; each reports in lines labelled with its seed
+    (bars of processes side by side would overwrite each other). A seed's error is raised
+    when the seeds already running have ended (and kept their results); seeds not yet started
+    are not started."""
+    from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures.process import BrokenProcessPool
+
+    from qsgf.processes import MAIN_GUARD, spawn_context
+
+    def label(seed: int):
+        return False if not progress else f"{progress if isinstance(progress, str) else cfg.algorithm} seed {seed}"
+
+    with ProcessPoolExecutor(min(cfg.workers, len(seeds)), mp_context=spawn_context()) as pool:
+        futures = [pool.submit(_seed_process, cfg, seed, str(device), object_dim, label(seed)) for seed in seeds]
+        try:
+            return [f.result() for f in futures]
+        except BrokenProcessPool:
+            raise RuntimeError(f"workers: {MAIN_GUARD}, or it was killed (out of memory?)") from None
+        except BaseException:
+            for f in futures:
+                f.cancel()
+            raise
 
 
 def plot_curves(curves: dict[int, list[dict]], path: Path, title: str, xlabel: str) -> Path:
