@@ -276,10 +276,11 @@ def method_step(method: str, cfg, batch: dict, steps: int) -> tuple[float, int]:
     return float(np.median(times[3:])) * 1000, int(np.median(faults[3:]))
 
 
-def allocator_section(args, rounds: int) -> list[str]:
+def allocator_section(args, rounds: int) -> tuple[list[str], dict[tuple[str, str], dict[str, float]]]:
     """Each method's step with freed memory kept in the process (what `qsgf pretrain` does:
     qsgf.memory) and with glibc's default allocator, each a process of its own running this
-    script with --method-only, alternating over `rounds`; the median of the per-process medians."""
+    script with --method-only, alternating over `rounds`; the section's lines and, by (method,
+    "kept" | "default"), the median over the rounds of the per-process medians."""
     import subprocess
 
     extra = ["--dataset", args.dataset] if args.dataset else []
@@ -319,7 +320,7 @@ def allocator_section(args, rounds: int) -> list[str]:
         lines.append(
             f"| {m} | {kept['ms']:.0f} | {default['ms']:.0f} | {default['ms'] / kept['ms']:.2f}x | {kept['faults']:.0f} | {default['faults']:.0f} |"
         )
-    return lines
+    return lines, med
 
 
 def main() -> None:
@@ -462,7 +463,9 @@ def main() -> None:
         f"Batch as above; NeRF-RL / SNeRL sample {cfg.nerf.rays} rays per sample with {cfg.nerf.coarse} + {cfg.nerf.fine} "
         "points (coarse + fine); CNN-AE (Finn's spatial autoencoder) reconstructs the input views in grayscale at "
         f"{cfg.cnn_ae.target_size}x{cfg.cnn_ae.target_size}; CURL encodes two crops; GSRL renders the target "
-        "from QGFS's per-pixel Gaussians without z or semantics (its PointNet trains in RL: benches/RESULTS-rl.md).",
+        "from QGFS's per-pixel Gaussians without z or semantics (its PointNet trains in RL: benches/RESULTS-rl.md). "
+        "Each method's steps run in processes of their own, as `qsgf pretrain` runs them (the next section's "
+        '"kept" column).',
         "",
         "| method | ms per step (median) | vs QGFS | supervised pixels per step | ms per 1000 supervised pixels |",
         "|---|---:|---:|---:|---:|",
@@ -476,11 +479,12 @@ def main() -> None:
         "snerl": B * cfg.snerl.rays,
         "gsrl": B * H * W,
     }
-    method_ms = {method: method_step(method, cfg, batch, args.steps // 2)[0] for method in METHODS}
+    allocator_lines, steps_ms = allocator_section(args, rounds=3)  # the table's steps: its "kept" column
+    method_ms = {method: steps_ms[method, "kept"]["ms"] for method in METHODS}
     for method, ms in method_ms.items():
         per = f"{1000 * ms / pixels[method]:.1f}" if pixels[method] else "n/a (contrastive)"
         lines.append(f"| {method} | {ms:.0f} | {ms / method_ms['qgfs']:.2f}x | {pixels[method] or '-'} | {per} |")
-    lines += allocator_section(args, rounds=3)
+    lines += allocator_lines
     if args.baseline:
         lines += beside(args, rounds=5)
     text = "\n".join(lines) + "\n"

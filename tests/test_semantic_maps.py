@@ -51,8 +51,14 @@ def test_id_features_follow_the_hierarchy(mode):
         assert not np.allclose(f[2], f[3])
 
 
-def test_text_embedder_runs_offline_and_separates_names():
+def test_text_embedder_runs_offline_and_separates_names(capfd):
+    from transformers.utils import logging as transformers_logging
+
+    capfd.readouterr()
     emb = NameEmbedder()
+    # Loading writes no bar of its own between the runner's progress lines, and leaves
+    # transformers' bars as they were.
+    assert capfd.readouterr().err == "" and transformers_logging.is_progress_bar_enabled()
     v = emb.embed_names(["cube", "cubeA", "panda_leftfinger"])
     assert v.shape == (3, 384)
     np.testing.assert_allclose(np.linalg.norm(v, axis=1), 1.0, atol=1e-5)

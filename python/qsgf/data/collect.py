@@ -320,7 +320,7 @@ def _collect_in_workers(cfg: CollectConfig, writer: DatasetWriter, todo: list[in
             try:
                 reason = errors.get(timeout=5.0)
             except queue.Empty:  # it stopped before `_worker` ran
-                reason = f"exit code {failed[0]}; {MAIN_GUARD}"
+                reason = f"exit code {failed[0]} before its first episode; {MAIN_GUARD}"
             raise RuntimeError(f"collect: a worker failed: {reason} (the episodes written so far are kept: the same command resumes)")
     finally:
         for p in procs:

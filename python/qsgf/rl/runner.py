@@ -401,7 +401,9 @@ def _train_in_workers(cfg: RLConfig, seeds: list[int], device: torch.device, obj
         try:
             return [f.result() for f in futures]
         except BrokenProcessPool:
-            raise RuntimeError(f"workers: {MAIN_GUARD}, or it was killed (out of memory?)") from None
+            raise RuntimeError(
+                f"workers: a worker process stopped (killed: out of memory?; or before its first job: {MAIN_GUARD})"
+            ) from None
         except BaseException:
             for f in futures:
                 f.cancel()
