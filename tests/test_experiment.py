@@ -112,6 +112,16 @@ def test_the_whole_grid_is_checked_before_anything_runs(tmp_path, change, messag
     assert main(["experiment", str(config)]) == 2 and not (tmp_path / "results").exists()
 
 
+def test_stage_jobs_run_in_worker_processes():
+    """`workers` > 1: the jobs run in spawned processes, their results in order, a failed job
+    reported beside the others."""
+    from qsgf.experiments.runner import _map
+
+    out = _map([(pow, (2, 3)), (divmod, (1, 0)), (pow, (3, 2))], use_ray=False, workers=2)
+    assert [o["ok"] for o in out] == [True, False, True]
+    assert out[0]["value"] == 8 and out[2]["value"] == 9 and "ZeroDivisionError" in out[1]["error"]
+
+
 def test_stage_jobs_run_as_ray_tasks():
     ray = pytest.importorskip("ray")
     from qsgf.experiments.runner import _map

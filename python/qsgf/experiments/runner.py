@@ -436,22 +436,14 @@ def _map(jobs: list[tuple[Callable, tuple]], use_ray: bool, workers: int = 1) ->
         return [_guarded(fn, *args) for fn, args in jobs]
     if not use_ray:
         import os
-        from concurrent.futures import ProcessPoolExecutor
-        from concurrent.futures.process import BrokenProcessPool
 
-        from qsgf.processes import MAIN_GUARD, spawn_context
+        from qsgf.processes import process_pool, results
 
         n = min(workers, len(jobs))
         threads = max(1, (os.cpu_count() or 1) // n)
-        # spawn: simulators and renderers do not survive a fork of a process that used them
-        with ProcessPoolExecutor(n, mp_context=spawn_context(), initializer=_worker_init, initargs=(threads,)) as pool:
-            futures = [pool.submit(_guarded, fn, *args) for fn, args in jobs]
-            try:
-                return [f.result() for f in futures]
-            except BrokenProcessPool:
-                raise RuntimeError(
-                    f"workers: a worker process stopped (killed: out of memory?; or before its first job: {MAIN_GUARD})"
-                ) from None
+        # spawned: simulators and renderers do not survive a fork of a process that used them
+        with process_pool(n, _worker_init, (threads,)) as pool:
+            return results([pool.submit(_guarded, fn, *args) for fn, args in jobs])
     import ray
 
     remote = ray.remote(_guarded)

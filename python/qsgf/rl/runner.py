@@ -388,26 +388,13 @@ def _train_in_workers(cfg: RLConfig, seeds: list[int], device: torch.device, obj
     (bars of processes side by side would overwrite each other). A seed's error is raised
     when the seeds already running have ended (and kept their results); seeds not yet started
     are not started."""
-    from concurrent.futures import ProcessPoolExecutor
-    from concurrent.futures.process import BrokenProcessPool
-
-    from qsgf.processes import MAIN_GUARD, spawn_context
+    from qsgf.processes import process_pool, results
 
     def label(seed: int):
         return False if not progress else f"{progress if isinstance(progress, str) else cfg.algorithm} seed {seed}"
 
-    with ProcessPoolExecutor(min(cfg.workers, len(seeds)), mp_context=spawn_context()) as pool:
-        futures = [pool.submit(_seed_process, cfg, seed, str(device), object_dim, label(seed)) for seed in seeds]
-        try:
-            return [f.result() for f in futures]
-        except BrokenProcessPool:
-            raise RuntimeError(
-                f"workers: a worker process stopped (killed: out of memory?; or before its first job: {MAIN_GUARD})"
-            ) from None
-        except BaseException:
-            for f in futures:
-                f.cancel()
-            raise
+    with process_pool(min(cfg.workers, len(seeds))) as pool:
+        return results([pool.submit(_seed_process, cfg, seed, str(device), object_dim, label(seed)) for seed in seeds])
 
 
 def plot_curves(curves: dict[int, list[dict]], path: Path, title: str, xlabel: str) -> Path:
