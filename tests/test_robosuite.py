@@ -252,8 +252,8 @@ def test_a_script_without_a_main_guard_is_told_why_its_workers_stop(tmp_path):
     r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300)
     assert r.returncode != 0
     last = r.stderr.strip().splitlines()[-1]
-    assert last.startswith("RuntimeError: collect: a worker failed: exit code 1 before its first episode; a script that runs workers > 1")
-    assert 'if __name__ == "__main__":' in last
+    assert last.startswith("RuntimeError: collect: a worker failed: RuntimeError: workers: a worker process stopped")
+    assert 'a script that runs workers > 1 must keep its top level under `if __name__ == "__main__":`' in last
     assert not (tmp_path / "x.h5").exists()
 
 

@@ -27,7 +27,7 @@ Policies:
               `episodes` x (1 + `demo_replays`) episodes, demonstration k's at k x (1 + replays).
 
 `workers` > 1 rolls the scripted and random policies' episodes in that many processes, each with
-a simulator of its own, taking the next episode not yet taken. Every episode draws from its own
+a simulator of its own (made for its first episode), taking the next episode not yet taken. Every episode draws from its own
 seed and resets its simulator, so the file holds the same episodes, in the same order, as a
 collection in one process. Demonstration replays stay in one process: the slots they fill are
 shared state.
@@ -36,7 +36,6 @@ shared state.
 from __future__ import annotations
 
 import json
-import queue
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -48,7 +47,7 @@ from qsgf.data.dataset import DatasetWriter, stack_observations
 from qsgf.data.demos import DEFAULT_CONTROL_MODE
 from qsgf.envs import make_env
 from qsgf.envs.registry import simulator_of
-from qsgf.processes import MAIN_GUARD, spawn_context
+from qsgf.processes import process_pool, results, spawn_context
 from qsgf.progress import bar as progress_bar
 
 POLICIES = ("random", "scripted", "demo")
@@ -272,62 +271,45 @@ class _SharedCount:
             self.value.value += n
 
 
-def _worker(cfg: CollectConfig, writer: DatasetWriter, episodes, steps, successes, errors) -> None:
-    """One collection process: rolls the episodes it takes from the queue `episodes` until it
-    reads None, adding to the shared `steps` and `successes`; an error goes to `errors`."""
-    try:
-        env = make_env(cfg.env, **_env_options(cfg))
-        try:
-            scripted = None
-            if cfg.policy == "scripted":
-                from qsgf.data.scripted import make_policy
+_WORKER: dict = {}  # in a worker process: its simulator, demonstrator and shared step counter
 
-                scripted = make_policy(env)
-            bar = _SharedCount(steps)
-            while (ep := episodes.get()) is not None:
-                won = _roll(env, scripted, [], None, cfg, writer, [ep], bar)
-                with successes.get_lock():
-                    successes.value += won
-        finally:
-            env.close()
-    except BaseException as err:
-        errors.put(f"{type(err).__name__}: {err}")
-        raise SystemExit(1) from None
+
+def _start_worker(steps) -> None:
+    _WORKER["bar"] = _SharedCount(steps)
+
+
+def _worker_episode(cfg: CollectConfig, writer: DatasetWriter, ep: int) -> int:
+    """Episode `ep` rolled and written in a worker process, with the simulator it made for its
+    first episode; returns 1 if it succeeded."""
+    if "env" not in _WORKER:
+        _WORKER["env"] = make_env(cfg.env, **_env_options(cfg))
+        if cfg.policy == "scripted":
+            from qsgf.data.scripted import make_policy
+
+            _WORKER["scripted"] = make_policy(_WORKER["env"])
+    return _roll(_WORKER["env"], _WORKER.get("scripted"), [], None, cfg, writer, [ep], _WORKER["bar"])
 
 
 def _collect_in_workers(cfg: CollectConfig, writer: DatasetWriter, todo: list[int], bar) -> int:
-    """Rolls `todo` in `cfg.workers` processes (`_worker`), showing their steps on `bar`;
-    returns how many episodes succeeded. A worker's error stops the others and is raised here,
-    the episodes written so far kept for a resumed run."""
-    ctx = spawn_context()
-    episodes, errors = ctx.Queue(), ctx.Queue()
-    steps, successes = ctx.Value("q", 0), ctx.Value("q", 0)
-    n = min(cfg.workers, len(todo))
-    for ep in [*todo, *[None] * n]:
-        episodes.put(ep)
-    procs = [ctx.Process(target=_worker, args=(cfg, writer, episodes, steps, successes, errors)) for _ in range(n)]
-    shown = 0
-    try:
-        for p in procs:
-            p.start()
-        while any(p.is_alive() for p in procs) and not any(p.exitcode for p in procs):
-            time.sleep(0.5)
+    """Rolls `todo` in `cfg.workers` processes (qsgf.processes), showing their steps on `bar`;
+    returns how many episodes succeeded. An error is raised in one line once the episodes
+    running have been written; those written are kept for a resumed run."""
+    from concurrent.futures import FIRST_EXCEPTION, wait
+
+    steps = spawn_context().Value("q", 0)
+    with process_pool(min(cfg.workers, len(todo)), _start_worker, (steps,)) as pool:
+        futures = [pool.submit(_worker_episode, cfg, writer, ep) for ep in todo]
+        pending, shown = set(futures), 0
+        while pending and not any(f.done() and f.exception() for f in futures):
+            _, pending = wait(pending, timeout=0.5, return_when=FIRST_EXCEPTION)
             bar.update(steps.value - shown)
             shown = steps.value
-        bar.update(steps.value - shown)
-        failed = [p.exitcode for p in procs if p.exitcode]
-        if failed:
-            try:
-                reason = errors.get(timeout=5.0)
-            except queue.Empty:  # it stopped before `_worker` ran
-                reason = f"exit code {failed[0]} before its first episode; {MAIN_GUARD}"
-            raise RuntimeError(f"collect: a worker failed: {reason} (the episodes written so far are kept: the same command resumes)")
-    finally:
-        for p in procs:
-            if p.is_alive():
-                p.terminate()
-            p.join()
-    return successes.value
+        try:
+            return sum(results(futures))
+        except Exception as err:
+            raise RuntimeError(
+                f"collect: a worker failed: {type(err).__name__}: {err} (the episodes written so far are kept: the same command resumes)"
+            ) from None
 
 
 def collect(cfg: CollectConfig, progress: bool = True) -> dict:
