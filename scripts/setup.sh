@@ -38,18 +38,28 @@ if ! command -v cargo >/dev/null 2>&1; then
   exit 1
 fi
 
+# The versions the tests passed with (scripts/lock.sh regenerates the file); QSGF_LOCK=none
+# installs the newest that pyproject.toml's ranges allow instead.
+LOCK="${QSGF_LOCK:-requirements/lock.txt}"
+constraints=()
+if [ "$LOCK" != none ]; then
+  [ -f "$LOCK" ] || { echo "setup: no lock file at $LOCK (QSGF_LOCK=none installs unpinned)" >&2; exit 1; }
+  constraints=(-c "$LOCK")
+fi
+
 if [ ! -x "$VENV/bin/python" ]; then
   echo "setup: creating virtual environment $VENV"
   "$PY" -m venv "$VENV"
 fi
-"$VENV/bin/python" -m pip install -q --upgrade pip
+pip=("$VENV/bin/python" -m pip install -q "${constraints[@]}")
+"${pip[@]}" --upgrade pip setuptools
 # torch first (large); numpy < 2 because ManiSkill's motion planner (mplib) needs it.
-"$VENV/bin/python" -c "import torch" >/dev/null 2>&1 || "$VENV/bin/python" -m pip install -q torch "numpy<2"
-"$VENV/bin/python" -m pip install -q "numpy<2" maturin pytest pillow ruff
+"${pip[@]}" "${QSGF_TORCH:-torch}" "numpy<2"
+"${pip[@]}" "numpy<2" maturin pytest pillow ruff hypothesis
 echo "setup: building and installing qsgf (with the robosuite and ManiSkill3 simulators)"
-"$VENV/bin/python" -m pip install -q ".[robosuite,maniskill,semantics,ray]" "numpy<2"
+"${pip[@]}" ".[robosuite,maniskill,semantics,ray]" "numpy<2"
 # robomimic 0.3's algorithms, for the cross-checks (tests/test_robomimic_crosscheck.py,
 # benches/bench_robomimic.py). Without its dependencies: egl_probe builds only with cmake and
 # serves robomimic's env wrapper alone (which needs mujoco_py, not installable beside robosuite 1.5).
-"$VENV/bin/python" -c "import robomimic" >/dev/null 2>&1 || "$VENV/bin/python" -m pip install -q --no-deps "robomimic==0.3.0" termcolor psutil imageio
+"${pip[@]}" --no-deps "robomimic==0.3.0" termcolor psutil imageio
 echo "setup: done. Activate with: source $VENV/bin/activate"

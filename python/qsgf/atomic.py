@@ -126,3 +126,33 @@ def load_checkpoint(path: str | os.PathLike, what: str = "checkpoint") -> dict:
     if not isinstance(state, dict):
         raise ValueError(f"{what}: {path} holds a {type(state).__name__}, not a qsgf checkpoint")
     return state
+
+
+def sha256_of(path: str | os.PathLike) -> str:
+    """The file's SHA-256, hex."""
+    import hashlib
+
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def load_pinned_weights(path: str | os.PathLike, sha256: str, what: str) -> dict:
+    """A weight file that an installed package ships in torch's legacy (non-zip) format, which
+    torch >= 2.16 no longer reads under `weights_only`: loaded in full only when its SHA-256 is
+    `sha256`, the one recorded in qsgf's source for that package's file, so that no other file
+    can run code when loaded. A file that differs gets one line naming it."""
+    import torch
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{what}: no file at {path} (reinstall the package that ships it)")
+    found = sha256_of(path)
+    if found != sha256:
+        raise ValueError(
+            f"{what}: {path} has SHA-256 {found[:16]}..., not the {sha256[:16]}... of the file qsgf was tested with: "
+            "reinstall the package that ships it"
+        )
+    return torch.load(path, map_location="cpu", weights_only=False)  # the pinned file: tensors in an OrderedDict
