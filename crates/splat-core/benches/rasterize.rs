@@ -3,7 +3,7 @@
 //! 128^2, like the unprojected depth points QGFS renders), camera fx = fy = image width.
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
-use splat_core::{backward, forward, synthetic, Camera, Gaussians, Rendered, Settings};
+use splat_core::{backward, forward, synthetic, Camera, Gaussians, Rendered, Settings, DEFAULT_MAX_PAIR_BYTES};
 use std::time::Duration;
 
 fn to32(v: &[f64]) -> Vec<f32> {
@@ -21,7 +21,14 @@ fn bench(cr: &mut Criterion) {
                 let gs = Gaussians { means: &m, quats: &q, scales: &s, opacities: &o, features: &f, batch: 1, count: n, channels: c };
                 let sz = size as f64;
                 let cams = [Camera::looking_forward(sz, sz, sz / 2.0, sz / 2.0)];
-                let st = Settings { width: size, height: size, near: 0.01, eps2d: 0.3, background: vec![0.0f32; c] };
+                let st = Settings {
+                    width: size,
+                    height: size,
+                    near: 0.01,
+                    eps2d: 0.3,
+                    background: vec![0.0f32; c],
+                    max_pair_bytes: DEFAULT_MAX_PAIR_BYTES,
+                };
                 let id = format!("n{n}_{size}px_c{c}");
                 group.bench_function(BenchmarkId::new("forward", &id), |bch| bch.iter(|| forward(&gs, &cams, &st).unwrap()));
                 let hw = size * size;

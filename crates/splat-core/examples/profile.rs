@@ -1,7 +1,7 @@
 //! Runs one benchmark case in a loop and prints the best times, for `perf record` / `valgrind --tool=callgrind`:
 //! `cargo run --release -p splat-core --example profile -- [N] [SIZE] [C] [ITERS]`.
 
-use splat_core::{backward, forward, synthetic, Camera, Gaussians, Rendered, Settings};
+use splat_core::{backward, forward, synthetic, Camera, Gaussians, Rendered, Settings, DEFAULT_MAX_PAIR_BYTES};
 use std::time::Instant;
 
 /// As the Python extension's (`QSGF_BLOCK_CACHE=0` to time the system allocator alone).
@@ -29,7 +29,8 @@ fn main() {
     let gs = Gaussians { means: &m, quats: &q, scales: &s, opacities: &o, features: &f, batch: 1, count: n, channels: c };
     let sz = size as f64;
     let cams = [Camera::looking_forward(sz, sz, sz / 2.0, sz / 2.0)];
-    let st = Settings { width: size, height: size, near: 0.01, eps2d: 0.3, background: vec![0.0f32; c] };
+    let st =
+        Settings { width: size, height: size, near: 0.01, eps2d: 0.3, background: vec![0.0f32; c], max_pair_bytes: DEFAULT_MAX_PAIR_BYTES };
     let hw = size * size;
     let up = Rendered { features: vec![1.0f32; hw * c], alpha: vec![1.0; hw], depth: vec![1.0; hw] };
     let (mut tf, mut tb) = (f64::INFINITY, f64::INFINITY);

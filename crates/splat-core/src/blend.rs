@@ -54,6 +54,19 @@ pub struct Splat<T> {
 /// Per-pair partial gradient layout: u, v, conic (3), opacity, z, then the C channels.
 pub const PAIR_HEAD: usize = 7;
 
+/// Chunks of record a band reserves per pair up front (a Gaussian of the QGFS scenes covers
+/// ~4 chunks of each tile it touches); the records grow past it where pairs visit more.
+pub const RESERVED_CHUNKS: usize = 6;
+
+/// The most chunks one pair can visit: every chunk of its tile.
+pub const CHUNKS_PER_TILE: usize = PIXELS / LANES;
+
+/// Bytes the forward pass's records hold per pair for certain: its two offsets and the
+/// reservation of [`RESERVED_CHUNKS`] masks and `exp(-sigma)` chunks.
+pub const fn record_bytes_per_pair<T>() -> usize {
+    2 * std::mem::size_of::<u32>() + RESERVED_CHUNKS * (1 + LANES * std::mem::size_of::<T>())
+}
+
 /// How far down a tile list the blending loops prefetch.
 pub const PREFETCH_PAIRS: usize = 4;
 
@@ -286,9 +299,8 @@ fn forward_band_c<V: Lanes, C: Channels>(frame: &FrameView<V::T>, ty: usize, out
     let mut kept = 0usize;
     records.visited = 0;
     records.blended = 0;
-    // A Gaussian of the QGFS scenes covers ~4 chunks of each tile it touches.
-    records.masks.reserve(band_pairs * 6);
-    records.exps.resize(band_pairs * 6 * LANES + LANES, V::T::zero());
+    records.masks.reserve(band_pairs * RESERVED_CHUNKS);
+    records.exps.resize(band_pairs * RESERVED_CHUNKS * LANES + LANES, V::T::zero());
     for tx in 0..bins.tiles_x {
         let tile = ty * bins.tiles_x + tx;
         let rect = bins.tile_rect(tile, frame.width, frame.height);
@@ -520,7 +532,7 @@ mod tests {
     use super::*;
     use crate::lanes::F32x8;
     use crate::real::Fused;
-    use crate::{project_frame, synthetic, Camera, FrameState, Gaussians, Settings};
+    use crate::{bin_frame, project_frame, synthetic, Camera, FrameState, Gaussians, Settings, DEFAULT_MAX_PAIR_BYTES};
 
     /// Forward outputs, records and reverse-pass partials of every band of one image.
     struct Bands {
@@ -581,8 +593,16 @@ mod tests {
             let gs = Gaussians { means: &m, quats: &q, scales: &sc_, opacities: &o, features: &f, batch: 1, count: n, channels: c };
             let (w, h) = (61, 45);
             let cam = Camera::looking_forward(50.0, 50.0, 30.0, 22.0);
-            let s = Settings { width: w, height: h, near: 0.01, eps2d: 0.3, background: (0..c).map(|i| 0.1 * i as f32).collect() };
-            let st = project_frame(&gs, 0, &cam, &s).unwrap();
+            let s = Settings {
+                width: w,
+                height: h,
+                near: 0.01,
+                eps2d: 0.3,
+                background: (0..c).map(|i| 0.1 * i as f32).collect(),
+                max_pair_bytes: DEFAULT_MAX_PAIR_BYTES,
+            };
+            let (splats, footprints) = project_frame(&gs, 0, &cam, &s);
+            let st = bin_frame(splats, &footprints, &s);
             // SAFETY: the CPU has AVX2 and FMA, checked above.
             let avx = unsafe { avx_bands(&st, &f, &s, c) };
             let fused = bands::<Portable<f32, Fused>>(&st, &f, &s, c);

@@ -34,38 +34,87 @@ use project4::Four;
 use rayon::prelude::*;
 use tiles::{Footprint, TileBins};
 
-/// The most memory the (tile, Gaussian) work lists of one call may take (their bytes per pair:
-/// `pair_bytes`); a call over it is refused before they are allocated.
-pub const MAX_PAIR_BYTES: usize = 8 << 30;
+/// Default of [`Settings::max_pair_bytes`]: 8 GiB, room for ~34 million pairs in float32 at
+/// C = 3, 1100 times the benchmark scene's 30k (benches/RESULTS.md), and the budget of the
+/// output buffers too (python/qsgf/render.py, `MAX_OUTPUT_BYTES`). Fixed rather than a share
+/// of the machine's memory, so that a call refused on one machine is refused on all.
+pub const DEFAULT_MAX_PAIR_BYTES: u64 = 8 << 30;
 
-/// Bytes a call holds per (tile, Gaussian) pair: its sort key and its two index entries, and
-/// the partial gradient row the backward pass writes for it.
-pub fn pair_bytes<T>(channels: usize) -> usize {
-    16 + 4 + 4 + (PAIR_HEAD + channels) * std::mem::size_of::<T>()
+/// The most (tile, Gaussian) pairs one image may have, whatever the limit: its record offsets
+/// (up to [`blend::CHUNKS_PER_TILE`] chunks a pair) and slots are `u32`.
+pub const MAX_IMAGE_PAIRS: u64 = u32::MAX as u64 / blend::CHUNKS_PER_TILE as u64;
+
+/// Bytes a call allocates per (tile, Gaussian) pair for certain: its two tile-list entries
+/// (`u32`), the forward records ([`blend::record_bytes_per_pair`]) and the partial gradient row
+/// of the backward pass. Records past their reservation are not counted.
+pub fn pair_bytes<T>(channels: usize) -> u64 {
+    let bins = 2 * std::mem::size_of::<u32>() as u64;
+    let records = blend::record_bytes_per_pair::<T>() as u64;
+    let partials = (PAIR_HEAD as u64).saturating_add(channels as u64).saturating_mul(std::mem::size_of::<T>() as u64);
+    bins.saturating_add(records).saturating_add(partials)
 }
 
-/// A call whose Gaussians cover more (tile, Gaussian) pairs than `MAX_PAIR_BYTES` allows.
+/// A call refused before its pair buffers were allocated: they would take more than
+/// [`Settings::max_pair_bytes`], or one image has more than [`MAX_IMAGE_PAIRS`] pairs.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct TooManyPairs {
-    /// Image of the batch that was refused, and the pairs it needed.
+    /// (tile, Gaussian) pairs of all images, and the bytes their buffers would take.
+    pub pairs: u64,
+    pub bytes: u64,
+    /// The limit on `bytes`.
+    pub limit: u64,
+    /// The most pairs the call may have under the limit (`limit / pair_bytes`).
+    pub max_pairs: u64,
+    /// The image with the most pairs (the first of them), and its pairs.
     pub image: usize,
-    pub pairs: usize,
-    /// The pairs one image of this call may have.
-    pub limit: usize,
+    pub image_pairs: u64,
+}
+
+impl TooManyPairs {
+    /// One line: the figures, the limit (named `limit_name`) and what to do.
+    pub fn message(&self, limit_name: &str) -> String {
+        let image_max = self.max_pairs.min(MAX_IMAGE_PAIRS);
+        let who = if self.image_pairs > image_max {
+            format!("image {} needs {} tile-Gaussian pairs, over the {image_max} one image may have", self.image, self.image_pairs)
+        } else {
+            format!("the images need {} tile-Gaussian pairs together, over the {} one call may have", self.pairs, self.max_pairs)
+        };
+        let (side, raise) = if self.bytes > self.limit { ("above", ", or raise the limit") } else { ("within", "") };
+        format!(
+            "{who}: ~{} of work lists, {side} the limit of {} ({limit_name}); render fewer or smaller Gaussians or a smaller image{raise}",
+            size(self.bytes),
+            size(self.limit)
+        )
+    }
 }
 
 impl std::fmt::Display for TooManyPairs {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(
-            f,
-            "image {} needs {} tile-Gaussian pairs, over the {} one image of this call may have ({} GiB for the call's work lists): \
-             render fewer, smaller or less opaque Gaussians, or smaller images",
-            self.image,
-            self.pairs,
-            self.limit,
-            MAX_PAIR_BYTES >> 30
-        )
+        f.write_str(&self.message("Settings::max_pair_bytes"))
     }
+}
+
+impl std::error::Error for TooManyPairs {}
+
+/// Bytes in the largest binary unit that keeps them >= 1, one decimal.
+fn size(bytes: u64) -> String {
+    let units = ["KiB", "MiB", "GiB", "TiB", "PiB", "EiB"];
+    match (1..=units.len()).rev().find(|&k| bytes >> (10 * k) > 0) {
+        Some(k) => format!("{:.1} {}", bytes as f64 / (1u64 << (10 * k)) as f64, units[k - 1]),
+        None => format!("{bytes} bytes"),
+    }
+}
+
+/// Refuses a call whose images have these pair counts when [`TooManyPairs`] says so.
+fn check_pairs<T>(pairs: &[u64], channels: usize, limit: u64) -> Result<(), TooManyPairs> {
+    let total = pairs.iter().fold(0u64, |a, &p| a.saturating_add(p));
+    let per_pair = pair_bytes::<T>(channels);
+    let bytes = total.saturating_mul(per_pair);
+    let (image, image_pairs) = pairs.iter().copied().enumerate().fold((0, 0), |m, (b, p)| if p > m.1 { (b, p) } else { m });
+    if bytes <= limit && image_pairs <= MAX_IMAGE_PAIRS {
+        return Ok(());
+    }
+    Err(TooManyPairs { pairs: total, bytes, limit, max_pairs: limit / per_pair, image, image_pairs })
 }
 
 /// B scenes of N Gaussians each, row-major, activated (scales > 0, opacities in [0, 1]).
@@ -113,6 +162,9 @@ pub struct Settings<T> {
     pub eps2d: f64,
     /// One value per channel, blended as `(1 - alpha) * background`.
     pub background: Vec<T>,
+    /// The most bytes the call's (tile, Gaussian) pair buffers may take ([`pair_bytes`] a
+    /// pair); [`DEFAULT_MAX_PAIR_BYTES`] unless the caller knows better.
+    pub max_pair_bytes: u64,
 }
 
 /// Rendered images, row-major: features (B, H, W, C), alpha and depth (B, H, W).
@@ -187,7 +239,8 @@ pub struct Gradients<T> {
     pub features: Vec<T>,
 }
 
-fn project_frame<T: Real>(gs: &Gaussians<T>, b: usize, cam: &Camera, s: &Settings<T>) -> Result<FrameState<T>, TooManyPairs> {
+/// Every Gaussian's splat and footprint in image `b` (default ones where it is culled).
+fn project_frame<T: Real>(gs: &Gaussians<T>, b: usize, cam: &Camera, s: &Settings<T>) -> (Vec<Splat<T>>, Vec<Footprint>) {
     let mut splats = vec![Splat::<T>::default(); gs.count];
     let mut footprints = vec![Footprint::default(); gs.count];
     splats.par_chunks_mut(project4::WIDTH).zip(footprints.par_chunks_mut(project4::WIDTH)).enumerate().for_each(
@@ -204,11 +257,14 @@ fn project_frame<T: Real>(gs: &Gaussians<T>, b: usize, cam: &Camera, s: &Setting
             }
         },
     );
-    let limit = MAX_PAIR_BYTES / pair_bytes::<T>(gs.channels) / gs.batch.max(1);
-    let bins = tiles::bin(&footprints, s.width, s.height, limit).map_err(|pairs| TooManyPairs { image: b, pairs, limit })?;
-    let hw = s.width * s.height;
+    (splats, footprints)
+}
+
+/// The tile lists of one projected image, and its per-pixel state (allocates its pairs).
+fn bin_frame<T: Real>(splats: Vec<Splat<T>>, footprints: &[Footprint], s: &Settings<T>) -> FrameState<T> {
+    let bins = tiles::bin(footprints, s.width, s.height);
     let records = (0..bins.tiles_y).map(|_| BandRecords::default()).collect();
-    Ok(FrameState { bins, splats, transmittance: vec![T::one(); hw], records })
+    FrameState { bins, splats, transmittance: vec![T::one(); s.width * s.height], records }
 }
 
 fn frame_view<'a, T: Real>(gs: &Gaussians<'a, T>, b: usize, st: &'a FrameState<T>, s: &'a Settings<T>) -> FrameView<'a, T> {
@@ -225,16 +281,19 @@ fn frame_view<'a, T: Real>(gs: &Gaussians<'a, T>, b: usize, st: &'a FrameState<T
 
 /// Renders B images; `cameras[b]` views scene `b`. Inputs must be validated by the caller
 /// (lengths consistent with `batch`, `count`, `channels`; `background.len() == channels`).
-/// Refuses a call whose work lists would exceed `MAX_PAIR_BYTES` (`TooManyPairs`) before
-/// allocating them or the images.
+/// Counts the (tile, Gaussian) pairs of all images after projection, and refuses the call
+/// (`TooManyPairs`) before allocating them or the images when their buffers, those of the
+/// backward pass included, would exceed `s.max_pair_bytes`.
 ///
 /// # Panics
 /// If `channels`, `width` or `height` is 0.
 pub fn forward<T: Real>(gs: &Gaussians<T>, cameras: &[Camera], s: &Settings<T>) -> Result<(Rendered<T>, ForwardState<T>), TooManyPairs> {
     let (w, h, c) = (s.width, s.height, gs.channels);
     assert!(c > 0 && w > 0 && h > 0, "channels, width and height must be positive");
-    let mut frames: Vec<FrameState<T>> =
-        (0..gs.batch).into_par_iter().map(|b| project_frame(gs, b, &cameras[b], s)).collect::<Result<_, _>>()?;
+    let projected: Vec<_> = (0..gs.batch).into_par_iter().map(|b| project_frame(gs, b, &cameras[b], s)).collect();
+    let pairs: Vec<u64> = projected.iter().map(|(_, footprints)| tiles::pairs(footprints)).collect();
+    check_pairs::<T>(&pairs, c, s.max_pair_bytes)?;
+    let mut frames: Vec<FrameState<T>> = projected.into_par_iter().map(|(splats, footprints)| bin_frame(splats, &footprints, s)).collect();
     let mut out = Rendered {
         features: vec![T::zero(); gs.batch * h * w * c],
         alpha: vec![T::zero(); gs.batch * h * w],

@@ -93,19 +93,36 @@ impl Footprint {
     }
 }
 
-/// Bins the Gaussians of one image, one footprint each. Refuses, with the number of (tile,
-/// Gaussian) pairs the image would need, when that is over `max_pairs` (checked before the
-/// pair lists are allocated).
-pub fn bin(footprints: &[Footprint], width: usize, height: usize, max_pairs: usize) -> Result<TileBins, usize> {
+/// Tile columns `tx0..tx1` and rows `ty0..ty1` a non-empty pixel rectangle overlaps.
+fn tile_span(r: &Rect) -> (usize, usize, usize, usize) {
+    (r.x0 / TILE, (r.x1 - 1) / TILE + 1, r.y0 / TILE, (r.y1 - 1) / TILE + 1)
+}
+
+/// Number of tiles a pixel rectangle overlaps: its (tile, Gaussian) pairs; None on overflow.
+pub fn tiles_of(r: &Rect) -> Option<u64> {
+    if r.is_empty() {
+        return Some(0);
+    }
+    let (tx0, tx1, ty0, ty1) = tile_span(r);
+    ((tx1 - tx0) as u64).checked_mul((ty1 - ty0) as u64)
+}
+
+/// Number of (tile, Gaussian) pairs `bin` makes of these footprints, without allocating;
+/// `u64::MAX` if it overflows.
+pub fn pairs(footprints: &[Footprint]) -> u64 {
+    footprints.par_iter().map(|f| tiles_of(&f.rect)).try_reduce(|| 0, |a, b| a.checked_add(b)).unwrap_or(u64::MAX)
+}
+
+/// Bins the Gaussians of one image, one footprint each. Allocates two `u32` per (tile,
+/// Gaussian) pair: the caller bounds them first ([`pairs`]).
+pub fn bin(footprints: &[Footprint], width: usize, height: usize) -> TileBins {
     let tiles_x = width.div_ceil(TILE);
     let tiles_y = height.div_ceil(TILE);
     let n_tiles = tiles_x * tiles_y;
     let rect = |g: usize| &footprints[g].rect;
-    let tile_span = |r: &Rect| (r.x0 / TILE, (r.x1 - 1) / TILE + 1, r.y0 / TILE, (r.y1 - 1) / TILE + 1);
 
     // Each Gaussian's pair count (its slots) and each tile's, beside the front-to-back order of
-    // the Gaussians: the total is checked against `max_pairs` before any per-pair list is
-    // allocated.
+    // the Gaussians.
     let count = || {
         let mut slot_offsets = vec![0usize; footprints.len() + 1];
         for (g, r) in footprints.iter().map(|f| &f.rect).enumerate() {
@@ -141,9 +158,6 @@ pub fn bin(footprints: &[Footprint], width: usize, height: usize, max_pairs: usi
     };
     let ((slot_offsets, offsets), order) = rayon::join(count, depth_order);
     let n_pairs = slot_offsets[footprints.len()];
-    if n_pairs > max_pairs {
-        return Err(n_pairs);
-    }
     debug_assert_eq!(n_pairs, offsets[n_tiles]);
     let mut entries = vec![0u32; n_pairs];
     let mut slots = vec![0u32; n_pairs];
@@ -165,7 +179,7 @@ pub fn bin(footprints: &[Footprint], width: usize, height: usize, max_pairs: usi
             }
         }
     }
-    Ok(TileBins { tiles_x, tiles_y, offsets, entries, slot_offsets, slots })
+    TileBins { tiles_x, tiles_y, offsets, entries, slot_offsets, slots }
 }
 
 /// Sorts by the keys, keeping items with equal keys in their order (LSD radix sort, a byte
@@ -230,6 +244,37 @@ mod tests {
     }
 
     #[test]
+    fn pairs_count_the_tiles_each_rect_overlaps() {
+        // A 48 x 32 image: 3 x 2 tiles of 16 px.
+        let fp = |x0, x1, y0, y1| Footprint { rect: Rect { x0, x1, y0, y1 }, z: 1.0 };
+        let footprints = [
+            fp(0, 16, 0, 16),   // tile 0 exactly: 1
+            fp(15, 17, 15, 17), // across both boundaries: 2 x 2 = 4
+            fp(16, 32, 0, 1),   // ends on a boundary: 1
+            fp(0, 48, 0, 32),   // the whole image: 6
+            fp(47, 48, 31, 32), // the last pixel: 1
+            fp(5, 5, 0, 10),    // empty: 0
+            fp(0, 17, 16, 32),  // 2 x 1 = 2
+        ];
+        let expected = [1, 4, 1, 6, 1, 0, 2];
+        for (f, &n) in footprints.iter().zip(&expected) {
+            assert_eq!(tiles_of(&f.rect), Some(n), "{:?}", f.rect);
+        }
+        assert_eq!(pairs(&footprints), 15);
+        let bins = bin(&footprints, 48, 32);
+        assert_eq!(bins.entries.len(), 15);
+        let per_tile: Vec<usize> = bins.offsets.windows(2).map(|w| w[1] - w[0]).collect();
+        assert_eq!(per_tile, [3, 3, 1, 3, 3, 2]);
+        // The reported scene: 100 000 Gaussians over all of a 512 x 512 image (32 x 32 tiles).
+        assert_eq!(pairs(&vec![fp(0, 512, 0, 512); 100_000]), 102_400_000);
+        // Past u64: a rect's product is None, the sum saturates.
+        let wide = fp(0, 1 << 36, 0, 1 << 35); // 2^32 x 2^31 tiles
+        assert_eq!(tiles_of(&wide.rect), Some(1 << 63));
+        assert_eq!(pairs(&[wide, wide]), u64::MAX);
+        assert_eq!(tiles_of(&Rect { x0: 0, x1: usize::MAX, y0: 0, y1: usize::MAX }), None);
+    }
+
+    #[test]
     fn lists_are_depth_sorted_and_slots_point_back() {
         let projections = [
             splat(8.0, 8.0, 3.0, 3.0),   // tile 0 only
@@ -240,8 +285,8 @@ mod tests {
             splat(-50.0, 8.0, 1.0, 0.5), // outside
         ];
         let footprints: Vec<Footprint> = projections.iter().map(|p| p.map(|p| Footprint::of(&p, 48, 32)).unwrap_or_default()).collect();
-        assert_eq!(bin(&footprints, 48, 32, 6).err(), Some(7)); // 1 + 4 + 1 + 1 pairs
-        let bins = bin(&footprints, 48, 32, 7).unwrap();
+        assert_eq!(pairs(&footprints), 7); // 1 + 4 + 1 + 1
+        let bins = bin(&footprints, 48, 32);
         assert_eq!((bins.tiles_x, bins.tiles_y), (3, 2));
         let list = |t: usize| bins.entries[bins.offsets[t]..bins.offsets[t + 1]].to_vec();
         assert_eq!(list(0), vec![1, 0]);

@@ -2,10 +2,17 @@
 //! against central finite differences in f64, and bit-identical gradients across thread
 //! counts.
 
-use splat_core::{backward, forward, synthetic, Camera, Gaussians, Rendered, Settings};
+use splat_core::{backward, forward, synthetic, Camera, Gaussians, Rendered, Settings, DEFAULT_MAX_PAIR_BYTES};
 
 fn settings(w: usize, h: usize, c: usize) -> Settings<f64> {
-    Settings { width: w, height: h, near: 0.01, eps2d: 0.3, background: (0..c).map(|i| 0.1 * i as f64).collect() }
+    Settings {
+        width: w,
+        height: h,
+        near: 0.01,
+        eps2d: 0.3,
+        background: (0..c).map(|i| 0.1 * i as f64).collect(),
+        max_pair_bytes: DEFAULT_MAX_PAIR_BYTES,
+    }
 }
 
 #[test]
@@ -22,7 +29,7 @@ fn single_isotropic_gaussian_matches_closed_form() {
     let (w, h) = (21, 17);
     let (cx, cy) = (10.3, 8.6);
     let cams = [Camera::looking_forward(f, f, cx, cy)];
-    let st = Settings { width: w, height: h, near: 0.01, eps2d: eps, background: vec![0.5, 0.0] };
+    let st = Settings { width: w, height: h, near: 0.01, eps2d: eps, background: vec![0.5, 0.0], max_pair_bytes: DEFAULT_MAX_PAIR_BYTES };
     let (img, _) = forward(&gs, &cams, &st).unwrap();
     let var = (f * s / z).powi(2) + eps;
     for y in 0..h {
@@ -133,7 +140,7 @@ fn gradients_are_identical_across_thread_counts() {
         channels: 6,
     };
     let cams = [Camera::looking_forward(64.0, 64.0, 32.0, 32.0), Camera::looking_forward(50.0, 70.0, 30.0, 28.0)];
-    let st = Settings { width: 64, height: 56, near: 0.01, eps2d: 0.3, background: vec![0.0; 6] };
+    let st = Settings { width: 64, height: 56, near: 0.01, eps2d: 0.3, background: vec![0.0; 6], max_pair_bytes: DEFAULT_MAX_PAIR_BYTES };
     let mut r = synthetic::SplitMix::new(1);
     let n = 2 * 64 * 56;
     let up = Rendered {

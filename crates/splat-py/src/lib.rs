@@ -5,8 +5,10 @@
 use numpy::{Element, IntoPyArray, PyArrayDyn, PyArrayMethods, PyReadonlyArrayDyn, PyUntypedArrayMethods};
 use pyo3::exceptions::{PyMemoryError, PyTypeError, PyValueError};
 use pyo3::prelude::*;
+use pyo3::sync::PyOnceLock;
+use pyo3::types::{PyDict, PyTuple, PyType};
 use rayon::{ThreadPool, ThreadPoolBuilder};
-use splat_core::{Camera, ForwardState, Gaussians, Real, Settings, Upstream};
+use splat_core::{Camera, ForwardState, Gaussians, Real, Settings, TooManyPairs, Upstream, DEFAULT_MAX_PAIR_BYTES};
 use std::sync::{Arc, Mutex};
 
 /// Large freed blocks are kept for the next call (splat_core::block_cache: the page faults of
@@ -49,6 +51,45 @@ fn set_num_threads(n: usize) -> PyResult<()> {
 #[pyfunction]
 fn get_num_threads() -> PyResult<usize> {
     Ok(pool()?.current_num_threads())
+}
+
+/// The environment variable that overrides [`DEFAULT_MAX_PAIR_BYTES`], in bytes.
+const MAX_BYTES_VAR: &str = "QSGF_MAX_RENDER_BYTES";
+
+/// The limit on a call's (tile, Gaussian) pair buffers: `QSGF_MAX_RENDER_BYTES` where it is
+/// set (read at every call), else the core's default.
+fn max_pair_bytes() -> PyResult<u64> {
+    let value = match std::env::var(MAX_BYTES_VAR) {
+        Err(std::env::VarError::NotPresent) => return Ok(DEFAULT_MAX_PAIR_BYTES),
+        Err(std::env::VarError::NotUnicode(v)) => v.to_string_lossy().into_owned(),
+        Ok(v) if v.trim().is_empty() => return Ok(DEFAULT_MAX_PAIR_BYTES),
+        Ok(v) => v,
+    };
+    value.trim().parse().map_err(|_| {
+        PyValueError::new_err(format!("{MAX_BYTES_VAR} must be a whole number of bytes (e.g. {} for 16 GiB), got {value:?}", 16u64 << 30))
+    })
+}
+
+static RENDER_TOO_LARGE: PyOnceLock<Py<PyType>> = PyOnceLock::new();
+
+/// `qsgf._splat.RenderTooLarge`, raised for a call over the pair limit: a ValueError (the
+/// call is too large for the limit) and a MemoryError (what the limit prevents).
+fn render_too_large(py: Python<'_>) -> PyResult<&Bound<'_, PyType>> {
+    let ty = RENDER_TOO_LARGE.get_or_try_init(py, || -> PyResult<_> {
+        let bases = PyTuple::new(py, [py.get_type::<PyValueError>(), py.get_type::<PyMemoryError>()])?;
+        let dict = PyDict::new(py);
+        dict.set_item("__module__", "qsgf._splat")?;
+        dict.set_item("__doc__", "A render whose tile-Gaussian pair buffers would exceed QSGF_MAX_RENDER_BYTES.")?;
+        Ok(py.get_type::<PyType>().call1(("RenderTooLarge", bases, dict))?.cast_into::<PyType>()?.unbind())
+    })?;
+    Ok(ty.bind(py))
+}
+
+fn too_large(py: Python<'_>, e: &TooManyPairs) -> PyErr {
+    match render_too_large(py) {
+        Ok(ty) => PyErr::from_type(ty.clone(), format!("rasterize: {}", e.message(MAX_BYTES_VAR))),
+        Err(err) => err,
+    }
 }
 
 fn dtype_name<T: Real>() -> &'static str {
@@ -249,6 +290,7 @@ fn forward_typed<'py, T: Real + Element>(
 ) -> PyResult<ForwardResult<'py>> {
     let inputs = Inputs::<T>::borrow(args)?;
     let cams = cameras(viewmats, ks, inputs.batch)?;
+    let max_pair_bytes = max_pair_bytes()?;
     let c = inputs.channels;
     let background: Vec<f64> = match background {
         None => vec![0.0; c],
@@ -261,12 +303,11 @@ fn forward_typed<'py, T: Real + Element>(
             v
         }
     };
-    let settings = Settings { width, height, near, eps2d, background: background.iter().map(|&x| T::of(x)).collect() };
+    let settings = Settings { width, height, near, eps2d, background: background.iter().map(|&x| T::of(x)).collect(), max_pair_bytes };
     let gs = inputs.gaussians()?;
     py.detach(|| check_values(&gs))?;
     let pool = pool()?;
-    let (img, state) =
-        py.detach(|| pool.install(|| splat_core::forward(&gs, &cams, &settings))).map_err(|e| PyMemoryError::new_err(e.to_string()))?;
+    let (img, state) = py.detach(|| pool.install(|| splat_core::forward(&gs, &cams, &settings))).map_err(|e| too_large(py, &e))?;
     let (b, h, w) = (inputs.batch, height, width);
     Ok((
         to_array(py, img.features, &[b, h, w, c])?,
@@ -346,8 +387,9 @@ fn backward_typed<'py, T: Real + Element>(
     let ga = borrow::<T>(grads[1], "grad_alpha", &[Some(b), Some(h), Some(w)], &dims)?;
     let gd = borrow::<T>(grads[2], "grad_depth", &[Some(b), Some(h), Some(w)], &dims)?;
     let upstream = Upstream { features: slice(&gf, "grad_features")?, alpha: slice(&ga, "grad_alpha")?, depth: slice(&gd, "grad_depth")? };
-    let settings =
-        Settings { width: w, height: h, near: st.near, eps2d: st.eps2d, background: st.background.iter().map(|&x| T::of(x)).collect() };
+    // The forward pass bounded the backward's partials with its own pair buffers.
+    let background = st.background.iter().map(|&x| T::of(x)).collect();
+    let settings = Settings { width: w, height: h, near: st.near, eps2d: st.eps2d, background, max_pair_bytes: u64::MAX };
     let gs = inputs.gaussians()?;
     let pool = pool()?;
     let g = py.detach(|| pool.install(|| splat_core::backward(&gs, &st.cameras, &settings, state, &upstream)));
@@ -391,6 +433,7 @@ fn _splat(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(set_num_threads, m)?)?;
     m.add_function(wrap_pyfunction!(get_num_threads, m)?)?;
     m.add_class::<RasterState>()?;
+    m.add("RenderTooLarge", render_too_large(m.py())?)?;
     m.add("TILE_SIZE", splat_core::TILE)?;
     m.add("ALPHA_MIN", splat_core::ALPHA_MIN)?;
     m.add("ALPHA_MAX", splat_core::ALPHA_MAX)?;
