@@ -116,12 +116,13 @@ def rollout_robomimic(policy, task: str, episodes: int, seed: int) -> dict:
     with the same reset seeds as qsgf.rl.latent_env.rollout_success."""
     from qsgf.envs import make_env
     from qsgf.envs.robosuite_adapter import proprio_keys
+    from qsgf.reset_seeds import evaluation_seeds
 
     env = make_env(task, views=0)
     wins, lengths = [], []
     try:
-        for e in range(episodes):
-            obs = env.reset(seed=100_000 + 1000 * seed + e)
+        for reset_seed in evaluation_seeds(seed, episodes):
+            obs = env.reset(seed=reset_seed)
             policy.start_episode()
             ok, t = False, 0
             while not ok and t < env.horizon:

@@ -85,6 +85,7 @@ def write_tabletop_dataset(
         arrays["rewards"] = np.zeros(steps, np.float32)
         for k in ("terminated", "truncated", "success"):
             arrays[k] = np.zeros(steps, bool)
+        arrays["reset_seed"] = np.int64(e)
         writer.write_episode(e, arrays)
         maps[f"ep_{e:06d}"] = np.stack([o["semantics"] for o in obs]).astype(np.float16)
     writer.finalize(episodes)
@@ -130,4 +131,5 @@ def blank_episode(n: int, views: int, height: int, width: int, rgb=None, segment
         "terminated": np.zeros(n - 1, bool),
         "truncated": np.zeros(n - 1, bool),
         "success": np.zeros(n - 1, bool),
+        "reset_seed": np.int64(0),
     }

@@ -198,7 +198,7 @@ def test_a_task_collects_and_trains_with_its_own_settings(tmp_path, monkeypatch)
     assert [(c.episodes, c.steps, c.action_noise) for c in seen] == [(1, 80, 0.0), (2, 80, 0.3), (3, 80, 0.0), (7, 300, 0.05)]
     assert {c.width for c in seen} == {16} and {c.workers for c in seen} == {2}
     trained = []
-    monkeypatch.setattr(rl_runner, "train_rl", lambda config, progress: trained.append(config) or {})
+    monkeypatch.setattr(rl_runner, "train_rl", lambda config, progress, on_finished: trained.append(config) or {})
     for task in ("robosuite:Lift", "robosuite:Can"):
         stage_rl(cfg, Cell(task, "lowdim", "bcq", "clip+mask+part", 2), 2)
     assert [(c.env.horizon, c.eval.episodes, c.eval.every, c.bcq.steps) for c in trained] == [(3, 1, 3, 3), (400, 2, 3, 3)]

@@ -15,6 +15,7 @@ from conftest import assert_input_cameras_see  # noqa: E402
 from qsgf.data import MultiViewDataset  # noqa: E402
 from qsgf.data.collect import CollectConfig, collect  # noqa: E402
 from qsgf.envs import make_env  # noqa: E402
+from qsgf.reset_seeds import evaluation_seeds  # noqa: E402
 from qsgf.rl.latent_env import rollout_success  # noqa: E402
 
 
@@ -208,10 +209,15 @@ def test_seeds_trained_side_by_side_equal_those_trained_one_after_another(tmp_pa
             for k, v in tree.items():
                 yield from tensors(v, f"{prefix}/{k}")
 
+    def measured(run):
+        """final.json without its wall times, which no two runs share."""
+        record = json.loads((run / "final.json").read_text())
+        del record["wall_s"], record["final"]["seconds"]
+        return record
+
     for seed in (0, 1):
-        a = json.loads((tmp_path / "one" / f"seed_{seed}" / "final.json").read_text())
-        b = json.loads((tmp_path / "two" / f"seed_{seed}" / "final.json").read_text())
-        assert a == b
+        a, b = measured(tmp_path / "one" / f"seed_{seed}"), measured(tmp_path / "two" / f"seed_{seed}")
+        assert a == b and a["final"]["reset_seeds"] == evaluation_seeds(seed, 2)
         weights_a = dict(tensors(load_checkpoint(tmp_path / "one" / f"seed_{seed}" / "checkpoint.pt", "run")))
         weights_b = dict(tensors(load_checkpoint(tmp_path / "two" / f"seed_{seed}" / "checkpoint.pt", "run")))
         assert len(weights_a) > 10 and weights_a.keys() == weights_b.keys()

@@ -255,3 +255,54 @@ def test_rollout_records_one_transition_per_step_of_each_episode():
         assert recorded == lengths[i][: len(recorded)] and len(recorded) >= 8
         # Every episode's first transition starts from the reset observation (step 0).
         assert all(r["obs"][t, i, 0] == 0 for t in starts)
+
+
+_KILLED_SEED = """
+import sys, time
+sys.path.insert(0, {tests!r})
+from test_rl import bandit
+from qsgf.rl.algorithms import config_for, train_offline
+
+cfg = config_for("bcq", {{"steps": 400, "hidden": [16, 16]}})
+evaluate = lambda agent: (time.sleep(0.05), {{"success_rate": 0.0}})[1]  # slow enough to be killed mid-run
+train_offline("bcq", cfg, bandit(200), {out!r}, progress=False, evaluate=evaluate, eval_every=10, checkpoint_every=10**9, checkpoint_seconds=0.0)
+"""
+
+
+def test_a_seed_killed_after_a_wall_time_checkpoint_resumes_to_the_uninterrupted_result(tmp_path):
+    """`kill -9` of an offline seed whose evaluations are far apart (checkpoint_every larger
+    than the run) after its first time-based checkpoint: the resumed run ends where an
+    uninterrupted one does, weight for weight."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    from qsgf.atomic import load_checkpoint
+
+    out = tmp_path / "killed"
+    script = _KILLED_SEED.format(tests=str(Path(__file__).parent), out=str(out))
+    proc = subprocess.Popen([sys.executable, "-c", script])
+    try:
+        deadline = time.time() + 120
+        while time.time() < deadline and proc.poll() is None:
+            if (out / "checkpoint.pt").exists() and load_checkpoint(out / "checkpoint.pt")["step"] >= 50:
+                break
+            time.sleep(0.05)
+        assert proc.poll() is None, "the run ended before it could be killed"
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    step = load_checkpoint(out / "checkpoint.pt")["step"]
+    assert 50 <= step < 400
+    cfg = config_for("bcq", {"steps": 400, "hidden": [16, 16]})
+    evaluate = lambda agent: {"success_rate": 0.0}
+    resumed = train_offline("bcq", cfg, bandit(200), out, progress=False, evaluate=evaluate, eval_every=10, checkpoint_every=10**9)
+    straight = train_offline("bcq", cfg, bandit(200), tmp_path / "straight", progress=False, evaluate=evaluate, eval_every=10)
+    assert resumed["resumed_from"] == step
+    for k, v in straight["agent"].agent.state_dict().items():
+        torch.testing.assert_close(resumed["agent"].agent.state_dict()[k], v, rtol=0, atol=0, msg=k)

@@ -222,7 +222,9 @@ def _experiment(args: argparse.Namespace) -> int:
     from qsgf.experiments.runner import ExperimentConfig, run_experiment
 
     cfg = config_io.load(ExperimentConfig, args.config, config_io.parse_overrides(args.set))
-    r = run_experiment(cfg, use_ray=args.ray is not None, ray_address=args.ray or None)
+    r = run_experiment(
+        cfg, use_ray=args.ray is not None, ray_address=args.ray or None, source={"config": args.config, "overrides": args.set}
+    )
     failed = [k for k, c in r["cells"].items() if not c["ok"]]
     print(
         f"qsgf experiment {cfg.name}: {len(r['cells']) - len(failed)} of {len(r['cells'])} cells done"
@@ -231,6 +233,28 @@ def _experiment(args: argparse.Namespace) -> int:
     print(Path(r["tables"][0]).read_text())
     print(f"  table: {r['tables'][0]}\n  learning curves: {r['root']}/curves/")
     return 0 if not failed else 1
+
+
+def _results(args: argparse.Namespace) -> int:
+    from qsgf.experiments import ledger
+
+    files = [Path(f) for f in args.files]
+    missing = [str(f) for f in files if not f.is_file()]
+    if missing:
+        raise CommandError(f"FILES: no file at {', '.join(missing)}")
+    stale = ledger.rebuild(files, args.ledger, check=args.check)
+    lines = len(ledger.read(args.ledger))
+    if args.check:
+        if stale:
+            print(
+                f"qsgf results: the tables of {', '.join(map(str, stale))} are not what {args.ledger} gives: run qsgf results",
+                file=sys.stderr,
+            )
+            return 1
+        print(f"qsgf results: every table of {len(files)} file(s) is what {args.ledger} ({lines} lines) gives")
+    else:
+        print(f"qsgf results: {len(stale)} of {len(files)} file(s) rewritten from {args.ledger} ({lines} lines)")
+    return 0
 
 
 def _doctor(args: argparse.Namespace) -> int:
@@ -473,6 +497,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="run the jobs of each stage as Ray tasks (a local Ray, or a cluster's address)",
     )
     p.set_defaults(run=_experiment)
+
+    p = sub.add_parser("results", help="rebuild the results tables of Markdown files from the results ledger")
+    p.add_argument("files", nargs="*", default=["README.md", "docs/RESULTS.md"], help="Markdown files (default: README.md docs/RESULTS.md)")
+    p.add_argument("--ledger", default="docs/results/ledger.jsonl", help="the ledger (default: docs/results/ledger.jsonl)")
+    p.add_argument("--check", action="store_true", help="write nothing; exit 1 where a table is not what the ledger gives")
+    p.set_defaults(run=_results)
 
     p = sub.add_parser("doctor", help="check the rasterizer, torch and both simulators' renderers; print fixes")
     p.set_defaults(run=_doctor)

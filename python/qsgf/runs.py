@@ -23,7 +23,8 @@ def check_same_run(stored: dict, current: dict, path: str | os.PathLike, what: s
 def write_curve(curve: list[dict], path: str | os.PathLike) -> Path:
     """The curve's rows (dicts with the same keys) as a CSV file, written atomically."""
     text = io.StringIO()
-    w = csv.DictWriter(text, fieldnames=list(curve[0]))
+    # Scalars only: an evaluation's list of reset seeds stays in the run's JSON.
+    w = csv.DictWriter(text, fieldnames=[k for k, v in curve[0].items() if not isinstance(v, (list, dict))], extrasaction="ignore")
     w.writeheader()
     w.writerows(curve)
     with atomic_path(path) as tmp:

@@ -49,6 +49,7 @@ from qsgf.envs import make_env
 from qsgf.envs.registry import simulator_of
 from qsgf.processes import process_pool, results, spawn_context
 from qsgf.progress import bar as progress_bar
+from qsgf.reset_seeds import check_collection_seed
 
 POLICIES = ("random", "scripted", "demo")
 MAX_EPISODES = 1_000_000  # robomimic's largest datasets hold a few thousand
@@ -115,10 +116,12 @@ class _DemoSlots:
 
 
 class _Episode:
-    """Buffers one episode's observations and steps."""
+    """Buffers one episode's observations and steps, and the seed its env was reset with
+    (stored as `reset_seed`: `qsgf.reset_seeds`)."""
 
-    def __init__(self, env, obs):
+    def __init__(self, env, obs, reset_seed: int):
         self.env = env
+        self.reset_seed = reset_seed
         self.observations, self.states = [obs], []
         self.steps: dict[str, list] = {k: [] for k in ("actions", "rewards", "terminated", "truncated", "success")}
         self._record_state()
@@ -146,6 +149,7 @@ class _Episode:
             out[k] = np.asarray(self.steps[k], dtype=bool)
         if self.states:
             out["states"] = np.stack(self.states)
+        out["reset_seed"] = np.int64(self.reset_seed)
         return out
 
 
@@ -158,7 +162,7 @@ def _scripted_episode(env, scripted, cfg: CollectConfig, seed: int, bar) -> _Epi
     for attempt in range(cfg.max_attempts):
         attempt_seed = seed + attempt * 1_000_003
         rng = np.random.default_rng(attempt_seed)
-        episode = _Episode(env, env.reset(seed=attempt_seed))
+        episode = _Episode(env, env.reset(seed=attempt_seed), attempt_seed)
         if cfg.recoveries > 0 and rng.uniform() < cfg.recoveries:  # no draw without recoveries: the noise is as it was
             angle, distance = rng.uniform(0.0, 2 * np.pi), rng.uniform(*MISS_DISTANCE)
             scripted.reset(miss=distance * np.array([np.cos(angle), np.sin(angle)]))
@@ -197,7 +201,7 @@ def _demo_episode(env, demo, cfg: CollectConfig, seed: int, noisy: bool, bar) ->
     for attempt in range(cfg.max_attempts if noisy else 1):
         rng = np.random.default_rng(seed + attempt * 1_000_003)
         env.reset(seed=demo.seed)
-        episode = _Episode(env, env.observe_state(demo.first_state)[0])
+        episode = _Episode(env, env.observe_state(demo.first_state)[0], demo.seed)
         succeeded = False
         for t, action in enumerate(demo.actions):
             executed = label = action
@@ -248,7 +252,7 @@ def _roll(env, scripted, demos, slots, cfg: CollectConfig, writer: DatasetWriter
         elif scripted is not None:
             episode = _scripted_episode(env, scripted, cfg, seed, bar)
         else:
-            episode = _Episode(env, env.reset(seed=seed))
+            episode = _Episode(env, env.reset(seed=seed), seed)
             for _ in range(cfg.steps):
                 _, terminated, truncated, _ = episode.step(env.sample_action(rng))
                 bar.update()
@@ -335,6 +339,7 @@ def _collect(cfg: CollectConfig, progress: bool) -> dict:
         raise ValueError(f"width and height must be between 8 and {MAX_SIZE} pixels, got {cfg.width}x{cfg.height}")
     if cfg.seed < 0:
         raise ValueError(f"seed must be >= 0, got {cfg.seed}")
+    check_collection_seed(cfg.seed * 100_003 + cfg.episodes * (1 + cfg.demo_replays) + cfg.max_attempts * 1_000_003)
     if not np.isfinite(cfg.action_noise) or cfg.action_noise < 0:
         raise ValueError(f"action_noise must be a finite number >= 0, got {cfg.action_noise}")
     if not 0.0 <= cfg.recoveries <= 1.0:  # also rejects NaN

@@ -16,7 +16,9 @@ Layout of the HDF5 file (format "qsgf-multiview-1"):
       K (T+1, V, 3, 3) float64          cam2world (T+1, V, 4, 4) float64, OpenCV axes
       segmentation (T+1, V, H, W) int32 proprio (T+1, P) float32
       actions (T, A) float32  rewards (T,) float32  terminated, truncated, success (T,) bool
-      optional: states (T+1, S) float64 (simulator states, to re-render), object (T+1, O)
+      optional: states (T+1, S) float64 (simulator states, to re-render), object (T+1, O),
+      reset_seed () int64 (the seed the simulator was reset with, qsgf.reset_seeds; FOREIGN_RESET
+      for an episode that came from elsewhere, e.g. a robomimic file)
 Observations include the one after the last action, so an episode of T steps has T + 1.
 """
 
@@ -37,6 +39,7 @@ from qsgf.envs.base import ring_camera_names
 FORMAT = "qsgf-multiview-1"
 OBSERVATION_KEYS = ("rgb", "depth", "K", "cam2world", "segmentation", "proprio")
 STEP_KEYS = ("actions", "rewards", "terminated", "truncated", "success")
+FOREIGN_RESET = -1  # an episode's reset_seed when no seed of ours reset it (a robomimic demo's initial state)
 
 
 def stack_observations(observations) -> dict[str, np.ndarray]:
@@ -205,6 +208,14 @@ class MultiViewDataset:
         """All arrays of one episode, loaded."""
         g = self._file["episodes"][self.episode_names[index]]
         return {k: g[k][()] for k in g.keys()}
+
+    def reset_seeds(self) -> list[int] | None:
+        """Each episode's reset seed (FOREIGN_RESET where none of ours), or None when an episode
+        does not record one (a dataset collected before they were)."""
+        groups = [self._file["episodes"][n] for n in self.episode_names]
+        if not all("reset_seed" in g for g in groups):
+            return None
+        return [int(g["reset_seed"][()]) for g in groups]
 
     def observations(self, index: int) -> int:
         """Number of observations (steps + 1) of one episode, without loading it."""

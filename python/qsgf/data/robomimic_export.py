@@ -25,7 +25,7 @@ from typing import Callable
 import numpy as np
 
 from qsgf.atomic import atomic_path
-from qsgf.data.dataset import DatasetError, MultiViewDataset, stack_observations
+from qsgf.data.dataset import FOREIGN_RESET, DatasetError, MultiViewDataset, stack_observations
 from qsgf.envs.registry import simulator_of
 from qsgf.envs.robosuite_adapter import proprio_keys
 
@@ -181,6 +181,7 @@ def import_robomimic(
                     "terminated": np.zeros(T, bool),
                     "truncated": np.zeros(T, bool),
                     "success": dones[:T],
+                    "reset_seed": np.int64(FOREIGN_RESET),
                 }
 
             return read
@@ -229,7 +230,8 @@ def rerender_dataset(
                 ep = ds.episode(i)
                 if "states" not in ep:
                     raise DatasetError(f"{source} episode {i} stores no simulator states to re-render")
-                return ep["states"], {k: ep[k] for k in ("actions", "rewards", "terminated", "truncated", "success")}
+                kept = ("actions", "rewards", "terminated", "truncated", "success", "reset_seed")
+                return ep["states"], {k: ep[k] for k in kept if k in ep}
 
             return read
 

@@ -130,6 +130,9 @@ class ExperimentConfig:
     pretrain_per_task: dict[str, dict[str, Any]] = field(default_factory=dict)
     rl_per_task: dict[str, dict[str, Any]] = field(default_factory=dict)
     workers: Annotated[int, Range(ge=1)] = 1  # processes running a stage's independent jobs (RL cells) side by side
+    # The results ledger every finished seed's line is appended to (qsgf.experiments.ledger),
+    # e.g. "docs/results/ledger.jsonl" of a checkout; "": none.
+    ledger: str = ""
 
 
 @dataclass(frozen=True)
@@ -377,9 +380,14 @@ def stage_probe(cfg: ExperimentConfig, cell: Cell) -> dict:
     return result
 
 
-def stage_rl(cfg: ExperimentConfig, cell: Cell, seed_workers: int = 1) -> dict:
-    """The cell's seeds, `seed_workers` of them side by side (qsgf.rl.runner's workers)."""
+def stage_rl(cfg: ExperimentConfig, cell: Cell, seed_workers: int = 1, source: dict | None = None) -> dict:
+    """The cell's seeds, `seed_workers` of them side by side (qsgf.rl.runner's workers); each
+    finished seed's line goes to the ledger when `cfg.ledger` names one, with the experiment,
+    the cell and `source` (the experiment's config file and overrides) as its variant."""
+    import functools
+
     from qsgf import config as config_io
+    from qsgf.experiments.ledger import record_seed
     from qsgf.rl.runner import RLConfig, train_rl
 
     paths = Paths(cfg)
@@ -396,7 +404,9 @@ def stage_rl(cfg: ExperimentConfig, cell: Cell, seed_workers: int = 1) -> dict:
         "env.size": cfg.collect.size,
         **({"env.control_mode": DEFAULT_CONTROL_MODE} if simulator_of(cell.task) == "maniskill" else {}),
     }
-    return train_rl(config_io.load(RLConfig, cfg.rl_config, overrides), progress=cell.key)
+    variant = {"experiment": cfg.name, "cell": cell.key, **(source or {})}
+    on_finished = functools.partial(record_seed, cfg.ledger, variant) if cfg.ledger else None
+    return train_rl(config_io.load(RLConfig, cfg.rl_config, overrides), progress=cell.key, on_finished=on_finished)
 
 
 # --- running ----------------------------------------------------------------------------
@@ -530,8 +540,14 @@ def validate(cfg: ExperimentConfig) -> None:
 
 
 def run_experiment(
-    cfg: ExperimentConfig, use_ray: bool = False, ray_address: str | None = None, log: Callable[[str], None] = print
+    cfg: ExperimentConfig,
+    use_ray: bool = False,
+    ray_address: str | None = None,
+    log: Callable[[str], None] = print,
+    source: dict | None = None,
 ) -> dict:
+    """Every stage of the grid (module docstring); `source` ({"config": file, "overrides": [...]})
+    is what the ledger's lines name as the experiment they came from."""
     if use_ray:
         import ray
 
@@ -591,7 +607,7 @@ def run_experiment(
     seeds_side_by_side = seed_workers(cfg, len(left), use_ray)
     outcomes = run_stage(
         "RL and evaluation",
-        {("rl", c): (stage_rl, (cfg, c, seeds_side_by_side)) for c in grid},
+        {("rl", c): (stage_rl, (cfg, c, seeds_side_by_side, source)) for c in grid},
         lambda k: [
             *([("pre", k[1].task, k[1].method, k[1].mode, k[1].inputs)] if k[1].method != LOWDIM else []),
             ("rldata", k[1].task, k[1].inputs),

@@ -58,11 +58,6 @@ class Algorithm:
     steps: str  # what the curve's steps count
 
 
-# Episode seeds of the re-evaluation of the best checkpoint: rollout_success(..., seed) resets
-# episode e with 100_000 + 1000 * seed + e, so these never meet a training-time evaluation's.
-SELECTED_EVAL_SEED = 1000
-
-
 def _train_offline_seed(name: str, run: SeedRun) -> tuple[dict, list[dict]]:
     env = run.make_env(50_000 + run.seed)
     try:
@@ -86,7 +81,7 @@ def _train_offline_seed(name: str, run: SeedRun) -> tuple[dict, list[dict]]:
             policy = _offline_policy(name)(stored, ObservationState(stored["obs_dim"], run.encoder).to(run.device))
             final["selected"] = {
                 "gradient_steps": stored["step"],
-                **rollout_success(policy, env, run.best_episodes, SELECTED_EVAL_SEED + run.seed, run.progress),
+                **rollout_success(policy, env, run.best_episodes, run.seed, run.progress, stream="selected"),
             }
     finally:
         env.close()

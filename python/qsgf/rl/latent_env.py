@@ -9,11 +9,14 @@ vector env."""
 
 from __future__ import annotations
 
+import time
+
 import gymnasium as gym
 import numpy as np
 
 from qsgf.progress import Progress
 from qsgf.progress import bar as progress_bar
+from qsgf.reset_seeds import evaluation_seeds
 
 
 class LatentEnv(gym.ObservationWrapper):
@@ -146,22 +149,27 @@ class LatentVectorEnv(gym.vector.VectorEnv):
         self.adapter.close()
 
 
-def rollout_success(policy, env: gym.Env | gym.vector.VectorEnv, episodes: int, seed: int, progress: Progress = False) -> dict[str, float]:
+def rollout_success(
+    policy, env: gym.Env | gym.vector.VectorEnv, episodes: int, seed: int, progress: Progress = False, stream: str = "eval"
+) -> dict:
     """Success rate, mean return and mean length of `policy.act` over `episodes` episodes,
-    reset with seeds derived from `seed`. An episode is a success when info["success"] holds
+    reset with RL seed `seed`'s evaluation seeds of `stream` (`qsgf.reset_seeds`, a range no
+    collection draws from), listed as `reset_seeds`, and the wall time as `seconds`. An episode is a success when info["success"] holds
     at any step, and ends there, as robomimic's rollouts do (terminate_on_success), or at
     termination or the env's horizon. A vector env runs its envs' episodes side by side
     (`_vector_rollout_success`). `progress` (qsgf.progress): episodes done, with the success
     rate so far."""
     if episodes < 1:
         raise ValueError(f"eval.episodes must be >= 1, got {episodes}")
+    seeds = evaluation_seeds(seed, episodes, stream)
     bar = progress_bar(episodes, "evaluation", progress, unit="episode")
+    started = time.perf_counter()
     try:
         if isinstance(env, gym.vector.VectorEnv):
-            return _vector_rollout_success(policy, env, episodes, seed, bar)
+            return {**_vector_rollout_success(policy, env, episodes, seeds[0], bar), "seconds": time.perf_counter() - started}
         wins, returns, lengths = [], [], []
-        for e in range(episodes):
-            obs, _ = env.reset(seed=100_000 + 1000 * seed + e)
+        for reset_seed in seeds:
+            obs, _ = env.reset(seed=reset_seed)
             done, ok, ret, t = False, False, 0.0, 0
             while not done:
                 obs, r, term, trunc, info = env.step(policy.act(obs[None])[0])
@@ -171,7 +179,7 @@ def rollout_success(policy, env: gym.Env | gym.vector.VectorEnv, episodes: int, 
             returns.append(ret)
             lengths.append(t)
             _counted(bar, wins)
-        return _summary(wins, returns, lengths, env)
+        return {**_summary(wins, returns, lengths, env), "reset_seeds": seeds, "seconds": time.perf_counter() - started}
     finally:
         bar.close()
 
@@ -181,18 +189,20 @@ def _counted(bar, wins: list) -> None:
     bar.update(1)
 
 
-def _vector_rollout_success(policy, envs: gym.vector.VectorEnv, episodes: int, seed: int, bar) -> dict[str, float]:
+def _vector_rollout_success(policy, envs: gym.vector.VectorEnv, episodes: int, seed: int, bar) -> dict:
     """`rollout_success` on a same-step-autoresetting vector env: env j runs episodes j,
     j + num_envs, ... one after another, and the episodes past the last one are stepped but
     not counted, so that short (successful) episodes are not over-counted by finishing first.
-    Every env is reset with `seed` once, at the start. An episode is counted when its env ends
+    Every env is reset once, at the start, from `seed` (the simulator derives each env's seed
+    from it, and its restarts draw from the envs' own generators: `reset_seeds` lists `seed`
+    alone). An episode is counted when its env ends
     it (ManiSkill's tasks terminate at success); its return and length stop at its first
     success."""
     n = envs.num_envs
     quota = [len(range(j, episodes, n)) for j in range(n)]
     wins, returns, lengths = [], [], []
     ok, ret, t = np.zeros(n, bool), np.zeros(n), np.zeros(n, int)
-    obs, _ = envs.reset(seed=100_000 + 1000 * seed)
+    obs, _ = envs.reset(seed=seed)
     while any(quota):
         obs, r, term, trunc, info = envs.step(policy.act(obs))
         running = ~ok  # an episode's return and length stop at its first success
@@ -207,7 +217,7 @@ def _vector_rollout_success(policy, envs: gym.vector.VectorEnv, episodes: int, s
                 lengths.append(int(t[j]))
                 _counted(bar, wins)
         ok[ended], ret[ended], t[ended] = False, 0.0, 0
-    return _summary(wins, returns, lengths, envs)
+    return {**_summary(wins, returns, lengths, envs), "reset_seeds": [seed]}
 
 
 def _successes(info: dict, n: int) -> np.ndarray:

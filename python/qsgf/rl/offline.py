@@ -59,6 +59,7 @@ def fit_offline(
     evaluate: Callable | None = None,
     eval_every: int = 1000,
     checkpoint_every: int = 1000,
+    checkpoint_seconds: float = 300.0,
     progress: bool = True,
     device: str | torch.device = "cpu",
 ) -> dict:
@@ -69,7 +70,10 @@ def fit_offline(
     loss that receives `obs` with its gradient (the critic's), and with its own
     `auxiliary_loss` if it has one (CURL's, on the same batch), which `agent.update(batch,
     encoder_loss)` adds to that loss; an encoder with `augment` (CURL's random shift) has the
-    agent learn on augmented observations. `evaluate(policy) ->
+    agent learn on augmented observations. A checkpoint is written every `checkpoint_every` steps
+    and whenever `checkpoint_seconds` of wall time have passed since the last one, so that a
+    killed seed loses minutes, whatever its evaluation schedule; a resumed run continues exactly
+    (its generators' states are in the checkpoint). `evaluate(policy) ->
     {"success_rate": ..., ...}` is called every `eval_every` steps and at the end; the policy of
     the best evaluation is kept in `out`/best.pt, as robomimic keeps its best-rollout checkpoint
     by default. Returns the
@@ -162,6 +166,7 @@ def fit_offline(
     tb = tensorboard(out)
     bar = progress_bar(cfg.steps, name, progress, initial=step)
     t0, start = time.perf_counter(), step
+    last_checkpoint = t0
     if hasattr(agent, "prepare"):
         agent.prepare(data, state.states)
     while step < cfg.steps:
@@ -200,8 +205,9 @@ def fit_offline(
                 best = {"gradient_steps": step, "success_rate": curve[-1]["success_rate"]}
                 atomic_save(policy_state(), best_ckpt)
             bar.set_postfix(success=f"{curve[-1]['success_rate']:.2f}")
-        if step % checkpoint_every == 0 or step == cfg.steps:
+        if step % checkpoint_every == 0 or step == cfg.steps or time.perf_counter() - last_checkpoint >= checkpoint_seconds:
             checkpoint()
+            last_checkpoint = time.perf_counter()
     bar.close()
     tb.close()
     if curve:

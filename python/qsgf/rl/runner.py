@@ -23,7 +23,7 @@ import json
 import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Callable
 
 import numpy as np
 import torch
@@ -32,10 +32,12 @@ from qsgf.atomic import atomic_path, atomic_save, load_checkpoint
 from qsgf.config import NonEmpty, Range
 from qsgf.devices import resolve_device
 from qsgf.progress import Progress
+from qsgf.provenance import check_made_from, content_id
+from qsgf.reset_seeds import check_disjoint, evaluation_seeds
 from qsgf.rl import dapg
 from qsgf.rl.algorithms import SeedRun, algorithm
 from qsgf.rl.bcq import BCQConfig
-from qsgf.rl.encoders import EncoderSection, load_scene_encoder
+from qsgf.rl.encoders import LOWDIM, EncoderSection, load_scene_encoder
 from qsgf.rl.iql import IQLConfig
 from qsgf.rl.iris import IRISConfig
 from qsgf.rl.latent_env import rollout_success
@@ -95,18 +97,26 @@ def dataset_object_dim(dataset: str | os.PathLike) -> int:
     return int(ep["object"].shape[1]) if "object" in ep else 0
 
 
+def inputs_of(cfg: RLConfig) -> dict[str, str]:
+    """The content identities (qsgf.provenance) of what a run's seeds learn from: the dataset
+    and the pretrained encoder (its method for the low-dim state, which has no file)."""
+    lowdim = cfg.encoder.method == LOWDIM  # it reads no checkpoint, whatever the section names
+    if not lowdim and not Path(cfg.encoder.checkpoint).is_file():
+        raise FileNotFoundError(f"encoder.checkpoint: no file at {cfg.encoder.checkpoint!r} (give a `qsgf pretrain` run's model.pt)")
+    return {"dataset": content_id(cfg.dataset), "encoder": LOWDIM if lowdim else content_id(cfg.encoder.checkpoint)}
+
+
 def encode_dataset(dataset: str | os.PathLike, encoder, cache: Path | None = None) -> list[dict[str, np.ndarray]]:
     """Episodes of [encoder input, proprio] observations (`encoder.prepare_steps` of the
     encoder's input cameras and the object state), actions, rewards and dones (success or
-    termination) of a qsgf dataset."""
+    termination) of a qsgf dataset; `cache` keeps them, keyed by the contents of the dataset
+    and of the encoder's checkpoint."""
     from qsgf.data.dataset import MultiViewDataset
 
     checkpoint = Path(encoder.checkpoint)
     key = {
-        "dataset": str(Path(dataset).resolve()),
-        "mtime": os.path.getmtime(dataset),
-        "encoder": encoder.checkpoint,
-        "encoder_mtime": os.path.getmtime(checkpoint) if checkpoint.is_file() else 0.0,
+        "dataset": content_id(dataset),
+        "encoder": content_id(checkpoint) if checkpoint.is_file() else encoder.checkpoint,
         "kind": type(encoder).__name__,
         "input_dim": encoder.input_dim,
     }
@@ -250,14 +260,39 @@ def claim_run_folder(out: Path, cfg: RLConfig) -> None:
         Path(tmp).write_text(json.dumps(asdict(cfg), indent=2))
 
 
-def train_rl(cfg: RLConfig, progress: Progress = True) -> dict:
+# What a finished seed's record is handed to: (config, method, seed, final.json's record).
+OnFinished = Callable[["RLConfig", str, int, dict], None]
+
+
+def train_rl(cfg: RLConfig, progress: Progress = True, on_finished: OnFinished | None = None) -> dict:
     """Every seed of `cfg`; returns the summary also written to out/results.json. One run per
-    `out` at a time."""
+    `out` at a time. `on_finished` receives each seed's record as it finishes (a picklable
+    callable where seeds train in workers), and every finished seed's found from earlier runs."""
     from qsgf.atomic import exclusive
 
     checked = _check(cfg)  # before anything is written
     with exclusive(Path(cfg.out), "out", folder=True):
-        return _train_rl(cfg, progress, *checked)
+        return _train_rl(cfg, progress, *checked, on_finished)
+
+
+def evaluation_reset_seeds(cfg: RLConfig) -> list[int]:
+    """Every reset seed the evaluations of `cfg`'s seeds will use (`qsgf.reset_seeds`)."""
+    seeds = []
+    for seed in cfg.seeds:
+        seeds += evaluation_seeds(seed, cfg.eval.episodes)
+        if cfg.eval.best_episodes:
+            seeds += evaluation_seeds(seed, cfg.eval.best_episodes, "selected")
+    return seeds
+
+
+def check_seed_inputs(run: Path, inputs: dict[str, str]) -> None:
+    """Refuses a seed folder whose training (finished or not) learnt from another dataset or
+    encoder than `inputs` (their contents, `inputs_of`), or whose inputs were never recorded."""
+    record = run / "inputs.json"
+    if record.exists():
+        check_made_from(run, json.loads(record.read_text()), inputs, "give another `out`, or delete that seed's folder to train it again")
+    elif (run / "final.json").exists() or (run / "checkpoint.pt").exists():
+        raise ValueError(f"{run} holds a training whose inputs were not recorded: delete that seed's folder to train it again")
 
 
 def _check(cfg: RLConfig) -> tuple[torch.device, int]:
@@ -273,9 +308,12 @@ def _check(cfg: RLConfig) -> tuple[torch.device, int]:
     simulator = simulator_of(cfg.env.id)
     if cfg.env.id.partition(":")[2].removesuffix("-v1") not in task_names(simulator):
         raise ValueError(f"env.id: unknown {simulator} task in {cfg.env.id!r}; known: {sorted(task_names(simulator))}")
-    settings = seed_settings(cfg)
+    check_disjoint(evaluation_reset_seeds(cfg), cfg.dataset)
+    settings, inputs = seed_settings(cfg), inputs_of(cfg)
     for seed in cfg.seeds:
-        done_file = Path(cfg.out) / f"seed_{seed}" / "final.json"
+        run = Path(cfg.out) / f"seed_{seed}"
+        check_seed_inputs(run, inputs)
+        done_file = run / "final.json"
         if done_file.exists() and (stored := json.loads(done_file.read_text()).get("settings")) != settings:
             _check_resumable(stored, settings, done_file.parent)
     device = resolve_device(cfg.device)
@@ -285,7 +323,7 @@ def _check(cfg: RLConfig) -> tuple[torch.device, int]:
     return device, object_dim
 
 
-def _train_rl(cfg: RLConfig, progress: Progress, device: torch.device, object_dim: int) -> dict:
+def _train_rl(cfg: RLConfig, progress: Progress, device: torch.device, object_dim: int, on_finished: OnFinished | None) -> dict:
     spec = algorithm(cfg.algorithm)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
@@ -301,14 +339,16 @@ def _train_rl(cfg: RLConfig, progress: Progress, device: torch.device, object_di
         stored = json.loads(done_file.read_text()) if done_file.exists() else None
         if stored is not None and stored.get("settings") == settings:
             finals[seed], curves[seed] = stored["final"], stored["curve"]
+            if on_finished is not None:  # a seed finished by an earlier, interrupted call
+                on_finished(cfg, encoder.method, seed, stored)
         else:
             pending.append(seed)  # not run, or trained on to a longer budget (_check refused other changes)
     if cfg.workers > 1 and len(pending) > 1:
-        for seed, (final, curve) in zip(pending, _train_in_workers(cfg, pending, device, object_dim, progress)):
+        for seed, (final, curve) in zip(pending, _train_in_workers(cfg, pending, device, object_dim, progress, on_finished)):
             finals[seed], curves[seed] = final, curve
     else:
         for seed in pending:
-            finals[seed], curves[seed] = _train_seed(cfg, seed, episodes, device, object_dim, progress)
+            finals[seed], curves[seed] = _train_seed(cfg, seed, episodes, device, object_dim, progress, on_finished)
     rates = [finals[s]["success_rate"] for s in cfg.seeds]
     summary = {
         "algorithm": cfg.algorithm,
@@ -345,12 +385,28 @@ def _train_rl(cfg: RLConfig, progress: Progress, device: torch.device, object_di
 
 
 def _train_seed(
-    cfg: RLConfig, seed: int, episodes: list[dict], device: torch.device, object_dim: int, progress: Progress
+    cfg: RLConfig,
+    seed: int,
+    episodes: list[dict],
+    device: torch.device,
+    object_dim: int,
+    progress: Progress,
+    on_finished: OnFinished | None = None,
 ) -> tuple[dict, list[dict]]:
     """One seed from the pretrained encoder to its final evaluation (resuming its checkpoint);
-    writes and returns its final results and learning curve."""
+    writes and returns its final results and learning curve, and hands the record written
+    (final.json's) to `on_finished(cfg, method, seed, record)` if given (the results ledger's
+    writer, qsgf.experiments.ledger.record_seed)."""
+    import time
+
+    started = time.perf_counter()
     spec = algorithm(cfg.algorithm)
     run = Path(cfg.out) / f"seed_{seed}"
+    inputs = inputs_of(cfg)
+    check_seed_inputs(run, inputs)
+    run.mkdir(parents=True, exist_ok=True)
+    with atomic_path(run / "inputs.json") as tmp:
+        Path(tmp).write_text(json.dumps(inputs))
     torch.manual_seed(seed)
     encoder = load_scene_encoder(cfg.encoder, cfg.env.size, cfg.env.size, object_dim, device)  # every seed from the pretrained weights
     section = getattr(cfg, cfg.algorithm)
@@ -369,21 +425,28 @@ def _train_seed(
         (lambda n, s: _make_vector_env(cfg, encoder, device, n, s)) if batched_simulation(cfg, device) else None,
     )
     final, curve = spec.train_seed(cfg.algorithm, seed_run)
+    record = {"final": final, "curve": curve, "settings": seed_settings(cfg), "inputs": inputs, "wall_s": time.perf_counter() - started}
     with atomic_path(run / "final.json") as tmp:
-        Path(tmp).write_text(json.dumps({"final": final, "curve": curve, "settings": seed_settings(cfg)}))
+        Path(tmp).write_text(json.dumps(record))
+    if on_finished is not None:
+        on_finished(cfg, encoder.method, seed, record)
     return final, curve
 
 
-def _seed_process(cfg: RLConfig, seed: int, device: str, object_dim: int, progress: Progress) -> tuple[dict, list[dict]]:
+def _seed_process(
+    cfg: RLConfig, seed: int, device: str, object_dim: int, progress: Progress, on_finished: OnFinished | None
+) -> tuple[dict, list[dict]]:
     """`_train_seed` in a worker process: its threads, and the episodes from the run's cache."""
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     encoder = load_scene_encoder(cfg.encoder, cfg.env.size, cfg.env.size, object_dim, device)
     episodes = encode_dataset(cfg.dataset, encoder, Path(cfg.out) / "encoder-inputs.pt")
-    return _train_seed(cfg, seed, episodes, torch.device(device), object_dim, progress)
+    return _train_seed(cfg, seed, episodes, torch.device(device), object_dim, progress, on_finished)
 
 
-def _train_in_workers(cfg: RLConfig, seeds: list[int], device: torch.device, object_dim: int, progress: Progress) -> list[tuple]:
+def _train_in_workers(
+    cfg: RLConfig, seeds: list[int], device: torch.device, object_dim: int, progress: Progress, on_finished: OnFinished | None
+) -> list[tuple]:
     """`seeds` trained in `cfg.workers` processes; each reports in lines labelled with its seed
     (bars of processes side by side would overwrite each other). A seed's error is raised
     when the seeds already running have ended (and kept their results); seeds not yet started
@@ -394,7 +457,7 @@ def _train_in_workers(cfg: RLConfig, seeds: list[int], device: torch.device, obj
         return False if not progress else f"{progress if isinstance(progress, str) else cfg.algorithm} seed {seed}"
 
     with process_pool(min(cfg.workers, len(seeds))) as pool:
-        return results([pool.submit(_seed_process, cfg, seed, str(device), object_dim, label(seed)) for seed in seeds])
+        return results([pool.submit(_seed_process, cfg, seed, str(device), object_dim, label(seed), on_finished) for seed in seeds])
 
 
 def plot_curves(curves: dict[int, list[dict]], path: Path, title: str, xlabel: str) -> Path:
@@ -437,6 +500,7 @@ def evaluate_checkpoint(
     if not ckpt.exists() or not cfg_file.exists():
         raise FileNotFoundError(f"{run} is not a seed folder of a `qsgf train-rl` run (needs {ckpt.name} and ../config.json)")
     cfg = config_io.from_dict(RLConfig, json.loads(cfg_file.read_text()))
+    check_disjoint(evaluation_seeds(seed, episodes), cfg.dataset)
     device = resolve_device(device)
     stored = load_checkpoint(ckpt, "run")
     encoder = load_scene_encoder(cfg.encoder, cfg.env.size, cfg.env.size, dataset_object_dim(cfg.dataset), device)
