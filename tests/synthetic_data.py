@@ -15,6 +15,7 @@ from qsgf import rasterize
 from qsgf.data.dataset import DatasetWriter
 from qsgf.demo import tabletop
 from qsgf.geometry import intrinsics, ring_cameras
+from qsgf.provenance import content_id
 
 WORKSPACE = (-0.5, -0.5, -0.05, 0.5, 0.5, 0.4)
 
@@ -91,7 +92,9 @@ def write_tabletop_dataset(
     writer.finalize(episodes)
     sem_path = path.with_name(f"{path.stem}.semantics-text-clip_mask_part.h5")
     with h5py.File(sem_path, "w") as f:
-        f.attrs["settings"] = json.dumps({"dataset": path.name, "embedder": "text", "mode": "clip+mask+part"})
+        f.attrs["settings"] = json.dumps(
+            {"dataset": path.name, "dataset_content": content_id(path), "embedder": "text", "mode": "clip+mask+part"}
+        )
         for name, m in maps.items():
             f.create_dataset(f"episodes/{name}", data=m)
     return path, sem_path

@@ -83,3 +83,38 @@ def test_the_committed_tables_are_what_the_committed_ledger_gives():
         assert ledger.render(path.read_text(), lines) == path.read_text(), f"{path}: run `qsgf results`"
     for entry in lines:
         assert min(entry["reset_seeds"]) >= 2**31, json.dumps(entry)[:200]  # evaluations from the evaluation range only
+
+
+def test_a_finished_seed_lands_in_the_ledger_and_reproduces_from_nothing(tmp_path, monkeypatch):
+    """The low-dim experiment at a toy budget writes one line per seed; `reproduce` runs line
+    1 again from an empty folder and gets its success rate and reset seeds back."""
+    pytest.importorskip("robosuite")
+    from qsgf import config as config_io
+    from qsgf.experiments.runner import ExperimentConfig, run_experiment
+
+    monkeypatch.chdir(ROOT)  # the config names its RL config relative to the checkout
+    path = tmp_path / "ledger.jsonl"
+    sets = [
+        'tasks=["robosuite:Lift"]',
+        "seeds=[0,1]",
+        'algorithms={Lift=["bcq"]}',
+        "collect.rl_episodes=3",
+        "collect.rl_steps=60",
+        "rl.bcq.steps=8",
+        "rl.eval.episodes=2",
+        "rl.eval.every=8",
+        "rl.env.horizon=10",
+        "workers=1",
+        f"out={tmp_path / 'results'}",
+        f"ledger={path}",
+    ]
+    cfg = config_io.load(ExperimentConfig, "configs/experiment-lowdim.toml", config_io.parse_overrides(sets))
+    run_experiment(cfg, log=lambda _: None, source={"config": "configs/experiment-lowdim.toml", "overrides": sets})
+    lines = ledger.read(path)
+    assert sorted(entry["seed"] for entry in lines) == [0, 1]
+    assert all(entry["episodes"] == 2 and entry["gradient_steps"] == 8 and entry["horizon"] == 10 for entry in lines)
+    first = next(i for i, entry in enumerate(lines, 1) if entry["seed"] == 0)
+    r = ledger.reproduce(first, path, tmp_path / "again", log=lambda _: None)
+    assert r["agrees"] and r["recorded"] == lines[first - 1]["success_rate"], r
+    with pytest.raises(ValueError, match="is not empty"):
+        ledger.reproduce(first, path, tmp_path / "again")

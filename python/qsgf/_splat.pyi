@@ -13,6 +13,10 @@ ALPHA_MIN: float
 ALPHA_MAX: float
 T_MIN: float
 
+class RenderTooLarge(ValueError, MemoryError):
+    """A call whose tile-Gaussian pairs would need more bytes than the limit
+    (QSGF_MAX_RENDER_BYTES, default 8 GiB), raised before they are allocated."""
+
 class RasterState:
     """Saved by `forward` for `backward`: tile lists, per-pixel transmittance and stops."""
 

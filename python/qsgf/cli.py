@@ -238,6 +238,14 @@ def _experiment(args: argparse.Namespace) -> int:
 def _results(args: argparse.Namespace) -> int:
     from qsgf.experiments import ledger
 
+    if args.reproduce:
+        r = ledger.reproduce(args.reproduce, args.ledger, args.out)
+        verdict = "agrees with" if r["agrees"] else "differs from"
+        print(
+            f"qsgf results: line {r['line']} of {args.ledger} run again in {r['root']}: success rate {r['reproduced']:.2f}, "
+            f"recorded {r['recorded']:.2f}; reset seeds {'the same' if r['same_reset_seeds'] else 'differ'}: it {verdict} the line"
+        )
+        return 0 if r["agrees"] else 1
     files = [Path(f) for f in args.files]
     missing = [str(f) for f in files if not f.is_file()]
     if missing:
@@ -502,6 +510,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("files", nargs="*", default=["README.md", "docs/RESULTS.md"], help="Markdown files (default: README.md docs/RESULTS.md)")
     p.add_argument("--ledger", default="docs/results/ledger.jsonl", help="the ledger (default: docs/results/ledger.jsonl)")
     p.add_argument("--check", action="store_true", help="write nothing; exit 1 where a table is not what the ledger gives")
+    p.add_argument("--reproduce", type=int, default=0, metavar="LINE", help="run ledger line LINE (1-based) again from nothing and compare")
+    p.add_argument("--out", default="results/reproduce", help="an empty folder for --reproduce's products (default: results/reproduce)")
     p.set_defaults(run=_results)
 
     p = sub.add_parser("doctor", help="check the rasterizer, torch and both simulators' renderers; print fixes")

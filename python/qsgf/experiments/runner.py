@@ -404,7 +404,7 @@ def stage_rl(cfg: ExperimentConfig, cell: Cell, seed_workers: int = 1, source: d
         "env.size": cfg.collect.size,
         **({"env.control_mode": DEFAULT_CONTROL_MODE} if simulator_of(cell.task) == "maniskill" else {}),
     }
-    variant = {"experiment": cfg.name, "cell": cell.key, **(source or {})}
+    variant = {"experiment": cfg.name, "cell": cell.key, "mode": cell.mode, "inputs": cell.inputs, **(source or {})}
     on_finished = functools.partial(record_seed, cfg.ledger, variant) if cfg.ledger else None
     return train_rl(config_io.load(RLConfig, cfg.rl_config, overrides), progress=cell.key, on_finished=on_finished)
 

@@ -137,15 +137,19 @@ def _workspace(given: tuple[float, ...], attrs: dict, dataset: str) -> tuple[flo
 
 
 def _semantics(data: DataSection, dataset: Path) -> Path | None:
-    from qsgf.semantics.maps import default_output
+    """The maps file pretraining renders against, checked to be made from `dataset`."""
+    from qsgf.semantics.maps import check_maps_of, default_output
 
     if data.semantics != "auto":
         path = Path(data.semantics) if data.semantics else None
         if path is not None and not path.exists():
             raise FileNotFoundError(f"data.semantics: {path} does not exist (run `qsgf semantics {dataset}`)")
-        return path
-    path = default_output(dataset, "sim", "text", "clip+mask+part")
-    return path if path.exists() else None
+    else:
+        path = default_output(dataset, "sim", "text", "clip+mask+part")
+        path = path if path.exists() else None
+    if path is not None:
+        check_maps_of(path, dataset)
+    return path
 
 
 def teacher_dim(snerl: NeRFConfig, episode_names: list[str]) -> int:

@@ -31,6 +31,7 @@ from qsgf.atomic import atomic_path, exclusive
 from qsgf.data.dataset import MultiViewDataset
 from qsgf.devices import resolve_device
 from qsgf.progress import bar as progress_bar
+from qsgf.provenance import content_id
 from qsgf.semantics.autoencoder import AutoencoderConfig, TrainConfig, save_autoencoder, train_autoencoder
 from qsgf.semantics.checkpoints import ModelOptions
 from qsgf.semantics.masks import make_mask_source
@@ -62,11 +63,11 @@ def _settings(dataset: Path, masks: str, embedder: str, mode: str, options: Mode
     """What the maps depend on; maps written under other settings are not reused."""
     from dataclasses import asdict
 
-    stat = dataset.stat()  # the file the maps were made from: re-collected at the same path, it is another dataset
     settings = {
         "dataset": dataset.name,
-        "dataset_bytes": stat.st_size,
-        "dataset_mtime_ns": stat.st_mtime_ns,
+        # The dataset by content (qsgf.provenance): re-collected at the same path it is another
+        # dataset, copied elsewhere the same one.
+        "dataset_content": content_id(dataset),
         "masks": masks,
         "embedder": embedder,
         "mode": mode,
@@ -80,6 +81,28 @@ def _settings(dataset: Path, masks: str, embedder: str, mode: str, options: Mode
             sam_model=options.sam_model, sam_checkpoint=str(options.sam_checkpoint), sam_points_per_side=options.sam_points_per_side
         )
     return settings
+
+
+def check_maps_of(maps: Path, dataset: Path, what: str = "data.semantics") -> None:
+    """Refuses, in one line naming both files, HSE maps that were not made from `dataset` (by
+    content), or a file that is not a maps file of `qsgf semantics`."""
+    import h5py
+
+    try:
+        with h5py.File(maps, "r") as f:
+            settings = json.loads(f.attrs.get("settings", "{}"))
+    except (OSError, json.JSONDecodeError):
+        raise ValueError(f"{what}: {maps} is not a file of HSE maps written by `qsgf semantics`") from None
+    made_from = settings.get("dataset_content")
+    if made_from is None:
+        raise ValueError(
+            f"{what}: {maps} does not record which dataset it was made from (written by an older qsgf): "
+            f"run `qsgf semantics {dataset} --overwrite`"
+        )
+    if made_from != content_id(dataset):
+        raise ValueError(
+            f"{what}: {maps} was made from another dataset than {dataset} (re-collected since?): run `qsgf semantics {dataset} --overwrite`"
+        )
 
 
 def _regions_per_view(ds: MultiViewDataset, source, embedder, mode: str, progress: bool):
