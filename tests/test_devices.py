@@ -11,7 +11,7 @@ import torch
 
 from qsgf import config as config_io
 from qsgf import rasterize
-from qsgf.atomic import atomic_save, load_checkpoint
+from qsgf.atomic import RL_CHECKPOINT, atomic_save, load_checkpoint
 from qsgf.devices import module_device, resolve_device
 from qsgf.pretraining import PretrainConfig, load_model
 from qsgf.pretraining.train import pretrain
@@ -119,7 +119,7 @@ def test_the_device_flag_is_checked_first_and_refused_in_one_line(command, capsy
 
 def test_a_checkpoint_saved_on_the_cpu_loads_onto_the_resolved_device(tmp_path):
     weights = {"w": torch.arange(6.0).reshape(2, 3), "step": 3}
-    atomic_save(weights, tmp_path / "ckpt.pt")
+    atomic_save(weights, tmp_path / "ckpt.pt", RL_CHECKPOINT)
     state = load_checkpoint(tmp_path / "ckpt.pt")
     assert state["w"].device == torch.device("cpu")  # read onto the CPU, whatever wrote it
     device = resolve_device("auto")

@@ -118,6 +118,8 @@ def test_resumed_logs_hold_each_step_once_and_restart_starts_them_afresh(tableto
 
 
 def test_semantic_maps_of_a_dataset_collected_again_at_the_same_path_are_not_reused(tabletop, tmp_path):
+    """The maps' settings name their dataset by content: a copy (or a touched file) is the
+    same dataset, a file collected again at the same path another."""
     from qsgf.semantics.autoencoder import TrainConfig
     from qsgf.semantics.checkpoints import ModelOptions
     from qsgf.semantics.maps import _settings
@@ -126,7 +128,10 @@ def test_semantic_maps_of_a_dataset_collected_again_at_the_same_path_are_not_reu
     copy = tmp_path / "tabletop.h5"
     copy.write_bytes(dataset.read_bytes())
     before = _settings(copy, "sim", "text", "clip+mask+part", ModelOptions(), TrainConfig(), 20_000)
-    os.utime(copy, ns=(0, 10**18))  # "collected again": same name, another file
+    os.utime(copy, ns=(0, 10**18))
+    assert _settings(copy, "sim", "text", "clip+mask+part", ModelOptions(), TrainConfig(), 20_000) == before
+    write_tabletop_dataset(tmp_path / "again.h5", episodes=2)
+    os.replace(tmp_path / "again.h5", copy)  # "collected again": same name, another file
     assert _settings(copy, "sim", "text", "clip+mask+part", ModelOptions(), TrainConfig(), 20_000) != before
 
 
@@ -209,10 +214,13 @@ OUT_KEYS = {"collect": "--out", "experiment": "out", "pretrain": "train.out", "t
 @pytest.mark.parametrize(
     "argv, message",
     [
-        (["collect", "--views", "0", "--noise", "nan"], r"qsgf collect: action_noise must be a finite number >= 0, got nan"),
-        (["collect", "--views", "0", "--seed", "-1"], r"qsgf collect: seed must be >= 0, got -1"),
-        (["collect", "--episodes", "1000000000"], r"qsgf collect: episodes must be <= 1,000,000"),
-        (["collect", "--size", "100000"], r"qsgf collect: width and height must be between 8 and 2048 pixels"),
+        (["collect", "--views", "0", "--noise", "nan"], r"qsgf collect: --noise must be between 0 and 10, got nan"),
+        (["collect", "--views", "0", "--seed", "-1"], r"qsgf collect: --seed must be between 0 and 1,000,000, got -1"),
+        (["collect", "--views", "0", "--seed", "30000"], r"qsgf collect: seed: this collection would reset with seeds up to"),
+        (["collect", "--views", "5000"], r"qsgf collect: --views must be between 0 and 64, got 5000"),
+        (["collect", "--views", "0", "--workers", "100000"], r"qsgf collect: --workers must be between 1 and 256"),
+        (["collect", "--episodes", "1000000000"], r"qsgf collect: --episodes must be between 1 and 1,000,000"),
+        (["collect", "--size", "100000"], r"qsgf collect: --size must be between 8 and 2,048, got 100000"),
         (["collect", "--views", "12", "--ring-subset", "0,0"], r"qsgf collect: ring_subset must index the 12 ring views, each once"),
         (["collect", "--ring-subset", "5"], r"qsgf collect: ring_subset selects positions of a camera ring: give views"),
         (

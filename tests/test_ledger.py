@@ -26,7 +26,7 @@ def line(task="robosuite:Lift", method="lowdim", algorithm="bcq", seed=0, rate=1
         "gradient_steps": 10_000,
         "commit": "abc1234",
         "config_sha256": sha,
-        "wall_s": {"seed": 60.0, "final_evaluation": 20.0},
+        "wall_s": {"rl_seed": 60.0},
         "machine": {"cores": 2, "cpu": "test", "torch": "2.15.0"},
         "date": f"2026-12-2{seed}T10:00:00+00:00",
     }

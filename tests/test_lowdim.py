@@ -212,7 +212,7 @@ def test_seeds_trained_side_by_side_equal_those_trained_one_after_another(tmp_pa
     def measured(run):
         """final.json without its wall times, which no two runs share."""
         record = json.loads((run / "final.json").read_text())
-        del record["wall_s"], record["final"]["seconds"]
+        del record["wall_s"]
         return record
 
     for seed in (0, 1):

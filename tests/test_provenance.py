@@ -38,6 +38,7 @@ def test_a_seed_trained_on_another_encoder_is_refused_before_anything_is_written
     (seed / "final.json").write_text(json.dumps({"final": {"success_rate": 1.0}, "curve": [], "settings": {}}))
     before = sorted(p.name for p in out.rglob("*"))
     replaced = RLConfig(dataset=str(dataset), out=str(out))
+    replaced.env.size = 32  # the tabletop's images
     replaced.encoder.checkpoint = str(models["qgfs"])  # another model.pt: the same command would report the old seed
     with pytest.raises(ValueError, match=r"seed_0 was made from other inputs \(encoder sha256:"):
         train_rl(replaced, progress=False)
@@ -101,3 +102,33 @@ def test_a_finished_seed_is_refused_when_its_dataset_was_collected_again(tmp_pat
     with pytest.raises(ValueError, match=r"seed_0 was made from other inputs \(dataset sha256:"):
         train_rl(config_io.from_dict(RLConfig, cfg), progress=False)
     assert (tmp_path / "rl" / "results.json").read_text() == results
+
+
+def test_a_kept_model_is_reused_only_for_the_settings_and_data_it_was_made_with(tmp_path):
+    """`qsgf experiment` keeps a finished pretraining: its model.pt is reused only when the grid
+    would make it again (same settings and length, same dataset and maps by content)."""
+    from qsgf.pretraining import DataSection, PretrainConfig, TrainSection
+    from qsgf.pretraining.checkpoint import check_model_made_by
+
+    dataset, _ = write_tabletop_dataset(tmp_path / "tabletop.h5", episodes=2)
+    model = tiny_pretraining_runs(tmp_path, dataset, methods=("qgfs",))["qgfs"]
+
+    def config(**train):
+        cfg = PretrainConfig(
+            method="qgfs",
+            data=DataSection(dataset=str(dataset), holdout_episodes=0),
+            train=TrainSection(**{"out": str(tmp_path / "qgfs"), "batch_size": 2, "max_steps": 2, "lr": 1e-3, "threads": 1, **train}),
+        )
+        cfg.model.encoder.latent, cfg.model.encoder.channels = 16, 16
+        cfg.model.decoder.frequencies, cfg.model.decoder.hidden, cfg.model.decoder.head_hidden = 3, 16, 8
+        return cfg
+
+    check_model_made_by(model, config(), "delete it")
+    with pytest.raises(ValueError, match=r"model.pt was written with another pretraining config \(max_steps differ\); delete it"):
+        check_model_made_by(model, config(max_steps=3), "delete it")
+    with pytest.raises(ValueError, match=r"differ"):
+        check_model_made_by(model, config(lr=1e-2), "delete it")
+    shutil.move(write_tabletop_dataset(tmp_path / "again.h5", episodes=3)[0], dataset)
+    shutil.move(tmp_path / "again.semantics-text-clip_mask_part.h5", dataset.with_name("tabletop.semantics-text-clip_mask_part.h5"))
+    with pytest.raises(ValueError, match=r"model.pt was made from other inputs \(dataset .*semantics"):
+        check_model_made_by(model, config(), "delete it")

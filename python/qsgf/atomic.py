@@ -93,19 +93,48 @@ def exclusive(path: str | os.PathLike, what: str, folder: bool = False) -> Itera
                 break
 
 
-def atomic_save(obj, path: str | os.PathLike) -> Path:
-    """torch.save, atomically."""
+# The kinds of file qsgf writes with torch.save; each names its kind and format version in it.
+PRETRAINED_MODEL = "pretrained model"  # a `qsgf pretrain` run's model.pt
+PRETRAINING_CHECKPOINT = "pretraining checkpoint"  # its checkpoints/last.pt
+RL_CHECKPOINT = "RL checkpoint"  # a train-rl seed's checkpoint.pt or best.pt
+HSE_AUTOENCODER = "HSE autoencoder"  # `qsgf semantics`' 512 -> 3 autoencoder
+ENCODED_DATASET = "encoded-dataset cache"  # train-rl's encoder-inputs.pt
+FORMAT_VERSION = 1
+
+
+def atomic_save(obj: dict, path: str | os.PathLike, kind: str) -> Path:
+    """torch.save of `obj` with its `kind` (one of the kinds above) and format version, atomically."""
     import torch
 
     with atomic_path(path) as tmp:
-        torch.save(obj, tmp)
+        torch.save({**obj, "kind": kind, "format_version": FORMAT_VERSION}, tmp)
     return Path(path)
 
 
-def load_checkpoint(path: str | os.PathLike, what: str = "checkpoint") -> dict:
+def kind_of(state: dict) -> str:
+    """The kind a loaded file says it is; for a file written before kinds were recorded, the
+    kind its keys show."""
+    if "kind" in state:
+        return str(state["kind"])
+    keys = set(state)
+    if {"model", "optimizer", "step"} <= keys:
+        return PRETRAINING_CHECKPOINT
+    if {"model", "config"} <= keys:
+        return PRETRAINED_MODEL
+    if "agent" in keys:
+        return RL_CHECKPOINT
+    if {"state_dict", "config"} <= keys:
+        return HSE_AUTOENCODER
+    if {"key", "episodes"} <= keys:
+        return ENCODED_DATASET
+    return "file of no kind qsgf writes"
+
+
+def load_checkpoint(path: str | os.PathLike, what: str = "checkpoint", kinds: tuple[str, ...] = ()) -> dict:
     """torch.load restricted to tensors and plain Python values (`weights_only`): a file from
     someone else cannot run code when loaded. Every checkpoint qsgf writes is of that kind; a
-    file that is not gets a one-line error naming `what` and the path."""
+    file that is not gets a one-line error naming `what` and the path, as does a file of
+    another kind than `kinds` (any kind when empty), naming the kind it is."""
     import pickle
     import zipfile
 
@@ -125,6 +154,10 @@ def load_checkpoint(path: str | os.PathLike, what: str = "checkpoint") -> dict:
         ) from None
     if not isinstance(state, dict):
         raise ValueError(f"{what}: {path} holds a {type(state).__name__}, not a qsgf checkpoint")
+    if kinds and kind_of(state) not in kinds:
+        raise ValueError(f"{what}: {path} is a {kind_of(state)}, not a {' or a '.join(kinds)}")
+    if state.get("format_version", FORMAT_VERSION) > FORMAT_VERSION:
+        raise ValueError(f"{what}: {path} was written by a newer qsgf (format {state['format_version']}); upgrade qsgf to read it")
     return state
 
 

@@ -184,7 +184,9 @@ def _probe(args: argparse.Namespace) -> int:
     from qsgf.probe import probe, summary_line, write_result
 
     out = Path(args.out) if args.out else Path(args.checkpoint).with_name(f"probe-{Path(args.dataset).stem}.json")
-    result = probe(args.checkpoint, args.dataset, holdout=args.holdout, seed=args.seed, device=_device(args))
+    result = probe(
+        args.checkpoint, args.dataset, holdout=args.holdout, seed=args.seed, device=_device(args), pretrain_data=args.pretrain_data
+    )
     write_result(result, out)
     print(f"qsgf {summary_line(result)}\n  result: {out}")
     return 0
@@ -301,6 +303,50 @@ def _integers(text: str, flag: str) -> tuple[int, ...] | None:
         return tuple(int(v) for v in text.split(","))
     except ValueError:
         raise CommandError(f"{flag} must be comma-separated integers, e.g. 0,1; got {text!r}") from None
+
+
+# Every number a user gives a command, bounded before anything runs or is written: the least
+# and the most each flag takes (per command where they differ). Beyond the most, a command would
+# allocate or run for longer than any use here needs.
+FLAG_BOUNDS: dict[str, tuple[float, float]] = {
+    "size": (8, 2048),
+    "views": (1, 64),
+    "steps": (1, 100_000),
+    "episodes": (1, 1_000_000),
+    "episode": (0, 1_000_000),
+    "threads": (0, 1024),
+    "workers": (1, 256),
+    "seed": (0, 1_000_000),
+    "replays": (0, 1000),
+    "epochs": (1, 100_000),
+    "sam_points_per_side": (1, 256),
+    "reproduce": (0, 10**9),
+    "noise": (0.0, 10.0),
+    "recoveries": (0.0, 1.0),
+    "holdout": (0.0, 1.0),
+    "lr": (1e-12, 10.0),
+}
+COMMAND_BOUNDS: dict[tuple[str, str], tuple[float, float]] = {
+    ("collect", "views"): (0, 64),  # 0: no cameras, the low-dimensional state only
+    ("demo", "size"): (1, 2048),
+    ("eval", "episodes"): (1, 100_000),  # evaluation reset seeds: qsgf.reset_seeds
+    ("eval", "seed"): (0, 4_999),
+}
+
+
+def out_of_bounds(args: argparse.Namespace) -> str:
+    """The one-line complaint about the first number of `args` outside FLAG_BOUNDS, or ""."""
+    import math
+
+    for name, (least, most) in FLAG_BOUNDS.items():
+        value = getattr(args, name, None)
+        if not isinstance(value, (int, float)) or isinstance(value, bool):
+            continue
+        least, most = COMMAND_BOUNDS.get((args.command, name), (least, most))
+        if not (math.isfinite(value) and least <= value <= most):
+            said = [f"{b:,}" if isinstance(b, int) else f"{b:g}" for b in (least, most)]
+            return f"--{name.replace('_', '-')} must be between {said[0]} and {said[1]}, got {value!r}"
+    return ""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -472,6 +518,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("checkpoint", help="model.pt of a `qsgf pretrain` run")
     p.add_argument("dataset", help="a dataset with the encoder's input cameras and the object state (qsgf collect from robosuite)")
     p.add_argument("--holdout", type=float, default=0.2, help="fraction of the episodes held out, the last ones (default 0.2)")
+    p.add_argument(
+        "--pretrain-data",
+        default=None,
+        help="the pretraining dataset (its HSE maps beside it) whose held-out episodes the z swap renders: the scene's own z, "
+        "another scene's, z = 0 (default: the run's own data.dataset)",
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of the random encoder")
     p.add_argument("--out", default="", help="JSON to write (default: probe-<dataset>.json beside the checkpoint)")
     _add_device(p)
@@ -524,12 +576,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    for name in ("size", "views", "steps"):
-        value = getattr(args, name, 1)
-        least = 0 if (name, args.command) == ("views", "collect") else 1  # collect --views 0: no cameras
-        if isinstance(value, int) and value < least:
-            print(f"qsgf {args.command}: --{name} must be >= {least}", file=sys.stderr)
-            return 2
+    bad = out_of_bounds(args)
+    if bad:
+        print(f"qsgf {args.command}: {bad}", file=sys.stderr)
+        return 2
     from qsgf.config import ConfigError
     from qsgf.data.dataset import DatasetError
 

@@ -14,6 +14,9 @@ Each feature set is also fitted and measured on the steps where the object still
 episode placed it (`at_rest`: within 5 mm of its first position), reported as `at_rest_mm`: what
 a policy must read off z before the grasp, where proprioception says nothing of the object (once
 it is held, the gripper's position gives most of it away).
+
+Beside the probe, under "zswap", the z swap of qsgf.zswap on the held-out episodes of the
+pretraining dataset: whether the decoder renders worse with another scene's z than with its own.
 """
 
 from __future__ import annotations
@@ -208,13 +211,60 @@ class ProbeData:
         }
 
 
+def zswap_section(checkpoint: str | os.PathLike, model: torch.nn.Module, cfg, pretrain_data: str | os.PathLike | None = None) -> dict:
+    """The z swap (qsgf.zswap) of a pretrained model on the held-out episodes of a pretraining
+    dataset: `pretrain_data` with the HSE maps `qsgf semantics` writes beside it, or when None
+    the run's own (its data.dataset and maps); `cfg.train.eval_samples` samples, those that
+    pretraining evaluates. Adds the dataset, the maps, the episodes and `trained_on` (whether
+    the dataset's content is the one the run recorded; None where it recorded none).
+    {"skipped": why} where it cannot run: not QGFS, files missing, nothing held out."""
+    import dataclasses
+
+    from qsgf.atomic import PRETRAINED_MODEL, PRETRAINING_CHECKPOINT, load_checkpoint
+    from qsgf.data.dataset import DatasetError
+    from qsgf.pretraining.config import resolve
+    from qsgf.pretraining.samples import PretrainSamples
+    from qsgf.provenance import content_id
+    from qsgf.zswap import z_decoder, z_swap
+
+    own = pretrain_data is None
+    dataset = Path(cfg.data.dataset if own else pretrain_data)
+    try:
+        z_decoder(model, cfg.method)
+        if not dataset.is_file():
+            raise FileNotFoundError(f"no pretraining dataset at {dataset}" + (" (the run's data.dataset)" if own else ""))
+        data = cfg.data if own else dataclasses.replace(cfg.data, dataset=str(dataset), semantics="auto" if cfg.data.semantics else "")
+        resolved = resolve(dataclasses.replace(cfg, data=data))
+        if not resolved.eval_episodes:
+            raise ValueError(f"{dataset}: no held-out episodes (data.holdout_episodes = {cfg.data.holdout_episodes})")
+        c = resolved.config
+        samples = PretrainSamples(dataset, resolved.eval_episodes, c.data.inputs, c.data.input_views, resolved.semantics, c.model.workspace)
+        result = z_swap(model, samples, cfg.train.eval_samples, cfg.method)
+    except (DatasetError, FileNotFoundError, ValueError) as err:
+        return {"skipped": str(err)}
+    recorded = load_checkpoint(checkpoint, "model", (PRETRAINED_MODEL, PRETRAINING_CHECKPOINT)).get("inputs", {}).get("dataset")
+    return {
+        "dataset": str(dataset),
+        "semantics": str(resolved.semantics) if resolved.semantics else None,
+        "episodes": list(resolved.eval_episodes),
+        "trained_on": (recorded == content_id(dataset)) if recorded else None,
+        **result,
+    }
+
+
 def probe(
-    checkpoint: str | os.PathLike, dataset: str | os.PathLike, holdout: float = 0.2, seed: int = 0, device: str | torch.device = "auto"
+    checkpoint: str | os.PathLike,
+    dataset: str | os.PathLike,
+    holdout: float = 0.2,
+    seed: int = 0,
+    device: str | torch.device = "auto",
+    pretrain_data: str | os.PathLike | None = None,
 ) -> dict:
     """The probe of a `qsgf pretrain` run's encoder on `dataset` (which must hold the encoder's
     input cameras and the object state with its layout): errors of z, of a random encoder's z
     and of proprioception, on the last `holdout` fraction of the episodes. Both encoders run
-    on `device` (a qsgf.devices spec); the ridge fits run in numpy."""
+    on `device` (a qsgf.devices spec); the ridge fits run in numpy. Under "zswap", whether the
+    decoder uses z (`zswap_section` on `pretrain_data`, the run's own dataset when None)."""
     from qsgf.devices import resolve_device
     from qsgf.pretraining import build_model, load_model
     from qsgf.representation import encoder_of
@@ -237,6 +287,7 @@ def probe(
         "encoder": data.score(encoder.omega, device),
         "random_encoder": data.score(random_omega, device),
         "proprio": data.score_features(data.proprio),
+        "zswap": zswap_section(checkpoint, model, cfg, pretrain_data),
     }
 
 
@@ -247,10 +298,16 @@ def summary_line(result: dict) -> str:
         rest = f" (at rest {r['at_rest_mm']:.1f} mm)" if "at_rest_mm" in r else ""
         return f"{r['position_mm']:.1f} mm" + (f" / {r['orientation_deg']:.1f} deg" if "orientation_deg" in r else "") + rest
 
+    swap = result.get("zswap", {})
+    swapped = (
+        f"; held-out PSNR with own z {swap['own']['psnr']:.2f} dB, another scene's {swap['swapped']['psnr']:.2f}, zero {swap['zero']['psnr']:.2f}"
+        if "own" in swap
+        else ""
+    )
     return (
         f"probe {result['method']} on {Path(result['dataset']).name} ({result['heldout_episodes']} held-out episodes): "
         f"z {cell(result['encoder'])}, random encoder {cell(result['random_encoder'])}, proprio {cell(result['proprio'])}; "
-        f"object spread {result['object_position_std_mm']:.1f} mm"
+        f"object spread {result['object_position_std_mm']:.1f} mm{swapped}"
     )
 
 

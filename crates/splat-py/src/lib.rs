@@ -37,11 +37,14 @@ fn pool() -> PyResult<Arc<ThreadPool>> {
     Ok(guard.as_ref().unwrap().clone())
 }
 
-/// Sets the number of threads of every later rasterizer call (n >= 1).
+/// The most threads `set_num_threads` starts: more only spend seconds creating them.
+const MAX_THREADS: usize = 1024;
+
+/// Sets the number of threads of every later rasterizer call (1 <= n <= MAX_THREADS).
 #[pyfunction]
 fn set_num_threads(n: usize) -> PyResult<()> {
-    if n == 0 {
-        return Err(PyValueError::new_err("set_num_threads: n must be >= 1"));
+    if !(1..=MAX_THREADS).contains(&n) {
+        return Err(PyValueError::new_err(format!("set_num_threads: n must be between 1 and {MAX_THREADS}, got {n}")));
     }
     *POOL.lock().unwrap() = Some(build_pool(n)?);
     Ok(())

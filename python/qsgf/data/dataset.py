@@ -173,6 +173,9 @@ class MultiViewDataset:
             self._file.close()
             raise DatasetError(f"{self.path} has the {FORMAT} format attribute but no episodes (a foreign or unfinished file)")
         self.episode_names = sorted(self._file["episodes"].keys())
+        if not self.episode_names:
+            self._file.close()
+            raise DatasetError(f"{self.path} holds no episodes (an empty episodes group): collect it again")
 
     @property
     def attrs(self) -> dict[str, Any]:

@@ -160,7 +160,7 @@ def seed_line(cfg, method: str, seed: int, record: dict, variant: dict) -> dict:
         "gradient_steps": steps,
         "commit": commit(),
         "config_sha256": config_sha256(cfg, record["inputs"]),
-        "wall_s": {"seed": round(record["wall_s"], 1), "final_evaluation": round(final.get("seconds", 0.0), 1)},
+        "wall_s": {"rl_seed": round(record["wall_s"], 1)},
         "machine": machine(),
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
     }

@@ -313,12 +313,11 @@ def stage_semantics(cfg: ExperimentConfig, task: str, mode: str) -> None:
 def stage_pretrain(cfg: ExperimentConfig, cell: Cell) -> Path:
     from qsgf import config as config_io
     from qsgf.pretraining import PretrainConfig
+    from qsgf.pretraining.checkpoint import check_model_made_by
     from qsgf.pretraining.train import pretrain
 
     paths = Paths(cfg)
     run = paths.pretrain_run(cell)
-    if (run / "model.pt").exists():
-        return run / "model.pt"
     overrides = {
         **merge_overrides(cfg.pretrain, cfg.pretrain_per_task.get(task_name(cell.task), {})),
         "method": cell.method,
@@ -332,7 +331,11 @@ def stage_pretrain(cfg: ExperimentConfig, cell: Cell) -> Path:
     # where it cannot, the pretraining runs without it and the probe stage reports why.
     if probed(cfg, cell.task, cell.method) and probe_data.exists() and collect_for(cfg, cell.task).rl_episodes >= 3:
         overrides["train.probe_dataset"] = str(probe_data)
-    pretrain(config_io.load(PretrainConfig, cfg.pretrain_config, overrides), progress=run.name)
+    config = config_io.load(PretrainConfig, cfg.pretrain_config, overrides)
+    if (run / "model.pt").exists():  # kept from an earlier run: only if this grid would make it
+        check_model_made_by(run / "model.pt", config, "give the experiment another name, or delete the run folder")
+        return run / "model.pt"
+    pretrain(config, progress=run.name)
     return run / "model.pt"
 
 

@@ -11,14 +11,40 @@ import torch
 from torch import nn
 
 from qsgf import config as config_io
-from qsgf.atomic import atomic_save, load_checkpoint
+from qsgf.atomic import PRETRAINED_MODEL, PRETRAINING_CHECKPOINT, atomic_save, load_checkpoint
 from qsgf.devices import resolve_device
-from qsgf.pretraining.config import METHOD_SECTIONS, PretrainConfig, own_sections
+from qsgf.pretraining.config import METHOD_SECTIONS, PretrainConfig, Resolved, own_sections, resolve
 from qsgf.pretraining.methods import build_model
+from qsgf.provenance import check_made_from, content_id
+from qsgf.runs import check_same_run
 
 
-def save_model(model: nn.Module, cfg: PretrainConfig, path: str | os.PathLike) -> None:
-    atomic_save({"model": model.state_dict(), "config": config_io.to_dict(cfg)}, path)
+def inputs_of(resolved: Resolved) -> dict[str, str]:
+    """The content identities (qsgf.provenance) of what a run learns from: its dataset and its HSE maps."""
+    semantics = resolved.semantics
+    return {"dataset": content_id(resolved.config.data.dataset), "semantics": content_id(semantics) if semantics else ""}
+
+
+def save_model(model: nn.Module, cfg: PretrainConfig, path: str | os.PathLike, inputs: dict[str, str]) -> None:
+    """model.pt: the weights, the resolved config and the contents it was trained on (`inputs_of`)."""
+    atomic_save({"model": model.state_dict(), "config": config_io.to_dict(cfg), "inputs": inputs}, path, PRETRAINED_MODEL)
+
+
+def check_model_made_by(path: str | os.PathLike, cfg: PretrainConfig, hint: str) -> None:
+    """Refuses, in one line, a model.pt that `cfg` would not make: other settings (the run's
+    identity and its length) or other inputs (the dataset's and the maps' contents)."""
+    state = load_checkpoint(path, "model", (PRETRAINED_MODEL,))
+    resolved = resolve(cfg)
+    wanted, stored = config_io.to_dict(resolved.config), state["config"]
+
+    def made(c: dict) -> dict:
+        """The identity with the inputs by content (below), not by path, and how long it trained."""
+        identity = run_identity(c)
+        identity["data"] = {k: v for k, v in identity["data"].items() if k not in ("dataset", "semantics")}
+        return {**identity, "epochs": c["train"]["epochs"], "max_steps": c["train"]["max_steps"]}
+
+    check_same_run(made(stored), made(wanted), path, "pretraining config", hint)
+    check_made_from(path, state.get("inputs", {}), inputs_of(resolved), hint)
 
 
 def load_model(path: str | os.PathLike, device: str | torch.device = "auto") -> tuple[nn.Module, PretrainConfig]:
@@ -29,7 +55,7 @@ def load_model(path: str | os.PathLike, device: str | torch.device = "auto") -> 
     target = resolve_device(device)
     if not path.exists():
         raise FileNotFoundError(f"no checkpoint at {path} (give a run's model.pt or checkpoints/last.pt)")
-    state = load_checkpoint(path, "model")
+    state = load_checkpoint(path, "model", (PRETRAINED_MODEL, PRETRAINING_CHECKPOINT))
     cfg = config_io.from_dict(PretrainConfig, own_sections(state["config"]))
     model = build_model(cfg)
     model.load_state_dict(state["model"])

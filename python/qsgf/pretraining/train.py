@@ -31,14 +31,15 @@ import torch
 from torch import nn
 
 from qsgf import config as config_io
-from qsgf.atomic import atomic_path, atomic_save, exclusive, load_checkpoint
+from qsgf.atomic import PRETRAINING_CHECKPOINT, atomic_path, atomic_save, exclusive, load_checkpoint
 from qsgf.devices import cpu_bf16_units, resolve_device
 from qsgf.memory import retain_freed_memory
-from qsgf.pretraining.checkpoint import run_identity, save_model
+from qsgf.pretraining.checkpoint import inputs_of, run_identity, save_model
 from qsgf.pretraining.config import PretrainConfig, input_positions, resolve
 from qsgf.pretraining.methods import METHODS, build_model
 from qsgf.pretraining.samples import PretrainSamples
 from qsgf.progress import bar as progress_bar
+from qsgf.provenance import check_made_from
 from qsgf.runs import check_same_run, tensorboard
 
 
@@ -140,6 +141,7 @@ def _pretrain(cfg: PretrainConfig, resume: bool, progress: bool) -> dict:
     resolved = resolve(cfg)
     cfg, semantics = resolved.config, resolved.semantics
     dataset = Path(cfg.data.dataset)
+    inputs = inputs_of(resolved)
     teacher = cfg.snerl.teacher_file if cfg.method == "snerl" and cfg.snerl.teacher == "file" else None
     train_set = PretrainSamples(
         dataset, resolved.train_episodes, cfg.data.inputs, cfg.data.input_views, semantics, cfg.model.workspace, teacher
@@ -169,7 +171,7 @@ def _pretrain(cfg: PretrainConfig, resume: bool, progress: bool) -> dict:
     ckpt_path = out / "checkpoints" / "last.pt"
     step = 0
     if resume and ckpt_path.exists():
-        state = load_checkpoint(ckpt_path, "resume checkpoint")
+        state = load_checkpoint(ckpt_path, "resume checkpoint", (PRETRAINING_CHECKPOINT,))
         check_same_run(
             run_identity(state["config"]),
             run_identity(config_io.to_dict(cfg)),
@@ -177,6 +179,7 @@ def _pretrain(cfg: PretrainConfig, resume: bool, progress: bool) -> dict:
             "config",
             "use another train.out, or --restart to start over",
         )
+        check_made_from(ckpt_path, state.get("inputs", {}), inputs, "use another train.out, or --restart to start over")
         model.load_state_dict(state["model"])
         optimiser.load_state_dict(state["optimizer"])
         step = state["step"]
@@ -214,8 +217,15 @@ def _pretrain(cfg: PretrainConfig, resume: bool, progress: bool) -> dict:
             )
         if is_main:
             atomic_save(
-                {"model": model.state_dict(), "optimizer": optimiser.state_dict(), "step": step, "config": config_io.to_dict(cfg)},
+                {
+                    "model": model.state_dict(),
+                    "optimizer": optimiser.state_dict(),
+                    "step": step,
+                    "config": config_io.to_dict(cfg),
+                    "inputs": inputs,
+                },
                 ckpt_path,
+                PRETRAINING_CHECKPOINT,
             )
 
     bar = progress_bar(total_steps, f"pretrain {cfg.method}", progress if is_main else False, initial=step)
@@ -266,7 +276,7 @@ def _pretrain(cfg: PretrainConfig, resume: bool, progress: bool) -> dict:
         if eval_set is not None:
             summary.update(evaluate(model, eval_set, cfg.train.eval_samples, device))
         summary.update(probe_scalars())
-        save_model(model, cfg, out / "model.pt")
+        save_model(model, cfg, out / "model.pt", inputs)
         logger.close()
     if world > 1:
         torch.distributed.destroy_process_group()

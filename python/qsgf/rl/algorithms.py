@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from qsgf import config as config_io
-from qsgf.atomic import load_checkpoint
+from qsgf.atomic import RL_CHECKPOINT, load_checkpoint
 from qsgf.progress import Progress
 from qsgf.rl import bcq, dapg, iql, iris
 from qsgf.rl.latent_env import rollout_success
@@ -77,7 +77,7 @@ def _train_offline_seed(name: str, run: SeedRun) -> tuple[dict, list[dict]]:
         if run.best_episodes:
             # The best of several evaluations is an optimistic estimate of that checkpoint (it was
             # chosen on those episodes); evaluated again on episodes none of them used, it is not.
-            stored = load_checkpoint(Path(run.out) / "best.pt", "best checkpoint")
+            stored = load_checkpoint(Path(run.out) / "best.pt", "best checkpoint", (RL_CHECKPOINT,))
             policy = _offline_policy(name)(stored, ObservationState(stored["obs_dim"], run.encoder).to(run.device))
             final["selected"] = {
                 "gradient_steps": stored["step"],

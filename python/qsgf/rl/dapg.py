@@ -36,7 +36,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from qsgf.atomic import atomic_save, load_checkpoint
+from qsgf.atomic import RL_CHECKPOINT, atomic_save, load_checkpoint
 from qsgf.config import NonEmpty, Range
 from qsgf.devices import resolve_device
 from qsgf.progress import bar as progress_bar
@@ -221,7 +221,7 @@ def train(
     ckpt = out / "checkpoint.pt"
     iteration, global_step, curve, bc_losses = 0, 0, [], []
     if ckpt.exists():
-        stored = load_checkpoint(ckpt, "resume checkpoint")
+        stored = load_checkpoint(ckpt, "resume checkpoint", (RL_CHECKPOINT,))
         # How long it trains and how its envs are simulated may change on resume.
         free = {"total_steps": 0, "simulation": "", "async_envs": False}
         check_same_run({**stored["config"], **free}, {**asdict(cfg), **free}, ckpt, "DAPG config")
@@ -250,6 +250,7 @@ def train(
                 "act_dim": act_dim,
             },
             ckpt,
+            RL_CHECKPOINT,
         )
 
     tb = tensorboard(out)

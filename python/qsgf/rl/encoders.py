@@ -41,7 +41,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from qsgf.atomic import load_checkpoint
+from qsgf.atomic import PRETRAINED_MODEL, PRETRAINING_CHECKPOINT, load_checkpoint
 from qsgf.devices import module_device, resolve_device
 from qsgf.model.views import Views
 
@@ -315,7 +315,7 @@ def _load_scene_encoder(section: EncoderSection, width: int, height: int, object
         raise ValueError(f"encoder.lr must be >= 0 (0 = frozen), got {section.lr}")
     if not Path(section.checkpoint).exists():
         raise FileNotFoundError(f"encoder.checkpoint: no file at {section.checkpoint} (give a `qsgf pretrain` run's model.pt)")
-    method = load_checkpoint(section.checkpoint, "encoder.checkpoint")["config"]["method"]
+    method = load_checkpoint(section.checkpoint, "encoder.checkpoint", (PRETRAINED_MODEL, PRETRAINING_CHECKPOINT))["config"]["method"]
     if method == "gsrl":
         return GSRLSceneEncoder(section.checkpoint, section.gsrl)
     curl = method == "curl" and section.curl.auxiliary

@@ -9,8 +9,6 @@ vector env."""
 
 from __future__ import annotations
 
-import time
-
 import gymnasium as gym
 import numpy as np
 
@@ -154,7 +152,7 @@ def rollout_success(
 ) -> dict:
     """Success rate, mean return and mean length of `policy.act` over `episodes` episodes,
     reset with RL seed `seed`'s evaluation seeds of `stream` (`qsgf.reset_seeds`, a range no
-    collection draws from), listed as `reset_seeds`, and the wall time as `seconds`. An episode is a success when info["success"] holds
+    collection draws from), listed as `reset_seeds`. An episode is a success when info["success"] holds
     at any step, and ends there, as robomimic's rollouts do (terminate_on_success), or at
     termination or the env's horizon. A vector env runs its envs' episodes side by side
     (`_vector_rollout_success`). `progress` (qsgf.progress): episodes done, with the success
@@ -163,10 +161,9 @@ def rollout_success(
         raise ValueError(f"eval.episodes must be >= 1, got {episodes}")
     seeds = evaluation_seeds(seed, episodes, stream)
     bar = progress_bar(episodes, "evaluation", progress, unit="episode")
-    started = time.perf_counter()
     try:
         if isinstance(env, gym.vector.VectorEnv):
-            return {**_vector_rollout_success(policy, env, episodes, seeds[0], bar), "seconds": time.perf_counter() - started}
+            return _vector_rollout_success(policy, env, episodes, seeds[0], bar)
         wins, returns, lengths = [], [], []
         for reset_seed in seeds:
             obs, _ = env.reset(seed=reset_seed)
@@ -179,7 +176,7 @@ def rollout_success(
             returns.append(ret)
             lengths.append(t)
             _counted(bar, wins)
-        return {**_summary(wins, returns, lengths, env), "reset_seeds": seeds, "seconds": time.perf_counter() - started}
+        return {**_summary(wins, returns, lengths, env), "reset_seeds": seeds}
     finally:
         bar.close()
 

@@ -18,7 +18,7 @@ from typing import Callable
 import numpy as np
 import torch
 
-from qsgf.atomic import atomic_save, load_checkpoint
+from qsgf.atomic import RL_CHECKPOINT, atomic_save, load_checkpoint
 from qsgf.devices import resolve_device
 from qsgf.progress import bar as progress_bar
 from qsgf.rl.offline_data import Transitions
@@ -94,7 +94,7 @@ def fit_offline(
     step, curve, best = 0, [], None
     ckpt, best_ckpt = out / "checkpoint.pt", out / "best.pt"
     if ckpt.exists():
-        stored = load_checkpoint(ckpt, "resume checkpoint")
+        stored = load_checkpoint(ckpt, "resume checkpoint", (RL_CHECKPOINT,))
         check_same_run(
             {"algorithm": stored["algorithm"], "encoder": stored["encoder"], **{**stored["config"], "steps": 0}},
             {"algorithm": name, "encoder": encoder_identity(encoder), **{**asdict(cfg), "steps": 0}},
@@ -139,6 +139,7 @@ def fit_offline(
                 "torch_rng": torch.get_rng_state(),
             },
             ckpt,
+            RL_CHECKPOINT,
         )
 
     auxiliary = getattr(encoder, "auxiliary_loss", None) if "encoder" in optimizers else None
@@ -203,7 +204,7 @@ def fit_offline(
                 # robomimic's default (experiment.save.on_best_rollout_success_rate): keep the
                 # policy of the best evaluation so far, the earliest of equals.
                 best = {"gradient_steps": step, "success_rate": curve[-1]["success_rate"]}
-                atomic_save(policy_state(), best_ckpt)
+                atomic_save(policy_state(), best_ckpt, RL_CHECKPOINT)
             bar.set_postfix(success=f"{curve[-1]['success_rate']:.2f}")
         if step % checkpoint_every == 0 or step == cfg.steps or time.perf_counter() - last_checkpoint >= checkpoint_seconds:
             checkpoint()

@@ -28,7 +28,7 @@ from typing import Annotated, Callable
 import numpy as np
 import torch
 
-from qsgf.atomic import atomic_path, atomic_save, load_checkpoint
+from qsgf.atomic import ENCODED_DATASET, RL_CHECKPOINT, atomic_path, atomic_save, load_checkpoint
 from qsgf.config import NonEmpty, Range
 from qsgf.devices import resolve_device
 from qsgf.progress import Progress
@@ -121,7 +121,7 @@ def encode_dataset(dataset: str | os.PathLike, encoder, cache: Path | None = Non
         "input_dim": encoder.input_dim,
     }
     if cache is not None and cache.exists():
-        stored = load_checkpoint(cache, "encoded-dataset cache")
+        stored = load_checkpoint(cache, "encoded-dataset cache", (ENCODED_DATASET,))
         if stored["key"] == key:
             return [{k: v.numpy() if isinstance(v, torch.Tensor) else v for k, v in ep.items()} for ep in stored["episodes"]]
     episodes = []
@@ -153,6 +153,7 @@ def encode_dataset(dataset: str | os.PathLike, encoder, cache: Path | None = Non
                 "episodes": [{k: torch.from_numpy(v) if isinstance(v, np.ndarray) else v for k, v in ep.items()} for ep in episodes],
             },
             cache,
+            ENCODED_DATASET,
         )
     return episodes
 
@@ -285,6 +286,22 @@ def evaluation_reset_seeds(cfg: RLConfig) -> list[int]:
     return seeds
 
 
+def check_image_size(cfg: RLConfig) -> None:
+    """Refuses an env that would render the encoder's cameras at another size than the dataset's
+    (the size the encoder learnt from): its latents in evaluation would not be those of training."""
+    from qsgf.data.dataset import MultiViewDataset
+
+    if cfg.encoder.method == LOWDIM:
+        return  # renders nothing
+    with MultiViewDataset(cfg.dataset) as ds:
+        size = (ds.attrs.get("width"), ds.attrs.get("height"))
+    if size != (cfg.env.size, cfg.env.size):
+        raise ValueError(
+            f"env.size: {cfg.dataset} holds {size[0]}x{size[1]} images, but the env would render {cfg.env.size}x{cfg.env.size}: "
+            f"give env.size = {size[0]}"
+        )
+
+
 def check_seed_inputs(run: Path, inputs: dict[str, str]) -> None:
     """Refuses a seed folder whose training (finished or not) learnt from another dataset or
     encoder than `inputs` (their contents, `inputs_of`), or whose inputs were never recorded."""
@@ -309,6 +326,7 @@ def _check(cfg: RLConfig) -> tuple[torch.device, int]:
     if cfg.env.id.partition(":")[2].removesuffix("-v1") not in task_names(simulator):
         raise ValueError(f"env.id: unknown {simulator} task in {cfg.env.id!r}; known: {sorted(task_names(simulator))}")
     check_disjoint(evaluation_reset_seeds(cfg), cfg.dataset)
+    check_image_size(cfg)
     settings, inputs = seed_settings(cfg), inputs_of(cfg)
     for seed in cfg.seeds:
         run = Path(cfg.out) / f"seed_{seed}"
@@ -499,10 +517,16 @@ def evaluate_checkpoint(
     ckpt = run / ("best.pt" if best else "checkpoint.pt")
     if not ckpt.exists() or not cfg_file.exists():
         raise FileNotFoundError(f"{run} is not a seed folder of a `qsgf train-rl` run (needs {ckpt.name} and ../config.json)")
-    cfg = config_io.from_dict(RLConfig, json.loads(cfg_file.read_text()))
+    try:
+        stored_cfg = json.loads(cfg_file.read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"RUN: {cfg_file} is not valid JSON ({err.msg} at line {err.lineno}): the run's config is damaged") from None
+    cfg = config_io.from_dict(RLConfig, stored_cfg)
     check_disjoint(evaluation_seeds(seed, episodes), cfg.dataset)
+    if cfg.threads:  # the run's own: beside other busy processes, torch's default pool is several times slower
+        torch.set_num_threads(cfg.threads)
     device = resolve_device(device)
-    stored = load_checkpoint(ckpt, "run")
+    stored = load_checkpoint(ckpt, "RUN", (RL_CHECKPOINT,))
     encoder = load_scene_encoder(cfg.encoder, cfg.env.size, cfg.env.size, dataset_object_dim(cfg.dataset), device)
     agent = algorithm(cfg.algorithm).load_policy(stored, ObservationState(stored["obs_dim"], encoder).to(device))
     env = _make_env(cfg, encoder, 90_000 + seed)

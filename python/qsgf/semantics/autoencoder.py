@@ -17,7 +17,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from qsgf.atomic import atomic_save
+from qsgf.atomic import HSE_AUTOENCODER, atomic_save, load_checkpoint
 from qsgf.devices import resolve_device
 from qsgf.progress import bar as progress_bar
 
@@ -111,7 +111,7 @@ def train_autoencoder(
 
 def save_autoencoder(model: SemanticAutoencoder, path: str | os.PathLike) -> Path:
     """Writes config and weights to `path` atomically (temporary file, then rename)."""
-    return atomic_save({"config": asdict(model.config), "state_dict": model.state_dict()}, path)
+    return atomic_save({"config": asdict(model.config), "state_dict": model.state_dict()}, path, HSE_AUTOENCODER)
 
 
 def load_autoencoder(path: str | os.PathLike, device: str | torch.device = "cpu") -> SemanticAutoencoder:
@@ -120,7 +120,7 @@ def load_autoencoder(path: str | os.PathLike, device: str | torch.device = "cpu"
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"no autoencoder checkpoint at {path}")
-    blob = torch.load(path, map_location="cpu", weights_only=True)
+    blob = load_checkpoint(path, "autoencoder", (HSE_AUTOENCODER,))
     cfg = blob["config"]
     model = SemanticAutoencoder(AutoencoderConfig(dim=cfg["dim"], latent=cfg["latent"], hidden=tuple(cfg["hidden"])))
     model.load_state_dict(blob["state_dict"])

@@ -150,7 +150,7 @@ def compute_maps(
 
     masks: "sim" or "sam" (`qsgf.semantics.masks`); embedder: "text", "clip" or "image"
     (`qsgf.semantics.embedders`); models: the checkpoint files CLIP and SAM need. Maps already
-    written from the same dataset file (same size and modification time) and settings are
+    written from the same dataset (by content) and settings are
     kept; other maps at `out` are replaced only with `overwrite`.
     """
     if mode not in MODES:
@@ -163,6 +163,8 @@ def compute_maps(
     if out.resolve() == dataset.resolve():
         raise ValueError(f"out: {out} is the dataset itself; give another output file")
     MultiViewDataset(dataset).close()  # a one-line error for a missing or foreign file, before anything else
+    if out.is_dir():  # before the lock beside it is taken
+        raise ValueError(f"out: {out} is a directory; give the maps file's name, e.g. {out / 'maps.h5'}")
     with exclusive(out, "out"):
         return _compute_maps(dataset, embedder, mode, out, train, samples, overwrite, progress, masks, models)
 
@@ -182,13 +184,18 @@ def _compute_maps(
     from qsgf.semantics.embedders import make_embedder
 
     train = train or TrainConfig()
+    if train.epochs < 1:
+        raise ValueError(f"epochs: the autoencoder trains for at least 1 epoch, got {train.epochs}")
     settings = _settings(dataset, masks, embedder, mode, models, train, samples)
     device = resolve_device(models.device)
     if out.exists() and not overwrite:
         import h5py
 
-        with h5py.File(out, "r") as f:
-            written = json.loads(f.attrs.get("settings", "{}"))
+        try:
+            with h5py.File(out, "r") as f:
+                written = json.loads(f.attrs.get("settings", "{}"))
+        except (OSError, json.JSONDecodeError):
+            raise ValueError(f"out: {out} exists and is not a maps file of `qsgf semantics`: give another out, or --overwrite") from None
         if written == settings:
             return {"path": str(out), "cached": True}
         differ = sorted(k for k in written.keys() | settings.keys() if written.get(k) != settings.get(k))
