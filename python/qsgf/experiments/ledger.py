@@ -184,8 +184,12 @@ def reproduce(number: int, path: str | os.PathLike = LEDGER, out: str | os.PathL
         raise ValueError(f"LINE: {path} has lines 1..{len(lines)}, got {number}")
     line = lines[number - 1]
     variant = line["variant"]
-    if "config" not in variant or "mode" not in variant:
+    if "config" not in variant or "cell" not in variant:
         raise ValueError(f"LINE: line {number} of {path} names no experiment config and cell to run again")
+    mode, inputs = variant.get("mode"), variant.get("inputs")
+    if mode is None:  # a line written before the cell's fields were: read them from its key
+        named = variant["cell"].split("__")[-2]  # "<mode>[-<semantics>]", before "in<inputs>"
+        mode, inputs = named.split("-")[0].replace("_", "+"), int(variant["cell"].rsplit("__in", 1)[1])
     root = Path(out).resolve()
     if root.exists() and any(root.iterdir()):
         raise ValueError(f"--out: {root} is not empty; a reproduction runs from nothing: give a new folder")
@@ -196,8 +200,8 @@ def reproduce(number: int, path: str | os.PathLike = LEDGER, out: str | os.PathL
         "methods": [line["method"]],
         "algorithms": {task_name(line["task"]): [line["algorithm"]]},
         "seeds": [line["seed"]],
-        "semantic_modes": [variant["mode"]],
-        "input_views": [variant["inputs"]],
+        "semantic_modes": [mode],
+        "input_views": [inputs],
     }
     overrides = {**config_io.parse_overrides(variant.get("overrides", [])), **narrowed}
     cfg = config_io.load(ExperimentConfig, variant["config"], overrides)
