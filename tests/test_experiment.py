@@ -4,6 +4,7 @@ that finds every finished product and redoes nothing."""
 
 import json
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -80,6 +81,12 @@ def test_toy_grid_table_failure_and_resume(tmp_path):
 
     assert main(["eval", str(seed_file.parent), "--episodes", "1"]) == 0
     assert main(["eval", str(seed_file.parent), "--episodes", "1", "--best"]) == 0  # the best evaluation's policy (best.pt)
+    # A run of part of the grid merges into its tables instead of replacing them.
+    part = run_experiment(replace(cfg, tasks=("robosuite:Lift",), methods=("lowdim",)), log=logs.append)
+    assert list(part["cells"]) == ["robosuite-Lift__lowdim__bcq__clip_mask_part__in2"]
+    assert json.loads((root / "cells.json").read_text()).keys() == cells.keys()
+    merged = (root / "results.md").read_text()
+    assert "gsrl" in merged and "PickSingleYCB" in merged and merged.count("| Lift | BCQ | ") == table.count("| Lift | BCQ | ")
 
 
 @pytest.mark.parametrize(

@@ -24,6 +24,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, Callable
 
+from qsgf.atomic import atomic_path
 from qsgf.config import NonEmpty, Range, merge_overrides
 from qsgf.config import from_dict as config_from_dict
 from qsgf.data.demos import DEFAULT_CONTROL_MODE
@@ -634,13 +635,38 @@ def run_experiment(
             shutil.copyfile(r["curve_png"], curves / f"{c.key}.png")
         else:
             results[c.key] = {"cell": asdict(c), "ok": False, "error": failed[("rl", c)]}
-    (paths.root / "cells.json").write_text(json.dumps(results, indent=2))
-    probe_rows = {(k[1], k[2], k[3], k[4]): v for k, v in probes.items()}
-    (paths.root / "probes.json").write_text(
-        json.dumps([{"task": t, "method": m, "mode": mode, "inputs": i, **v} for (t, m, mode, i), v in probe_rows.items()], indent=2)
-    )
-    tables = write_tables(cfg, results, paths.root, wall_s=time.perf_counter() - t0, probes=probe_rows)
+    # A run of part of the grid (--set tasks=[...]) merges into what earlier runs wrote.
+    merged = {**_read_json(paths.root / "cells.json", {}), **results}
+    with atomic_path(paths.root / "cells.json") as tmp:
+        Path(tmp).write_text(json.dumps(merged, indent=2))
+    probe_rows = {(p["task"], p["method"], p["mode"], p["inputs"]): p for p in _read_json(paths.root / "probes.json", [])}
+    probe_rows.update({(k[1], k[2], k[3], k[4]): v for k, v in probes.items()})
+    with atomic_path(paths.root / "probes.json") as tmp:
+        Path(tmp).write_text(
+            json.dumps([{**v, "task": t, "method": m, "mode": mode, "inputs": i} for (t, m, mode, i), v in probe_rows.items()], indent=2)
+        )
+    tables = write_tables(_widened(cfg, merged), merged, paths.root, wall_s=time.perf_counter() - t0, probes=probe_rows)
     return {"root": str(paths.root), "tables": tables, "cells": results}
+
+
+def _read_json(path: Path, empty):
+    return json.loads(path.read_text()) if path.exists() else empty
+
+
+def _widened(cfg: ExperimentConfig, results: dict[str, dict]) -> ExperimentConfig:
+    """`cfg` with the tasks, methods and algorithms of every cell in `results` (earlier runs of
+    other parts of the grid among them), so that the tables lay out all of them."""
+    from dataclasses import replace
+
+    tasks = tuple(dict.fromkeys([*cfg.tasks, *(r["cell"]["task"] for r in results.values())]))
+    methods = tuple(dict.fromkeys([*cfg.methods, *(r["cell"]["method"] for r in results.values())]))
+    algorithms = {
+        task_name(t): list(
+            dict.fromkeys([*algorithms_for(cfg, t), *(r["cell"]["algorithm"] for r in results.values() if r["cell"]["task"] == t)])
+        )
+        for t in tasks
+    }
+    return replace(cfg, tasks=tasks, methods=methods, algorithms=algorithms)
 
 
 # --- tables -----------------------------------------------------------------------------
@@ -769,7 +795,7 @@ def write_tables(
         lines += [f"## {title}", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
         lines += ["| " + " | ".join(r) + " |" for r in rows] + [""]
         path = root / f"{name}.csv"
-        with open(path, "w", newline="") as f:
+        with atomic_path(path) as tmp, open(tmp, "w", newline="") as f:
             w = csv.writer(f)
             w.writerow(header)
             w.writerows(rows)
@@ -778,5 +804,6 @@ def write_tables(
     if failures:
         lines += ["## Failed cells", ""] + [f"- {'/'.join(str(v) for v in r['cell'].values())}: {r['error']}" for r in failures] + [""]
     md = root / "results.md"
-    md.write_text("\n".join(lines))
+    with atomic_path(md) as tmp:
+        Path(tmp).write_text("\n".join(lines))
     return [md, *written]
