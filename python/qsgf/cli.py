@@ -52,6 +52,7 @@ def _collect(args: argparse.Namespace) -> int:
         recoveries=args.recoveries,
         successes_only=not args.failures,
         workers=args.workers,
+        mesh_detail=args.mesh_detail,
         **({"control_mode": args.control_mode} if args.control_mode else {}),
     )
     r = collect(cfg, progress=not args.quiet)
@@ -325,6 +326,7 @@ FLAG_BOUNDS: dict[str, tuple[float, float]] = {
     "recoveries": (0.0, 1.0),
     "holdout": (0.0, 1.0),
     "lr": (1e-12, 10.0),
+    "mesh_detail": (0.01, 1.0),
 }
 COMMAND_BOUNDS: dict[tuple[str, str], tuple[float, float]] = {
     ("collect", "views"): (0, 64),  # 0: no cameras, the low-dimensional state only
@@ -384,6 +386,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--ring-subset", default="", help="render only these ring positions, e.g. 0,1 (an encoder's input cameras)")
+    p.add_argument(
+        "--mesh-detail",
+        type=float,
+        default=1.0,
+        help="robosuite: the share of faces the robot's visual meshes keep in the images, e.g. 0.1 (3-4x faster renders; "
+        "the physics keeps every mesh; default: 1, every face)",
+    )
     p.add_argument(
         "--noise",
         type=float,

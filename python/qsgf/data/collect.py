@@ -70,6 +70,9 @@ class CollectConfig:
     seed: int = 0
     overwrite: bool = False
     ring_subset: tuple[int, ...] | None = None  # render only these positions of the ring
+    # robosuite: the share of faces its robot's visual meshes keep in the images (qsgf.envs.mesh_detail;
+    # 1: every face). The physics keeps every mesh; the dataset records it, and RL evaluates with it.
+    mesh_detail: float = 1.0
     action_noise: float = 0.0  # std of Gaussian noise on scripted translation and rotation commands (varied-quality data)
     max_attempts: int = 20  # scripted and noisy replays: attempts per kept (successful) episode before giving up
     control_mode: str = DEFAULT_CONTROL_MODE  # demo: the ManiSkill controller the demonstrations are converted to
@@ -233,6 +236,8 @@ def _env_options(cfg: CollectConfig) -> dict:
         options["views"] = cfg.views  # robosuite: a ring instead of its named cameras (0: none)
     if cfg.ring_subset:
         options["ring_subset"] = list(cfg.ring_subset)
+    if cfg.mesh_detail < 1.0:
+        options["mesh_detail"] = cfg.mesh_detail
     return options
 
 
@@ -342,6 +347,10 @@ def _collect(cfg: CollectConfig, progress: bool) -> dict:
     check_collection_seed(cfg.seed * 100_003 + cfg.episodes * (1 + cfg.demo_replays) + cfg.max_attempts * 1_000_003)
     if not np.isfinite(cfg.action_noise) or cfg.action_noise < 0:
         raise ValueError(f"action_noise must be a finite number >= 0, got {cfg.action_noise}")
+    if not 0.0 < cfg.mesh_detail <= 1.0:  # also rejects NaN
+        raise ValueError(f"mesh_detail must be a share of the faces in (0, 1], got {cfg.mesh_detail}")
+    if cfg.mesh_detail < 1.0 and simulator_of(cfg.env) != "robosuite":
+        raise ValueError(f"mesh_detail: simplified robot meshes are robosuite's, not {cfg.env}'s; give 1")
     if not 0.0 <= cfg.recoveries <= 1.0:  # also rejects NaN
         raise ValueError(f"recoveries must be a fraction in [0, 1], got {cfg.recoveries}")
     if cfg.recoveries > 0 and cfg.policy != "scripted":
@@ -396,6 +405,7 @@ def _collect(cfg: CollectConfig, progress: bool) -> dict:
             "versions": env.versions(),
             "ring_views": cfg.views,
             "action_noise": cfg.action_noise,
+            "mesh_detail": cfg.mesh_detail,
         }
         if cfg.recoveries > 0:
             meta["recoveries"] = cfg.recoveries

@@ -31,8 +31,11 @@ class MultiViewEnv(gym.Env):
         horizon: int = 0,
         control_mode: str = "",
         seed: int = 0,
+        mesh_detail: float = 1.0,
     ):
         options: dict[str, Any] = {"width": width, "height": height, "views": views}
+        if mesh_detail < 1.0:  # robosuite: its robot's visual meshes simplified in the images
+            options["mesh_detail"] = mesh_detail
         if ring_subset is not None:
             options["ring_subset"] = list(ring_subset)
         if horizon:

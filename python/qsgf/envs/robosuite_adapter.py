@@ -111,6 +111,7 @@ class RobosuiteAdapter:
         control_freq: int = 20,
         ring_subset: list[int] | None = None,
         model_seed: int = 0,
+        mesh_detail: float = 1.0,
     ):
         task = ALIASES.get(task, task)
         if task not in TASKS:
@@ -172,15 +173,23 @@ class RobosuiteAdapter:
         import mujoco
 
         self._camera = None  # no cameras (views=0): low-dimensional state only, nothing rendered
+        # mesh_detail < 1: rendered from a twin whose visual meshes keep that share of their faces
+        # (qsgf.envs.mesh_detail); the simulation keeps every mesh.
+        self.mesh_detail = float(mesh_detail)
+        self._twin = None
         if self.camera_names:
             model.vis.quality.offsamples = 0
             model.mat_reflectance[:] = 0
             model.vis.global_.offwidth = max(model.vis.global_.offwidth, width)
             model.vis.global_.offheight = max(model.vis.global_.offheight, height)
+            if self.mesh_detail < 1.0:
+                from qsgf.envs.mesh_detail import RenderTwin
+
+                self._twin = RenderTwin(model, sim.model.get_xml(), self.mesh_detail)
             try:
                 from qsgf.envs.mujoco_camera import MujocoCamera
 
-                self._camera = MujocoCamera(model, height, width)
+                self._camera = MujocoCamera(self._twin.model if self._twin else model, height, width)
             except Exception as err:
                 raise RuntimeError(
                     f"MuJoCo cannot render (MUJOCO_GL={os.environ.get('MUJOCO_GL')}): {err}. "
@@ -283,8 +292,9 @@ class RobosuiteAdapter:
         self._last_obs = {k: np.asarray(v) for k, v in obs.items()}
         sim = self._env.sim
         rgb, depth, seg, K, c2w = [], [], [], [], []
+        data = self._twin.sync(sim.data._data) if self._twin else sim.data._data
         for cam, name in zip(self._cameras, self.camera_names):
-            r, d, s = self._camera.render(sim.data._data, cam, self._scene_option)
+            r, d, s = self._camera.render(data, cam, self._scene_option)
             rgb.append(r)
             depth.append(d)
             seg.append(s)

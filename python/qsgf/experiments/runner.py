@@ -56,6 +56,9 @@ class CollectSection:
     # robosuite: False keeps every pretraining episode as it ran for pretrain_steps, success or not
     # (qsgf.data.collect), so that short episodes can show many placements; the RL data is always successes.
     pretrain_successes_only: bool = True
+    # robosuite: the share of faces the robot's visual meshes keep in every image of the grid
+    # (qsgf.envs.mesh_detail: 0.1 renders 3-4x faster at ~1.5/255 rgb error); 1: every face.
+    mesh_detail: Annotated[float, Range(gt=0, le=1)] = 1.0
 
 
 # The [collect] fields a task may set for itself (`[collect_per_task.Can]`): how much data is
@@ -244,7 +247,8 @@ def _collect_once(cfg: ExperimentConfig, task: str, out: Path, **options) -> Non
     from qsgf.data.collect import CollectConfig, collect
 
     c = cfg.collect
-    config = CollectConfig(env=task, out=out, width=c.size, height=c.size, policy=_policy(task), **options)
+    detail = c.mesh_detail if options.get("views", 1) and simulator_of(task) == "robosuite" else 1.0  # nothing rendered: no detail
+    config = CollectConfig(env=task, out=out, width=c.size, height=c.size, policy=_policy(task), mesh_detail=detail, **options)
     if out.exists():
         _check_collected(config)
     else:
@@ -267,8 +271,14 @@ def _check_collected(config) -> None:
         "recoveries": config.recoveries,
         "demo_replays": config.demo_replays,
         "successes_only": config.successes_only,
+        "mesh_detail": config.mesh_detail,
     }
-    stored = {**{k: meta.get(k, 0) for k in wanted}, "episodes": episodes, "successes_only": meta.get("successes_only", True)}
+    stored = {
+        **{k: meta.get(k, 0) for k in wanted},
+        "episodes": episodes,
+        "successes_only": meta.get("successes_only", True),
+        "mesh_detail": meta.get("mesh_detail", 1.0),
+    }
     differ = [k for k in wanted if stored[k] != wanted[k]]
     if differ:
         raise ValueError(

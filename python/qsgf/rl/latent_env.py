@@ -22,7 +22,17 @@ class LatentEnv(gym.ObservationWrapper):
     The encoder runs on its own device; observations come back as float32 arrays on the CPU,
     and the policies convert them onto theirs."""
 
-    def __init__(self, env_id: str, encoder, width: int, height: int, seed: int = 0, horizon: int | None = None, control_mode: str = ""):
+    def __init__(
+        self,
+        env_id: str,
+        encoder,
+        width: int,
+        height: int,
+        seed: int = 0,
+        horizon: int | None = None,
+        control_mode: str = "",
+        mesh_detail: float = 1.0,
+    ):
         from qsgf.envs.gym_env import MultiViewEnv
 
         super().__init__(
@@ -35,6 +45,7 @@ class LatentEnv(gym.ObservationWrapper):
                 horizon=horizon or 0,
                 control_mode=control_mode,
                 seed=seed,
+                mesh_detail=mesh_detail,
             )
         )
         if getattr(encoder, "needs_segmentation", False):

@@ -158,11 +158,27 @@ def encode_dataset(dataset: str | os.PathLike, encoder, cache: Path | None = Non
     return episodes
 
 
+def dataset_mesh_detail(dataset: str | os.PathLike) -> float:
+    """The share of its robot's visual faces the dataset's images were rendered with
+    (qsgf.envs.mesh_detail): the evaluation renders the same."""
+    from qsgf.data.dataset import MultiViewDataset
+
+    with MultiViewDataset(dataset) as ds:
+        return float(ds.attrs.get("mesh_detail", 1.0))
+
+
 def _make_env(cfg: RLConfig, encoder, seed: int):
     from qsgf.rl.latent_env import LatentEnv
 
     return LatentEnv(
-        cfg.env.id, encoder, cfg.env.size, cfg.env.size, seed=seed, horizon=cfg.env.horizon or None, control_mode=cfg.env.control_mode
+        cfg.env.id,
+        encoder,
+        cfg.env.size,
+        cfg.env.size,
+        seed=seed,
+        horizon=cfg.env.horizon or None,
+        control_mode=cfg.env.control_mode,
+        mesh_detail=1.0 if cfg.encoder.method == LOWDIM else dataset_mesh_detail(cfg.dataset),
     )
 
 
