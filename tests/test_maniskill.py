@@ -156,3 +156,12 @@ def test_demo_slots_replace_rejected_demonstrations_and_survive_a_restart(tmp_pa
     assert again.demo(1) == 2 and again.demo(2) == 3  # 2 is taken, so slot 2 gets the spare 3
     with pytest.raises(RuntimeError, match="ask for fewer"):
         again.demo(3)
+
+
+def test_a_task_without_a_motion_planning_solution_says_what_cannot_be_made(tmp_path):
+    from qsgf.data.demos import generate_maniskill_demos
+
+    for task in ("PickSingleYCB", "OpenCabinetDrawer", "TurnFaucet"):
+        with pytest.raises(ValueError, match=rf"no motion-planning solution for {task}, so no demonstrations .*--policy random"):
+            generate_maniskill_demos(task, 1, tmp_path / task)
+        assert not (tmp_path / task).exists()

@@ -70,7 +70,10 @@ def generate_maniskill_demos(
     """Runs ManiSkill's motion planner and converter until `count` successful trajectories in
     `control_mode` exist in `folder`/demos.{control_mode}.h5 (reused if it already holds them)."""
     if task not in MOTION_PLANNING_TASKS:
-        raise ValueError(f"ManiSkill has no motion-planning solution for {task}; tasks with one: {sorted(MOTION_PLANNING_TASKS)}")
+        raise ValueError(
+            f"ManiSkill has no motion-planning solution for {task}, so no demonstrations of it can be made here "
+            f"(--policy random collects its views); tasks with one: {sorted(MOTION_PLANNING_TASKS)}"
+        )
     if control_mode not in DEMO_CONTROL_MODES:
         raise ValueError(f"control_mode: demonstrations convert to one of {DEMO_CONTROL_MODES}, got {control_mode!r}")
     folder.mkdir(parents=True, exist_ok=True)
