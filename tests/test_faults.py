@@ -290,3 +290,50 @@ def test_temporary_files_of_a_killed_writer_are_removed_by_the_next(tmp_path):
     with atomic_path(out, ".h5") as tmp:
         Path(tmp).write_bytes(b"whole")
     assert out.read_bytes() == b"whole" and not orphan.exists() and live.exists()
+
+
+def test_the_issues_examples_get_one_line_naming_the_file_or_argument(tabletop, tmp_path, capsys):
+    """Files of the wrong kind or with nothing in them, an output that is a directory or not
+    a maps file, a damaged run config, images at another size than the encoder's data: exit 2,
+    one line, nothing written."""
+    import h5py
+
+    from qsgf.atomic import RL_CHECKPOINT, atomic_save
+
+    dataset, _ = tabletop
+    empty = tmp_path / "empty.h5"
+    with h5py.File(empty, "w") as f:
+        f.attrs["format"] = "qsgf-multiview-1"
+        f.create_group("episodes")
+    rl_ckpt = atomic_save({"agent": {}, "obs_dim": 3, "act_dim": 2}, tmp_path / "checkpoint.pt", RL_CHECKPOINT)
+    run = tmp_path / "rl" / "seed_0"
+    run.mkdir(parents=True)
+    atomic_save({"agent": {}, "obs_dim": 3}, run / "checkpoint.pt", RL_CHECKPOINT)
+    (run.parent / "config.json").write_text("{not json")
+    notes = tmp_path / "notes.txt"
+    notes.write_text("not maps")
+    (tmp_path / "adir").mkdir()
+    rl_config = tmp_path / "rl.toml"
+    rl_config.write_text(f'dataset = "{dataset}"\nout = "{tmp_path / "out"}"\n[encoder]\ncheckpoint = "{rl_ckpt}"\n[env]\nsize = 48\n')
+    cases = [
+        (["dataset", "info", str(empty)], r"qsgf dataset info: .*empty.h5 holds no episodes"),
+        (["semantics", str(empty)], r"qsgf semantics: .*empty.h5 holds no episodes"),
+        (["render", str(rl_ckpt), str(dataset)], r"qsgf render: model: .*checkpoint.pt is a RL checkpoint, not a pretrained model"),
+        (["eval", str(run)], r"qsgf eval: RUN: .*config.json is not valid JSON"),
+        (["semantics", str(dataset), "--out", str(tmp_path / "adir")], r"qsgf semantics: out: .*adir is a directory"),
+        (["semantics", str(dataset), "--out", str(notes)], r"qsgf semantics: out: .*notes.txt exists and is not a maps file"),
+        (["train-rl", str(rl_config)], r"qsgf train-rl: env.size: .*tabletop.h5 holds 32x32 images, but the env would render 48x48"),
+    ]
+    for argv, message in cases:
+        before = sorted(p.name for p in tmp_path.rglob("*"))
+        capsys.readouterr()
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err.strip()
+        assert re.match(message, err) and "\n" not in err and "Traceback" not in err, (argv, err)
+        assert sorted(p.name for p in tmp_path.rglob("*")) == before, argv
+    rl_config.write_text(rl_config.read_text().replace("size = 48", "size = 32"))
+    capsys.readouterr()
+    assert main(["train-rl", str(rl_config)]) == 2  # the right size: now the checkpoint's kind is what is wrong
+    assert re.match(
+        r"qsgf train-rl: encoder.checkpoint: .*checkpoint.pt is a RL checkpoint, not a pretrained model", capsys.readouterr().err
+    )
