@@ -155,6 +155,15 @@ def test_lowdim_runs_through_train_rl_and_eval(tmp_path):
     assert r["method"] == "lowdim" and r["episodes"] == 2 and r["horizon"] == 5 and len(r["success_rates"]) == 2
     assert json.loads((tmp_path / "rl" / "results.json").read_text())["task"] == "robosuite:Lift"
     assert main(["eval", str(tmp_path / "rl" / "seed_0"), "--episodes", "1"]) == 0
+    import qsgf
+
+    policy = qsgf.load_policy(tmp_path / "rl" / "seed_0", device="cpu")  # the public API: the agent and its env
+    env = policy.make_env(seed=7)
+    try:
+        obs, _ = env.reset(seed=7)
+        assert policy.act(obs[None]).shape == (1, 7)
+    finally:
+        env.close()
     # The same folder takes more seeds and longer training, but neither another algorithm nor
     # another evaluation: the finished seeds would be reported under settings they were not
     # measured with.

@@ -3,7 +3,8 @@
 The renderer (`qsgf.rasterize`) is a Rust tile rasterizer of 3D Gaussians with any number
 of feature channels, differentiable through torch autograd. `qsgf.load_encoder` gives a
 pretrained scene encoder (camera arrays -> z) and `qsgf.LatentObservation` wraps a
-`qsgf.MultiViewEnv` so that any RL library sees [z, proprio] (qsgf.representation).
+`qsgf.MultiViewEnv` so that any RL library sees [z, proprio] (qsgf.representation);
+`qsgf.load_policy` gives a trained agent back with the env it acts in.
 """
 
 from typing import TYPE_CHECKING
@@ -14,6 +15,7 @@ from qsgf.render import RenderOutput, rasterize
 if TYPE_CHECKING:
     from qsgf.envs.gym_env import MultiViewEnv
     from qsgf.representation import Encoder, LatentObservation, load_encoder
+    from qsgf.rl.runner import load_policy
 
 # The RL-facing API is imported on first use, so that `import qsgf` stays as light as the renderer.
 _LAZY = {
@@ -21,6 +23,7 @@ _LAZY = {
     "Encoder": "qsgf.representation",
     "LatentObservation": "qsgf.representation",
     "MultiViewEnv": "qsgf.envs.gym_env",
+    "load_policy": "qsgf.rl.runner",
 }
 
 
@@ -41,5 +44,6 @@ __all__ = [
     "Encoder",
     "LatentObservation",
     "MultiViewEnv",
+    "load_policy",
 ]
 __version__ = "0.1.0"

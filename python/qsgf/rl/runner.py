@@ -519,12 +519,31 @@ def plot_curves(curves: dict[int, list[dict]], path: Path, title: str, xlabel: s
     return path
 
 
-def evaluate_checkpoint(
-    run_dir: str | os.PathLike, episodes: int = 10, seed: int = 0, device: str | torch.device = "auto", best: bool = False
-) -> dict[str, float]:
-    """`qsgf eval RUN/seed_S`: load the agent of one seed's run onto `device` (a qsgf.devices
-    spec, whatever device trained it) and roll it out; `best`: the policy of its best
-    evaluation (best.pt of an offline run) instead of the last."""
+@dataclass
+class TrainedPolicy:
+    """A train-rl seed's agent with what it acts on (`qsgf.load_policy`): `act(obs)` maps a batch
+    of [encoder input, proprio] observations to actions, and `make_env(seed)` builds the
+    simulator observed as in training (the encoder's cameras at the data's size and detail)."""
+
+    agent: object
+    config: RLConfig
+    encoder: object
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        return self.agent.act(obs)
+
+    def make_env(self, seed: int = 0):
+        return _make_env(self.config, self.encoder, seed)
+
+
+def load_policy(run_dir: str | os.PathLike, device: str | torch.device = "auto", best: bool = False) -> TrainedPolicy:
+    """The agent of one seed folder of a `qsgf train-rl` run on `device` (a qsgf.devices spec,
+    whatever device trained it); `best`: the policy of its best evaluation (best.pt of an
+    offline run) instead of the last."""
+    return _load_policy(run_dir, device, best)[0]
+
+
+def _load_policy(run_dir: str | os.PathLike, device: str | torch.device, best: bool) -> tuple[TrainedPolicy, RLConfig]:
     from qsgf import config as config_io
     from qsgf.rl.state import ObservationState
 
@@ -538,15 +557,24 @@ def evaluate_checkpoint(
     except json.JSONDecodeError as err:
         raise ValueError(f"RUN: {cfg_file} is not valid JSON ({err.msg} at line {err.lineno}): the run's config is damaged") from None
     cfg = config_io.from_dict(RLConfig, stored_cfg)
-    check_disjoint(evaluation_seeds(seed, episodes), cfg.dataset)
-    if cfg.threads:  # the run's own: beside other busy processes, torch's default pool is several times slower
-        torch.set_num_threads(cfg.threads)
     device = resolve_device(device)
     stored = load_checkpoint(ckpt, "RUN", (RL_CHECKPOINT,))
     encoder = load_scene_encoder(cfg.encoder, cfg.env.size, cfg.env.size, dataset_object_dim(cfg.dataset), device)
     agent = algorithm(cfg.algorithm).load_policy(stored, ObservationState(stored["obs_dim"], encoder).to(device))
-    env = _make_env(cfg, encoder, 90_000 + seed)
+    return TrainedPolicy(agent, cfg, encoder), cfg
+
+
+def evaluate_checkpoint(
+    run_dir: str | os.PathLike, episodes: int = 10, seed: int = 0, device: str | torch.device = "auto", best: bool = False
+) -> dict[str, float]:
+    """`qsgf eval RUN/seed_S`: `load_policy` of the seed, rolled out from RL seed `seed`'s
+    evaluation reset seeds (checked against the run's training data), with the run's threads."""
+    policy, cfg = _load_policy(run_dir, device, best)
+    check_disjoint(evaluation_seeds(seed, episodes), cfg.dataset)
+    if cfg.threads:  # the run's own: beside other busy processes, torch's default pool is several times slower
+        torch.set_num_threads(cfg.threads)
+    env = policy.make_env(90_000 + seed)
     try:
-        return rollout_success(agent, env, episodes, seed, progress=True)
+        return rollout_success(policy, env, episodes, seed, progress=True)
     finally:
         env.close()
