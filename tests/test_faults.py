@@ -337,3 +337,31 @@ def test_the_issues_examples_get_one_line_naming_the_file_or_argument(tabletop, 
     assert re.match(
         r"qsgf train-rl: encoder.checkpoint: .*checkpoint.pt is a RL checkpoint, not a pretrained model", capsys.readouterr().err
     )
+
+
+def test_no_command_replaces_a_file_it_was_not_told_to_write(tabletop, tmp_path, capsys):
+    """A contact sheet, a maps preview or a probe result that a command writes beside the file
+    it was given, under a name the user did not give: a file of the user's there (or a link) is
+    refused in one line and kept; one qsgf wrote is replaced."""
+    import shutil
+
+    dataset, _ = tabletop
+    data = tmp_path / "tabletop.h5"
+    shutil.copy(dataset, data)
+    mine = tmp_path / "tabletop.png"
+    mine.write_bytes(b"my own picture")
+    capsys.readouterr()
+    assert main(["dataset", "info", str(data)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert re.match(r"qsgf dataset info: --png: .*tabletop.png exists and was not written by qsgf", err) and "\n" not in err, err
+    assert mine.read_bytes() == b"my own picture"
+    mine.unlink()
+    mine.symlink_to(tmp_path / "elsewhere.png")
+    assert main(["dataset", "info", str(data)]) == 2 and not (tmp_path / "elsewhere.png").exists()
+    mine.unlink()
+    assert main(["dataset", "info", str(data)]) == 0 and main(["dataset", "info", str(data)]) == 0  # its own sheet: replaced
+    preview = tmp_path / "tabletop.semantics-text-clip_mask_part.png"
+    preview.write_text("notes")
+    capsys.readouterr()
+    assert main(["semantics", str(data), "--epochs", "1"]) == 2
+    assert "preview: " in capsys.readouterr().err and preview.read_text() == "notes"

@@ -189,3 +189,34 @@ def load_pinned_weights(path: str | os.PathLike, sha256: str, what: str) -> dict
             "reinstall the package that ships it"
         )
     return torch.load(path, map_location="cpu", weights_only=False)  # the pinned file: tensors in an OrderedDict
+
+
+WRITER = "qsgf"  # how the PNG and JSON files qsgf writes beside a user's file name their writer
+
+
+def check_sibling(path: str | os.PathLike, what: str) -> Path:
+    """`path`, a file a command writes beside one the user named (a dataset's contact sheet, a
+    checkpoint's probe result) without being given its name: refused, in one line, when a file
+    there was not written by qsgf (a PNG's "Software" text, a JSON's "written_by"), so that no
+    command replaces a file the user made; a link is never written through."""
+    import json
+
+    path = Path(path)
+    if path.is_symlink():
+        raise FileExistsError(f"{what}: {path} is a link; give the output's name")
+    if not path.exists():
+        return path
+    mark = None
+    try:
+        if path.suffix == ".png":
+            from PIL import Image
+
+            with Image.open(path) as image:
+                mark = image.info.get("Software")
+        elif path.suffix == ".json":
+            mark = json.loads(path.read_text()).get("written_by")
+    except (OSError, ValueError, AttributeError):
+        mark = None
+    if mark != WRITER:
+        raise FileExistsError(f"{what}: {path} exists and was not written by qsgf; give the output's name, or move that file")
+    return path

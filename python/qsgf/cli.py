@@ -67,7 +67,9 @@ def _dataset_info(args: argparse.Namespace) -> int:
     from qsgf.data.sheets import contact_sheet, describe
 
     print(describe(args.file))
-    png = contact_sheet(args.file, args.png or Path(args.file).with_suffix(".png"))
+    from qsgf.atomic import check_sibling
+
+    png = contact_sheet(args.file, args.png or check_sibling(Path(args.file).with_suffix(".png"), "--png"))
     if png is None:
         print("  no cameras (low-dimensional state only): no contact sheet")
     else:
@@ -130,6 +132,11 @@ def _semantics(args: argparse.Namespace) -> int:
         sam_points_per_side=args.sam_points_per_side,
         device=str(_device(args)),
     )
+    from qsgf.atomic import check_sibling
+    from qsgf.semantics.maps import default_output
+
+    maps = Path(args.out) if args.out else default_output(Path(args.dataset), args.masks, args.embedder, args.mode)
+    check_sibling(maps.with_suffix(".png"), "preview")  # before anything is computed
     r = compute_maps(
         args.dataset,
         embedder=args.embedder,
@@ -182,9 +189,10 @@ def _render(args: argparse.Namespace) -> int:
 
 
 def _probe(args: argparse.Namespace) -> int:
+    from qsgf.atomic import check_sibling
     from qsgf.probe import probe, summary_line, write_result
 
-    out = Path(args.out) if args.out else Path(args.checkpoint).with_name(f"probe-{Path(args.dataset).stem}.json")
+    out = Path(args.out) if args.out else check_sibling(Path(args.checkpoint).with_name(f"probe-{Path(args.dataset).stem}.json"), "--out")
     result = probe(
         args.checkpoint, args.dataset, holdout=args.holdout, seed=args.seed, device=_device(args), pretrain_data=args.pretrain_data
     )

@@ -315,5 +315,5 @@ def write_result(result: dict, path: str | os.PathLike) -> Path:
     from qsgf.atomic import atomic_path
 
     with atomic_path(path) as tmp:
-        Path(tmp).write_text(json.dumps(result, indent=2))
+        Path(tmp).write_text(json.dumps({**result, "written_by": "qsgf"}, indent=2))
     return Path(path)

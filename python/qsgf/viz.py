@@ -61,6 +61,12 @@ def save_grid(rows: Sequence[Sequence[torch.Tensor | np.ndarray]], path: str | o
                 raise ValueError(f"save_grid: image ({i}, {j}) is {img.shape[:2]}, expected {(h, w)}")
             y, x = pad + i * (h + pad), pad + j * (w + pad)
             canvas[y : y + h, x : x + w] = img
+    from PIL.PngImagePlugin import PngInfo
+
+    from qsgf.atomic import WRITER
+
+    info = PngInfo()
+    info.add_text("Software", WRITER)  # how a sibling output is known to be ours (qsgf.atomic.check_sibling)
     with atomic_path(path) as tmp:
-        Image.fromarray(canvas).save(tmp, format="PNG")
+        Image.fromarray(canvas).save(tmp, format="PNG", pnginfo=info)
     return path

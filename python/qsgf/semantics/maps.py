@@ -253,10 +253,11 @@ def preview(dataset: str | os.PathLike, maps: str | os.PathLike) -> Path:
     """A PNG beside the maps file: the first state's views (rows: RGB | 3-d code as colour)."""
     import h5py
 
+    from qsgf.atomic import check_sibling
     from qsgf.viz import codes_to_rgb, save_grid
 
     with MultiViewDataset(dataset) as ds, h5py.File(maps, "r") as f:
         rgb = ds.episode(0)["rgb"][0]
         codes = f["episodes"][ds.episode_names[0]][0].astype(np.float32)
     rows = [[rgb[v] / 255.0, codes_to_rgb(torch.from_numpy(codes[v]).float())] for v in range(len(rgb))]
-    return save_grid(rows, Path(maps).with_suffix(".png"))
+    return save_grid(rows, check_sibling(Path(maps).with_suffix(".png"), "preview"))
