@@ -157,22 +157,24 @@ def test_decoder_heads_activations_and_initialisation():
     assert (maps.features.abs() < 0.2).all()
 
 
-@pytest.mark.parametrize("feature_dim", [3, 0])
-def test_decoder_heads_run_together_as_each_head_alone(feature_dim):
+@pytest.mark.parametrize("feature_dim, colour_head", [(3, False), (0, False), (3, True)])
+def test_decoder_heads_run_together_as_each_head_alone(feature_dim, colour_head):
     """`QueryDecoder.heads` runs the heads as one stacked and one grouped convolution; each head
     called on its own (its two convolutions in nn.Sequential) is the reference, in value and in
     the gradients of every head's weights and of the input. In float64: in float32 the two
     summation orders differ by up to ~2e-5 in a weight's gradient (seen once in CI), which a
     tolerance loose enough for that would not tell from a small mistake."""
     torch.manual_seed(0)
-    dec = QueryDecoder(latent=8, config=DecoderConfig(frequencies=2, hidden=16, head_hidden=8, feature_dim=feature_dim)).double()
+    config = DecoderConfig(frequencies=2, hidden=16, head_hidden=8, feature_dim=feature_dim, colour_head=colour_head)
+    dec = QueryDecoder(latent=8, config=config).double()
     for p in dec.parameters():  # away from the near-zero initialisation of the last layers
         p.data.normal_(0, 0.3)
     f_local = torch.randn(3, 16, 9, 11, dtype=torch.float64, requires_grad=True)
-    heads = [h for h in (dec.rotation, dec.scale, dec.opacity, dec.feature) if h is not None]
+    heads = [h for h in (dec.rotation, dec.scale, dec.opacity, dec.colour, dec.feature) if h is not None]
     together = dec.heads(f_local)
     alone = [h(f_local) for h in heads]
-    assert [t.shape for t in together] == [a.shape for a in alone] == [(3, n, 9, 11) for n in (4, 3, 1, 3)[: len(heads)]]
+    widths = [4, 3, 1] + [3] * colour_head + [feature_dim] * (feature_dim > 0)
+    assert [t.shape for t in together] == [a.shape for a in alone] == [(3, n, 9, 11) for n in widths]
     for t, a in zip(together, alone):
         torch.testing.assert_close(t, a, rtol=1e-12, atol=1e-12)
     weights = torch.randn(sum(a.numel() for a in alone), dtype=torch.float64)
@@ -271,6 +273,72 @@ def test_semantic_field_codes_are_a_function_of_position_and_z_alone():
     assert (dec(points, colours, valid, z + 1).features - out.features).abs().max() > 1e-3
     with pytest.raises(ValueError, match="semantic_field"):
         QueryDecoder(0, DecoderConfig(semantic_field=True))
+
+
+def test_main_text_reading_queries_gamma_of_x_and_z_alone():
+    """`decoder.point_input = "main-text"` (paper eq. "query decoder", f_local = Q_d(gamma(x) (+) z)):
+    f_local at a pixel is Q_d's two 1x1 layers applied by hand to [sin, cos of 2^k pi x] and z,
+    with no x and no colour; so no Gaussian parameter changes when the colours change (in the
+    appendix's reading they do), and they do change with z. The Gaussians keep their pixels'
+    colours, as the paper says of both readings."""
+    torch.manual_seed(0)
+    B, V, H, W, F = 2, 2, 5, 6, 2
+    dec = QueryDecoder(7, DecoderConfig(frequencies=F, hidden=8, head_hidden=4, point_input="main-text"))
+    assert dec.query_point.in_channels == 2 * 3 * F
+    points, colours = torch.rand(B, V, H, W, 3) - 0.5, torch.rand(B, V, H, W, 3)
+    valid, z = torch.ones(B, V, H, W, dtype=torch.bool), torch.randn(B, 7)
+    seen = []
+    dec.query.register_forward_hook(lambda module, args, out: seen.append(out))
+    out = dec(points, colours, valid, z)
+    f_local = seen[0].reshape(B, V, 8, H, W)
+    for b, v, i, j in [(0, 0, 0, 0), (1, 1, 4, 5), (1, 0, 2, 3)]:
+        x = points[b, v, i, j]
+        angles = torch.stack([2.0**k * math.pi * x for k in range(F)])  # (F, 3)
+        gamma = torch.stack([angles.sin(), angles.cos()], 1).flatten()  # [sin k=0, cos k=0, sin k=1, ...]
+        h = torch.relu(dec.query_point.weight[:, :, 0, 0] @ gamma + dec.query_point.bias + dec.query_latent.weight @ z[b])
+        h = torch.relu(dec.query[1].weight[:, :, 0, 0] @ h + dec.query[1].bias)
+        torch.testing.assert_close(f_local[b, v, :, i, j], h)
+    recoloured = dec(points, torch.rand(B, V, H, W, 3), valid, z)
+    for a, r in zip(out, recoloured):
+        if a is not None:
+            torch.testing.assert_close(a, r)
+    assert out.colours is None and (dec(points, colours, valid, z + 1).opacities - out.opacities).abs().max() > 1e-5
+    appendix = QueryDecoder(7, DecoderConfig(frequencies=F, hidden=8, head_hidden=4))
+    assert appendix.query_point.in_channels == 2 * 3 * F + 6
+    assert (appendix(points, torch.rand(B, V, H, W, 3), valid, z).opacities - appendix(points, colours, valid, z).opacities).abs().max() > 0
+    with pytest.raises(ValueError, match="point_input"):
+        QueryDecoder(7, DecoderConfig(point_input="main"))
+    with pytest.raises(ValueError, match="main-text.*latent"):
+        QueryDecoder(0, DecoderConfig(point_input="main-text"))
+
+
+def test_colour_head_gives_the_gaussians_their_colour_and_the_image_its_gradient_to_z():
+    """`decoder.colour_head` (a departure): the Gaussians' colours are sigmoid of a fifth head (grey
+    at the start), not their pixels'; with the main-text reading the rendered image then does
+    not depend on the input colours at all once z is given, and its gradient reaches z."""
+    torch.manual_seed(0)
+    v = _views()
+    model = QGFS(
+        QGFSConfig(
+            EncoderConfig(views=2, latent=16, channels=16),
+            DecoderConfig(frequencies=2, hidden=16, head_hidden=8, point_input="main-text", colour_head=True),
+            scene_center=(0, 0, 0),
+            scene_scale=1.0,
+            workspace=(-5, -5, -5, 5, 5, 5),
+        )
+    )
+    z = model.encode(v).detach()
+    splats = model.splats(v, z)
+    assert ((splats.colours - 0.5).abs() < 0.05).all()  # the head's last layer starts near zero
+    assert (splats.colours - v.rgb.reshape(2, -1, 3)).abs().max() > 0.1
+    with torch.no_grad():
+        model.decoder.colour[2].weight.normal_()
+    render = lambda views, code: model.render(model.splats(views, code), v.K[:, 0], v.cam2world[:, 0], 32, 24).features[..., :3]  # noqa: E731
+    recoloured = Views(torch.rand_like(v.rgb), v.depth, v.K, v.cam2world)
+    torch.testing.assert_close(render(recoloured, z), render(v, z))
+    z_grad = z.clone().requires_grad_(True)
+    render(v, z_grad).sum().backward()
+    assert z_grad.grad.abs().max() > 0
 
 
 def _ssim_at(a: np.ndarray, b: np.ndarray, r: int, c: int) -> float:

@@ -4,11 +4,19 @@
     f_local = Q_d(gamma(x) (+) z)
     q = norm(H_r(f_local)),  s = exp(H_s(f_local)),  o = sigmoid(H_o(f_local)),  f = tanh(H_f(f_local))
 
-Every valid pixel of every input view is one query (its unprojected surface point x); as the
-appendix says, the per-point input is gamma(x) concatenated with x itself and the pixel's
-colour, the decoder is two 1x1 convolutions over the views' pixel grids and each head is two
-3x3 convolutions (the linear map W, b of the equation is the first of them). The position and
-colour of each Gaussian stay those of its RGBD point.
+Every valid pixel of every input view is one query (its unprojected surface point x). The
+paper gives the per-point input twice, and `point_input` picks the reading: "appendix" (the
+default; its "Positional Encoding" paragraph) concatenates gamma(x) with x itself and the
+pixel's colour; "main-text" is the equation as written, gamma(x) alone beside z, so that
+nothing but z and the positions of a point and its neighbours tells the heads what the point
+is. The decoder is two 1x1 convolutions over the views' pixel grids and each head is two 3x3
+convolutions (the linear map W, b of the equation is the first of them). In both readings the
+position and colour of each Gaussian stay those of its RGBD point ("we keep the original color
+and coordinate from RGBD projection").
+
+`colour_head` (off by default) is a departure from both: each Gaussian's colour comes from a
+fifth head, sigmoid(H_c(f_local)), instead of its pixel, so that the image loss too is met only
+through what f_local (and so z) says.
 
 Decisions: x enters gamma normalised by the scene centre and scale (so that the frequencies
 span the workspace); the last layer of every head starts near zero with biases giving identity
@@ -44,17 +52,26 @@ class DecoderConfig:
     feature_dim: int = 3
     init_scale: float = 0.01
     init_opacity: float = 0.5
-    # A departure from the paper (module docstring): the semantic code as a field of (x, z).
+    # Which of the paper's two per-point inputs (module docstring): "appendix" or "main-text".
+    point_input: str = "appendix"
+    # Departures from the paper (module docstring): the semantic code as a field of (x, z), and
+    # the Gaussians' colours from a head.
     semantic_field: bool = False
+    colour_head: bool = False
+
+
+POINT_INPUTS = ("appendix", "main-text")
 
 
 class GaussianMaps(NamedTuple):
-    """Per input pixel Gaussian parameters, each (B, V, H, W, k), already activated."""
+    """Per input pixel Gaussian parameters, each (B, V, H, W, k), already activated; `colours`
+    only with `colour_head` (otherwise the pixels' colours are the Gaussians')."""
 
     quats: torch.Tensor
     scales: torch.Tensor
     opacities: torch.Tensor
     features: torch.Tensor
+    colours: torch.Tensor | None = None
 
 
 def _head(hidden: int, head_hidden: int, out: int, bias: list[float]) -> nn.Sequential:
@@ -89,15 +106,23 @@ class QueryDecoder(nn.Module):
         super().__init__()
         self.config = config
         c = config
+        if c.point_input not in POINT_INPUTS:
+            raise ValueError(f"model.decoder.point_input must be one of {list(POINT_INPUTS)}, got {c.point_input!r}")
+        if c.point_input == "main-text" and latent <= 0:
+            raise ValueError(
+                'model.decoder.point_input = "main-text": the decoder then reads gamma(x) and z alone; it needs a latent z (encoder.latent > 0)'
+            )
+        self.appendix = c.point_input == "appendix"
         # The first 1x1 convolution of Q_d over [point features (+) z] is split into its point
         # columns and its z columns: z is the same at every pixel, so its product is computed
         # once per sample and broadcast (the same function, without a (B,V,H,W,latent) tensor).
-        self.query_point = nn.Conv2d(3 + 3 + 2 * 3 * c.frequencies, c.hidden, 1)
+        self.query_point = nn.Conv2d(2 * 3 * c.frequencies + (6 if self.appendix else 0), c.hidden, 1)
         self.query_latent = nn.Linear(latent, c.hidden, bias=False) if latent > 0 else None
         self.query = nn.Sequential(nn.ReLU(), nn.Conv2d(c.hidden, c.hidden, 1), nn.ReLU())
         self.rotation = _head(c.hidden, c.head_hidden, 4, [1.0, 0.0, 0.0, 0.0])
         self.scale = _head(c.hidden, c.head_hidden, 3, [math.log(c.init_scale)] * 3)
         self.opacity = _head(c.hidden, c.head_hidden, 1, [math.log(c.init_opacity / (1 - c.init_opacity))])
+        self.colour = _head(c.hidden, c.head_hidden, 3, [0.0] * 3) if c.colour_head else None  # grey (0.5) at the start
         self.feature = None
         self.field = None
         if c.semantic_field:
@@ -112,7 +137,8 @@ class QueryDecoder(nn.Module):
     def forward(self, points: torch.Tensor, colours: torch.Tensor, valid: torch.Tensor, z: torch.Tensor) -> GaussianMaps:
         """points (B,V,H,W,3) normalised scene coordinates, colours (B,V,H,W,3), valid (B,V,H,W), z (B,L)."""
         B, V, H, W, _ = points.shape
-        per_point = torch.cat([points, positional_encoding(points, self.config.frequencies), colours], dim=-1)
+        gamma = positional_encoding(points, self.config.frequencies)
+        per_point = torch.cat([points, gamma, colours], dim=-1) if self.appendix else gamma
         x = self.query_point(per_point.reshape(B * V, H, W, -1).permute(0, 3, 1, 2))
         if self.query_latent is not None:
             x = x + self.query_latent(z).repeat_interleave(V, dim=0)[:, :, None, None]
@@ -121,25 +147,27 @@ class QueryDecoder(nn.Module):
         def grid(t: torch.Tensor) -> torch.Tensor:  # activated in the points' precision, whatever autocast ran the heads in
             return t.permute(0, 2, 3, 1).reshape(B, V, H, W, -1).to(points.dtype)
 
-        rotation, scale, opacity, *feature = self.heads(f_local)
+        rotation, scale, opacity, *rest = self.heads(f_local)
         quats = torch.nn.functional.normalize(grid(rotation), dim=-1)
         scales = torch.exp(grid(scale))
         opacities = torch.sigmoid(grid(opacity)) * valid[..., None].to(points.dtype)
+        colour = torch.sigmoid(grid(rest.pop(0))) if self.colour is not None else None
         if self.field is not None:
-            feature = [self.field(per_point[..., : self.field.inputs].reshape(B * V, H, W, -1).permute(0, 3, 1, 2), z, V)]
-        features = torch.tanh(grid(feature[0])) if feature else points.new_zeros(B, V, H, W, 0)
-        return GaussianMaps(quats, scales, opacities, features)
+            position = torch.cat([points, gamma], dim=-1)
+            rest = [self.field(position.reshape(B * V, H, W, -1).permute(0, 3, 1, 2), z, V)]
+        features = torch.tanh(grid(rest[0])) if rest else points.new_zeros(B, V, H, W, 0)
+        return GaussianMaps(quats, scales, opacities, features, colour)
 
     def heads(self, f_local: torch.Tensor) -> list[torch.Tensor]:
-        """The heads' outputs on `f_local` (rotation, scale, opacity, then the feature head's if
-        there is one) through two convolutions instead of one pair per head: the heads' first
+        """The heads' outputs on `f_local` (rotation, scale, opacity, then the colour head's and
+        the feature head's where they exist) through two convolutions instead of one pair per head: the heads' first
         layers read the same input, so their filters are stacked into one convolution; each
         second layer reads only its own head's hidden channels, so they run as one grouped
         convolution, each head's filters padded with zero filters (constants, never trained) to
         the widest head's outputs. The same function as running the heads one by one (to
         float rounding), faster on a CPU, where narrow convolutions leave the vector and matrix
         units idle (benches/RESULTS-pretrain.md)."""
-        heads = [h for h in (self.rotation, self.scale, self.opacity, self.feature) if h is not None]
+        heads = [h for h in (self.rotation, self.scale, self.opacity, self.colour, self.feature) if h is not None]
         first = torch.cat([h[0].weight for h in heads]), torch.cat([h[0].bias for h in heads])
         hidden = torch.relu(torch.nn.functional.conv2d(f_local, *first, padding=1))
         sizes = [h[2].out_channels for h in heads]

@@ -77,7 +77,8 @@ class QGFS(nn.Module):
         def flat(t: torch.Tensor) -> torch.Tensor:
             return t.flatten(1, -2)  # (B, V*H*W, k), also for k = 0
 
-        return Splats(flat(points), flat(maps.quats), flat(maps.scales), flat(maps.opacities)[..., 0], flat(views.rgb), flat(maps.features))
+        colours = views.rgb if maps.colours is None else maps.colours
+        return Splats(flat(points), flat(maps.quats), flat(maps.scales), flat(maps.opacities)[..., 0], flat(colours), flat(maps.features))
 
     def render(self, splats: Splats, K: torch.Tensor, cam2world: torch.Tensor, width: int, height: int) -> RenderOutput:
         """Splat at one target camera per batch element: K (B,3,3), cam2world (B,4,4).
