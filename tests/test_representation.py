@@ -258,3 +258,63 @@ def test_the_probe_at_rest_reads_the_steps_before_the_object_moves():
     scores = probe_scores(features, position, None, episode, episode < 32)
     assert 1.2 < scores["at_rest_mm"] < 2.1 and scores["position_mm"] > 50
     assert "at_rest_mm" not in probe_scores(features, position, None, episode, episode < 1)  # one training episode: no fit
+
+
+def test_every_task_is_a_gymnasium_id_with_the_encoder_as_a_keyword(runs):
+    """gym.make of a registered id gives the latent env of the encoder file (its spec set, so
+    gymnasium's and CleanRL's config-driven scripts find it), info["is_success"], the input
+    views as the rgb_array render; gym.make_vec steps two of them; without an encoder the id is
+    the camera-array env."""
+    import gymnasium as gym
+
+    _, models = runs
+    assert {"qsgf/robosuite-Lift-v0", "qsgf/robosuite-Can-v0", "qsgf/maniskill-PickCube-v0"} <= set(gym.registry)
+    env = gym.make("qsgf/robosuite-Lift-v0", encoder=models["qgfs"], size=32, render_mode="rgb_array")
+    try:
+        assert env.spec.id == "qsgf/robosuite-Lift-v0" and env.observation_space.shape == (16 + 9,)
+        obs, _ = env.reset(seed=3)
+        obs, _, _, _, info = env.step(env.action_space.sample())
+        assert obs.shape == (25,) and info["is_success"] == info["success"]
+        frame = env.render()
+        raw = env.unwrapped
+        assert frame.shape == (32, 2 * 32, 3) and frame.dtype == np.uint8
+        np.testing.assert_array_equal(frame[:, 32:], raw._last_rgb[1])
+    finally:
+        env.close()
+    vec = gym.make_vec("qsgf/robosuite-Lift-v0", num_envs=2, vectorization_mode="sync", encoder=models["qgfs"], size=32)
+    try:
+        obs, _ = vec.reset(seed=0)
+        assert obs.shape == (2, 25)
+        assert vec.step(vec.action_space.sample())[0].shape == (2, 25)
+    finally:
+        vec.close()
+    cameras = gym.make("qsgf/robosuite-Lift-v0", views=2, size=32)
+    try:
+        cameras.reset(seed=0)
+        assert cameras.observation_space["rgb"].shape == (2, 32, 32, 3) and cameras.render() is None
+    finally:
+        cameras.close()
+    with pytest.raises(ValueError, match="render_mode"):
+        qsgf.MultiViewEnv("robosuite:Lift", views=1, width=16, height=16, render_mode="human")
+
+
+def test_async_vector_env_over_the_latent_env_forks_in_the_default_context(runs, tmp_path):
+    """gymnasium's AsyncVectorEnv builds one env in the parent (its reset encodes) and forks
+    its workers: with a real encoder and the default (fork) context the two workers reset and
+    step (before the encoder was loaded and run on one torch thread, the forked workers hung
+    in torch's OpenMP pool with no message). In a fresh process, under a timeout."""
+    _, models = runs
+    script = tmp_path / "fork.py"
+    script.write_text(
+        "import gymnasium as gym\n"
+        "import qsgf\n"
+        f"make = lambda: gym.make('qsgf/robosuite-Lift-v0', encoder={str(models['qgfs'])!r}, size=32)\n"
+        "envs = gym.vector.AsyncVectorEnv([make, make])\n"
+        "obs, _ = envs.reset(seed=0)\n"
+        "obs, *_ = envs.step(envs.action_space.sample())\n"
+        "print('stepped', obs.shape)\n"
+        "envs.close()\n"
+    )
+    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "stepped (2, 25)" in done.stdout

@@ -282,6 +282,34 @@ def _doctor(args: argparse.Namespace) -> int:
     return doctor.run()
 
 
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("qsgf")
+    except PackageNotFoundError:  # run from a checkout's python/ without installing
+        return "(not installed)"
+
+
+def _config_list(args: argparse.Namespace) -> int:
+    from qsgf.config import shipped
+
+    for name, path in shipped().items():
+        first = next((line.lstrip("# ").strip() for line in path.read_text().splitlines() if line.startswith("#")), "")
+        print(f"{name:38s} {first}")
+    return 0
+
+
+def _config_show(args: argparse.Namespace) -> int:
+    from qsgf.config import shipped
+
+    name = args.name.removesuffix(".toml").removeprefix("configs/")
+    if name not in shipped():
+        raise CommandError(f"name: qsgf ships no config {args.name!r}; `qsgf config list` names those it does")
+    sys.stdout.write(shipped()[name].read_text())
+    return 0
+
+
 def _info(args: argparse.Namespace) -> int:
     import qsgf
 
@@ -361,6 +389,7 @@ def out_of_bounds(args: argparse.Namespace) -> str:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="qsgf", description="Query-based semantic Gaussian fields for robot RL.")
+    parser.add_argument("--version", action="version", version=f"qsgf {_version()}")
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("demo", help="render a Gaussian tabletop to PNG, fit it back by gradient descent, print timings")
@@ -583,6 +612,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="results/reproduce", help="an empty folder for --reproduce's products (default: results/reproduce)")
     p.set_defaults(run=_results)
 
+    p = sub.add_parser("config", help="the configs that ship with qsgf: list them, or print one to copy and edit")
+    csub = p.add_subparsers(dest="config_command", required=True)
+    q = csub.add_parser("list", help="name every shipped config with its first comment line")
+    q.set_defaults(run=_config_list)
+    q = csub.add_parser("show", help="print a shipped config (qsgf config show rl-lowdim > my-rl.toml)")
+    q.add_argument("name", help="a name of `qsgf config list`, e.g. experiment-quickstart")
+    q.set_defaults(run=_config_show)
+
     p = sub.add_parser("doctor", help="check the rasterizer, torch and both simulators' renderers; print fixes")
     p.set_defaults(run=_doctor)
 
@@ -600,7 +637,7 @@ def main(argv: list[str] | None = None) -> int:
     from qsgf.config import ConfigError
     from qsgf.data.dataset import DatasetError
 
-    name = " ".join(n for n in (args.command, getattr(args, "dataset_command", None)) if n)
+    name = " ".join(n for n in (args.command, getattr(args, "dataset_command", None) or getattr(args, "config_command", None)) if n)
     try:
         return args.run(args)
     except (

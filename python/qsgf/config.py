@@ -2,7 +2,10 @@
 rejected, every value is checked against its field's type (an `int` field takes no 1.5, no
 "abc" and no `true`; a `float` field only finite numbers) and against the bounds a field
 declares with `Annotated[int, Range(ge=1)]` or `Annotated[tuple[int, ...], NonEmpty()]`;
-each error is one line naming the dotted key."""
+each error is one line naming the dotted key. The configs of the documented commands ship
+inside the package (`SHIPPED`, the checkout's configs/): a path that names none of the user's
+files is looked up there by its file name, so that `configs/experiment-quickstart.toml` works
+from any folder after `pip install`."""
 
 from __future__ import annotations
 
@@ -115,12 +118,30 @@ def to_dict(obj) -> dict[str, Any]:
     return dataclasses.asdict(obj)
 
 
+SHIPPED = Path(__file__).parent / "configs"
+
+
+def shipped() -> dict[str, Path]:
+    """The configs that ship with qsgf, by name (the file name without .toml)."""
+    return {p.stem: p for p in sorted(SHIPPED.glob("*.toml"), key=lambda p: p.stem)}
+
+
+def locate(path: str | os.PathLike) -> Path:
+    """The config file `path` names: the user's file where one exists, else the shipped config
+    of that name (`configs/rl-lowdim.toml`, `rl-lowdim.toml` or `rl-lowdim`)."""
+    given = Path(path)
+    if given.exists():
+        return given
+    name = given.name.removesuffix(".toml")
+    if name in shipped() and (given.parent == Path(".") or given.parent.name == "configs"):
+        return shipped()[name]
+    raise ConfigError(f"config file {given} does not exist (and qsgf ships no config {name!r}: `qsgf config list` names those it does)")
+
+
 def load(cls: type[T], path: str | os.PathLike, overrides: dict[str, Any] | None = None) -> T:
-    """Read a TOML file into `cls`; `overrides` maps dotted keys ("train.epochs") to values, or
-    keys to tables of them, which merge into the file's tables key by key."""
-    path = Path(path)
-    if not path.exists():
-        raise ConfigError(f"config file {path} does not exist")
+    """Read a TOML file (`locate`) into `cls`; `overrides` maps dotted keys ("train.epochs") to
+    values, or keys to tables of them, which merge into the file's tables key by key."""
+    path = locate(path)
     if not path.is_file():
         raise ConfigError(f"config file {path} is a directory, not a TOML file")
     try:

@@ -17,6 +17,7 @@ came from: on the CPU for numpy arrays, on their device for tensors.
 
 from __future__ import annotations
 
+import contextlib
 import os
 from pathlib import Path
 
@@ -131,10 +132,13 @@ class Encoder:
 
 def load_encoder(path: str | os.PathLike, device: str | torch.device = "auto") -> Encoder:
     """The frozen encoder Omega of a `qsgf pretrain` run's model.pt (any method that has one),
-    on `device` ("auto", "cpu", "cuda" or "cuda:N"; "auto" = CUDA when torch sees a GPU)."""
+    on `device` ("auto", "cpu", "cuda" or "cuda:N"; "auto" = CUDA when torch sees a GPU).
+    Built on one torch thread (`one_torch_thread`: the network's initialisation would otherwise
+    start torch's OpenMP pool, and a process that forks env workers afterwards hangs)."""
     from qsgf.pretraining import load_model
 
-    return encoder_of(*load_model(path, device), path)
+    with one_torch_thread():
+        return encoder_of(*load_model(path, device), path)
 
 
 def encoder_of(model: nn.Module, cfg, path: str | os.PathLike) -> Encoder:
@@ -175,7 +179,23 @@ class LatentObservation(gym.ObservationWrapper):
         return int(self.env.unwrapped.horizon)
 
     def observation(self, observation: dict[str, np.ndarray]) -> np.ndarray:
-        z = self.encoder.encode(
-            observation["rgb"], observation["depth"], observation["K"], observation["cam2world"], observation.get("segmentation")
-        )
+        with one_torch_thread():
+            z = self.encoder.encode(
+                observation["rgb"], observation["depth"], observation["K"], observation["cam2world"], observation.get("segmentation")
+            )
         return np.concatenate([z.cpu().numpy(), observation["proprio"]]).astype(np.float32)
+
+
+@contextlib.contextmanager
+def one_torch_thread():
+    """torch on one intra-op thread inside the block, restored after. An env encodes one
+    observation at a time, where threads gain little, and a process whose OpenMP pool has
+    never started forks safely: gymnasium's AsyncVectorEnv builds one env in the parent (its
+    reset encodes) and then forks the workers, which hang in OpenMP when the parent's pool
+    exists."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)

@@ -2,7 +2,13 @@
 qsgf dataset stores one step: rgb (V, H, W, 3) uint8, depth (V, H, W) metres, K (V, 3, 3),
 cam2world (V, 4, 4), segmentation (V, H, W) int32 (the simulator's ids, named by the
 adapter's `segmentation_table`), proprio (P,), and `object` (the privileged object state) where
-the simulator gives one. Wrap it with `qsgf.LatentObservation` for [z, proprio]."""
+the simulator gives one. Wrap it with `qsgf.LatentObservation` for [z, proprio].
+
+Every task is a gymnasium id once qsgf is imported (`register_ids`): `gym.make("qsgf/robosuite-Lift-v0",
+encoder="model.pt")` is the latent env of a pretrained encoder, and without `encoder` the camera
+arrays; `gym.make_vec` and gymnasium's wrappers take them as any other id. `info["is_success"]`
+repeats `info["success"]` under the name gymnasium's and SB3's tools read, and
+`render_mode="rgb_array"` gives the input views side by side."""
 
 from __future__ import annotations
 
@@ -19,7 +25,7 @@ class MultiViewEnv(gym.Env):
     """`env_id` ("robosuite:Lift", "maniskill:PickCube") rendered by the `views`-camera ring,
     or only its positions `ring_subset`, at width x height; `horizon` 0 keeps the task's own."""
 
-    metadata = {"render_modes": []}
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 20}  # robosuite's and ManiSkill's control rate
 
     def __init__(
         self,
@@ -32,7 +38,11 @@ class MultiViewEnv(gym.Env):
         control_mode: str = "",
         seed: int = 0,
         mesh_detail: float = 1.0,
+        render_mode: str | None = None,
     ):
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode: {render_mode!r} is not one of {self.metadata['render_modes']} (or None)")
+        self.render_mode = render_mode
         options: dict[str, Any] = {"width": width, "height": height, "views": views}
         if mesh_detail < 1.0:  # robosuite: its robot's visual meshes simplified in the images
             options["mesh_detail"] = mesh_detail
@@ -46,6 +56,7 @@ class MultiViewEnv(gym.Env):
         self.env_id = env_id
         self.ring_positions = list(ring_subset) if ring_subset is not None else list(range(views))
         first = self.adapter.reset(seed=seed)
+        self._last_rgb = first.rgb
         V, H, W = first.depth.shape
         spaces = {
             "rgb": gym.spaces.Box(0, 255, (V, H, W, 3), np.uint8),
@@ -86,11 +97,52 @@ class MultiViewEnv(gym.Env):
 
     def reset(self, *, seed: int | None = None, options=None):
         super().reset(seed=seed)
-        return self.arrays(self.adapter.reset(seed=seed)), {}
+        obs = self.adapter.reset(seed=seed)
+        self._last_rgb = obs.rgb
+        return self.arrays(obs), {}
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.adapter.step(np.asarray(action, dtype=np.float64))
+        self._last_rgb = obs.rgb
+        info = {**info, "is_success": bool(info.get("success", False))}
         return self.arrays(obs), float(reward), bool(terminated), bool(truncated), info
+
+    def render(self) -> np.ndarray | None:
+        """With render_mode "rgb_array": the last observation's views side by side, (H, V * W, 3)
+        uint8, as gymnasium's RecordVideo takes them; None otherwise."""
+        if self.render_mode != "rgb_array":
+            return None
+        return np.concatenate(list(self._last_rgb), axis=1)
 
     def close(self):
         self.adapter.close()
+
+
+def make_gym_env(env_id: str, encoder=None, size: int = 64, **options) -> gym.Env:
+    """The env of a registered id: `env_id`'s camera arrays (`MultiViewEnv`, `options` its
+    arguments), or with `encoder` (a pretrained model.pt, or a `qsgf.Encoder`) the latent
+    env [z, proprio] of `qsgf.LatentObservation`, rendering the encoder's input cameras at
+    size x size."""
+    if encoder is None:
+        options.setdefault("width", size)
+        options.setdefault("height", size)
+        return MultiViewEnv(env_id, **options)
+    from qsgf.representation import Encoder, LatentObservation, load_encoder
+
+    enc = encoder if isinstance(encoder, Encoder) else load_encoder(encoder, "cpu")
+    return LatentObservation(MultiViewEnv.for_encoder(env_id, enc, size, **options), enc)
+
+
+def register_ids() -> list[str]:
+    """Register qsgf/<simulator>-<Task>-v0 with gymnasium for every task of every simulator
+    (robomimic's short names, Can and Square, as well); the ids, sorted."""
+    from qsgf.envs.registry import SIMULATORS, task_names
+
+    ids = []
+    for simulator in SIMULATORS:
+        for task in sorted(task_names(simulator, runnable=True)):
+            gym_id = f"qsgf/{simulator}-{task}-v0"
+            if gym_id not in gym.registry:
+                gym.register(gym_id, entry_point="qsgf.envs.gym_env:make_gym_env", kwargs={"env_id": f"{simulator}:{task}"})
+            ids.append(gym_id)
+    return ids

@@ -36,16 +36,17 @@ def simulator_of(env_id: str) -> str:
     return simulator
 
 
-def task_names(simulator: str) -> set[str]:
+def task_names(simulator: str, runnable: bool = False) -> set[str]:
     """The task names `simulator`'s adapter recognises (aliases, and ManiSkill2-only tasks it
-    explains when asked for, included), read without starting it."""
+    explains when asked for, included; `runnable`: those it can make), read without starting it."""
     if simulator == "robosuite":
         from qsgf.envs import robosuite_adapter as adapter
     elif simulator == "maniskill":
         from qsgf.envs import maniskill_adapter as adapter
     else:
         raise ValueError(f"unknown simulator {simulator!r}; known: {sorted(SIMULATORS)}")
-    return set(adapter.TASKS) | set(adapter.ALIASES) | set(getattr(adapter, "NOT_IN_MANISKILL3", ()))
+    explained = set() if runnable else set(getattr(adapter, "NOT_IN_MANISKILL3", ()))
+    return set(adapter.TASKS) | set(adapter.ALIASES) | explained
 
 
 def make_env(env_id: str, **options) -> EnvAdapter:
