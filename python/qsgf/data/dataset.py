@@ -209,8 +209,12 @@ class MultiViewDataset:
 
     def episode(self, index: int) -> dict[str, np.ndarray]:
         """All arrays of one episode, loaded."""
-        g = self._file["episodes"][self.episode_names[index]]
+        g = self.group(index)
         return {k: g[k][()] for k in g.keys()}
+
+    def group(self, index: int):
+        """The HDF5 group of one episode: its arrays by name, read only where indexed."""
+        return self._file["episodes"][self.episode_names[index]]
 
     def reset_seeds(self) -> list[int] | None:
         """Each episode's reset seed (FOREIGN_RESET where none of ours), or None when an episode
