@@ -46,7 +46,7 @@ from qsgf.atomic import atomic_path
 from qsgf.data.dataset import DatasetWriter, stack_observations
 from qsgf.data.demos import DEFAULT_CONTROL_MODE
 from qsgf.envs import make_env
-from qsgf.envs.registry import simulator_of
+from qsgf.envs.registry import simulator
 from qsgf.processes import process_pool, results, spawn_context
 from qsgf.progress import bar as progress_bar
 from qsgf.reset_seeds import check_collection_seed
@@ -228,7 +228,7 @@ def _demo_episode(env, demo, cfg: CollectConfig, seed: int, noisy: bool, bar) ->
 def _env_options(cfg: CollectConfig) -> dict:
     """The adapter options of `cfg`'s cameras and controller."""
     options = {"cameras": list(cfg.cameras) if cfg.cameras else None, "width": cfg.width, "height": cfg.height}
-    if simulator_of(cfg.env) == "maniskill":
+    if not simulator(cfg.env).named_cameras:
         options["views"] = cfg.views
         if cfg.policy == "demo":
             options["control_mode"] = cfg.control_mode
@@ -349,7 +349,7 @@ def _collect(cfg: CollectConfig, progress: bool) -> dict:
         raise ValueError(f"action_noise must be a finite number >= 0, got {cfg.action_noise}")
     if not 0.0 < cfg.mesh_detail <= 1.0:  # also rejects NaN
         raise ValueError(f"mesh_detail must be a share of the faces in (0, 1], got {cfg.mesh_detail}")
-    if cfg.mesh_detail < 1.0 and simulator_of(cfg.env) != "robosuite":
+    if cfg.mesh_detail < 1.0 and not simulator(cfg.env).mesh_detail:
         raise ValueError(f"mesh_detail: simplified robot meshes are robosuite's, not {cfg.env}'s; give 1")
     if not 0.0 <= cfg.recoveries <= 1.0:  # also rejects NaN
         raise ValueError(f"recoveries must be a fraction in [0, 1], got {cfg.recoveries}")
@@ -374,8 +374,7 @@ def _collect(cfg: CollectConfig, progress: bool) -> dict:
             raise ValueError(
                 "action_noise on demonstrations perturbs their replays: give demo_replays > 0 (each demonstration itself is stored as planned)"
             )
-    maniskill = simulator_of(cfg.env) == "maniskill"
-    if cfg.policy == "demo" and not maniskill:
+    if cfg.policy == "demo" and simulator(cfg.env).demonstrator != "demo":
         raise ValueError("--policy demo replays ManiSkill motion-planning solutions; for robosuite use --policy scripted")
     if cfg.workers < 1:
         raise ValueError(f"workers must be >= 1, got {cfg.workers}")

@@ -30,10 +30,12 @@ from pathlib import Path
 
 import numpy as np
 
+from qsgf.envs.registry import SIMULATORS
+
 MOTION_PLANNING_TASKS = {"StackCube", "PickCube", "PlugCharger", "PegInsertionSide", "PushCube", "PullCube", "LiftPegUpright"}
 # Controllers ManiSkill's converter reaches from pd_joint_pos (Panda); noisy replays need the
 # first three action entries to be the tool centre point's translation.
-DEFAULT_CONTROL_MODE = "pd_ee_delta_pos"
+DEFAULT_CONTROL_MODE = SIMULATORS["maniskill"].control_mode
 DEMO_CONTROL_MODES = ("pd_ee_delta_pos", "pd_ee_delta_pose", "pd_joint_delta_pos")
 TRANSLATION_MODES = ("pd_ee_delta_pos", "pd_ee_delta_pose")
 

@@ -26,7 +26,7 @@ import numpy as np
 
 from qsgf.atomic import atomic_path
 from qsgf.data.dataset import FOREIGN_RESET, DatasetError, MultiViewDataset, stack_observations
-from qsgf.envs.registry import simulator_of
+from qsgf.envs.registry import simulator
 from qsgf.envs.robosuite_adapter import proprio_keys
 
 
@@ -43,7 +43,7 @@ def export_robomimic(source: str | os.PathLike, out: str | os.PathLike, valid_fr
     with MultiViewDataset(source) as ds:
         attrs = ds.attrs
         env_id = str(attrs.get("env_id", ""))
-        if simulator_of(env_id) != "robosuite":
+        if not simulator(env_id).robomimic:
             raise DatasetError(f"{source} holds {env_id!r}; robomimic export is for robosuite datasets")
         cameras = list(attrs["cameras"])
         env_args = {
@@ -222,7 +222,7 @@ def rerender_dataset(
     with MultiViewDataset(source) as ds:
         attrs = ds.attrs
         env_id = str(attrs.get("env_id", ""))
-        if simulator_of(env_id) != "robosuite":
+        if not simulator(env_id).robomimic:
             raise DatasetError(f"{source} holds {env_id!r}; re-rendering from states is for robosuite datasets")
 
         def reader(i: int) -> Callable[[], tuple[np.ndarray, dict]]:

@@ -136,13 +136,13 @@ def make_gym_env(env_id: str, encoder=None, size: int = 64, **options) -> gym.En
 def register_ids() -> list[str]:
     """Register qsgf/<simulator>-<Task>-v0 with gymnasium for every task of every simulator
     (robomimic's short names, Can and Square, as well); the ids, sorted."""
-    from qsgf.envs.registry import SIMULATORS, task_names
+    from qsgf.envs.registry import SIMULATORS
 
     ids = []
-    for simulator in SIMULATORS:
-        for task in sorted(task_names(simulator, runnable=True)):
-            gym_id = f"qsgf/{simulator}-{task}-v0"
+    for name, sim in SIMULATORS.items():
+        for task in sorted(sim.task_names(runnable=True)):
+            gym_id = f"qsgf/{name}-{task}-v0"
             if gym_id not in gym.registry:
-                gym.register(gym_id, entry_point="qsgf.envs.gym_env:make_gym_env", kwargs={"env_id": f"{simulator}:{task}"})
+                gym.register(gym_id, entry_point="qsgf.envs.gym_env:make_gym_env", kwargs={"env_id": f"{name}:{task}"})
             ids.append(gym_id)
     return ids

@@ -27,8 +27,7 @@ from typing import Annotated, Any, Callable
 from qsgf.atomic import atomic_path
 from qsgf.config import NonEmpty, Range, merge_overrides
 from qsgf.config import from_dict as config_from_dict
-from qsgf.data.demos import DEFAULT_CONTROL_MODE
-from qsgf.envs.registry import simulator_of
+from qsgf.envs.registry import SIMULATORS, check_task, simulator
 from qsgf.rl.encoders import LOWDIM  # the privileged-state method: no pretraining
 
 PAPER_TASKS_ALGORITHMS = {
@@ -177,7 +176,7 @@ def algorithms_for(cfg: ExperimentConfig, task: str) -> list[str]:
     name = task_name(task)
     if name in cfg.algorithms:
         return list(cfg.algorithms[name])
-    return ["dapg"] if simulator_of(task) == "maniskill" else PAPER_TASKS_ALGORITHMS.get(name, ["bcq", "iql"])
+    return ["dapg"] if simulator(task).online_rl else PAPER_TASKS_ALGORITHMS.get(name, ["bcq", "iql"])
 
 
 def cells(cfg: ExperimentConfig) -> list[Cell]:
@@ -236,10 +235,6 @@ class Paths:
 # --- stages -----------------------------------------------------------------------------
 
 
-def _policy(task: str) -> str:
-    return "demo" if simulator_of(task) == "maniskill" else "scripted"
-
-
 def _collect_once(cfg: ExperimentConfig, task: str, out: Path, **options) -> None:
     """`qsgf collect` of `task` into `out` at the grid's image size with the task's
     demonstrator, unless `out` is there already (collected as asked: `_check_collected`);
@@ -247,8 +242,9 @@ def _collect_once(cfg: ExperimentConfig, task: str, out: Path, **options) -> Non
     from qsgf.data.collect import CollectConfig, collect
 
     c = cfg.collect
-    detail = c.mesh_detail if options.get("views", 1) and simulator_of(task) == "robosuite" else 1.0  # nothing rendered: no detail
-    config = CollectConfig(env=task, out=out, width=c.size, height=c.size, policy=_policy(task), mesh_detail=detail, **options)
+    sim = simulator(task)
+    detail = c.mesh_detail if options.get("views", 1) and sim.mesh_detail else 1.0  # nothing rendered: no detail
+    config = CollectConfig(env=task, out=out, width=c.size, height=c.size, policy=sim.demonstrator, mesh_detail=detail, **options)
     if out.exists():
         _check_collected(config)
     else:
@@ -300,7 +296,7 @@ def stage_data(cfg: ExperimentConfig, task: str, workers: int = 1) -> None:
         steps=c.pretrain_steps,
         views=c.views,
         seed=0,
-        successes_only=c.pretrain_successes_only or _policy(task) != "scripted",  # only scripted attempts can fail
+        successes_only=c.pretrain_successes_only or simulator(task).demonstrator != "scripted",  # only scripted attempts can fail
     )
 
 
@@ -355,8 +351,9 @@ def stage_rl_data(cfg: ExperimentConfig, task: str, inputs: int, workers: int = 
     first group, 0..inputs-1), collected by `workers` processes."""
     paths, c = Paths(cfg), collect_for(cfg, task)
     cameras = {"views": c.views, "ring_subset": tuple(range(inputs))} if paths.rl_cameras else {"views": 0}
-    options = {"demo_replays": c.demo_replays} if _policy(task) == "demo" else {}
-    noise = c.noise if _policy(task) == "scripted" or c.demo_replays else 0.0
+    demonstrator = simulator(task).demonstrator
+    options = {"demo_replays": c.demo_replays} if demonstrator == "demo" else {}
+    noise = c.noise if demonstrator == "scripted" or c.demo_replays else 0.0
     if paths.recovering(task):
         options["recoveries"] = c.recoveries
     _collect_once(
@@ -376,7 +373,7 @@ def stage_rl_data(cfg: ExperimentConfig, task: str, inputs: int, workers: int = 
 def probed(cfg: ExperimentConfig, task: str, method: str) -> bool:
     """Whether a pretrained encoder is probed: every one with a z of its own (not GSRL's), on
     robosuite tasks (whose data stores the object pose with its layout) seen by cameras."""
-    return method not in ("gsrl", LOWDIM) and simulator_of(task) != "maniskill" and Paths(cfg).rl_cameras
+    return method not in ("gsrl", LOWDIM) and simulator(task).robomimic and Paths(cfg).rl_cameras
 
 
 def stage_probe(cfg: ExperimentConfig, cell: Cell) -> dict:
@@ -416,7 +413,7 @@ def stage_rl(cfg: ExperimentConfig, cell: Cell, seed_workers: int = 1, source: d
         **encoder,
         "env.id": cell.task,
         "env.size": cfg.collect.size,
-        **({"env.control_mode": DEFAULT_CONTROL_MODE} if simulator_of(cell.task) == "maniskill" else {}),
+        **({"env.control_mode": control} if (control := simulator(cell.task).control_mode) else {}),
     }
     variant = {"experiment": cfg.name, "cell": cell.key, "mode": cell.mode, "inputs": cell.inputs, **(source or {})}
     on_finished = functools.partial(record_seed, cfg.ledger, variant) if cfg.ledger else None
@@ -431,7 +428,7 @@ def collection_workers(cfg: ExperimentConfig, use_ray: bool = False) -> tuple[in
     datasets one after another, each collected by all the workers (qsgf.data.collect's
     workers); ManiSkill's demonstration replays, which collect in one process, side by side,
     as Ray's tasks are."""
-    scripted = all(_policy(c.task) == "scripted" for c in cells(cfg))
+    scripted = all(simulator(c.task).demonstrator == "scripted" for c in cells(cfg))
     return (cfg.workers, 1) if scripted and not use_ray else (1, cfg.workers)
 
 
@@ -485,24 +482,14 @@ def validate(cfg: ExperimentConfig) -> None:
 
     if not cfg.tasks or not cfg.methods or not cfg.seeds:
         raise ValueError("tasks, methods and seeds must each name at least one")
-    from qsgf.envs.registry import task_names
-
     for task in cfg.tasks:
-        try:
-            simulator = simulator_of(task)
-        except ValueError as err:
-            raise ValueError(f"tasks: {err}") from None
-        name = task.partition(":")[2].removesuffix("-v1")
-        if name not in task_names(simulator):
-            raise ValueError(f"tasks: unknown {simulator} task {name!r}; known: {sorted(task_names(simulator))}")
+        check_task(task, "tasks")
     for method in cfg.methods:
         if method != LOWDIM and method not in METHODS:
             raise ValueError(f"methods: {method!r} is not one of {[LOWDIM, *METHODS]}")
     # A key may name a task the grid does not run (so `--set tasks=[...]` picks a subset of a
     # config), but it must name a task some simulator knows: a typo is caught, not ignored.
-    from qsgf.envs.registry import SIMULATORS
-
-    known = {name for simulator in SIMULATORS for name in task_names(simulator)}
+    known = {name for sim in SIMULATORS.values() for name in sim.task_names()}
     for table in ("algorithms", "collect_per_task", "pretrain_per_task", "rl_per_task"):
         for name, value in getattr(cfg, table).items():
             if not isinstance(value, list if table == "algorithms" else dict):
@@ -713,8 +700,8 @@ def write_tables(
         for r in results.values()
     }
     tables = []  # (title, header, rows, CSV name)
-    ms = [t for t in cfg.tasks if simulator_of(t) == "maniskill"]
-    rm = [t for t in cfg.tasks if simulator_of(t) != "maniskill"]
+    ms = [t for t in cfg.tasks if simulator(t).online_rl]
+    rm = [t for t in cfg.tasks if not simulator(t).online_rl]
     if ms:
         rows = [[t.split(":")[1], *[_fmt(by.get((t, m, "dapg", main_mode, main_inputs))) for m in cfg.methods]] for t in ms]
         tables.append(

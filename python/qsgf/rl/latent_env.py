@@ -90,14 +90,13 @@ class LatentVectorEnv(gym.vector.VectorEnv):
     ):
         import torch
 
-        from qsgf.envs.maniskill_adapter import ManiSkillAdapter
-        from qsgf.envs.registry import simulator_of
+        from qsgf.envs.registry import make_env, simulator
 
-        if simulator_of(env_id) != "maniskill":
+        if not simulator(env_id).batched:
             raise ValueError(f"env id {env_id!r}: simulating envs together is ManiSkill3's GPU backend; it takes maniskill tasks only")
         options = {"control_mode": control_mode} if control_mode else {}
-        self.adapter = ManiSkillAdapter(
-            env_id.partition(":")[2].removesuffix("-v1"),
+        self.adapter = make_env(
+            env_id,
             views=encoder.ring_views,
             ring_subset=list(encoder.input_views) or None,
             width=width,

@@ -185,14 +185,14 @@ def _make_env(cfg: RLConfig, encoder, seed: int):
 def batched_simulation(cfg: RLConfig, device: torch.device) -> bool:
     """Whether DAPG's envs are simulated together (`dapg.simulation`; "auto": a ManiSkill task
     on a CUDA device); a one-line error naming the key when "batched" cannot be."""
-    from qsgf.envs.registry import simulator_of
+    from qsgf.envs.registry import simulator
 
-    maniskill = simulator_of(cfg.env.id) == "maniskill"
+    batchable = simulator(cfg.env.id).batched
     if cfg.algorithm != "dapg" or cfg.dapg.simulation == "per-env":
         return False
     if cfg.dapg.simulation == "auto":
-        return maniskill and device.type == "cuda"
-    if not maniskill:
+        return batchable and device.type == "cuda"
+    if not batchable:
         raise ValueError(f'dapg.simulation: "batched" is ManiSkill3\'s GPU simulation; env.id {cfg.env.id!r} is not a ManiSkill task')
     if device.type == "cpu" and cfg.dapg.num_envs != 1:
         raise ValueError(
@@ -331,16 +331,14 @@ def check_seed_inputs(run: Path, inputs: dict[str, str]) -> None:
 def _check(cfg: RLConfig) -> tuple[torch.device, int]:
     """The values the config's types and ranges cannot say: algorithm, dataset, env id,
     device, encoder; returns the device and the dataset's object-state size."""
-    from qsgf.envs.registry import simulator_of, task_names
+    from qsgf.envs.registry import check_task
 
     algorithm(cfg.algorithm)
     if not cfg.dataset:
         raise ValueError("dataset: give the qsgf dataset to learn from (offline data, or DAPG's demonstrations)")
     if cfg.threads < 0:
         raise ValueError(f"threads must be >= 0 (0: torch's default), got {cfg.threads}")
-    simulator = simulator_of(cfg.env.id)
-    if cfg.env.id.partition(":")[2].removesuffix("-v1") not in task_names(simulator):
-        raise ValueError(f"env.id: unknown {simulator} task in {cfg.env.id!r}; known: {sorted(task_names(simulator))}")
+    check_task(cfg.env.id, "env.id")
     check_disjoint(evaluation_reset_seeds(cfg), cfg.dataset)
     check_image_size(cfg)
     settings, inputs = seed_settings(cfg), inputs_of(cfg)
