@@ -177,7 +177,7 @@ def cell_work(experiment: Path) -> list[dict]:
     """Per cell of the grid: its pretraining steps (shared by the cells of one encoder) and,
     per seed, its RL steps and evaluation steps (at most: every episode at the horizon)."""
     from qsgf import config as config_io
-    from qsgf.experiments import runner as R
+    from qsgf.experiments import grid as R
     from qsgf.pretraining import PretrainConfig
     from qsgf.pretraining.samples import view_groups
 
@@ -217,7 +217,7 @@ def main() -> int:
     args = p.parse_args()
     device = str(resolve_device(args.device, "--device"))
     from qsgf import config as config_io
-    from qsgf.experiments import runner as R
+    from qsgf.experiments import grid as R
     from synthetic_data import write_tabletop_dataset
 
     experiment = ROOT / "configs" / "experiment-paper.toml"

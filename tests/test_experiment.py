@@ -11,7 +11,8 @@ import pytest
 
 pytest.importorskip("robosuite")
 
-from qsgf.experiments.runner import CollectSection, ExperimentConfig, SemanticsSection, run_experiment  # noqa: E402
+from qsgf.experiments.grid import CollectSection, ExperimentConfig, SemanticsSection  # noqa: E402
+from qsgf.experiments.runner import run_experiment  # noqa: E402
 
 
 def toy_config(tmp_path) -> ExperimentConfig:
@@ -152,7 +153,7 @@ def test_each_shipped_grid_runs_one_of_its_tasks_alone(path, monkeypatch):
     """`--set 'tasks=[...]' --set 'seeds=[N]'` picks a subset of a shipped grid: its
     algorithm lists for the tasks left out are no error."""
     from qsgf import config as config_io
-    from qsgf.experiments.runner import validate
+    from qsgf.experiments.grid import validate
 
     monkeypatch.chdir(path.parents[1])  # the grids name their stage configs from the repository root
     whole = config_io.load(ExperimentConfig, path)
@@ -164,7 +165,8 @@ def test_rl_data_with_recoveries_is_a_file_of_its_own(tmp_path, monkeypatch):
     """Lift's RL data with recoveries is named for them and collected with them; Can's, whose
     demonstrator makes none, is the plain file."""
     import qsgf.data.collect as collect_module
-    from qsgf.experiments.runner import Paths, stage_rl_data
+    from qsgf.experiments.grid import Paths
+    from qsgf.experiments.stages import stage_rl_data
 
     cfg = toy_config(tmp_path)
     cfg.collect = CollectSection(views=4, size=16, rl_episodes=2, rl_steps=80, recoveries=0.25)
@@ -186,7 +188,8 @@ def test_a_task_collects_and_trains_with_its_own_settings(tmp_path, monkeypatch)
 
     import qsgf.data.collect as collect_module
     import qsgf.rl.runner as rl_runner
-    from qsgf.experiments.runner import Cell, stage_data, stage_pretrain, stage_rl, stage_rl_data
+    from qsgf.experiments.grid import Cell
+    from qsgf.experiments.stages import stage_data, stage_pretrain, stage_rl, stage_rl_data
 
     toy = toy_config(tmp_path)
     evaluation = {k.split(".", 1)[1]: toy.rl.pop(k) for k in [k for k in toy.rl if k.startswith("eval.")]}
@@ -244,7 +247,7 @@ def test_a_dataset_collected_otherwise_is_not_reused(tmp_path):
     from dataclasses import replace
 
     from qsgf.data.collect import CollectConfig, collect
-    from qsgf.experiments.runner import _check_collected
+    from qsgf.experiments.stages import _check_collected
 
     asked = CollectConfig(
         env="robosuite:Lift", out=tmp_path / "lift.h5", episodes=1, steps=200, views=0, policy="scripted", seed=1, action_noise=0.1

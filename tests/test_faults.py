@@ -149,8 +149,8 @@ def test_ctrl_c_ends_with_one_line_and_no_traceback(tmp_path):
     """SIGINT during a long command: exit 130 and one line saying what is kept."""
     # `qsgf info` made long: build_parser reads the module's handlers when main() runs.
     script = (
-        "import sys, time\nimport qsgf.cli as cli\n"
-        "cli._info = lambda args: (print('started', flush=True), time.sleep(60))\n"
+        "import sys, time\nimport qsgf.cli as cli\nimport qsgf.commands as commands\n"
+        "commands.cmd_info = lambda args: (print('started', flush=True), time.sleep(60))\n"
         "sys.exit(cli.main(['info']))\n"
     )
     proc = subprocess.Popen(

@@ -90,7 +90,8 @@ def test_a_finished_seed_lands_in_the_ledger_and_reproduces_from_nothing(tmp_pat
     1 again from an empty folder and gets its success rate and reset seeds back."""
     pytest.importorskip("robosuite")
     from qsgf import config as config_io
-    from qsgf.experiments.runner import ExperimentConfig, run_experiment
+    from qsgf.experiments.grid import ExperimentConfig
+    from qsgf.experiments.runner import run_experiment
 
     monkeypatch.chdir(ROOT)  # the config names its RL config relative to the checkout
     path = tmp_path / "ledger.jsonl"

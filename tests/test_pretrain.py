@@ -238,7 +238,7 @@ def test_an_override_given_as_a_table_merges_into_the_files_table(tmp_path):
     {"train": {"epochs": 2}}: it sets that one key and keeps the file's other [train] keys
     (it once replaced the whole table, so lr, batch size and every interval fell back to the
     defaults without a word)."""
-    from qsgf.experiments.runner import ExperimentConfig
+    from qsgf.experiments.grid import ExperimentConfig
 
     quickstart = Path(__file__).parent.parent / "configs" / "pretrain-quickstart.toml"
     file = config_io.load(PretrainConfig, quickstart)

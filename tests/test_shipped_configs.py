@@ -12,7 +12,7 @@ import pytest
 
 from qsgf import config as config_io
 from qsgf.cli import main
-from qsgf.experiments.runner import ExperimentConfig, validate
+from qsgf.experiments.grid import ExperimentConfig, validate
 
 CHECKOUT = Path(__file__).parent.parent / "configs"
 

@@ -110,7 +110,7 @@ def check_task(env_id: str, what: str) -> Simulator:
     except ValueError as err:
         raise ValueError(f"{what}: {err}") from None
     if sim.task(env_id) not in sim.task_names():
-        raise ValueError(f"{what}: unknown {sim.name} task in {env_id!r}; known: {sorted(sim.task_names())}")
+        raise ValueError(f"{what}: unknown {sim.name} task {sim.task(env_id)!r} in {env_id!r}; known: {sorted(sim.task_names())}")
     return sim
 
 

@@ -177,7 +177,8 @@ def reproduce(number: int, path: str | os.PathLike = LEDGER, out: str | os.PathL
     its own: every product is made anew there), and returns the recorded and the new line's
     success rate and reset seeds, and whether they agree."""
     from qsgf import config as config_io
-    from qsgf.experiments.runner import ExperimentConfig, run_experiment, task_name
+    from qsgf.experiments.grid import ExperimentConfig, task_name
+    from qsgf.experiments.runner import run_experiment
 
     lines = read(path)
     if not 1 <= number <= len(lines):
