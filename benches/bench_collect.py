@@ -27,7 +27,7 @@ from qsgf.data.collect import CollectConfig, collect  # noqa: E402
 
 
 def datasets(episodes: int) -> dict[str, CollectConfig]:
-    """The grid's two Lift collections (runner.stage_data, stage_rl_data) at `episodes` episodes."""
+    """The grid's two Lift collections (qsgf.experiments.stages.stage_data, stage_rl_data) at `episodes` episodes."""
     common = {"env": "robosuite:Lift", "width": 64, "height": 64, "policy": "scripted", "episodes": episodes}
     return {
         "pretraining views (12 cameras, 80 steps)": CollectConfig(**common, steps=80, views=12, seed=0, successes_only=False),

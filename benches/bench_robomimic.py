@@ -141,7 +141,8 @@ def rollout_robomimic(policy, task: str, episodes: int, seed: int) -> dict:
 
 def train_ours(algo: str, dataset: str, seed: int, steps: int, episodes: int, out: Path, lr: float | None) -> dict:
     from qsgf import config as config_io
-    from qsgf.rl.runner import RLConfig, train_rl
+    from qsgf.rl.config import RLConfig
+    from qsgf.rl.runner import train_rl
 
     cfg = config_io.from_dict(
         RLConfig,

@@ -24,7 +24,8 @@ import numpy as np  # noqa: E402
 
 from qsgf import config as config_io  # noqa: E402
 from qsgf.data.collect import CollectConfig, collect  # noqa: E402
-from qsgf.rl.runner import RLConfig, train_rl  # noqa: E402
+from qsgf.rl.config import RLConfig  # noqa: E402
+from qsgf.rl.runner import train_rl  # noqa: E402
 
 
 def main() -> int:

@@ -70,7 +70,8 @@ def test_batched_simulation_refuses_what_it_cannot_simulate():
 
 def test_dapg_simulation_setting_is_resolved_and_checked():
     from qsgf import config as config_io
-    from qsgf.rl.runner import RLConfig, batched_simulation
+    from qsgf.rl.config import RLConfig
+    from qsgf.rl.runner import batched_simulation
 
     def cfg(**dapg):
         return config_io.from_dict(RLConfig, {"algorithm": "dapg", "env": {"id": "maniskill:StackCube"}, "dapg": dapg})
@@ -94,7 +95,8 @@ def test_dapg_trains_and_resumes_on_batched_simulation(tmp_path):
     pytest.importorskip("mani_skill")
     from qsgf import config as config_io
     from qsgf.data.collect import CollectConfig, collect
-    from qsgf.rl.runner import RLConfig, train_rl
+    from qsgf.rl.config import RLConfig
+    from qsgf.rl.runner import train_rl
 
     data = collect(CollectConfig(env="maniskill:StackCube", out=tmp_path / "d.h5", episodes=1, steps=4, views=0), progress=False)["path"]
     base = {

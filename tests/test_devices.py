@@ -17,7 +17,7 @@ from qsgf.pretraining import PretrainConfig, load_model
 from qsgf.pretraining.train import pretrain
 from qsgf.rl import dapg
 from qsgf.rl.algorithms import config_for, train_offline
-from qsgf.rl.runner import RLConfig
+from qsgf.rl.config import RLConfig
 from qsgf.rl.toy import PointMassReach
 from synthetic_data import write_tabletop_dataset
 from test_pretrain import small_config

@@ -134,7 +134,8 @@ def test_evaluation_reports_its_episodes_and_success_so_far(capsys):
 def test_lowdim_runs_through_train_rl_and_eval(tmp_path):
     from qsgf import config as config_io
     from qsgf.cli import main
-    from qsgf.rl.runner import RLConfig, train_rl
+    from qsgf.rl.config import RLConfig
+    from qsgf.rl.runner import train_rl
 
     data = tmp_path / "lift.h5"
     collect(CollectConfig(env="robosuite:Lift", out=data, episodes=2, steps=200, views=0, policy="scripted"), progress=False)
@@ -194,7 +195,8 @@ def test_seeds_trained_side_by_side_equal_those_trained_one_after_another(tmp_pa
 
     from qsgf import config as config_io
     from qsgf.atomic import load_checkpoint
-    from qsgf.rl.runner import RLConfig, train_rl
+    from qsgf.rl.config import RLConfig
+    from qsgf.rl.runner import train_rl
 
     data = tmp_path / "lift.h5"
     collect(CollectConfig(env="robosuite:Lift", out=data, episodes=2, steps=200, views=0, policy="scripted"), progress=False)

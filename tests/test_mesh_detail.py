@@ -85,7 +85,7 @@ def test_the_images_agree_and_the_physics_is_the_simulators_own(lift_pair):
 def test_a_dataset_records_its_detail_and_the_evaluation_renders_with_it(tmp_path):
     from qsgf.data import MultiViewDataset
     from qsgf.data.collect import CollectConfig, collect
-    from qsgf.rl.runner import dataset_mesh_detail
+    from qsgf.rl.config import dataset_mesh_detail
 
     out = tmp_path / "lift.h5"
     collect(

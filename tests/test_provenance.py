@@ -8,7 +8,8 @@ import shutil
 import pytest
 
 from qsgf.provenance import check_made_from, content_id
-from qsgf.rl.runner import RLConfig, inputs_of, train_rl
+from qsgf.rl.config import RLConfig
+from qsgf.rl.runner import inputs_of, train_rl
 from synthetic_data import tiny_pretraining_runs, write_tabletop_dataset
 
 

@@ -318,3 +318,25 @@ def test_async_vector_env_over_the_latent_env_forks_in_the_default_context(runs,
     done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
     assert "stepped (2, 25)" in done.stdout
+
+
+def test_the_encoder_is_a_torch_module_whose_forward_trains_omega(runs):
+    """qsgf.Encoder is an nn.Module over Omega: its parameters are Omega's, `forward` gives z with
+    a graph whose gradient reaches every parameter that z depends on, a step of a user's
+    optimiser on it changes z, and `encode` is the same z without a graph."""
+    dataset, models = runs
+    enc = qsgf.load_encoder(models["qgfs"], "cpu")
+    assert isinstance(enc, torch.nn.Module) and not enc.training
+    assert [p for p in enc.parameters()] == [p for p in enc.omega.parameters()]
+    steps = first_step(dataset, [0, 1])
+    z = enc(steps["rgb"], steps["depth"], steps["K"], steps["cam2world"])
+    frozen = enc.encode(steps["rgb"], steps["depth"], steps["K"], steps["cam2world"])
+    assert z.requires_grad and not frozen.requires_grad
+    torch.testing.assert_close(z.detach(), frozen)
+    (z**2).sum().backward()
+    grads = [p.grad for p in enc.parameters() if p.requires_grad]
+    assert grads and sum(float(g.abs().sum()) for g in grads if g is not None) > 0
+    head = list(enc.parameters())[-1]
+    assert head.grad is not None and head.grad.abs().max() > 0  # the last layer of z itself
+    torch.optim.SGD(enc.parameters(), lr=1e-2).step()
+    assert (enc.encode(steps["rgb"], steps["depth"], steps["K"], steps["cam2world"]) - frozen).abs().max() > 1e-6

@@ -56,7 +56,8 @@ def test_an_overlap_with_the_training_data_is_refused_in_one_line(tmp_path):
 
 
 def test_train_rl_refuses_a_dataset_without_reset_seeds_before_writing(tmp_path):
-    from qsgf.rl.runner import RLConfig, train_rl
+    from qsgf.rl.config import RLConfig
+    from qsgf.rl.runner import train_rl
 
     old = _dataset(tmp_path / "old.h5", [0, None])
     out = tmp_path / "rl"

@@ -15,7 +15,7 @@ from qsgf.render import RenderOutput, rasterize
 if TYPE_CHECKING:
     from qsgf.envs.gym_env import MultiViewEnv
     from qsgf.representation import Encoder, LatentObservation, load_encoder
-    from qsgf.rl.runner import load_policy
+    from qsgf.rl.policy import load_policy
 
 # The RL-facing API is imported on first use, so that `import qsgf` stays as light as the renderer.
 _LAZY = {
@@ -23,7 +23,7 @@ _LAZY = {
     "Encoder": "qsgf.representation",
     "LatentObservation": "qsgf.representation",
     "MultiViewEnv": "qsgf.envs.gym_env",
-    "load_policy": "qsgf.rl.runner",
+    "load_policy": "qsgf.rl.policy",
 }
 
 

@@ -202,7 +202,8 @@ def cmd_probe(args: argparse.Namespace) -> int:
 
 def cmd_train_rl(args: argparse.Namespace) -> int:
     from qsgf import config as config_io
-    from qsgf.rl.runner import RLConfig, train_rl
+    from qsgf.rl.config import RLConfig
+    from qsgf.rl.runner import train_rl
 
     cfg = config_io.load(RLConfig, args.config, config_io.parse_overrides(args.set))
     r = train_rl(cfg, progress=not args.quiet)
@@ -217,7 +218,7 @@ def cmd_train_rl(args: argparse.Namespace) -> int:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    from qsgf.rl.runner import evaluate_checkpoint
+    from qsgf.rl.policy import evaluate_checkpoint
 
     r = evaluate_checkpoint(args.run_dir, episodes=args.episodes, seed=args.seed, device=device_of(args), best=args.best)
     which = " (best evaluation's policy)" if args.best else ""

@@ -39,10 +39,14 @@ _ARRAYS = (
 )
 
 
-class Encoder:
-    """A pretrained Omega: the camera arrays of one step, or of a batch of steps, -> z."""
+class Encoder(nn.Module):
+    """A pretrained Omega as a torch module: the camera arrays of one step, or of a batch of
+    steps, -> z. `forward` is differentiable (fine-tune it in your own learner, as DrQ and CURL
+    users do: its parameters are Omega's); `encode` is the same under no_grad. `load_encoder`
+    returns it in eval mode."""
 
     def __init__(self, omega: nn.Module, method: str, checkpoint: str, ring_views: int, input_views: list[int], latent_dim: int):
+        super().__init__()
         self.omega = omega
         self.method = method  # the pretraining method: "qgfs", "cnn-ae", "curl", "nerf-rl", "snerl"
         self.checkpoint = checkpoint  # the model.pt it was loaded from
@@ -115,19 +119,21 @@ class Encoder:
                 raise ValueError(f"{name}: holds NaN or infinite values")
         return views, single
 
-    @torch.no_grad()
-    def encode(self, rgb, depth, K, cam2world, segmentation=None) -> torch.Tensor:
+    def forward(self, rgb, depth, K, cam2world, segmentation=None) -> torch.Tensor:
         """z (latent_dim,) of one step's arrays as a dataset stores them (rgb (V, H, W, 3)
         uint8, depth (V, H, W) metres, K (V, 3, 3), cam2world (V, 4, 4), numpy or torch), or
         z (B, latent_dim) of a batch with a leading dimension B. Float rgb is taken as [0, 1].
         `segmentation` (V, H, W) ids is needed by NeRF-RL's object encoder only
         (`needs_segmentation`). Omega runs on the encoder's `device`; z is returned where the
-        arrays are (the CPU for numpy arrays)."""
+        arrays are (the CPU for numpy arrays), with its graph to Omega's parameters."""
         views, single = self.views(rgb, depth, K, cam2world, segmentation)
         z = self.omega(*views.to(self.device)).to(views.depth.device)
         return z[0] if single else z
 
-    __call__ = encode
+    @torch.no_grad()
+    def encode(self, rgb, depth, K, cam2world, segmentation=None) -> torch.Tensor:
+        """`forward` without a graph: z for an agent that keeps the encoder frozen."""
+        return self.forward(rgb, depth, K, cam2world, segmentation)
 
 
 def load_encoder(path: str | os.PathLike, device: str | torch.device = "auto") -> Encoder:
@@ -150,9 +156,9 @@ def encoder_of(model: nn.Module, cfg, path: str | os.PathLike) -> Encoder:
             f"path: {path} was pretrained with method {cfg.method!r}, which has no encoder Omega "
             "(GSRL's latent is learnt by its RL run: `qsgf train-rl` with this checkpoint)"
         )
-    omega = model.encoder.requires_grad_(False).eval()
+    omega = model.encoder
     latent = int(getattr(omega, "latent_dim", cfg.model.encoder.latent))  # NeRF-RL's: objects x object latent
-    return Encoder(omega, cfg.method, str(Path(path)), int(cfg.data.ring_views), input_positions(cfg.data), latent)
+    return Encoder(omega, cfg.method, str(Path(path)), int(cfg.data.ring_views), input_positions(cfg.data), latent).eval()
 
 
 class LatentObservation(gym.ObservationWrapper):

@@ -276,7 +276,7 @@ def validate(cfg: ExperimentConfig) -> None:
     # The stage configs as the grid will load them: a bad file, key or value fails now.
     from qsgf import config as config_io
     from qsgf.pretraining.config import PretrainConfig
-    from qsgf.rl.runner import RLConfig
+    from qsgf.rl.config import RLConfig
 
     for what, cls, path, overrides in (
         ("pretrain", PretrainConfig, cfg.pretrain_config, cfg.pretrain),

@@ -141,7 +141,7 @@ def config_sha256(cfg, inputs: dict) -> str:
 
 
 def seed_line(cfg, method: str, seed: int, record: dict, variant: dict) -> dict:
-    """The ledger line of one finished seed of train-rl config `cfg` (qsgf.rl.runner.RLConfig),
+    """The ledger line of one finished seed of train-rl config `cfg` (qsgf.rl.config.RLConfig),
     from its final.json `record`; `variant` says which experiment and cell it belongs to."""
     import datetime
 

@@ -178,7 +178,8 @@ def stage_rl(cfg: ExperimentConfig, cell: Cell, seed_workers: int = 1, source: d
 
     from qsgf import config as config_io
     from qsgf.experiments.ledger import record_seed
-    from qsgf.rl.runner import RLConfig, train_rl
+    from qsgf.rl.config import RLConfig
+    from qsgf.rl.runner import train_rl
 
     paths = Paths(cfg)
     encoder = {"encoder.method": LOWDIM} if cell.method == LOWDIM else {"encoder.checkpoint": str(paths.pretrain_run(cell) / "model.pt")}

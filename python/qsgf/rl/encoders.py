@@ -158,7 +158,7 @@ class PretrainedSceneEncoder(_ViewEncoder):
         from qsgf.representation import load_encoder
 
         encoder = load_encoder(checkpoint, "cpu")  # load_scene_encoder moves it
-        self.method, self.checkpoint, self.omega = encoder.method, encoder.checkpoint, encoder.omega
+        self.method, self.checkpoint, self.omega = encoder.method, encoder.checkpoint, encoder.omega.requires_grad_(False)
         self.latent_dim = self.input_dim = encoder.latent_dim
         self.ring_views, self.input_views = encoder.ring_views, encoder.input_views
         self.needs_segmentation = encoder.needs_segmentation

@@ -21,80 +21,22 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from pathlib import Path
-from typing import Annotated, Callable
+from typing import Callable
 
 import numpy as np
 import torch
 
-from qsgf.atomic import ENCODED_DATASET, RL_CHECKPOINT, atomic_path, atomic_save, load_checkpoint
-from qsgf.config import NonEmpty, Range
+from qsgf.atomic import ENCODED_DATASET, atomic_path, atomic_save, load_checkpoint
 from qsgf.devices import resolve_device
 from qsgf.progress import Progress
 from qsgf.provenance import check_made_from, content_id
 from qsgf.reset_seeds import check_disjoint, evaluation_seeds
-from qsgf.rl import dapg
 from qsgf.rl.algorithms import SeedRun, algorithm
-from qsgf.rl.bcq import BCQConfig
-from qsgf.rl.encoders import LOWDIM, EncoderSection, load_scene_encoder
-from qsgf.rl.iql import IQLConfig
-from qsgf.rl.iris import IRISConfig
-from qsgf.rl.latent_env import rollout_success
+from qsgf.rl.config import RLConfig, dataset_object_dim, make_env
+from qsgf.rl.encoders import LOWDIM, load_scene_encoder
 from qsgf.runs import check_same_run
-
-
-@dataclass
-class EnvSection:
-    id: str = "robosuite:Lift"
-    size: Annotated[int, Range(ge=8, le=2048)] = 64  # camera width and height: those of the encoder's pretraining data
-    horizon: Annotated[int, Range(ge=0)] = 0  # 0: the adapter's default
-    # ManiSkill controller; "" = the adapter's default. DAPG's demonstrations (qsgf collect
-    # --policy demo) are in the mode they were converted to, pd_ee_delta_pos by default.
-    control_mode: str = ""
-
-
-@dataclass
-class EvalSection:
-    episodes: Annotated[int, Range(ge=1)] = 10
-    every: Annotated[int, Range(ge=1)] = 1000  # gradient steps between evaluations of offline algorithms
-    # Offline algorithms keep the policy of their best evaluation (best.pt), as robomimic keeps
-    # its best-rollout checkpoint. Chosen on the same episodes, its rate is optimistic; with
-    # best_episodes > 0 it is evaluated again on that many episodes no evaluation used, and
-    # reported beside the final policy's rate ("selected").
-    best_episodes: Annotated[int, Range(ge=0)] = 0
-
-
-@dataclass
-class RLConfig:
-    algorithm: str = "bcq"
-    # torch threads for the networks: at robomimic's sizes (300-400 MLPs, batch 100) one thread
-    # runs a gradient step about twice as fast as two on a 2-core machine (per-op overheads);
-    # 0 keeps torch's default. Run seeds or cells side by side instead (qsgf experiment's workers).
-    threads: Annotated[int, Range(ge=0)] = 1
-    workers: Annotated[int, Range(ge=1)] = 1  # seeds trained side by side, each in a process of its own
-    # Where the encoder and the networks run: "auto" (CUDA if torch sees a GPU, else CPU), "cpu",
-    # "cuda" or "cuda:N".
-    device: str = "auto"
-    out: str = "runs/rl"
-    dataset: str = ""  # offline data, or DAPG's demonstrations (a qsgf collect file)
-    seeds: Annotated[tuple[int, ...], NonEmpty(), Range(ge=0)] = (0,)
-    encoder: EncoderSection = field(default_factory=EncoderSection)
-    env: EnvSection = field(default_factory=EnvSection)
-    eval: EvalSection = field(default_factory=EvalSection)
-    dapg: dapg.DAPGConfig = field(default_factory=dapg.DAPGConfig)
-    bcq: BCQConfig = field(default_factory=BCQConfig)
-    iql: IQLConfig = field(default_factory=IQLConfig)
-    iris: IRISConfig = field(default_factory=IRISConfig)
-
-
-def dataset_object_dim(dataset: str | os.PathLike) -> int:
-    """Length of the privileged object state a dataset stores per step (0 if it stores none)."""
-    from qsgf.data.dataset import MultiViewDataset
-
-    with MultiViewDataset(dataset) as ds:
-        ep = ds.episode(0) if len(ds) else {}
-    return int(ep["object"].shape[1]) if "object" in ep else 0
 
 
 def inputs_of(cfg: RLConfig) -> dict[str, str]:
@@ -156,30 +98,6 @@ def encode_dataset(dataset: str | os.PathLike, encoder, cache: Path | None = Non
             ENCODED_DATASET,
         )
     return episodes
-
-
-def dataset_mesh_detail(dataset: str | os.PathLike) -> float:
-    """The share of its robot's visual faces the dataset's images were rendered with
-    (qsgf.envs.mesh_detail): the evaluation renders the same."""
-    from qsgf.data.dataset import MultiViewDataset
-
-    with MultiViewDataset(dataset) as ds:
-        return float(ds.attrs.get("mesh_detail", 1.0))
-
-
-def _make_env(cfg: RLConfig, encoder, seed: int):
-    from qsgf.rl.latent_env import LatentEnv
-
-    return LatentEnv(
-        cfg.env.id,
-        encoder,
-        cfg.env.size,
-        cfg.env.size,
-        seed=seed,
-        horizon=cfg.env.horizon or None,
-        control_mode=cfg.env.control_mode,
-        mesh_detail=1.0 if cfg.encoder.method == LOWDIM else dataset_mesh_detail(cfg.dataset),
-    )
 
 
 def batched_simulation(cfg: RLConfig, device: torch.device) -> bool:
@@ -447,7 +365,7 @@ def _train_seed(
         episodes,
         run,
         encoder,
-        lambda s: _make_env(cfg, encoder, s),
+        lambda s: make_env(cfg, encoder, s),
         cfg.eval.episodes,
         cfg.eval.every,
         seed,
@@ -515,64 +433,3 @@ def plot_curves(curves: dict[int, list[dict]], path: Path, title: str, xlabel: s
         fig.savefig(tmp)
     plt.close(fig)
     return path
-
-
-@dataclass
-class TrainedPolicy:
-    """A train-rl seed's agent with what it acts on (`qsgf.load_policy`): `act(obs)` maps a batch
-    of [encoder input, proprio] observations to actions, and `make_env(seed)` builds the
-    simulator observed as in training (the encoder's cameras at the data's size and detail)."""
-
-    agent: object
-    config: RLConfig
-    encoder: object
-
-    def act(self, obs: np.ndarray) -> np.ndarray:
-        return self.agent.act(obs)
-
-    def make_env(self, seed: int = 0):
-        return _make_env(self.config, self.encoder, seed)
-
-
-def load_policy(run_dir: str | os.PathLike, device: str | torch.device = "auto", best: bool = False) -> TrainedPolicy:
-    """The agent of one seed folder of a `qsgf train-rl` run on `device` (a qsgf.devices spec,
-    whatever device trained it); `best`: the policy of its best evaluation (best.pt of an
-    offline run) instead of the last."""
-    return _load_policy(run_dir, device, best)[0]
-
-
-def _load_policy(run_dir: str | os.PathLike, device: str | torch.device, best: bool) -> tuple[TrainedPolicy, RLConfig]:
-    from qsgf import config as config_io
-    from qsgf.rl.state import ObservationState
-
-    run = Path(run_dir)
-    cfg_file = run.parent / "config.json"
-    ckpt = run / ("best.pt" if best else "checkpoint.pt")
-    if not ckpt.exists() or not cfg_file.exists():
-        raise FileNotFoundError(f"{run} is not a seed folder of a `qsgf train-rl` run (needs {ckpt.name} and ../config.json)")
-    try:
-        stored_cfg = json.loads(cfg_file.read_text())
-    except json.JSONDecodeError as err:
-        raise ValueError(f"RUN: {cfg_file} is not valid JSON ({err.msg} at line {err.lineno}): the run's config is damaged") from None
-    cfg = config_io.from_dict(RLConfig, stored_cfg)
-    device = resolve_device(device)
-    stored = load_checkpoint(ckpt, "RUN", (RL_CHECKPOINT,))
-    encoder = load_scene_encoder(cfg.encoder, cfg.env.size, cfg.env.size, dataset_object_dim(cfg.dataset), device)
-    agent = algorithm(cfg.algorithm).load_policy(stored, ObservationState(stored["obs_dim"], encoder).to(device))
-    return TrainedPolicy(agent, cfg, encoder), cfg
-
-
-def evaluate_checkpoint(
-    run_dir: str | os.PathLike, episodes: int = 10, seed: int = 0, device: str | torch.device = "auto", best: bool = False
-) -> dict[str, float]:
-    """`qsgf eval RUN/seed_S`: `load_policy` of the seed, rolled out from RL seed `seed`'s
-    evaluation reset seeds (checked against the run's training data), with the run's threads."""
-    policy, cfg = _load_policy(run_dir, device, best)
-    check_disjoint(evaluation_seeds(seed, episodes), cfg.dataset)
-    if cfg.threads:  # the run's own: beside other busy processes, torch's default pool is several times slower
-        torch.set_num_threads(cfg.threads)
-    env = policy.make_env(90_000 + seed)
-    try:
-        return rollout_success(policy, env, episodes, seed, progress=True)
-    finally:
-        env.close()

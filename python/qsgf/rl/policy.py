@@ -1,0 +1,80 @@
+"""A trained agent back from its seed folder (`qsgf.load_policy`) and `qsgf eval`'s rollouts of it."""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from qsgf.atomic import RL_CHECKPOINT, load_checkpoint
+from qsgf.devices import resolve_device
+from qsgf.reset_seeds import check_disjoint, evaluation_seeds
+from qsgf.rl.algorithms import algorithm
+from qsgf.rl.config import RLConfig, dataset_object_dim, make_env
+from qsgf.rl.encoders import load_scene_encoder
+from qsgf.rl.latent_env import rollout_success
+
+
+@dataclass
+class TrainedPolicy:
+    """A train-rl seed's agent with what it acts on (`qsgf.load_policy`): `act(obs)` maps a batch
+    of [encoder input, proprio] observations to actions, and `make_env(seed)` builds the
+    simulator observed as in training (the encoder's cameras at the data's size and detail)."""
+
+    agent: object
+    config: RLConfig
+    encoder: object
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        return self.agent.act(obs)
+
+    def make_env(self, seed: int = 0):
+        return make_env(self.config, self.encoder, seed)
+
+
+def load_policy(run_dir: str | os.PathLike, device: str | torch.device = "auto", best: bool = False) -> TrainedPolicy:
+    """The agent of one seed folder of a `qsgf train-rl` run on `device` (a qsgf.devices spec,
+    whatever device trained it); `best`: the policy of its best evaluation (best.pt of an
+    offline run) instead of the last."""
+    return _load_policy(run_dir, device, best)[0]
+
+
+def _load_policy(run_dir: str | os.PathLike, device: str | torch.device, best: bool) -> tuple[TrainedPolicy, RLConfig]:
+    from qsgf import config as config_io
+    from qsgf.rl.state import ObservationState
+
+    run = Path(run_dir)
+    cfg_file = run.parent / "config.json"
+    ckpt = run / ("best.pt" if best else "checkpoint.pt")
+    if not ckpt.exists() or not cfg_file.exists():
+        raise FileNotFoundError(f"{run} is not a seed folder of a `qsgf train-rl` run (needs {ckpt.name} and ../config.json)")
+    try:
+        stored_cfg = json.loads(cfg_file.read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"RUN: {cfg_file} is not valid JSON ({err.msg} at line {err.lineno}): the run's config is damaged") from None
+    cfg = config_io.from_dict(RLConfig, stored_cfg)
+    device = resolve_device(device)
+    stored = load_checkpoint(ckpt, "RUN", (RL_CHECKPOINT,))
+    encoder = load_scene_encoder(cfg.encoder, cfg.env.size, cfg.env.size, dataset_object_dim(cfg.dataset), device)
+    agent = algorithm(cfg.algorithm).load_policy(stored, ObservationState(stored["obs_dim"], encoder).to(device))
+    return TrainedPolicy(agent, cfg, encoder), cfg
+
+
+def evaluate_checkpoint(
+    run_dir: str | os.PathLike, episodes: int = 10, seed: int = 0, device: str | torch.device = "auto", best: bool = False
+) -> dict[str, float]:
+    """`qsgf eval RUN/seed_S`: `load_policy` of the seed, rolled out from RL seed `seed`'s
+    evaluation reset seeds (checked against the run's training data), with the run's threads."""
+    policy, cfg = _load_policy(run_dir, device, best)
+    check_disjoint(evaluation_seeds(seed, episodes), cfg.dataset)
+    if cfg.threads:  # the run's own: beside other busy processes, torch's default pool is several times slower
+        torch.set_num_threads(cfg.threads)
+    env = policy.make_env(90_000 + seed)
+    try:
+        return rollout_success(policy, env, episodes, seed, progress=True)
+    finally:
+        env.close()
