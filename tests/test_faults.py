@@ -235,7 +235,7 @@ OUT_KEYS = {"collect": "--out", "experiment": "out", "pretrain": "train.out", "t
             ["collect", "--policy", "demo", "--env", "maniskill:PickCube", "--noise", "0.1"],
             r"qsgf collect: action_noise on demonstrations perturbs their replays: give demo_replays > 0",
         ),
-        (["collect", "--views", "0", "--failures"], r"qsgf collect: successes_only: only the scripted policy discards failed attempts"),
+        (["collect", "--views", "0", "--failures"], r"qsgf collect: successes_only \(--failures\): keeping failed attempts"),
         (["experiment", QUICKSTART, "--set", 'tasks=["robosuite:Nope"]'], r"qsgf experiment: tasks: unknown robosuite task 'Nope'"),
         (["experiment", QUICKSTART, "--set", "collect.rl_episodes=0"], r"qsgf experiment: collect.rl_episodes must be >= 1, got 0"),
         (["experiment", QUICKSTART, "--set", "collect.noise=-1"], r"qsgf experiment: collect.noise must be >= 0"),
@@ -268,6 +268,17 @@ OUT_KEYS = {"collect": "--out", "experiment": "out", "pretrain": "train.out", "t
         (["train-rl", RL, "--set", "seeds=[-1]"], r"qsgf train-rl: seeds\[0\] must be >= 0, got -1"),
         (["train-rl", RL, "--set", "threads=abc"], r"qsgf train-rl: threads must be an integer, got 'abc'"),
         (["train-rl", RL, "--set", "env.id=robosuite:Nope"], r"qsgf train-rl: env.id: unknown robosuite task"),
+        # A second probe of bad input, none of it named in the reliability issue:
+        (["train-rl", RL, "--set", "seeds=[1,1]"], r"qsgf train-rl: seeds must list each value once, got \[1\]"),
+        (["experiment", QUICKSTART, "--set", "seeds=[0,2,0]"], r"qsgf experiment: seeds must list each value once"),
+        (["experiment", QUICKSTART, "--set", "algorithms=5"], r"qsgf experiment: algorithms must be a table, got 5"),
+        (["experiment", QUICKSTART, "--set", "pretrain=[1]"], r"qsgf experiment: pretrain must be a table"),
+        (["experiment", QUICKSTART, "--set", "algorithms.Lift=[]"], r"qsgf experiment: algorithms.Lift: name at least one algorithm"),
+        (
+            ["experiment", QUICKSTART, "--set", "name=/tmp/elsewhere/exp"],
+            r"qsgf experiment: name: '/tmp/elsewhere/exp' must be a folder name",
+        ),
+        (["collect", "--cameras", "agentview,agentview"], r"qsgf collect: cameras: each camera once"),
     ],
 )
 def test_bad_values_get_one_line_naming_the_key_and_nothing_is_written(tmp_path, capsys, monkeypatch, argv, message):
@@ -351,17 +362,99 @@ def test_no_command_replaces_a_file_it_was_not_told_to_write(tabletop, tmp_path,
     mine = tmp_path / "tabletop.png"
     mine.write_bytes(b"my own picture")
     capsys.readouterr()
-    assert main(["dataset", "info", str(data)]) == 2
+    assert main(["dataset", "info", str(data)]) == 0 and mine.read_bytes() == b"my own picture"  # no picture unless asked
+    assert main(["dataset", "info", str(data), "--png"]) == 2
     err = capsys.readouterr().err.strip()
     assert re.match(r"qsgf dataset info: --png: .*tabletop.png exists and was not written by qsgf", err) and "\n" not in err, err
     assert mine.read_bytes() == b"my own picture"
     mine.unlink()
     mine.symlink_to(tmp_path / "elsewhere.png")
-    assert main(["dataset", "info", str(data)]) == 2 and not (tmp_path / "elsewhere.png").exists()
+    assert main(["dataset", "info", str(data), "--png"]) == 2 and not (tmp_path / "elsewhere.png").exists()
     mine.unlink()
-    assert main(["dataset", "info", str(data)]) == 0 and main(["dataset", "info", str(data)]) == 0  # its own sheet: replaced
+    assert main(["dataset", "info", str(data), "--png"]) == 0 and main(["dataset", "info", str(data), "--png"]) == 0  # its own: replaced
+    capsys.readouterr()
+    assert main(["dataset", "info", str(data), "--png", str(data)]) == 2  # never over its own input
+    assert "--png: " in capsys.readouterr().err and MultiViewDataset(data).close() is None
     preview = tmp_path / "tabletop.semantics-text-clip_mask_part.png"
     preview.write_text("notes")
     capsys.readouterr()
     assert main(["semantics", str(data), "--epochs", "1"]) == 2
     assert "preview: " in capsys.readouterr().err and preview.read_text() == "notes"
+
+
+def test_a_second_probe_of_bad_input_holds(tabletop, tmp_path, capsys, monkeypatch):
+    """Cases a probe of new bad input found failing, each now one line (exit 2) with nothing
+    written: a config that is a device, or nested past any config's depth; an edited ledger (a
+    line that is no object, a rate that is no share of its episodes, a seed counted twice, a
+    block naming no field, a ledger that is not there); --reproduce 0; a semantics checkpoint
+    its embedder does not read; a collection's settings file edited into a list; a seed's
+    final.json edited into a list; train.out a folder of the user's files or holding a link."""
+    import json
+    import shutil
+
+    monkeypatch.chdir(tmp_path)
+    dataset, _ = tabletop
+    (tmp_path / "zero.toml").symlink_to("/dev/zero")
+    (tmp_path / "deep.toml").write_text("a = " + "[" * 5000 + "]" * 5000 + "\n")
+    ledger = tmp_path / "ledger.jsonl"
+    good = json.loads((ROOT / "docs" / "results" / "ledger.jsonl").read_text().splitlines()[0])
+    readme = tmp_path / "t.md"
+    readme.write_text("<!-- ledger: experiment=lowdim -->\n<!-- /ledger -->\n")
+    cases = [
+        (["pretrain", "zero.toml"], r"config file zero.toml is not a regular file"),
+        (["pretrain", "deep.toml"], r"deep.toml is not a config: .*nested too deeply"),
+        (["results", str(readme), "--ledger", "nope.jsonl"], r"--ledger: no ledger at nope.jsonl"),
+        (["results", "--reproduce", "0"], r"--reproduce must be between 1 and"),
+        (["semantics", str(dataset), "--clip-checkpoint", "x.bin"], r"--clip-checkpoint: read by the clip embedder only"),
+        (["semantics", str(dataset), "--sam-checkpoint", "x.pth"], r"--sam-checkpoint: read by SAM masks only"),
+    ]
+    for lines, why in (
+        (["[]"], r"line 1: a ledger line is a JSON object, got list"),
+        ([json.dumps({**good, "success_rate": "0.9"})], r"line 1: success_rate must be a number, got '0.9'"),
+        ([json.dumps({**good, "success_rate": 1e9})], r"line 1: success_rate 1000000000.0 is not a share of 50 episodes"),
+        ([json.dumps({**good, "success_rate": 0.97})], r"line 1: success_rate 0.97 is not a share of 50 episodes"),
+        ([json.dumps({**good, "variant": "lowdim"})], r"line 1: variant must be dict"),
+        ([json.dumps(good), json.dumps(good)], r"line 2: the same run and seed as line 1"),
+    ):
+        cases.append((["results", str(readme), "--ledger", str(ledger)], why, lines))
+    for argv, message, *ledger_lines in cases:
+        if ledger_lines:
+            ledger.write_text("\n".join(ledger_lines[0]) + "\n")
+        before = {p.name: p.stat().st_mtime_ns for p in tmp_path.iterdir()}
+        capsys.readouterr()
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err.strip()
+        assert re.search(message, err) and "\n" not in err and "Traceback" not in err, (argv, err)
+        assert {p.name: p.stat().st_mtime_ns for p in tmp_path.iterdir()} == before, argv
+    ledger.write_text(json.dumps(good) + "\n")
+    readme.write_text("<!-- ledger: experiment=lowdim rows=nosuchfield -->\n<!-- /ledger -->\n")
+    assert main(["results", str(readme), "--ledger", str(ledger)]) == 2
+    assert "['nosuchfield'] are not ledger fields" in capsys.readouterr().err
+
+    # Files qsgf wrote, edited by hand into other JSON: one line naming the file.
+    partial = tmp_path / "c.h5.partial"
+    partial.mkdir()
+    (partial / "meta.json").write_text("[1, 2]")
+    assert main(["collect", "--views", "0", "--out", str(tmp_path / "c.h5")]) == 2
+    assert "the interrupted collection's settings: " in capsys.readouterr().err
+    shutil.rmtree(partial)
+    from qsgf.atomic import read_json
+
+    final = tmp_path / "final.json"
+    for text, why in (("[]", "holds a JSON list, not an object"), ("{cut", "is not valid JSON")):
+        final.write_text(text)
+        with pytest.raises(ValueError, match=f"the finished seed's record: .*final.json {re.escape(why)}"):
+            read_json(final, "the finished seed's record")
+
+    # train.out: the user's own files, or a link out of the run, are refused before anything runs.
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "metrics.csv").write_text("my numbers")
+    argv = ["pretrain", PRETRAIN, "--set", f"data.dataset={dataset}", "--set", "data.semantics=", "--set", "train.max_steps=1"]
+    assert main([*argv, "--set", f"train.out={mine}"]) == 2
+    assert "holds ['metrics.csv'] but no qsgf run" in capsys.readouterr().err and (mine / "metrics.csv").read_text() == "my numbers"
+    linked = tmp_path / "linked"
+    linked.mkdir()
+    (linked / "images").symlink_to(mine)
+    assert main([*argv, "--set", f"train.out={linked}"]) == 2
+    assert "holds links ['images']" in capsys.readouterr().err and sorted(p.name for p in mine.iterdir()) == ["metrics.csv"]

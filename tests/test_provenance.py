@@ -103,6 +103,10 @@ def test_a_finished_seed_is_refused_when_its_dataset_was_collected_again(tmp_pat
     with pytest.raises(ValueError, match=r"seed_0 was made from other inputs \(dataset sha256:"):
         train_rl(config_io.from_dict(RLConfig, cfg), progress=False)
     assert (tmp_path / "rl" / "results.json").read_text() == results
+    # `qsgf eval` of the finished seed checks the same: it never rolls out against other data.
+    from qsgf.cli import main
+
+    assert main(["eval", str(tmp_path / "rl" / "seed_0"), "--episodes", "1"]) == 2
 
 
 def test_a_kept_model_is_reused_only_for_the_settings_and_data_it_was_made_with(tmp_path):

@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -201,6 +202,15 @@ def test_probe_command_on_a_pretraining_run(runs, tmp_path):
         text=True,
     )
     assert r.returncode == 2 and "holdout" in r.stderr and len(r.stderr.strip().splitlines()) == 1 and not (tmp_path / "x.json").exists()
+    # --out never replaces what the probe reads: its dataset or its model (by any path, a link included).
+    from qsgf.cli import main
+
+    link = tmp_path / "model-link.pt"
+    link.symlink_to(models["qgfs"])
+    for target in (dataset, link):
+        before = Path(target).read_bytes()
+        assert main(["probe", str(models["qgfs"]), str(dataset), "--out", str(target)]) == 2
+        assert Path(target).read_bytes() == before
 
 
 def test_pretraining_logs_the_probe_at_every_evaluation(runs, tmp_path):

@@ -119,7 +119,7 @@ def test_collect_info_and_resume_after_kill(tmp_path):
         assert len(ds) == 3
         ep = ds.episode(2)
         assert ep["rgb"].shape == (5, 2, 32, 32, 3) and ep["actions"].shape == (4, 7) and ep["states"].shape[0] == 5
-    info = run_cli("dataset", "info", str(out))
+    info = run_cli("dataset", "info", str(out), "--png")
     text, _ = info.communicate(timeout=120)
     assert info.returncode == 0 and "3 episodes, 12 steps" in text, text
     assert (tmp_path / "lift.png").exists()
@@ -288,7 +288,7 @@ def test_short_pretraining_episodes_keep_their_first_attempt(tmp_path):
             a, b = kept.episode(i), done.episode(i)
             assert len(a["object"]) == 31 and not a["success"].any()  # the reset and 30 steps
             np.testing.assert_allclose(a["object"][0], b["object"][0])  # the same placement
-    with pytest.raises(ValueError, match="successes_only: only the scripted policy"):
+    with pytest.raises(ValueError, match=r"successes_only \(--failures\): keeping failed attempts is the scripted policy"):
         collect(replace(short, out=tmp_path / "x.h5", policy="random", successes_only=False), progress=False)
     assert not (tmp_path / "x.h5").exists()
 

@@ -194,6 +194,36 @@ def load_pinned_weights(path: str | os.PathLike, sha256: str, what: str) -> dict
 WRITER = "qsgf"  # how the PNG and JSON files qsgf writes beside a user's file name their writer
 
 
+def read_json(path: str | os.PathLike, what: str) -> dict:
+    """The JSON object in `path`, a file qsgf wrote (a run's config.json, a seed's final.json or
+    inputs.json, a collection's meta.json); a one-line ValueError naming the file and `what` it
+    is when it is not valid JSON or not an object (edited or damaged by hand)."""
+    import json
+
+    path = Path(path)
+    try:
+        value = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{what}: {path} is not valid JSON ({err.msg} at line {err.lineno}): the file is damaged") from None
+    except UnicodeDecodeError:
+        raise ValueError(f"{what}: {path} is not a text file: the file is damaged") from None
+    if not isinstance(value, dict):
+        raise ValueError(f"{what}: {path} holds a JSON {type(value).__name__}, not an object: the file is damaged")
+    return value
+
+
+def check_not_an_input(out: str | os.PathLike, inputs: dict[str, str | os.PathLike], what: str) -> Path:
+    """`out`, refused in one line naming `what` (its flag) when it is one of the files the command
+    reads (`inputs`: name -> path; the same file by any path, a link or a hard link included),
+    so that no output replaces its own input."""
+    out = Path(out)
+    if out.exists():
+        for name, path in inputs.items():
+            if path and Path(path).exists() and os.path.samefile(out, path):
+                raise ValueError(f"{what}: {out} is the {name} this command reads; give another output")
+    return out
+
+
 def check_sibling(path: str | os.PathLike, what: str) -> Path:
     """`path`, a file a command writes beside one the user named (a dataset's contact sheet, a
     checkpoint's probe result) without being given its name: refused, in one line, when a file

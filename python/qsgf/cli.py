@@ -47,7 +47,7 @@ FLAG_BOUNDS: dict[str, tuple[float, float]] = {
     "replays": (0, 1000),
     "epochs": (1, 100_000),
     "sam_points_per_side": (1, 256),
-    "reproduce": (0, 10**9),
+    "reproduce": (1, 10**9),
     "noise": (0.0, 10.0),
     "recoveries": (0.0, 1.0),
     "holdout": (0.0, 1.0),
@@ -77,8 +77,15 @@ def out_of_bounds(args: argparse.Namespace) -> str:
     return ""
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse, but a mistake on the command line is one line (with where to read the usage), exit 2."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="qsgf", description="Query-based semantic Gaussian fields for robot RL.")
+    parser = _Parser(prog="qsgf", description="Query-based semantic Gaussian fields for robot RL.")
     parser.add_argument("--version", action="version", version=f"qsgf {_version()}")
     sub = parser.add_subparsers(dest="command", required=True)
 
@@ -158,9 +165,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("dataset", help="inspect datasets")
     dsub = p.add_subparsers(dest="dataset_command", required=True)
-    q = dsub.add_parser("info", help="print what a dataset holds and write a PNG contact sheet")
+    q = dsub.add_parser("info", help="print what a dataset holds; --png: and write a PNG contact sheet (frames x views)")
     q.add_argument("file")
-    q.add_argument("--png", default=None, help="contact sheet path (default: FILE with .png)")
+    q.add_argument(
+        "--png", nargs="?", const="", default=None, metavar="PATH", help="write the contact sheet, to PATH (default: FILE with .png)"
+    )
     q.set_defaults(run=commands.cmd_dataset_info)
     q = dsub.add_parser("export-robomimic", help="write a robosuite dataset in robomimic's HDF5 layout")
     q.add_argument("file")
@@ -298,7 +307,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("files", nargs="*", default=["README.md", "docs/RESULTS.md"], help="Markdown files (default: README.md docs/RESULTS.md)")
     p.add_argument("--ledger", default="docs/results/ledger.jsonl", help="the ledger (default: docs/results/ledger.jsonl)")
     p.add_argument("--check", action="store_true", help="write nothing; exit 1 where a table is not what the ledger gives")
-    p.add_argument("--reproduce", type=int, default=0, metavar="LINE", help="run ledger line LINE (1-based) again from nothing and compare")
+    p.add_argument(
+        "--reproduce", type=int, default=None, metavar="LINE", help="run ledger line LINE (1-based) again from nothing and compare"
+    )
     p.add_argument("--out", default="results/reproduce", help="an empty folder for --reproduce's products (default: results/reproduce)")
     p.set_defaults(run=commands.cmd_results)
 

@@ -63,11 +63,14 @@ def cmd_collect(args: argparse.Namespace) -> int:
 
 
 def cmd_dataset_info(args: argparse.Namespace) -> int:
+    from qsgf.atomic import check_not_an_input, check_sibling
     from qsgf.data.sheets import contact_sheet, describe
 
+    if args.png:
+        check_not_an_input(args.png, {"dataset": args.file}, "--png")
     print(describe(args.file))
-    from qsgf.atomic import check_sibling
-
+    if args.png is None:
+        return 0
     png = contact_sheet(args.file, args.png or check_sibling(Path(args.file).with_suffix(".png"), "--png"))
     if png is None:
         print("  no cameras (low-dimensional state only): no contact sheet")
@@ -123,6 +126,12 @@ def cmd_semantics(args: argparse.Namespace) -> int:
     from qsgf.semantics.checkpoints import ModelOptions
     from qsgf.semantics.maps import compute_maps, preview
 
+    if args.clip_checkpoint and args.embedder != "clip":
+        raise CommandError(
+            f"--clip-checkpoint: read by the clip embedder only; this run embeds with {args.embedder!r} (add --embedder clip)"
+        )
+    if args.sam_checkpoint and args.masks != "sam":
+        raise CommandError(f"--sam-checkpoint: read by SAM masks only; this run takes {args.masks!r} masks (add --masks sam)")
     models = ModelOptions(
         clip_checkpoint=args.clip_checkpoint,
         clip_model=args.clip_model,
@@ -188,10 +197,12 @@ def cmd_render(args: argparse.Namespace) -> int:
 
 
 def cmd_probe(args: argparse.Namespace) -> int:
-    from qsgf.atomic import check_sibling
+    from qsgf.atomic import check_not_an_input, check_sibling
     from qsgf.probe import probe, summary_line, write_result
 
     out = Path(args.out) if args.out else check_sibling(Path(args.checkpoint).with_name(f"probe-{Path(args.dataset).stem}.json"), "--out")
+    inputs = {"checkpoint": args.checkpoint, "dataset": args.dataset, "pretraining dataset": args.pretrain_data}
+    check_not_an_input(out, inputs, "--out")
     result = probe(
         args.checkpoint, args.dataset, holdout=args.holdout, seed=args.seed, device=device_of(args), pretrain_data=args.pretrain_data
     )
@@ -250,7 +261,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
 def cmd_results(args: argparse.Namespace) -> int:
     from qsgf.experiments import ledger
 
-    if args.reproduce:
+    if args.reproduce is not None:
         r = ledger.reproduce(args.reproduce, args.ledger, args.out)
         verdict = "agrees with" if r["agrees"] else "differs from"
         print(

@@ -53,6 +53,16 @@ class NonEmpty:
             raise ConfigError(f"{key} must name at least one value, got an empty list")
 
 
+@dataclasses.dataclass(frozen=True)
+class Unique:
+    """A tuple field whose elements all differ (a seed listed twice would train, and count, twice)."""
+
+    def check(self, key: str, value: tuple) -> None:
+        twice = sorted({v for v in value if value.count(v) > 1}, key=repr)
+        if twice:
+            raise ConfigError(f"{key} must list each value once, got {list(twice)} more than once")
+
+
 _WORDS = {int: "an integer", float: "a finite number", bool: "true or false", str: "a string"}
 
 
@@ -71,6 +81,12 @@ def _typed(key: str, hint: Any, value: Any) -> Any:
             raise ConfigError(f"{key} must be a list, got {value!r}")
         element = args[0] if args else Any
         value = tuple(_typed(f"{key}[{i}]", element, v) for i, v in enumerate(value))
+    elif origin is dict or hint is dict:
+        if not isinstance(value, dict):
+            raise ConfigError(f"{key} must be a table, got {value!r}")
+    elif origin is list or hint is list:
+        if not isinstance(value, list):
+            raise ConfigError(f"{key} must be a list, got {value!r}")
     elif origin is typing.Literal:
         if value not in args:
             raise ConfigError(f"{key} must be one of {list(args)}, got {value!r}")
@@ -86,7 +102,7 @@ def _typed(key: str, hint: Any, value: Any) -> Any:
         if not isinstance(value, (str, Path)):
             raise ConfigError(f"{key} must be a path (a string), got {value!r}")
     for extra in extras:
-        if isinstance(extra, NonEmpty):
+        if isinstance(extra, (NonEmpty, Unique)):
             extra.check(key, value)
         elif isinstance(extra, Range):
             for i, v in enumerate(value if isinstance(value, tuple) else (value,)):
@@ -142,12 +158,16 @@ def load(cls: type[T], path: str | os.PathLike, overrides: dict[str, Any] | None
     """Read a TOML file (`locate`) into `cls`; `overrides` maps dotted keys ("train.epochs") to
     values, or keys to tables of them, which merge into the file's tables key by key."""
     path = locate(path)
-    if not path.is_file():
+    if path.is_dir():
         raise ConfigError(f"config file {path} is a directory, not a TOML file")
+    if not path.is_file():
+        raise ConfigError(f"config file {path} is not a regular file (a device, a pipe or a socket): give a TOML file")
     try:
         values = tomllib.loads(path.read_text())
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
         raise ConfigError(f"{path} is not valid TOML: {str(err).splitlines()[0]}") from None
+    except RecursionError:
+        raise ConfigError(f"{path} is not a config: its tables or lists are nested too deeply to read") from None
     for dotted, value in _dotted(overrides or {}):
         node = values
         *parents, leaf = dotted.split(".")

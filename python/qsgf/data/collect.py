@@ -347,6 +347,8 @@ def _collect(cfg: CollectConfig, progress: bool) -> dict:
     check_collection_seed(cfg.seed * 100_003 + cfg.episodes * (1 + cfg.demo_replays) + cfg.max_attempts * 1_000_003)
     if not np.isfinite(cfg.action_noise) or cfg.action_noise < 0:
         raise ValueError(f"action_noise must be a finite number >= 0, got {cfg.action_noise}")
+    if cfg.cameras and len(set(cfg.cameras)) != len(cfg.cameras):
+        raise ValueError(f"cameras: each camera once, got {list(cfg.cameras)}")
     if not 0.0 < cfg.mesh_detail <= 1.0:  # also rejects NaN
         raise ValueError(f"mesh_detail must be a share of the faces in (0, 1], got {cfg.mesh_detail}")
     if cfg.mesh_detail < 1.0 and not simulator(cfg.env).mesh_detail:
@@ -356,7 +358,9 @@ def _collect(cfg: CollectConfig, progress: bool) -> dict:
     if cfg.recoveries > 0 and cfg.policy != "scripted":
         raise ValueError(f"recoveries needs policy 'scripted', got {cfg.policy!r}")
     if not cfg.successes_only and cfg.policy != "scripted":
-        raise ValueError(f"successes_only: only the scripted policy discards failed attempts, got policy {cfg.policy!r}")
+        raise ValueError(
+            f"successes_only (--failures): keeping failed attempts is the scripted policy's choice; policy {cfg.policy!r} keeps every episode"
+        )
     if cfg.demo_replays < 0:
         raise ValueError(f"demo_replays must be >= 0, got {cfg.demo_replays}")
     if cfg.demo_replays and (cfg.policy != "demo" or cfg.action_noise <= 0):

@@ -33,7 +33,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from qsgf.atomic import atomic_path
+from qsgf.atomic import atomic_path, read_json
 from qsgf.envs.base import ring_camera_names
 
 FORMAT = "qsgf-multiview-1"
@@ -93,7 +93,7 @@ class DatasetWriter:
         self.meta = json.loads(json.dumps(meta))  # what will be stored, normalised through JSON
         meta_file = self.partial / "meta.json"
         if meta_file.exists():
-            previous = json.loads(meta_file.read_text())
+            previous = read_json(meta_file, "the interrupted collection's settings")
             if previous != self.meta:
                 changed = sorted(k for k in set(previous) | set(self.meta) if previous.get(k) != self.meta.get(k))
                 raise ValueError(

@@ -36,6 +36,8 @@ def export_robomimic(source: str | os.PathLike, out: str | os.PathLike, valid_fr
     out = Path(out)
     if out.resolve() == Path(source).resolve():
         raise ValueError(f"out: {out} is the source dataset itself; give another file")
+    if out.is_dir():
+        raise IsADirectoryError(f"out: {out} is a directory; give the robomimic file's name, e.g. {out / 'demo.hdf5'}")
     if out.exists() and not overwrite:
         raise FileExistsError(f"out: {out} exists (pass --overwrite to replace it)")
     if not 0.0 <= valid_fraction < 1.0:

@@ -29,6 +29,8 @@ class StepDataset(Dataset):
     (default: all the file has)."""
 
     def __init__(self, path: str | os.PathLike, keys: Sequence[str] | None = None, next_observation: bool = False):
+        if isinstance(keys, str):
+            raise TypeError(f"keys: a list of array names, e.g. ({keys!r},), not the string {keys!r}")
         self.path = Path(path)
         with MultiViewDataset(self.path) as ds:
             lengths = [ds.observations(i) - 1 for i in range(len(ds))]

@@ -14,7 +14,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Annotated, Any
 
-from qsgf.config import NonEmpty, Range, merge_overrides
+from qsgf.config import NonEmpty, Range, Unique, merge_overrides
 from qsgf.config import from_dict as config_from_dict
 from qsgf.envs.registry import SIMULATORS, check_task, simulator
 from qsgf.rl.encoders import LOWDIM  # the privileged-state method: no pretraining
@@ -102,7 +102,7 @@ class ExperimentConfig:
     out: str = "results"
     tasks: Annotated[tuple[str, ...], NonEmpty()] = ("robosuite:Lift",)
     methods: Annotated[tuple[str, ...], NonEmpty()] = ("qgfs",)
-    seeds: Annotated[tuple[int, ...], NonEmpty(), Range(ge=0)] = (0,)
+    seeds: Annotated[tuple[int, ...], NonEmpty(), Unique(), Range(ge=0)] = (0,)
     # Per task name, the RL algorithms; default: DAPG for ManiSkill, the paper's for robomimic.
     algorithms: dict[str, list[str]] = field(default_factory=dict)
     # Ablations: the first entry of each is the main setting.
@@ -230,6 +230,8 @@ def validate(cfg: ExperimentConfig) -> None:
     from qsgf.semantics.masks import MASK_SOURCES
     from qsgf.semantics.pooling import MODES
 
+    if not cfg.name or Path(cfg.name).name != cfg.name or cfg.name in (".", ".."):
+        raise ValueError(f"name: {cfg.name!r} must be a folder name (results go to out/name), not a path")
     if not cfg.tasks or not cfg.methods or not cfg.seeds:
         raise ValueError("tasks, methods and seeds must each name at least one")
     for task in cfg.tasks:
@@ -244,6 +246,8 @@ def validate(cfg: ExperimentConfig) -> None:
         for name, value in getattr(cfg, table).items():
             if not isinstance(value, list if table == "algorithms" else dict):
                 raise ValueError(f"{table}.{name}: expected {'a list' if table == 'algorithms' else 'a table'}, got {value!r}")
+            if table == "algorithms" and not value:
+                raise ValueError(f"algorithms.{name}: name at least one algorithm (leave the task out of `tasks` to skip it)")
             if name not in known and name.removesuffix("-v1") not in known:
                 raise ValueError(f"{table}.{name}: no task of that name in any simulator")
     for name, own in cfg.collect_per_task.items():

@@ -82,11 +82,45 @@ def commit() -> str:
     return head + ("+dirty" if dirty else "")
 
 
+# The type each field must hold (bool is not an int here); success_rate also lies in [0, 1] and
+# is a whole number of the episodes; seeds, episodes and steps are >= 0.
+TYPES = {
+    "task": str,
+    "method": str,
+    "variant": dict,
+    "algorithm": str,
+    "seed": int,
+    "success_rate": (int, float),
+    "episodes": int,
+    "horizon": int,
+    "reset_seeds": list,
+    "gradient_steps": int,
+    "commit": str,
+    "config_sha256": str,
+    "wall_s": dict,
+    "machine": dict,
+    "date": str,
+}
+
+
 def check_line(line: dict) -> dict:
-    """A line with every field; a one-line error naming the missing ones."""
+    """A line with every field, each of its type and range; a one-line error naming the first
+    that is missing or wrong."""
+    if not isinstance(line, dict):
+        raise ValueError(f"a ledger line is a JSON object, got {type(line).__name__}")
     missing = [k for k in FIELDS if k not in line]
     if missing:
         raise ValueError(f"ledger line of {line.get('task')}/{line.get('method')}/seed {line.get('seed')} lacks {missing}")
+    for key, kind in TYPES.items():
+        value = line[key]
+        if isinstance(value, bool) or not isinstance(value, kind):
+            raise ValueError(f"{key} must be {getattr(kind, '__name__', 'a number')}, got {value!r}")
+    for key in ("seed", "episodes", "horizon", "gradient_steps"):
+        if line[key] < 0:
+            raise ValueError(f"{key} must be >= 0, got {line[key]}")
+    rate, episodes = line["success_rate"], line["episodes"]
+    if not (0.0 <= rate <= 1.0 and episodes > 0 and abs(rate * episodes - round(rate * episodes)) < 1e-6):
+        raise ValueError(f"success_rate {rate!r} is not a share of {episodes} episodes in [0, 1]")
     return line
 
 
@@ -96,13 +130,18 @@ def read(path: str | os.PathLike = LEDGER) -> list[dict]:
     path = Path(path)
     if not path.exists():
         return []
-    lines = []
+    lines, seen = [], {}
     for n, text in enumerate(path.read_text().splitlines(), 1):
         if text.strip():
             try:
-                lines.append(check_line(json.loads(text)))
+                line = check_line(json.loads(text))
             except (json.JSONDecodeError, ValueError) as err:
                 raise ValueError(f"ledger {path}, line {n}: {err}") from None
+            key = (line["config_sha256"], line["seed"])
+            if key in seen:
+                raise ValueError(f"ledger {path}, line {n}: the same run and seed as line {seen[key]} (a seed counts once)")
+            seen[key] = n
+            lines.append(line)
     return lines
 
 
@@ -230,12 +269,19 @@ def _field(line: dict, key: str):
     return line.get(key)
 
 
+KEYS = (*FIELDS, "experiment", "label")  # what a block may select by, or lay out as rows and columns
+
+
 def _spec(text: str) -> dict[str, str]:
     spec = {}
     for part in text.split():
         key, sep, value = part.partition("=")
         if not sep:
             raise ValueError(f"ledger block <!-- ledger:{text}-->: {part!r} is not KEY=VALUE")
+        named = value.split(",") if key in ("rows", "columns") else [key]
+        unknown = [k for k in named if k not in KEYS]
+        if unknown:
+            raise ValueError(f"ledger block <!-- ledger:{text}-->: {unknown} are not ledger fields ({', '.join(KEYS)})")
         spec[key] = value
     return spec
 
@@ -299,6 +345,8 @@ def render(text: str, lines: list[dict]) -> str:
 def rebuild(files: list[Path], ledger: str | os.PathLike = LEDGER, check: bool = False) -> list[Path]:
     """Rebuilds the ledger blocks of `files`; returns the files whose blocks differ from the
     ledger (with `check`, nothing is written)."""
+    if not Path(ledger).is_file():
+        raise FileNotFoundError(f"--ledger: no ledger at {ledger} (the tables are built from it; give the file)")
     lines = read(ledger)
     stale = []
     for path in files:

@@ -27,6 +27,7 @@ def render_novel_views(
     config) and render every view of the dataset's cameras; one PNG per state with rows
     ground truth | rendered RGB | rendered semantics | rendered depth, one column per view.
     The model runs on `device` (a qsgf.devices spec)."""
+    from qsgf.atomic import check_sibling
     from qsgf.viz import codes_to_rgb, depth_to_gray, save_grid
 
     device = resolve_device(device)
@@ -46,9 +47,12 @@ def render_novel_views(
             f"dataset: {dataset} has {num_views} cameras per state, the model was pretrained on a ring of {cfg.data.ring_views}"
         )
     inputs = input_positions(cfg.data)
+    if out.exists() and not out.is_dir():
+        raise FileExistsError(f"--out: {out} is a file; give a folder for the PNGs")
     for t in steps:
         if not 0 <= t < len(ep["rgb"]):
             raise ValueError(f"steps: episode {episode} has observations 0..{len(ep['rgb']) - 1}, got {t}")
+        check_sibling(out / f"episode{episode:03d}_step{t:04d}.png", "--out")  # before anything is drawn: no file of the user's replaced
         state = Views.of_steps({k: ep[k][t : t + 1] for k in Views._fields}).to(device)
         views = state.select(inputs)
         with torch.no_grad():

@@ -137,6 +137,16 @@ class PretrainSamples(torch.utils.data.Dataset):
 
 
 def split_episodes(count: int, holdout: int) -> tuple[list[int], list[int]]:
-    """Train on the first episodes, hold out the last `holdout` (kept >= 1 train episode)."""
-    holdout = min(max(holdout, 0), count - 1)
-    return list(range(count - holdout)), list(range(count - holdout, count))
+    """Train on the first episodes, hold out the last `holdout`, keeping at least one to train
+    on; a warning naming data.holdout_episodes when fewer than asked are held out (then no
+    held-out metric is what was asked for)."""
+    kept = min(max(holdout, 0), count - 1)
+    if kept != holdout:
+        import warnings
+
+        warnings.warn(
+            f"data.holdout_episodes = {holdout}: the dataset has {count} episode(s), so {kept} are held out "
+            f"({'no held-out metrics' if kept == 0 else 'fewer than asked'})",
+            stacklevel=2,
+        )
+    return list(range(count - kept)), list(range(count - kept, count))

@@ -57,6 +57,23 @@ def batch_indices(step: int, steps_per_epoch: int, num_samples: int, batch_size:
     return perm[start : start + batch_size].tolist()
 
 
+RUN_FILES = ("config.json", "metrics.csv", "model.pt", "checkpoints", "images", "tb")
+
+
+def check_run_folder(out: Path) -> None:
+    """Refuses, in one line naming train.out, a folder whose run files are links (a run writes
+    only inside its folder, never through a link) or that holds run files but no run of qsgf's
+    (no config.json: the user's own metrics.csv or images, which a run would replace)."""
+    if out.exists() and not out.is_dir():
+        raise FileExistsError(f"train.out: {out} is a file; give a folder for the run")
+    links = [name for name in RUN_FILES if (out / name).is_symlink()]
+    if links:
+        raise FileExistsError(f"train.out: {out} holds links {links}; a run writes its files there itself, never through a link")
+    found = [name for name in RUN_FILES[1:] if (out / name).exists()]
+    if found and not (out / "config.json").exists():
+        raise FileExistsError(f"train.out: {out} holds {found} but no qsgf run (no config.json); give a new or empty folder")
+
+
 class _Logger:
     """metrics.csv and TensorBoard scalars. A run resumed at step k keeps what was logged up to
     k and drops the rest (it is logged again); a run from step 0 starts both afresh."""
@@ -168,6 +185,7 @@ def _pretrain(cfg: PretrainConfig, resume: bool, progress: bool) -> dict:
     model = build_model(cfg).to(device)  # initialised on the CPU, then moved
     optimiser = torch.optim.Adam(model.parameters(), lr=cfg.train.lr)
     out = Path(cfg.train.out)
+    check_run_folder(out)
     ckpt_path = out / "checkpoints" / "last.pt"
     step = 0
     if resume and ckpt_path.exists():

@@ -8,7 +8,7 @@ import os
 from dataclasses import dataclass, field
 from typing import Annotated
 
-from qsgf.config import NonEmpty, Range
+from qsgf.config import NonEmpty, Range, Unique
 from qsgf.rl import dapg
 from qsgf.rl.bcq import BCQConfig
 from qsgf.rl.encoders import LOWDIM, EncoderSection
@@ -50,7 +50,7 @@ class RLConfig:
     device: str = "auto"
     out: str = "runs/rl"
     dataset: str = ""  # offline data, or DAPG's demonstrations (a qsgf collect file)
-    seeds: Annotated[tuple[int, ...], NonEmpty(), Range(ge=0)] = (0,)
+    seeds: Annotated[tuple[int, ...], NonEmpty(), Unique(), Range(ge=0)] = (0,)
     encoder: EncoderSection = field(default_factory=EncoderSection)
     env: EnvSection = field(default_factory=EnvSection)
     eval: EvalSection = field(default_factory=EvalSection)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -10,13 +9,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from qsgf.atomic import RL_CHECKPOINT, load_checkpoint
+from qsgf.atomic import RL_CHECKPOINT, load_checkpoint, read_json
 from qsgf.devices import resolve_device
 from qsgf.reset_seeds import check_disjoint, evaluation_seeds
 from qsgf.rl.algorithms import algorithm
 from qsgf.rl.config import RLConfig, dataset_object_dim, make_env
-from qsgf.rl.encoders import load_scene_encoder
+from qsgf.rl.encoders import LOWDIM, load_scene_encoder
 from qsgf.rl.latent_env import rollout_success
+from qsgf.rl.runner import check_seed_inputs, inputs_of
 
 
 @dataclass
@@ -52,11 +52,18 @@ def _load_policy(run_dir: str | os.PathLike, device: str | torch.device, best: b
     ckpt = run / ("best.pt" if best else "checkpoint.pt")
     if not ckpt.exists() or not cfg_file.exists():
         raise FileNotFoundError(f"{run} is not a seed folder of a `qsgf train-rl` run (needs {ckpt.name} and ../config.json)")
+    stored_cfg = read_json(cfg_file, "RUN: the run's config")
     try:
-        stored_cfg = json.loads(cfg_file.read_text())
-    except json.JSONDecodeError as err:
-        raise ValueError(f"RUN: {cfg_file} is not valid JSON ({err.msg} at line {err.lineno}): the run's config is damaged") from None
-    cfg = config_io.from_dict(RLConfig, stored_cfg)
+        cfg = config_io.from_dict(RLConfig, stored_cfg)
+    except ValueError as err:
+        raise ValueError(f"RUN: {cfg_file}: {err} (the run's config was edited or is damaged)") from None
+    for what, path in (("dataset", cfg.dataset), ("encoder.checkpoint", cfg.encoder.checkpoint if cfg.encoder.method != LOWDIM else "")):
+        if path and not Path(path).exists():
+            where = (
+                " (a relative path is read from the folder `qsgf train-rl` ran in: run from there)" if not Path(path).is_absolute() else ""
+            )
+            raise FileNotFoundError(f"RUN: the run's {what} {path} is not there{where}")
+    check_seed_inputs(run, inputs_of(cfg))  # the very files it learnt from, by content
     device = resolve_device(device)
     stored = load_checkpoint(ckpt, "RUN", (RL_CHECKPOINT,))
     encoder = load_scene_encoder(cfg.encoder, cfg.env.size, cfg.env.size, dataset_object_dim(cfg.dataset), device)

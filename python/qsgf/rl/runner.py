@@ -28,7 +28,7 @@ from typing import Callable
 import numpy as np
 import torch
 
-from qsgf.atomic import ENCODED_DATASET, atomic_path, atomic_save, load_checkpoint
+from qsgf.atomic import ENCODED_DATASET, atomic_path, atomic_save, load_checkpoint, read_json
 from qsgf.devices import resolve_device
 from qsgf.progress import Progress
 from qsgf.provenance import check_made_from, content_id
@@ -181,10 +181,12 @@ def _check_resumable(stored: dict | None, wanted: dict, run: Path) -> None:
 def claim_run_folder(out: Path, cfg: RLConfig) -> None:
     """Refuses a folder that holds a run of another config (`run_identity`); then records
     `cfg` as its config.json."""
+    if out.exists() and not out.is_dir():
+        raise FileExistsError(f"out: {out} is a file; give a folder for the run")
     stored_file = out / "config.json"
     if stored_file.exists():
         check_same_run(
-            run_identity(json.loads(stored_file.read_text())),
+            run_identity(read_json(stored_file, "the run's config")),
             run_identity(json.loads(json.dumps(asdict(cfg)))),
             out,
             "train-rl config",
@@ -241,7 +243,9 @@ def check_seed_inputs(run: Path, inputs: dict[str, str]) -> None:
     encoder than `inputs` (their contents, `inputs_of`), or whose inputs were never recorded."""
     record = run / "inputs.json"
     if record.exists():
-        check_made_from(run, json.loads(record.read_text()), inputs, "give another `out`, or delete that seed's folder to train it again")
+        check_made_from(
+            run, read_json(record, "the seed's inputs"), inputs, "give another `out`, or delete that seed's folder to train it again"
+        )
     elif (run / "final.json").exists() or (run / "checkpoint.pt").exists():
         raise ValueError(f"{run} holds a training whose inputs were not recorded: delete that seed's folder to train it again")
 
@@ -264,7 +268,7 @@ def _check(cfg: RLConfig) -> tuple[torch.device, int]:
         run = Path(cfg.out) / f"seed_{seed}"
         check_seed_inputs(run, inputs)
         done_file = run / "final.json"
-        if done_file.exists() and (stored := json.loads(done_file.read_text()).get("settings")) != settings:
+        if done_file.exists() and (stored := read_json(done_file, "the finished seed's record").get("settings")) != settings:
             _check_resumable(stored, settings, done_file.parent)
     device = resolve_device(cfg.device)
     batched_simulation(cfg, device)
@@ -286,7 +290,7 @@ def _train_rl(cfg: RLConfig, progress: Progress, device: torch.device, object_di
     pending = []
     for seed in cfg.seeds:
         done_file = out / f"seed_{seed}" / "final.json"
-        stored = json.loads(done_file.read_text()) if done_file.exists() else None
+        stored = read_json(done_file, "the finished seed's record") if done_file.exists() else None
         if stored is not None and stored.get("settings") == settings:
             finals[seed], curves[seed] = stored["final"], stored["curve"]
             if on_finished is not None:  # a seed finished by an earlier, interrupted call

@@ -162,7 +162,11 @@ def compute_maps(
     out = Path(out) if out else default_output(dataset, masks, embedder, mode)
     if out.resolve() == dataset.resolve():
         raise ValueError(f"out: {out} is the dataset itself; give another output file")
-    MultiViewDataset(dataset).close()  # a one-line error for a missing or foreign file, before anything else
+    with MultiViewDataset(dataset) as ds:  # a one-line error for a missing or foreign file, before anything else
+        if not ds.attrs.get("cameras"):
+            raise ValueError(
+                f"dataset: {dataset} has no cameras (collected with --views 0); render its states first: qsgf dataset rerender"
+            )
     if out.is_dir():  # before the lock beside it is taken
         raise ValueError(f"out: {out} is a directory; give the maps file's name, e.g. {out / 'maps.h5'}")
     with exclusive(out, "out"):
