@@ -79,6 +79,24 @@ def test_one_training_step_writes_model_curves_pictures_and_novel_views(tabletop
     for f in ("config.json", "model.pt", "metrics.csv", "checkpoints/last.pt", "images/step_0000001.png"):
         assert (run / f).exists(), f
     assert any((run / "tb").iterdir())
+    # TensorBoard holds the pictures of the PNG (Images tab) and the settings beside the final metrics (HParams tab).
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(run / "tb"), size_guidance={"images": 0}).Reload()
+    assert events.Tags()["images"] == ["samples"] and "train/total" in events.Tags()["scalars"]
+    from PIL import Image
+
+    picture = events.Images("samples")[0]
+    png = Image.open(run / "images" / "step_0000001.png")
+    assert (picture.width, picture.height) == png.size and picture.step == 1
+    from tensorboard.backend.event_processing.plugin_event_accumulator import EventAccumulator as PluginEvents
+    from tensorboard.plugins.hparams.plugin_data_pb2 import HParamsPluginData
+
+    hparams = PluginEvents(str(run / "tb" / "hparams"))
+    hparams.Reload()
+    start = HParamsPluginData.FromString(hparams.PluginTagToContent("hparams")["_hparams_/session_start_info"]).session_start_info
+    assert start.hparams["train.lr"].number_value == pytest.approx(small_config(dataset, run).train.lr)
+    assert start.hparams["method"].string_value == "qgfs" and "eval/psnr" in hparams.Tags()["tensors"]
     model, cfg = load_model(run / "model.pt")
     assert cfg.model.workspace == WORKSPACE
     pngs = render_novel_views(run / "model.pt", dataset, tmp_path / "render", episode=2, steps=(0, 1))

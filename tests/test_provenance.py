@@ -93,7 +93,8 @@ def test_a_finished_seed_is_refused_when_its_dataset_was_collected_again(tmp_pat
     }
     from qsgf import config as config_io
 
-    train_rl(config_io.from_dict(RLConfig, cfg), progress=False)
+    with pytest.warns(UserWarning, match="none of the 2 episodes of .*lift.h5 succeeds"):  # a random policy's data
+        train_rl(config_io.from_dict(RLConfig, cfg), progress=False)
     results = (tmp_path / "rl" / "results.json").read_text()
     train_rl(config_io.from_dict(RLConfig, cfg), progress=False)  # the same inputs: the finished seed is reused
     collect(

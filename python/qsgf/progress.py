@@ -1,7 +1,8 @@
 """Progress of the long loops (collection, semantics, pretraining, RL): a tqdm bar at a
-terminal, or, where several jobs share one output as `qsgf experiment`'s parallel cells do,
-one line every `every` seconds with the count, the elapsed time and the ETA, prefixed with the
-job's label.
+terminal; elsewhere (a log file, a pipe, a notebook's captured stderr), and where several jobs
+share one output as `qsgf experiment`'s parallel cells do, one plain line every `every`
+seconds with the count, the elapsed time and the ETA (prefixed with the job's label), which
+writes no cursor codes into a log.
 
 A loop's `progress` argument is True (a bar), False (nothing) or a label (lines).
 """
@@ -25,7 +26,11 @@ class _Lines:
             self._line()
 
     def set_postfix(self, **values) -> None:
+        """What the next line adds; a line now when `every` seconds passed since the last
+        (so that a long unit, an evaluation episode of hundreds of steps, still shows progress)."""
         self.postfix = values
+        if time.perf_counter() - self.last >= self.every:
+            self._line()
 
     def close(self) -> None:
         self._line()
@@ -48,6 +53,8 @@ def bar(total: int, desc: str, progress: Progress, initial: int = 0, unit: str =
     """A progress display with tqdm's `update`, `set_postfix` and `close`."""
     if isinstance(progress, str) and progress:
         return _Lines(total, f"{progress}: {desc}", initial, unit, every)
+    if progress and not sys.stderr.isatty():
+        return _Lines(total, desc, initial, unit, every)
     from tqdm import tqdm
 
     return tqdm(total=total, initial=initial, desc=desc, unit=unit, disable=not progress, dynamic_ncols=True)

@@ -51,6 +51,11 @@ def codes_to_rgb(codes: torch.Tensor) -> torch.Tensor:
 
 def save_grid(rows: Sequence[Sequence[torch.Tensor | np.ndarray]], path: str | os.PathLike, pad: int = 2) -> Path:
     """Saves a grid of equally sized images (rows of columns) as one PNG, atomically."""
+    return save_image(grid_image(rows, pad), path)
+
+
+def grid_image(rows: Sequence[Sequence[torch.Tensor | np.ndarray]], pad: int = 2) -> np.ndarray:
+    """(H, W, 3) uint8: equally sized images (rows of columns) on a white canvas, `pad` apart."""
     tiles = [[to_uint8(img) for img in row] for row in rows]
     h, w = tiles[0][0].shape[:2]
     cols = max(len(r) for r in tiles)
@@ -61,6 +66,11 @@ def save_grid(rows: Sequence[Sequence[torch.Tensor | np.ndarray]], path: str | o
                 raise ValueError(f"save_grid: image ({i}, {j}) is {img.shape[:2]}, expected {(h, w)}")
             y, x = pad + i * (h + pad), pad + j * (w + pad)
             canvas[y : y + h, x : x + w] = img
+    return canvas
+
+
+def save_image(canvas: np.ndarray, path: str | os.PathLike) -> Path:
+    """Saves an (H, W, 3) uint8 image as a PNG marked as qsgf's, atomically."""
     from PIL.PngImagePlugin import PngInfo
 
     from qsgf.atomic import WRITER

@@ -102,14 +102,35 @@ class _Logger:
                 self.tb.add_scalar(k, v, step)
         self.tb.flush()
 
+    def hparams(self, cfg: PretrainConfig, summary: dict) -> None:
+        """The run's settings beside its final metrics, in TensorBoard's HParams tab."""
+        flat = {k: v for k, v in _flat(config_io.to_dict(cfg)).items() if isinstance(v, (int, float, str, bool))}
+        metrics = {k: float(v) for k, v in summary.items() if "/" in k and isinstance(v, (int, float))}
+        self.tb.add_hparams(flat, metrics or {"steps": float(summary["steps"])}, run_name="hparams")
+
     def close(self) -> None:
         self.tb.close()
 
 
-def render_sample_grid(model: nn.Module, batch: dict[str, torch.Tensor], path: Path, count: int = 4) -> Path:
-    from qsgf.viz import save_grid
+def _flat(values: dict, prefix: str = "") -> dict:
+    """{"train": {"lr": 1e-3}} -> {"train.lr": 1e-3}."""
+    out = {}
+    for k, v in values.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
 
-    return save_grid(model.picture_rows({k: v[:count] for k, v in batch.items()}), path)
+
+def render_sample_grid(model: nn.Module, batch: dict[str, torch.Tensor], path: Path, count: int = 4) -> np.ndarray:
+    """The method's pictures of `count` samples of the batch (`picture_rows`) as one grid, saved
+    to `path`; the grid, for TensorBoard."""
+    from qsgf.viz import grid_image, save_image
+
+    canvas = grid_image(model.picture_rows({k: v[:count] for k, v in batch.items()}))
+    save_image(canvas, path)
+    return canvas
 
 
 def evaluate(model: nn.Module, samples: PretrainSamples, count: int, device: torch.device | None = None) -> dict[str, float]:
@@ -272,7 +293,9 @@ def _pretrain(cfg: PretrainConfig, resume: bool, progress: bool) -> dict:
             logger.scalars(step, last)
             bar.set_postfix(loss=f"{last['train/total']:.4f}")
         if step % cfg.train.image_every == 0 or step == total_steps:
-            render_sample_grid(model, batch, out / "images" / f"step_{step:07d}.png")
+            logger.tb.add_image(
+                "samples", render_sample_grid(model, batch, out / "images" / f"step_{step:07d}.png"), step, dataformats="HWC"
+            )
         if step % cfg.train.eval_every == 0 or step == total_steps:
             logger.scalars(
                 step, {**(evaluate(model, eval_set, cfg.train.eval_samples, device) if eval_set is not None else {}), **probe_scalars()}
@@ -295,6 +318,7 @@ def _pretrain(cfg: PretrainConfig, resume: bool, progress: bool) -> dict:
             summary.update(evaluate(model, eval_set, cfg.train.eval_samples, device))
         summary.update(probe_scalars())
         save_model(model, cfg, out / "model.pt", inputs)
+        logger.hparams(cfg, summary)
         logger.close()
     if world > 1:
         torch.distributed.destroy_process_group()

@@ -48,6 +48,7 @@ class SeedRun:
     best_episodes: int = 0  # fresh episodes for the best-evaluated checkpoint of an offline run (0: none)
     # DAPG's envs simulated together: (num_envs, seed) -> a vector env (qsgf.rl.dapg.train); None: make_env each
     make_vector_env: Callable[[int, int], object] | None = None
+    log_every: int = 100  # gradient steps between the losses' TensorBoard scalars
 
 
 @dataclass(frozen=True)
@@ -72,6 +73,7 @@ def _train_offline_seed(name: str, run: SeedRun) -> tuple[dict, list[dict]]:
             checkpoint_every=run.eval_every,
             progress=run.progress,
             device=run.device,
+            log_every=run.log_every,
         )
         final = {**r["curve"][-1], "best": r["best"]}
         if run.best_episodes:

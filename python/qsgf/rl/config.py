@@ -49,6 +49,7 @@ class RLConfig:
     # "cuda" or "cuda:N".
     device: str = "auto"
     out: str = "runs/rl"
+    log_every: Annotated[int, Range(ge=1)] = 100  # gradient steps between the losses' TensorBoard scalars (offline)
     dataset: str = ""  # offline data, or DAPG's demonstrations (a qsgf collect file)
     seeds: Annotated[tuple[int, ...], NonEmpty(), Unique(), Range(ge=0)] = (0,)
     encoder: EncoderSection = field(default_factory=EncoderSection)

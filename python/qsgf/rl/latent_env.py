@@ -182,6 +182,8 @@ def rollout_success(
                 obs, r, term, trunc, info = env.step(policy.act(obs[None])[0])
                 ok, ret, t = ok or bool(info.get("success", False)), ret + r, t + 1
                 done = ok or term or trunc
+                if t % 50 == 0 and wins:  # inside a long episode: the step it has reached
+                    bar.set_postfix(success=f"{np.mean(wins):.2f}", step=t)
             wins.append(ok)
             returns.append(ret)
             lengths.append(t)

@@ -62,6 +62,7 @@ def fit_offline(
     checkpoint_seconds: float = 300.0,
     progress: bool = True,
     device: str | torch.device = "cpu",
+    log_every: int = 100,
 ) -> dict:
     """Train (or resume) the agent `agent_cls(state_dim, act_dim, cfg)`, called `name` in its
     checkpoint, on `data`, whose observations are [encoder input, proprio] for
@@ -189,7 +190,7 @@ def fit_offline(
             encoder.after_step()
         step += 1
         bar.update(1)
-        if step % 100 == 0:
+        if step % log_every == 0:
             for k, v in stats.items():
                 tb.add_scalar(k, v, step)
         if evaluate is not None and (step % eval_every == 0 or step == cfg.steps):

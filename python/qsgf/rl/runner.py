@@ -250,6 +250,21 @@ def check_seed_inputs(run: Path, inputs: dict[str, str]) -> None:
         raise ValueError(f"{run} holds a training whose inputs were not recorded: delete that seed's folder to train it again")
 
 
+def warn_without_successes(dataset: str | os.PathLike) -> None:
+    """A warning when no episode of `dataset` succeeds: offline RL then has no success to learn
+    from (the sparse rewards are all 0), and DAPG no demonstration of the task done."""
+    from qsgf.data.dataset import MultiViewDataset
+
+    with MultiViewDataset(dataset) as ds:
+        successes = sum(bool(ds.group(i)["success"][()].any()) for i in range(len(ds)))
+        if successes == 0:
+            import warnings
+
+            warnings.warn(
+                f"dataset: none of the {len(ds)} episodes of {dataset} succeeds; the agents have no success to learn from", stacklevel=3
+            )
+
+
 def _check(cfg: RLConfig) -> tuple[torch.device, int]:
     """The values the config's types and ranges cannot say: algorithm, dataset, env id,
     device, encoder; returns the device and the dataset's object-state size."""
@@ -270,6 +285,7 @@ def _check(cfg: RLConfig) -> tuple[torch.device, int]:
         done_file = run / "final.json"
         if done_file.exists() and (stored := read_json(done_file, "the finished seed's record").get("settings")) != settings:
             _check_resumable(stored, settings, done_file.parent)
+    warn_without_successes(cfg.dataset)
     device = resolve_device(cfg.device)
     batched_simulation(cfg, device)
     object_dim = dataset_object_dim(cfg.dataset)
@@ -377,6 +393,7 @@ def _train_seed(
         device,
         cfg.eval.best_episodes,
         (lambda n, s: _make_vector_env(cfg, encoder, device, n, s)) if batched_simulation(cfg, device) else None,
+        cfg.log_every,
     )
     final, curve = spec.train_seed(cfg.algorithm, seed_run)
     record = {"final": final, "curve": curve, "settings": seed_settings(cfg), "inputs": inputs, "wall_s": time.perf_counter() - started}
