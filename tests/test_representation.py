@@ -5,6 +5,7 @@ commands on a small pretraining run."""
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -350,3 +351,38 @@ def test_the_encoder_is_a_torch_module_whose_forward_trains_omega(runs):
     assert head.grad is not None and head.grad.abs().max() > 0  # the last layer of z itself
     torch.optim.SGD(enc.parameters(), lr=1e-2).step()
     assert (enc.encode(steps["rgb"], steps["depth"], steps["K"], steps["cam2world"]) - frozen).abs().max() > 1e-6
+
+
+def test_a_shared_folder_loads_as_its_model_pt_does_from_disk_or_the_local_hub_cache(runs, tmp_path, monkeypatch, capsys):
+    """qsgf save-pretrained writes safetensors weights, the config and a model card; the folder,
+    and its Hub id once it is in the local Hugging Face cache, load to the same encoder as the
+    model.pt (the same z); an id that is not in the cache gets one line saying how to fetch it."""
+    import safetensors.torch
+
+    from qsgf.cli import main
+
+    dataset, models = runs
+    folder = tmp_path / "qgfs-lift"
+    assert main(["save-pretrained", str(models["qgfs"]), str(folder)]) == 0
+    assert sorted(p.name for p in folder.iterdir()) == ["README.md", "config.json", "model.safetensors"]
+    assert "qsgf.load_encoder" in (folder / "README.md").read_text()
+    stored = torch.load(models["qgfs"], weights_only=True)["model"]
+    weights = safetensors.torch.load_file(str(folder / "model.safetensors"))
+    assert weights.keys() == stored.keys() and all(torch.equal(weights[k], stored[k]) for k in stored)
+    steps = first_step(dataset, [0, 1])
+    arrays = (steps["rgb"], steps["depth"], steps["K"], steps["cam2world"])
+    expected = qsgf.load_encoder(models["qgfs"], "cpu").encode(*arrays)
+    torch.testing.assert_close(qsgf.load_encoder(folder, "cpu").encode(*arrays), expected, rtol=0, atol=0)
+    # The same folder as the Hub's cache lays out a download of owner/name (what huggingface-cli download writes).
+    cache = tmp_path / "hub"
+    repo = cache / "models--someone--qgfs-lift"
+    (repo / "refs").mkdir(parents=True)
+    (repo / "refs" / "main").write_text("0" * 40)
+    shutil.copytree(folder, repo / "snapshots" / ("0" * 40))
+    monkeypatch.setenv("HF_HUB_CACHE", str(cache))
+    monkeypatch.setattr("huggingface_hub.constants.HF_HUB_CACHE", str(cache))
+    torch.testing.assert_close(qsgf.load_encoder("someone/qgfs-lift", "cpu").encode(*arrays), expected, rtol=0, atol=0)
+    with pytest.raises(FileNotFoundError, match=r"'someone/other' is neither a file nor in the local Hugging Face cache"):
+        qsgf.load_encoder("someone/other", "cpu")
+    assert main(["save-pretrained", str(models["qgfs"]), str(folder)]) == 2  # never over an existing folder
+    assert "exists; give a new folder" in capsys.readouterr().err

@@ -324,6 +324,11 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("doctor", help="check the rasterizer, torch and both simulators' renderers; print fixes")
     p.set_defaults(run=commands.cmd_doctor)
 
+    p = sub.add_parser("save-pretrained", help="a pretrained model.pt as a folder to share: safetensors weights, config.json, a model card")
+    p.add_argument("model", help="model.pt of a `qsgf pretrain` run")
+    p.add_argument("out", help="a new folder (load it with qsgf.load_encoder(OUT))")
+    p.set_defaults(run=commands.cmd_save_pretrained)
+
     p = sub.add_parser("info", help="print the version and the rasterizer's thread count")
     p.set_defaults(run=commands.cmd_info)
     return parser

@@ -313,6 +313,14 @@ def cmd_config_show(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_save_pretrained(args: argparse.Namespace) -> int:
+    from qsgf.pretrained import save_pretrained
+
+    folder = save_pretrained(args.model, args.out)
+    print(f"qsgf save-pretrained: {folder} (model.safetensors, config.json, README.md); load it with qsgf.load_encoder({str(folder)!r})")
+    return 0
+
+
 def cmd_info(args: argparse.Namespace) -> int:
     import qsgf
 

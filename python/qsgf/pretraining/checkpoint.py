@@ -49,13 +49,21 @@ def check_model_made_by(path: str | os.PathLike, cfg: PretrainConfig, hint: str)
 
 def load_model(path: str | os.PathLike, device: str | torch.device = "auto") -> tuple[nn.Module, PretrainConfig]:
     """A trained model (in eval mode) on `device` (a qsgf.devices spec; "auto" = CUDA when
-    torch sees a GPU) and its config, from `model.pt` or a run's `checkpoints/last.pt`. The
-    file is read onto the CPU whatever device wrote it, then the model moves."""
-    path = Path(path)
+    torch sees a GPU) and its config, from `model.pt`, a run's `checkpoints/last.pt`, or a shared
+    model (a folder of `qsgf save-pretrained`, or its Hub id in the local Hugging Face cache:
+    qsgf.pretrained). The weights are read onto the CPU whatever device wrote them, then the
+    model moves."""
+    from qsgf.pretrained import locate, read_pretrained
+
     target = resolve_device(device)
-    if not path.exists():
+    shared = locate(path)
+    path = Path(path)
+    if shared is not None:
+        state = read_pretrained(shared)
+    elif not path.exists():
         raise FileNotFoundError(f"no checkpoint at {path} (give a run's model.pt or checkpoints/last.pt)")
-    state = load_checkpoint(path, "model", (PRETRAINED_MODEL, PRETRAINING_CHECKPOINT))
+    else:
+        state = load_checkpoint(path, "model", (PRETRAINED_MODEL, PRETRAINING_CHECKPOINT))
     cfg = config_io.from_dict(PretrainConfig, own_sections(state["config"]))
     model = build_model(cfg)
     model.load_state_dict(state["model"])

@@ -1,0 +1,134 @@
+"""Shareable pretrained models: a folder with the weights as safetensors (tensors only, so that
+nothing in it can run code when loaded), the resolved pretraining config and the content
+identities it was trained on as JSON, and a model card (README.md) that says what it is and how
+to load it. `qsgf save-pretrained MODEL.pt FOLDER` writes one; every loader of a pretrained
+model (`qsgf.load_encoder`, `qsgf render`, `qsgf probe`) takes the folder where it takes a
+model.pt, or a Hugging Face Hub id ("owner/name") already in the local Hugging Face cache
+(`huggingface-cli download owner/name` puts it there: qsgf itself fetches nothing).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+from qsgf.atomic import PRETRAINED_MODEL, WRITER, load_checkpoint, read_json
+
+FORMAT = "qsgf-pretrained-1"
+WEIGHTS = "model.safetensors"
+CONFIG = "config.json"
+CARD = "README.md"
+
+
+def save_pretrained(model_path: str | os.PathLike, folder: str | os.PathLike) -> Path:
+    """The folder of `model_path` (a `qsgf pretrain` run's model.pt), written whole or not at all
+    (in a temporary folder beside it, then renamed); a one-line error when `folder` exists."""
+    from safetensors.torch import save_file
+
+    folder = Path(folder)
+    if folder.exists() or folder.is_symlink():
+        raise FileExistsError(f"out: {folder} exists; give a new folder for the shared model")
+    state = load_checkpoint(model_path, "model", (PRETRAINED_MODEL,))
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=folder.parent))
+    try:
+        # safetensors stores each tensor once, contiguous: tied or strided weights are copied apart.
+        save_file({k: v.detach().contiguous().clone() for k, v in state["model"].items()}, str(tmp / WEIGHTS), metadata={"format": FORMAT})
+        meta = {
+            "format": FORMAT,
+            "written_by": WRITER,
+            "kind": PRETRAINED_MODEL,
+            "config": state["config"],
+            "inputs": state.get("inputs", {}),
+        }
+        (tmp / CONFIG).write_text(json.dumps(meta, indent=1))
+        (tmp / CARD).write_text(model_card(state["config"], state.get("inputs", {}), folder.name))
+        os.replace(tmp, folder)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return folder
+
+
+def model_card(config: dict, inputs: dict, name: str) -> str:
+    """README.md of a shared model: what it is, what it was trained on, how to load it."""
+    data, model, train = config["data"], config["model"], config["train"]
+    encoder = model.get("encoder", {})
+    lines = [
+        "---",
+        "library_name: qsgf",
+        "tags: [robotics, reinforcement-learning, gaussian-splatting, scene-representation]",
+        "---",
+        f"# {name}",
+        "",
+        f"A `{config['method']}` scene encoder pretrained with qsgf (query-based semantic Gaussian fields for robot RL):",
+        f"camera arrays of {len(data.get('input_views') or []) or data.get('inputs')} ring views -> z of {encoder.get('latent', '?')} numbers.",
+        "",
+        "| setting | value |",
+        "|---|---|",
+        f"| method | {config['method']} |",
+        f"| ring views, inputs | {data.get('ring_views')}, {data.get('inputs')} |",
+        f"| epochs, max steps, batch, lr | {train.get('epochs')}, {train.get('max_steps')}, {train.get('batch_size')}, {train.get('lr')} |",
+        f"| dataset (content) | {inputs.get('dataset', 'not recorded')} |",
+        f"| HSE maps (content) | {inputs.get('semantics') or 'none'} |",
+        "",
+        "```python",
+        "import qsgf",
+        "",
+        f'encoder = qsgf.load_encoder("{name}")  # a torch module: encoder(rgb, depth, K, cam2world) -> z',
+        "```",
+        "",
+        "The weights are safetensors; config.json holds the resolved pretraining config.",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def is_pretrained_folder(path: str | os.PathLike) -> bool:
+    return Path(path).is_dir() and (Path(path) / WEIGHTS).is_file()
+
+
+def locate(name: str | os.PathLike) -> Path | None:
+    """The shared-model folder `name` names: a local folder, or a Hub id ("owner/name") in the
+    local Hugging Face cache; None when `name` is a file (a model.pt); a one-line error for a
+    Hub id that is not in the cache."""
+    path = Path(name)
+    if path.is_file():
+        return None
+    if is_pretrained_folder(path):
+        return path
+    if path.is_dir():
+        raise FileNotFoundError(f"model: {path} is a folder without {WEIGHTS}; give a model.pt or a folder of qsgf save-pretrained")
+    text = str(name)
+    if text.count("/") == 1 and not text.startswith((".", "/", "~")) and not text.endswith((".pt", ".pth")):
+        from huggingface_hub import snapshot_download
+        from huggingface_hub.errors import LocalEntryNotFoundError
+
+        try:
+            return Path(snapshot_download(text, local_files_only=True))
+        except (LocalEntryNotFoundError, OSError, ValueError):
+            raise FileNotFoundError(
+                f"model: {text!r} is neither a file nor in the local Hugging Face cache; "
+                f"download it first (huggingface-cli download {text}): qsgf fetches nothing itself"
+            ) from None
+    return None
+
+
+def read_pretrained(folder: str | os.PathLike) -> dict:
+    """A shared model's {"model": state dict, "config", "inputs"}, as load_checkpoint reads a
+    model.pt; one line naming the file when a piece is missing or not qsgf's."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    folder = Path(folder)
+    meta = read_json(folder / CONFIG, "model")
+    if meta.get("format") != FORMAT or "config" not in meta:
+        raise ValueError(f"model: {folder / CONFIG} is not a qsgf shared model's config (format {meta.get('format')!r})")
+    try:
+        weights = load_file(str(folder / WEIGHTS))
+    except (SafetensorError, OSError) as err:
+        raise ValueError(f"model: {folder / WEIGHTS} is not a readable safetensors file: {err}") from None
+    return {"model": weights, "config": meta["config"], "inputs": meta.get("inputs", {})}
