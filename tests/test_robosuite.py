@@ -320,24 +320,66 @@ def test_ring_views_agree_and_see_the_table():
 
 
 def test_robomimic_round_trip_rerenders_the_same_images(tmp_path):
+    """export -> import of a qsgf dataset keeps every transition (the state after the last
+    action and qsgf's own flags ride in the demo's `qsgf` group, which robomimic's readers
+    ignore) and re-renders the same images."""
     from qsgf.data.collect import CollectConfig, collect
     from qsgf.data.robomimic_export import export_robomimic, import_robomimic
 
-    src = collect(CollectConfig(env="robosuite:Lift", out=tmp_path / "lift.h5", episodes=1, steps=4, width=32, height=32), progress=False)[
+    src = collect(CollectConfig(env="robosuite:Lift", out=tmp_path / "lift.h5", episodes=2, steps=4, width=32, height=32), progress=False)[
         "path"
     ]
     rm = export_robomimic(src, tmp_path / "lift_robomimic.hdf5")
     back = import_robomimic(rm, tmp_path / "back.h5", width=32, height=32, progress=False)
     with MultiViewDataset(src) as a, MultiViewDataset(back) as b:
-        ea, eb = a.episode(0), b.episode(0)
-    # robomimic keeps T states for T actions: the re-render has the first T observations.
-    T = len(ea["actions"])
-    assert eb["rgb"].shape[0] == T and eb["actions"].shape[0] == T - 1
-    # The flattened state (time, qpos, qvel) omits the controller's mocap targets, so a pixel
-    # at an edge may differ; everything else must match.
-    assert (eb["segmentation"] != ea["segmentation"][:T]).mean() < 0.001
-    assert np.median(np.abs(eb["depth"] - ea["depth"][:T])) == 0
-    assert np.abs(eb["rgb"].astype(int) - ea["rgb"][:T].astype(int)).mean() < 0.5
+        assert len(a) == len(b) == 2 and a.steps() == b.steps()
+        for i in range(len(a)):
+            ea, eb = a.episode(i), b.episode(i)
+            for key in ("actions", "rewards", "terminated", "truncated", "success", "states", "reset_seed", "proprio", "object"):
+                np.testing.assert_array_equal(eb[key], ea[key], err_msg=key)
+            # The flattened state (time, qpos, qvel) omits the controller's mocap targets, so a
+            # pixel at an edge may differ; everything else must match.
+            assert (eb["segmentation"] != ea["segmentation"]).mean() < 0.001
+            assert np.median(np.abs(eb["depth"] - ea["depth"])) == 0
+            assert np.abs(eb["rgb"].astype(int) - ea["rgb"].astype(int)).mean() < 0.5
+
+
+def test_a_robomimic_export_rebuilds_its_env_and_replays_its_states_to_its_observations(tmp_path):
+    """robosuite.make(env_name, **env_kwargs) of an export's env_args (what robomimic's EnvUtils
+    calls) builds the env the data came from: each stored state, set and forwarded, gives the
+    file's observations (eef pose, gripper, object state); the cameras' settings are recorded."""
+    import json
+
+    import h5py
+    import robosuite
+
+    from qsgf.data.collect import CollectConfig, collect
+    from qsgf.data.robomimic_export import export_robomimic
+
+    src = collect(
+        CollectConfig(env="robosuite:Lift", out=tmp_path / "lift.h5", episodes=1, steps=30, width=16, height=16, policy="scripted", seed=3),
+        progress=False,
+    )["path"]
+    rm = export_robomimic(src, tmp_path / "lift_robomimic.hdf5")
+    with h5py.File(rm) as f:
+        env_args = json.loads(f["data"].attrs["env_args"])
+        demo = f["data/demo_0"]
+        states, obs = (
+            demo["states"][()],
+            {k: demo[f"obs/{k}"][()] for k in ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", "object")},
+        )
+    assert env_args["qsgf_cameras"]["names"] == ["agentview", "frontview"] and np.array(env_args["qsgf_cameras"]["K"]).shape == (2, 3, 3)
+    env = robosuite.make(env_args["env_name"], **env_args["env_kwargs"])
+    try:
+        env.reset()
+        for t in range(0, len(states), 7):
+            env.sim.set_state_from_flattened(states[t])
+            env.sim.forward()
+            now = env._get_observations(force_update=True)
+            for key, stored in obs.items():
+                np.testing.assert_allclose(now["object-state" if key == "object" else key], stored[t], atol=1e-5, err_msg=f"{key} at {t}")
+    finally:
+        env.close()
 
 
 @pytest.mark.parametrize("task,views", [("Lift", None), ("Can", 6)])

@@ -48,17 +48,20 @@ def export_robomimic(source: str | os.PathLike, out: str | os.PathLike, valid_fr
         if not simulator(env_id).robomimic:
             raise DatasetError(f"{source} holds {env_id!r}; robomimic export is for robosuite datasets")
         cameras = list(attrs["cameras"])
+        first = ds.episode(0) if cameras else {}
         env_args = {
             "env_name": env_id.split(":", 1)[1],
             "type": 1,  # robomimic's EnvType.ROBOSUITE_TYPE
-            "env_kwargs": {
-                "camera_names": cameras,
-                "camera_heights": int(attrs["height"]),
-                "camera_widths": int(attrs["width"]),
-                "camera_depths": True,
-                "use_camera_obs": True,
-                "has_offscreen_renderer": True,
-                "control_freq": 20,
+            "env_kwargs": robosuite_env_kwargs(env_id),
+            # qsgf's cameras are its own (a ring of free cameras, or robosuite's named ones seen
+            # through qsgf's renderer), not robosuite's: their intrinsics and poses at the first
+            # step, so that another renderer can place them.
+            "qsgf_cameras": {
+                "names": cameras,
+                "width": int(attrs["width"]),
+                "height": int(attrs["height"]),
+                "K": first["K"][0].tolist() if cameras else [],
+                "cam2world": first["cam2world"][0].tolist() if cameras else [],
             },
         }
         names = [f"demo_{i}" for i in range(len(ds))]
@@ -86,6 +89,15 @@ def export_robomimic(source: str | os.PathLike, out: str | os.PathLike, valid_fr
                 g.create_dataset("dones", data=dones)
                 if "states" in ep:
                     g.create_dataset("states", data=ep["states"][:T])
+                # What robomimic's layout has no place for, for a lossless import (robomimic's
+                # readers ignore the group): the state after the last action, qsgf's own flags.
+                own = g.create_group("qsgf")
+                if "states" in ep:
+                    own.create_dataset("final_state", data=ep["states"][T])
+                for key in ("terminated", "truncated", "success"):
+                    own.create_dataset(key, data=ep[key])
+                if "reset_seed" in ep:
+                    own.create_dataset("reset_seed", data=ep["reset_seed"])
                 g.attrs["num_samples"] = T
                 total += T
             data.attrs["total"] = total
@@ -94,6 +106,20 @@ def export_robomimic(source: str | os.PathLike, out: str | os.PathLike, valid_fr
             mask.create_dataset("train", data=np.array(names[: len(names) - n_valid], dtype="S"))
             mask.create_dataset("valid", data=np.array(names[len(names) - n_valid :], dtype="S"))
     return out
+
+
+def robosuite_env_kwargs(env_id: str) -> dict:
+    """`robosuite.make(task, **kwargs)` of the env qsgf simulated (qsgf.envs.robosuite_adapter's
+    make_kwargs), with the robot's controller written out (robosuite's default for it, which
+    the adapter runs) as robomimic's env_args carry it."""
+    from qsgf.envs.robosuite_adapter import ALIASES, TASKS, make_kwargs
+
+    _, _, task = env_id.partition(":")
+    task = ALIASES.get(task, task)
+    from robosuite.controllers import load_composite_controller_config
+
+    robot = TASKS[task] if isinstance(TASKS[task], str) else TASKS[task][0]
+    return {**make_kwargs(task), "controller_configs": load_composite_controller_config(robot=robot)}
 
 
 def _rerender(env, states: np.ndarray, steps: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -153,7 +179,9 @@ def import_robomimic(
     progress: bool = True,
 ) -> Path:
     """Re-renders every demo of a robomimic file from its `states`. A demo of T states gives T
-    observations and its first T - 1 actions (the state after the last action is not stored)."""
+    observations and its first T - 1 actions (robomimic stores no state after the last action),
+    unless qsgf exported it: then its `qsgf` group holds that state and the episode's own flags,
+    and every transition comes back."""
     import h5py
 
     from qsgf.envs import make_env
@@ -175,9 +203,12 @@ def import_robomimic(
             def read():
                 g = f["data"][name]
                 states = g["states"][()]
+                own = g.get("qsgf")
+                if own is not None and "final_state" in own:
+                    states = np.concatenate([states, own["final_state"][()][None]])
                 T = len(states) - 1
                 dones = g["dones"][()].astype(bool) if "dones" in g else np.zeros(T + 1, bool)
-                return states, {
+                steps = {
                     "actions": g["actions"][:T].astype(np.float32),
                     "rewards": g["rewards"][:T].astype(np.float32),
                     "terminated": np.zeros(T, bool),
@@ -185,6 +216,11 @@ def import_robomimic(
                     "success": dones[:T],
                     "reset_seed": np.int64(FOREIGN_RESET),
                 }
+                if own is not None:
+                    steps.update({k: own[k][()][:T] for k in ("terminated", "truncated", "success") if k in own})
+                    if "reset_seed" in own:
+                        steps["reset_seed"] = np.int64(own["reset_seed"][()])
+                return states, steps
 
             return read
 

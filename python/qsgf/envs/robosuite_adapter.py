@@ -97,6 +97,31 @@ def _import_robosuite():
     return robosuite, camera_utils
 
 
+def make_kwargs(task: str, horizon: int | None = None, control_freq: int = 20, model_seed: int = 0) -> dict[str, Any]:
+    """The keyword arguments of `robosuite.make(task, ...)` for the simulation qsgf runs: no
+    robosuite cameras (qsgf renders its own), the object state observed, soft resets, and the
+    scene built from `model_seed` (docs/DESIGN.md, "Simulator settings"). What a robomimic export
+    records as its env_kwargs, so that robosuite rebuilds the same env."""
+    return {
+        "robots": TASKS[task],
+        "has_renderer": False,
+        "has_offscreen_renderer": False,
+        "use_camera_obs": False,
+        "use_object_obs": True,
+        "hard_reset": False,
+        "horizon": horizon or HORIZONS[task],
+        "control_freq": control_freq,
+        "ignore_done": False,
+        # robosuite draws some of the scene once, when it builds the model, from the env's
+        # generator: Lift's cube size (half-sides 2.0-2.2 cm, each drawn). Unseeded, every
+        # process had another cube, so a policy was evaluated on another cube than its
+        # demonstrations held (measured: one IQL checkpoint 0.75-1.00 over 20 episodes from
+        # process to process). Seeded, every process builds the same scene; `reset(seed)` then
+        # reseeds placements and joint noise.
+        "seed": model_seed,
+    }
+
+
 class RobosuiteAdapter:
     """One robosuite environment with V cameras, RGB + depth + element segmentation."""
 
@@ -143,25 +168,7 @@ class RobosuiteAdapter:
         self.horizon = horizon or HORIZONS[task]
         self.width, self.height = width, height
         try:
-            self._env = suite.make(
-                task,
-                robots=TASKS[task],
-                has_renderer=False,
-                has_offscreen_renderer=False,
-                use_camera_obs=False,
-                use_object_obs=True,
-                hard_reset=False,
-                horizon=self.horizon,
-                control_freq=control_freq,
-                ignore_done=False,
-                # robosuite draws some of the scene once, when it builds the model, from the env's
-                # generator: Lift's cube size (half-sides 2.0-2.2 cm, each drawn). Unseeded, every
-                # process had another cube, so a policy was evaluated on another cube than its
-                # demonstrations held (measured: one IQL checkpoint 0.75-1.00 over 20 episodes
-                # from process to process). Seeded, every process builds the same scene;
-                # `reset(seed)` then reseeds placements and joint noise.
-                seed=model_seed,
-            )
+            self._env = suite.make(task, **make_kwargs(task, self.horizon, control_freq, model_seed))
         except ValueError as err:
             raise ValueError(f"{self.env_id}: {err}") from err
         sim = self._env.sim
