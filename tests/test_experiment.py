@@ -82,6 +82,11 @@ def test_toy_grid_table_failure_and_resume(tmp_path):
 
     assert main(["eval", str(seed_file.parent), "--episodes", "1"]) == 0
     assert main(["eval", str(seed_file.parent), "--episodes", "1", "--best"]) == 0  # the best evaluation's policy (best.pt)
+    # The same command, the same episodes: BCQ's action samples are seeded with the evaluation.
+    from qsgf.rl.policy import evaluate_checkpoint
+
+    twice = [evaluate_checkpoint(seed_file.parent, episodes=2, seed=3, device="cpu") for _ in range(2)]
+    assert twice[0] == twice[1]
     # A run of part of the grid merges into its tables instead of replacing them.
     part = run_experiment(replace(cfg, tasks=("robosuite:Lift",), methods=("lowdim",)), log=logs.append)
     assert list(part["cells"]) == ["robosuite-Lift__lowdim__bcq__clip_mask_part__in2"]

@@ -81,6 +81,7 @@ def evaluate_checkpoint(
     if cfg.threads:  # the run's own: beside other busy processes, torch's default pool is several times slower
         torch.set_num_threads(cfg.threads)
     env = policy.make_env(90_000 + seed)
+    torch.manual_seed(seed)  # the policy's own draws (BCQ's action samples): the same command, the same episodes
     try:
         return rollout_success(policy, env, episodes, seed, progress=True)
     finally:
