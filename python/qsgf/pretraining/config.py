@@ -8,18 +8,17 @@ config it is given, so what a run stores in its checkpoint is exactly what built
 from __future__ import annotations
 
 import copy
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, make_dataclass
 from pathlib import Path
 from typing import Annotated, Literal
 
 import numpy as np
 
-from qsgf.baselines.cnn_ae import CNNAEConfig
-from qsgf.baselines.curl import CURLConfig
 from qsgf.baselines.nerf import NeRFConfig, object_slots
 from qsgf.config import Range
 from qsgf.model.losses import LossWeights
 from qsgf.model.qgfs import QGFSConfig
+from qsgf.pretraining.methods import METHODS
 from qsgf.pretraining.samples import split_episodes, view_groups
 
 
@@ -72,23 +71,28 @@ class TrainSection:
 
 
 @dataclass
-class PretrainConfig:
+class RunSections:
+    """What every method reads; PretrainConfig adds each method's own section (`METHODS`)."""
+
     method: str = "qgfs"  # a name of qsgf.pretraining.methods.METHODS
     data: DataSection = field(default_factory=DataSection)
     # QGFS; its `encoder` section is the encoder Omega of every method.
     model: QGFSConfig = field(default_factory=QGFSConfig)
     loss: LossWeights = field(default_factory=LossWeights)
-    cnn_ae: CNNAEConfig = field(default_factory=CNNAEConfig)
-    curl: CURLConfig = field(default_factory=CURLConfig)
-    nerf: NeRFConfig = field(default_factory=NeRFConfig)  # NeRF-RL
-    # SNeRL (its semantic fields are always on; one scene latent, as its paper)
-    snerl: NeRFConfig = field(default_factory=lambda: NeRFConfig(per_object=False))
     train: TrainSection = field(default_factory=TrainSection)
 
 
-# The section of the config each baseline reads its own settings from; every method also
-# reads data, model (its `encoder` is Omega), loss and train.
-METHOD_SECTIONS = {"cnn-ae": "cnn_ae", "curl": "curl", "nerf-rl": "nerf", "snerl": "snerl"}
+# The config of `qsgf pretrain`: RunSections and the section each method owns (cnn_ae, curl,
+# nerf for NeRF-RL, snerl, and any plugin's), built once from the method registry.
+PretrainConfig = make_dataclass(
+    "PretrainConfig",
+    [(m.section, m.config, field(default_factory=m.default or m.config)) for m in METHODS.values() if m.section],
+    bases=(RunSections,),
+    namespace={"__module__": __name__, "__doc__": "A pretrain config: RunSections, then one section per method that owns one."},
+)
+
+# The section of the config each method reads its own settings from.
+METHOD_SECTIONS = {name: m.section for name, m in METHODS.items() if m.section}
 
 
 def own_sections(cfg: dict) -> dict:

@@ -1,15 +1,24 @@
-"""The pretraining methods: name -> factory of the method's module, each of the
-`PretrainMethod` shape, and `build_model`, which builds one from a resolved config."""
+"""The pretraining methods: name -> `Method`, the factory of the method's module (of the
+`PretrainMethod` shape) with the config section it owns, and `build_model`, which builds one
+from a resolved config. qsgf.pretraining.config builds PretrainConfig from this registry; a
+method of another package joins by one entry point in "qsgf.pretraining_methods" (qsgf.plugins)."""
 
 from __future__ import annotations
 
 import dataclasses
-from typing import Callable, Protocol
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Callable, Protocol
 
 import torch
 from torch import nn
 
-from qsgf.pretraining.config import PretrainConfig, input_count
+from qsgf.baselines.cnn_ae import CNNAEConfig
+from qsgf.baselines.curl import CURLConfig
+from qsgf.baselines.nerf import NeRFConfig
+from qsgf.plugins import plugins
+
+if TYPE_CHECKING:
+    from qsgf.pretraining.config import PretrainConfig
 
 
 class PretrainMethod(Protocol):
@@ -64,14 +73,29 @@ def _gsrl(cfg: PretrainConfig) -> nn.Module:
     return QGFSObjective(gsrl_model_config(cfg.model), cfg.loss)
 
 
-METHODS: dict[str, Callable[[PretrainConfig], nn.Module]] = {
-    "qgfs": _qgfs,
-    "cnn-ae": _cnn_ae,
-    "curl": _curl,
-    "nerf-rl": _nerf(False),
-    "snerl": _nerf(True),
-    "gsrl": _gsrl,
+@dataclass(frozen=True)
+class Method:
+    """A pretraining method: `build` (resolved PretrainConfig -> its module) and the section of
+    the config it reads its own settings from (`section`, of dataclass `config`, defaults from
+    `default` or `config()`); every method also reads data, model (whose `encoder` is Omega),
+    loss and train."""
+
+    build: Callable[[Any], nn.Module]
+    section: str = ""
+    config: type | None = None
+    default: Callable[[], Any] | None = None
+
+
+METHODS: dict[str, Method] = {
+    "qgfs": Method(_qgfs),
+    "cnn-ae": Method(_cnn_ae, "cnn_ae", CNNAEConfig),
+    "curl": Method(_curl, "curl", CURLConfig),
+    "nerf-rl": Method(_nerf(False), "nerf", NeRFConfig),
+    # SNeRL: its semantic fields are always on; one scene latent, as its paper.
+    "snerl": Method(_nerf(True), "snerl", NeRFConfig, lambda: NeRFConfig(per_object=False)),
+    "gsrl": Method(_gsrl),
 }
+METHODS.update(plugins("qsgf.pretraining_methods", Method, METHODS))
 
 
 def build_model(cfg: PretrainConfig) -> nn.Module:
@@ -79,5 +103,7 @@ def build_model(cfg: PretrainConfig) -> nn.Module:
     of input views; `cfg` is not changed."""
     if cfg.method not in METHODS:
         raise ValueError(f"method must be one of {list(METHODS)}, got {cfg.method!r}")
+    from qsgf.pretraining.config import input_count
+
     encoder = dataclasses.replace(cfg.model.encoder, views=input_count(cfg.data))
-    return METHODS[cfg.method](dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, encoder=encoder)))
+    return METHODS[cfg.method].build(dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, encoder=encoder)))

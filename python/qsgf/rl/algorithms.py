@@ -7,6 +7,11 @@ is read back from a checkpoint (`qsgf eval`):
   policy is kept, and evaluated again on fresh episodes when `eval.best_episodes` asks;
 - DAPG behaviour-clones the dataset's episodes, then runs PPO with the demonstration term in
   the simulator (qsgf.rl.dapg).
+
+An algorithm of another package joins by one entry point in the group "qsgf.algorithms"
+(qsgf.plugins; `name = "module:ALGORITHM"`, an `Algorithm`): `qsgf train-rl` then takes
+`algorithm = "name"` and its `[name]` section, as it takes the ones here (qsgf.rl.config builds
+RLConfig from this registry).
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ import torch
 
 from qsgf import config as config_io
 from qsgf.atomic import RL_CHECKPOINT, load_checkpoint
+from qsgf.plugins import plugins
 from qsgf.progress import Progress
 from qsgf.rl import bcq, dapg, iql, iris
 from qsgf.rl.latent_env import rollout_success
@@ -137,11 +143,14 @@ def _dapg_policy(stored: dict, state: ObservationState) -> dapg.Agent:
 _AGENTS = {"bcq": bcq.BCQ, "iql": iql.IQL, "iris": iris.IRIS}
 
 ALGORITHMS: dict[str, Algorithm] = {
+    "dapg": Algorithm(dapg.DAPGConfig, _train_dapg_seed, _dapg_policy, "env steps"),
     "bcq": Algorithm(bcq.BCQConfig, _train_offline_seed, _offline_policy("bcq"), "gradient steps"),
     "iql": Algorithm(iql.IQLConfig, _train_offline_seed, _offline_policy("iql"), "gradient steps"),
     "iris": Algorithm(iris.IRISConfig, _train_offline_seed, _offline_policy("iris"), "gradient steps"),
-    "dapg": Algorithm(dapg.DAPGConfig, _train_dapg_seed, _dapg_policy, "env steps"),
 }
+
+
+ALGORITHMS.update(plugins("qsgf.algorithms", Algorithm, ALGORITHMS))
 
 
 def algorithm(name: str) -> Algorithm:

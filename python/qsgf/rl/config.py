@@ -1,19 +1,17 @@
 """A `qsgf train-rl` config (robomimic's habit: one dataclass, each algorithm's section under
-its name) and what it names: the dataset's privileged-state size and mesh detail, and the
-simulator observed through the encoder as in training (`make_env`)."""
+its name, assembled from the algorithm registry, qsgf.rl.algorithms.ALGORITHMS) and what it
+names: the dataset's privileged-state size and mesh detail, and the simulator observed through
+the encoder as in training (`make_env`)."""
 
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, make_dataclass
 from typing import Annotated
 
 from qsgf.config import NonEmpty, Range, Unique
-from qsgf.rl import dapg
-from qsgf.rl.bcq import BCQConfig
+from qsgf.rl.algorithms import ALGORITHMS
 from qsgf.rl.encoders import LOWDIM, EncoderSection
-from qsgf.rl.iql import IQLConfig
-from qsgf.rl.iris import IRISConfig
 
 
 @dataclass
@@ -38,7 +36,9 @@ class EvalSection:
 
 
 @dataclass
-class RLConfig:
+class RunSection:
+    """What every run has, whatever its algorithm; RLConfig adds one section per algorithm."""
+
     algorithm: str = "bcq"
     # torch threads for the networks: at robomimic's sizes (300-400 MLPs, batch 100) one thread
     # runs a gradient step about twice as fast as two on a 2-core machine (per-op overheads);
@@ -55,10 +55,16 @@ class RLConfig:
     encoder: EncoderSection = field(default_factory=EncoderSection)
     env: EnvSection = field(default_factory=EnvSection)
     eval: EvalSection = field(default_factory=EvalSection)
-    dapg: dapg.DAPGConfig = field(default_factory=dapg.DAPGConfig)
-    bcq: BCQConfig = field(default_factory=BCQConfig)
-    iql: IQLConfig = field(default_factory=IQLConfig)
-    iris: IRISConfig = field(default_factory=IRISConfig)
+
+
+# The config of `qsgf train-rl`: RunSection's fields and, under each registered algorithm's
+# name, its section (dapg, bcq, iql, iris, and any plugin's), built once from the registry.
+RLConfig = make_dataclass(
+    "RLConfig",
+    [(name.replace("-", "_"), entry.config, field(default_factory=entry.config)) for name, entry in ALGORITHMS.items()],
+    bases=(RunSection,),
+    namespace={"__module__": __name__, "__doc__": "A train-rl config: RunSection's fields, then one section per algorithm."},
+)
 
 
 def dataset_object_dim(dataset: str | os.PathLike) -> int:
