@@ -184,7 +184,7 @@ def _user_files(root: Path) -> dict[str, Path]:
         (["pretrain", "adir"], r"qsgf pretrain: config file .*adir is a directory, not a TOML file"),
         (["train-rl", "bad.toml"], r"qsgf train-rl: .*bad.toml is not valid TOML"),
         (["render", "text.pt", "bare.h5"], r"qsgf render: model: .*text.pt is not a checkpoint: not a torch file"),
-        (["probe", "adir", "bare.h5"], r"qsgf probe: model: no file at .*adir"),
+        (["probe", "adir", "bare.h5"], r"qsgf probe: model: .*adir is a folder without model.safetensors"),
         (["dataset", "info", "bare.h5"], r"qsgf dataset info: .*bare.h5 has the qsgf-multiview-1 format attribute but no episodes"),
         (["dataset", "info", "adir"], r"qsgf dataset info: .*adir is a directory, not a dataset file"),
         (["semantics", "bare.h5"], r"qsgf semantics: .*bare.h5 has the qsgf-multiview-1 format attribute but no episodes"),

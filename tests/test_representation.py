@@ -384,5 +384,7 @@ def test_a_shared_folder_loads_as_its_model_pt_does_from_disk_or_the_local_hub_c
     torch.testing.assert_close(qsgf.load_encoder("someone/qgfs-lift", "cpu").encode(*arrays), expected, rtol=0, atol=0)
     with pytest.raises(FileNotFoundError, match=r"'someone/other' is neither a file nor in the local Hugging Face cache"):
         qsgf.load_encoder("someone/other", "cpu")
+    again = qsgf.Encoder.from_pretrained(folder, "cpu").save_pretrained(tmp_path / "again")  # a shared model shared again
+    torch.testing.assert_close(qsgf.load_encoder(again, "cpu").encode(*arrays), expected, rtol=0, atol=0)
     assert main(["save-pretrained", str(models["qgfs"]), str(folder)]) == 2  # never over an existing folder
     assert "exists; give a new folder" in capsys.readouterr().err

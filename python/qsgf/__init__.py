@@ -14,6 +14,7 @@ from qsgf.render import RenderOutput, rasterize
 
 if TYPE_CHECKING:
     from qsgf.envs.gym_env import MultiViewEnv
+    from qsgf.pretrained import save_pretrained
     from qsgf.representation import Encoder, LatentObservation, load_encoder
     from qsgf.rl.policy import load_policy
 
@@ -24,6 +25,7 @@ _LAZY = {
     "LatentObservation": "qsgf.representation",
     "MultiViewEnv": "qsgf.envs.gym_env",
     "load_policy": "qsgf.rl.policy",
+    "save_pretrained": "qsgf.pretrained",
 }
 
 
@@ -57,5 +59,6 @@ __all__ = [
     "LatentObservation",
     "MultiViewEnv",
     "load_policy",
+    "save_pretrained",
 ]
 __version__ = "0.1.0"

@@ -261,7 +261,11 @@ def cmd_experiment(args: argparse.Namespace) -> int:
 def cmd_results(args: argparse.Namespace) -> int:
     from qsgf.experiments import ledger
 
+    if not Path(args.ledger).is_file():
+        raise CommandError(f"--ledger: no ledger at {args.ledger} (the tables are built from it; give the file)")
     if args.reproduce is not None:
+        if Path(args.out).exists() and not Path(args.out).is_dir():
+            raise CommandError(f"--out: {args.out} is a file; give a folder for the reproduced run's products")
         r = ledger.reproduce(args.reproduce, args.ledger, args.out)
         verdict = "agrees with" if r["agrees"] else "differs from"
         print(

@@ -31,7 +31,7 @@ def save_pretrained(model_path: str | os.PathLike, folder: str | os.PathLike) ->
     folder = Path(folder)
     if folder.exists() or folder.is_symlink():
         raise FileExistsError(f"out: {folder} exists; give a new folder for the shared model")
-    state = load_checkpoint(model_path, "model", (PRETRAINED_MODEL,))
+    state = read_pretrained(model_path) if is_pretrained_folder(model_path) else load_checkpoint(model_path, "model", (PRETRAINED_MODEL,))
     folder.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=folder.parent))
     try:

@@ -119,6 +119,17 @@ class Encoder(nn.Module):
                 raise ValueError(f"{name}: holds NaN or infinite values")
         return views, single
 
+    @staticmethod
+    def from_pretrained(name: str | os.PathLike, device: str | torch.device = "auto") -> "Encoder":
+        """`load_encoder`: a model.pt, a folder of `qsgf.save_pretrained`, or its Hub id in the local cache."""
+        return load_encoder(name, device)
+
+    def save_pretrained(self, folder: str | os.PathLike) -> Path:
+        """The shareable folder of the model.pt this encoder was loaded from (`qsgf.save_pretrained`)."""
+        from qsgf.pretrained import save_pretrained
+
+        return save_pretrained(self.checkpoint, folder)
+
     def forward(self, rgb, depth, K, cam2world, segmentation=None) -> torch.Tensor:
         """z (latent_dim,) of one step's arrays as a dataset stores them (rgb (V, H, W, 3)
         uint8, depth (V, H, W) metres, K (V, 3, 3), cam2world (V, 4, 4), numpy or torch), or
