@@ -115,7 +115,9 @@ def test_a_finished_seed_lands_in_the_ledger_and_reproduces_from_nothing(tmp_pat
     assert sorted(entry["seed"] for entry in lines) == [0, 1]
     assert all(entry["episodes"] == 2 and entry["gradient_steps"] == 8 and entry["horizon"] == 10 for entry in lines)
     first = next(i for i, entry in enumerate(lines, 1) if entry["seed"] == 0)
-    r = ledger.reproduce(first, path, tmp_path / "again", log=lambda _: None)
+    from qsgf.experiments.runner import reproduce
+
+    r = reproduce(first, path, tmp_path / "again", log=lambda _: None)
     assert r["agrees"] and r["recorded"] == lines[first - 1]["success_rate"], r
     with pytest.raises(ValueError, match="is not empty"):
-        ledger.reproduce(first, path, tmp_path / "again")
+        reproduce(first, path, tmp_path / "again")

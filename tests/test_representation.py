@@ -16,7 +16,8 @@ import torch
 
 import qsgf
 from qsgf.data.dataset import DatasetError, MultiViewDataset
-from qsgf.probe import angle_between, canonical_quaternions, choose_alpha, pose_slices, probe, probe_features, ridge_fit, ridge_predict
+from qsgf.linear_probe import angle_between, canonical_quaternions, choose_alpha, pose_slices, probe_features, ridge_fit, ridge_predict
+from qsgf.probe import probe
 from synthetic_data import tiny_pretraining_runs, write_tabletop_dataset
 
 
@@ -254,7 +255,7 @@ def test_the_probe_at_rest_reads_the_steps_before_the_object_moves():
     `at_rest_mm` is the probe of those rows alone: features that hold the position only while
     the object rests give the feature noise there (~1.6 mm, as above) and a large error over all
     rows."""
-    from qsgf.probe import at_rest, probe_scores
+    from qsgf.linear_probe import at_rest, probe_scores
 
     rng = np.random.default_rng(2)
     episodes, steps, resting = 40, 25, 10

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from qsgf.data import MultiViewDataset
-from qsgf.data.dataset import DatasetWriter
-from qsgf.reset_seeds import COLLECTION_END, EVALUATION_START, check_collection_seed, check_disjoint, evaluation_seeds
+from qsgf.data.dataset import DatasetWriter, check_disjoint
+from qsgf.reset_seeds import COLLECTION_END, EVALUATION_START, check_collection_seed, evaluation_seeds
 from synthetic_data import blank_episode
 
 

@@ -30,10 +30,10 @@ _LAZY = {
 
 
 def _register_gym_ids() -> None:
-    """gymnasium ids for every task (qsgf.envs.gym_env.register_ids), made at import so that
+    """gymnasium ids for every task (qsgf.representation.register_ids), made at import so that
     gym.make("qsgf/robosuite-Lift-v0") needs nothing but `import qsgf`: gymnasium's import and
     the adapters' task tables, about a tenth of torch's import time; no simulator starts."""
-    from qsgf.envs.gym_env import register_ids
+    from qsgf.representation import register_ids
 
     register_ids()
 

@@ -266,7 +266,9 @@ def cmd_results(args: argparse.Namespace) -> int:
     if args.reproduce is not None:
         if Path(args.out).exists() and not Path(args.out).is_dir():
             raise CommandError(f"--out: {args.out} is a file; give a folder for the reproduced run's products")
-        r = ledger.reproduce(args.reproduce, args.ledger, args.out)
+        from qsgf.experiments.runner import reproduce
+
+        r = reproduce(args.reproduce, args.ledger, args.out)
         verdict = "agrees with" if r["agrees"] else "differs from"
         print(
             f"qsgf results: line {r['line']} of {args.ledger} run again in {r['root']}: success rate {r['reproduced']:.2f}, "

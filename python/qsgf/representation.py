@@ -216,3 +216,33 @@ def one_torch_thread():
         yield
     finally:
         torch.set_num_threads(threads)
+
+
+def make_gym_env(env_id: str, encoder=None, size: int = 64, **options) -> gym.Env:
+    """The env of a registered id: `env_id`'s camera arrays (`MultiViewEnv`, `options` its
+    arguments), or with `encoder` (a pretrained model.pt, or a `qsgf.Encoder`) the latent
+    env [z, proprio] of `qsgf.LatentObservation`, rendering the encoder's input cameras at
+    size x size."""
+    from qsgf.envs.gym_env import MultiViewEnv
+
+    if encoder is None:
+        options.setdefault("width", size)
+        options.setdefault("height", size)
+        return MultiViewEnv(env_id, **options)
+    enc = encoder if isinstance(encoder, Encoder) else load_encoder(encoder, "cpu")
+    return LatentObservation(MultiViewEnv.for_encoder(env_id, enc, size, **options), enc)
+
+
+def register_ids() -> list[str]:
+    """Register qsgf/<simulator>-<Task>-v0 with gymnasium for every task of every simulator
+    (robomimic's short names, Can and Square, as well); the ids, sorted."""
+    from qsgf.envs.registry import SIMULATORS
+
+    ids = []
+    for name, sim in SIMULATORS.items():
+        for task in sorted(sim.task_names(runnable=True)):
+            gym_id = f"qsgf/{name}-{task}-v0"
+            if gym_id not in gym.registry:
+                gym.register(gym_id, entry_point="qsgf.representation:make_gym_env", kwargs={"env_id": f"{name}:{task}"})
+            ids.append(gym_id)
+    return ids

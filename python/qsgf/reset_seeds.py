@@ -6,13 +6,11 @@ dataset never used starts from none of that dataset's initial states. Collection
 evaluation from [EVALUATION_START, 2**32) (numpy's and ManiSkill's seeds are 32-bit), one
 stream per purpose: the training-time evaluations and the final one ("eval", which `qsgf eval`
 repeats), and the fresh episodes of the best-evaluated checkpoint ("selected"). Every dataset
-records each episode's reset seed (`MultiViewDataset.reset_seeds`), and `check_disjoint`
+records each episode's reset seed (`MultiViewDataset.reset_seeds`), and `qsgf.data.dataset.check_disjoint`
 compares an evaluation's seeds with them before anything is rolled out.
 """
 
 from __future__ import annotations
-
-import os
 
 COLLECTION_END = 2**31
 EVALUATION_START = 2**31
@@ -40,24 +38,4 @@ def check_collection_seed(largest: int) -> None:
         raise ValueError(
             f"seed: this collection would reset with seeds up to {largest}, past {COLLECTION_END - 1}, where evaluation's "
             "reset seeds begin; give a smaller --seed or fewer --episodes"
-        )
-
-
-def check_disjoint(seeds: list[int], dataset: str | os.PathLike) -> None:
-    """Refuses, in one line, evaluation reset seeds that `dataset` (the training data) used,
-    or a dataset that does not record its reset seeds."""
-    from qsgf.data.dataset import MultiViewDataset
-
-    with MultiViewDataset(dataset) as ds:
-        used = ds.reset_seeds()
-    if used is None:
-        raise ValueError(
-            f"dataset: {dataset} does not record its episodes' reset seeds (collected before they were recorded), so an "
-            "evaluation cannot be shown to start elsewhere: collect it again"
-        )
-    shared = sorted(set(seeds) & set(used))
-    if shared:
-        raise ValueError(
-            f"evaluation: {len(shared)} of its {len(seeds)} reset seeds (first {shared[0]}) start episodes of the training "
-            f"dataset {dataset}: evaluate from other seeds"
         )

@@ -239,3 +239,21 @@ class MultiViewDataset:
 
     def __exit__(self, *exc):
         self.close()
+
+
+def check_disjoint(seeds: list[int], dataset: str | os.PathLike) -> None:
+    """Refuses, in one line, evaluation reset seeds that `dataset` (the training data) used,
+    or a dataset that does not record its reset seeds."""
+    with MultiViewDataset(dataset) as ds:
+        used = ds.reset_seeds()
+    if used is None:
+        raise ValueError(
+            f"dataset: {dataset} does not record its episodes' reset seeds (collected before they were recorded), so an "
+            "evaluation cannot be shown to start elsewhere: collect it again"
+        )
+    shared = sorted(set(seeds) & set(used))
+    if shared:
+        raise ValueError(
+            f"evaluation: {len(shared)} of its {len(seeds)} reset seeds (first {shared[0]}) start episodes of the training "
+            f"dataset {dataset}: evaluate from other seeds"
+        )

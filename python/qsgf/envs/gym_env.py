@@ -4,11 +4,9 @@ cam2world (V, 4, 4), segmentation (V, H, W) int32 (the simulator's ids, named by
 adapter's `segmentation_table`), proprio (P,), and `object` (the privileged object state) where
 the simulator gives one. Wrap it with `qsgf.LatentObservation` for [z, proprio].
 
-Every task is a gymnasium id once qsgf is imported (`register_ids`): `gym.make("qsgf/robosuite-Lift-v0",
-encoder="model.pt")` is the latent env of a pretrained encoder, and without `encoder` the camera
-arrays; `gym.make_vec` and gymnasium's wrappers take them as any other id. `info["is_success"]`
-repeats `info["success"]` under the name gymnasium's and SB3's tools read, and
-`render_mode="rgb_array"` gives the input views side by side."""
+Every task is a gymnasium id once qsgf is imported (qsgf.representation.register_ids).
+`info["is_success"]` repeats `info["success"]` under the name gymnasium's and SB3's tools read,
+and `render_mode="rgb_array"` gives the input views side by side."""
 
 from __future__ import annotations
 
@@ -116,33 +114,3 @@ class MultiViewEnv(gym.Env):
 
     def close(self):
         self.adapter.close()
-
-
-def make_gym_env(env_id: str, encoder=None, size: int = 64, **options) -> gym.Env:
-    """The env of a registered id: `env_id`'s camera arrays (`MultiViewEnv`, `options` its
-    arguments), or with `encoder` (a pretrained model.pt, or a `qsgf.Encoder`) the latent
-    env [z, proprio] of `qsgf.LatentObservation`, rendering the encoder's input cameras at
-    size x size."""
-    if encoder is None:
-        options.setdefault("width", size)
-        options.setdefault("height", size)
-        return MultiViewEnv(env_id, **options)
-    from qsgf.representation import Encoder, LatentObservation, load_encoder
-
-    enc = encoder if isinstance(encoder, Encoder) else load_encoder(encoder, "cpu")
-    return LatentObservation(MultiViewEnv.for_encoder(env_id, enc, size, **options), enc)
-
-
-def register_ids() -> list[str]:
-    """Register qsgf/<simulator>-<Task>-v0 with gymnasium for every task of every simulator
-    (robomimic's short names, Can and Square, as well); the ids, sorted."""
-    from qsgf.envs.registry import SIMULATORS
-
-    ids = []
-    for name, sim in SIMULATORS.items():
-        for task in sorted(sim.task_names(runnable=True)):
-            gym_id = f"qsgf/{name}-{task}-v0"
-            if gym_id not in gym.registry:
-                gym.register(gym_id, entry_point="qsgf.envs.gym_env:make_gym_env", kwargs={"env_id": f"{name}:{task}"})
-            ids.append(gym_id)
-    return ids

@@ -210,56 +210,6 @@ def record_seed(path: str | os.PathLike, variant: dict, cfg, method: str, seed: 
     append(seed_line(cfg, method, seed, record, variant), path)
 
 
-def reproduce(number: int, path: str | os.PathLike = LEDGER, out: str | os.PathLike = "results/reproduce", log=print) -> dict:
-    """Runs ledger line `number` (1-based) again from nothing: its experiment config with its
-    overrides, narrowed to its task, method, algorithm, cell and seed, into `out` (a folder of
-    its own: every product is made anew there), and returns the recorded and the new line's
-    success rate and reset seeds, and whether they agree."""
-    from qsgf import config as config_io
-    from qsgf.experiments.grid import ExperimentConfig, task_name
-    from qsgf.experiments.runner import run_experiment
-
-    lines = read(path)
-    if not 1 <= number <= len(lines):
-        raise ValueError(f"LINE: {path} has lines 1..{len(lines)}, got {number}")
-    line = lines[number - 1]
-    variant = line["variant"]
-    if "config" not in variant or "cell" not in variant:
-        raise ValueError(f"LINE: line {number} of {path} names no experiment config and cell to run again")
-    mode, inputs = variant.get("mode"), variant.get("inputs")
-    if mode is None:  # a line written before the cell's fields were: read them from its key
-        named = variant["cell"].split("__")[-2]  # "<mode>[-<semantics>]", before "in<inputs>"
-        mode, inputs = named.split("-")[0].replace("_", "+"), int(variant["cell"].rsplit("__in", 1)[1])
-    root = Path(out).resolve()
-    if root.exists() and any(root.iterdir()):
-        raise ValueError(f"--out: {root} is not empty; a reproduction runs from nothing: give a new folder")
-    narrowed = {
-        "out": str(root),
-        "ledger": "",
-        "tasks": [line["task"]],
-        "methods": [line["method"]],
-        "algorithms": {task_name(line["task"]): [line["algorithm"]]},
-        "seeds": [line["seed"]],
-        "semantic_modes": [mode],
-        "input_views": [inputs],
-    }
-    overrides = {**config_io.parse_overrides(variant.get("overrides", [])), **narrowed}
-    cfg = config_io.load(ExperimentConfig, variant["config"], overrides)
-    result = run_experiment(cfg, log=log)
-    cell = next(iter(result["cells"].values()))
-    if not cell["ok"]:
-        raise RuntimeError(f"the reproduction of line {number} failed: {cell['error']}")
-    final = json.loads((Path(cell["curve_png"]).parent / f"seed_{line['seed']}" / "final.json").read_text())["final"]
-    return {
-        "line": number,
-        "recorded": line["success_rate"],
-        "reproduced": final["success_rate"],
-        "same_reset_seeds": final["reset_seeds"] == line["reset_seeds"],
-        "agrees": final["success_rate"] == line["success_rate"] and final["reset_seeds"] == line["reset_seeds"],
-        "root": result["root"],
-    }
-
-
 # --- tables -----------------------------------------------------------------------------
 
 

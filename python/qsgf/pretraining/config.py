@@ -19,7 +19,7 @@ from qsgf.config import Range
 from qsgf.model.losses import LossWeights
 from qsgf.model.qgfs import QGFSConfig
 from qsgf.pretraining.methods import METHODS
-from qsgf.pretraining.samples import split_episodes, view_groups
+from qsgf.pretraining.samples import input_count, split_episodes, view_groups
 
 
 @dataclass
@@ -110,11 +110,6 @@ class Resolved:
     semantics: Path | None
     train_episodes: list[int]
     eval_episodes: list[int]
-
-
-def input_count(data: DataSection) -> int:
-    """How many views the encoder takes: len(input_views) when fixed, else `inputs`."""
-    return len(data.input_views) if data.input_views else data.inputs
 
 
 def input_positions(data: DataSection) -> list[int]:

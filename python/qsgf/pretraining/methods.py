@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Callable, Protocol
+from typing import Any, Callable, Protocol
 
 import torch
 from torch import nn
@@ -16,9 +16,10 @@ from qsgf.baselines.cnn_ae import CNNAEConfig
 from qsgf.baselines.curl import CURLConfig
 from qsgf.baselines.nerf import NeRFConfig
 from qsgf.plugins import plugins
+from qsgf.pretraining.samples import input_count
 
-if TYPE_CHECKING:
-    from qsgf.pretraining.config import PretrainConfig
+# Each factory takes a resolved qsgf.pretraining.config.PretrainConfig (which this registry
+# assembles, so it is not imported here).
 
 
 class PretrainMethod(Protocol):
@@ -36,26 +37,26 @@ class PretrainMethod(Protocol):
         """Image rows for the run's PNG grids."""
 
 
-def _qgfs(cfg: PretrainConfig) -> nn.Module:
+def _qgfs(cfg) -> nn.Module:
     from qsgf.model.objective import QGFSObjective
 
     return QGFSObjective(cfg.model, cfg.loss)
 
 
-def _cnn_ae(cfg: PretrainConfig) -> nn.Module:
+def _cnn_ae(cfg) -> nn.Module:
     from qsgf.baselines.cnn_ae import CNNAE
 
     return CNNAE(cfg.model.encoder, cfg.cnn_ae)
 
 
-def _curl(cfg: PretrainConfig) -> nn.Module:
+def _curl(cfg) -> nn.Module:
     from qsgf.baselines.curl import CURL
 
     return CURL(cfg.model.encoder, cfg.curl)
 
 
-def _nerf(semantic: bool) -> Callable[[PretrainConfig], nn.Module]:
-    def build(cfg: PretrainConfig) -> nn.Module:
+def _nerf(semantic: bool) -> Callable[[Any], nn.Module]:
+    def build(cfg) -> nn.Module:
         from qsgf.baselines.nerf import NeRFRL
 
         nerf = dataclasses.replace(cfg.snerl, semantic=True) if semantic else cfg.nerf
@@ -65,7 +66,7 @@ def _nerf(semantic: bool) -> Callable[[PretrainConfig], nn.Module]:
     return build
 
 
-def _gsrl(cfg: PretrainConfig) -> nn.Module:
+def _gsrl(cfg) -> nn.Module:
     """QGFS's Gaussians without z and semantics; GSRL's PointNet is trained in RL."""
     from qsgf.baselines.gsrl import gsrl_model_config
     from qsgf.model.objective import QGFSObjective
@@ -98,12 +99,10 @@ METHODS: dict[str, Method] = {
 METHODS.update(plugins("qsgf.pretraining_methods", Method, METHODS))
 
 
-def build_model(cfg: PretrainConfig) -> nn.Module:
+def build_model(cfg) -> nn.Module:
     """The module of `cfg.method` (a PretrainMethod), its encoder taking the config's number
     of input views; `cfg` is not changed."""
     if cfg.method not in METHODS:
         raise ValueError(f"method must be one of {list(METHODS)}, got {cfg.method!r}")
-    from qsgf.pretraining.config import input_count
-
     encoder = dataclasses.replace(cfg.model.encoder, views=input_count(cfg.data))
     return METHODS[cfg.method].build(dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, encoder=encoder)))

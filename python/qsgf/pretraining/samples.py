@@ -150,3 +150,8 @@ def split_episodes(count: int, holdout: int) -> tuple[list[int], list[int]]:
             stacklevel=2,
         )
     return list(range(count - kept)), list(range(count - kept, count))
+
+
+def input_count(data) -> int:
+    """How many views the encoder takes (of a pretraining config's DataSection): len(input_views) when fixed, else `inputs`."""
+    return len(data.input_views) if data.input_views else data.inputs

@@ -231,7 +231,7 @@ def _pretrain(cfg: PretrainConfig, resume: bool, progress: bool) -> dict:
     if is_main and cfg.train.probe_dataset:
         if model.encoder is None:
             raise ValueError(f"train.probe_dataset: method {cfg.method!r} has no encoder z to probe")
-        from qsgf.probe import ProbeData
+        from qsgf.linear_probe import ProbeData
 
         probe_data = ProbeData(cfg.train.probe_dataset, input_positions(cfg.data), int(cfg.data.ring_views), argument="train.probe_dataset")
 

@@ -10,8 +10,9 @@ import numpy as np
 import torch
 
 from qsgf.atomic import RL_CHECKPOINT, load_checkpoint, read_json
+from qsgf.data.dataset import check_disjoint
 from qsgf.devices import resolve_device
-from qsgf.reset_seeds import check_disjoint, evaluation_seeds
+from qsgf.reset_seeds import evaluation_seeds
 from qsgf.rl.algorithms import algorithm
 from qsgf.rl.config import RLConfig, dataset_object_dim, make_env
 from qsgf.rl.encoders import LOWDIM, load_scene_encoder

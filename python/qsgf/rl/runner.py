@@ -29,10 +29,11 @@ import numpy as np
 import torch
 
 from qsgf.atomic import ENCODED_DATASET, atomic_path, atomic_save, load_checkpoint, read_json
+from qsgf.data.dataset import check_disjoint
 from qsgf.devices import resolve_device
 from qsgf.progress import Progress
 from qsgf.provenance import check_made_from, content_id
-from qsgf.reset_seeds import check_disjoint, evaluation_seeds
+from qsgf.reset_seeds import evaluation_seeds
 from qsgf.rl.algorithms import SeedRun, algorithm
 from qsgf.rl.config import RLConfig, dataset_object_dim, make_env
 from qsgf.rl.encoders import LOWDIM, load_scene_encoder
