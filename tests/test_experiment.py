@@ -87,6 +87,19 @@ def test_toy_grid_table_failure_and_resume(tmp_path):
 
     twice = [evaluate_checkpoint(seed_file.parent, episodes=2, seed=3, device="cpu") for _ in range(2)]
     assert twice[0] == twice[1]
+    # --video: a GIF of the first episode as the policy saw it, its two input views side by side.
+    from PIL import Image
+
+    gif = tmp_path / "episode.gif"
+    assert main(["eval", str(seed_file.parent), "--episodes", "2", "--seed", "3", "--video", str(gif)]) == 0
+    with Image.open(gif) as video:
+        frames = video.n_frames
+        assert video.size == (2 * 16, 16)
+    assert 2 <= frames <= twice[0]["horizon"] + 1  # the reset's view and one per step, the episode ending at success or the horizon
+    assert main(["eval", str(seed_file.parent), "--episodes", "1", "--video", str(gif)]) == 2  # never over a file
+    lowdim_seed = root / "rl" / "robosuite-Lift__lowdim__bcq__clip_mask_part__in2" / "seed_0"
+    assert main(["eval", str(lowdim_seed), "--episodes", "1", "--video", str(tmp_path / "x.gif")]) == 2
+    assert not (tmp_path / "x.gif").exists()
     # A run of part of the grid merges into its tables instead of replacing them.
     part = run_experiment(replace(cfg, tasks=("robosuite:Lift",), methods=("lowdim",)), log=logs.append)
     assert list(part["cells"]) == ["robosuite-Lift__lowdim__bcq__clip_mask_part__in2"]

@@ -53,6 +53,7 @@ FLAG_BOUNDS: dict[str, tuple[float, float]] = {
     "holdout": (0.0, 1.0),
     "lr": (1e-12, 10.0),
     "mesh_detail": (0.01, 1.0),
+    "video_episodes": (1, 100),
 }
 COMMAND_BOUNDS: dict[tuple[str, str], tuple[float, float]] = {
     ("collect", "views"): (0, 64),  # 0: no cameras, the low-dimensional state only
@@ -285,6 +286,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--best", action="store_true", help="the policy of the run's best evaluation (best.pt) instead of its last")
+    p.add_argument("--video", metavar="GIF", help="a GIF of the first episodes as the policy saw them (its input views)")
+    p.add_argument("--video-episodes", type=int, default=1, help="episodes in the --video GIF (default: 1)")
     _add_device(p)
     p.set_defaults(run=commands.cmd_eval)
 

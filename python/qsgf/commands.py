@@ -231,10 +231,19 @@ def cmd_train_rl(args: argparse.Namespace) -> int:
 def cmd_eval(args: argparse.Namespace) -> int:
     from qsgf.rl.policy import evaluate_checkpoint
 
-    r = evaluate_checkpoint(args.run_dir, episodes=args.episodes, seed=args.seed, device=device_of(args), best=args.best)
+    r = evaluate_checkpoint(
+        args.run_dir,
+        episodes=args.episodes,
+        seed=args.seed,
+        device=device_of(args),
+        best=args.best,
+        video=args.video,
+        video_episodes=args.video_episodes,
+    )
     which = " (best evaluation's policy)" if args.best else ""
     print(
         f"qsgf eval: {args.run_dir}{which}: success rate {r['success_rate']:.2f} over {args.episodes} episodes (mean return {r['return']:.2f})"
+        + (f"\n  video: {args.video}" if args.video else "")
     )
     return 0
 

@@ -69,6 +69,16 @@ def grid_image(rows: Sequence[Sequence[torch.Tensor | np.ndarray]], pad: int = 2
     return canvas
 
 
+def save_gif(frames: Sequence[np.ndarray], path: str | os.PathLike, fps: int = 20) -> Path:
+    """Saves (H, W, 3) uint8 frames as a looping GIF at `fps`, atomically."""
+    images = [Image.fromarray(np.asarray(f, np.uint8)) for f in frames]
+    if not images:
+        raise ValueError(f"{path}: no frames to save")
+    with atomic_path(path, ".gif") as tmp:
+        images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:], duration=round(1000 / fps), loop=0)
+    return Path(path)
+
+
 def save_image(canvas: np.ndarray, path: str | os.PathLike) -> Path:
     """Saves an (H, W, 3) uint8 image as a PNG marked as qsgf's, atomically."""
     from PIL.PngImagePlugin import PngInfo

@@ -85,9 +85,10 @@ def dataset_mesh_detail(dataset: str | os.PathLike) -> float:
         return float(ds.attrs.get("mesh_detail", 1.0))
 
 
-def make_env(cfg: RLConfig, encoder, seed: int):
+def make_env(cfg: RLConfig, encoder, seed: int, render_mode: str | None = None):
     """The simulator of `cfg` observed through `encoder` as in training: its cameras at the
-    data's image size and mesh detail, reset from `seed`."""
+    data's image size and mesh detail, reset from `seed`; `render_mode` "rgb_array" renders
+    the encoder's input views side by side."""
     from qsgf.rl.latent_env import LatentEnv
 
     return LatentEnv(
@@ -99,4 +100,5 @@ def make_env(cfg: RLConfig, encoder, seed: int):
         horizon=cfg.env.horizon or None,
         control_mode=cfg.env.control_mode,
         mesh_detail=1.0 if cfg.encoder.method == LOWDIM else dataset_mesh_detail(cfg.dataset),
+        render_mode=render_mode,
     )

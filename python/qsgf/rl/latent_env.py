@@ -32,6 +32,7 @@ class LatentEnv(gym.ObservationWrapper):
         horizon: int | None = None,
         control_mode: str = "",
         mesh_detail: float = 1.0,
+        render_mode: str | None = None,
     ):
         from qsgf.envs.gym_env import MultiViewEnv
 
@@ -46,6 +47,7 @@ class LatentEnv(gym.ObservationWrapper):
                 control_mode=control_mode,
                 seed=seed,
                 mesh_detail=mesh_detail,
+                render_mode=render_mode,
             )
         )
         if getattr(encoder, "needs_segmentation", False):

@@ -6,6 +6,7 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import torch
 
@@ -33,8 +34,8 @@ class TrainedPolicy:
     def act(self, obs: np.ndarray) -> np.ndarray:
         return self.agent.act(obs)
 
-    def make_env(self, seed: int = 0):
-        return make_env(self.config, self.encoder, seed)
+    def make_env(self, seed: int = 0, render_mode: str | None = None):
+        return make_env(self.config, self.encoder, seed, render_mode)
 
 
 def load_policy(run_dir: str | os.PathLike, device: str | torch.device = "auto", best: bool = False) -> TrainedPolicy:
@@ -72,18 +73,62 @@ def _load_policy(run_dir: str | os.PathLike, device: str | torch.device, best: b
     return TrainedPolicy(agent, cfg, encoder), cfg
 
 
+class EpisodeFrames(gym.Wrapper):
+    """Keeps `render()` of every step of the first `episodes` episodes (frames[i] of episode i)."""
+
+    def __init__(self, env: gym.Env, episodes: int):
+        super().__init__(env)
+        self.frames: list[list[np.ndarray]] = []
+        self.episodes = episodes
+
+    def _keep(self) -> None:
+        if len(self.frames) <= self.episodes:
+            self.frames[-1].append(self.env.render())
+
+    def reset(self, **kwargs):
+        out = self.env.reset(**kwargs)
+        self.frames.append([])
+        self._keep()
+        return out
+
+    def step(self, action):
+        out = self.env.step(action)
+        self._keep()
+        return out
+
+
 def evaluate_checkpoint(
-    run_dir: str | os.PathLike, episodes: int = 10, seed: int = 0, device: str | torch.device = "auto", best: bool = False
+    run_dir: str | os.PathLike,
+    episodes: int = 10,
+    seed: int = 0,
+    device: str | torch.device = "auto",
+    best: bool = False,
+    video: str | os.PathLike | None = None,
+    video_episodes: int = 1,
 ) -> dict[str, float]:
     """`qsgf eval RUN/seed_S`: `load_policy` of the seed, rolled out from RL seed `seed`'s
-    evaluation reset seeds (checked against the run's training data), with the run's threads."""
+    evaluation reset seeds (checked against the run's training data), with the run's threads;
+    `video`: a GIF of the first `video_episodes` episodes as the policy saw them (its input
+    views side by side, at the control rate), one after another."""
+    if video is not None and Path(video).exists():
+        raise FileExistsError(f"--video: {video} exists; give a new file")
     policy, cfg = _load_policy(run_dir, device, best)
     check_disjoint(evaluation_seeds(seed, episodes), cfg.dataset)
     if cfg.threads:  # the run's own: beside other busy processes, torch's default pool is several times slower
         torch.set_num_threads(cfg.threads)
-    env = policy.make_env(90_000 + seed)
+    env = policy.make_env(90_000 + seed, "rgb_array" if video is not None else None)
+    if video is not None:
+        if not getattr(policy.encoder, "ring_views", 0):
+            env.close()
+            raise ValueError(f"--video: {run_dir} learnt from the low-dimensional state; it sees no camera to record")
+        env = EpisodeFrames(env, video_episodes)
     torch.manual_seed(seed)  # the policy's own draws (BCQ's action samples): the same command, the same episodes
     try:
-        return rollout_success(policy, env, episodes, seed, progress=True)
+        result = rollout_success(policy, env, episodes, seed, progress=True)
     finally:
         env.close()
+    if video is not None:
+        from qsgf.viz import save_gif
+
+        save_gif([frame for episode in env.frames[:video_episodes] for frame in episode], video, fps=20)
+    return result
