@@ -38,6 +38,7 @@ FLAGS = [
     (["semantics", "OUT/none.h5"], "sam_points_per_side"),
     (["eval", "OUT/seed_0"], "episodes"),
     (["eval", "OUT/seed_0"], "seed"),
+    (["eval", "OUT/seed_0"], "video_episodes"),
     (["probe", "OUT/model.pt", "OUT/none.h5"], "holdout"),
 ]
 
