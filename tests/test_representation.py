@@ -381,7 +381,6 @@ def test_a_shared_folder_loads_as_its_model_pt_does_from_disk_or_the_local_hub_c
     (repo / "refs" / "main").write_text("0" * 40)
     shutil.copytree(folder, repo / "snapshots" / ("0" * 40))
     monkeypatch.setenv("HF_HUB_CACHE", str(cache))
-    monkeypatch.setattr("huggingface_hub.constants.HF_HUB_CACHE", str(cache))
     torch.testing.assert_close(qsgf.load_encoder("someone/qgfs-lift", "cpu").encode(*arrays), expected, rtol=0, atol=0)
     with pytest.raises(FileNotFoundError, match=r"'someone/other' is neither a file nor in the local Hugging Face cache"):
         qsgf.load_encoder("someone/other", "cpu")

@@ -104,17 +104,27 @@ def locate(name: str | os.PathLike) -> Path | None:
         raise FileNotFoundError(f"model: {path} is a folder without {WEIGHTS}; give a model.pt or a folder of qsgf save-pretrained")
     text = str(name)
     if text.count("/") == 1 and not text.startswith((".", "/", "~")) and not text.endswith((".pt", ".pth")):
-        from huggingface_hub import snapshot_download
-        from huggingface_hub.errors import LocalEntryNotFoundError
-
-        try:
-            return Path(snapshot_download(text, local_files_only=True))
-        except (LocalEntryNotFoundError, OSError, ValueError):
+        snapshot = cached_snapshot(text)
+        if snapshot is None:
             raise FileNotFoundError(
                 f"model: {text!r} is neither a file nor in the local Hugging Face cache; "
                 f"download it first (huggingface-cli download {text}): qsgf fetches nothing itself"
-            ) from None
+            )
+        return snapshot
     return None
+
+
+def cached_snapshot(repo_id: str) -> Path | None:
+    """The folder the local Hugging Face cache holds for model `repo_id` at its main revision
+    (the cache's own layout: models--owner--name/refs/main names snapshots/<revision>), read
+    from disk alone; None when it is not there."""
+    cache = os.environ.get("HF_HUB_CACHE") or os.path.join(os.environ.get("HF_HOME", os.path.expanduser("~/.cache/huggingface")), "hub")
+    repo = Path(cache) / ("models--" + repo_id.replace("/", "--"))
+    ref = repo / "refs" / "main"
+    if not ref.is_file():
+        return None
+    snapshot = repo / "snapshots" / ref.read_text().strip()
+    return snapshot if is_pretrained_folder(snapshot) else None
 
 
 def read_pretrained(folder: str | os.PathLike) -> dict:
