@@ -145,14 +145,14 @@ def main() -> None:
     rows = [("DAPG, point-mass toy (algorithm cost alone)", dapg_steps_per_second(lambda s: PointMassReach()), "env steps/s")]
     if not args.skip_sim:
         from qsgf.rl.encoders import EncoderSection, load_scene_encoder
-        from qsgf.rl.latent_env import LatentEnv
+        from qsgf.rl.latent_env import latent_env
 
         with tempfile.TemporaryDirectory() as tmp:
             encoder = load_scene_encoder(EncoderSection(checkpoint=str(quickstart_model(Path(tmp)))))
             rows.append(
                 (
                     "DAPG, robosuite Lift through the QGFS encoder (2 x 64x64)",
-                    dapg_steps_per_second(lambda s: LatentEnv("robosuite:Lift", encoder, 64, 64, seed=s), iterations=1),
+                    dapg_steps_per_second(lambda s: latent_env("robosuite:Lift", encoder, 64, 64, seed=s), iterations=1),
                     "env steps/s",
                 )
             )

@@ -46,14 +46,15 @@ def dapg_on_stackcube(num_envs: int, iterations: int, device: str, checkpoint: P
     """Environment steps per second of DAPG on StackCube (50 steps per env and iteration, 4
     minibatches) through the privileged state, or through `checkpoint`'s frozen encoder at 64x64."""
     from qsgf.envs.maniskill_adapter import ManiSkillAdapter
-    from qsgf.rl.encoders import LowDimEncoder, PretrainedSceneEncoder
+    from qsgf.representation import load_encoder
+    from qsgf.rl.encoders import LowDimEncoder
 
     if checkpoint is None:
         probe = ManiSkillAdapter("StackCube", views=0)
         encoder = LowDimEncoder(probe.reset(seed=0).extras["object"].shape[0])
         probe.close()
     else:
-        encoder = PretrainedSceneEncoder(checkpoint).eval()
+        encoder = load_encoder(checkpoint, "cpu")
     return dapg_steps_per_s(encoder.to(device), num_envs, 50, 4, iterations, 64, device)
 
 

@@ -119,10 +119,10 @@ def eval_step_seconds(model: Path, device: str, steps: int) -> float:
     """Seconds per evaluation step in robosuite Lift at 128x128: two cameras rendered and
     encoded, and the policy's networks (negligible beside them) left out."""
     from qsgf.rl.encoders import EncoderSection, load_scene_encoder
-    from qsgf.rl.latent_env import LatentEnv
+    from qsgf.rl.latent_env import latent_env
 
     encoder = load_scene_encoder(EncoderSection(checkpoint=str(model)), 128, 128, device=device)
-    env = LatentEnv("robosuite:Lift", encoder, 128, 128, seed=0)
+    env = latent_env("robosuite:Lift", encoder, 128, 128, seed=0)
     try:
         env.reset(seed=0)
         zero = np.zeros(env.action_space.shape, np.float32)
@@ -140,7 +140,7 @@ def dapg_steps_per_s(encoder, num_envs: int, rollout_steps: int, minibatches: in
     on ManiSkill StackCube observed through `encoder` at size x size, its updates included:
     the envs simulated together on CUDA, one by one in this process on the CPU."""
     from qsgf.rl import dapg
-    from qsgf.rl.latent_env import LatentEnv, LatentVectorEnv
+    from qsgf.rl.latent_env import LatentVectorEnv, latent_env
 
     cfg = dapg.DAPGConfig(
         num_envs=num_envs,
@@ -155,7 +155,7 @@ def dapg_steps_per_s(encoder, num_envs: int, rollout_steps: int, minibatches: in
             vector = lambda k, s: LatentVectorEnv("maniskill:StackCube", encoder, k, size, size, device=device, seed=s)  # noqa: E731
             r = dapg.train(cfg, None, out, progress=False, encoder=encoder, device=device, make_vector_env=vector)
         else:
-            one = lambda s: LatentEnv("maniskill:StackCube", encoder, size, size, seed=s)  # noqa: E731
+            one = lambda s: latent_env("maniskill:StackCube", encoder, size, size, seed=s)  # noqa: E731
             r = dapg.train(cfg, one, out, progress=False, encoder=encoder, device=device)
     return float(r["steps_per_s"])
 

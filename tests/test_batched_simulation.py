@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from qsgf.rl.latent_env import LatentEnv, LatentVectorEnv, rollout_success
+from qsgf.rl.latent_env import LatentVectorEnv, latent_env, rollout_success
 
 
 class ViewSummary:
@@ -32,7 +32,7 @@ class ViewSummary:
 def test_batched_simulation_sees_what_the_adapter_sees():
     pytest.importorskip("mani_skill")
     horizon, steps = 4, 6
-    one = LatentEnv("maniskill:StackCube", ViewSummary(), 32, 32, seed=3, horizon=horizon)
+    one = latent_env("maniskill:StackCube", ViewSummary(), 32, 32, seed=3, horizon=horizon)
     together = LatentVectorEnv("maniskill:StackCube", ViewSummary(), 1, 32, 32, device="cpu", seed=3, horizon=horizon)
     try:
         assert together.single_observation_space.shape == one.observation_space.shape

@@ -131,7 +131,8 @@ def test_evaluation_reports_its_episodes_and_success_so_far(capsys):
     assert lines[-1].startswith("cell: evaluation: 4/4 episodes (100%)") and lines[-1].endswith("success 1.00")
 
 
-def test_lowdim_runs_through_train_rl_and_eval(tmp_path):
+def test_lowdim_runs_through_train_rl_and_eval(tmp_path, monkeypatch):
+    import qsgf.rl.runner as runner
     from qsgf import config as config_io
     from qsgf.cli import main
     from qsgf.rl.config import RLConfig
@@ -152,7 +153,10 @@ def test_lowdim_runs_through_train_rl_and_eval(tmp_path):
             "iql": {"steps": 4, "hidden": [16, 16]},
         },
     )
+    loads, load = [], runner.load_scene_encoder
+    monkeypatch.setattr(runner, "load_scene_encoder", lambda *a, **k: loads.append(a) or load(*a, **k))
     r = train_rl(cfg, progress=False)
+    assert len(loads) == 1  # once per process: the frozen encoder serves the check and every seed
     assert r["method"] == "lowdim" and r["episodes"] == 2 and r["horizon"] == 5 and len(r["success_rates"]) == 2
     assert json.loads((tmp_path / "rl" / "results.json").read_text())["task"] == "robosuite:Lift"
     assert main(["eval", str(tmp_path / "rl" / "seed_0"), "--episodes", "1"]) == 0

@@ -37,8 +37,7 @@ def first_step(dataset, cols):
 
 
 def test_load_encoder_encodes_a_step_and_a_batch_alike_from_numpy_or_torch(runs):
-    from qsgf.model.views import Views
-    from qsgf.rl.encoders import PretrainedSceneEncoder
+    from qsgf.rl.encoders import EncoderSection, load_scene_encoder
 
     dataset, models = runs
     enc = qsgf.load_encoder(models["qgfs"])
@@ -49,8 +48,10 @@ def test_load_encoder_encodes_a_step_and_a_batch_alike_from_numpy_or_torch(runs)
     one = enc.encode(*(torch.from_numpy(steps[k][2]) for k in ("rgb", "depth", "K", "cam2world")))
     assert one.shape == (16,)
     torch.testing.assert_close(one, batch[2], rtol=1e-5, atol=1e-5)
-    # What the RL code's frozen encoder computes from the same arrays.
-    torch.testing.assert_close(batch, PretrainedSceneEncoder(models["qgfs"]).prepare(Views.of_steps(steps)), rtol=1e-5, atol=1e-5)
+    # The RL code's frozen encoder is the same type, and computes the same z from the same arrays.
+    frozen = load_scene_encoder(EncoderSection(checkpoint=str(models["qgfs"])))
+    assert type(frozen) is qsgf.Encoder
+    torch.testing.assert_close(torch.from_numpy(frozen.prepare_steps(steps)), batch, rtol=1e-5, atol=1e-5)
     # rgb as floats in [0, 1] is the same image.
     torch.testing.assert_close(enc(steps["rgb"] / 255.0, steps["depth"], steps["K"], steps["cam2world"]), batch, rtol=1e-5, atol=1e-5)
     # Two different states give two different z.
@@ -83,8 +84,7 @@ def test_nerf_rl_encoder_reads_the_segmentation_wherever_it_runs(runs, tmp_path)
     """NeRF-RL's object encoder through the public API, the RL encoder and the RL data: z is
     one latent per object of the pretraining data, the segmentation is required, and data whose
     ids name other objects are refused."""
-    from qsgf.model.views import Views
-    from qsgf.rl.encoders import FineTunedSceneEncoder, PretrainedSceneEncoder
+    from qsgf.rl.encoders import FineTunedSceneEncoder
     from qsgf.rl.runner import encode_dataset
 
     one_object, _ = runs
@@ -101,8 +101,8 @@ def test_nerf_rl_encoder_reads_the_segmentation_wherever_it_runs(runs, tmp_path)
     torch.testing.assert_close(one, z[1], rtol=1e-5, atol=1e-5)
     with pytest.raises(ValueError, match="segmentation: the nerf-rl encoder reads each view's object masks"):
         enc.encode(steps["rgb"], steps["depth"], steps["K"], steps["cam2world"])
-    frozen = PretrainedSceneEncoder(model)
-    torch.testing.assert_close(frozen.prepare(Views.of_steps(steps)), z, rtol=1e-5, atol=1e-5)
+    frozen = enc  # qsgf's RL runs the same frozen encoder
+    torch.testing.assert_close(torch.from_numpy(frozen.prepare_steps(steps)), z, rtol=1e-5, atol=1e-5)
     encoded = encode_dataset(dataset, frozen)
     assert encoded[0]["obs"].shape == (3, 64 + 1)
     torch.testing.assert_close(torch.from_numpy(encoded[0]["obs"][:, :64]), z, rtol=1e-5, atol=1e-5)
@@ -388,3 +388,31 @@ def test_a_shared_folder_loads_as_its_model_pt_does_from_disk_or_the_local_hub_c
     torch.testing.assert_close(qsgf.load_encoder(again, "cpu").encode(*arrays), expected, rtol=0, atol=0)
     assert main(["save-pretrained", str(models["qgfs"]), str(folder)]) == 2  # never over an existing folder
     assert "exists; give a new folder" in capsys.readouterr().err
+    # qsgf's RL takes the folder and the Hub id as encoder.checkpoint: the same z in its data,
+    # and the folder's content as the identity its seeds and caches record.
+    from qsgf.rl.config import RLConfig
+    from qsgf.rl.encoders import EncoderSection, FineTunedSceneEncoder, load_scene_encoder
+    from qsgf.rl.runner import encode_dataset, inputs_of
+
+    reference = encode_dataset(dataset, load_scene_encoder(EncoderSection(checkpoint=str(models["qgfs"]))))
+    identities = set()
+    for i, name in enumerate((str(folder), "someone/qgfs-lift")):
+        enc = load_scene_encoder(EncoderSection(checkpoint=name))
+        assert type(enc) is qsgf.Encoder
+        for encoded in (encode_dataset(dataset, enc, tmp_path / f"cache-{i}.pt"), encode_dataset(dataset, enc, tmp_path / f"cache-{i}.pt")):
+            np.testing.assert_array_equal(encoded[0]["obs"], reference[0]["obs"])
+        cfg = RLConfig(dataset=str(dataset))
+        cfg.encoder.checkpoint = name
+        identities.add(inputs_of(cfg)["encoder"])
+    assert len(identities) == 1 and identities != {
+        inputs_of(RLConfig(dataset=str(dataset), encoder=EncoderSection(checkpoint=str(models["qgfs"]))))["encoder"]
+    }
+    assert isinstance(load_scene_encoder(EncoderSection(checkpoint=str(folder), lr=1e-7), 32, 32), FineTunedSceneEncoder)
+    (folder / "config.json").write_text((folder / "config.json").read_text().replace('"lr"', '"lr" ', 1))  # other bytes, other identity
+    cfg = RLConfig(dataset=str(dataset))
+    cfg.encoder.checkpoint = str(folder)
+    assert inputs_of(cfg)["encoder"] not in identities
+    with pytest.raises(
+        FileNotFoundError, match=r"^encoder.checkpoint: 'someone/other' is neither a file nor in the local Hugging Face cache"
+    ):
+        load_scene_encoder(EncoderSection(checkpoint="someone/other"))

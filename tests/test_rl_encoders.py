@@ -9,7 +9,9 @@ import pytest
 import torch
 from torch import nn
 
+import qsgf
 from qsgf.baselines.gsrl import gaussian_points
+from qsgf.data.dataset import MultiViewDataset
 from qsgf.geometry import unproject_depth
 from qsgf.rl import dapg
 from qsgf.rl.algorithms import config_for, train_offline
@@ -19,7 +21,6 @@ from qsgf.rl.encoders import (
     EncoderSection,
     FineTunedSceneEncoder,
     GSRLSceneEncoder,
-    PretrainedSceneEncoder,
     load_scene_encoder,
     unpack_views,
 )
@@ -43,7 +44,7 @@ class LinearEncoder(nn.Module):
         self.net = nn.Linear(8, 4)
         self.input_dim, self.latent_dim, self.lr, self.standardise_latent = 8, 4, lr, standardise_latent
 
-    def forward(self, x):
+    def latent(self, x):
         return self.net(x)
 
 
@@ -185,8 +186,8 @@ class AugmentingEncoder(ShrinkingEncoder):
         self.augmented.append(out)
         return out
 
-    def forward(self, x):
-        z = super().forward(x)
+    def latent(self, x):
+        z = super().latent(x)
         self.outputs.append((x.detach().clone(), z))
         return z
 
@@ -284,13 +285,14 @@ def views_of(dataset: Path, inputs: list[int]):
 
 def test_fine_tuned_qgfs_encoder_is_omega_on_the_packed_views_with_gradient(runs):
     dataset, models = runs
-    frozen = PretrainedSceneEncoder(models["qgfs"])
+    frozen = load_scene_encoder(EncoderSection(checkpoint=str(models["qgfs"])), 32, 32)
+    assert type(frozen) is qsgf.Encoder and frozen.lr == 0  # qsgf's RL takes the public encoder type
     tuned = load_scene_encoder(EncoderSection(checkpoint=str(models["qgfs"]), lr=1e-7), 32, 32)
-    assert isinstance(tuned, FineTunedSceneEncoder) and tuned.lr == 1e-7
+    assert isinstance(tuned, FineTunedSceneEncoder) and isinstance(tuned, qsgf.Encoder) and tuned.lr == 1e-7
     views = views_of(dataset, frozen.input_views)
     packed = tuned.prepare(views)
     assert packed.shape == (len(views.rgb), tuned.input_dim)
-    z = tuned(packed)
+    z = tuned.latent(packed)
     torch.testing.assert_close(z, frozen.prepare(views))
     z.sum().backward()
     assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in tuned.omega.parameters() if p.ndim > 1)
@@ -318,7 +320,12 @@ def test_gsrl_gaussians_are_the_unprojected_depth_inside_the_workspace(runs):
         torch.testing.assert_close(points[b, :, 3:6], colours[nearest.indices])  # with that pixel's colour
         assert (points[b, :, 6] > 0).all() and (points[b, :, 6] < 1).all()  # opacities
         torch.testing.assert_close(points[b, :, 10:].norm(dim=-1), torch.ones(256, dtype=torch.float64))  # unit quaternions
-    z = encoder(encoder.prepare(views))
+    with MultiViewDataset(dataset) as ds:
+        ep = ds.episode(0)
+    steps = {k: ep[k][:, encoder.input_views] for k in ("rgb", "depth", "K", "cam2world")}
+    prepared = torch.from_numpy(encoder.prepare_steps(steps))
+    torch.testing.assert_close(prepared, gaussian_points(encoder.gaussians, views, encoder.points).reshape(len(views.rgb), -1))
+    z = encoder.latent(prepared)
     assert z.shape == (len(views.rgb), encoder.latent_dim) and z.abs().max() <= 1
 
 
@@ -347,7 +354,7 @@ def test_curl_trains_its_contrastive_loss_during_rl_beside_the_critic(tmp_path):
     dataset, _ = write_tabletop_dataset(tmp_path / "tabletop.h5", episodes=4, steps=3)
     models = tiny_pretraining_runs(tmp_path, dataset, methods=("curl",))
     off = load_scene_encoder(EncoderSection(checkpoint=str(models["curl"]), curl=CURLSection(auxiliary=False)), 32, 32)
-    assert type(off) is PretrainedSceneEncoder
+    assert type(off) is qsgf.Encoder
     encoder = load_scene_encoder(EncoderSection(checkpoint=str(models["curl"])), 32, 32)
     assert isinstance(encoder, CURLSceneEncoder) and encoder.lr == 1e-3
     with pytest.raises(ValueError, match="encoder.curl"):

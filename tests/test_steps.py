@@ -39,6 +39,25 @@ def test_steps_are_the_episodes_arrays_in_order(tmp_path):
         StepDataset(path, keys=("colour",))
 
 
+def test_the_dataset_file_is_indexed_by_episode_and_step(tmp_path):
+    """MultiViewDataset[e, t] is StepDataset's item of (e, t) with every array the file holds."""
+    path, _ = write_tabletop_dataset(tmp_path / "d.h5", episodes=2, steps=3, views=2, size=16)
+    steps = StepDataset(path)
+    with MultiViewDataset(path) as ds:
+        for i in range(len(steps)):
+            e, t = steps.locate(i)
+            item, expected = ds[e, t], steps[i]
+            assert item.keys() == expected.keys() and {"rgb", "depth", "K", "cam2world", "action", "reward"} <= set(item)
+            assert all(np.array_equal(item[k], expected[k]) for k in item)
+        np.testing.assert_array_equal(ds[1, -1]["action"], ds.episode(1)["actions"][-1])
+        with pytest.raises(IndexError, match="step 3 is out of range for the 3 steps of episode 0"):
+            ds[0, 3]  # the last observation has no action: it is no step
+        with pytest.raises(IndexError, match="episode 2 is out of range for 2 episodes"):
+            ds[2, 0]
+        with pytest.raises(TypeError, match=r"indexed by \(episode, step\)"):
+            ds[0]
+
+
 def test_a_dataloader_with_two_workers_reads_what_one_process_reads(tmp_path):
     path, _ = write_tabletop_dataset(tmp_path / "d.h5", episodes=3, steps=2, views=2, size=16)
     steps = StepDataset(path)

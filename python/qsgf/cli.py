@@ -32,6 +32,27 @@ def _add_device(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _add_wandb(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--wandb",
+        metavar="PROJECT",
+        help='mirror the TensorBoard logs to this Weights & Biases project (pip install "qsgf[wandb]"; sets QSGF_WANDB)',
+    )
+
+
+def _use_wandb(project: str) -> None:
+    """QSGF_WANDB for this process and the workers it starts (qsgf.runs.tensorboard reads it),
+    after checking that wandb imports."""
+    import os
+
+    from qsgf.runs import WANDB, import_wandb
+
+    if not project.strip():
+        raise ValueError("--wandb: give a project name")
+    import_wandb()
+    os.environ[WANDB] = project
+
+
 # Every number a user gives a command, bounded before anything runs or is written: the least
 # and the most each flag takes (per command where they differ). Beyond the most, a command would
 # allocate or run for longer than any use here needs.
@@ -245,6 +266,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config value, e.g. train.epochs=2")
     p.add_argument("--restart", action="store_true", help="ignore an existing checkpoint in train.out and start over")
     p.add_argument("--quiet", action="store_true")
+    _add_wandb(p)
     p.set_defaults(run=commands.cmd_pretrain)
 
     p = sub.add_parser("render", help="render novel views of dataset states with a pretrained model, as PNG")
@@ -279,6 +301,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("config", help="TOML file, e.g. configs/rl-quickstart.toml")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config value, e.g. bcq.steps=500")
     p.add_argument("--quiet", action="store_true")
+    _add_wandb(p)
     p.set_defaults(run=commands.cmd_train_rl)
 
     p = sub.add_parser("eval", help="roll out the policy of one seed of a train-rl run in the simulator")
@@ -304,6 +327,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="ADDRESS",
         help="run the jobs of each stage as Ray tasks (a local Ray, or a cluster's address)",
     )
+    _add_wandb(p)
     p.set_defaults(run=commands.cmd_experiment)
 
     p = sub.add_parser("results", help="rebuild the results tables of Markdown files from the results ledger")
@@ -348,6 +372,8 @@ def main(argv: list[str] | None = None) -> int:
 
     name = " ".join(n for n in (args.command, getattr(args, "dataset_command", None) or getattr(args, "config_command", None)) if n)
     try:
+        if getattr(args, "wandb", None) is not None:
+            _use_wandb(args.wandb)
         return args.run(args)
     except (
         CommandError,

@@ -91,27 +91,74 @@ def is_pretrained_folder(path: str | os.PathLike) -> bool:
     return Path(path).is_dir() and (Path(path) / WEIGHTS).is_file()
 
 
-def locate(name: str | os.PathLike) -> Path | None:
+def locate(name: str | os.PathLike, what: str = "model") -> Path | None:
     """The shared-model folder `name` names: a local folder, or a Hub id ("owner/name") in the
-    local Hugging Face cache; None when `name` is a file (a model.pt); a one-line error for a
-    Hub id that is not in the cache."""
+    local Hugging Face cache; None when `name` is a file (a model.pt); a one-line error naming
+    the argument `what` for a Hub id that is not in the cache."""
     path = Path(name)
     if path.is_file():
         return None
     if is_pretrained_folder(path):
         return path
     if path.is_dir():
-        raise FileNotFoundError(f"model: {path} is a folder without {WEIGHTS}; give a model.pt or a folder of qsgf save-pretrained")
+        raise FileNotFoundError(f"{what}: {path} is a folder without {WEIGHTS}; give a model.pt or a folder of qsgf save-pretrained")
     text = str(name)
     if text.count("/") == 1 and not text.startswith((".", "/", "~")) and not text.endswith((".pt", ".pth")):
         snapshot = cached_snapshot(text)
         if snapshot is None:
             raise FileNotFoundError(
-                f"model: {text!r} is neither a file nor in the local Hugging Face cache; "
+                f"{what}: {text!r} is neither a file nor in the local Hugging Face cache; "
                 f"download it first (huggingface-cli download {text}): qsgf fetches nothing itself"
             )
         return snapshot
     return None
+
+
+def find_model(name: str | os.PathLike, what: str) -> Path:
+    """Where the pretrained model `name` is: its model.pt, or its shared folder (`locate`); a
+    one-line FileNotFoundError naming the argument `what` when there is neither."""
+    folder = locate(name, what)
+    if folder is not None:
+        return folder
+    if not Path(name).is_file():
+        raise FileNotFoundError(f"{what}: no file at {name} (give a `qsgf pretrain` run's model.pt or a folder of qsgf save-pretrained)")
+    return Path(name)
+
+
+def model_exists(name: str | os.PathLike) -> bool:
+    """Whether `find_model` finds `name` (a model.pt, a shared folder, or a cached Hub id)."""
+    try:
+        find_model(name, "model")
+    except FileNotFoundError:
+        return False
+    return True
+
+
+def model_content_id(name: str | os.PathLike, what: str = "model") -> str:
+    """The content identity (qsgf.provenance) of a pretrained model: its model.pt's, or for a
+    shared folder that of its config.json and weights together."""
+    import hashlib
+
+    from qsgf.provenance import content_id
+
+    found = find_model(name, what)
+    if found.is_file():
+        return content_id(found)
+    both = content_id(found / CONFIG) + content_id(found / WEIGHTS)
+    return "sha256:" + hashlib.sha256(both.encode()).hexdigest()
+
+
+def model_config(name: str | os.PathLike, what: str = "model") -> dict:
+    """The resolved pretraining config a model.pt or shared folder records, without its weights."""
+    from qsgf.atomic import PRETRAINING_CHECKPOINT
+
+    found = find_model(name, what)
+    if found.is_file():
+        return load_checkpoint(found, what, (PRETRAINED_MODEL, PRETRAINING_CHECKPOINT))["config"]
+    meta = read_json(found / CONFIG, what)
+    if meta.get("format") != FORMAT or "config" not in meta:
+        raise ValueError(f"{what}: {found / CONFIG} is not a qsgf shared model's config (format {meta.get('format')!r})")
+    return meta["config"]
 
 
 def cached_snapshot(repo_id: str) -> Path | None:

@@ -43,7 +43,14 @@ class Encoder(nn.Module):
     """A pretrained Omega as a torch module: the camera arrays of one step, or of a batch of
     steps, -> z. `forward` is differentiable (fine-tune it in your own learner, as DrQ and CURL
     users do: its parameters are Omega's); `encode` is the same under no_grad. `load_encoder`
-    returns it in eval mode."""
+    returns it in eval mode.
+
+    It is also the frozen encoder of qsgf's own RL (the `qsgf.rl.encoders.SceneEncoder`
+    interface: `prepare_steps` is z of each step, `latent` the identity, `lr` 0), so that a
+    user's agent and qsgf's see the same z through the same code."""
+
+    lr = 0.0  # frozen in qsgf's RL (the encoders of qsgf.rl.encoders that learn subclass it)
+    standardise_latent = True  # a pretrained z is standardised by the agents (qsgf.rl.state)
 
     def __init__(self, omega: nn.Module, method: str, checkpoint: str, ring_views: int, input_views: list[int], latent_dim: int):
         super().__init__()
@@ -58,6 +65,27 @@ class Encoder(nn.Module):
     def device(self) -> torch.device:
         """Where Omega runs."""
         return module_device(self.omega)
+
+    @property
+    def input_dim(self) -> int:
+        """Length of `prepare`'s vector per step: z itself for the frozen encoder."""
+        return self.latent_dim
+
+    @torch.no_grad()
+    def prepare(self, views: Views) -> torch.Tensor:
+        """(B, input_dim) of a batch of Views on the encoder's device: z, without gradient."""
+        return self.omega(*views)
+
+    def prepare_steps(self, steps: dict[str, np.ndarray], chunk: int = 64) -> np.ndarray:
+        """(T, input_dim) float32 of a run of T steps' arrays as a dataset stores them (rgb
+        (T, V, H, W, 3) uint8, depth (T, V, H, W), K, cam2world, and segmentation where
+        `needs_segmentation`), `prepare` in chunks of `chunk` steps on the encoder's device."""
+        device = self.device
+        return torch.cat([self.prepare(piece.to(device)).cpu() for piece in Views.of_steps(steps).chunks(chunk)]).numpy()
+
+    def latent(self, inputs: torch.Tensor) -> torch.Tensor:
+        """z (B, latent_dim) of `prepare`'s vectors (B, input_dim): the identity here."""
+        return inputs
 
     def __repr__(self) -> str:
         return (
@@ -173,34 +201,37 @@ def encoder_of(model: nn.Module, cfg, path: str | os.PathLike) -> Encoder:
 
 
 class LatentObservation(gym.ObservationWrapper):
-    """A `qsgf.MultiViewEnv` whose observation becomes [z, proprio] (float32): the state the
-    paper's agents see. The env must render the encoder's input cameras (`MultiViewEnv.for_encoder`)."""
+    """A `qsgf.MultiViewEnv` whose observation becomes [encoder input, proprio] (float32): for a
+    `qsgf.Encoder` that is [z, proprio], the state the paper's agents see; for the encoders of
+    qsgf's RL that learn (qsgf.rl.encoders) it is what they take in, and their `latent` maps it
+    to z. The env must render the encoder's input cameras (`MultiViewEnv.for_encoder`).
+    `one_thread`: encode on one torch thread (`one_torch_thread`), which a process that forks
+    env workers needs; qsgf's own evaluation encodes on the run's threads instead."""
 
-    def __init__(self, env: gym.Env, encoder: Encoder):
+    def __init__(self, env: gym.Env, encoder, one_thread: bool = True):
         super().__init__(env)
         cameras = getattr(env.unwrapped, "ring_positions", None)
         if cameras is not None and list(cameras) != list(encoder.input_views):
             raise ValueError(
-                f"env: renders ring positions {list(cameras)}, the encoder takes {encoder.input_views} "
+                f"env: renders ring positions {list(cameras)}, the encoder takes {list(encoder.input_views)} "
                 f"(make it with MultiViewEnv.for_encoder)"
             )
         adapter = getattr(env.unwrapped, "adapter", None)
-        if adapter is not None:
+        if adapter is not None and getattr(encoder, "needs_segmentation", False):
             encoder.check_segmentation_table(adapter.segmentation_table, f"env {env.unwrapped.env_id}")
-        self.encoder = encoder
+        self.encoder, self.one_thread = encoder, one_thread
         proprio = env.observation_space["proprio"].shape[0]
-        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (encoder.latent_dim + proprio,), np.float32)
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (encoder.input_dim + proprio,), np.float32)
 
     @property
     def horizon(self) -> int:
         return int(self.env.unwrapped.horizon)
 
     def observation(self, observation: dict[str, np.ndarray]) -> np.ndarray:
-        with one_torch_thread():
-            z = self.encoder.encode(
-                observation["rgb"], observation["depth"], observation["K"], observation["cam2world"], observation.get("segmentation")
-            )
-        return np.concatenate([z.cpu().numpy(), observation["proprio"]]).astype(np.float32)
+        steps = {k: v[None] for k, v in observation.items() if k != "proprio"}
+        with one_torch_thread() if self.one_thread else contextlib.nullcontext():
+            scene = self.encoder.prepare_steps(steps)[0]
+        return np.concatenate([scene, observation["proprio"]]).astype(np.float32)
 
 
 @contextlib.contextmanager

@@ -207,6 +207,24 @@ class MultiViewDataset:
     def __len__(self) -> int:
         return len(self.episode_names)
 
+    def __getitem__(self, key: tuple[int, int]) -> dict[str, np.ndarray]:
+        """`ds[e, t]`: step t of episode e (t < its number of actions), read alone: every
+        observation array the file holds at t, with its action, reward and success
+        (`qsgf.data.steps.StepDataset` is the same items as a flat torch Dataset, for a
+        DataLoader)."""
+        if not (isinstance(key, tuple) and len(key) == 2 and all(isinstance(i, (int, np.integer)) for i in key)):
+            raise TypeError(
+                f"index: a dataset is indexed by (episode, step), e.g. ds[0, 5]; got {key!r} (ds.episode(e) loads a whole episode)"
+            )
+        e, t = (int(i) for i in key)
+        if not -len(self) <= e < len(self):
+            raise IndexError(f"episode {e} is out of range for {len(self)} episodes of {self.path}")
+        group = self.group(e)
+        steps = len(group["actions"])
+        if not -steps <= t < steps:
+            raise IndexError(f"step {t} is out of range for the {steps} steps of episode {e} of {self.path}")
+        return step_item(group, t % steps, [k for k in (*OBSERVATION_KEYS, "object") if k in group])
+
     def episode(self, index: int) -> dict[str, np.ndarray]:
         """All arrays of one episode, loaded."""
         g = self.group(index)
@@ -239,6 +257,19 @@ class MultiViewDataset:
 
     def __exit__(self, *exc):
         self.close()
+
+
+STEP_VALUES = {"actions": "action", "rewards": "reward", "success": "success"}  # per-step arrays, by their item names
+
+
+def step_item(group, t: int, keys: Sequence[str], next_observation: bool = False) -> dict[str, np.ndarray]:
+    """Step t of an episode's HDF5 group: the observation arrays `keys` at t, its action,
+    reward and success, and with `next_observation` the arrays at t + 1 under "next_" keys."""
+    item = {k: group[k][t] for k in keys}
+    item.update({name: group[k][t] for k, name in STEP_VALUES.items()})
+    if next_observation:
+        item.update({f"next_{k}": group[k][t + 1] for k in keys})
+    return item
 
 
 def check_disjoint(seeds: list[int], dataset: str | os.PathLike) -> None:

@@ -1,6 +1,7 @@
 """A dataset file as a `torch.utils.data.Dataset` of its steps, for a user's own DataLoader.
 
-Item i is one step (episode e, time t < T_e) of `qsgf.data.dataset.MultiViewDataset`'s layout:
+Item i is one step (episode e, time t < T_e) of `qsgf.data.dataset.MultiViewDataset`'s layout,
+the item `MultiViewDataset[e, t]` reads (`locate(i)` gives (e, t)):
 that step's observation arrays (rgb, depth, K, cam2world, segmentation, proprio, and object
 where the file has it), its action, reward and success, and the observation after it under
 "next_" keys when `next_observation` is on. Items are numpy arrays, so that the default
@@ -19,9 +20,7 @@ from typing import Sequence
 import numpy as np
 from torch.utils.data import Dataset
 
-from qsgf.data.dataset import OBSERVATION_KEYS, MultiViewDataset
-
-STEP_VALUES = {"actions": "action", "rewards": "reward", "success": "success"}
+from qsgf.data.dataset import OBSERVATION_KEYS, MultiViewDataset, step_item
 
 
 class StepDataset(Dataset):
@@ -57,12 +56,7 @@ class StepDataset(Dataset):
 
     def __getitem__(self, index: int) -> dict[str, np.ndarray]:
         episode, t = self.locate(index)
-        group = self._file_of_this_process().group(episode)
-        item = {k: group[k][t] for k in self.keys}
-        item.update({name: group[k][t] for k, name in STEP_VALUES.items()})
-        if self.next_observation:
-            item.update({f"next_{k}": group[k][t + 1] for k in self.keys})
-        return item
+        return step_item(self._file_of_this_process().group(episode), t, self.keys, self.next_observation)
 
     def _file_of_this_process(self) -> MultiViewDataset:
         if self._dataset is None or self._pid != os.getpid():

@@ -89,9 +89,9 @@ def make_env(cfg: RLConfig, encoder, seed: int, render_mode: str | None = None):
     """The simulator of `cfg` observed through `encoder` as in training: its cameras at the
     data's image size and mesh detail, reset from `seed`; `render_mode` "rgb_array" renders
     the encoder's input views side by side."""
-    from qsgf.rl.latent_env import LatentEnv
+    from qsgf.rl.latent_env import latent_env
 
-    return LatentEnv(
+    return latent_env(
         cfg.env.id,
         encoder,
         cfg.env.size,

@@ -10,7 +10,7 @@ small networks and costs a Fisher solve per iteration).
 
 Read top to bottom: config, networks, behaviour cloning, the PPO loop with the demonstration
 term (evaluated by `qsgf.rl.latent_env.rollout_success`). Observations are vectors: for ManiSkill they
-are [encoder input, proprio] from `qsgf.rl.latent_env.LatentEnv`, mapped to [z, proprio] by the agent's
+are [encoder input, proprio] from `qsgf.rl.latent_env.latent_env`, mapped to [z, proprio] by the agent's
 `ObservationState` (so a fine-tuned encoder learns through the PPO loss); any gymnasium env with
 a Box observation works (tests use qsgf.rl.toy). The envs are one simulator each
 (`vector_envs`) or, for ManiSkill on a GPU, one simulation of them all

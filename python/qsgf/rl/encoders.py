@@ -3,30 +3,32 @@
 An encoder works in two stages, so that stored observations cost what they must:
 `prepare_steps(steps)` turns the arrays of a run of time steps (the encoder's input cameras'
 rgb, depth, K, cam2world, and the privileged `object` state) into a vector per step (no
-gradient; what the environments return and the offline data holds), and `forward(inputs)` maps
+gradient; what the environments return and the offline data holds), and `latent(inputs)` maps
 those vectors to z (differentiable where the encoder learns during RL, at `lr`).
 
   * `LowDimEncoder` (`encoder.method = "lowdim"`): no camera; the simulator's privileged object
     state (robomimic's `object` observation) is z. The upper bound of every results table: a
     learned encoder is measured by how close it comes to it on the same data and budget.
 
-  * `PretrainedSceneEncoder`: Omega of a `qsgf pretrain` run (QGFS or a baseline; the method
-    is read from the checkpoint), frozen: `prepare` is Omega, `forward` the identity.
-  * `FineTunedSceneEncoder`: the same Omega fine-tuned by the RL loss at a small learning rate
-    (the paper: "we set the learning rate of the pretrained 3D-aware encoder to be a very small
-    value, i.e. 1e-7"): `prepare` packs the views, `forward` runs Omega on them.
+  * `qsgf.Encoder`, the public encoder type: Omega of a `qsgf pretrain` run (QGFS or a
+    baseline; the method is read from the checkpoint), frozen: `prepare` is Omega, `latent`
+    the identity. A user's agent and qsgf's see the same z through it.
+  * `FineTunedSceneEncoder`, a `qsgf.Encoder` whose Omega is fine-tuned by the RL loss at a
+    small learning rate (the paper: "we set the learning rate of the pretrained 3D-aware
+    encoder to be a very small value, i.e. 1e-7"): `prepare` packs the views, `latent` runs
+    Omega on them.
   * `CURLSceneEncoder`: a CURL checkpoint's Omega as CURL trains it (Srinivas et al. 2020):
     learning from the critic's loss and, beside it, from CURL's contrastive loss between two
     random shifts of the batch's views, the keys from a momentum copy (`auxiliary_loss` and
     `after_step`, called by the offline loop). The pretraining is its warm start.
   * `GSRLSceneEncoder`: the GSRL baseline: `prepare` turns the views into Gaussians with the
-    pretrained (frozen) GSRL network, `forward` is a PointNet trained from scratch by RL.
+    pretrained (frozen) GSRL network, `latent` is a PointNet trained from scratch by RL.
 
 `input_views` are the ring positions the encoder was pretrained on, in order (`input_views` of
 the pretraining ring); environments render only those cameras.
 
 `load_scene_encoder` puts the encoder on the run's device (RLConfig.device): `prepare_steps`
-takes numpy arrays, runs on that device and returns numpy arrays on the CPU; `forward` takes
+takes numpy arrays, runs on that device and returns numpy arrays on the CPU; `latent` takes
 and returns tensors on the device.
 """
 
@@ -41,16 +43,17 @@ import numpy as np
 import torch
 from torch import nn
 
-from qsgf.atomic import PRETRAINED_MODEL, PRETRAINING_CHECKPOINT, load_checkpoint
 from qsgf.devices import module_device, resolve_device
 from qsgf.model.views import Views
+from qsgf.pretrained import model_config
+from qsgf.representation import Encoder, load_encoder
 
 # Encoder methods that need no `qsgf pretrain` checkpoint.
 LOWDIM = "lowdim"
 
 
 class SceneEncoder(Protocol):
-    """What the RL code needs of an encoder (an nn.Module)."""
+    """What the RL code needs of an encoder (an nn.Module; `qsgf.Encoder` is one)."""
 
     checkpoint: str  # the `qsgf pretrain` model.pt it came from
     latent_dim: int  # length of z
@@ -66,7 +69,7 @@ class SceneEncoder(Protocol):
         (T, D), and segmentation (T, V, H, W) where there is one (NeRF-RL's object encoder,
         `needs_segmentation`, reads it); without gradient."""
 
-    def forward(self, inputs: torch.Tensor) -> torch.Tensor:
+    def latent(self, inputs: torch.Tensor) -> torch.Tensor:
         """(B, input_dim) -> z (B, latent_dim); differentiable in the parameters that learn."""
 
     # Optional, for encoders trained by a loss of their own during RL (CURL):
@@ -102,7 +105,7 @@ class CURLSection:
 class EncoderSection:
     # "lowdim": the privileged low-dimensional state, no checkpoint; "": the checkpoint's method.
     method: str = ""
-    checkpoint: str = ""  # model.pt of a `qsgf pretrain` run
+    checkpoint: str = ""  # model.pt of a `qsgf pretrain` run, a folder of `qsgf save-pretrained`, or its Hub id in the local cache
     # Learning rate of a pretrained encoder during RL: 0 = frozen; the paper fine-tunes at 1e-7.
     lr: float = 0.0
     gsrl: GSRLSection = field(default_factory=GSRLSection)
@@ -134,49 +137,16 @@ class LowDimEncoder(nn.Module):
             )
         return np.asarray(obj, dtype=np.float32)
 
-    def forward(self, inputs: torch.Tensor) -> torch.Tensor:
+    def latent(self, inputs: torch.Tensor) -> torch.Tensor:
         return inputs
 
 
-class _ViewEncoder(nn.Module):
-    """Encoders whose input is the views: `prepare_steps` runs `prepare` in chunks, on the
-    encoder's device."""
-
-    def prepare_steps(self, steps: dict[str, np.ndarray], chunk: int = 64) -> np.ndarray:
-        device = module_device(self)
-        return torch.cat([self.prepare(piece.to(device)).cpu() for piece in Views.of_steps(steps).chunks(chunk)]).numpy()
-
-
-class PretrainedSceneEncoder(_ViewEncoder):
-    """Omega of a `qsgf pretrain` run (its model.pt), frozen; decoders and heads are dropped."""
-
-    lr = 0.0
-    standardise_latent = True  # a pretrained z is standardised by the agents (qsgf.rl.state)
-
-    def __init__(self, checkpoint: str | os.PathLike):
-        super().__init__()
-        from qsgf.representation import load_encoder
-
-        encoder = load_encoder(checkpoint, "cpu")  # load_scene_encoder moves it
-        self.method, self.checkpoint, self.omega = encoder.method, encoder.checkpoint, encoder.omega.requires_grad_(False)
-        self.latent_dim = self.input_dim = encoder.latent_dim
-        self.ring_views, self.input_views = encoder.ring_views, encoder.input_views
-        self.needs_segmentation = encoder.needs_segmentation
-        self.check_segmentation_table = encoder.check_segmentation_table
-
-    @torch.no_grad()
-    def prepare(self, views: Views) -> torch.Tensor:
-        return self.omega(*views)
-
-    def forward(self, inputs: torch.Tensor) -> torch.Tensor:
-        return inputs
-
-
-class FineTunedSceneEncoder(PretrainedSceneEncoder):
-    """Omega learning at `lr` during RL; an observation is its packed views (`pack_views`)."""
+class FineTunedSceneEncoder(Encoder):
+    """A pretrained Omega learning at `lr` during RL; an observation is its packed views (`pack_views`)."""
 
     def __init__(self, checkpoint: str | os.PathLike, lr: float, width: int, height: int):
-        super().__init__(checkpoint)
+        frozen = load_encoder(checkpoint, "cpu")  # load_scene_encoder moves it
+        super().__init__(frozen.omega, frozen.method, frozen.checkpoint, frozen.ring_views, frozen.input_views, frozen.latent_dim)
         if self.needs_segmentation:
             raise ValueError(
                 f"encoder.lr: {checkpoint} is NeRF-RL's object encoder, which stays frozen during RL here "
@@ -185,8 +155,11 @@ class FineTunedSceneEncoder(PretrainedSceneEncoder):
         self.lr = lr
         self.omega.requires_grad_(True)
         self.shape = (len(self.input_views), height, width)
+
+    @property
+    def input_dim(self) -> int:
         V, H, W = self.shape
-        self.input_dim = V * H * W * 4 + V * 25
+        return V * H * W * 4 + V * 25
 
     @torch.no_grad()
     def prepare(self, views: Views) -> torch.Tensor:
@@ -194,7 +167,7 @@ class FineTunedSceneEncoder(PretrainedSceneEncoder):
             raise ValueError(f"views: the encoder was set up for (views, height, width) = {self.shape}, got {tuple(views.depth.shape[1:])}")
         return pack_views(views)
 
-    def forward(self, inputs: torch.Tensor) -> torch.Tensor:
+    def latent(self, inputs: torch.Tensor) -> torch.Tensor:
         v = unpack_views(inputs, *self.shape)
         return self.omega(v.rgb, v.depth, v.K, v.cam2world)
 
@@ -262,7 +235,7 @@ def unpack_views(packed: torch.Tensor, V: int, H: int, W: int) -> Views:
     return Views(rgb.reshape(B, V, H, W, 3), depth.reshape(B, V, H, W), K.reshape(B, V, 3, 3), pose.reshape(B, V, 4, 4))
 
 
-class GSRLSceneEncoder(_ViewEncoder):
+class GSRLSceneEncoder(nn.Module):
     """GSRL: Gaussians from the frozen pretrained network, a PointNet over them (qsgf.baselines.gsrl)."""
 
     standardise_latent = False  # LayerNorm + tanh already fix the PointNet's scale
@@ -285,12 +258,18 @@ class GSRLSceneEncoder(_ViewEncoder):
         self.input_views = input_positions(cfg.data)
 
     @torch.no_grad()
-    def prepare(self, views: Views) -> torch.Tensor:
+    def prepare_steps(self, steps: dict[str, np.ndarray], chunk: int = 64) -> np.ndarray:
+        """The Gaussians of each step's views, `points` of them flattened, in chunks on the encoder's device."""
         from qsgf.baselines.gsrl import gaussian_points
 
-        return gaussian_points(self.gaussians, views, self.points).reshape(len(views.rgb), -1)
+        device = module_device(self)
+        pieces = [
+            gaussian_points(self.gaussians, v.to(device), self.points).reshape(len(v.rgb), -1).cpu()
+            for v in Views.of_steps(steps).chunks(chunk)
+        ]
+        return torch.cat(pieces).numpy()
 
-    def forward(self, inputs: torch.Tensor) -> torch.Tensor:
+    def latent(self, inputs: torch.Tensor) -> torch.Tensor:
         return self.pointnet(inputs.reshape(len(inputs), self.points, -1))
 
 
@@ -313,9 +292,7 @@ def _load_scene_encoder(section: EncoderSection, width: int, height: int, object
         raise ValueError("encoder.checkpoint: give the model.pt of a `qsgf pretrain` run")
     if section.lr < 0:
         raise ValueError(f"encoder.lr must be >= 0 (0 = frozen), got {section.lr}")
-    if not Path(section.checkpoint).exists():
-        raise FileNotFoundError(f"encoder.checkpoint: no file at {section.checkpoint} (give a `qsgf pretrain` run's model.pt)")
-    method = load_checkpoint(section.checkpoint, "encoder.checkpoint", (PRETRAINED_MODEL, PRETRAINING_CHECKPOINT))["config"]["method"]
+    method = model_config(section.checkpoint, "encoder.checkpoint")["method"]  # a model.pt or a shared folder (qsgf.pretrained)
     if method == "gsrl":
         return GSRLSceneEncoder(section.checkpoint, section.gsrl)
     curl = method == "curl" and section.curl.auxiliary
@@ -325,4 +302,4 @@ def _load_scene_encoder(section: EncoderSection, width: int, height: int, object
         return CURLSceneEncoder(section.checkpoint, section.curl, width, height)
     if section.lr > 0:
         return FineTunedSceneEncoder(section.checkpoint, section.lr, width, height)
-    return PretrainedSceneEncoder(section.checkpoint)
+    return load_encoder(section.checkpoint, "cpu")

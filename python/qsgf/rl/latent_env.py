@@ -1,7 +1,7 @@
 """A simulator as a gymnasium env whose observation is [encoder input, proprio]: the adapter
 renders the scene encoder's cameras (its ring positions only; qsgf.envs.gym_env) and the
 encoder's `prepare_steps` turns them into its input (z itself for a frozen encoder; see
-qsgf.rl.encoders). The agents map it to
+qsgf.rl.encoders), through the public wrapper `qsgf.LatentObservation`. The agents map it to
 their state with `qsgf.rl.state.ObservationState`. `LatentVectorEnv` is the same observation
 for many envs simulated together (ManiSkill3's GPU simulation), the encoder applied to all of
 them at once. Also: the evaluation of a policy by its success rate in any gymnasium env or
@@ -14,62 +14,46 @@ import numpy as np
 
 from qsgf.progress import Progress
 from qsgf.progress import bar as progress_bar
+from qsgf.representation import LatentObservation
 from qsgf.reset_seeds import evaluation_seeds
 
 
-class LatentEnv(gym.ObservationWrapper):
-    """`env_id` rendered by the encoder's input cameras only, observed as [encoder input, proprio].
-    The encoder runs on its own device; observations come back as float32 arrays on the CPU,
-    and the policies convert them onto theirs."""
+def latent_env(
+    env_id: str,
+    encoder,
+    width: int,
+    height: int,
+    seed: int = 0,
+    horizon: int | None = None,
+    control_mode: str = "",
+    mesh_detail: float = 1.0,
+    render_mode: str | None = None,
+) -> LatentObservation:
+    """`env_id` rendered by the encoder's input cameras only, observed as [encoder input,
+    proprio] by `qsgf.LatentObservation` (the wrapper users take), encoding on the run's
+    threads. The encoder runs on its own device; observations come back as float32 arrays on
+    the CPU, and the policies convert them onto theirs."""
+    from qsgf.envs.gym_env import MultiViewEnv
 
-    def __init__(
-        self,
-        env_id: str,
-        encoder,
-        width: int,
-        height: int,
-        seed: int = 0,
-        horizon: int | None = None,
-        control_mode: str = "",
-        mesh_detail: float = 1.0,
-        render_mode: str | None = None,
-    ):
-        from qsgf.envs.gym_env import MultiViewEnv
-
-        super().__init__(
-            MultiViewEnv(
-                env_id,
-                views=encoder.ring_views,
-                ring_subset=list(encoder.input_views) or None,
-                width=width,
-                height=height,
-                horizon=horizon or 0,
-                control_mode=control_mode,
-                seed=seed,
-                mesh_detail=mesh_detail,
-                render_mode=render_mode,
-            )
-        )
-        if getattr(encoder, "needs_segmentation", False):
-            encoder.check_segmentation_table(self.env.adapter.segmentation_table, env_id)
-        self.encoder = encoder
-        dim = encoder.input_dim + self.env.observation_space["proprio"].shape[0]
-        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (dim,), np.float32)
-
-    @property
-    def horizon(self) -> int:
-        return int(self.env.unwrapped.horizon)
-
-    def observation(self, observation: dict[str, np.ndarray]) -> np.ndarray:
-        steps = {k: v[None] for k, v in observation.items() if k != "proprio"}
-        scene = self.encoder.prepare_steps(steps)[0]
-        return np.concatenate([scene, observation["proprio"]]).astype(np.float32)
+    env = MultiViewEnv(
+        env_id,
+        views=encoder.ring_views,
+        ring_subset=list(encoder.input_views) or None,
+        width=width,
+        height=height,
+        horizon=horizon or 0,
+        control_mode=control_mode,
+        seed=seed,
+        mesh_detail=mesh_detail,
+        render_mode=render_mode,
+    )
+    return LatentObservation(env, encoder, one_thread=False)
 
 
 class LatentVectorEnv(gym.vector.VectorEnv):
     """`num_envs` copies of a ManiSkill task simulated and rendered together on `device`
     (ManiSkill3's PhysX GPU backend and batched cameras on CUDA; the CPU simulates one), each
-    observed as `LatentEnv` observes one: [encoder input, proprio], the encoder's
+    observed as `latent_env` observes one: [encoder input, proprio], the encoder's
     `prepare_steps` run on every env's views in one batch on the encoder's device.
 
     Episodes end at termination or at the horizon and restart in the same step, as

@@ -155,7 +155,7 @@ def fit_offline(
             if k in batch:
                 with torch.set_grad_enabled(k == "obs" and "encoder" in optimizers):
                     if k == "obs" and shared_query:
-                        query = encoder(mapped[k][:, : state.split])
+                        query = encoder.latent(mapped[k][:, : state.split])
                     mapped[k] = state(mapped[k], query if k == "obs" else None)
         return mapped, query
 

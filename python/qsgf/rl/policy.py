@@ -13,6 +13,7 @@ import torch
 from qsgf.atomic import RL_CHECKPOINT, load_checkpoint, read_json
 from qsgf.data.dataset import check_disjoint
 from qsgf.devices import resolve_device
+from qsgf.pretrained import model_exists
 from qsgf.reset_seeds import evaluation_seeds
 from qsgf.rl.algorithms import algorithm
 from qsgf.rl.config import RLConfig, dataset_object_dim, make_env
@@ -59,8 +60,15 @@ def _load_policy(run_dir: str | os.PathLike, device: str | torch.device, best: b
         cfg = config_io.from_dict(RLConfig, stored_cfg)
     except ValueError as err:
         raise ValueError(f"RUN: {cfg_file}: {err} (the run's config was edited or is damaged)") from None
-    for what, path in (("dataset", cfg.dataset), ("encoder.checkpoint", cfg.encoder.checkpoint if cfg.encoder.method != LOWDIM else "")):
-        if path and not Path(path).exists():
+    for what, path, there in (
+        ("dataset", cfg.dataset, Path(cfg.dataset).exists),
+        (
+            "encoder.checkpoint",
+            cfg.encoder.checkpoint if cfg.encoder.method != LOWDIM else "",
+            lambda: model_exists(cfg.encoder.checkpoint),
+        ),
+    ):
+        if path and not there():
             where = (
                 " (a relative path is read from the folder `qsgf train-rl` ran in: run from there)" if not Path(path).is_absolute() else ""
             )

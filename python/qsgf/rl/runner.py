@@ -5,7 +5,7 @@ tables) and learning curves (CSV per seed, one PNG with the mean and spread).
 Offline algorithms (bcq, iql, iris) train on `dataset`, whose views are turned once into the
 encoder's input (`prepare`: z for a frozen encoder, the views for a fine-tuned one, Gaussians
 for GSRL) and cached in `out`; DAPG behaviour-clones `dataset`'s episodes and then interacts
-with the simulator through `qsgf.rl.latent_env.LatentEnv`. `encoder.lr` > 0 fine-tunes the
+with the simulator through `qsgf.rl.latent_env.latent_env`. `encoder.lr` > 0 fine-tunes the
 pretrained encoder with the RL loss (the paper: 1e-7); GSRL's PointNet always learns. Every
 seed starts from the pretrained encoder. Evaluation always rolls the policy out in the
 simulator. Every seed's run resumes from its checkpoint; a finished seed is skipped.
@@ -31,12 +31,13 @@ import torch
 from qsgf.atomic import ENCODED_DATASET, atomic_path, atomic_save, load_checkpoint, read_json
 from qsgf.data.dataset import check_disjoint
 from qsgf.devices import resolve_device
+from qsgf.pretrained import model_content_id
 from qsgf.progress import Progress
 from qsgf.provenance import check_made_from, content_id
 from qsgf.reset_seeds import evaluation_seeds
 from qsgf.rl.algorithms import SeedRun, algorithm
 from qsgf.rl.config import RLConfig, dataset_object_dim, make_env
-from qsgf.rl.encoders import LOWDIM, load_scene_encoder
+from qsgf.rl.encoders import LOWDIM, SceneEncoder, load_scene_encoder
 from qsgf.runs import check_same_run
 
 
@@ -44,9 +45,8 @@ def inputs_of(cfg: RLConfig) -> dict[str, str]:
     """The content identities (qsgf.provenance) of what a run's seeds learn from: the dataset
     and the pretrained encoder (its method for the low-dim state, which has no file)."""
     lowdim = cfg.encoder.method == LOWDIM  # it reads no checkpoint, whatever the section names
-    if not lowdim and not Path(cfg.encoder.checkpoint).is_file():
-        raise FileNotFoundError(f"encoder.checkpoint: no file at {cfg.encoder.checkpoint!r} (give a `qsgf pretrain` run's model.pt)")
-    return {"dataset": content_id(cfg.dataset), "encoder": LOWDIM if lowdim else content_id(cfg.encoder.checkpoint)}
+    encoder = LOWDIM if lowdim else model_content_id(cfg.encoder.checkpoint, "encoder.checkpoint")
+    return {"dataset": content_id(cfg.dataset), "encoder": encoder}
 
 
 def encode_dataset(dataset: str | os.PathLike, encoder, cache: Path | None = None) -> list[dict[str, np.ndarray]]:
@@ -56,10 +56,13 @@ def encode_dataset(dataset: str | os.PathLike, encoder, cache: Path | None = Non
     and of the encoder's checkpoint."""
     from qsgf.data.dataset import MultiViewDataset
 
-    checkpoint = Path(encoder.checkpoint)
+    try:
+        made_from = model_content_id(encoder.checkpoint)  # a model.pt or a shared folder, by content
+    except FileNotFoundError:
+        made_from = encoder.checkpoint  # the low-dimensional state, or an encoder without a file
     key = {
         "dataset": content_id(dataset),
-        "encoder": content_id(checkpoint) if checkpoint.is_file() else encoder.checkpoint,
+        "encoder": made_from,
         "kind": type(encoder).__name__,
         "input_dim": encoder.input_dim,
     }
@@ -266,7 +269,7 @@ def warn_without_successes(dataset: str | os.PathLike) -> None:
             )
 
 
-def _check(cfg: RLConfig) -> tuple[torch.device, int]:
+def _check(cfg: RLConfig) -> tuple[torch.device, int, SceneEncoder]:
     """The values the config's types and ranges cannot say: algorithm, dataset, env id,
     device, encoder; returns the device and the dataset's object-state size."""
     from qsgf.envs.registry import check_task
@@ -290,17 +293,18 @@ def _check(cfg: RLConfig) -> tuple[torch.device, int]:
     device = resolve_device(cfg.device)
     batched_simulation(cfg, device)
     object_dim = dataset_object_dim(cfg.dataset)
-    load_scene_encoder(cfg.encoder, cfg.env.size, cfg.env.size, object_dim, device)
-    return device, object_dim
+    encoder = load_scene_encoder(cfg.encoder, cfg.env.size, cfg.env.size, object_dim, device)  # the one load of this process
+    return device, object_dim, encoder
 
 
-def _train_rl(cfg: RLConfig, progress: Progress, device: torch.device, object_dim: int, on_finished: OnFinished | None) -> dict:
+def _train_rl(
+    cfg: RLConfig, progress: Progress, device: torch.device, object_dim: int, encoder: SceneEncoder, on_finished: OnFinished | None
+) -> dict:
     spec = algorithm(cfg.algorithm)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     out = Path(cfg.out)
     claim_run_folder(out, cfg)
-    encoder = load_scene_encoder(cfg.encoder, cfg.env.size, cfg.env.size, object_dim, device)
     episodes = encode_dataset(cfg.dataset, encoder, out / "encoder-inputs.pt")
     finals, curves = {}, {}
     settings = seed_settings(cfg)
@@ -319,7 +323,7 @@ def _train_rl(cfg: RLConfig, progress: Progress, device: torch.device, object_di
             finals[seed], curves[seed] = final, curve
     else:
         for seed in pending:
-            finals[seed], curves[seed] = _train_seed(cfg, seed, episodes, device, object_dim, progress, on_finished)
+            finals[seed], curves[seed] = _train_seed(cfg, seed, episodes, device, object_dim, encoder, progress, on_finished)
     rates = [finals[s]["success_rate"] for s in cfg.seeds]
     summary = {
         "algorithm": cfg.algorithm,
@@ -361,13 +365,15 @@ def _train_seed(
     episodes: list[dict],
     device: torch.device,
     object_dim: int,
+    encoder: SceneEncoder,
     progress: Progress,
     on_finished: OnFinished | None = None,
 ) -> tuple[dict, list[dict]]:
     """One seed from the pretrained encoder to its final evaluation (resuming its checkpoint);
     writes and returns its final results and learning curve, and hands the record written
     (final.json's) to `on_finished(cfg, method, seed, record)` if given (the results ledger's
-    writer, qsgf.experiments.ledger.record_seed)."""
+    writer, qsgf.experiments.ledger.record_seed). `encoder` is the process's, loaded once:
+    a frozen one serves every seed, one that learns is read again for each."""
     import time
 
     started = time.perf_counter()
@@ -379,7 +385,8 @@ def _train_seed(
     with atomic_path(run / "inputs.json") as tmp:
         Path(tmp).write_text(json.dumps(inputs))
     torch.manual_seed(seed)
-    encoder = load_scene_encoder(cfg.encoder, cfg.env.size, cfg.env.size, object_dim, device)  # every seed from the pretrained weights
+    if encoder.lr > 0:  # an encoder that learns starts every seed from the pretrained weights; a frozen one is shared
+        encoder = load_scene_encoder(cfg.encoder, cfg.env.size, cfg.env.size, object_dim, device)
     section = getattr(cfg, cfg.algorithm)
     seed_run = SeedRun(
         type(section)(**{**asdict(section), "seed": seed}),
@@ -413,7 +420,7 @@ def _seed_process(
         torch.set_num_threads(cfg.threads)
     encoder = load_scene_encoder(cfg.encoder, cfg.env.size, cfg.env.size, object_dim, device)
     episodes = encode_dataset(cfg.dataset, encoder, Path(cfg.out) / "encoder-inputs.pt")
-    return _train_seed(cfg, seed, episodes, torch.device(device), object_dim, progress, on_finished)
+    return _train_seed(cfg, seed, episodes, torch.device(device), object_dim, encoder, progress, on_finished)
 
 
 def _train_in_workers(

@@ -1,5 +1,5 @@
 """The state the RL networks see: an observation [encoder input, proprio] (what
-`qsgf.rl.latent_env.LatentEnv` returns and the offline data stores) -> [z, proprio], standardised.
+`qsgf.rl.latent_env.latent_env` returns and the offline data stores) -> [z, proprio], standardised.
 
 Standardisation uses the mean and std of the training data's states, measured once before
 training and then fixed: a pretrained latent varies across states far less than its offset
@@ -50,7 +50,7 @@ class ObservationState(nn.Module):
     def unscaled(self, obs: torch.Tensor, latent: torch.Tensor | None = None) -> torch.Tensor:
         if self.encoder is None:
             return obs
-        z = self.encoder(obs[..., : self.split]) if latent is None else latent
+        z = self.encoder.latent(obs[..., : self.split]) if latent is None else latent
         return torch.cat([z, obs[..., self.split :]], dim=-1)
 
     def forward(self, obs: torch.Tensor, latent: torch.Tensor | None = None) -> torch.Tensor:
