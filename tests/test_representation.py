@@ -74,6 +74,18 @@ def test_load_encoder_names_what_is_wrong(runs, tmp_path):
         enc.encode(s["rgb"], s["depth"], s["K"], bad)
     with pytest.raises(TypeError, match="depth: expected a numpy array"):
         enc.encode(s["rgb"], s["depth"].tolist(), s["K"], s["cam2world"])
+    assert enc.image_size == (32, 32)  # model.pt records the size of the views it learnt from
+    small = {k: s[k] for k in ("K", "cam2world")}
+    with pytest.raises(ValueError, match=r"^depth: the qgfs encoder learnt from 32x32 views \(.*\), got 16x16$"):
+        enc.encode(s["rgb"][:, :, :16, :16], s["depth"][:, :, :16, :16], small["K"], small["cam2world"])
+    import gymnasium as gym
+
+    with pytest.raises(ValueError, match=r"^size: the qgfs encoder learnt from 32x32 views .*, got 48x48$"):
+        gym.make("qsgf/robosuite-Lift-v0", encoder=str(models["qgfs"]), size=48)
+    with pytest.raises(ValueError, match=r"^env: its cameras: the qgfs encoder learnt from 32x32 views .*, got 24x24$"):
+        qsgf.LatentObservation(qsgf.MultiViewEnv.for_encoder("robosuite:Lift", enc, size=24), enc)
+    folder = qsgf.save_pretrained(models["qgfs"], tmp_path / "shared")
+    assert qsgf.load_encoder(folder, "cpu").image_size == (32, 32)  # and so does a shared folder
     with pytest.raises(ValueError, match="no encoder Omega"):
         qsgf.load_encoder(models["gsrl"])
     with pytest.raises(FileNotFoundError, match="no checkpoint at"):

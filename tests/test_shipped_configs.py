@@ -53,6 +53,17 @@ def test_a_user_file_wins_and_unknown_names_are_one_line(tmp_path, monkeypatch, 
     assert err.count("\n") == 0 and "qsgf config show: name:" in err
 
 
+def test_a_config_saved_with_a_byte_order_mark_reads_as_without(tmp_path):
+    """Windows editors start UTF-8 files with a BOM, which TOML does not allow: it is read past."""
+    from qsgf.rl.config import RLConfig
+
+    plain, marked = tmp_path / "plain.toml", tmp_path / "marked.toml"
+    plain.write_text('algorithm = "iql"\n[iql]\nsteps = 7\n')
+    marked.write_bytes(b"\xef\xbb\xbf" + plain.read_bytes())
+    assert config_io.load(RLConfig, marked) == config_io.load(RLConfig, plain)
+    assert config_io.load(RLConfig, marked).iql.steps == 7
+
+
 def test_version_is_the_installed_distribution():
     from importlib.metadata import version
 

@@ -163,7 +163,7 @@ def load(cls: type[T], path: str | os.PathLike, overrides: dict[str, Any] | None
     if not path.is_file():
         raise ConfigError(f"config file {path} is not a regular file (a device, a pipe or a socket): give a TOML file")
     try:
-        values = tomllib.loads(path.read_text())
+        values = tomllib.loads(path.read_text(encoding="utf-8-sig"))  # a BOM (Windows editors write one) is not TOML, but harmless
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
         raise ConfigError(f"{path} is not valid TOML: {str(err).splitlines()[0]}") from None
     except RecursionError:

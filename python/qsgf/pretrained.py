@@ -43,6 +43,7 @@ def save_pretrained(model_path: str | os.PathLike, folder: str | os.PathLike) ->
             "kind": PRETRAINED_MODEL,
             "config": state["config"],
             "inputs": state.get("inputs", {}),
+            "image_size": state.get("image_size"),
         }
         (tmp / CONFIG).write_text(json.dumps(meta, indent=1))
         (tmp / CARD).write_text(model_card(state["config"], state.get("inputs", {}), folder.name))
@@ -188,4 +189,4 @@ def read_pretrained(folder: str | os.PathLike) -> dict:
         weights = load_file(str(folder / WEIGHTS))
     except (SafetensorError, OSError) as err:
         raise ValueError(f"model: {folder / WEIGHTS} is not a readable safetensors file: {err}") from None
-    return {"model": weights, "config": meta["config"], "inputs": meta.get("inputs", {})}
+    return {"model": weights, "config": meta["config"], "inputs": meta.get("inputs", {}), "image_size": meta.get("image_size")}

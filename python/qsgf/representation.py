@@ -52,7 +52,16 @@ class Encoder(nn.Module):
     lr = 0.0  # frozen in qsgf's RL (the encoders of qsgf.rl.encoders that learn subclass it)
     standardise_latent = True  # a pretrained z is standardised by the agents (qsgf.rl.state)
 
-    def __init__(self, omega: nn.Module, method: str, checkpoint: str, ring_views: int, input_views: list[int], latent_dim: int):
+    def __init__(
+        self,
+        omega: nn.Module,
+        method: str,
+        checkpoint: str,
+        ring_views: int,
+        input_views: list[int],
+        latent_dim: int,
+        image_size: tuple[int, int] | None = None,
+    ):
         super().__init__()
         self.omega = omega
         self.method = method  # the pretraining method: "qgfs", "cnn-ae", "curl", "nerf-rl", "snerl"
@@ -60,6 +69,7 @@ class Encoder(nn.Module):
         self.ring_views = ring_views  # cameras on the ring it was pretrained with
         self.input_views = input_views  # the ring positions `encode` takes, in this order
         self.latent_dim = latent_dim
+        self.image_size = image_size  # (height, width) of the views it learnt from; None: not recorded (an older model.pt)
 
     @property
     def device(self) -> torch.device:
@@ -136,6 +146,7 @@ class Encoder(nn.Module):
                     f"{name}: the encoder takes {V} views (ring positions {self.input_views} of {self.ring_views}), got {t.shape[1]}"
                 )
         B, _, H, W = tensors["depth"].shape
+        self.check_image_size(H, W, "depth")
         for name, tail in (("rgb", (B, V, H, W, 3)), ("K", (B, V, 3, 3)), ("cam2world", (B, V, 4, 4)), ("segmentation", (B, V, H, W))):
             if name in tensors and tuple(tensors[name].shape) != tail:
                 raise ValueError(
@@ -146,6 +157,13 @@ class Encoder(nn.Module):
             if t is not None and not torch.isfinite(t).all():
                 raise ValueError(f"{name}: holds NaN or infinite values")
         return views, single
+
+    def check_image_size(self, height: int, width: int, what: str) -> None:
+        """Refuses views of another size than the encoder learnt from (its z of them is not the
+        representation it was trained to give), in one line naming `what` gives the size."""
+        if self.image_size is not None and (height, width) != tuple(self.image_size):
+            h, w = self.image_size
+            raise ValueError(f"{what}: the {self.method} encoder learnt from {w}x{h} views ({self.checkpoint}), got {width}x{height}")
 
     @staticmethod
     def from_pretrained(name: str | os.PathLike, device: str | torch.device = "auto") -> "Encoder":
@@ -197,7 +215,8 @@ def encoder_of(model: nn.Module, cfg, path: str | os.PathLike) -> Encoder:
         )
     omega = model.encoder
     latent = int(getattr(omega, "latent_dim", cfg.model.encoder.latent))  # NeRF-RL's: objects x object latent
-    return Encoder(omega, cfg.method, str(Path(path)), int(cfg.data.ring_views), input_positions(cfg.data), latent).eval()
+    size = getattr(model, "image_size", None)
+    return Encoder(omega, cfg.method, str(Path(path)), int(cfg.data.ring_views), input_positions(cfg.data), latent, size).eval()
 
 
 class LatentObservation(gym.ObservationWrapper):
@@ -216,6 +235,8 @@ class LatentObservation(gym.ObservationWrapper):
                 f"env: renders ring positions {list(cameras)}, the encoder takes {list(encoder.input_views)} "
                 f"(make it with MultiViewEnv.for_encoder)"
             )
+        if getattr(encoder, "image_size", None) is not None and "depth" in env.observation_space.spaces:
+            encoder.check_image_size(*env.observation_space["depth"].shape[1:3], "env: its cameras")
         adapter = getattr(env.unwrapped, "adapter", None)
         if adapter is not None and getattr(encoder, "needs_segmentation", False):
             encoder.check_segmentation_table(adapter.segmentation_table, f"env {env.unwrapped.env_id}")
@@ -261,6 +282,7 @@ def make_gym_env(env_id: str, encoder=None, size: int = 64, **options) -> gym.En
         options.setdefault("height", size)
         return MultiViewEnv(env_id, **options)
     enc = encoder if isinstance(encoder, Encoder) else load_encoder(encoder, "cpu")
+    enc.check_image_size(size, size, "size")  # before the simulator starts
     return LatentObservation(MultiViewEnv.for_encoder(env_id, enc, size, **options), enc)
 
 

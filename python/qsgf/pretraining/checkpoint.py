@@ -25,9 +25,17 @@ def inputs_of(resolved: Resolved) -> dict[str, str]:
     return {"dataset": content_id(resolved.config.data.dataset), "semantics": content_id(semantics) if semantics else ""}
 
 
-def save_model(model: nn.Module, cfg: PretrainConfig, path: str | os.PathLike, inputs: dict[str, str]) -> None:
-    """model.pt: the weights, the resolved config and the contents it was trained on (`inputs_of`)."""
-    atomic_save({"model": model.state_dict(), "config": config_io.to_dict(cfg), "inputs": inputs}, path, PRETRAINED_MODEL)
+def save_model(model: nn.Module, cfg: PretrainConfig, path: str | os.PathLike, inputs: dict[str, str], image_size: tuple[int, int]) -> None:
+    """model.pt: the weights, the resolved config, the contents it was trained on (`inputs_of`)
+    and the (height, width) of the views it learnt from, which its encoder's inputs must have."""
+    state = {"model": model.state_dict(), "config": config_io.to_dict(cfg), "inputs": inputs, "image_size": list(image_size)}
+    atomic_save(state, path, PRETRAINED_MODEL)
+
+
+def image_size_of(state: dict) -> tuple[int, int] | None:
+    """The (height, width) a model.pt's (or a shared folder's) views had; None for a file written before it was recorded."""
+    size = state.get("image_size")
+    return (int(size[0]), int(size[1])) if size else None
 
 
 def check_model_made_by(path: str | os.PathLike, cfg: PretrainConfig, hint: str) -> None:
@@ -67,6 +75,7 @@ def load_model(path: str | os.PathLike, device: str | torch.device = "auto") -> 
     cfg = config_io.from_dict(PretrainConfig, own_sections(state["config"]))
     model = build_model(cfg)
     model.load_state_dict(state["model"])
+    model.image_size = image_size_of(state)  # (height, width) of the views it learnt from, or None
     return model.to(target).eval(), cfg
 
 

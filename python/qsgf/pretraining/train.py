@@ -317,7 +317,7 @@ def _pretrain(cfg: PretrainConfig, resume: bool, progress: bool) -> dict:
         if eval_set is not None:
             summary.update(evaluate(model, eval_set, cfg.train.eval_samples, device))
         summary.update(probe_scalars())
-        save_model(model, cfg, out / "model.pt", inputs)
+        save_model(model, cfg, out / "model.pt", inputs, (train_set.height, train_set.width))
         logger.hparams(cfg, summary)
         logger.close()
     if world > 1:

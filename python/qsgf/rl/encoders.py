@@ -146,7 +146,9 @@ class FineTunedSceneEncoder(Encoder):
 
     def __init__(self, checkpoint: str | os.PathLike, lr: float, width: int, height: int):
         frozen = load_encoder(checkpoint, "cpu")  # load_scene_encoder moves it
-        super().__init__(frozen.omega, frozen.method, frozen.checkpoint, frozen.ring_views, frozen.input_views, frozen.latent_dim)
+        super().__init__(
+            frozen.omega, frozen.method, frozen.checkpoint, frozen.ring_views, frozen.input_views, frozen.latent_dim, frozen.image_size
+        )
         if self.needs_segmentation:
             raise ValueError(
                 f"encoder.lr: {checkpoint} is NeRF-RL's object encoder, which stays frozen during RL here "
