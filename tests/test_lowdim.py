@@ -263,3 +263,62 @@ def test_a_lowdim_collection_renders_again_with_cameras(tmp_path):
         assert np.isin(eb["segmentation"][0], ids).any()
     with pytest.raises(ValueError, match="is the source"):
         rerender_dataset(lowdim, lowdim, views=12)
+
+
+class NoisyExpert:
+    """The toy's expert with torch-drawn action noise, as BCQ's sampled actions draw."""
+
+    def act(self, obs):
+        import torch
+
+        from qsgf.rl.toy import expert_action
+
+        return expert_action(obs) * 0.3 + torch.randn(len(obs), 2).numpy()
+
+
+def noisy_expert_and_reach():
+    from qsgf.rl.toy import PointMassReach
+
+    return NoisyExpert(), PointMassReach(horizon=12)
+
+
+def test_an_evaluation_episode_is_the_same_in_any_order_and_in_worker_processes(tmp_path):
+    """A policy's draws come from a generator seeded by the episode's reset seed, so that
+    episodes run in another order, or split across worker processes, are the same episodes
+    with the same results; the caller's generator is left as it was."""
+    import torch
+
+    from qsgf.rl.latent_env import rollout_episodes, rollout_success, rollout_success_in_workers
+
+    policy, env = noisy_expert_and_reach()
+    seeds = evaluation_seeds(5, 5)
+    forward = rollout_episodes(policy, env, seeds)
+    assert rollout_episodes(policy, env, seeds[::-1])[::-1] == forward
+    assert len({ret for _, ret, _ in forward}) == 5  # five different episodes, each its own
+    before = torch.random.get_rng_state()
+    one = rollout_success(policy, env, 5, 5)
+    assert torch.equal(torch.random.get_rng_state(), before)
+    assert one["return"] == float(np.mean([o[1] for o in forward])) and one["reset_seeds"] == seeds
+    assert rollout_success_in_workers((noisy_expert_and_reach, ()), 5, 5, workers=2) == one
+    # `qsgf eval --workers 2` of a BCQ seed: the same summary as one process.
+    from qsgf import config as config_io
+    from qsgf.cli import main
+    from qsgf.rl.config import RLConfig
+    from qsgf.rl.policy import evaluate_checkpoint
+    from qsgf.rl.runner import train_rl
+
+    data = tmp_path / "lift.h5"
+    collect(CollectConfig(env="robosuite:Lift", out=data, episodes=2, steps=200, views=0, policy="scripted"), progress=False)
+    cfg = {
+        "algorithm": "bcq",
+        "out": str(tmp_path / "rl"),
+        "dataset": str(data),
+        "encoder": {"method": "lowdim"},
+        "env": {"horizon": 6},
+        "eval": {"episodes": 1, "every": 4},
+        "bcq": {"steps": 4, "hidden": [16], "vae_hidden": [16]},
+    }
+    train_rl(config_io.from_dict(RLConfig, cfg), progress=False)
+    seed_dir = tmp_path / "rl" / "seed_0"
+    assert evaluate_checkpoint(seed_dir, 3, 5, "cpu", workers=2) == evaluate_checkpoint(seed_dir, 3, 5, "cpu")
+    assert main(["eval", str(seed_dir), "--episodes", "2", "--workers", "2", "--video", str(tmp_path / "v.gif")]) == 2

@@ -311,6 +311,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--best", action="store_true", help="the policy of the run's best evaluation (best.pt) instead of its last")
     p.add_argument("--video", metavar="GIF", help="a GIF of the first episodes as the policy saw them (its input views)")
     p.add_argument("--video-episodes", type=int, default=1, help="episodes in the --video GIF (default: 1)")
+    p.add_argument("--workers", type=int, default=1, help="processes the episodes are split across (the same results; default: 1)")
     _add_device(p)
     p.set_defaults(run=commands.cmd_eval)
 

@@ -239,6 +239,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         best=args.best,
         video=args.video,
         video_episodes=args.video_episodes,
+        workers=args.workers,
     )
     which = " (best evaluation's policy)" if args.best else ""
     print(

@@ -150,7 +150,10 @@ def rollout_success(
     reset with RL seed `seed`'s evaluation seeds of `stream` (`qsgf.reset_seeds`, a range no
     collection draws from), listed as `reset_seeds`. An episode is a success when info["success"] holds
     at any step, and ends there, as robomimic's rollouts do (terminate_on_success), or at
-    termination or the env's horizon. A vector env runs its envs' episodes side by side
+    termination or the env's horizon. The policy's own draws (BCQ's action samples) come from
+    torch's generator seeded by the episode's reset seed, so that an episode is the same
+    whatever ran before it, in this process or another (`rollout_success_in_workers`); the
+    caller's generator is left as it was. A vector env runs its envs' episodes side by side
     (`_vector_rollout_success`). `progress` (qsgf.progress): episodes done, with the success
     rate so far."""
     if episodes < 1:
@@ -160,23 +163,78 @@ def rollout_success(
     try:
         if isinstance(env, gym.vector.VectorEnv):
             return _vector_rollout_success(policy, env, episodes, seeds[0], bar)
-        wins, returns, lengths = [], [], []
-        for reset_seed in seeds:
+        outcomes = rollout_episodes(policy, env, seeds, bar)
+        return {**_summary(*zip(*outcomes), env), "reset_seeds": seeds}
+    finally:
+        bar.close()
+
+
+def rollout_episodes(policy, env: gym.Env, reset_seeds: list[int], bar=None) -> list[tuple[bool, float, int]]:
+    """(success, return, length) of one episode per reset seed, one after another (`rollout_success`)."""
+    import torch
+
+    outcomes = []
+    with torch.random.fork_rng(devices=_cuda_devices(policy)):
+        for reset_seed in reset_seeds:
+            torch.manual_seed(reset_seed)
             obs, _ = env.reset(seed=reset_seed)
             done, ok, ret, t = False, False, 0.0, 0
             while not done:
                 obs, r, term, trunc, info = env.step(policy.act(obs[None])[0])
                 ok, ret, t = ok or bool(info.get("success", False)), ret + r, t + 1
                 done = ok or term or trunc
-                if t % 50 == 0 and wins:  # inside a long episode: the step it has reached
-                    bar.set_postfix(success=f"{np.mean(wins):.2f}", step=t)
-            wins.append(ok)
-            returns.append(ret)
-            lengths.append(t)
-            _counted(bar, wins)
-        return {**_summary(wins, returns, lengths, env), "reset_seeds": seeds}
+                if bar is not None and t % 50 == 0 and outcomes:  # inside a long episode: the step it has reached
+                    bar.set_postfix(success=f"{np.mean([o[0] for o in outcomes]):.2f}", step=t)
+            outcomes.append((ok, float(ret), t))
+            if bar is not None:
+                _counted(bar, [o[0] for o in outcomes])
+    return outcomes
+
+
+def _cuda_devices(policy) -> list:
+    """The CUDA devices whose generators the policy's draws use (forked with the CPU's)."""
+    import torch
+
+    if not torch.cuda.is_available():
+        return []
+    devices = {p.device for p in getattr(policy, "parameters", lambda: [])() if p.device.type == "cuda"}
+    return sorted(devices, key=str)
+
+
+def rollout_success_in_workers(
+    load: tuple, episodes: int, seed: int, workers: int, progress: Progress = False, stream: str = "eval"
+) -> dict:
+    """`rollout_success` with the episodes split across `workers` spawned processes, each
+    building its own policy and env by `load` = (function, args) -> (policy, env), picklable:
+    the same episodes and, each episode's draws being its own, the same results as one
+    process; lines say when each worker's share is done."""
+    from qsgf.processes import process_pool, results
+
+    if episodes < 1:
+        raise ValueError(f"eval.episodes must be >= 1, got {episodes}")
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    seeds = evaluation_seeds(seed, episodes, stream)
+    shares = [seeds[w::workers] for w in range(min(workers, episodes))]
+    bar = progress_bar(len(shares), f"evaluation in {len(shares)} processes", progress, unit="share")
+    try:
+        with process_pool(len(shares)) as pool:
+            done = results([pool.submit(_rollout_share, load, share) for share in shares])
+            bar.update(len(shares))
     finally:
         bar.close()
+    by_seed = {s: o for share, outcomes in zip(shares, done) for s, o in zip(share, outcomes[0])}
+    outcomes = [by_seed[s] for s in seeds]
+    return {**_summary(*zip(*outcomes), None), "horizon": done[0][1], "reset_seeds": seeds}
+
+
+def _rollout_share(load: tuple, reset_seeds: list[int]) -> tuple[list[tuple[bool, float, int]], int | None]:
+    function, args = load
+    policy, env = function(*args)
+    try:
+        return rollout_episodes(policy, env, reset_seeds), getattr(env, "horizon", None)
+    finally:
+        env.close()
 
 
 def _counted(bar, wins: list) -> None:

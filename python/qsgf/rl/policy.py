@@ -18,7 +18,7 @@ from qsgf.reset_seeds import evaluation_seeds
 from qsgf.rl.algorithms import algorithm
 from qsgf.rl.config import RLConfig, dataset_object_dim, make_env
 from qsgf.rl.encoders import LOWDIM, load_scene_encoder
-from qsgf.rl.latent_env import rollout_success
+from qsgf.rl.latent_env import rollout_success, rollout_success_in_workers
 from qsgf.rl.runner import check_seed_inputs, inputs_of
 
 
@@ -113,15 +113,24 @@ def evaluate_checkpoint(
     best: bool = False,
     video: str | os.PathLike | None = None,
     video_episodes: int = 1,
+    workers: int = 1,
 ) -> dict[str, float]:
     """`qsgf eval RUN/seed_S`: `load_policy` of the seed, rolled out from RL seed `seed`'s
     evaluation reset seeds (checked against the run's training data), with the run's threads;
     `video`: a GIF of the first `video_episodes` episodes as the policy saw them (its input
-    views side by side, at the control rate), one after another."""
+    views side by side, at the control rate), one after another. `workers` > 1 splits the
+    episodes across that many processes (`rollout_success_in_workers`: the same episodes and
+    results), each on its share of the cores."""
     if video is not None and Path(video).exists():
         raise FileExistsError(f"--video: {video} exists; give a new file")
+    if workers > 1 and video is not None:
+        raise ValueError("--workers: a --video is recorded in one process; leave --workers out")
     policy, cfg = _load_policy(run_dir, device, best)
     check_disjoint(evaluation_seeds(seed, episodes), cfg.dataset)
+    if workers > 1:
+        threads = cfg.threads or max(1, (os.cpu_count() or 1) // workers)
+        load = (_policy_and_env, (str(run_dir), str(device), best, 90_000 + seed, threads))
+        return rollout_success_in_workers(load, episodes, seed, workers, progress=True)
     if cfg.threads:  # the run's own: beside other busy processes, torch's default pool is several times slower
         torch.set_num_threads(cfg.threads)
     env = policy.make_env(90_000 + seed, "rgb_array" if video is not None else None)
@@ -130,7 +139,6 @@ def evaluate_checkpoint(
             env.close()
             raise ValueError(f"--video: {run_dir} learnt from the low-dimensional state; it sees no camera to record")
         env = EpisodeFrames(env, video_episodes)
-    torch.manual_seed(seed)  # the policy's own draws (BCQ's action samples): the same command, the same episodes
     try:
         result = rollout_success(policy, env, episodes, seed, progress=True)
     finally:
@@ -140,3 +148,10 @@ def evaluate_checkpoint(
 
         save_gif([frame for episode in env.frames[:video_episodes] for frame in episode], video, fps=20)
     return result
+
+
+def _policy_and_env(run_dir: str, device: str, best: bool, env_seed: int, threads: int) -> tuple[TrainedPolicy, gym.Env]:
+    """An evaluation worker's seed policy and env (`evaluate_checkpoint` with workers), on `threads` torch threads."""
+    torch.set_num_threads(threads)
+    policy, _ = _load_policy(run_dir, device, best)
+    return policy, policy.make_env(env_seed)
