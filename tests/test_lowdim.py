@@ -282,7 +282,7 @@ def noisy_expert_and_reach():
     return NoisyExpert(), PointMassReach(horizon=12)
 
 
-def test_an_evaluation_episode_is_the_same_in_any_order_and_in_worker_processes(tmp_path):
+def test_an_evaluation_episode_is_the_same_in_any_order_and_in_worker_processes(tmp_path, capsys):
     """A policy's draws come from a generator seeded by the episode's reset seed, so that
     episodes run in another order, or split across worker processes, are the same episodes
     with the same results; the caller's generator is left as it was."""
@@ -322,3 +322,6 @@ def test_an_evaluation_episode_is_the_same_in_any_order_and_in_worker_processes(
     seed_dir = tmp_path / "rl" / "seed_0"
     assert evaluate_checkpoint(seed_dir, 3, 5, "cpu", workers=2) == evaluate_checkpoint(seed_dir, 3, 5, "cpu")
     assert main(["eval", str(seed_dir), "--episodes", "2", "--workers", "2", "--video", str(tmp_path / "v.gif")]) == 2
+    assert main(["eval", str(seed_dir), "--episodes", "1", "--video", str(tmp_path / "v.gif"), "--video-episodes", "5"]) == 2
+    assert "--video-episodes: 5 episodes in the GIF, but --episodes rolls out 1" in capsys.readouterr().err
+    assert not (tmp_path / "v.gif").exists()

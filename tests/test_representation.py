@@ -86,6 +86,13 @@ def test_load_encoder_names_what_is_wrong(runs, tmp_path):
         qsgf.LatentObservation(qsgf.MultiViewEnv.for_encoder("robosuite:Lift", enc, size=24), enc)
     folder = qsgf.save_pretrained(models["qgfs"], tmp_path / "shared")
     assert qsgf.load_encoder(folder, "cpu").image_size == (32, 32)  # and so does a shared folder
+    for size in ("32", 32.7, 100_000, True):  # not a size, before the simulator starts
+        with pytest.raises(ValueError, match=r"^size: an image side in pixels, an integer 8\.\.2048, got"):
+            gym.make("qsgf/robosuite-Lift-v0", encoder=str(models["qgfs"]), size=size)
+    with pytest.raises(ValueError, match=r"^width: an image side in pixels"):
+        gym.make("qsgf/robosuite-Lift-v0", width=100_000)
+    with pytest.raises(ValueError, match=r"^mesh_detail: the share of the visual meshes' faces kept, 0.01..1.0, got nan$"):
+        gym.make("qsgf/robosuite-Lift-v0", mesh_detail=float("nan"))
     with pytest.raises(ValueError, match="no encoder Omega"):
         qsgf.load_encoder(models["gsrl"])
     with pytest.raises(FileNotFoundError, match="no checkpoint at"):

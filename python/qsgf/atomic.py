@@ -69,7 +69,12 @@ def exclusive(path: str | os.PathLike, what: str, folder: bool = False) -> Itera
     lock = path / ".lock" if folder else path.with_name(path.name + ".lock")
     made = [p for p in (lock.parent, *lock.parent.parents) if not p.exists()]  # removed again if left empty
     lock.parent.mkdir(parents=True, exist_ok=True)
-    fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
+    try:  # a link at the lock's name is never followed: the file it names is the user's
+        fd = os.open(lock, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o644)
+    except OSError as err:
+        if not lock.is_symlink():
+            raise
+        raise FileExistsError(f"{what}: {lock} is a link (to {os.readlink(lock)}), not qsgf's lock file: remove it") from err
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
@@ -210,6 +215,25 @@ def read_json(path: str | os.PathLike, what: str) -> dict:
     if not isinstance(value, dict):
         raise ValueError(f"{what}: {path} holds a JSON {type(value).__name__}, not an object: the file is damaged")
     return value
+
+
+def check_no_links(folder: str | os.PathLike, what: str) -> None:
+    """Refuses, in one line naming `what` (its key or flag), an output folder that is, or
+    holds anywhere inside it, a symbolic link: a command writes its outputs there itself,
+    never through a link into someone else's files."""
+    folder = Path(folder)
+    if folder.is_symlink():
+        raise FileExistsError(f"{what}: {folder} is a link (to {os.readlink(folder)}); give the folder itself")
+    if not folder.is_dir():
+        return
+    for root, dirs, files in os.walk(folder):
+        for name in (*dirs, *files):
+            entry = Path(root) / name
+            if entry.is_symlink():
+                raise FileExistsError(
+                    f"{what}: {entry} is a link (to {os.readlink(entry)}); qsgf writes inside {folder} itself, never through a link: "
+                    "replace it by what it names"
+                )
 
 
 def check_not_an_input(out: str | os.PathLike, inputs: dict[str, str | os.PathLike], what: str) -> Path:

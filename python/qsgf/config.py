@@ -33,12 +33,14 @@ class Range:
     ge: float | None = None
     gt: float | None = None
     le: float | None = None
+    lt: float | None = None
 
     def check(self, key: str, value: float) -> None:
         for bound, ok, word in (
             (self.ge, lambda b: value >= b, ">="),
             (self.gt, lambda b: value > b, ">"),
             (self.le, lambda b: value <= b, "<="),
+            (self.lt, lambda b: value < b, "<"),
         ):
             if bound is not None and not ok(bound):
                 raise ConfigError(f"{key} must be {word} {bound:g}, got {value!r}")

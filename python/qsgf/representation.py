@@ -275,8 +275,9 @@ def make_gym_env(env_id: str, encoder=None, size: int = 64, **options) -> gym.En
     arguments), or with `encoder` (a pretrained model.pt, or a `qsgf.Encoder`) the latent
     env [z, proprio] of `qsgf.LatentObservation`, rendering the encoder's input cameras at
     size x size."""
-    from qsgf.envs.gym_env import MultiViewEnv
+    from qsgf.envs.gym_env import MultiViewEnv, check_image_side
 
+    check_image_side(size, "size")
     if encoder is None:
         options.setdefault("width", size)
         options.setdefault("height", size)

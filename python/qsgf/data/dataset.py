@@ -84,6 +84,9 @@ class DatasetWriter:
             raise IsADirectoryError(f"out: {self.path} is a directory; give the dataset's file name, e.g. {self.path / 'data.h5'}")
         if self.path.exists() and not overwrite:
             raise FileExistsError(f"{self.path} already exists; choose another output or pass --overwrite")
+        if self.partial.is_symlink() or (self.partial.exists() and not self.partial.is_dir()):
+            what = f"a link (to {os.readlink(self.partial)})" if self.partial.is_symlink() else "not a folder"
+            raise FileExistsError(f"out: {self.partial}, where an interrupted collection is kept, is {what}: remove it")
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             probe = tempfile.NamedTemporaryFile(dir=self.path.parent, prefix=".qsgf-write-test-")

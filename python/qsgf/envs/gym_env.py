@@ -18,6 +18,15 @@ import numpy as np
 from qsgf.envs.base import MultiViewObservation
 from qsgf.envs.registry import make_env
 
+MAX_IMAGE_SIDE = 2048  # as the commands' --size
+
+
+def check_image_side(value, what: str) -> int:
+    """`value` as an image side in pixels, 8..MAX_IMAGE_SIDE, or a one-line ValueError naming `what`."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not 8 <= value <= MAX_IMAGE_SIDE:
+        raise ValueError(f"{what}: an image side in pixels, an integer 8..{MAX_IMAGE_SIDE}, got {value!r}")
+    return int(value)
+
 
 class MultiViewEnv(gym.Env):
     """`env_id` ("robosuite:Lift", "maniskill:PickCube") rendered by the `views`-camera ring,
@@ -40,6 +49,10 @@ class MultiViewEnv(gym.Env):
     ):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode: {render_mode!r} is not one of {self.metadata['render_modes']} (or None)")
+        for name, value in (("width", width), ("height", height)):
+            check_image_side(value, name)
+        if isinstance(mesh_detail, bool) or not isinstance(mesh_detail, (int, float)) or not 0.01 <= mesh_detail <= 1.0:
+            raise ValueError(f"mesh_detail: the share of the visual meshes' faces kept, 0.01..1.0, got {mesh_detail!r}")
         self.render_mode = render_mode
         options: dict[str, Any] = {"width": width, "height": height, "views": views}
         if mesh_detail < 1.0:  # robosuite: its robot's visual meshes simplified in the images

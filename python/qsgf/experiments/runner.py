@@ -21,7 +21,7 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any, Callable
 
-from qsgf.atomic import atomic_path
+from qsgf.atomic import atomic_path, check_no_links
 from qsgf.envs.registry import simulator
 from qsgf.experiments import ledger
 from qsgf.experiments.grid import Cell, ExperimentConfig, Paths, algorithms_for, cells, task_name, validate
@@ -96,8 +96,10 @@ def run_experiment(
     validate(cfg)
     t0 = time.perf_counter()
     paths = Paths(cfg)
+    check_no_links(paths.root, "out")
     paths.root.mkdir(parents=True, exist_ok=True)
-    (paths.root / "config.json").write_text(json.dumps(asdict(cfg), indent=2))
+    with atomic_path(paths.root / "config.json") as tmp:
+        Path(tmp).write_text(json.dumps(asdict(cfg), indent=2))
     grid = cells(cfg)
     failed: dict[str, str] = {}  # what failed, by stage product, to blame the cells that needed it
 
@@ -167,7 +169,8 @@ def run_experiment(
                 **{x: r[x] for x in ("mean", "std", "success_rates", "episodes", "horizon", "curve_png")},
                 **{x: r[x] for x in ("best_mean", "best_std", "best_success_rates", *SELECTED_KEYS) if x in r},
             }
-            shutil.copyfile(r["curve_png"], curves / f"{c.key}.png")
+            with atomic_path(curves / f"{c.key}.png", suffix=".png") as tmp:
+                shutil.copyfile(r["curve_png"], tmp)
         else:
             results[c.key] = {"cell": asdict(c), "ok": False, "error": failed[("rl", c)]}
     # A run of part of the grid (--set tasks=[...]) merges into what earlier runs wrote.

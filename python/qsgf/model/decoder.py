@@ -36,22 +36,23 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Annotated, NamedTuple
 
 import torch
 from torch import nn
 
+from qsgf.config import Range
 from qsgf.geometry import positional_encoding
 
 
 @dataclass
 class DecoderConfig:
-    frequencies: int = 6
-    hidden: int = 128
-    head_hidden: int = 64
-    feature_dim: int = 3
-    init_scale: float = 0.01
-    init_opacity: float = 0.5
+    frequencies: Annotated[int, Range(ge=0)] = 6
+    hidden: Annotated[int, Range(ge=1)] = 128
+    head_hidden: Annotated[int, Range(ge=1)] = 64
+    feature_dim: Annotated[int, Range(ge=1)] = 3
+    init_scale: Annotated[float, Range(gt=0)] = 0.01
+    init_opacity: Annotated[float, Range(gt=0, lt=1)] = 0.5
     # Which of the paper's two per-point inputs (module docstring): "appendix" or "main-text".
     point_input: str = "appendix"
     # Departures from the paper (module docstring): the semantic code as a field of (x, z), and

@@ -39,10 +39,10 @@ from qsgf.config import Range
 
 @dataclass
 class EncoderConfig:
-    views: int = 2
-    latent: int = 256
-    channels: int = 32
-    depth_scale: float = 2.0
+    views: Annotated[int, Range(ge=1)] = 2
+    latent: Annotated[int, Range(ge=1)] = 256
+    channels: Annotated[int, Range(ge=1)] = 32
+    depth_scale: Annotated[float, Range(gt=0)] = 2.0
     # Whether the views' depth enters the network; False: RGB only (the NeRF baselines, as
     # their papers), and the depth given is not read.
     depth: bool = True

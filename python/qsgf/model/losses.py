@@ -87,11 +87,11 @@ def feature_loss(target: torch.Tensor, rendered: torch.Tensor, eta: float = 0.99
 
 @dataclass
 class LossWeights:
-    beta1: float = 0.4
-    beta2: float = 0.6
-    eta: float = 0.99
-    lam: float = 0.8
-    warmup_iterations: int = 5000
+    beta1: Annotated[float, Range(ge=0)] = 0.4
+    beta2: Annotated[float, Range(ge=0)] = 0.6
+    eta: Annotated[float, Range(ge=0, le=1)] = 0.99
+    lam: Annotated[float, Range(ge=0, le=1)] = 0.8
+    warmup_iterations: Annotated[int, Range(ge=0)] = 5000
     # A departure from the paper, off by default: splat the Gaussians of another scene of the
     # batch beside each scene's own, decoded with this scene's z (QGFSObjective.forward).
     distractors: bool = False

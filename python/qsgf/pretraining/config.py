@@ -34,7 +34,7 @@ class DataSection:
     # World box (xmin, ymin, zmin, xmax, ymax, zmax) of the scene to represent; () = the
     # dataset's "workspace" attribute (written by `qsgf collect`).
     workspace: tuple[float, ...] = ()
-    ring_views: int = 0  # set from the dataset: how many cameras each state has
+    ring_views: Annotated[int, Range(ge=0)] = 0  # set from the dataset: how many cameras each state has
 
 
 @dataclass
@@ -42,12 +42,12 @@ class TrainSection:
     out: str = "runs/pretrain"
     epochs: Annotated[int, Range(ge=1)] = 10
     max_steps: Annotated[int, Range(ge=0)] = 0  # > 0: stop after this many steps (whatever epochs says)
-    lr: Annotated[float, Range(gt=0)] = 5e-5
+    lr: Annotated[float, Range(gt=0, le=1)] = 5e-5
     batch_size: Annotated[int, Range(ge=1)] = 4
     seed: Annotated[int, Range(ge=0)] = 0
     # Rasterizer and torch threads per process; 0 = torch's count in this process (all cores
     # for a command, a worker's share in `qsgf experiment`), divided among DDP processes.
-    threads: Annotated[int, Range(ge=0)] = 0
+    threads: Annotated[int, Range(ge=0, le=4096)] = 0
     # Keep freed memory in the process for the next step's buffers instead of unmapping it
     # (qsgf.memory): NeRF-RL's and SNeRL's steps 1.5x faster on a CPU, at a resident size near the peak.
     retain_freed_memory: bool = True

@@ -18,7 +18,7 @@ from qsgf.rl.encoders import LOWDIM, EncoderSection
 class EnvSection:
     id: str = "robosuite:Lift"
     size: Annotated[int, Range(ge=8, le=2048)] = 64  # camera width and height: those of the encoder's pretraining data
-    horizon: Annotated[int, Range(ge=0)] = 0  # 0: the adapter's default
+    horizon: Annotated[int, Range(ge=0, le=100_000)] = 0  # 0: the adapter's default
     # ManiSkill controller; "" = the adapter's default. DAPG's demonstrations (qsgf collect
     # --policy demo) are in the mode they were converted to, pd_ee_delta_pos by default.
     control_mode: str = ""
@@ -43,7 +43,7 @@ class RunSection:
     # torch threads for the networks: at robomimic's sizes (300-400 MLPs, batch 100) one thread
     # runs a gradient step about twice as fast as two on a 2-core machine (per-op overheads);
     # 0 keeps torch's default. Run seeds or cells side by side instead (qsgf experiment's workers).
-    threads: Annotated[int, Range(ge=0)] = 1
+    threads: Annotated[int, Range(ge=0, le=4096)] = 1
     workers: Annotated[int, Range(ge=1)] = 1  # seeds trained side by side, each in a process of its own
     # Where the encoder and the networks run: "auto" (CUDA if torch sees a GPU, else CPU), "cpu",
     # "cuda" or "cuda:N".

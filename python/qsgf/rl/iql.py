@@ -35,7 +35,7 @@ from qsgf.rl.nets import adam, mlp, polyak_update
 @dataclass
 class IQLConfig:
     steps: Annotated[int, Range(ge=1)] = 100_000  # gradient steps
-    batch_size: Annotated[int, Range(ge=1)] = 100
+    batch_size: Annotated[int, Range(ge=1, le=65_536)] = 100
     lr: Annotated[float, Range(gt=0)] = 1e-4
     gamma: Annotated[float, Range(ge=0, le=1)] = 0.99
     expectile: Annotated[float, Range(gt=0, le=1)] = 0.9

@@ -123,6 +123,8 @@ def evaluate_checkpoint(
     results), each on its share of the cores."""
     if video is not None and Path(video).exists():
         raise FileExistsError(f"--video: {video} exists; give a new file")
+    if video is not None and video_episodes > episodes:
+        raise ValueError(f"--video-episodes: {video_episodes} episodes in the GIF, but --episodes rolls out {episodes}")
     if workers > 1 and video is not None:
         raise ValueError("--workers: a --video is recorded in one process; leave --workers out")
     policy, cfg = _load_policy(run_dir, device, best)
