@@ -157,8 +157,7 @@ def model_config(name: str | os.PathLike, what: str = "model") -> dict:
     if found.is_file():
         return load_checkpoint(found, what, (PRETRAINED_MODEL, PRETRAINING_CHECKPOINT))["config"]
     meta = read_json(found / CONFIG, what)
-    if meta.get("format") != FORMAT or "config" not in meta:
-        raise ValueError(f"{what}: {found / CONFIG} is not a qsgf shared model's config (format {meta.get('format')!r})")
+    check_shared_config(meta, found / CONFIG, what)
     return meta["config"]
 
 
@@ -175,6 +174,16 @@ def cached_snapshot(repo_id: str) -> Path | None:
     return snapshot if is_pretrained_folder(snapshot) else None
 
 
+def check_shared_config(meta: dict, path: Path, what: str) -> None:
+    """Refuses, in one line naming `what` and the file, a config.json (read by `read_json`) that
+    is not a qsgf shared model's: another format, or a "config" that is not a pretraining config."""
+    if meta.get("format") != FORMAT:
+        raise ValueError(f"{what}: {path} is not a qsgf shared model's config (format {meta.get('format')!r})")
+    config = meta.get("config")
+    if not isinstance(config, dict) or not all(isinstance(config.get(k), dict) for k in ("data", "model", "train")):
+        raise ValueError(f'{what}: {path} holds no pretraining config (its "config" needs the data, model and train tables)')
+
+
 def read_pretrained(folder: str | os.PathLike) -> dict:
     """A shared model's {"model": state dict, "config", "inputs"}, as load_checkpoint reads a
     model.pt; one line naming the file when a piece is missing or not qsgf's."""
@@ -183,8 +192,7 @@ def read_pretrained(folder: str | os.PathLike) -> dict:
 
     folder = Path(folder)
     meta = read_json(folder / CONFIG, "model")
-    if meta.get("format") != FORMAT or "config" not in meta:
-        raise ValueError(f"model: {folder / CONFIG} is not a qsgf shared model's config (format {meta.get('format')!r})")
+    check_shared_config(meta, folder / CONFIG, "model")
     try:
         weights = load_file(str(folder / WEIGHTS))
     except (SafetensorError, OSError) as err:

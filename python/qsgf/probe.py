@@ -75,6 +75,13 @@ def probe(
 
     if not 0.0 < holdout < 1.0:
         raise ValueError(f"holdout must be a fraction in (0, 1), got {holdout}")
+    if pretrain_data is not None:  # named by the user: a dataset or a one-line refusal, never a silent skip
+        from qsgf.data.dataset import DatasetError, MultiViewDataset
+
+        try:
+            MultiViewDataset(pretrain_data).close()
+        except DatasetError as err:
+            raise ValueError(f"--pretrain-data: {err}") from None
     device = resolve_device(device)
     model, cfg = load_model(checkpoint, device)
     encoder = encoder_of(model, cfg, checkpoint)

@@ -134,6 +134,15 @@ class DatasetWriter:
         done = self.completed()
         if done != list(range(expected)):
             raise DatasetError(f"cannot finalize {self.path}: have episodes {done}, expected 0..{expected - 1}")
+        for i in done:
+            try:
+                with np.load(self._episode_file(i)) as ep:
+                    ep.files
+            except (OSError, ValueError, EOFError) as err:
+                raise DatasetError(
+                    f"{self._episode_file(i)}, a kept episode of the interrupted run, is unreadable ({type(err).__name__}): "
+                    "delete it and run the same command again to redo that episode"
+                ) from None
 
         with atomic_path(self.path) as tmp, h5py.File(tmp, "w") as f:
             f.attrs["format"] = FORMAT
@@ -179,6 +188,12 @@ class MultiViewDataset:
         if not self.episode_names:
             self._file.close()
             raise DatasetError(f"{self.path} holds no episodes (an empty episodes group): collect it again")
+        for name in self.episode_names:
+            group = self._file["episodes"][name]
+            missing = [k for k in OBSERVATION_KEYS + STEP_KEYS if not isinstance(group, h5py.Group) or k not in group]
+            if missing:
+                self._file.close()
+                raise DatasetError(f"{self.path}: episode {name} lacks {missing} (a damaged or foreign file): collect it again")
 
     @property
     def attrs(self) -> dict[str, Any]:

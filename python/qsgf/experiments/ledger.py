@@ -124,6 +124,14 @@ def check_line(line: dict) -> dict:
     return line
 
 
+def _text(path: Path, what: str) -> str:
+    """The UTF-8 text of `path`, or a one-line error naming `what` and the file."""
+    try:
+        return path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as err:
+        raise ValueError(f"{what}: {path} is not UTF-8 text (byte {err.start}): give the Markdown or JSON-lines file itself") from None
+
+
 def read(path: str | os.PathLike = LEDGER) -> list[dict]:
     """Every line of the ledger at `path` (none if there is no file); a malformed line is an
     error naming its number."""
@@ -131,7 +139,7 @@ def read(path: str | os.PathLike = LEDGER) -> list[dict]:
     if not path.exists():
         return []
     lines, seen = [], {}
-    for n, text in enumerate(path.read_text().splitlines(), 1):
+    for n, text in enumerate(_text(path, "ledger").splitlines(), 1):
         if text.strip():
             try:
                 line = check_line(json.loads(text))
@@ -300,7 +308,7 @@ def rebuild(files: list[Path], ledger: str | os.PathLike = LEDGER, check: bool =
     lines = read(ledger)
     stale = []
     for path in files:
-        text = path.read_text()
+        text = _text(path, "files")
         new = render(text, lines)
         if new != text:
             stale.append(path)
