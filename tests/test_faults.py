@@ -457,4 +457,49 @@ def test_a_second_probe_of_bad_input_holds(tabletop, tmp_path, capsys, monkeypat
     linked.mkdir()
     (linked / "images").symlink_to(mine)
     assert main([*argv, "--set", f"train.out={linked}"]) == 2
-    assert "holds links ['images']" in capsys.readouterr().err and sorted(p.name for p in mine.iterdir()) == ["metrics.csv"]
+    assert "linked/images is a link" in capsys.readouterr().err and sorted(p.name for p in mine.iterdir()) == ["metrics.csv"]
+
+
+def test_semantics_refuses_a_users_file_at_its_autoencoder_name_or_maps_named_as_their_preview(tabletop, tmp_path, capsys):
+    """The autoencoder `qsgf semantics` writes beside the maps (MAPS.autoencoder.pt): a file of
+    the user's there, or a link, is refused in one line and kept, as the preview is; an --out
+    that is the preview's own name is refused; nothing is written. One qsgf wrote is replaced."""
+    import shutil
+
+    dataset, _ = tabletop
+    data = tmp_path / "tabletop.h5"
+    shutil.copy(dataset, data)
+    maps = tmp_path / "maps.h5"
+    autoencoder = tmp_path / "maps.autoencoder.pt"
+    argv = ["semantics", str(data), "--epochs", "1", "--quiet", "--out"]
+
+    def refused(out: Path, message: str) -> None:
+        before = sorted(p.name for p in tmp_path.iterdir())
+        capsys.readouterr()
+        assert main([*argv, str(out)]) == 2
+        err = capsys.readouterr().err.strip()
+        assert re.search(message, err) and "\n" not in err, err
+        assert sorted(p.name for p in tmp_path.iterdir()) == before
+
+    autoencoder.write_text("my notes")
+    refused(maps, r"autoencoder: .*maps.autoencoder.pt exists and was not written by qsgf")
+    assert autoencoder.read_text() == "my notes"
+    autoencoder.unlink()
+    autoencoder.symlink_to(tmp_path / "elsewhere.pt")
+    refused(maps, r"autoencoder: .*maps.autoencoder.pt is a link")
+    assert autoencoder.is_symlink() and not (tmp_path / "elsewhere.pt").exists()
+    autoencoder.unlink()
+    refused(tmp_path / "maps.png", r"--out: .*maps.png is the name of the maps' preview image")
+    assert main([*argv, str(maps)]) == 0 and main([*argv, str(maps), "--overwrite"]) == 0
+
+
+def test_train_rl_refuses_a_folder_of_the_users_files(tmp_path):
+    from qsgf.rl.config import RLConfig
+    from qsgf.rl.runner import train_rl
+
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "results.json").write_text('{"my": "numbers"}')
+    with pytest.raises(FileExistsError, match=r"out: .*mine holds \['results.json'\] but no qsgf run \(no config.json\)"):
+        train_rl(RLConfig(dataset=str(tmp_path / "data.h5"), out=str(mine)), progress=False)
+    assert sorted(p.name for p in mine.iterdir()) == ["results.json"] and (mine / "results.json").read_text() == '{"my": "numbers"}'

@@ -3,11 +3,14 @@ collection's `.partial` folder or anywhere inside an experiment's results folder
 one line, and the file or folder it names is left as it was."""
 
 import os
+from pathlib import Path
 
 import pytest
 
 from qsgf.atomic import check_no_links, exclusive
 from qsgf.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_a_link_at_a_locks_name_is_refused_and_its_target_kept(tmp_path):
@@ -103,3 +106,18 @@ def test_config_numbers_out_of_range_are_one_line_naming_the_key(argv, message, 
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and message in err, err
     assert sorted(tmp_path.rglob("*")) == before
+
+
+def test_train_rl_refuses_links_inside_its_run_folder(tmp_path, capsys):
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    out = tmp_path / "rl"
+    (out / "seed_1").mkdir(parents=True)
+    (out / "seed_1" / "tb").symlink_to(elsewhere)
+    argv = ["train-rl", str(ROOT / "configs" / "rl-lowdim.toml"), "--set", f"out={out}", "--set", f"dataset={tmp_path / 'missing.h5'}"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "seed_1/tb is a link" in err and list(elsewhere.iterdir()) == []
+    (out / "seed_1" / "tb").unlink()
+    (out / "seed_0").symlink_to(elsewhere)
+    assert main(argv) == 2 and "seed_0 is a link" in capsys.readouterr().err

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+from qsgf.provenance import content_id
 from qsgf.semantics.checkpoints import CheckpointError, ModelOptions
 from qsgf.semantics.crops import masked_crops
 from qsgf.semantics.hierarchy import MaskHierarchy
@@ -361,14 +362,16 @@ def test_maps_with_sam_masks(tmp_path, monkeypatch):
     source = SamMasks(tiny_sam(), points_per_side=3, pred_iou_thresh=0.0, stability_score_thresh=0.0)
     monkeypatch.setattr(maps, "make_mask_source", lambda name, table, options: source)
     data, seg = _dataset(tmp_path / "toy.h5")
-    options = ModelOptions(sam_checkpoint="given.pth")
+    weights = tmp_path / "given.pth"  # never read: the mask source is the tiny SAM above
+    weights.write_bytes(b"sam weights")
+    options = ModelOptions(sam_checkpoint=str(weights))
     r = maps.compute_maps(
         data, masks="sam", embedder="image", models=options, train=TrainConfig(epochs=2, batch_size=512), samples=500, progress=False
     )
     assert r["path"].endswith("toy.semantics-sam-image-clip_mask_part.h5")
     with h5py.File(r["path"]) as f:
         settings = json.loads(f.attrs["settings"])
-        assert settings["masks"] == "sam" and settings["sam_checkpoint"] == "given.pth"
+        assert settings["masks"] == "sam" and settings["sam_checkpoint"] == content_id(weights)  # the weights by content
         assert f["episodes/ep_000000"].shape == seg.shape + (3,)
     with pytest.raises(ValueError, match="SAM masks have none"):
         maps.compute_maps(data, masks="sam", embedder="text", models=options, overwrite=True, progress=False)

@@ -144,6 +144,8 @@ def cmd_semantics(args: argparse.Namespace) -> int:
     from qsgf.semantics.maps import default_output
 
     maps = Path(args.out) if args.out else default_output(Path(args.dataset), args.masks, args.embedder, args.mode)
+    if maps.suffix == ".png":
+        raise CommandError(f"--out: {maps} is the name of the maps' preview image; give the maps an .h5 name")
     check_sibling(maps.with_suffix(".png"), "preview")  # before anything is computed
     r = compute_maps(
         args.dataset,

@@ -24,10 +24,11 @@ from typing import Callable
 
 import numpy as np
 
-from qsgf.atomic import atomic_path
+from qsgf.atomic import atomic_path, read_json
 from qsgf.data.dataset import FOREIGN_RESET, DatasetError, MultiViewDataset, stack_observations
 from qsgf.envs.registry import simulator
 from qsgf.envs.robosuite_adapter import proprio_keys
+from qsgf.provenance import content_id
 
 
 def export_robomimic(source: str | os.PathLike, out: str | os.PathLike, valid_fraction: float = 0.1, overwrite: bool = False) -> Path:
@@ -130,12 +131,37 @@ def _rerender(env, states: np.ndarray, steps: dict[str, np.ndarray]) -> dict[str
     return episode
 
 
+def _check_partial_source(partial: Path, source: Path, source_content: str) -> None:
+    """Refuses, in one line, to resume the interrupted run kept in `partial` when it was started
+    from another content of `source` (the file replaced since, or another file of that name):
+    its episodes would be mixed with the current file's."""
+    meta_file = partial / "meta.json"
+    if partial.is_symlink() or not meta_file.is_file():
+        return  # nothing to resume (DatasetWriter refuses a link)
+    if read_json(meta_file, "the interrupted run's settings").get("source_content") != source_content:
+        raise ValueError(
+            f"{partial} holds an interrupted run made from another file than {source} (its content differs, or was not "
+            f"recorded): put back the file it was made from, or delete {partial} to start over"
+        )
+
+
 def _rerender_all(
-    env, out, meta: dict, episodes: list[Callable[[], tuple[np.ndarray, dict]]], overwrite: bool, progress: bool, desc: str
+    env,
+    source: Path,
+    out,
+    meta: dict,
+    episodes: list[Callable[[], tuple[np.ndarray, dict]]],
+    overwrite: bool,
+    progress: bool,
+    desc: str,
 ) -> Path:
+    """Every episode of `source` re-rendered into `out`, resuming its interrupted run (OUT.partial)
+    only if that was made from the same content of `source`."""
     from qsgf.data.dataset import DatasetWriter
 
-    writer = DatasetWriter(out, meta, overwrite=overwrite)
+    source_content = content_id(source)
+    _check_partial_source(Path(out).with_name(Path(out).name + ".partial"), source, source_content)
+    writer = DatasetWriter(out, {**meta, "source_content": source_content}, overwrite=overwrite)
     done = set(writer.completed())
     bar = None
     if progress:
@@ -228,6 +254,7 @@ def import_robomimic(
         try:
             return _rerender_all(
                 env,
+                source,
                 out,
                 _meta(env, width, height, f"robomimic:{source.name}"),
                 [reader(n) for n in demos],
@@ -286,6 +313,8 @@ def rerender_dataset(
                 workspace=list(env.workspace),
                 action_noise=attrs.get("action_noise", 0.0),
             )
-            return _rerender_all(env, out, meta, [reader(i) for i in range(len(ds))], overwrite, progress, f"re-render {source.name}")
+            return _rerender_all(
+                env, source, out, meta, [reader(i) for i in range(len(ds))], overwrite, progress, f"re-render {source.name}"
+            )
         finally:
             env.close()

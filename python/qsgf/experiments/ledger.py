@@ -183,7 +183,6 @@ def config_sha256(cfg, inputs: dict) -> str:
     from qsgf.rl.runner import run_identity, seed_settings
 
     identity = {**run_identity(asdict(cfg)), "dataset": inputs["dataset"], "inputs": inputs, "settings": seed_settings(cfg)}
-    identity["encoder"] = {k: v for k, v in identity["encoder"].items() if k != "checkpoint"}
     return hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()
 
 

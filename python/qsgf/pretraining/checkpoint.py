@@ -46,10 +46,8 @@ def check_model_made_by(path: str | os.PathLike, cfg: PretrainConfig, hint: str)
     wanted, stored = config_io.to_dict(resolved.config), state["config"]
 
     def made(c: dict) -> dict:
-        """The identity with the inputs by content (below), not by path, and how long it trained."""
-        identity = run_identity(c)
-        identity["data"] = {k: v for k, v in identity["data"].items() if k not in ("dataset", "semantics")}
-        return {**identity, "epochs": c["train"]["epochs"], "max_steps": c["train"]["max_steps"]}
+        """The identity and how long it trained."""
+        return {**run_identity(c), "epochs": c["train"]["epochs"], "max_steps": c["train"]["max_steps"]}
 
     check_same_run(made(stored), made(wanted), path, "pretraining config", hint)
     check_made_from(path, state.get("inputs", {}), inputs_of(resolved), hint)
@@ -81,11 +79,16 @@ def load_model(path: str | os.PathLike, device: str | torch.device = "auto") -> 
 
 def run_identity(cfg: dict) -> dict:
     """The settings a resumed run must share with its checkpoint; how long to train and how
-    often to log may change. Read through PretrainConfig, so that a setting added since the
-    checkpoint was written compares as its default."""
+    often to log may change. The dataset and the maps are left out: they are compared by
+    content (`inputs_of`, check_made_from), so a moved or copied input is the same input. Read
+    through PretrainConfig, so that a setting added since the checkpoint was written compares
+    as its default."""
     cfg = config_io.to_dict(config_io.from_dict(PretrainConfig, own_sections(cfg)))
     t = cfg["train"]
     own = METHOD_SECTIONS.get(cfg["method"])
-    return {k: cfg[k] for k in ("method", "data", "model", "loss") + ((own,) if own else ())} | {
-        k: t[k] for k in ("lr", "batch_size", "seed")
-    }
+    data = {k: v for k, v in cfg["data"].items() if k not in ("dataset", "semantics")}
+    return (
+        {"data": data}
+        | {k: cfg[k] for k in ("method", "model", "loss") + ((own,) if own else ())}
+        | {k: t[k] for k in ("lr", "batch_size", "seed")}
+    )

@@ -31,7 +31,7 @@ import torch
 from torch import nn
 
 from qsgf import config as config_io
-from qsgf.atomic import PRETRAINING_CHECKPOINT, atomic_path, atomic_save, exclusive, load_checkpoint
+from qsgf.atomic import PRETRAINING_CHECKPOINT, atomic_path, atomic_save, check_no_links, exclusive, load_checkpoint
 from qsgf.devices import cpu_bf16_units, resolve_device
 from qsgf.memory import retain_freed_memory
 from qsgf.pretraining.checkpoint import inputs_of, run_identity, save_model
@@ -66,9 +66,7 @@ def check_run_folder(out: Path) -> None:
     (no config.json: the user's own metrics.csv or images, which a run would replace)."""
     if out.exists() and not out.is_dir():
         raise FileExistsError(f"train.out: {out} is a file; give a folder for the run")
-    links = [name for name in RUN_FILES if (out / name).is_symlink()]
-    if links:
-        raise FileExistsError(f"train.out: {out} holds links {links}; a run writes its files there itself, never through a link")
+    check_no_links(out, "train.out")
     found = [name for name in RUN_FILES[1:] if (out / name).exists()]
     if found and not (out / "config.json").exists():
         raise FileExistsError(f"train.out: {out} holds {found} but no qsgf run (no config.json); give a new or empty folder")

@@ -28,7 +28,7 @@ from typing import Callable
 import numpy as np
 import torch
 
-from qsgf.atomic import ENCODED_DATASET, atomic_path, atomic_save, load_checkpoint, read_json
+from qsgf.atomic import ENCODED_DATASET, atomic_path, atomic_save, check_no_links, load_checkpoint, read_json
 from qsgf.data.dataset import check_disjoint
 from qsgf.devices import resolve_device
 from qsgf.pretrained import model_content_id
@@ -142,16 +142,17 @@ def _make_vector_env(cfg: RLConfig, encoder, device: torch.device, num_envs: int
 
 def run_identity(cfg: dict) -> dict:
     """What every seed of a run folder shares: the algorithm and its hyperparameters (how long
-    it trains aside), the data, the encoder and the env. Seeds, threads and the evaluation
+    it trains aside), the encoder's settings and the env. Seeds, threads and the evaluation
     may change between calls into the same folder; a finished seed is reused only under the
-    same `seed_settings`."""
+    same `seed_settings`. The paths of the dataset and the encoder's checkpoint are left out:
+    each seed's inputs are compared by content (`check_seed_inputs`), so a moved or copied
+    input is the same input."""
     name = cfg.get("algorithm")
     # How long it trains aside, and how DAPG's envs are simulated (it runs on any device).
     section = {k: v for k, v in cfg.get(name, {}).items() if k not in ("steps", "total_steps", "simulation", "async_envs")}
     return {
         "algorithm": name,
-        "dataset": cfg.get("dataset"),
-        "encoder": cfg.get("encoder"),
+        "encoder": {k: v for k, v in (cfg.get("encoder") or {}).items() if k != "checkpoint"},
         "env": cfg.get("env"),
         "hyperparameters": section,
     }
@@ -182,11 +183,25 @@ def _check_resumable(stored: dict | None, wanted: dict, run: Path) -> None:
         )
 
 
+RUN_FILES = ("config.json", "results.json", "curve.png", "encoder-inputs.pt")
+
+
+def check_run_folder(out: Path) -> None:
+    """Refuses, in one line naming `out`, a file, a folder that is or holds a link (a run writes
+    only inside its folder, never through a link), or a folder that holds what a run writes (its
+    results, curve or encoded-data cache) but no run of qsgf's (no config.json): the user's own
+    files, which a run would replace."""
+    if out.exists() and not out.is_dir():
+        raise FileExistsError(f"out: {out} is a file; give a folder for the run")
+    check_no_links(out, "out")
+    found = [name for name in RUN_FILES[1:] if (out / name).exists() or (out / name).is_symlink()]
+    if found and not (out / "config.json").exists():
+        raise FileExistsError(f"out: {out} holds {found} but no qsgf run (no config.json); give a new or empty folder")
+
+
 def claim_run_folder(out: Path, cfg: RLConfig) -> None:
     """Refuses a folder that holds a run of another config (`run_identity`); then records
     `cfg` as its config.json."""
-    if out.exists() and not out.is_dir():
-        raise FileExistsError(f"out: {out} is a file; give a folder for the run")
     stored_file = out / "config.json"
     if stored_file.exists():
         check_same_run(
@@ -270,11 +285,12 @@ def warn_without_successes(dataset: str | os.PathLike) -> None:
 
 
 def _check(cfg: RLConfig) -> tuple[torch.device, int, SceneEncoder]:
-    """The values the config's types and ranges cannot say: algorithm, dataset, env id,
+    """The values the config's types and ranges cannot say: algorithm, run folder, dataset, env id,
     device, encoder; returns the device and the dataset's object-state size."""
     from qsgf.envs.registry import check_task
 
     algorithm(cfg.algorithm)
+    check_run_folder(Path(cfg.out))
     if not cfg.dataset:
         raise ValueError("dataset: give the qsgf dataset to learn from (offline data, or DAPG's demonstrations)")
     if cfg.threads < 0:

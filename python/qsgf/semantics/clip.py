@@ -14,6 +14,7 @@ mean and std; embeddings are L2-normalised.
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -24,9 +25,14 @@ from qsgf.semantics.crops import masked_crops
 from qsgf.semantics.hierarchy import MaskHierarchy
 
 
+def clip_checkpoint_file(checkpoint: str | os.PathLike | None, model_name: str) -> Path:
+    """`checkpoint` as an existing file, else a one-line CheckpointError naming --clip-checkpoint."""
+    return require_file(checkpoint, f"a CLIP {model_name} checkpoint (open_clip's open_clip_pytorch_model.bin)", "--clip-checkpoint")
+
+
 def load_clip(checkpoint: str | os.PathLike | None, model_name: str = "ViT-B-32") -> torch.nn.Module:
     """The open_clip model `model_name` with the weights in `checkpoint`, in eval mode."""
-    path = require_file(checkpoint, f"a CLIP {model_name} checkpoint (open_clip's open_clip_pytorch_model.bin)", "--clip-checkpoint")
+    path = clip_checkpoint_file(checkpoint, model_name)
     try:
         import open_clip
     except ImportError as err:

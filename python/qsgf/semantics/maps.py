@@ -27,15 +27,17 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from qsgf.atomic import atomic_path, exclusive
+from qsgf.atomic import HSE_AUTOENCODER, atomic_path, exclusive, load_checkpoint
 from qsgf.data.dataset import MultiViewDataset
 from qsgf.devices import resolve_device
 from qsgf.progress import bar as progress_bar
 from qsgf.provenance import content_id
 from qsgf.semantics.autoencoder import AutoencoderConfig, TrainConfig, save_autoencoder, train_autoencoder
 from qsgf.semantics.checkpoints import ModelOptions
+from qsgf.semantics.clip import clip_checkpoint_file
 from qsgf.semantics.masks import make_mask_source
 from qsgf.semantics.pooling import MODES, pooled_regions
+from qsgf.semantics.sam import sam_checkpoint_file
 from qsgf.semantics.simulator_masks import SimulatorMasks
 
 
@@ -74,12 +76,13 @@ def _settings(dataset: Path, masks: str, embedder: str, mode: str, options: Mode
         "autoencoder_training": asdict(train),  # the codes are the autoencoder's: trained otherwise, they differ
         "autoencoder_samples": samples,
     }
+    # The model files by content, as the dataset: other weights put at the same path make other maps.
     if embedder == "clip":
-        settings.update(clip_model=options.clip_model, clip_checkpoint=str(options.clip_checkpoint))
+        clip = clip_checkpoint_file(options.clip_checkpoint, options.clip_model)
+        settings.update(clip_model=options.clip_model, clip_checkpoint=content_id(clip))
     if masks == "sam":
-        settings.update(
-            sam_model=options.sam_model, sam_checkpoint=str(options.sam_checkpoint), sam_points_per_side=options.sam_points_per_side
-        )
+        sam = sam_checkpoint_file(options.sam_checkpoint, options.sam_model)
+        settings.update(sam_model=options.sam_model, sam_checkpoint=content_id(sam), sam_points_per_side=options.sam_points_per_side)
     return settings
 
 
@@ -103,6 +106,21 @@ def check_maps_of(maps: Path, dataset: Path, what: str = "data.semantics") -> No
         raise ValueError(
             f"{what}: {maps} was made from another dataset than {dataset} (re-collected since?): run `qsgf semantics {dataset} --overwrite`"
         )
+
+
+def check_autoencoder_sibling(path: Path) -> None:
+    """Refuses, in one line, the autoencoder's file beside the maps when it is a link (never
+    written through) or a file that is not an HSE autoencoder qsgf wrote (the user's own file,
+    which the run would replace)."""
+    if path.is_symlink():
+        raise FileExistsError(f"autoencoder: {path} is a link; give the maps another name (--out), or remove the link")
+    if path.exists():
+        try:
+            load_checkpoint(path, "autoencoder", (HSE_AUTOENCODER,))
+        except (OSError, ValueError):
+            raise FileExistsError(
+                f"autoencoder: {path} exists and was not written by qsgf; give the maps another name (--out), or move that file"
+            ) from None
 
 
 def _regions_per_view(ds: MultiViewDataset, source, embedder, mode: str, progress: bool):
@@ -169,6 +187,7 @@ def compute_maps(
             )
     if out.is_dir():  # before the lock beside it is taken
         raise ValueError(f"out: {out} is a directory; give the maps file's name, e.g. {out / 'maps.h5'}")
+    check_autoencoder_sibling(out.with_suffix(".autoencoder.pt"))
     with exclusive(out, "out"):
         return _compute_maps(dataset, embedder, mode, out, train, samples, overwrite, progress, masks, models)
 

@@ -20,6 +20,7 @@ sam_vit_b_01ec64.pth, sam_vit_l_0b3195.pth or sam_vit_h_4b8939.pth); nothing is 
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -53,11 +54,16 @@ def nest_masks(masks: np.ndarray, containment: float = 0.9, max_object_fraction:
     return MaskHierarchy(np.stack(stacked), np.array(levels, dtype=np.int64), np.array(parents, dtype=np.int64))
 
 
-def load_sam(checkpoint: str | os.PathLike | None, model_type: str = "vit_b") -> torch.nn.Module:
-    """A SAM model of `model_type` (vit_b, vit_l, vit_h) with the weights in `checkpoint`."""
+def sam_checkpoint_file(checkpoint: str | os.PathLike | None, model_type: str) -> Path:
+    """`checkpoint` as an existing file, else a one-line error naming the model type or --sam-checkpoint."""
     if model_type not in SAM_MODELS:
         raise ValueError(f"SAM model type must be one of {list(SAM_MODELS)}, got {model_type!r}")
-    path = require_file(checkpoint, f"a SAM {model_type} checkpoint (Meta's {SAM_MODELS[model_type]})", "--sam-checkpoint")
+    return require_file(checkpoint, f"a SAM {model_type} checkpoint (Meta's {SAM_MODELS[model_type]})", "--sam-checkpoint")
+
+
+def load_sam(checkpoint: str | os.PathLike | None, model_type: str = "vit_b") -> torch.nn.Module:
+    """A SAM model of `model_type` (vit_b, vit_l, vit_h) with the weights in `checkpoint`."""
+    path = sam_checkpoint_file(checkpoint, model_type)
     try:
         from segment_anything import sam_model_registry
     except ImportError as err:
