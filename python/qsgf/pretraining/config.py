@@ -14,7 +14,6 @@ from typing import Annotated, Literal
 
 import numpy as np
 
-from qsgf.baselines.nerf import NeRFConfig, object_slots
 from qsgf.config import Range
 from qsgf.model.losses import LossWeights
 from qsgf.model.qgfs import QGFSConfig
@@ -151,38 +150,21 @@ def _semantics(data: DataSection, dataset: Path) -> Path | None:
     return path
 
 
-def teacher_dim(snerl: NeRFConfig, episode_names: list[str]) -> int:
-    """The feature size of SNeRL's teacher: EfficientNet-Lite0's, or the feature file's."""
-    from qsgf.baselines.nerf import TEACHERS
-    from qsgf.baselines.teachers import EFFICIENTNET_DIM, FeatureFile
-
-    if snerl.teacher == "efficientnet":
-        return EFFICIENTNET_DIM
-    if snerl.teacher == "file":
-        if not snerl.teacher_file:
-            raise ValueError('snerl.teacher_file: teacher = "file" needs the HDF5 file of the teacher\'s feature maps')
-        return FeatureFile(snerl.teacher_file, episode_names).dim
-    raise ValueError(f"snerl.teacher must be one of {TEACHERS}, got {snerl.teacher!r}")
-
-
 def resolve(cfg: PretrainConfig) -> Resolved:
     """`cfg` filled from its dataset (read once): ring size, workspace, scene centre and scale,
-    the encoder's view count, SNeRL's class count and NeRF-RL's object slots (the objects its
-    first episode shows) where the config leaves them unset."""
+    the encoder's view count, and the method's own settings (its `Method.resolve`: SNeRL's class
+    count, NeRF-RL's object slots) where the config leaves them unset."""
     from qsgf.data.dataset import MultiViewDataset
 
     if not cfg.data.dataset:
         raise ValueError("data.dataset: give the multi-view dataset to pretrain on (qsgf collect writes one)")
     dataset = Path(cfg.data.dataset)
-    with MultiViewDataset(dataset) as ds:
-        attrs, episodes, table, names = ds.attrs, len(ds), ds.segmentation_table, ds.episode_names
-        slots = None
-        if cfg.method == "nerf-rl" and cfg.nerf.per_object and not cfg.nerf.slots:
-            seen = {int(i) for i in np.unique(ds.episode(0)["segmentation"])} if episodes else set()
-            slots = object_slots(table, seen, tuple(cfg.nerf.objects))
     out = copy.deepcopy(cfg)
-    if slots is not None:
-        out.nerf.slots, out.nerf.slot_of_id = slots
+    with MultiViewDataset(dataset) as ds:
+        attrs, episodes = ds.attrs, len(ds)
+        own = METHODS[cfg.method].resolve
+        if own is not None:  # the method's own settings from the dataset (its registry entry)
+            own(out, ds)
     out.data.ring_views = out.data.ring_views or len(attrs["cameras"])
     if not out.model.workspace:
         out.model.workspace = _workspace(out.data.workspace, attrs, cfg.data.dataset)
@@ -190,8 +172,5 @@ def resolve(cfg: PretrainConfig) -> Resolved:
         out.model.scene_center, out.model.scene_scale = scene_bounds(out.model.workspace)
     out.model.encoder.views = input_count(out.data)
     semantics = _semantics(out.data, dataset)
-    if out.method == "snerl":
-        out.snerl.classes = out.snerl.classes or 1 + len({o for i, (o, _) in table.items() if i != 0})
-        out.snerl.feature_dim = out.snerl.feature_dim or teacher_dim(out.snerl, names)
     train_eps, eval_eps = split_episodes(episodes, out.data.holdout_episodes)
     return Resolved(out, semantics, train_eps, eval_eps)

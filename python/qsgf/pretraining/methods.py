@@ -9,12 +9,13 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any, Callable, Protocol
 
+import numpy as np
 import torch
 from torch import nn
 
 from qsgf.baselines.cnn_ae import CNNAEConfig
 from qsgf.baselines.curl import CURLConfig
-from qsgf.baselines.nerf import NeRFConfig
+from qsgf.baselines.nerf import NeRFConfig, object_slots
 from qsgf.plugins import plugins
 from qsgf.pretraining.samples import input_count
 
@@ -66,6 +67,40 @@ def _nerf(semantic: bool) -> Callable[[Any], nn.Module]:
     return build
 
 
+def _nerf_slots(cfg, ds) -> None:
+    """NeRF-RL's object slots, where the config leaves them unset: the objects the dataset's
+    first episode shows (qsgf.baselines.nerf.object_slots)."""
+    if cfg.nerf.per_object and not cfg.nerf.slots:
+        seen = {int(i) for i in np.unique(ds.episode(0)["segmentation"])}
+        cfg.nerf.slots, cfg.nerf.slot_of_id = object_slots(ds.segmentation_table, seen, tuple(cfg.nerf.objects))
+
+
+def _snerl_sizes(cfg, ds) -> None:
+    """SNeRL's class count (the dataset's objects and the background) and its teacher's feature
+    size, where the config leaves them unset."""
+    table = ds.segmentation_table
+    cfg.snerl.classes = cfg.snerl.classes or 1 + len({o for i, (o, _) in table.items() if i != 0})
+    cfg.snerl.feature_dim = cfg.snerl.feature_dim or teacher_dim(cfg.snerl, ds.episode_names)
+
+
+def teacher_dim(snerl: NeRFConfig, episode_names: list[str]) -> int:
+    """The feature size of SNeRL's teacher: EfficientNet-Lite0's, or the feature file's."""
+    from qsgf.baselines.nerf import TEACHERS
+    from qsgf.baselines.teachers import EFFICIENTNET_DIM, FeatureFile
+
+    if snerl.teacher == "efficientnet":
+        return EFFICIENTNET_DIM
+    if snerl.teacher == "file":
+        if not snerl.teacher_file:
+            raise ValueError('snerl.teacher_file: teacher = "file" needs the HDF5 file of the teacher\'s feature maps')
+        return FeatureFile(snerl.teacher_file, episode_names).dim
+    raise ValueError(f"snerl.teacher must be one of {TEACHERS}, got {snerl.teacher!r}")
+
+
+def _snerl_teacher(cfg) -> str | None:
+    return cfg.snerl.teacher_file if cfg.snerl.teacher == "file" else None
+
+
 def _gsrl(cfg) -> nn.Module:
     """QGFS's Gaussians without z and semantics; GSRL's PointNet is trained in RL."""
     from qsgf.baselines.gsrl import gsrl_model_config
@@ -76,24 +111,29 @@ def _gsrl(cfg) -> nn.Module:
 
 @dataclass(frozen=True)
 class Method:
-    """A pretraining method: `build` (resolved PretrainConfig -> its module) and the section of
+    """A pretraining method: `build` (resolved PretrainConfig -> its module), the section of
     the config it reads its own settings from (`section`, of dataclass `config`, defaults from
-    `default` or `config()`); every method also reads data, model (whose `encoder` is Omega),
-    loss and train."""
+    `default` or `config()`), and its hooks into the generic path (`resolve`, `teacher`);
+    every method also reads data, model (whose `encoder` is Omega), loss and train."""
 
     build: Callable[[Any], nn.Module]
     section: str = ""
     config: type | None = None
     default: Callable[[], Any] | None = None
+    # The method's own settings filled from the dataset (an open MultiViewDataset) by
+    # qsgf.pretraining.config.resolve, in place, where the config leaves them unset.
+    resolve: Callable[[Any, Any], None] | None = None
+    # The feature file its samples carry as "target_teacher" (SNeRL's distillation), or None.
+    teacher: Callable[[Any], str | None] | None = None
 
 
 METHODS: dict[str, Method] = {
     "qgfs": Method(_qgfs),
     "cnn-ae": Method(_cnn_ae, "cnn_ae", CNNAEConfig),
     "curl": Method(_curl, "curl", CURLConfig),
-    "nerf-rl": Method(_nerf(False), "nerf", NeRFConfig),
+    "nerf-rl": Method(_nerf(False), "nerf", NeRFConfig, resolve=_nerf_slots),
     # SNeRL: its semantic fields are always on; one scene latent, as its paper.
-    "snerl": Method(_nerf(True), "snerl", NeRFConfig, lambda: NeRFConfig(per_object=False)),
+    "snerl": Method(_nerf(True), "snerl", NeRFConfig, lambda: NeRFConfig(per_object=False), _snerl_sizes, _snerl_teacher),
     "gsrl": Method(_gsrl),
 }
 METHODS.update(plugins("qsgf.pretraining_methods", Method, METHODS))

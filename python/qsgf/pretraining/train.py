@@ -178,7 +178,8 @@ def _pretrain(cfg: PretrainConfig, resume: bool, progress: bool) -> dict:
     cfg, semantics = resolved.config, resolved.semantics
     dataset = Path(cfg.data.dataset)
     inputs = inputs_of(resolved)
-    teacher = cfg.snerl.teacher_file if cfg.method == "snerl" and cfg.snerl.teacher == "file" else None
+    own_teacher = METHODS[cfg.method].teacher
+    teacher = own_teacher(cfg) if own_teacher is not None else None
     train_set = PretrainSamples(
         dataset, resolved.train_episodes, cfg.data.inputs, cfg.data.input_views, semantics, cfg.model.workspace, teacher
     )
