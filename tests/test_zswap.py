@@ -120,8 +120,8 @@ def test_the_probe_reports_the_z_swap_of_the_runs_own_held_out_episodes(runs, tm
     assert {k: swap[k] for k in direct} == direct
     assert "another scene's" in summary_line(result)
     assert json.loads(write_result(result, tmp_path / "probe.json").read_text())["zswap"] == swap
-    # Two-step runs hold out nothing; a missing dataset is named.
-    assert "no held-out episodes" in probe(models["qgfs"], dataset, holdout=0.34, device="cpu")["zswap"]["skipped"]
-    missing = probe(models["field"], dataset, holdout=0.34, device="cpu", pretrain_data=tmp_path / "none.h5")
-    assert missing["zswap"] == {"skipped": f"no pretraining dataset at {tmp_path / 'none.h5'}"}
-    assert "another scene's" not in summary_line(missing)
+    # Two-step runs hold out nothing, and the summary says no swap; a --pretrain-data that is not there is refused.
+    skipped = probe(models["qgfs"], dataset, holdout=0.34, device="cpu")
+    assert "no held-out episodes" in skipped["zswap"]["skipped"] and "another scene's" not in summary_line(skipped)
+    with pytest.raises(ValueError, match=r"^--pretrain-data: no dataset at .*none.h5"):
+        probe(models["field"], dataset, holdout=0.34, device="cpu", pretrain_data=tmp_path / "none.h5")
