@@ -121,3 +121,16 @@ def test_train_rl_refuses_links_inside_its_run_folder(tmp_path, capsys):
     (out / "seed_1" / "tb").unlink()
     (out / "seed_0").symlink_to(elsewhere)
     assert main(argv) == 2 and "seed_0 is a link" in capsys.readouterr().err
+
+
+def test_render_refuses_an_out_folder_that_is_a_link(tmp_path, capsys):
+    from synthetic_data import tiny_pretraining_runs, write_tabletop_dataset
+
+    dataset, _ = write_tabletop_dataset(tmp_path / "d.h5", episodes=3)
+    model = tiny_pretraining_runs(tmp_path, dataset, methods=("qgfs",))["qgfs"]
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    (tmp_path / "pictures").symlink_to(elsewhere)
+    assert main(["render", str(model), str(dataset), "--out", str(tmp_path / "pictures"), "--device", "cpu"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "pictures is a link" in err and list(elsewhere.iterdir()) == []

@@ -27,7 +27,7 @@ def render_novel_views(
     config) and render every view of the dataset's cameras; one PNG per state with rows
     ground truth | rendered RGB | rendered semantics | rendered depth, one column per view.
     The model runs on `device` (a qsgf.devices spec)."""
-    from qsgf.atomic import check_sibling
+    from qsgf.atomic import check_no_links, check_sibling
     from qsgf.viz import codes_to_rgb, depth_to_gray, save_grid
 
     device = resolve_device(device)
@@ -49,6 +49,7 @@ def render_novel_views(
     inputs = input_positions(cfg.data)
     if out.exists() and not out.is_dir():
         raise FileExistsError(f"--out: {out} is a file; give a folder for the PNGs")
+    check_no_links(out, "--out")
     for t in steps:
         if not 0 <= t < len(ep["rgb"]):
             raise ValueError(f"steps: episode {episode} has observations 0..{len(ep['rgb']) - 1}, got {t}")
