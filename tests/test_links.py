@@ -134,3 +134,15 @@ def test_render_refuses_an_out_folder_that_is_a_link(tmp_path, capsys):
     assert main(["render", str(model), str(dataset), "--out", str(tmp_path / "pictures"), "--device", "cpu"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "pictures is a link" in err and list(elsewhere.iterdir()) == []
+
+
+def test_an_experiment_refuses_a_results_folder_of_the_users_files(tmp_path, capsys):
+    root = tmp_path / "results" / "tiny"
+    root.mkdir(parents=True)
+    (root / "results.md").write_text("# my notes\n")
+    config = tmp_path / "exp.toml"
+    config.write_text(f'name = "tiny"\nout = "{tmp_path / "results"}"\ntasks = ["robosuite:Lift"]\nmethods = ["lowdim"]\nledger = ""\n')
+    assert main(["experiment", str(config)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "holds ['results.md'] but no qsgf experiment" in err
+    assert (root / "results.md").read_text() == "# my notes\n" and sorted(p.name for p in root.iterdir()) == ["results.md"]

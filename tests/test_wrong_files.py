@@ -4,7 +4,9 @@ without a pretraining config, a --pretrain-data that is no dataset, a ledger or 
 that is not UTF-8."""
 
 import json
+import re
 import shutil
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -14,6 +16,8 @@ import qsgf
 from qsgf.cli import main
 from qsgf.data.dataset import DatasetError, DatasetWriter, MultiViewDataset
 from synthetic_data import tiny_pretraining_runs, write_tabletop_dataset
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_an_episode_without_its_arrays_is_one_line_wherever_the_dataset_is_read(tmp_path, capsys):
@@ -81,3 +85,49 @@ def test_results_names_a_ledger_or_markdown_file_that_is_not_utf8(tmp_path, caps
     assert main(["results", str(tmp_path / "ok.md"), "--ledger", str(ledger)]) == 2
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "ledger: " in err and "is not UTF-8 text" in err
+
+
+def _robomimic_file(path, env_args, demos):
+    with h5py.File(path, "w") as f:
+        data = f.create_group("data")
+        data.attrs["env_args"] = env_args
+        for name, keys in demos.items():
+            g = data.create_group(name)
+            for k in keys:
+                g.create_dataset(k, data=np.zeros((3, 2)))
+    return path
+
+
+@pytest.mark.parametrize(
+    "env_args, demos, message",
+    [
+        ("{not json", {"demo_0": ("states", "actions", "rewards")}, r"data.attrs\['env_args'\] is not JSON"),
+        ("[1, 2]", {"demo_0": ("states", "actions", "rewards")}, r"data.attrs\['env_args'\] names no env"),
+        ('{"type": 1}', {"demo_0": ("states", "actions", "rewards")}, r"data.attrs\['env_args'\] names no env"),
+        ('{"env_name": "Lift"}', {"demo_0": ("states", "actions", "rewards"), "extra": ()}, r"data holds \['extra'\], not demos"),
+        (
+            '{"env_name": "Lift"}',
+            {"demo_0": ("states", "actions", "rewards"), "demo_1": ("actions",)},
+            r"data/demo_1 lacks \['states', 'rewards'\]",
+        ),
+    ],
+)
+def test_a_robomimic_file_that_is_not_robomimics_is_one_line_and_nothing_is_written(tmp_path, capsys, env_args, demos, message):
+    source = _robomimic_file(tmp_path / "demo.hdf5", env_args, demos)
+    out = tmp_path / "out.h5"
+    assert main(["dataset", "import-robomimic", str(source), str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "demo.hdf5" in err, err
+    assert re.search(message, err), err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["demo.hdf5"]
+
+
+def test_pretraining_refuses_maps_without_their_episodes_before_writing(tmp_path, capsys):
+    dataset, maps = write_tabletop_dataset(tmp_path / "d.h5", episodes=3)
+    with h5py.File(maps, "a") as f:
+        del f["episodes"]
+    out = tmp_path / "run"
+    argv = ["pretrain", str(ROOT / "configs" / "pretrain-quickstart.toml"), "--set", f"data.dataset={dataset}"]
+    assert main([*argv, "--set", f"data.semantics={maps}", "--set", f"train.out={out}", "--set", "train.max_steps=1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "holds no episodes group of maps" in err and not out.exists()

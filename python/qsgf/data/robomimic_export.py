@@ -109,6 +109,36 @@ def export_robomimic(source: str | os.PathLike, out: str | os.PathLike, valid_fr
     return out
 
 
+def _env_name(env_args, source: Path) -> str:
+    """The robosuite env name of a robomimic file's `data.attrs["env_args"]`, or a one-line DatasetError naming the file."""
+    try:
+        args = json.loads(env_args)
+    except (TypeError, ValueError) as err:
+        raise DatasetError(f"{source}: data.attrs['env_args'] is not JSON ({err})") from None
+    if not isinstance(args, dict) or not isinstance(args.get("env_name"), str):
+        raise DatasetError(f"{source}: data.attrs['env_args'] names no env (robomimic's is a JSON object with an env_name string)")
+    return args["env_name"]
+
+
+def _demo_names(data, source: Path) -> list[str]:
+    """The demos of a robomimic file's data group in order (demo_0, demo_1, ...), each with its
+    states, actions and rewards; a one-line DatasetError naming the file and the first that is not."""
+    import h5py
+
+    names = list(data.keys())
+    bad = [n for n in names if not (n.startswith("demo_") and n[5:].isdigit())]
+    if bad:
+        raise DatasetError(f"{source}: data holds {bad[:3]}, not demos named demo_N as robomimic writes them")
+    if not names:
+        raise DatasetError(f"{source} has no demos with stored states to re-render")
+    names.sort(key=lambda n: int(n[5:]))
+    for n in names:
+        missing = [k for k in ("states", "actions", "rewards") if not isinstance(data[n], h5py.Group) or k not in data[n]]
+        if missing:
+            raise DatasetError(f"{source}: data/{n} lacks {missing}; every demo needs its stored states to re-render")
+    return names
+
+
 def robosuite_env_kwargs(env_id: str) -> dict:
     """`robosuite.make(task, **kwargs)` of the env qsgf simulated (qsgf.envs.robosuite_adapter's
     make_kwargs), with the robot's controller written out (robosuite's default for it, which
@@ -220,10 +250,8 @@ def import_robomimic(
     with f:
         if "data" not in f or "env_args" not in f["data"].attrs:
             raise DatasetError(f"{source} is not a robomimic dataset (no data group with env_args)")
-        env_name = json.loads(f["data"].attrs["env_args"])["env_name"]
-        demos = sorted(f["data"].keys(), key=lambda n: int(n.split("_")[-1]))
-        if not demos or "states" not in f["data"][demos[0]]:
-            raise DatasetError(f"{source} has no demos with stored states to re-render")
+        env_name = _env_name(f["data"].attrs["env_args"], source)
+        demos = _demo_names(f["data"], source)
 
         def reader(name: str) -> Callable[[], tuple[np.ndarray, dict]]:
             def read():

@@ -97,6 +97,9 @@ def run_experiment(
     t0 = time.perf_counter()
     paths = Paths(cfg)
     check_no_links(paths.root, "out")
+    found = [n for n in ("results.md", "cells.json", "probes.json", "curves") if (paths.root / n).exists()]
+    if found and not (paths.root / "config.json").exists():
+        raise FileExistsError(f"out: {paths.root} holds {found} but no qsgf experiment (no config.json); give another out or name")
     paths.root.mkdir(parents=True, exist_ok=True)
     with atomic_path(paths.root / "config.json") as tmp:
         Path(tmp).write_text(json.dumps(asdict(cfg), indent=2))

@@ -94,8 +94,13 @@ def check_maps_of(maps: Path, dataset: Path, what: str = "data.semantics") -> No
     try:
         with h5py.File(maps, "r") as f:
             settings = json.loads(f.attrs.get("settings", "{}"))
+            has_episodes = isinstance(f.get("episodes"), h5py.Group)
     except (OSError, json.JSONDecodeError):
         raise ValueError(f"{what}: {maps} is not a file of HSE maps written by `qsgf semantics`") from None
+    if not has_episodes:
+        raise ValueError(
+            f"{what}: {maps} holds no episodes group of maps (damaged or not written by `qsgf semantics`): run `qsgf semantics {dataset} --overwrite`"
+        )
     made_from = settings.get("dataset_content")
     if made_from is None:
         raise ValueError(
