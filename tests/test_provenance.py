@@ -248,7 +248,7 @@ def test_a_finished_seed_is_reused_with_its_dataset_copied_elsewhere(tmp_path):
     assert again["success_rates"] == first["success_rates"] and final.stat().st_mtime_ns == written
 
 
-def test_an_interrupted_rerender_or_import_is_not_resumed_from_another_source(tmp_path):
+def test_an_interrupted_rerender_or_import_is_not_resumed_from_another_source(tmp_path, monkeypatch):
     """OUT.partial records its source's content: a source collected again at the same path, or
     another file of the same name, is refused in one line naming both, before anything is
     written; the partial is kept."""
@@ -280,11 +280,21 @@ def test_an_interrupted_rerender_or_import_is_not_resumed_from_another_source(tm
     (tmp_path / "B").mkdir()
     first = export_robomimic(lowdim(tmp_path / "a.h5", seed=2), tmp_path / "A" / "demo.hdf5")
     second = export_robomimic(lowdim(tmp_path / "b.h5", seed=9), tmp_path / "B" / "demo.hdf5")
-    with h5py.File(first, "r+") as f:
-        del f["data/demo_1/states"]
     back = tmp_path / "back.h5"
-    with pytest.raises((KeyError, DatasetError)):
+    from qsgf.data import robomimic_export
+
+    rendered, render = [], robomimic_export._rerender
+
+    def interrupted_after_one(*args):  # the user's Ctrl-C during the second demo
+        if rendered:
+            raise KeyboardInterrupt
+        rendered.append(1)
+        return render(*args)
+
+    monkeypatch.setattr(robomimic_export, "_rerender", interrupted_after_one)
+    with pytest.raises(KeyboardInterrupt):
         import_robomimic(first, back, views=2, width=16, height=16, progress=False)
+    monkeypatch.undo()
     with pytest.raises(ValueError, match=r"back.h5.partial holds an interrupted run made from another file than .*B/demo.hdf5"):
         import_robomimic(second, back, views=2, width=16, height=16, progress=False)
     assert not back.exists()
