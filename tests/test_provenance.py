@@ -158,7 +158,8 @@ def test_maps_record_their_clip_and_sam_weights_by_content(tmp_path):
 robosuite = pytest.importorskip("robosuite")
 
 
-def test_a_finished_seed_is_refused_when_its_dataset_was_collected_again(tmp_path):
+def tiny_lowdim_run(tmp_path) -> tuple:
+    """A random policy's 2 Lift episodes without cameras, and a BCQ config of 2 steps on them."""
     from qsgf.data.collect import CollectConfig, collect
 
     data = tmp_path / "lift.h5"
@@ -172,6 +173,13 @@ def test_a_finished_seed_is_refused_when_its_dataset_was_collected_again(tmp_pat
         "eval": {"episodes": 1, "every": 2},
         "bcq": {"steps": 2, "hidden": [8], "vae_hidden": [8]},
     }
+    return data, cfg
+
+
+def test_a_finished_seed_is_refused_when_its_dataset_was_collected_again(tmp_path):
+    from qsgf.data.collect import CollectConfig, collect
+
+    data, cfg = tiny_lowdim_run(tmp_path)
     from qsgf import config as config_io
 
     with pytest.warns(UserWarning, match="none of the 2 episodes of .*lift.h5 succeeds"):  # a random policy's data
@@ -223,19 +231,8 @@ def test_a_kept_model_is_reused_only_for_the_settings_and_data_it_was_made_with(
 
 def test_a_finished_seed_is_reused_with_its_dataset_copied_elsewhere(tmp_path):
     from qsgf import config as config_io
-    from qsgf.data.collect import CollectConfig, collect
 
-    data = tmp_path / "lift.h5"
-    collect(CollectConfig(env="robosuite:Lift", out=data, episodes=2, steps=3, views=0, policy="random", seed=1), progress=False)
-    cfg = {
-        "algorithm": "bcq",
-        "dataset": str(data),
-        "out": str(tmp_path / "rl"),
-        "encoder": {"method": "lowdim"},
-        "env": {"horizon": 3},
-        "eval": {"episodes": 1, "every": 2},
-        "bcq": {"steps": 2, "hidden": [8], "vae_hidden": [8]},
-    }
+    data, cfg = tiny_lowdim_run(tmp_path)
     with pytest.warns(UserWarning, match="none of the 2 episodes"):
         first = train_rl(config_io.from_dict(RLConfig, cfg), progress=False)
     final = tmp_path / "rl" / "seed_0" / "final.json"
