@@ -503,3 +503,9 @@ def test_train_rl_refuses_a_folder_of_the_users_files(tmp_path):
     with pytest.raises(FileExistsError, match=r"out: .*mine holds \['results.json'\] but no qsgf run \(no config.json\)"):
         train_rl(RLConfig(dataset=str(tmp_path / "data.h5"), out=str(mine)), progress=False)
     assert sorted(p.name for p in mine.iterdir()) == ["results.json"] and (mine / "results.json").read_text() == '{"my": "numbers"}'
+    (mine / "results.json").unlink()
+    (mine / "seed_0").mkdir()
+    (mine / "seed_0" / "notes.txt").write_text("mine")
+    with pytest.raises(FileExistsError, match=r"out: .*mine holds \['seed_0'\] but no qsgf run \(no config.json\)"):
+        train_rl(RLConfig(dataset=str(tmp_path / "data.h5"), out=str(mine)), progress=False)
+    assert [p.name for p in (mine / "seed_0").iterdir()] == ["notes.txt"] and not (mine / "config.json").exists()

@@ -5,6 +5,7 @@ pretraining refuses HSE maps of another dataset; a copied input is still the sam
 import json
 import os
 import shutil
+from dataclasses import asdict
 
 import pytest
 
@@ -33,9 +34,11 @@ def test_a_seed_trained_on_another_encoder_is_refused_before_anything_is_written
     models = tiny_pretraining_runs(tmp_path, dataset, methods=("qgfs", "cnn-ae"))
     out = tmp_path / "rl"
     trained = RLConfig(dataset=str(dataset), out=str(out))
+    trained.env.size = 32  # the tabletop's images
     trained.encoder.checkpoint = str(models["cnn-ae"])
     seed = out / "seed_0"
     seed.mkdir(parents=True)
+    (out / "config.json").write_text(json.dumps(asdict(trained)))
     (seed / "inputs.json").write_text(json.dumps(inputs_of(trained)))
     (seed / "final.json").write_text(json.dumps({"final": {"success_rate": 1.0}, "curve": [], "settings": {}}))
     before = sorted(p.name for p in out.rglob("*"))
@@ -295,3 +298,46 @@ def test_an_interrupted_rerender_or_import_is_not_resumed_from_another_source(tm
     with pytest.raises(ValueError, match=r"back.h5.partial holds an interrupted run made from another file than .*B/demo.hdf5"):
         import_robomimic(second, back, views=2, width=16, height=16, progress=False)
     assert not back.exists()
+
+
+def test_an_interrupted_import_resumes_from_its_source_moved_and_renamed(tmp_path, monkeypatch):
+    """The partial's source is its content, not its path: the same robomimic file moved to another
+    folder under another name resumes the interrupted import, and the result equals an
+    uninterrupted import's, the file's attrs naming where it now lies."""
+    import h5py
+    import numpy as np
+
+    from qsgf.data import robomimic_export
+    from qsgf.data.collect import CollectConfig, collect
+    from qsgf.data.robomimic_export import export_robomimic, import_robomimic
+
+    low = tmp_path / "a.h5"
+    collect(CollectConfig(env="robosuite:Lift", out=low, episodes=2, steps=3, views=0, policy="random", seed=2), progress=False)
+    source = export_robomimic(low, tmp_path / "A" / "demo.hdf5")
+    whole = import_robomimic(source, tmp_path / "whole.h5", views=2, width=16, height=16, progress=False)
+
+    rendered, render = [], robomimic_export._rerender
+
+    def interrupted_after_one(*args):  # the user's Ctrl-C during the second demo
+        if rendered:
+            raise KeyboardInterrupt
+        rendered.append(1)
+        return render(*args)
+
+    back = tmp_path / "back.h5"
+    monkeypatch.setattr(robomimic_export, "_rerender", interrupted_after_one)
+    with pytest.raises(KeyboardInterrupt):
+        import_robomimic(source, back, views=2, width=16, height=16, progress=False)
+    monkeypatch.undo()
+    kept = (tmp_path / "back.h5.partial" / "ep_000000.npz").stat().st_mtime_ns
+    moved = tmp_path / "C" / "renamed.hdf5"
+    moved.parent.mkdir()
+    os.replace(source, moved)
+    import_robomimic(moved, back, views=2, width=16, height=16, progress=False)
+    assert rendered == [1] and not (tmp_path / "back.h5.partial").exists() and kept > 0
+    with h5py.File(whole, "r") as a, h5py.File(back, "r") as b:
+        assert a.attrs["policy"] == "robomimic:demo.hdf5" and b.attrs["policy"] == "robomimic:renamed.hdf5"
+        assert a.attrs["source_content"] == b.attrs["source_content"]
+        for ep in a["episodes"]:
+            for key in a["episodes"][ep]:
+                assert np.array_equal(a["episodes"][ep][key][()], b["episodes"][ep][key][()]), (ep, key)

@@ -77,7 +77,11 @@ def _check_episode(arrays: dict[str, np.ndarray]) -> None:
 class DatasetWriter:
     """Collects episodes for `path`, resumably; see the module docstring."""
 
-    def __init__(self, path: str | os.PathLike, meta: dict[str, Any], overwrite: bool = False):
+    def __init__(self, path: str | os.PathLike, meta: dict[str, Any], overwrite: bool = False, origin: dict[str, str] | None = None):
+        """`meta` is the collection's settings: an interrupted run resumes only with the same.
+        `origin` (e.g. the path of a re-rendered source) is stored in the file beside them but
+        not compared, so that a source moved with its bytes unchanged resumes; the caller puts
+        that source's content identity in `meta`."""
         self.path = Path(path)
         self.partial = self.path.with_name(self.path.name + ".partial")
         if self.path.is_dir():
@@ -94,6 +98,7 @@ class DatasetWriter:
         except OSError as err:
             raise PermissionError(f"cannot write to {self.path.parent}: {err}") from err
         self.meta = json.loads(json.dumps(meta))  # what will be stored, normalised through JSON
+        self.origin = dict(origin or {})
         meta_file = self.partial / "meta.json"
         if meta_file.exists():
             previous = read_json(meta_file, "the interrupted collection's settings")
@@ -146,7 +151,7 @@ class DatasetWriter:
 
         with atomic_path(self.path) as tmp, h5py.File(tmp, "w") as f:
             f.attrs["format"] = FORMAT
-            for k, v in self.meta.items():
+            for k, v in {**self.meta, **self.origin}.items():
                 f.attrs[k] = v if isinstance(v, (int, float, str)) else json.dumps(v)
             group = f.create_group("episodes")
             for i in done:

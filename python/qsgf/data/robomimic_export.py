@@ -180,18 +180,20 @@ def _rerender_all(
     source: Path,
     out,
     meta: dict,
+    origin: dict[str, str],
     episodes: list[Callable[[], tuple[np.ndarray, dict]]],
     overwrite: bool,
     progress: bool,
     desc: str,
 ) -> Path:
     """Every episode of `source` re-rendered into `out`, resuming its interrupted run (OUT.partial)
-    only if that was made from the same content of `source`."""
+    only if that was made from the same content of `source`, wherever `source` lies now (`origin`,
+    its name or path, is recorded in the file but does not decide)."""
     from qsgf.data.dataset import DatasetWriter
 
     source_content = content_id(source)
     _check_partial_source(Path(out).with_name(Path(out).name + ".partial"), source, source_content)
-    writer = DatasetWriter(out, {**meta, "source_content": source_content}, overwrite=overwrite)
+    writer = DatasetWriter(out, {**meta, "source_content": source_content}, overwrite=overwrite, origin=origin)
     done = set(writer.completed())
     bar = None
     if progress:
@@ -284,7 +286,8 @@ def import_robomimic(
                 env,
                 source,
                 out,
-                _meta(env, width, height, f"robomimic:{source.name}"),
+                _meta(env, width, height, "robomimic"),
+                {"policy": f"robomimic:{source.name}"},
                 [reader(n) for n in demos],
                 overwrite,
                 progress,
@@ -337,12 +340,11 @@ def rerender_dataset(
                 str(attrs.get("policy", "")),
                 seed=int(attrs.get("seed", 0)),
                 ring_views=views,
-                rendered_from=str(source),
                 workspace=list(env.workspace),
                 action_noise=attrs.get("action_noise", 0.0),
             )
-            return _rerender_all(
-                env, source, out, meta, [reader(i) for i in range(len(ds))], overwrite, progress, f"re-render {source.name}"
-            )
+            episodes = [reader(i) for i in range(len(ds))]
+            origin = {"rendered_from": str(source)}
+            return _rerender_all(env, source, out, meta, origin, episodes, overwrite, progress, f"re-render {source.name}")
         finally:
             env.close()

@@ -189,12 +189,13 @@ RUN_FILES = ("config.json", "results.json", "curve.png", "encoder-inputs.pt")
 def check_run_folder(out: Path) -> None:
     """Refuses, in one line naming `out`, a file, a folder that is or holds a link (a run writes
     only inside its folder, never through a link), or a folder that holds what a run writes (its
-    results, curve or encoded-data cache) but no run of qsgf's (no config.json): the user's own
-    files, which a run would replace."""
+    results, curve, encoded-data cache or seed folders) but no run of qsgf's (no config.json): the
+    user's own files, which a run would replace."""
     if out.exists() and not out.is_dir():
         raise FileExistsError(f"out: {out} is a file; give a folder for the run")
     check_no_links(out, "out")
     found = [name for name in RUN_FILES[1:] if (out / name).exists() or (out / name).is_symlink()]
+    found += sorted(p.name for p in out.glob("seed_*")) if out.is_dir() else []
     if found and not (out / "config.json").exists():
         raise FileExistsError(f"out: {out} holds {found} but no qsgf run (no config.json); give a new or empty folder")
 
