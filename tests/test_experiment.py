@@ -47,10 +47,33 @@ def toy_config(tmp_path) -> ExperimentConfig:
 
 
 def test_toy_grid_table_failure_and_resume(tmp_path):
-    cfg = toy_config(tmp_path)
+    from qsgf.experiments import ledger
+
+    cfg = replace(toy_config(tmp_path), ledger=str(tmp_path / "ledger.jsonl"))
     logs = []
     r = run_experiment(cfg, log=logs.append)
     root = tmp_path / "results" / "toy"
+    # What each product cost is recorded once, and each seed's line carries its cell's chain.
+    costs = json.loads((root / "costs.json").read_text())
+    made = {
+        (entry["stage"], name.split("/")[1].split("__")[1] if entry["stage"] in ("pretrain", "probe") else "")
+        for name, entry in costs.items()
+    }
+    assert made == {
+        ("views", ""),
+        ("semantics", ""),
+        ("rl_data", ""),
+        *(("pretrain", m) for m in ("qgfs", "cnn-ae", "gsrl")),  # no probe: it needs 3 episodes of RL data, the toy has 2
+    }, costs
+    assert all(entry["wall_s"] > 0 and entry["side_by_side"] == 1 for entry in costs.values())
+    pretrain_qgfs = "pretrain/robosuite-Lift__qgfs__clip_mask_part-sim-text__in2/"
+    lines = {(entry["method"], entry["seed"]): entry["wall_s"] for entry in ledger.read(cfg.ledger)}
+    assert sorted(lines[("qgfs", 1)]) == sorted(["views", "semantics", "rl_data", "pretrain", "rl_seed"])
+    assert lines[("qgfs", 1)]["pretrain"] == costs[pretrain_qgfs + "model.pt"]["wall_s"]
+    assert (
+        sorted(lines[("lowdim", 0)]) == ["rl_data", "rl_seed"]
+        and lines[("lowdim", 0)]["rl_data"] == costs["data/robosuite-Lift-rl-in2-16.h5"]["wall_s"]
+    )
     cells = r["cells"]
     ours = cells["robosuite-Lift__qgfs__bcq__clip_mask_part-sim-text__in2"]
     assert ours["ok"] and len(ours["success_rates"]) == 2, ours
@@ -74,6 +97,7 @@ def test_toy_grid_table_failure_and_resume(tmp_path):
     t0 = time.perf_counter()
     again = run_experiment(cfg, log=logs.append)
     assert (model.stat().st_mtime_ns, seed_file.stat().st_mtime_ns) == stamps
+    assert json.loads((root / "costs.json").read_text()) == costs  # found products keep the figures of the run that made them
     assert again["cells"]["robosuite-Lift__qgfs__bcq__clip_mask_part-sim-text__in2"]["mean"] == ours["mean"]
     assert json.loads((root / "cells.json").read_text()).keys() == cells.keys()
     assert time.perf_counter() - t0 < 60

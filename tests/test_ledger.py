@@ -64,6 +64,34 @@ def test_a_table_is_the_mean_and_spread_of_the_selected_lines():
     assert ledger.table(lines, {"experiment": "none"}) == "No ledger line matches this table yet.\n"
 
 
+def test_a_cost_table_is_each_stages_median_and_a_cells_total():
+    """Minutes by stage, the median over a row's lines (computed by hand here); a cell's total
+    is its stages and 3 seeds one after another, only where every stage it needs is there; the
+    first lines' name of the seed's time ("seed") reads as rl_seed."""
+    chain = {"views": 120.0, "semantics": 60.0, "rl_data": 300.0, "pretrain": 1200.0, "probe": 90.0}
+    qgfs = [line(task="robosuite:Can", method="qgfs", seed=s, sha="q" * 64) for s in range(3)]
+    for entry, seed_s in zip(qgfs, (600.0, 930.0, 1500.0)):
+        entry["wall_s"] = {**chain, "rl_seed": seed_s}
+    old = line(task="robosuite:Can", seed=0)
+    old["wall_s"] = {"seed": 240.0, "final_evaluation": 30.0}
+    lowdim = [line(task="robosuite:Can", seed=s, sha="l" * 64) for s in (1, 2)]
+    for entry, seed_s in zip(lowdim, (120.0, 360.0)):
+        entry["wall_s"] = {"rl_data": 300.0, "rl_seed": seed_s}
+    text = ledger.table([*qgfs, old, *lowdim], {"task": "robosuite:Can", "shows": "cost"})
+    rows = [r for r in text.splitlines() if r.startswith("| ")]
+    assert rows[0] == "| task | method | algorithm | views | semantics | rl_data | pretrain | probe | rl_seed | cell (3 seeds) |"
+    # qgfs: stages 1770 s, median seed 930 s -> (1770 + 2790) / 60 = 76 min
+    assert rows[1] == "| robosuite:Can | qgfs | bcq | 2.0 | 1.0 | 5.0 | 20.0 | 1.5 | 15.5 | 76 |"
+    # lowdim: the median of 240, 120 and 360 s is 4 min; rl_data from the lines that have it; 5 + 3 x 4 = 17 min
+    assert rows[2] == "| robosuite:Can | lowdim | bcq | - | - | 5.0 | - | - | 4.0 | 17 |"
+    qgfs[0]["wall_s"].pop("views")
+    for entry in qgfs[1:]:
+        entry["wall_s"].pop("views")
+    assert "| robosuite:Can | qgfs | bcq | 1.0 | 5.0 | 20.0 | 1.5 | 15.5 | - |" in ledger.table(qgfs, {"shows": "cost"})
+    with pytest.raises(ValueError, match="shows=costs is none of success, cost"):
+        ledger.render("<!-- ledger: shows=costs -->\n<!-- /ledger -->", qgfs)
+
+
 def test_blocks_are_rebuilt_in_place_and_checked(tmp_path):
     path, md = tmp_path / "ledger.jsonl", tmp_path / "doc.md"
     ledger.append(line(seed=0, rate=0.9), path)

@@ -220,6 +220,21 @@ class Paths:
     def rl_run(self, cell: Cell) -> Path:
         return self.root / "rl" / cell.key
 
+    def probe_result(self, cell: Cell) -> Path:
+        return self.pretrain_run(cell) / f"probe-{self.rl_data(cell.task, cell.inputs).stem}.json"
+
+    def chain(self, cell: Cell) -> dict[str, Path]:
+        """The products a cell's seeds stand on, by stage (qsgf.experiments.costs.STAGES)."""
+        chain = {"rl_data": self.rl_data(cell.task, cell.inputs)}
+        if cell.method != LOWDIM:
+            chain.update(
+                views=self.pretrain_data(cell.task),
+                semantics=self.semantics(cell.task, cell.mode),
+                pretrain=self.pretrain_run(cell) / "model.pt",
+                probe=self.probe_result(cell),
+            )
+        return chain
+
 
 def validate(cfg: ExperimentConfig) -> None:
     """The whole grid checked before anything runs: every task, method, algorithm, semantic

@@ -186,9 +186,10 @@ def config_sha256(cfg, inputs: dict) -> str:
     return hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()
 
 
-def seed_line(cfg, method: str, seed: int, record: dict, variant: dict) -> dict:
+def seed_line(cfg, method: str, seed: int, record: dict, variant: dict, stage_costs: dict[str, float] | None = None) -> dict:
     """The ledger line of one finished seed of train-rl config `cfg` (qsgf.rl.config.RLConfig),
-    from its final.json `record`; `variant` says which experiment and cell it belongs to."""
+    from its final.json `record`; `variant` says which experiment and cell it belongs to,
+    `stage_costs` what the products it stands on cost to make (qsgf.experiments.costs)."""
     import datetime
 
     final = record["final"]
@@ -206,15 +207,15 @@ def seed_line(cfg, method: str, seed: int, record: dict, variant: dict) -> dict:
         "gradient_steps": steps,
         "commit": commit(),
         "config_sha256": config_sha256(cfg, record["inputs"]),
-        "wall_s": {"rl_seed": round(record["wall_s"], 1)},
+        "wall_s": {**(stage_costs or {}), "rl_seed": round(record["wall_s"], 1)},
         "machine": machine(),
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
     }
 
 
-def record_seed(path: str | os.PathLike, variant: dict, cfg, method: str, seed: int, record: dict) -> None:
+def record_seed(path: str | os.PathLike, variant: dict, stage_costs: dict[str, float], cfg, method: str, seed: int, record: dict) -> None:
     """`qsgf.rl.runner.train_rl`'s `on_finished` for the ledger at `path` (with functools.partial)."""
-    append(seed_line(cfg, method, seed, record, variant), path)
+    append(seed_line(cfg, method, seed, record, variant, stage_costs), path)
 
 
 # --- tables -----------------------------------------------------------------------------
@@ -227,6 +228,8 @@ def _field(line: dict, key: str):
 
 
 KEYS = (*FIELDS, "experiment", "label")  # what a block may select by, or lay out as rows and columns
+LAYOUT = ("rows", "columns", "shows")  # a block's keys that lay it out instead of selecting
+SHOWS = ("success", "cost")  # what a block's cells hold: success rates (the default), or what a cell cost
 
 
 def _spec(text: str) -> dict[str, str]:
@@ -235,6 +238,11 @@ def _spec(text: str) -> dict[str, str]:
         key, sep, value = part.partition("=")
         if not sep:
             raise ValueError(f"ledger block <!-- ledger:{text}-->: {part!r} is not KEY=VALUE")
+        if key == "shows":
+            if value not in SHOWS:
+                raise ValueError(f"ledger block <!-- ledger:{text}-->: shows={value} is none of {', '.join(SHOWS)}")
+            spec[key] = value
+            continue
         named = value.split(",") if key in ("rows", "columns") else [key]
         unknown = [k for k in named if k not in KEYS]
         if unknown:
@@ -247,7 +255,7 @@ def select(lines: list[dict], spec: dict[str, str]) -> list[dict]:
     """The lines whose fields match every selecting key of `spec` (comma-separated values: any of them)."""
     chosen = []
     for line in lines:
-        if all(str(_field(line, k)) in v.split(",") for k, v in spec.items() if k not in ("rows", "columns")):
+        if all(str(_field(line, k)) in v.split(",") for k, v in spec.items() if k not in LAYOUT):
             chosen.append(line)
     return chosen
 
@@ -261,13 +269,64 @@ def cell_text(lines: list[dict]) -> str:
     return f"{np.mean(rates):.2f} ± {np.std(rates):.2f} ({len(rates)} × {'/'.join(map(str, episodes))})"
 
 
+def _sources(chosen: list[dict]) -> str:
+    commits = sorted({line["commit"] for line in chosen})
+    dates = sorted(line["date"][:10] for line in chosen)
+    return f"{len(chosen)} ledger line(s), commits {', '.join(commits)}, {dates[0]} to {dates[-1]}"
+
+
+CELL_SEEDS = 3  # a cell of the cost table: its stages and this many seeds, one after another
+
+
+def stage_costs(line: dict) -> dict[str, float]:
+    """A line's wall times by stage; the first lines named the RL seed's time "seed"."""
+    costs = dict(line["wall_s"])
+    if "rl_seed" not in costs and "seed" in costs:
+        costs["rl_seed"] = costs.pop("seed")
+    return costs
+
+
+def cost_table(chosen: list[dict], spec: dict[str, str]) -> str:
+    """What a cell cost from an empty folder, stage by stage (the lines' `wall_s`,
+    qsgf.experiments.costs), in minutes: one row per value of `rows` (default task, method,
+    algorithm), each stage the median over the row's lines that recorded it, and the cell's
+    total (its stages and CELL_SEEDS seeds one after another) where every stage it needs is
+    recorded."""
+    from qsgf.experiments.costs import STAGES
+    from qsgf.rl.encoders import LOWDIM
+
+    rows = spec.get("rows", "task,method,algorithm").split(",")
+    walls = [stage_costs(line) for line in chosen]
+    stages = [s for s in (*STAGES, "rl_seed") if any(s in wall for wall in walls)]
+    out = ["| " + " | ".join([*rows, *stages, f"cell ({CELL_SEEDS} seeds)"]) + " |", "|" + "---|" * (len(rows) + len(stages) + 1)]
+    for rk in dict.fromkeys(tuple(str(_field(line, r)) for r in rows) for line in chosen):
+        mine = [i for i, line in enumerate(chosen) if tuple(str(_field(line, r)) for r in rows) == rk]
+        median = {s: float(np.median(v)) for s in stages if (v := [walls[i][s] for i in mine if s in walls[i]])}
+        lowdim = all(chosen[i]["method"] == LOWDIM for i in mine)
+        needed = ("rl_data", "rl_seed") if lowdim else ("views", "semantics", "rl_data", "pretrain", "rl_seed")
+        total = "-"
+        if all(s in median for s in needed):
+            total = f"{(sum(median[s] for s in median if s != 'rl_seed') + CELL_SEEDS * median['rl_seed']) / 60:.0f}"
+        out.append("| " + " | ".join([*rk, *(f"{median[s] / 60:.1f}" if s in median else "-" for s in stages), total]) + " |")
+    cores = sorted({str(line["machine"].get("cores")) for line in chosen})
+    out += [
+        "",
+        f"Minutes of wall time on {'/'.join(cores)}-core machines, each stage the median over the lines that recorded it "
+        f"(- : not recorded, e.g. lines written before the stages' costs were); {_sources(chosen)}.",
+    ]
+    return "\n".join(out) + "\n"
+
+
 def table(lines: list[dict], spec: dict[str, str]) -> str:
     """The Markdown table of the lines `spec` selects: one row per value of `rows` (default
     task, algorithm), one column per value of `columns` (default method), each cell mean ±
-    std over seeds; a last line names the seeds, commits and dates it holds."""
+    std over seeds; a last line names the seeds, commits and dates it holds. With
+    `shows=cost`, what each cell cost instead (`cost_table`)."""
     chosen = select(lines, spec)
     if not chosen:
         return "No ledger line matches this table yet.\n"
+    if spec.get("shows") == "cost":
+        return cost_table(chosen, spec)
     rows = spec.get("rows", "task,algorithm").split(",")
     column = spec.get("columns", "method")
     row_keys = list(dict.fromkeys(tuple(str(_field(line, r)) for r in rows) for line in chosen))
@@ -280,13 +339,7 @@ def table(lines: list[dict], spec: dict[str, str]) -> str:
             seeds = [line for line in mine if str(_field(line, column)) == ck]
             cells.append(cell_text(seeds))
         out.append("| " + " | ".join([*rk, *cells]) + " |")
-    commits = sorted({line["commit"] for line in chosen})
-    dates = sorted(line["date"][:10] for line in chosen)
-    out += [
-        "",
-        f"Success rate, mean ± std over seeds (seeds × evaluation episodes); {len(chosen)} ledger line(s), "
-        f"commits {', '.join(commits)}, {dates[0]} to {dates[-1]}.",
-    ]
+    out += ["", f"Success rate, mean ± std over seeds (seeds × evaluation episodes); {_sources(chosen)}."]
     return "\n".join(out) + "\n"
 
 

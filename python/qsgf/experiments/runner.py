@@ -23,7 +23,7 @@ from typing import Any, Callable
 
 from qsgf.atomic import atomic_path, check_no_links
 from qsgf.envs.registry import simulator
-from qsgf.experiments import ledger
+from qsgf.experiments import costs, ledger
 from qsgf.experiments.grid import Cell, ExperimentConfig, Paths, algorithms_for, cells, task_name, validate
 from qsgf.experiments.stages import probed, stage_data, stage_pretrain, stage_probe, stage_rl, stage_rl_data, stage_semantics
 from qsgf.experiments.tables import SELECTED_KEYS, write_tables
@@ -47,8 +47,11 @@ def seed_workers(cfg: ExperimentConfig, cells_left: int, use_ray: bool = False) 
 
 
 def _guarded(fn: Callable, *args) -> dict:
+    import time
+
+    started = time.perf_counter()
     try:
-        return {"ok": True, "value": fn(*args)}
+        return {"ok": True, "value": fn(*args), "wall_s": time.perf_counter() - started}
     except Exception as err:  # noqa: BLE001 - a failed job is reported, the others go on
         return {"ok": False, "error": f"{type(err).__name__}: {err}", "trace": traceback.format_exc(limit=5)}
 
@@ -107,12 +110,18 @@ def run_experiment(
     failed: dict[str, str] = {}  # what failed, by stage product, to blame the cells that needed it
 
     def run_stage(
-        title: str, jobs: dict[Any, tuple[Callable, tuple]], needs: Callable[[Any], list[Any]] = lambda k: [], workers: int = cfg.workers
+        title: str,
+        jobs: dict[Any, tuple[Callable, tuple]],
+        needs: Callable[[Any], list[Any]] = lambda k: [],
+        workers: int = cfg.workers,
+        makes: tuple[str, Callable[[Any], Path]] | None = None,
     ) -> dict[Any, Any]:
         """Runs the jobs whose inputs did not fail, `workers` side by side; returns the values
         of those that succeeded and records every failure (its own error, or the error of what
-        it needed)."""
+        it needed). `makes` (a cost stage, the product of a job's key) records the wall time of
+        each product a job made (qsgf.experiments.costs)."""
         todo = {k: j for k, j in jobs.items() if not any(n in failed for n in needs(k))}
+        absent = {k for k in todo if makes and not makes[1](k).exists()}
         for k in jobs:
             if k not in todo:
                 failed[k] = next(failed[n] for n in needs(k) if n in failed)
@@ -122,6 +131,8 @@ def run_experiment(
         for k, r in zip(todo, _map(list(todo.values()), use_ray, workers)):
             if r["ok"]:
                 values[k] = r["value"]
+                if k in absent and makes[1](k).exists():
+                    costs.record(paths.root, makes[1](k), makes[0], r["wall_s"], min(workers, len(todo)))
             else:
                 failed[k] = r["error"]
                 log(f"  failed: {k}: {r['error']}")
@@ -133,19 +144,41 @@ def run_experiment(
     pre = list(dict.fromkeys((c.task, c.method, c.mode, c.inputs) for c in grid if c.method != LOWDIM))
     rl_data = list(dict.fromkeys((c.task, c.inputs) for c in grid))
     by_dataset, side_by_side = collection_workers(cfg, use_ray)
-    run_stage("collect pretraining views", {("data", t): (stage_data, (cfg, t, by_dataset)) for t in tasks}, workers=side_by_side)
-    run_stage("semantics", {("sem", t, m): (stage_semantics, (cfg, t, m)) for t, m in modes}, lambda k: [("data", k[1])])
+
+    def encoder_cell(key: tuple) -> Cell:
+        """The cell of a pretrain or probe job's key (stage, task, method, mode, inputs)."""
+        return Cell(key[1], key[2], "", key[3], key[4], cfg.semantics.tag)
+
+    run_stage(
+        "collect pretraining views",
+        {("data", t): (stage_data, (cfg, t, by_dataset)) for t in tasks},
+        workers=side_by_side,
+        makes=("views", lambda k: paths.pretrain_data(k[1])),
+    )
+    run_stage(
+        "semantics",
+        {("sem", t, m): (stage_semantics, (cfg, t, m)) for t, m in modes},
+        lambda k: [("data", k[1])],
+        makes=("semantics", lambda k: paths.semantics(k[1], k[2])),
+    )
     # The RL data before the pretraining: its episodes are the probe's, logged during pretraining.
-    run_stage("collect RL data", {("rldata", t, i): (stage_rl_data, (cfg, t, i, by_dataset)) for t, i in rl_data}, workers=side_by_side)
+    run_stage(
+        "collect RL data",
+        {("rldata", t, i): (stage_rl_data, (cfg, t, i, by_dataset)) for t, i in rl_data},
+        workers=side_by_side,
+        makes=("rl_data", lambda k: paths.rl_data(k[1], k[2])),
+    )
     run_stage(
         "pretrain",
-        {("pre", *p): (stage_pretrain, (cfg, Cell(p[0], p[1], "", p[2], p[3], cfg.semantics.tag))) for p in pre},
+        {("pre", *p): (stage_pretrain, (cfg, encoder_cell(("pre", *p)))) for p in pre},
         lambda k: [("sem", k[1], k[3])],
+        makes=("pretrain", lambda k: paths.pretrain_run(encoder_cell(k)) / "model.pt"),
     )
     probes = run_stage(
         "linear probe",
-        {("probe", *p): (stage_probe, (cfg, Cell(p[0], p[1], "", p[2], p[3], cfg.semantics.tag))) for p in pre if probed(cfg, p[0], p[1])},
+        {("probe", *p): (stage_probe, (cfg, encoder_cell(("probe", *p)))) for p in pre if probed(cfg, p[0], p[1])},
         lambda k: [("pre", *k[1:]), ("rldata", k[1], k[4])],
+        makes=("probe", lambda k: paths.probe_result(encoder_cell(k))),
     )
     left = [c for c in grid if not (paths.rl_run(c) / "results.json").exists()]
     seeds_side_by_side = seed_workers(cfg, len(left), use_ray)

@@ -161,11 +161,10 @@ def stage_probe(cfg: ExperimentConfig, cell: Cell) -> dict:
     from qsgf.probe import probe, write_result
 
     paths = Paths(cfg)
-    data = paths.rl_data(cell.task, cell.inputs)
-    out = paths.pretrain_run(cell) / f"probe-{data.stem}.json"
+    out = paths.probe_result(cell)
     if out.exists():
         return json.loads(out.read_text())
-    result = probe(paths.pretrain_run(cell) / "model.pt", data)
+    result = probe(paths.pretrain_run(cell) / "model.pt", paths.rl_data(cell.task, cell.inputs))
     write_result(result, out)
     return result
 
@@ -173,10 +172,12 @@ def stage_probe(cfg: ExperimentConfig, cell: Cell) -> dict:
 def stage_rl(cfg: ExperimentConfig, cell: Cell, seed_workers: int = 1, source: dict | None = None) -> dict:
     """The cell's seeds, `seed_workers` of them side by side (qsgf.rl.runner's workers); each
     finished seed's line goes to the ledger when `cfg.ledger` names one, with the experiment,
-    the cell and `source` (the experiment's config file and overrides) as its variant."""
+    the cell and `source` (the experiment's config file and overrides) as its variant, and the
+    recorded cost of each product the cell stands on (qsgf.experiments.costs)."""
     import functools
 
     from qsgf import config as config_io
+    from qsgf.experiments import costs
     from qsgf.experiments.ledger import record_seed
     from qsgf.rl.config import RLConfig
     from qsgf.rl.runner import train_rl
@@ -196,5 +197,6 @@ def stage_rl(cfg: ExperimentConfig, cell: Cell, seed_workers: int = 1, source: d
         **({"env.control_mode": control} if (control := simulator(cell.task).control_mode) else {}),
     }
     variant = {"experiment": cfg.name, "cell": cell.key, "mode": cell.mode, "inputs": cell.inputs, **(source or {})}
-    on_finished = functools.partial(record_seed, cfg.ledger, variant) if cfg.ledger else None
+    stage_costs = costs.of(paths.root, paths.chain(cell))
+    on_finished = functools.partial(record_seed, cfg.ledger, variant, stage_costs) if cfg.ledger else None
     return train_rl(config_io.load(RLConfig, cfg.rl_config, overrides), progress=cell.key, on_finished=on_finished)
