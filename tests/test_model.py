@@ -546,3 +546,49 @@ def test_distractors_add_the_away_term_on_foreign_opacities():
     assert rest != pytest.approx(float(plain(batch, step=1)["total"].detach()))  # the render itself includes the distractors too
     same = {k: (t[:1].expand_as(t).clone() if k != "target_rgb" else t) for k, t in batch.items()}
     assert float(objective(same, step=1)["away"].detach()) == 0.0
+
+
+@pytest.mark.parametrize("scale", [1, 2])
+def test_world_points_project_back_onto_where_the_softmax_looks(scale):
+    """A world point is projected by hand (x = K [R | t] X) into a camera; softmax weights split
+    bilinearly over the four map cells around that pixel (maps at 1/`scale` of the image, cell j
+    covering pixels [j scale, (j + 1) scale)) and a depth image whose blocks average to the
+    point's depth must give the point back (`world_points`, keypoint_space = "world")."""
+    from qsgf.model.encoder import spatial_softmax, world_points
+
+    H = W = 32
+    h, w = H // scale, W // scale
+    K = intrinsics(W, H, 60.0)
+    world2cam = look_at((0.9, -0.6, 1.4), (0.0, 0.1, 0.8))
+    cam2world = torch.linalg.inv(world2cam)
+    P = torch.tensor([0.05, 0.12, 0.86], dtype=torch.float64)
+    cam = world2cam[:3, :3] @ P + world2cam[:3, 3]
+    u, v = (K @ cam)[:2] / cam[2]
+    # The map's continuous coordinates of (u, v): cell j's centre is pixel (j + 1/2) scale.
+    mu, mv = u / scale - 0.5, v / scale - 0.5
+    j, i = int(mu), int(mv)
+    a, b = mu - j, mv - i
+    weights = torch.zeros(1, 1, h, w, dtype=torch.float64)
+    weights[0, 0, i, j], weights[0, 0, i, j + 1] = (1 - a) * (1 - b), a * (1 - b)
+    weights[0, 0, i + 1, j], weights[0, 0, i + 1, j + 1] = (1 - a) * b, a * b
+    points, again = spatial_softmax(weights.log(), torch.tensor(1.0, dtype=torch.float64), with_weights=True)
+    torch.testing.assert_close(again, weights)
+    depth = torch.full((1, H, W), float(cam[2]), dtype=torch.float64)
+    if scale == 2:  # within each 2x2 block the depths differ, their mean is the point's
+        depth[0, 0::2, 0::2] += 0.3
+        depth[0, 1::2, 1::2] -= 0.3
+    got = world_points(weights, points, depth, K[None], cam2world[None], (H, W))
+    torch.testing.assert_close(got[0, 0], P, atol=1e-9, rtol=0)
+
+
+def test_world_keypoints_fill_z_with_three_numbers_a_point():
+    torch.manual_seed(0)
+    v = _views(B=2, V=2, H=16, W=16)
+    enc = MultiViewEncoder(EncoderConfig(views=2, latent=24, channels=16, keypoints=4, keypoint_space="world"))
+    z = enc(v.rgb, v.depth, v.K, v.cam2world)
+    assert z.shape == (2, 24) and enc.point_numbers == 24 and not hasattr(enc, "fc") and torch.isfinite(z).all()
+    moved = v.cam2world.clone()
+    moved[..., 2, 3] += 0.25  # every camera 25 cm higher, seeing the same images: every point 25 cm higher
+    torch.testing.assert_close(enc(v.rgb, v.depth, v.K, moved).reshape(2, 8, 3), z.reshape(2, 8, 3) + torch.tensor([0.0, 0.0, 0.25]))
+    with pytest.raises(ValueError, match=r"model.encoder.keypoints: 3 x 4 feature points x 2 views do not fit in a latent of 16"):
+        MultiViewEncoder(EncoderConfig(views=2, latent=16, channels=16, keypoints=4, keypoint_space="world"))

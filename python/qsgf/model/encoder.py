@@ -24,12 +24,20 @@ numbers; when the points fill the latent there is no pooled head and z is the po
 trained with). The paper's head averages the last maps over a 4x4 grid before its linear
 layer, so where an object lies in the image reaches z only as far as a coarse pool keeps it; a
 feature point is an image position by construction (docs/RESULTS.md, "What z carries").
+
+`keypoint_space = "world"` (a further departure) lifts every feature point into the world: its
+expected depth under the same softmax, d_c = sum_ij s_cij D_ij (D the view's metric depth at the
+maps' resolution), unprojects its image position through the view's camera,
+X_c = cam2world (d_c K^-1 (u_c, v_c, 1)), and z holds (X, Y, Z) metres of each point instead of
+(x, y): 3 * keypoints * views numbers. Two views' image positions determine a point's place only
+through a nonlinear triangulation; the world point is where it is, so that one point on the can
+is the can's position, linearly (`world_points`).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Annotated
+from typing import Annotated, Literal
 
 import torch
 from torch import nn
@@ -50,17 +58,44 @@ class EncoderConfig:
     mask: bool = False
     # A departure from the paper (module docstring): feature points per view at the front of z.
     keypoints: Annotated[int, Range(ge=0)] = 0
+    # Where those points are: "image", (x, y) in [-1, 1]; "world", (X, Y, Z) metres (module docstring).
+    keypoint_space: Literal["image", "world"] = "image"
 
 
-def spatial_softmax(maps: torch.Tensor, temperature: torch.Tensor) -> torch.Tensor:
+def spatial_softmax(maps: torch.Tensor, temperature: torch.Tensor, with_weights: bool = False):
     """(B, C, H, W) activations -> (B, C, 2) expected (x, y) of each channel's softmax over
     pixels, x from -1 (left column) to 1 (right), y from -1 (top row) to 1 (bottom):
-    s_cij = exp(a_cij / T) / sum_i'j' exp(a_ci'j' / T), f_c = (sum_ij s_cij x_j, sum_ij s_cij y_i)."""
+    s_cij = exp(a_cij / T) / sum_i'j' exp(a_ci'j' / T), f_c = (sum_ij s_cij x_j, sum_ij s_cij y_i);
+    with `with_weights`, also the softmax s (B, C, H, W)."""
     B, C, H, W = maps.shape
     weights = torch.softmax(maps.reshape(B, C, H * W) / temperature, dim=-1).reshape(B, C, H, W)
     xs = torch.linspace(-1.0, 1.0, W, dtype=maps.dtype, device=maps.device)
     ys = torch.linspace(-1.0, 1.0, H, dtype=maps.dtype, device=maps.device)
-    return torch.stack([(weights.sum(2) * xs).sum(-1), (weights.sum(3) * ys).sum(-1)], dim=-1)
+    points = torch.stack([(weights.sum(2) * xs).sum(-1), (weights.sum(3) * ys).sum(-1)], dim=-1)
+    return (points, weights) if with_weights else points
+
+
+def world_points(
+    weights: torch.Tensor, points: torch.Tensor, depth: torch.Tensor, K: torch.Tensor, cam2world: torch.Tensor, size: tuple[int, int]
+) -> torch.Tensor:
+    """(N, C, 3) world position of each feature point: `weights` (N, C, h, w) its softmax over
+    the maps' pixels, `points` (N, C, 2) its expected (x, y) in [-1, 1] (`spatial_softmax`),
+    `depth` (N, H, W) the view's metric depth (0 where no surface), `K` (N, 3, 3) and
+    `cam2world` (N, 4, 4, OpenCV axes) its camera, `size` (H, W) its image. The expected depth
+    d = sum_ij s_ij D_ij reads D area-averaged to the maps' resolution; x = -1 / 1 are the
+    centres of the maps' first and last columns, map column j covering image columns
+    [j W/w, (j + 1) W/w) with pixel edges at whole numbers (qsgf.geometry.unproject_depth's
+    convention); the point is d K^-1 (u, v, 1) in the camera, moved into the world."""
+    N, C, h, w = weights.shape
+    H, W = size
+    coarse = torch.nn.functional.adaptive_avg_pool2d(depth[:, None], (h, w))[:, 0]
+    d = (weights * coarse[:, None]).sum((2, 3))  # (N, C)
+    u = ((points[..., 0] + 1) / 2 * (w - 1) + 0.5) * (W / w)  # map column j's centre: (j + 1/2) W/w
+    v = ((points[..., 1] + 1) / 2 * (h - 1) + 0.5) * (H / h)
+    K = K.to(d.dtype)
+    camera = torch.stack([(u - K[:, None, 0, 2]) / K[:, None, 0, 0] * d, (v - K[:, None, 1, 2]) / K[:, None, 1, 1] * d, d], dim=-1)
+    c2w = cam2world.to(d.dtype)
+    return torch.einsum("nij,ncj->nci", c2w[:, :3, :3], camera) + c2w[:, None, :3, 3]
 
 
 def feature_point_maps(inputs: int, channels: int, points: int) -> nn.Sequential:
@@ -110,7 +145,8 @@ class MultiViewEncoder(nn.Module):
         points = self.point_numbers
         if points > config.latent:
             raise ValueError(
-                f"model.encoder.keypoints: 2 x {config.keypoints} feature points x {config.views} views do not fit in a latent of {config.latent}"
+                f"model.encoder.keypoints: {points // (config.keypoints * config.views)} x {config.keypoints} feature points x "
+                f"{config.views} views do not fit in a latent of {config.latent}"
             )
         if config.keypoints:
             self.keypoint_maps = feature_point_maps(self.inputs, c, config.keypoints)
@@ -132,8 +168,9 @@ class MultiViewEncoder(nn.Module):
 
     @property
     def point_numbers(self) -> int:
-        """How many numbers at the front of z are feature point coordinates: 2 * keypoints * views."""
-        return 2 * self.config.keypoints * self.config.views
+        """How many numbers at the front of z are feature point coordinates: 2 (image) or 3
+        (world) * keypoints * views."""
+        return (3 if self.config.keypoint_space == "world" else 2) * self.config.keypoints * self.config.views
 
     def forward(
         self,
@@ -162,7 +199,13 @@ class MultiViewEncoder(nn.Module):
         parts = []
         if self.config.keypoints:
             maps = self.keypoint_maps(per_view.reshape(B * V, self.inputs, H, W))
-            parts.append(spatial_softmax(maps, self.log_temperature.exp()).reshape(B, self.point_numbers))
+            points, weights = spatial_softmax(maps, self.log_temperature.exp(), with_weights=True)
+            if self.config.keypoint_space == "world":
+                seen = torch.where(torch.isfinite(depth) & (depth > 0), depth, torch.zeros_like(depth)).to(points.dtype)
+                points = world_points(
+                    weights, points, seen.reshape(B * V, H, W), K.reshape(B * V, 3, 3), cam2world.reshape(B * V, 4, 4), (H, W)
+                )
+            parts.append(points.reshape(B, self.point_numbers))
         if self.pooled:
             x = self.pool(self.residual(self.features(self.stem(per_view.reshape(B, self.inputs * V, H, W)))))
             cams = camera_features(K.to(x.dtype), cam2world.to(x.dtype), W, H).flatten(1)
