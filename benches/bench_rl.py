@@ -66,17 +66,18 @@ def quickstart_model(tmp: Path, method: str = "qgfs") -> Path:
 def encoder_in_the_loop(tmp: Path, steps: int = 30) -> list[tuple[str, float, str]]:
     """BCQ (default config) gradient steps per second with each kind of encoder, on 400
     observations of 2 random 64x64 views (+ 50 proprio numbers) prepared by the encoder."""
-    from qsgf.model.views import Views
     from qsgf.rl.algorithms import config_for, train_offline
     from qsgf.rl.encoders import EncoderSection, load_scene_encoder
     from qsgf.rl.offline_data import Transitions
 
-    g = torch.Generator().manual_seed(0)
+    rng = np.random.default_rng(0)
     n, H = 400, 64
-    K = torch.tensor([[64.0, 0, 32], [0, 64.0, 32], [0, 0, 1]]).expand(n, 2, 3, 3)
-    views = Views(
-        torch.rand(n, 2, H, H, 3, generator=g), 0.8 + 0.7 * torch.rand(n, 2, H, H, generator=g), K, torch.eye(4).expand(n, 2, 4, 4)
-    )
+    observations = {
+        "rgb": rng.integers(0, 256, (n, 2, H, H, 3), dtype=np.uint8),
+        "depth": (0.8 + 0.7 * rng.random((n, 2, H, H))).astype(np.float32),
+        "K": np.broadcast_to(np.array([[64.0, 0, 32], [0, 64.0, 32], [0, 0, 1]], np.float32), (n, 2, 3, 3)).copy(),
+        "cam2world": np.broadcast_to(np.eye(4), (n, 2, 4, 4)).copy(),
+    }
     qgfs, curl, gsrl = (str(quickstart_model(tmp, m)) for m in ("qgfs", "curl", "gsrl"))
     settings = [
         ("frozen QGFS encoder (z stored)", EncoderSection(checkpoint=qgfs)),
@@ -88,7 +89,7 @@ def encoder_in_the_loop(tmp: Path, steps: int = 30) -> list[tuple[str, float, st
     for what, section in settings:
         encoder = load_scene_encoder(section, H, H)
         t0 = time.perf_counter()
-        scene = torch.cat([encoder.prepare(views.apply(lambda t, i=i: t[i : i + 50])) for i in range(0, n, 50)]).numpy()
+        scene = encoder.prepare_steps(observations)
         rows.append((f"`prepare` of one observation (what every env step costs), {what}", 1000 * (time.perf_counter() - t0) / n, "ms"))
         obs = np.concatenate([scene, np.zeros((n, 50), np.float32)], 1)
         episodes = [
