@@ -1,11 +1,12 @@
 """Configs as files: TOML documents mapped onto (nested) dataclasses. Unknown keys are
 rejected, every value is checked against its field's type (an `int` field takes no 1.5, no
-"abc" and no `true`; a `float` field only finite numbers) and against the bounds a field
-declares with `Annotated[int, Range(ge=1)]` or `Annotated[tuple[int, ...], NonEmpty()]`;
-each error is one line naming the dotted key. The configs of the documented commands ship
-inside the package (`SHIPPED`, the checkout's configs/): a path that names none of the user's
-files is looked up there by its file name, so that `configs/experiment-quickstart.toml` works
-from any folder after `pip install`."""
+"abc" and no `true`; a `float` field only finite numbers; a `tuple[float, float, float]` field
+exactly three of them) and against the bounds a field declares with
+`Annotated[int, Range(ge=1)]` or `Annotated[tuple[int, ...], NonEmpty()]`; each error is one
+line naming the dotted key. The configs of the documented commands ship inside the package
+(`SHIPPED`, the checkout's configs/): a path that names none of the user's files is looked up
+there by its file name, so that `configs/experiment-quickstart.toml` works from any folder
+after `pip install`."""
 
 from __future__ import annotations
 
@@ -43,7 +44,8 @@ class Range:
             (self.lt, lambda b: value < b, "<"),
         ):
             if bound is not None and not ok(bound):
-                raise ConfigError(f"{key} must be {word} {bound:g}, got {value!r}")
+                shown = int(bound) if float(bound).is_integer() else f"{bound:g}"  # 4294967295, not 4.29497e+09
+                raise ConfigError(f"{key} must be {word} {shown}, got {value!r}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -81,8 +83,10 @@ def _typed(key: str, hint: Any, value: Any) -> Any:
     if origin is tuple:
         if not isinstance(value, (list, tuple)):
             raise ConfigError(f"{key} must be a list, got {value!r}")
-        element = args[0] if args else Any
-        value = tuple(_typed(f"{key}[{i}]", element, v) for i, v in enumerate(value))
+        fixed = bool(args) and args[-1] is not Ellipsis  # tuple[float, float, float]: exactly that many
+        if fixed and len(value) != len(args):
+            raise ConfigError(f"{key} must hold {len(args)} values, got {len(value)}: {list(value)!r}")
+        value = tuple(_typed(f"{key}[{i}]", args[i] if fixed else (args[0] if args else Any), v) for i, v in enumerate(value))
     elif origin is dict or hint is dict:
         if not isinstance(value, dict):
             raise ConfigError(f"{key} must be a table, got {value!r}")
@@ -106,7 +110,7 @@ def _typed(key: str, hint: Any, value: Any) -> Any:
     for extra in extras:
         if isinstance(extra, (NonEmpty, Unique)):
             extra.check(key, value)
-        elif isinstance(extra, Range):
+        elif isinstance(extra, Range) and value is not None:  # None: an optional field left unset
             for i, v in enumerate(value if isinstance(value, tuple) else (value,)):
                 extra.check(key if not isinstance(value, tuple) else f"{key}[{i}]", v)
     return value

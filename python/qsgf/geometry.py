@@ -77,6 +77,12 @@ def unproject_depth(depth: torch.Tensor, K: torch.Tensor, cam2world: torch.Tenso
     return torch.where(valid[..., None], world, torch.zeros_like(world)), valid
 
 
+# The most frequencies of gamma(x) a config may ask for: x is normalised to [-1, 1] in float32
+# (24-bit mantissa), so the phase 2^k pi x of k = 20 is already known to a few per cent only,
+# and higher terms are rounding noise (NeRF uses 10).
+MAX_FREQUENCIES = 20
+
+
 def positional_encoding(x: torch.Tensor, frequencies: int) -> torch.Tensor:
     """NeRF's gamma(x) = (sin(2^k pi x), cos(2^k pi x)) for k < `frequencies`, per coordinate.
 

@@ -37,8 +37,10 @@ from qsgf.model.losses import downsampled_gray, psnr
 
 @dataclass
 class CNNAEConfig:
-    channels: Annotated[int, Range(ge=1)] = 32  # width of the first two convolutions (Finn: 64, 32)
-    target_size: Annotated[int, Range(ge=1)] = 32  # the reconstruction target's side in pixels (Finn: 60, from 240)
+    channels: Annotated[int, Range(ge=1, le=4096)] = 32  # width of the first two convolutions (Finn: 64, 32)
+    # The reconstruction target's side in pixels (Finn: 60, from 240): at most the largest view a
+    # camera renders (env.size <= 2048); the linear decoder has points x side^2 weights.
+    target_size: Annotated[int, Range(ge=1, le=2048)] = 32
 
 
 class SpatialEncoder(nn.Module):

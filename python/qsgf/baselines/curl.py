@@ -18,19 +18,25 @@ from __future__ import annotations
 
 import copy
 from dataclasses import dataclass
+from typing import Annotated
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from qsgf.config import Range
 from qsgf.model.encoder import EncoderConfig, MultiViewEncoder
+
+# The largest random shift, in pixels: CURL crops 84 of 100 px (+-8); a shift of a view's whole
+# width (64-128 px here) would leave crops of nothing but its replicated border.
+MAX_SHIFT = 64
 
 
 @dataclass
 class CURLConfig:
-    shift: int = 4
-    momentum: float = 0.05
-    seed: int = 0
+    shift: Annotated[int, Range(ge=0, le=MAX_SHIFT)] = 4  # pixels each way; 0: no augmentation
+    momentum: Annotated[float, Range(gt=0, le=1)] = 0.05  # the key encoder's EMA rate, a share (key <- key + momentum (query - key))
+    seed: Annotated[int, Range(ge=0, le=2**32 - 1)] = 0  # each step's draws are seeded with seed * 1_000_003 + step, in 64 bits
 
 
 def random_shift(batch: dict[str, torch.Tensor], shift: int, generator: torch.Generator) -> dict[str, torch.Tensor]:

@@ -33,39 +33,44 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from typing import Annotated
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from qsgf.geometry import positional_encoding
+from qsgf.config import Range
+from qsgf.geometry import MAX_FREQUENCIES, positional_encoding
 from qsgf.model.encoder import EncoderConfig, MultiViewEncoder
 from qsgf.model.losses import psnr
 
 
 @dataclass
 class NeRFConfig:
-    rays: int = 256  # per sample and step
-    coarse: int = 32
-    fine: int = 32
-    layers: int = 4
-    width: int = 128
-    frequencies: int = 6
-    direction_frequencies: int = 4  # NeRF's L for the viewing direction
+    rays: Annotated[int, Range(ge=1)] = 256  # per sample and step (at most the target's pixels are drawn)
+    # Samples along each ray: the importance sampling needs two coarse depths to draw between;
+    # NeRF takes 64 and 128, and every sample is a row through the MLP per ray.
+    coarse: Annotated[int, Range(ge=2, le=1024)] = 32
+    fine: Annotated[int, Range(ge=1, le=1024)] = 32
+    layers: Annotated[int, Range(ge=1, le=64)] = 4
+    width: Annotated[int, Range(ge=2, le=4096)] = 128  # the colour head is width / 2 wide
+    frequencies: Annotated[int, Range(ge=0, le=MAX_FREQUENCIES)] = 6
+    direction_frequencies: Annotated[int, Range(ge=0, le=MAX_FREQUENCIES)] = 4  # NeRF's L for the viewing direction
     depth_input: bool = False  # the encoder reads RGB only, as the NeRF-RL and SNeRL papers
     semantic: bool = False  # SNeRL's semantic and feature fields
-    classes: int = 0  # semantic classes (objects + background); set from the dataset
+    classes: Annotated[int, Range(ge=0)] = 0  # semantic classes (objects + background); set from the dataset
     # SNeRL's distilled features (qsgf.baselines.teachers): "efficientnet" (ships in a package)
     # or "file" (feature maps computed elsewhere, e.g. DINO's, at `teacher_file`).
     teacher: str = "efficientnet"
     teacher_file: str = ""
-    feature_dim: int = 0  # set from the teacher
-    ce_weight: float = 0.004
-    feature_weight: float = 0.04
+    feature_dim: Annotated[int, Range(ge=0)] = 0  # set from the teacher
+    # Loss weights beside the RGB loss (of order 1): up to 1000 (a huge weight makes the loss infinite).
+    ce_weight: Annotated[float, Range(ge=0, le=1000)] = 0.004
+    feature_weight: Annotated[float, Range(ge=0, le=1000)] = 0.04
     # NeRF-RL's per-object latents and compositional field (SNeRL: false, one scene latent).
     per_object: bool = True
     objects: tuple[str, ...] = ()  # object names with a latent each; (): every object the dataset shows
-    object_latent: int = 32  # size of each object's latent; z is slots x object_latent
+    object_latent: Annotated[int, Range(ge=1, le=4096)] = 32  # size of each object's latent; z is slots x object_latent
     # Set from the dataset (qsgf.pretraining.config.resolve): the latents' objects in order
     # ("rest": the objects not named), and per segmentation id its slot (0: background).
     slots: tuple[str, ...] = ()

@@ -42,15 +42,17 @@ import torch
 from torch import nn
 
 from qsgf.config import Range
-from qsgf.geometry import positional_encoding
+from qsgf.geometry import MAX_FREQUENCIES, positional_encoding
 
 
 @dataclass
 class DecoderConfig:
-    frequencies: Annotated[int, Range(ge=0)] = 6
-    hidden: Annotated[int, Range(ge=1)] = 128
-    head_hidden: Annotated[int, Range(ge=1)] = 64
-    feature_dim: Annotated[int, Range(ge=1)] = 3
+    frequencies: Annotated[int, Range(ge=0, le=MAX_FREQUENCIES)] = 6
+    # Channels of the 1x1 decoder and of each head's 3x3 convolutions: every input pixel of the
+    # batch carries that many numbers, so 4096 at a batch of 4 two-view 64x64 samples is 512 MiB a layer.
+    hidden: Annotated[int, Range(ge=1, le=4096)] = 128
+    head_hidden: Annotated[int, Range(ge=1, le=4096)] = 64
+    feature_dim: Annotated[int, Range(ge=1, le=4096)] = 3  # the semantic code's length (the HSE maps')
     init_scale: Annotated[float, Range(gt=0)] = 0.01
     init_opacity: Annotated[float, Range(gt=0, lt=1)] = 0.5
     # Which of the paper's two per-point inputs (module docstring): "appendix" or "main-text".

@@ -21,6 +21,8 @@ import torch.nn.functional as F
 
 from qsgf.config import Range
 
+MAX_WEIGHT = 1000.0  # the largest loss weight (LossWeights)
+
 
 def _gaussian_window(size: int, sigma: float, dtype: torch.dtype) -> torch.Tensor:
     x = torch.arange(size, dtype=dtype) - (size - 1) / 2
@@ -87,8 +89,10 @@ def feature_loss(target: torch.Tensor, rendered: torch.Tensor, eta: float = 0.99
 
 @dataclass
 class LossWeights:
-    beta1: Annotated[float, Range(ge=0)] = 0.4
-    beta2: Annotated[float, Range(ge=0)] = 0.6
+    # Every weight multiplies a loss of order 1 (L1, 1 - SSIM, 1 - cos): up to MAX_WEIGHT, since a
+    # weight of 1e300 makes the total infinite at the first step.
+    beta1: Annotated[float, Range(ge=0, le=MAX_WEIGHT)] = 0.4
+    beta2: Annotated[float, Range(ge=0, le=MAX_WEIGHT)] = 0.6
     eta: Annotated[float, Range(ge=0, le=1)] = 0.99
     lam: Annotated[float, Range(ge=0, le=1)] = 0.8
     warmup_iterations: Annotated[int, Range(ge=0)] = 5000
@@ -97,13 +101,15 @@ class LossWeights:
     distractors: bool = False
     # With distractors: the weight of L_away, which asks every foreign Gaussian farther than
     # `distractor_gap` metres from this scene's surfaces to be transparent.
-    distractor_weight: Annotated[float, Range(ge=0)] = 0.1  # at 1.0 the quickstart's opacities all collapsed to 0 within 10 steps
+    distractor_weight: Annotated[float, Range(ge=0, le=MAX_WEIGHT)] = (
+        0.1  # at 1.0 the quickstart's opacities all collapsed to 0 within 10 steps
+    )
     distractor_gap: Annotated[float, Range(gt=0)] = 0.01
     # A departure from the paper, off by default: the weight of L_points, Finn et al.'s
     # reconstruction of every input view (grayscale, `point_target_size` square) by one linear
     # layer from the feature points of z (`model.encoder.keypoints`; QGFSObjective.forward).
-    point_reconstruction: Annotated[float, Range(ge=0)] = 0.0
-    point_target_size: Annotated[int, Range(ge=1)] = 32
+    point_reconstruction: Annotated[float, Range(ge=0, le=MAX_WEIGHT)] = 0.0
+    point_target_size: Annotated[int, Range(ge=1, le=2048)] = 32  # pixels, at most the largest view (env.size <= 2048)
 
 
 def away_from(points: torch.Tensor, valid: torch.Tensor, surface: torch.Tensor, surface_valid: torch.Tensor, gap: float) -> torch.Tensor:

@@ -6,16 +6,21 @@ z, query z at the input views' unprojected depth points, and splat the resulting
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import NamedTuple
+from typing import Annotated, NamedTuple
 
 import torch
 from torch import nn
 
+from qsgf.config import Range
 from qsgf.geometry import inside_box, unproject_depth
 from qsgf.model.decoder import DecoderConfig, GaussianMaps, QueryDecoder
 from qsgf.model.encoder import EncoderConfig, MultiViewEncoder
 from qsgf.model.views import Views
 from qsgf.render import RenderOutput, rasterize
+
+# Metres from the world origin any position, box or scale of a scene may reach: the distractor
+# loss's grid keys hold cells of 1 cm within 10 km (losses.away_from).
+WORLD_LIMIT = 10_000.0
 
 
 @dataclass
@@ -23,13 +28,16 @@ class QGFSConfig:
     encoder: EncoderConfig = field(default_factory=EncoderConfig)
     decoder: DecoderConfig = field(default_factory=DecoderConfig)
     # Positions enter gamma(x) as (x - scene_center) / scene_scale; `qsgf pretrain` measures
-    # both from the dataset's depth when they are left unset (None / 0).
-    scene_center: tuple[float, float, float] | None = None
-    scene_scale: float = 0.0
+    # both from the workspace when both are left unset (None / 0), and takes them only together.
+    # Metres, within WORLD_LIMIT of the origin (the limit of the distractor loss's grid cells).
+    scene_center: Annotated[tuple[float, float, float] | None, Range(ge=-WORLD_LIMIT, le=WORLD_LIMIT)] = None
+    scene_scale: Annotated[float, Range(ge=0, le=WORLD_LIMIT)] = 0.0
     # Only points inside this world box (xmin, ymin, zmin, xmax, ymax, zmax) become Gaussians;
     # () = all points. `qsgf pretrain` takes it from the dataset (the adapter's workspace).
-    workspace: tuple[float, ...] = ()
-    background: tuple[float, ...] = ()
+    workspace: Annotated[tuple[float, ...], Range(ge=-WORLD_LIMIT, le=WORLD_LIMIT)] = ()
+    # What a pixel no Gaussian covers renders as: RGB in [0, 1], then the semantic code (tanh, in
+    # [-1, 1]), 3 + decoder.feature_dim values; () = zeros.
+    background: Annotated[tuple[float, ...], Range(ge=-1, le=1)] = ()
 
 
 class Splats(NamedTuple):
@@ -52,6 +60,12 @@ class QGFS(nn.Module):
         self.decoder = QueryDecoder(config.encoder.latent, config.decoder)
         if config.scene_center is None or config.scene_scale <= 0:
             raise ValueError("QGFSConfig: scene_center and scene_scale must be set (see qsgf.pretraining.scene_bounds)")
+        channels = 3 + config.decoder.feature_dim  # RGB, then the semantic code
+        if config.background and len(config.background) != channels:
+            raise ValueError(
+                f"model.background must hold {channels} values (RGB, then the {config.decoder.feature_dim} of the semantic code, "
+                f"model.decoder.feature_dim), got {len(config.background)}: {list(config.background)}"
+            )
         self.register_buffer("scene_center", torch.tensor(config.scene_center, dtype=torch.float32))
 
     def encode(self, views: Views) -> torch.Tensor:

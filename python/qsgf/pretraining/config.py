@@ -15,8 +15,9 @@ from typing import Annotated, Literal
 import numpy as np
 
 from qsgf.config import Range
+from qsgf.model.encoder import EncoderConfig
 from qsgf.model.losses import LossWeights
-from qsgf.model.qgfs import QGFSConfig
+from qsgf.model.qgfs import WORLD_LIMIT, QGFSConfig
 from qsgf.pretraining.methods import METHODS
 from qsgf.pretraining.samples import input_count, split_episodes, view_groups
 
@@ -32,7 +33,7 @@ class DataSection:
     holdout_episodes: Annotated[int, Range(ge=0)] = 1
     # World box (xmin, ymin, zmin, xmax, ymax, zmax) of the scene to represent; () = the
     # dataset's "workspace" attribute (written by `qsgf collect`).
-    workspace: tuple[float, ...] = ()
+    workspace: Annotated[tuple[float, ...], Range(ge=-WORLD_LIMIT, le=WORLD_LIMIT)] = ()
     ring_views: Annotated[int, Range(ge=0)] = 0  # set from the dataset: how many cameras each state has
 
 
@@ -43,7 +44,7 @@ class TrainSection:
     max_steps: Annotated[int, Range(ge=0)] = 0  # > 0: stop after this many steps (whatever epochs says)
     lr: Annotated[float, Range(gt=0, le=1)] = 5e-5
     batch_size: Annotated[int, Range(ge=1)] = 4
-    seed: Annotated[int, Range(ge=0)] = 0
+    seed: Annotated[int, Range(ge=0, le=2**32 - 1)] = 0  # 32 bits: each epoch's permutation is seeded with seed * 100_003 + epoch, in 64
     # Rasterizer and torch threads per process; 0 = torch's count in this process (all cores
     # for a command, a worker's share in `qsgf experiment`), divided among DDP processes.
     threads: Annotated[int, Range(ge=0, le=4096)] = 0
@@ -116,22 +117,73 @@ def input_positions(data: DataSection) -> list[int]:
     return [int(v) for v in view_groups(data.ring_views, data.inputs, data.input_views)[0][:-1]]
 
 
+# The smallest side of a workspace box, in metres: a box thinner than a millimetre holds no
+# surface the cameras resolve, and its half-diagonal would scale positions past gamma(x)'s range.
+MIN_WORKSPACE_SIDE = 1e-3
+# The smallest scene_scale (metres) a config may give: positions enter gamma(x) divided by it.
+MIN_SCENE_SCALE = MIN_WORKSPACE_SIDE / 2
+
+
 def scene_bounds(workspace: tuple[float, ...]) -> tuple[tuple[float, float, float], float]:
     """Centre and half-diagonal of the workspace box: positions enter gamma(x) within [-1, 1]."""
     lo, hi = np.asarray(workspace[:3]), np.asarray(workspace[3:])
     return tuple(float(c) for c in (lo + hi) / 2), float(np.linalg.norm(hi - lo) / 2)
 
 
+def check_workspace(box: tuple[float, ...], key: str) -> tuple[float, ...]:
+    """`box` when it is [xmin, ymin, zmin, xmax, ymax, zmax] metres within WORLD_LIMIT of the origin,
+    each max at least MIN_WORKSPACE_SIDE above its min; else a one-line error naming `key`."""
+    box = tuple(float(v) for v in box)
+    if (
+        len(box) != 6
+        or any(not abs(v) <= WORLD_LIMIT for v in box)  # also NaN (a dataset attribute is not read through the config)
+        or any(not hi - lo >= MIN_WORKSPACE_SIDE for lo, hi in zip(box[:3], box[3:]))
+    ):
+        raise ValueError(
+            f"{key} must be [xmin, ymin, zmin, xmax, ymax, zmax] metres with min < max (by at least {MIN_WORKSPACE_SIDE:g}) "
+            f"and every value within {WORLD_LIMIT:g} of the origin, got {list(box)}"
+        )
+    return box
+
+
 def _workspace(given: tuple[float, ...], attrs: dict, dataset: str) -> tuple[float, ...]:
-    box = tuple(float(v) for v in (given or attrs.get("workspace", ())))
+    """The box of `data.workspace`, or the dataset's workspace attribute where it gives none."""
+    box = given or tuple(attrs.get("workspace", ()))
     if not box:
         raise ValueError(
             f"data.workspace: {dataset} has no workspace attribute (collected by an older qsgf); "
             "give the box as [xmin, ymin, zmin, xmax, ymax, zmax] in metres"
         )
-    if len(box) != 6 or any(lo >= hi for lo, hi in zip(box[:3], box[3:])):
-        raise ValueError(f"data.workspace must be [xmin, ymin, zmin, xmax, ymax, zmax] with min < max, got {list(box)}")
-    return box
+    return check_workspace(box, "data.workspace" if given else f"data.workspace ({dataset}'s workspace attribute)")
+
+
+def _scene_bounds(model: QGFSConfig) -> tuple[tuple[float, float, float], float]:
+    """The scene centre and scale the model is given, or both measured from its workspace; a
+    one-line error for one given without the other (the measured pair would replace it) or a
+    scale too small to divide positions by."""
+    given = {"model.scene_center": model.scene_center is not None, "model.scene_scale": model.scene_scale > 0}
+    if not any(given.values()):
+        return scene_bounds(model.workspace)
+    if not all(given.values()):
+        alone, missing = sorted(given, key=given.get, reverse=True)
+        raise ValueError(f"{alone} is given without {missing}: give both, or neither (then both are measured from the workspace)")
+    if model.scene_scale < MIN_SCENE_SCALE:
+        raise ValueError(
+            f"model.scene_scale must be >= {MIN_SCENE_SCALE:g} metres (0: measured from the workspace), got {model.scene_scale!r}"
+        )
+    return model.scene_center, model.scene_scale
+
+
+def _encoder_views(cfg: PretrainConfig, views: int) -> int:
+    """The encoder's view count, which the data section decides (`input_count`); a one-line
+    error for a model.encoder.views set to another count (the default stands for "unset")."""
+    given = cfg.model.encoder.views
+    if given not in (views, EncoderConfig.views):
+        raise ValueError(
+            f"model.encoder.views is set from the data section (data.inputs / data.input_views give {views} views): "
+            f"leave it out, got {given}"
+        )
+    return views
 
 
 def _semantics(data: DataSection, dataset: Path) -> Path | None:
@@ -166,11 +218,12 @@ def resolve(cfg: PretrainConfig) -> Resolved:
         if own is not None:  # the method's own settings from the dataset (its registry entry)
             own(out, ds)
     out.data.ring_views = out.data.ring_views or len(attrs["cameras"])
-    if not out.model.workspace:
+    if out.model.workspace:
+        out.model.workspace = check_workspace(out.model.workspace, "model.workspace")
+    else:
         out.model.workspace = _workspace(out.data.workspace, attrs, cfg.data.dataset)
-    if out.model.scene_center is None or out.model.scene_scale <= 0:
-        out.model.scene_center, out.model.scene_scale = scene_bounds(out.model.workspace)
-    out.model.encoder.views = input_count(out.data)
+    out.model.scene_center, out.model.scene_scale = _scene_bounds(out.model)
+    out.model.encoder.views = _encoder_views(cfg, input_count(out.data))
     semantics = _semantics(out.data, dataset)
     train_eps, eval_eps = split_episodes(episodes, out.data.holdout_episodes)
     return Resolved(out, semantics, train_eps, eval_eps)

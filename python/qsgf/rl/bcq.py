@@ -29,26 +29,28 @@ from torch import nn
 
 from qsgf.config import NonEmpty, Range
 from qsgf.devices import module_device
-from qsgf.rl.nets import adam, mlp, polyak_update
+from qsgf.rl.nets import HIDDEN, LEARNING_RATE, LOSS_WEIGHT, adam, mlp, polyak_update
 
 
 @dataclass
 class BCQConfig:
     steps: Annotated[int, Range(ge=1)] = 100_000
     batch_size: Annotated[int, Range(ge=1, le=65_536)] = 100
-    lr: Annotated[float, Range(gt=0)] = 1e-3
+    lr: Annotated[float, LEARNING_RATE] = 1e-3
     gamma: Annotated[float, Range(ge=0, le=1)] = 0.99
     polyak: Annotated[float, Range(gt=0, le=1)] = 0.005
     lmbda: Annotated[float, Range(ge=0, le=1)] = 0.75
-    samples: Annotated[int, Range(ge=1)] = 10  # VAE samples per next state for the critic target
-    rollout_samples: Annotated[int, Range(ge=1)] = 100  # VAE samples per state when acting
-    vae_hidden: Annotated[tuple[int, ...], NonEmpty(), Range(ge=1)] = (300, 400)
-    kl_weight: Annotated[float, Range(ge=0)] = 1.0
+    # VAE samples per next state for the critic target, and per state when acting: each is a
+    # batch of samples x batch_size rows through the networks (robomimic: 10 and 100).
+    samples: Annotated[int, Range(ge=1, le=1000)] = 10
+    rollout_samples: Annotated[int, Range(ge=1, le=10_000)] = 100
+    vae_hidden: Annotated[tuple[int, ...], NonEmpty(), HIDDEN] = (300, 400)
+    kl_weight: Annotated[float, LOSS_WEIGHT] = 1.0
     latent_clip: Annotated[float, Range(ge=0)] = 0.0  # clip prior samples to +-latent_clip (the paper: 0.5); 0 = no clip (robomimic)
-    hidden: Annotated[tuple[int, ...], NonEmpty(), Range(ge=1)] = (300, 400)
+    hidden: Annotated[tuple[int, ...], NonEmpty(), HIDDEN] = (300, 400)
     actor: bool = False  # the perturbation network xi (robomimic: off)
-    phi: Annotated[float, Range(ge=0)] = 0.05
-    seed: Annotated[int, Range(ge=0)] = 0
+    phi: Annotated[float, Range(ge=0, le=1)] = 0.05  # the actor's largest perturbation, a share of the action range [-1, 1]
+    seed: Annotated[int, Range(ge=0, le=2**32 - 1)] = 0  # numpy's and torch's seeds
 
 
 class VAE(nn.Module):

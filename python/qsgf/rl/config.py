@@ -10,6 +10,7 @@ from dataclasses import dataclass, field, make_dataclass
 from typing import Annotated
 
 from qsgf.config import NonEmpty, Range, Unique
+from qsgf.reset_seeds import SEED_STRIDE
 from qsgf.rl.algorithms import ALGORITHMS
 from qsgf.rl.encoders import LOWDIM, EncoderSection
 
@@ -19,20 +20,22 @@ class EnvSection:
     id: str = "robosuite:Lift"
     size: Annotated[int, Range(ge=8, le=2048)] = 64  # camera width and height: those of the encoder's pretraining data
     horizon: Annotated[int, Range(ge=0, le=100_000)] = 0  # 0: the adapter's default
-    # ManiSkill controller; "" = the adapter's default. DAPG's demonstrations (qsgf collect
-    # --policy demo) are in the mode they were converted to, pd_ee_delta_pos by default.
+    # ManiSkill controller; "" = the adapter's default (robosuite tasks take none). DAPG's
+    # demonstrations (qsgf collect --policy demo) are in the mode they were converted to,
+    # pd_ee_delta_pos by default.
     control_mode: str = ""
 
 
 @dataclass
 class EvalSection:
-    episodes: Annotated[int, Range(ge=1)] = 10
+    # At most SEED_STRIDE episodes each: every RL seed has that many evaluation reset seeds per stream.
+    episodes: Annotated[int, Range(ge=1, le=SEED_STRIDE)] = 10
     every: Annotated[int, Range(ge=1)] = 1000  # gradient steps between evaluations of offline algorithms
     # Offline algorithms keep the policy of their best evaluation (best.pt), as robomimic keeps
     # its best-rollout checkpoint. Chosen on the same episodes, its rate is optimistic; with
     # best_episodes > 0 it is evaluated again on that many episodes no evaluation used, and
     # reported beside the final policy's rate ("selected").
-    best_episodes: Annotated[int, Range(ge=0)] = 0
+    best_episodes: Annotated[int, Range(ge=0, le=SEED_STRIDE)] = 0
 
 
 @dataclass

@@ -41,7 +41,7 @@ from qsgf.config import NonEmpty, Range
 from qsgf.devices import resolve_device
 from qsgf.progress import bar as progress_bar
 from qsgf.rl.latent_env import rollout_success
-from qsgf.rl.nets import mlp
+from qsgf.rl.nets import HIDDEN, LEARNING_RATE, mlp
 from qsgf.rl.state import ObservationState
 from qsgf.runs import check_same_run, tensorboard, write_curve
 
@@ -49,12 +49,13 @@ from qsgf.runs import check_same_run, tensorboard, write_curve
 @dataclass
 class DAPGConfig:
     total_steps: Annotated[int, Range(ge=1)] = 100_000  # environment steps, all envs together
-    num_envs: Annotated[int, Range(ge=1)] = 2
+    # Envs simulated at once: ManiSkill3's batched GPU simulation runs thousands, one simulator each per-env.
+    num_envs: Annotated[int, Range(ge=1, le=4096)] = 2
     rollout_steps: Annotated[int, Range(ge=1)] = 200  # per env and iteration
     gamma: Annotated[float, Range(ge=0, le=1)] = 0.95
     gae_lambda: Annotated[float, Range(ge=0, le=1)] = 0.95
     clip: Annotated[float, Range(gt=0)] = 0.2
-    lr: Annotated[float, Range(gt=0)] = 3e-4
+    lr: Annotated[float, LEARNING_RATE] = 3e-4
     update_epochs: Annotated[int, Range(ge=1)] = 10
     minibatches: Annotated[int, Range(ge=1)] = 4
     vf_coef: Annotated[float, Range(ge=0)] = 0.5
@@ -63,11 +64,13 @@ class DAPGConfig:
     demo_coef: Annotated[float, Range(ge=0)] = 0.1  # lambda_0
     demo_decay: Annotated[float, Range(ge=0, le=1)] = 0.995  # lambda_{k+1} = demo_decay * lambda_k
     bc_epochs: Annotated[int, Range(ge=0)] = 50  # behaviour-cloning warm start on the demonstrations
-    bc_lr: Annotated[float, Range(gt=0)] = 1e-3
+    bc_lr: Annotated[float, LEARNING_RATE] = 1e-3
     bc_batch: Annotated[int, Range(ge=1)] = 256
-    hidden: Annotated[tuple[int, ...], NonEmpty(), Range(ge=1)] = (256, 256)
-    init_log_std: float = -0.5
-    seed: Annotated[int, Range(ge=0)] = 0
+    hidden: Annotated[tuple[int, ...], NonEmpty(), HIDDEN] = (256, 256)
+    # log of the policy's initial std: actions are in [-1, 1], so std e^2 = 7.4 already covers
+    # them many times over, and e^-20 = 2e-9 explores nothing.
+    init_log_std: Annotated[float, Range(ge=-20, le=2)] = -0.5
+    seed: Annotated[int, Range(ge=0, le=2**32 - 1)] = 0  # numpy's and torch's seeds
     eval_every: Annotated[int, Range(ge=1)] = 5  # iterations
     eval_episodes: Annotated[int, Range(ge=0)] = 10  # 0: no evaluation
     async_envs: bool = False  # one process per env (gymnasium AsyncVectorEnv)

@@ -29,25 +29,25 @@ from torch.nn import functional as F
 
 from qsgf.config import NonEmpty, Range
 from qsgf.devices import module_device
-from qsgf.rl.nets import adam, mlp, polyak_update
+from qsgf.rl.nets import HIDDEN, LEARNING_RATE, adam, mlp, polyak_update
 
 
 @dataclass
 class IQLConfig:
     steps: Annotated[int, Range(ge=1)] = 100_000  # gradient steps
     batch_size: Annotated[int, Range(ge=1, le=65_536)] = 100
-    lr: Annotated[float, Range(gt=0)] = 1e-4
+    lr: Annotated[float, LEARNING_RATE] = 1e-4
     gamma: Annotated[float, Range(ge=0, le=1)] = 0.99
     expectile: Annotated[float, Range(gt=0, le=1)] = 0.9
     beta: Annotated[float, Range(gt=0)] = 1.0  # advantage temperature: weights exp(A / beta)
     polyak: Annotated[float, Range(gt=0, le=1)] = 0.01
-    hidden: Annotated[tuple[int, ...], NonEmpty(), Range(ge=1)] = (300, 400)
+    hidden: Annotated[tuple[int, ...], NonEmpty(), HIDDEN] = (300, 400)
     init_std: Annotated[float, Range(gt=0)] = 0.3
     # Floor of the policy's std. Scripted demonstrations repeat some action entries exactly
     # (Lift's rotation commands are all 0, the gripper's exactly +-1): without a floor their
     # std collapses towards 0 and their 1/sigma^2-scaled errors swamp the policy's gradients.
     min_std: Annotated[float, Range(ge=0)] = 0.05
-    seed: Annotated[int, Range(ge=0)] = 0
+    seed: Annotated[int, Range(ge=0, le=2**32 - 1)] = 0  # numpy's and torch's seeds
 
 
 def expectile_loss(diff: torch.Tensor, expectile: float) -> torch.Tensor:

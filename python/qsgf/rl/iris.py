@@ -26,7 +26,7 @@ from torch import nn
 from qsgf.config import NonEmpty, Range
 from qsgf.devices import module_device
 from qsgf.rl.bcq import BCQ, BCQConfig
-from qsgf.rl.nets import adam, mlp
+from qsgf.rl.nets import HIDDEN, LEARNING_RATE, adam, mlp
 from qsgf.rl.offline_data import Transitions
 
 
@@ -34,16 +34,16 @@ from qsgf.rl.offline_data import Transitions
 class IRISConfig:
     steps: Annotated[int, Range(ge=1)] = 100_000
     batch_size: Annotated[int, Range(ge=1, le=65_536)] = 100
-    lr: Annotated[float, Range(gt=0)] = 1e-3
+    lr: Annotated[float, LEARNING_RATE] = 1e-3
     gamma: Annotated[float, Range(ge=0, le=1)] = 0.99
     horizon: Annotated[int, Range(ge=1)] = 10  # subgoal horizon H
-    proposals: Annotated[int, Range(ge=1)] = 100  # subgoals sampled by the planner when acting
+    proposals: Annotated[int, Range(ge=1, le=10_000)] = 100  # subgoals sampled by the planner when acting (as BCQ's rollout_samples)
     # subgoals sampled per H-step-ahead state for the critic's target (robomimic's IRIS:
     # value_planner.value.critic.num_action_samples = 10; sampling `proposals` here cost 10x)
-    target_samples: Annotated[int, Range(ge=1)] = 10
-    hidden: Annotated[tuple[int, ...], NonEmpty(), Range(ge=1)] = (400, 300)
-    vae_hidden: Annotated[tuple[int, ...], NonEmpty(), Range(ge=1)] = (750, 750)
-    seed: Annotated[int, Range(ge=0)] = 0
+    target_samples: Annotated[int, Range(ge=1, le=1000)] = 10  # as BCQ's samples
+    hidden: Annotated[tuple[int, ...], NonEmpty(), HIDDEN] = (400, 300)
+    vae_hidden: Annotated[tuple[int, ...], NonEmpty(), HIDDEN] = (750, 750)
+    seed: Annotated[int, Range(ge=0, le=2**32 - 1)] = 0  # numpy's and torch's seeds
 
 
 class IRIS(nn.Module):

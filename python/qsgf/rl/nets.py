@@ -9,6 +9,17 @@ import numpy as np
 import torch
 from torch import nn
 
+from qsgf.config import Range
+
+# The bounds of the config fields every algorithm has. A hidden layer up to 8192 wide: one
+# 8192 x 8192 float32 layer is 256 MiB, and Adam keeps two more copies (robomimic's are 300-1024).
+HIDDEN = Range(ge=1, le=8192)
+# A learning rate in (0, 1]: Adam's steps are about lr in size, and past 1 the weights leave
+# any range a network trains in (the seed's checkpoint then holds NaN).
+LEARNING_RATE = Range(gt=0, le=1)
+# A loss weight up to 1000: the losses are of order 1, and a weight of 1e300 makes them infinite.
+LOSS_WEIGHT = Range(ge=0, le=1000)
+
 
 def mlp(sizes: list[int], activation: type[nn.Module] = nn.ReLU, out_gain: float | None = None) -> nn.Sequential:
     """Linear layers of the given sizes with `activation` between them (none after the last).
