@@ -139,7 +139,9 @@ def load_checkpoint(path: str | os.PathLike, what: str = "checkpoint", kinds: tu
     """torch.load restricted to tensors and plain Python values (`weights_only`): a file from
     someone else cannot run code when loaded. Every checkpoint qsgf writes is of that kind; a
     file that is not gets a one-line error naming `what` and the path, as does a file of
-    another kind than `kinds` (any kind when empty), naming the kind it is."""
+    another kind than `kinds` (any kind when empty), naming the kind it is. A file changed since
+    it was written (a flipped bit, a partial overwrite) is refused by the CRC-32 that the zip
+    archive torch.save writes records of every member, which torch.load does not check."""
     import pickle
     import zipfile
 
@@ -150,6 +152,16 @@ def load_checkpoint(path: str | os.PathLike, what: str = "checkpoint", kinds: tu
         raise FileNotFoundError(f"{what}: no file at {path}")
     if not zipfile.is_zipfile(path):  # torch.save writes a zip archive
         raise ValueError(f"{what}: {path} is not a checkpoint: not a torch file (truncated, or another kind of file)")
+    try:
+        with zipfile.ZipFile(path) as archive:
+            damaged = archive.testzip()  # the first member whose bytes fail their CRC-32
+    except (zipfile.BadZipFile, OSError, EOFError) as e:
+        raise ValueError(f"{what}: {path} is not a checkpoint: an unreadable torch archive ({type(e).__name__})") from None
+    if damaged is not None:
+        raise ValueError(
+            f"{what}: {path} is damaged: its {damaged.split('/', 1)[-1]} fails the CRC-32 check the archive records "
+            "(the file changed after it was written); restore a copy or make it again"
+        )
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except (pickle.UnpicklingError, RuntimeError, EOFError, OSError, ValueError, AttributeError) as e:

@@ -156,6 +156,15 @@ class Encoder(nn.Module):
         for name, t in zip(Views._fields, views):
             if t is not None and not torch.isfinite(t).all():
                 raise ValueError(f"{name}: holds NaN or infinite values")
+        if views.rgb.numel() and not (0 <= views.rgb.min() and views.rgb.max() <= 1):
+            raise ValueError(
+                f"rgb: {str(tensors['rgb'].dtype).removeprefix('torch.')} values must lie in [0, 1] (uint8 arrays are read as 0-255), "
+                f"got {float(views.rgb.min()):g}..{float(views.rgb.max()):g}"
+            )
+        if views.depth.numel() and views.depth.min() < 0:
+            raise ValueError(
+                f"depth: metres along the optical axis, 0 where there is no surface; got values down to {float(views.depth.min()):g}"
+            )
         return views, single
 
     def check_image_size(self, height: int, width: int, what: str) -> None:
@@ -179,7 +188,8 @@ class Encoder(nn.Module):
     def forward(self, rgb, depth, K, cam2world, segmentation=None) -> torch.Tensor:
         """z (latent_dim,) of one step's arrays as a dataset stores them (rgb (V, H, W, 3)
         uint8, depth (V, H, W) metres, K (V, 3, 3), cam2world (V, 4, 4), numpy or torch), or
-        z (B, latent_dim) of a batch with a leading dimension B. Float rgb is taken as [0, 1].
+        z (B, latent_dim) of a batch with a leading dimension B. Float rgb is taken as [0, 1], and
+        refused outside it; depth is >= 0, finite, 0 where there is no surface.
         `segmentation` (V, H, W) ids is needed by NeRF-RL's object encoder only
         (`needs_segmentation`). Omega runs on the encoder's `device`; z is returned where the
         arrays are (the CPU for numpy arrays), with its graph to Omega's parameters."""

@@ -265,6 +265,23 @@ class MultiViewDataset:
             return None
         return [int(g["reset_seed"][()]) for g in groups]
 
+    def check_finite(self, arrays: Sequence[str], episodes: Sequence[int] | None = None, chunk: int = 64) -> None:
+        """Refuses, in one line naming the file, the episode, the step and the array, a NaN or
+        infinite value in any of `arrays` (those an episode holds) of `episodes` (all when None):
+        what a command learns from is checked before it writes anything. Each array is read once,
+        `chunk` steps at a time."""
+        for e in range(len(self)) if episodes is None else episodes:
+            group = self.group(e)
+            for name in arrays:
+                if name not in group or group[name].dtype.kind != "f":
+                    continue
+                data = group[name]
+                for start in range(0, len(data), chunk):
+                    bad = ~np.isfinite(data[start : start + chunk])
+                    if bad.any():
+                        step = start + int(np.argwhere(bad)[0][0])
+                        raise ValueError(f"dataset: {self.path} episode {e} step {step} has NaN or infinite values in {name}")
+
     def observations(self, index: int) -> int:
         """Number of observations (steps + 1) of one episode, without loading it."""
         return len(self._file["episodes"][self.episode_names[index]]["rgb"])

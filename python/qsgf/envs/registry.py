@@ -38,6 +38,7 @@ class Simulator:
     tasks are learnt online (DAPG, the paper's Table I) rather than offline from data (BCQ, IQL,
     IRIS, Table II); named_cameras: two views mean its own named cameras unless a ring is asked
     for; control_mode: the controller the grid gives its RL runs ("" = the task's own);
+    controllers: its tasks take a controller (`control_mode`) at all (robosuite's are fixed);
     mesh_detail: its robot's visual meshes can be simplified (`mesh_detail` < 1); robomimic: its
     datasets export to and re-render from robomimic's layout, and store the object pose's layout
     the linear probe reads; batched: many envs simulate together on a GPU (DAPG, `qsgf eval`)."""
@@ -49,6 +50,7 @@ class Simulator:
     online_rl: bool
     named_cameras: bool
     control_mode: str
+    controllers: bool
     mesh_detail: bool
     robomimic: bool
     batched: bool
@@ -74,6 +76,7 @@ SIMULATORS: dict[str, Simulator] = {
         online_rl=False,
         named_cameras=True,
         control_mode="",
+        controllers=False,
         mesh_detail=True,
         robomimic=True,
         batched=False,
@@ -86,6 +89,7 @@ SIMULATORS: dict[str, Simulator] = {
         online_rl=True,
         named_cameras=False,
         control_mode="pd_ee_delta_pos",  # the paper's DAPG runs' controller (ManiSkill2-Learn's)
+        controllers=True,
         mesh_detail=False,
         robomimic=False,
         batched=True,
@@ -112,6 +116,15 @@ def check_task(env_id: str, what: str) -> Simulator:
     if sim.task(env_id) not in sim.task_names():
         raise ValueError(f"{what}: unknown {sim.name} task {sim.task(env_id)!r} in {env_id!r}; known: {sorted(sim.task_names())}")
     return sim
+
+
+def check_control_mode(env_id: str, control_mode: str, what: str) -> None:
+    """Refuses, in one line naming `what`, a controller for a simulator whose tasks take none."""
+    sim = simulator(env_id)
+    if control_mode and not sim.controllers:
+        raise ValueError(
+            f"{what}: {sim.name} tasks take no controller ({env_id!r} acts through its own), got {control_mode!r}; leave it out"
+        )
 
 
 def make_env(env_id: str, **options) -> EnvAdapter:

@@ -70,11 +70,23 @@ def load_model(path: str | os.PathLike, device: str | torch.device = "auto") -> 
         raise FileNotFoundError(f"no checkpoint at {path} (give a run's model.pt or checkpoints/last.pt)")
     else:
         state = load_checkpoint(path, "model", (PRETRAINED_MODEL, PRETRAINING_CHECKPOINT))
+    check_finite_weights(state["model"], path)
     cfg = config_io.from_dict(PretrainConfig, own_sections(state["config"]))
     model = build_model(cfg)
     model.load_state_dict(state["model"])
     model.image_size = image_size_of(state)  # (height, width) of the views it learnt from, or None
     return model.to(target).eval(), cfg
+
+
+def check_finite_weights(weights: dict, path: str | os.PathLike) -> None:
+    """Refuses, in one line naming the file, weights holding NaN or infinite values: pretraining
+    stops before it saves such weights, so the file was made or changed elsewhere."""
+    bad = [name for name, t in weights.items() if isinstance(t, torch.Tensor) and t.is_floating_point() and not torch.isfinite(t).all()]
+    if bad:
+        raise ValueError(
+            f"model: {path} holds NaN or infinite weights ({', '.join(bad[:3])}{', ...' if len(bad) > 3 else ''}): "
+            "qsgf never saves such weights; train the model again or restore a copy"
+        )
 
 
 def run_identity(cfg: dict) -> dict:

@@ -45,7 +45,8 @@ class PretrainSamples(torch.utils.data.Dataset):
     target_semantics (H,W,3), and with a teacher's feature file (SNeRL) target_teacher (H,W,D). With a
     `workspace` box, target pixels whose surface lies outside it are set to the background
     (0) in target_rgb, target_semantics and target_teacher (target_inside says which are not):
-    the representation models the workspace only.
+    the representation models the workspace only. Depth or cameras of its episodes holding NaN
+    or infinite values are refused when it is made (MultiViewDataset.check_finite).
     Files are opened lazily per process (safe with DataLoader workers).
     """
 
@@ -72,6 +73,7 @@ class PretrainSamples(torch.utils.data.Dataset):
             first = ds.episode(0)
             self.num_views, self.height, self.width = first["rgb"].shape[1:4]
             lengths = {e: ds.observations(e) for e in episodes}
+            ds.check_finite(("depth", "K", "cam2world"), episodes)  # before a run writes anything
         self.groups = view_groups(self.num_views, inputs, input_views)
         if teacher_file:
             from qsgf.baselines.teachers import FeatureFile
@@ -104,9 +106,6 @@ class PretrainSamples(torch.utils.data.Dataset):
         depth = torch.from_numpy(ep["depth"][t][views].astype(np.float32))
         K = torch.from_numpy(ep["K"][t][views].astype(np.float32))
         c2w = torch.from_numpy(ep["cam2world"][t][views].astype(np.float64))
-        for array, tensor in (("depth", depth), ("K", K), ("cam2world", c2w)):
-            if not torch.isfinite(tensor).all():
-                raise ValueError(f"dataset: {self.dataset_path} episode {e} step {t} has NaN or infinite values in {array}")
         segmentation = ep["segmentation"][t][views]
         seg = segmentation[-1]
         item = {

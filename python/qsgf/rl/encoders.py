@@ -37,16 +37,19 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Protocol
+from typing import Annotated, Protocol
 
 import numpy as np
 import torch
 from torch import nn
 
+from qsgf.baselines.curl import MAX_SHIFT
+from qsgf.config import Range
 from qsgf.devices import module_device, resolve_device
 from qsgf.model.views import Views
 from qsgf.pretrained import model_config
 from qsgf.representation import Encoder, load_encoder
+from qsgf.rl.nets import HIDDEN, LEARNING_RATE, LOSS_WEIGHT
 
 # Encoder methods that need no `qsgf pretrain` checkpoint.
 LOWDIM = "lowdim"
@@ -84,10 +87,12 @@ class SceneEncoder(Protocol):
 
 @dataclass
 class GSRLSection:
-    points: int = 512  # Gaussians per observation seen by the PointNet
-    hidden: tuple[int, ...] = (64, 128, 256)
-    latent: int = 64
-    lr: float = 3e-4  # the PointNet learns from scratch with the RL loss
+    # Gaussians per observation seen by the PointNet, drawn from the views' pixels, 14 numbers
+    # each in every stored step: 65536 is every pixel of sixteen 64x64 views.
+    points: Annotated[int, Range(ge=1, le=65_536)] = 512
+    hidden: Annotated[tuple[int, ...], HIDDEN] = (64, 128, 256)
+    latent: Annotated[int, HIDDEN] = 64
+    lr: Annotated[float, LEARNING_RATE] = 3e-4  # the PointNet learns from scratch with the RL loss
 
 
 @dataclass
@@ -95,10 +100,10 @@ class CURLSection:
     """CURL during RL, for an encoder pretrained with `method = "curl"` (CURL's paper's values)."""
 
     auxiliary: bool = True  # train the contrastive loss beside the critic's (false: as any other checkpoint)
-    lr: float = 1e-3  # the encoder's and W's learning rate, as CURL's for most DMControl tasks
-    weight: float = 1.0  # of the contrastive loss against the critic's
-    momentum: float = 0.05  # the key encoder's EMA rate (CURL's encoder_tau)
-    shift: int = 4  # random-shift augmentation, pixels (pretraining's default)
+    lr: Annotated[float, LEARNING_RATE] = 1e-3  # the encoder's and W's learning rate, as CURL's for most DMControl tasks
+    weight: Annotated[float, LOSS_WEIGHT] = 1.0  # of the contrastive loss against the critic's
+    momentum: Annotated[float, Range(gt=0, le=1)] = 0.05  # the key encoder's EMA rate (CURL's encoder_tau), a share
+    shift: Annotated[int, Range(ge=0, le=MAX_SHIFT)] = 4  # random-shift augmentation, pixels (pretraining's default)
 
 
 @dataclass
@@ -107,7 +112,7 @@ class EncoderSection:
     method: str = ""
     checkpoint: str = ""  # model.pt of a `qsgf pretrain` run, a folder of `qsgf save-pretrained`, or its Hub id in the local cache
     # Learning rate of a pretrained encoder during RL: 0 = frozen; the paper fine-tunes at 1e-7.
-    lr: float = 0.0
+    lr: Annotated[float, Range(ge=0, le=1)] = 0.0
     gsrl: GSRLSection = field(default_factory=GSRLSection)
     curl: CURLSection = field(default_factory=CURLSection)
 
@@ -283,6 +288,16 @@ def load_scene_encoder(
     otherwise the pretrained Omega, frozen (`lr` 0) or fine-tuned at `lr` on views of width x
     height. Weights are read onto the CPU and then moved (GSRL's PointNet is initialised there)."""
     return _load_scene_encoder(section, width, height, object_dim).to(resolve_device(device))
+
+
+def check_reads_its_checkpoint(section: EncoderSection) -> None:
+    """Refuses, in one line, an encoder.checkpoint the encoder would not read: the low-dimensional
+    state (`method` "lowdim") has no checkpoint, so the one named would be ignored."""
+    if section.method == LOWDIM and section.checkpoint:
+        raise ValueError(
+            f'encoder.checkpoint: encoder.method = "{LOWDIM}" learns from the privileged state and reads no checkpoint, '
+            f"got {section.checkpoint!r}; leave one of the two out"
+        )
 
 
 def _load_scene_encoder(section: EncoderSection, width: int, height: int, object_dim: int) -> SceneEncoder:

@@ -270,6 +270,17 @@ def check_seed_inputs(run: Path, inputs: dict[str, str]) -> None:
         raise ValueError(f"{run} holds a training whose inputs were not recorded: delete that seed's folder to train it again")
 
 
+def check_dataset_values(cfg: RLConfig) -> None:
+    """Refuses, in one line naming the dataset, the episode, the step and the array, NaN or
+    infinite values in what the agents learn from: actions, rewards, proprio and object state,
+    and the cameras' depth and poses where the encoder reads views (each array read once)."""
+    from qsgf.data.dataset import MultiViewDataset
+
+    arrays = ("actions", "rewards", "proprio", "object") + (() if cfg.encoder.method == LOWDIM else ("depth", "K", "cam2world"))
+    with MultiViewDataset(cfg.dataset) as ds:
+        ds.check_finite(arrays)
+
+
 def warn_without_successes(dataset: str | os.PathLike) -> None:
     """A warning when no episode of `dataset` succeeds: offline RL then has no success to learn
     from (the sparse rewards are all 0), and DAPG no demonstration of the task done."""
@@ -288,7 +299,7 @@ def warn_without_successes(dataset: str | os.PathLike) -> None:
 def _check(cfg: RLConfig) -> tuple[torch.device, int, SceneEncoder]:
     """The values the config's types and ranges cannot say: algorithm, run folder, dataset, env id,
     device, encoder; returns the device and the dataset's object-state size."""
-    from qsgf.envs.registry import check_task
+    from qsgf.envs.registry import check_control_mode, check_task
 
     algorithm(cfg.algorithm)
     check_run_folder(Path(cfg.out))
@@ -297,6 +308,8 @@ def _check(cfg: RLConfig) -> tuple[torch.device, int, SceneEncoder]:
     if cfg.threads < 0:
         raise ValueError(f"threads must be >= 0 (0: torch's default), got {cfg.threads}")
     check_task(cfg.env.id, "env.id")
+    check_control_mode(cfg.env.id, cfg.env.control_mode, "env.control_mode")
+    check_dataset_values(cfg)
     check_disjoint(evaluation_reset_seeds(cfg), cfg.dataset)
     check_image_size(cfg)
     settings, inputs = seed_settings(cfg), inputs_of(cfg)
