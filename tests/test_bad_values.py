@@ -1,0 +1,237 @@
+"""Values that used to run, or fail late, and now get one line naming the key, argument or file
+before anything is written (docs/RELIABILITY.md): sizes and rates without an upper bound, tuples
+of the wrong length, boxes and scene scales that put every point outside the model, values that
+`resolve` would silently replace, non-finite training data, out-of-range encoder inputs, a
+controller for a simulator without any, and damaged or non-finite model files."""
+
+import re
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from qsgf import config as config_io
+from qsgf.cli import main
+from synthetic_data import tiny_pretraining_runs, write_tabletop_dataset
+
+ROOT = Path(__file__).resolve().parents[1]
+PRETRAIN = str(ROOT / "configs" / "pretrain-quickstart.toml")
+RL = str(ROOT / "configs" / "rl-quickstart.toml")
+
+
+def refused(argv: list[str], message: str, capsys) -> str:
+    """Runs the CLI and asserts exit 2 with one line on stderr matching `message`."""
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert re.match(message, err) and "\n" not in err and "Traceback" not in err, err
+    return err
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["pretrain", PRETRAIN, "--set", "model.decoder.hidden=1099511627776"], r"qsgf pretrain: model.decoder.hidden must be <= 4096"),
+        (
+            ["pretrain", PRETRAIN, "--set", "model.decoder.frequencies=1099511627776"],
+            r"qsgf pretrain: model.decoder.frequencies must be <= 20",
+        ),
+        (["pretrain", PRETRAIN, "--set", "loss.beta1=1e300"], r"qsgf pretrain: loss.beta1 must be <= 1000, got 1e\+300"),
+        (["pretrain", PRETRAIN, "--set", "loss.distractor_weight=1e300"], r"qsgf pretrain: loss.distractor_weight must be <= 1000"),
+        (["pretrain", PRETRAIN, "--set", "train.seed=9223372036854775807"], r"qsgf pretrain: train.seed must be <= 4294967295"),
+        (["pretrain", PRETRAIN, "--set", "curl.momentum=5.0"], r"qsgf pretrain: curl.momentum must be <= 1, got 5.0"),
+        (["pretrain", PRETRAIN, "--set", "curl.shift=-3"], r"qsgf pretrain: curl.shift must be >= 0, got -3"),
+        (["pretrain", PRETRAIN, "--set", "nerf.coarse=0"], r"qsgf pretrain: nerf.coarse must be >= 2, got 0"),
+        (["pretrain", PRETRAIN, "--set", "nerf.width=-1"], r"qsgf pretrain: nerf.width must be >= 2, got -1"),
+        (["pretrain", PRETRAIN, "--set", "cnn_ae.target_size=1099511627776"], r"qsgf pretrain: cnn_ae.target_size must be <= 2048"),
+        (["pretrain", PRETRAIN, "--set", "model.scene_center=[0.0,0.0]"], r"qsgf pretrain: model.scene_center must hold 3 values, got 2"),
+        (["pretrain", PRETRAIN, "--set", "model.scene_scale=-2.0"], r"qsgf pretrain: model.scene_scale must be >= 0, got -2.0"),
+        (["pretrain", PRETRAIN, "--set", "model.background=[5.0,5.0,5.0]"], r"qsgf pretrain: model.background\[0\] must be <= 1, got 5.0"),
+        (
+            ["pretrain", PRETRAIN, "--set", "data.workspace=[-1e308,-1e308,-1e308,1e308,1e308,1e308]"],
+            r"qsgf pretrain: data.workspace\[0\] must be >= -10000, got -1e\+308",
+        ),
+        (["train-rl", RL, "--set", "bcq.lr=1e300"], r"qsgf train-rl: bcq.lr must be <= 1, got 1e\+300"),
+        (["train-rl", RL, "--set", "bcq.kl_weight=1e300"], r"qsgf train-rl: bcq.kl_weight must be <= 1000"),
+        (["train-rl", RL, "--set", "bcq.phi=1e300"], r"qsgf train-rl: bcq.phi must be <= 1"),
+        (["train-rl", RL, "--set", "bcq.hidden=[1099511627776]"], r"qsgf train-rl: bcq.hidden\[0\] must be <= 8192"),
+        (["train-rl", RL, "--set", "bcq.samples=1099511627776"], r"qsgf train-rl: bcq.samples must be <= 1000"),
+        (["train-rl", RL, "--set", "bcq.rollout_samples=1099511627776"], r"qsgf train-rl: bcq.rollout_samples must be <= 10000"),
+        (["train-rl", RL, "--set", "iql.hidden=[1099511627776]"], r"qsgf train-rl: iql.hidden\[0\] must be <= 8192"),
+        (["train-rl", RL, "--set", "iql.lr=2.0"], r"qsgf train-rl: iql.lr must be <= 1, got 2.0"),
+        (["train-rl", RL, "--set", "dapg.num_envs=100000"], r"qsgf train-rl: dapg.num_envs must be <= 4096"),
+        (["train-rl", RL, "--set", "dapg.init_log_std=1e300"], r"qsgf train-rl: dapg.init_log_std must be <= 2"),
+        (["train-rl", RL, "--set", "encoder.lr=1e300"], r"qsgf train-rl: encoder.lr must be <= 1, got 1e\+300"),
+        (["train-rl", RL, "--set", "encoder.curl.momentum=5.0"], r"qsgf train-rl: encoder.curl.momentum must be <= 1"),
+        (["train-rl", RL, "--set", "eval.best_episodes=1000000000"], r"qsgf train-rl: eval.best_episodes must be <= 100000"),
+    ],
+)
+def test_a_value_past_its_bound_is_refused_naming_the_key_and_the_bound(tmp_path, capsys, argv, message):
+    key = "train.out" if argv[0] == "pretrain" else "out"
+    refused([*argv, "--set", f"{key}={tmp_path / 'out'}"], message, capsys)
+    assert not any(tmp_path.iterdir())
+
+
+def test_a_fixed_length_tuple_field_takes_exactly_its_length():
+    @dataclass
+    class Point:
+        xyz: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        many: tuple[float, ...] = ()
+
+    assert config_io.from_dict(Point, {"xyz": [1, 2, 3], "many": [1]}).xyz == (1.0, 2.0, 3.0)
+    for wrong in ([1, 2], [1, 2, 3, 4]):
+        with pytest.raises(config_io.ConfigError, match=rf"xyz must hold 3 values, got {len(wrong)}"):
+            config_io.from_dict(Point, {"xyz": wrong})
+
+
+@pytest.fixture(scope="module")
+def tabletop(tmp_path_factory):
+    dataset, _ = write_tabletop_dataset(tmp_path_factory.mktemp("data") / "tabletop.h5")
+    return dataset
+
+
+def pretrain_argv(dataset: Path, out: Path, *settings: str) -> list[str]:
+    """`qsgf pretrain` of the quickstart config on `dataset` into `out`, with `settings` (--set values)."""
+    argv = ["pretrain", PRETRAIN, "--quiet", "--set", f"data.dataset={dataset}", "--set", 'data.semantics=""', "--set", f"train.out={out}"]
+    for s in settings:
+        argv += ["--set", s]
+    return argv
+
+
+@pytest.mark.parametrize(
+    "settings, message",
+    [
+        (["model.workspace=[1.0,1.0,1.0,0.0,0.0,0.0]"], r"qsgf pretrain: model.workspace must be \[xmin, .*\] metres with min < max"),
+        (["model.workspace=[1.0,2.0]"], r"qsgf pretrain: model.workspace must be \[xmin, .*got \[1.0, 2.0\]"),
+        (["data.workspace=[0.0,0.0,0.0,1e-300,1.0,1.0]"], r"qsgf pretrain: data.workspace must be .* min < max \(by at least 0.001\)"),
+        (["model.scene_scale=1e-300"], r"qsgf pretrain: model.scene_scale is given without model.scene_center: give both, or neither"),
+        (["model.scene_center=[0.0,0.0,1.0]"], r"qsgf pretrain: model.scene_center is given without model.scene_scale"),
+        (["model.scene_center=[0.0,0.0,1.0]", "model.scene_scale=1e-300"], r"qsgf pretrain: model.scene_scale must be >= 0.0005 metres"),
+        (
+            ["model.encoder.views=5"],
+            r"qsgf pretrain: model.encoder.views is set from the data section .* give 2 views\): leave it out, got 5",
+        ),
+        (["model.background=[0.5]"], r"qsgf pretrain: model.background must hold 6 values \(RGB, then the 3 of the semantic code"),
+    ],
+)
+def test_pretraining_refuses_a_box_or_scene_it_would_learn_nothing_in_or_replace(tabletop, tmp_path, capsys, settings, message):
+    refused(pretrain_argv(tabletop, tmp_path / "out", *settings), message, capsys)
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("array, index", [("depth", (1, 0, 2, 3)), ("K", (1, 0, 0, 0)), ("cam2world", (0, 1, 0, 3))])
+def test_pretraining_refuses_non_finite_cameras_before_writing(tabletop, tmp_path, capsys, array, index):
+    dataset = shutil.copy(tabletop, tmp_path / "bad.h5")
+    with h5py.File(dataset, "a") as f:
+        data = f["episodes/ep_000001"][array]
+        values = data[()]
+        values[index] = np.nan
+        data[...] = values
+    err = refused(pretrain_argv(dataset, tmp_path / "out"), rf"qsgf pretrain: dataset: .*bad.h5 episode 1 step {index[0]} has NaN", capsys)
+    assert err.endswith(f"in {array}")
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.fixture(scope="module")
+def encoder(tabletop, tmp_path_factory):
+    import qsgf
+
+    model = tiny_pretraining_runs(tmp_path_factory.mktemp("runs"), tabletop, methods=("qgfs",))["qgfs"]
+    return model, qsgf.load_encoder(model, device="cpu")
+
+
+def one_step(dataset: Path, encoder) -> dict[str, np.ndarray]:
+    """Step 0 of episode 0 at the encoder's input cameras."""
+    with h5py.File(dataset, "r") as f:
+        ep = f["episodes/ep_000000"]
+        return {k: ep[k][0][encoder.input_views] for k in ("rgb", "depth", "K", "cam2world")}
+
+
+def test_the_encoder_refuses_float_rgb_outside_0_1_and_negative_depth(tabletop, encoder):
+    _, enc = encoder
+    step = one_step(tabletop, enc)
+    z = enc.encode(**step)
+    assert torch.equal(enc.encode(**{**step, "rgb": step["rgb"] / 255.0}), z)  # float rgb in [0, 1] is the same input
+    no_surface = step["depth"].copy()
+    no_surface[:, :4] = 0.0  # 0: no surface, as the dataset stores it
+    assert torch.isfinite(enc.encode(**{**step, "depth": no_surface})).all()
+    with pytest.raises(ValueError, match=r"^rgb: float64 values must lie in \[0, 1\] \(uint8 arrays are read as 0-255\), got 0\.\.[0-9]+$"):
+        enc.encode(**{**step, "rgb": step["rgb"].astype(np.float64) * 1000})
+    with pytest.raises(ValueError, match=r"^depth: metres along the optical axis, 0 where there is no surface; got values down to -"):
+        enc.encode(**{**step, "depth": -step["depth"]})
+
+
+def test_a_damaged_or_non_finite_model_file_is_refused_naming_it(tabletop, encoder, tmp_path, capsys):
+    from qsgf.atomic import PRETRAINED_MODEL, atomic_save, load_checkpoint
+    from qsgf.pretraining.checkpoint import load_model
+
+    model, _ = encoder
+    damaged = bytearray(Path(model).read_bytes())
+    middle = len(damaged) // 2
+    damaged[middle : middle + 4000] = bytes(b ^ 0x5A for b in damaged[middle : middle + 4000])
+    (tmp_path / "flipped.pt").write_bytes(bytes(damaged))
+    refused(
+        ["render", str(tmp_path / "flipped.pt"), str(tabletop), "--out", str(tmp_path / "renders")],
+        r"qsgf render: model: .*flipped.pt is damaged: its .* fails the CRC-32 check the archive records",
+        capsys,
+    )
+    assert not (tmp_path / "renders").exists()
+
+    state = load_checkpoint(model, "model", (PRETRAINED_MODEL,))
+    name = next(k for k, v in state["model"].items() if v.is_floating_point())
+    state["model"][name][0] = float("inf")
+    atomic_save(state, tmp_path / "inf.pt", PRETRAINED_MODEL)
+    with pytest.raises(ValueError, match=rf"^model: .*inf.pt holds NaN or infinite weights \({re.escape(name)}\): qsgf never saves"):
+        load_model(tmp_path / "inf.pt", "cpu")
+
+
+robosuite = pytest.importorskip("robosuite")
+
+
+@pytest.fixture(scope="module")
+def lowdim_data(tmp_path_factory):
+    """A random policy's 2 Lift episodes without cameras."""
+    from qsgf.data.collect import CollectConfig, collect
+
+    data = tmp_path_factory.mktemp("rl") / "lift.h5"
+    collect(CollectConfig(env="robosuite:Lift", out=data, episodes=2, steps=3, views=0, policy="random", seed=1), progress=False)
+    return data
+
+
+def train_rl_argv(dataset: Path, out: Path, *settings: str) -> list[str]:
+    """`qsgf train-rl` of a 2-step low-dim BCQ on `dataset` into `out`, with `settings` (--set values)."""
+    argv = ["train-rl", RL, "--quiet"]
+    for s in (f"dataset={dataset}", f"out={out}", 'encoder.method="lowdim"', 'encoder.checkpoint=""', "bcq.steps=2", *settings):
+        argv += ["--set", s]
+    return argv
+
+
+@pytest.mark.parametrize("array", ["actions", "rewards", "proprio", "object"])
+def test_train_rl_refuses_non_finite_data_naming_dataset_episode_and_array(lowdim_data, tmp_path, capsys, array):
+    dataset = shutil.copy(lowdim_data, tmp_path / "bad.h5")
+    with h5py.File(dataset, "a") as f:
+        data = f["episodes/ep_000001"][array]
+        values = data[()]
+        values[2] = np.inf
+        data[...] = values
+    err = refused(train_rl_argv(dataset, tmp_path / "out"), r"qsgf train-rl: dataset: .*bad.h5 episode 1 step 2 has NaN", capsys)
+    assert err.endswith(f"in {array}")
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize(
+    "settings, message",
+    [
+        (['env.control_mode="pd_joint_vel"'], r"qsgf train-rl: env.control_mode: robosuite tasks take no controller .* got 'pd_joint_vel'"),
+        (
+            ['encoder.checkpoint="model.pt"'],
+            r'qsgf train-rl: encoder.checkpoint: encoder.method = "lowdim" learns from the privileged state and reads no checkpoint',
+        ),
+    ],
+)
+def test_train_rl_refuses_a_setting_its_task_or_encoder_would_not_read(lowdim_data, tmp_path, capsys, settings, message):
+    refused(train_rl_argv(lowdim_data, tmp_path / "out", *settings), message, capsys)
+    assert not any(tmp_path.iterdir())
