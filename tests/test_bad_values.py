@@ -35,6 +35,8 @@ def refused(argv: list[str], message: str, capsys) -> str:
     "argv, message",
     [
         (["pretrain", PRETRAIN, "--set", "model.decoder.hidden=1099511627776"], r"qsgf pretrain: model.decoder.hidden must be <= 4096"),
+        (["pretrain", PRETRAIN, "--set", "model.encoder.latent=1099511627776"], r"qsgf pretrain: model.encoder.latent must be <= 8192"),
+        (["pretrain", PRETRAIN, "--set", "model.encoder.channels=1099511627776"], r"qsgf pretrain: model.encoder.channels must be <= 4096"),
         (
             ["pretrain", PRETRAIN, "--set", "model.decoder.frequencies=1099511627776"],
             r"qsgf pretrain: model.decoder.frequencies must be <= 20",
@@ -72,6 +74,20 @@ def refused(argv: list[str], message: str, capsys) -> str:
 def test_a_value_past_its_bound_is_refused_naming_the_key_and_the_bound(tmp_path, capsys, argv, message):
     key = "train.out" if argv[0] == "pretrain" else "out"
     refused([*argv, "--set", f"{key}={tmp_path / 'out'}"], message, capsys)
+    assert not any(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize(
+    "setting, message",
+    [
+        ("collect.views=100000", r"qsgf experiment: collect.views must be <= 64, got 100000"),
+        ("collect.demo_replays=1000000000", r"qsgf experiment: collect.demo_replays must be <= 1000"),
+        ("collect.noise=1e300", r"qsgf experiment: collect.noise must be <= 10, got 1e\+300"),
+    ],
+)
+def test_an_experiments_collection_is_bounded_as_qsgf_collect_is(tmp_path, capsys, setting, message):
+    config = str(ROOT / "configs" / "experiment-lowdim.toml")
+    refused(["experiment", config, "--set", f"out={tmp_path / 'results'}", "--set", 'ledger=""', "--set", setting], message, capsys)
     assert not any(tmp_path.iterdir())
 
 
@@ -234,4 +250,17 @@ def test_train_rl_refuses_non_finite_data_naming_dataset_episode_and_array(lowdi
 )
 def test_train_rl_refuses_a_setting_its_task_or_encoder_would_not_read(lowdim_data, tmp_path, capsys, settings, message):
     refused(train_rl_argv(lowdim_data, tmp_path / "out", *settings), message, capsys)
+    assert not any(tmp_path.iterdir())
+
+
+def test_train_rl_itself_refuses_a_checkpoint_beside_the_privileged_state(lowdim_data, tmp_path):
+    """Not only the command: `train_rl` of a config naming both (the experiment's lowdim cells
+    clear the base config's checkpoint, tests/test_experiment.py)."""
+    from qsgf.rl.config import RLConfig
+    from qsgf.rl.runner import train_rl
+
+    cfg = RLConfig(dataset=str(lowdim_data), out=str(tmp_path / "out"))
+    cfg.encoder.method, cfg.encoder.checkpoint = "lowdim", "model.pt"
+    with pytest.raises(ValueError, match=r'^encoder.checkpoint: encoder.method = "lowdim" learns from the privileged state'):
+        train_rl(cfg, progress=False)
     assert not any(tmp_path.iterdir())

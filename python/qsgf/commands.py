@@ -216,11 +216,9 @@ def cmd_probe(args: argparse.Namespace) -> int:
 def cmd_train_rl(args: argparse.Namespace) -> int:
     from qsgf import config as config_io
     from qsgf.rl.config import RLConfig
-    from qsgf.rl.encoders import check_reads_its_checkpoint
     from qsgf.rl.runner import train_rl
 
     cfg = config_io.load(RLConfig, args.config, config_io.parse_overrides(args.set))
-    check_reads_its_checkpoint(cfg.encoder)  # the user's config (qsgf experiment sets the method over a base config's checkpoint)
     r = train_rl(cfg, progress=not args.quiet)
     rates = ", ".join(f"{x:.2f}" for x in r["success_rates"])
     warm = f"; behaviour cloning alone {r['warm_start_mean']:.2f} +- {r['warm_start_std']:.2f}" if "warm_start_mean" in r else ""

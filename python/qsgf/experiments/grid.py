@@ -32,14 +32,14 @@ PAPER_TASKS_ALGORITHMS = {
 
 @dataclass
 class CollectSection:
-    views: Annotated[int, Range(ge=1)] = 12  # pretraining ring
+    views: Annotated[int, Range(ge=1, le=64)] = 12  # pretraining ring (bounds: `qsgf collect --views`)
     size: Annotated[int, Range(ge=8, le=1024)] = 64
     pretrain_episodes: Annotated[int, Range(ge=1, le=100_000)] = 6
     pretrain_steps: Annotated[int, Range(ge=1, le=100_000)] = 48
     rl_episodes: Annotated[int, Range(ge=1, le=100_000)] = 30
     rl_steps: Annotated[int, Range(ge=1, le=100_000)] = 60
-    noise: Annotated[float, Range(ge=0)] = 0.1  # std on the demonstrators' translation commands (qsgf.data.collect)
-    demo_replays: Annotated[int, Range(ge=0)] = 6  # ManiSkill: noisy replays after each motion-planning demonstration
+    noise: Annotated[float, Range(ge=0, le=10)] = 0.1  # std on the demonstrators' translation commands (qsgf.data.collect)
+    demo_replays: Annotated[int, Range(ge=0, le=1000)] = 6  # ManiSkill: noisy replays after each motion-planning demonstration
     recoveries: Annotated[float, Range(ge=0, le=1)] = 0.0  # robosuite Lift: RL episodes whose first grasp misses and recovers
     # robosuite: False keeps every pretraining episode as it ran for pretrain_steps, success or not
     # (qsgf.data.collect), so that short episodes can show many placements; the RL data is always successes.

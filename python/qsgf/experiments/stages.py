@@ -183,7 +183,9 @@ def stage_rl(cfg: ExperimentConfig, cell: Cell, seed_workers: int = 1, source: d
     from qsgf.rl.runner import train_rl
 
     paths = Paths(cfg)
-    encoder = {"encoder.method": LOWDIM} if cell.method == LOWDIM else {"encoder.checkpoint": str(paths.pretrain_run(cell) / "model.pt")}
+    # The privileged state reads no checkpoint: the base RL config's is cleared.
+    model = "" if cell.method == LOWDIM else str(paths.pretrain_run(cell) / "model.pt")
+    encoder = {"encoder.method": LOWDIM, "encoder.checkpoint": model} if cell.method == LOWDIM else {"encoder.checkpoint": model}
     overrides = {
         **merge_overrides(cfg.rl, cfg.rl_per_task.get(task_name(cell.task), {})),
         "algorithm": cell.algorithm,

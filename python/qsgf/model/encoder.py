@@ -47,9 +47,10 @@ from qsgf.config import Range
 
 @dataclass
 class EncoderConfig:
-    views: Annotated[int, Range(ge=1)] = 2
-    latent: Annotated[int, Range(ge=1)] = 256
-    channels: Annotated[int, Range(ge=1)] = 32
+    views: Annotated[int, Range(ge=1, le=64)] = 2
+    # Beyond these a layer's weights alone take gigabytes (the decoder's widths stop at 4096 too).
+    latent: Annotated[int, Range(ge=1, le=8192)] = 256
+    channels: Annotated[int, Range(ge=1, le=4096)] = 32
     depth_scale: Annotated[float, Range(gt=0)] = 2.0
     # Whether the views' depth enters the network; False: RGB only (the NeRF baselines, as
     # their papers), and the depth given is not read.
@@ -57,7 +58,7 @@ class EncoderConfig:
     # An extra input channel per view, a mask (NeRF-RL's per-object encoder).
     mask: bool = False
     # A departure from the paper (module docstring): feature points per view at the front of z.
-    keypoints: Annotated[int, Range(ge=0)] = 0
+    keypoints: Annotated[int, Range(ge=0, le=4096)] = 0
     # Where those points are: "image", (x, y) in [-1, 1]; "world", (X, Y, Z) metres (module docstring).
     keypoint_space: Literal["image", "world"] = "image"
 

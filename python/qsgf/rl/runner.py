@@ -37,7 +37,7 @@ from qsgf.provenance import check_made_from, content_id
 from qsgf.reset_seeds import evaluation_seeds
 from qsgf.rl.algorithms import SeedRun, algorithm
 from qsgf.rl.config import RLConfig, dataset_object_dim, make_env
-from qsgf.rl.encoders import LOWDIM, SceneEncoder, load_scene_encoder
+from qsgf.rl.encoders import LOWDIM, SceneEncoder, check_reads_its_checkpoint, load_scene_encoder
 from qsgf.runs import check_same_run
 
 
@@ -309,6 +309,7 @@ def _check(cfg: RLConfig) -> tuple[torch.device, int, SceneEncoder]:
         raise ValueError(f"threads must be >= 0 (0: torch's default), got {cfg.threads}")
     check_task(cfg.env.id, "env.id")
     check_control_mode(cfg.env.id, cfg.env.control_mode, "env.control_mode")
+    check_reads_its_checkpoint(cfg.encoder)
     check_dataset_values(cfg)
     check_disjoint(evaluation_reset_seeds(cfg), cfg.dataset)
     check_image_size(cfg)
