@@ -95,7 +95,9 @@ def test_load_encoder_names_what_is_wrong(runs, tmp_path):
         gym.make("qsgf/robosuite-Lift-v0", mesh_detail=float("nan"))
     with pytest.raises(ValueError, match="no encoder Omega"):
         qsgf.load_encoder(models["gsrl"])
-    with pytest.raises(FileNotFoundError, match="no checkpoint at"):
+    with pytest.raises(
+        FileNotFoundError, match=r"^model: no file at .*missing.pt \(give a `qsgf pretrain` run's model.pt or checkpoints/last.pt"
+    ):
         qsgf.load_encoder(tmp_path / "missing.pt")
 
 

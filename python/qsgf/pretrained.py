@@ -122,7 +122,9 @@ def find_model(name: str | os.PathLike, what: str) -> Path:
     if folder is not None:
         return folder
     if not Path(name).is_file():
-        raise FileNotFoundError(f"{what}: no file at {name} (give a `qsgf pretrain` run's model.pt or a folder of qsgf save-pretrained)")
+        raise FileNotFoundError(
+            f"{what}: no file at {name} (give a `qsgf pretrain` run's model.pt or checkpoints/last.pt, or a folder of qsgf save-pretrained)"
+        )
     return Path(name)
 
 

@@ -5,7 +5,6 @@ executing anything in them (qsgf.atomic.load_checkpoint)."""
 from __future__ import annotations
 
 import os
-from pathlib import Path
 
 import torch
 from torch import nn
@@ -59,18 +58,12 @@ def load_model(path: str | os.PathLike, device: str | torch.device = "auto") -> 
     model (a folder of `qsgf save-pretrained`, or its Hub id in the local Hugging Face cache:
     qsgf.pretrained). The weights are read onto the CPU whatever device wrote them, then the
     model moves."""
-    from qsgf.pretrained import locate, read_pretrained
+    from qsgf.pretrained import find_model, read_pretrained
 
     target = resolve_device(device)
-    shared = locate(path)
-    path = Path(path)
-    if shared is not None:
-        state = read_pretrained(shared)
-    elif not path.exists():
-        raise FileNotFoundError(f"no checkpoint at {path} (give a run's model.pt or checkpoints/last.pt)")
-    else:
-        state = load_checkpoint(path, "model", (PRETRAINED_MODEL, PRETRAINING_CHECKPOINT))
-    check_finite_weights(state["model"], path)
+    found = find_model(path, "model")
+    state = load_checkpoint(found, "model", (PRETRAINED_MODEL, PRETRAINING_CHECKPOINT)) if found.is_file() else read_pretrained(found)
+    check_finite_weights(state["model"], found)
     cfg = config_io.from_dict(PretrainConfig, own_sections(state["config"]))
     model = build_model(cfg)
     model.load_state_dict(state["model"])
