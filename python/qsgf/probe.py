@@ -15,6 +15,40 @@ import torch
 from qsgf.linear_probe import ProbeData
 
 
+def recorded_dataset(checkpoint: str | os.PathLike) -> str | None:
+    """The content identity (qsgf.provenance) of the pretraining dataset a model.pt, last.pt or
+    shared folder records it learnt from; None where it records none."""
+    from qsgf.atomic import PRETRAINED_MODEL, PRETRAINING_CHECKPOINT, load_checkpoint
+    from qsgf.pretrained import find_model, read_pretrained
+
+    found = find_model(checkpoint, "model")
+    state = load_checkpoint(found, "model", (PRETRAINED_MODEL, PRETRAINING_CHECKPOINT)) if found.is_file() else read_pretrained(found)
+    return state.get("inputs", {}).get("dataset")
+
+
+def check_own_dataset(checkpoint: str | os.PathLike, model: torch.nn.Module, cfg) -> None:
+    """Refuses, in one line naming the dataset, the z swap on the run's own pretraining dataset
+    (its data.dataset) when that file's content is not the one the run recorded (collected again
+    since): its held-out episodes would not be the ones the run held out. A dataset the user
+    names (`pretrain_data`) is their choice instead, and its section records `trained_on: false`."""
+    from qsgf.provenance import content_id
+    from qsgf.zswap import z_decoder
+
+    try:
+        z_decoder(model, cfg.method)
+    except ValueError:
+        return  # no z swap runs (its section says why)
+    if not cfg.data.holdout_episodes:
+        return  # nothing held out: no z swap runs either
+    dataset = Path(cfg.data.dataset)
+    recorded = recorded_dataset(checkpoint)
+    if recorded and dataset.is_file() and content_id(dataset) != recorded:
+        raise ValueError(
+            f"data.dataset: {dataset}, the pretraining dataset of {checkpoint}, is not the one it learnt from (its content changed "
+            f"since), so its episodes are not the run's held-out ones; give --pretrain-data {dataset} to z-swap on it anyway"
+        )
+
+
 def zswap_section(checkpoint: str | os.PathLike, model: torch.nn.Module, cfg, pretrain_data: str | os.PathLike | None = None) -> dict:
     """The z swap (qsgf.zswap) of a pretrained model on the held-out episodes of a pretraining
     dataset: `pretrain_data` with the HSE maps `qsgf semantics` writes beside it, or when None
@@ -24,7 +58,6 @@ def zswap_section(checkpoint: str | os.PathLike, model: torch.nn.Module, cfg, pr
     {"skipped": why} where it cannot run: not QGFS, files missing, nothing held out."""
     import dataclasses
 
-    from qsgf.atomic import PRETRAINED_MODEL, PRETRAINING_CHECKPOINT, load_checkpoint
     from qsgf.data.dataset import DatasetError
     from qsgf.pretraining.config import resolve
     from qsgf.pretraining.samples import PretrainSamples
@@ -46,7 +79,7 @@ def zswap_section(checkpoint: str | os.PathLike, model: torch.nn.Module, cfg, pr
         result = z_swap(model, samples, cfg.train.eval_samples, cfg.method)
     except (DatasetError, FileNotFoundError, ValueError) as err:
         return {"skipped": str(err)}
-    recorded = load_checkpoint(checkpoint, "model", (PRETRAINED_MODEL, PRETRAINING_CHECKPOINT)).get("inputs", {}).get("dataset")
+    recorded = recorded_dataset(checkpoint)
     return {
         "dataset": str(dataset),
         "semantics": str(resolved.semantics) if resolved.semantics else None,
@@ -84,6 +117,8 @@ def probe(
             raise ValueError(f"--pretrain-data: {err}") from None
     device = resolve_device(device)
     model, cfg = load_model(checkpoint, device)
+    if pretrain_data is None:
+        check_own_dataset(checkpoint, model, cfg)
     encoder = encoder_of(model, cfg, checkpoint)
     data = ProbeData(dataset, encoder.input_views, encoder.ring_views, holdout)
     torch.manual_seed(seed)
@@ -112,6 +147,7 @@ def summary_line(result: dict) -> str:
     swap = result.get("zswap", {})
     swapped = (
         f"; held-out PSNR with own z {swap['own']['psnr']:.2f} dB, another scene's {swap['swapped']['psnr']:.2f}, zero {swap['zero']['psnr']:.2f}"
+        + (f" (on {Path(swap['dataset']).name}, not the dataset the run learnt from)" if swap.get("trained_on") is False else "")
         if "own" in swap
         else ""
     )

@@ -46,14 +46,20 @@ def render_novel_views(
         raise ValueError(
             f"dataset: {dataset} has {num_views} cameras per state, the model was pretrained on a ring of {cfg.data.ring_views}"
         )
+    learnt_size = getattr(method, "image_size", None)  # (height, width); None: not recorded (an older model.pt)
+    if learnt_size is not None and (H, W) != tuple(learnt_size):
+        h, w = learnt_size
+        raise ValueError(f"dataset: {dataset} holds {W}x{H} views, the model {model_path} learnt from {w}x{h} views")
     inputs = input_positions(cfg.data)
     if out.exists() and not out.is_dir():
         raise FileExistsError(f"--out: {out} is a file; give a folder for the PNGs")
     check_no_links(out, "--out")
-    for t in steps:
+    pngs = {t: out / f"episode{episode:03d}_step{t:04d}.png" for t in steps}
+    for t, png in pngs.items():  # every step before anything is drawn: no PNG written for a command that is refused
         if not 0 <= t < len(ep["rgb"]):
             raise ValueError(f"steps: episode {episode} has observations 0..{len(ep['rgb']) - 1}, got {t}")
-        check_sibling(out / f"episode{episode:03d}_step{t:04d}.png", "--out")  # before anything is drawn: no file of the user's replaced
+        check_sibling(png, "--out")  # no file of the user's replaced
+    for t, png in pngs.items():
         state = Views.of_steps({k: ep[k][t : t + 1] for k in Views._fields}).to(device)
         views = state.select(inputs)
         with torch.no_grad():
@@ -66,5 +72,5 @@ def render_novel_views(
                 rows[1].append(r.features[0, ..., :3].clamp(0, 1))
                 rows[2].append(codes_to_rgb(r.features[0, ..., 3:]))
                 rows[3].append(depth_to_gray(r.depth[0], r.alpha[0]))
-        written.append(save_grid(rows, out / f"episode{episode:03d}_step{t:04d}.png"))
+        written.append(save_grid(rows, png))
     return written

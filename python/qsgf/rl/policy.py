@@ -31,8 +31,17 @@ class TrainedPolicy:
     agent: object
     config: RLConfig
     encoder: object
+    obs_dim: int  # the numbers of one observation it learnt from
 
     def act(self, obs: np.ndarray) -> np.ndarray:
+        """Actions for `obs`, N finite observations of `obs_dim` numbers, (N, obs_dim)."""
+        values = np.asarray(obs)
+        if values.ndim != 2 or values.shape[1] != self.obs_dim:
+            raise ValueError(f"obs: the policy acts on (N, {self.obs_dim}) observations, got shape {values.shape}")
+        bad = np.argwhere(~np.isfinite(values))
+        if len(bad):
+            row, column = bad[0]
+            raise ValueError(f"obs: observation {row} has a NaN or infinite value at index {column} (of {len(bad)} such values)")
         return self.agent.act(obs)
 
     def make_env(self, seed: int = 0, render_mode: str | None = None):
@@ -78,7 +87,7 @@ def _load_policy(run_dir: str | os.PathLike, device: str | torch.device, best: b
     stored = load_checkpoint(ckpt, "RUN", (RL_CHECKPOINT,))
     encoder = load_scene_encoder(cfg.encoder, cfg.env.size, cfg.env.size, dataset_object_dim(cfg.dataset), device)
     agent = algorithm(cfg.algorithm).load_policy(stored, ObservationState(stored["obs_dim"], encoder).to(device))
-    return TrainedPolicy(agent, cfg, encoder), cfg
+    return TrainedPolicy(agent, cfg, encoder, stored["obs_dim"]), cfg
 
 
 class EpisodeFrames(gym.Wrapper):
