@@ -33,6 +33,17 @@ def atomic_path(path: str | os.PathLike, suffix: str = ".tmp") -> Iterator[str]:
             os.unlink(tmp)
 
 
+def check_writable_folder(folder: str | os.PathLike, what: str) -> None:
+    """Refuses, in one line naming `what` (the output's flag) and the folder, an output folder
+    that cannot be written (made first where missing), before any work for the output is done."""
+    folder = Path(folder)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        tempfile.NamedTemporaryFile(dir=folder, prefix=".qsgf-write-test-").close()
+    except OSError as err:
+        raise PermissionError(f"{what}: cannot write to {folder}: {err}") from err
+
+
 def _remove_orphans(path: Path, suffix: str) -> None:
     """Removes the temporary files of `path` that a killed writer left (their names carry the
     writer's pid, and no process of that pid is running)."""
@@ -176,6 +187,40 @@ def load_checkpoint(path: str | os.PathLike, what: str = "checkpoint", kinds: tu
     if state.get("format_version", FORMAT_VERSION) > FORMAT_VERSION:
         raise ValueError(f"{what}: {path} was written by a newer qsgf (format {state['format_version']}); upgrade qsgf to read it")
     return state
+
+
+# The kinds of HDF5 file qsgf writes (`file_kind`).
+QSGF_DATASET = "qsgf dataset"  # collect's, import-robomimic's and rerender's (qsgf.data.dataset)
+HSE_MAPS = "maps file of qsgf semantics"  # the HSE maps of a dataset
+NO_KIND = "file of no kind qsgf writes"
+
+
+def file_kind(path: str | os.PathLike) -> str:
+    """What the existing file `path` holds, for a refusal to replace it: the kind of a torch
+    file qsgf writes (`kind_of`), a qsgf dataset (its HDF5 `format` attribute), HSE maps
+    (their `settings` attribute beside an episodes group), or NO_KIND."""
+    import zipfile
+
+    import h5py
+
+    from qsgf.data.dataset import FORMAT
+
+    if zipfile.is_zipfile(path):
+        try:
+            return kind_of(load_checkpoint(path))
+        except (OSError, ValueError):
+            return NO_KIND
+    try:
+        if not h5py.is_hdf5(path):
+            return NO_KIND
+        with h5py.File(path, "r") as f:
+            if f.attrs.get("format") == FORMAT:
+                return QSGF_DATASET
+            if "settings" in f.attrs and isinstance(f.get("episodes"), h5py.Group):
+                return HSE_MAPS
+    except OSError:
+        pass
+    return NO_KIND
 
 
 def sha256_of(path: str | os.PathLike) -> str:

@@ -244,13 +244,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--clip-checkpoint", metavar="PATH", help="open_clip state dict of --clip-model (e.g. open_clip_pytorch_model.bin)")
     p.add_argument(
         "--clip-model",
-        default="ViT-B-32",
+        default=None,
         choices=CLIP_MODELS,
         help="architecture of --clip-checkpoint; -quickgelu for OpenAI's weights (default: ViT-B-32)",
     )
     p.add_argument("--sam-checkpoint", metavar="PATH", help="SAM checkpoint of --sam-model (e.g. sam_vit_b_01ec64.pth)")
-    p.add_argument("--sam-model", default="vit_b", choices=list(SAM_MODELS), help="architecture of --sam-checkpoint (default: vit_b)")
-    p.add_argument("--sam-points-per-side", type=int, default=32, help="SAM's automatic point grid, N x N prompts per view (default: 32)")
+    p.add_argument("--sam-model", default=None, choices=list(SAM_MODELS), help="architecture of --sam-checkpoint (default: vit_b)")
+    p.add_argument("--sam-points-per-side", type=int, default=None, help="SAM's automatic point grid, N x N prompts per view (default: 32)")
     p.add_argument("--epochs", type=int, default=200, help="autoencoder epochs (default: 200, the paper's)")
     p.add_argument("--lr", type=float, default=5e-4, help="autoencoder learning rate (default: 5e-4, the paper's)")
     p.add_argument("--out", default=None, help="output HDF5 (default: beside the dataset)")
@@ -310,7 +310,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--best", action="store_true", help="the policy of the run's best evaluation (best.pt) instead of its last")
     p.add_argument("--video", metavar="GIF", help="a GIF of the first episodes as the policy saw them (its input views)")
-    p.add_argument("--video-episodes", type=int, default=1, help="episodes in the --video GIF (default: 1)")
+    p.add_argument("--video-episodes", type=int, default=None, help="episodes in the --video GIF (default: 1)")
     p.add_argument("--workers", type=int, default=1, help="processes the episodes are split across (the same results; default: 1)")
     _add_device(p)
     p.set_defaults(run=commands.cmd_eval)

@@ -33,6 +33,10 @@ def cmd_demo(args: argparse.Namespace) -> int:
 def cmd_collect(args: argparse.Namespace) -> int:
     from qsgf.data.collect import CollectConfig, collect
 
+    if args.control_mode and args.policy != "demo":
+        raise CommandError(
+            f"--control-mode: read by ManiSkill demonstration replays only (--policy demo); this run's policy is {args.policy!r}"
+        )
     cfg = CollectConfig(
         env=args.env,
         out=Path(args.out),
@@ -126,20 +130,24 @@ def cmd_semantics(args: argparse.Namespace) -> int:
     from qsgf.semantics.checkpoints import ModelOptions
     from qsgf.semantics.maps import compute_maps, preview
 
-    if args.clip_checkpoint and args.embedder != "clip":
-        raise CommandError(
-            f"--clip-checkpoint: read by the clip embedder only; this run embeds with {args.embedder!r} (add --embedder clip)"
+    given = {  # the models' flags given (None: left out, their defaults are ModelOptions')
+        name: value
+        for name, value in (
+            ("clip_checkpoint", args.clip_checkpoint),
+            ("clip_model", args.clip_model),
+            ("sam_checkpoint", args.sam_checkpoint),
+            ("sam_model", args.sam_model),
+            ("sam_points_per_side", args.sam_points_per_side),
         )
-    if args.sam_checkpoint and args.masks != "sam":
-        raise CommandError(f"--sam-checkpoint: read by SAM masks only; this run takes {args.masks!r} masks (add --masks sam)")
-    models = ModelOptions(
-        clip_checkpoint=args.clip_checkpoint,
-        clip_model=args.clip_model,
-        sam_checkpoint=args.sam_checkpoint,
-        sam_model=args.sam_model,
-        sam_points_per_side=args.sam_points_per_side,
-        device=str(device_of(args)),
-    )
+        if value is not None
+    }
+    for name in given:
+        flag = "--" + name.replace("_", "-")
+        if name.startswith("clip_") and args.embedder != "clip":
+            raise CommandError(f"{flag}: read by the clip embedder only; this run embeds with {args.embedder!r} (add --embedder clip)")
+        if name.startswith("sam_") and args.masks != "sam":
+            raise CommandError(f"{flag}: read by SAM masks only; this run takes {args.masks!r} masks (add --masks sam)")
+    models = ModelOptions(**given, device=str(device_of(args)))
     from qsgf.atomic import check_sibling
     from qsgf.semantics.maps import default_output
 
@@ -233,6 +241,8 @@ def cmd_train_rl(args: argparse.Namespace) -> int:
 def cmd_eval(args: argparse.Namespace) -> int:
     from qsgf.rl.policy import evaluate_checkpoint
 
+    if args.video_episodes is not None and args.video is None:
+        raise CommandError("--video-episodes: sets the episodes in the --video GIF, and this run records none; give --video")
     r = evaluate_checkpoint(
         args.run_dir,
         episodes=args.episodes,
@@ -240,7 +250,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         device=device_of(args),
         best=args.best,
         video=args.video,
-        video_episodes=args.video_episodes,
+        **({"video_episodes": args.video_episodes} if args.video_episodes is not None else {}),
         workers=args.workers,
     )
     which = " (best evaluation's policy)" if args.best else ""

@@ -27,13 +27,12 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import tempfile
 from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
 
-from qsgf.atomic import atomic_path, read_json
+from qsgf.atomic import QSGF_DATASET, atomic_path, check_writable_folder, file_kind, read_json
 from qsgf.envs.base import ring_camera_names
 
 FORMAT = "qsgf-multiview-1"
@@ -86,17 +85,18 @@ class DatasetWriter:
         self.partial = self.path.with_name(self.path.name + ".partial")
         if self.path.is_dir():
             raise IsADirectoryError(f"out: {self.path} is a directory; give the dataset's file name, e.g. {self.path / 'data.h5'}")
-        if self.path.exists() and not overwrite:
-            raise FileExistsError(f"{self.path} already exists; choose another output or pass --overwrite")
+        if self.path.exists():
+            kind = file_kind(self.path)
+            if kind != QSGF_DATASET:  # --overwrite makes a dataset again, never replaces a file of another kind
+                raise FileExistsError(
+                    f"out: {self.path} exists and is a {kind}, not a qsgf dataset; --overwrite replaces a dataset only: give another out"
+                )
+            if not overwrite:
+                raise FileExistsError(f"{self.path} already exists; choose another output or pass --overwrite")
         if self.partial.is_symlink() or (self.partial.exists() and not self.partial.is_dir()):
             what = f"a link (to {os.readlink(self.partial)})" if self.partial.is_symlink() else "not a folder"
             raise FileExistsError(f"out: {self.partial}, where an interrupted collection is kept, is {what}: remove it")
-        try:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            probe = tempfile.NamedTemporaryFile(dir=self.path.parent, prefix=".qsgf-write-test-")
-            probe.close()
-        except OSError as err:
-            raise PermissionError(f"cannot write to {self.path.parent}: {err}") from err
+        check_writable_folder(self.path.parent, "out")
         self.meta = json.loads(json.dumps(meta))  # what will be stored, normalised through JSON
         self.origin = dict(origin or {})
         meta_file = self.partial / "meta.json"

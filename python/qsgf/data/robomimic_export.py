@@ -24,7 +24,7 @@ from typing import Callable
 
 import numpy as np
 
-from qsgf.atomic import atomic_path, read_json
+from qsgf.atomic import atomic_path, check_writable_folder, read_json
 from qsgf.data.dataset import FOREIGN_RESET, DatasetError, MultiViewDataset, stack_observations
 from qsgf.envs.registry import simulator
 from qsgf.envs.robosuite_adapter import proprio_keys
@@ -43,6 +43,7 @@ def export_robomimic(source: str | os.PathLike, out: str | os.PathLike, valid_fr
         raise FileExistsError(f"out: {out} exists (pass --overwrite to replace it)")
     if not 0.0 <= valid_fraction < 1.0:
         raise ValueError(f"valid_fraction must be in [0, 1), got {valid_fraction}")
+    check_writable_folder(out.parent, "out")  # before robosuite is imported for the env's arguments
     with MultiViewDataset(source) as ds:
         attrs = ds.attrs
         env_id = str(attrs.get("env_id", ""))
@@ -143,10 +144,11 @@ def robosuite_env_kwargs(env_id: str) -> dict:
     """`robosuite.make(task, **kwargs)` of the env qsgf simulated (qsgf.envs.robosuite_adapter's
     make_kwargs), with the robot's controller written out (robosuite's default for it, which
     the adapter runs) as robomimic's env_args carry it."""
-    from qsgf.envs.robosuite_adapter import ALIASES, TASKS, make_kwargs
+    from qsgf.envs.robosuite_adapter import ALIASES, TASKS, _import_robosuite, make_kwargs
 
     _, _, task = env_id.partition(":")
     task = ALIASES.get(task, task)
+    _import_robosuite()  # robosuite imported with its logging quiet, as the adapter imports it
     from robosuite.controllers import load_composite_controller_config
 
     robot = TASKS[task] if isinstance(TASKS[task], str) else TASKS[task][0]

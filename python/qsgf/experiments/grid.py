@@ -68,16 +68,28 @@ class SemanticsSection:
     """HSE for the grid's pretraining data (`qsgf semantics`): the mask source (sim: the
     simulator's segmentation; sam: Segment Anything, the paper's) and the embedder (text: the
     simulator's names; image: EfficientNet-Lite0; clip: the paper's), with the checkpoint files
-    SAM and CLIP need (nothing is downloaded), and the autoencoder's epochs."""
+    SAM and CLIP need (nothing is downloaded), and the autoencoder's epochs. Its numbers carry
+    the bounds of `qsgf semantics`' flags (qsgf.cli.FLAG_BOUNDS) and its architectures are
+    those the flags take, checked when the config is read."""
 
     masks: str = "sim"
     embedder: str = "text"
-    epochs: Annotated[int, Range(ge=1)] = 200
+    epochs: Annotated[int, Range(ge=1, le=100_000)] = 200
     clip_checkpoint: str = ""
     clip_model: str = "ViT-B-32"
     sam_checkpoint: str = ""
     sam_model: str = "vit_b"
-    sam_points_per_side: Annotated[int, Range(ge=1)] = 32
+    sam_points_per_side: Annotated[int, Range(ge=1, le=256)] = 32
+
+    def __post_init__(self) -> None:
+        from qsgf.config import ConfigError
+        from qsgf.semantics.checkpoints import CLIP_MODELS, SAM_MODELS
+
+        for key, value, known in (("clip_model", self.clip_model, list(CLIP_MODELS)), ("sam_model", self.sam_model, list(SAM_MODELS))):
+            if value not in known:
+                raise ConfigError(
+                    f"semantics.{key} must be one of {known} (as qsgf semantics --{key.replace('_', '-')} takes), got {value!r}"
+                )
 
     @property
     def tag(self) -> str:

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from qsgf.atomic import HSE_AUTOENCODER, atomic_path, exclusive, load_checkpoint
+from qsgf.atomic import HSE_AUTOENCODER, HSE_MAPS, atomic_path, exclusive, file_kind, load_checkpoint
 from qsgf.data.dataset import MultiViewDataset
 from qsgf.devices import resolve_device
 from qsgf.progress import bar as progress_bar
@@ -192,6 +192,10 @@ def compute_maps(
             )
     if out.is_dir():  # before the lock beside it is taken
         raise ValueError(f"out: {out} is a directory; give the maps file's name, e.g. {out / 'maps.h5'}")
+    if out.exists() and (kind := file_kind(out)) != HSE_MAPS:  # --overwrite makes maps again, never replaces another kind of file
+        raise ValueError(
+            f"out: {out} exists and is not a maps file of `qsgf semantics` (it is a {kind}); --overwrite replaces maps only: give another out"
+        )
     check_autoencoder_sibling(out.with_suffix(".autoencoder.pt"))
     with exclusive(out, "out"):
         return _compute_maps(dataset, embedder, mode, out, train, samples, overwrite, progress, masks, models)
@@ -223,7 +227,9 @@ def _compute_maps(
             with h5py.File(out, "r") as f:
                 written = json.loads(f.attrs.get("settings", "{}"))
         except (OSError, json.JSONDecodeError):
-            raise ValueError(f"out: {out} exists and is not a maps file of `qsgf semantics`: give another out, or --overwrite") from None
+            raise ValueError(
+                f"out: {out} holds maps whose settings cannot be read (damaged): pass --overwrite to make them again"
+            ) from None
         if written == settings:
             return {"path": str(out), "cached": True}
         differ = sorted(k for k in written.keys() | settings.keys() if written.get(k) != settings.get(k))
