@@ -1,8 +1,10 @@
 """Values that used to run, or fail late, and now get one line naming the key, argument or file
 before anything is written (docs/RELIABILITY.md): sizes and rates without an upper bound, tuples
 of the wrong length, boxes and scene scales that put every point outside the model, values that
-`resolve` would silently replace, non-finite training data, out-of-range encoder inputs, a
-controller for a simulator without any, and damaged or non-finite model files."""
+`resolve` would silently replace, non-finite training data, out-of-range encoder inputs or
+policy observations, flags and settings nothing reads, views of another size than a model
+learnt from, a probe's pretraining dataset collected again, `--overwrite` over a file of
+another kind, an unwritable output folder, and damaged or non-finite model files."""
 
 import re
 import shutil
@@ -89,6 +91,57 @@ def test_an_experiments_collection_is_bounded_as_qsgf_collect_is(tmp_path, capsy
     config = str(ROOT / "configs" / "experiment-lowdim.toml")
     refused(["experiment", config, "--set", f"out={tmp_path / 'results'}", "--set", 'ledger=""', "--set", setting], message, capsys)
     assert not any(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize(
+    "setting, message",
+    [
+        ("semantics.epochs=1000000000", r"qsgf experiment: semantics.epochs must be <= 100000, got 1000000000"),
+        ("semantics.sam_points_per_side=1000000", r"qsgf experiment: semantics.sam_points_per_side must be <= 256, got 1000000"),
+        ('semantics.clip_model="ViT-Z-99"', r"qsgf experiment: semantics.clip_model must be one of \['ViT-B-32', .* got 'ViT-Z-99'"),
+        ('semantics.sam_model="vit_z"', r"qsgf experiment: semantics.sam_model must be one of \['vit_b', .* got 'vit_z'"),
+    ],
+)
+def test_an_experiments_semantics_are_bounded_as_qsgf_semantics_is(tmp_path, capsys, setting, message):
+    config = str(ROOT / "configs" / "experiment-lowdim.toml")
+    refused(["experiment", config, "--set", f"out={tmp_path / 'results'}", "--set", 'ledger=""', "--set", setting], message, capsys)
+    assert not any(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (
+            ["collect", "--views", "0", "--episodes", "1", "--steps", "2", "--control-mode", "pd_joint_vel", "--out", "OUT/o.h5"],
+            r"qsgf collect: --control-mode: read by ManiSkill demonstration replays only \(--policy demo\); this run's policy is 'random'",
+        ),
+        (
+            ["eval", "OUT/rl/seed_0", "--video-episodes", "3"],
+            r"qsgf eval: --video-episodes: sets the episodes in the --video GIF.*give --video",
+        ),
+    ],
+)
+def test_a_flag_the_run_would_not_read_is_refused_naming_it(tmp_path, capsys, argv, message):
+    refused([a.replace("OUT", str(tmp_path)) for a in argv], message, capsys)
+    assert not any(tmp_path.iterdir())
+
+
+def test_a_policy_refuses_observations_of_another_width_or_not_finite():
+    from qsgf.rl.policy import TrainedPolicy
+
+    class Agent:
+        def act(self, obs):
+            raise AssertionError("the agent was given a bad observation")
+
+    policy = TrainedPolicy(Agent(), config=None, encoder=None, obs_dim=19)
+    with pytest.raises(ValueError, match=r"^obs: the policy acts on \(N, 19\) observations, got shape \(1, 3\)$"):
+        policy.act(np.zeros((1, 3), np.float32))
+    with pytest.raises(ValueError, match=r"^obs: the policy acts on \(N, 19\) observations, got shape \(19,\)$"):
+        policy.act(np.zeros(19, np.float32))
+    bad = np.zeros((2, 19), np.float32)
+    bad[1, 4] = np.nan
+    with pytest.raises(ValueError, match=r"^obs: observation 1 has a NaN or infinite value at index 4 \(of 1 such values\)$"):
+        policy.act(bad)
 
 
 def test_a_fixed_length_tuple_field_takes_exactly_its_length():
@@ -204,6 +257,91 @@ def test_a_damaged_or_non_finite_model_file_is_refused_naming_it(tabletop, encod
         load_model(tmp_path / "inf.pt", "cpu")
 
 
+def test_render_refuses_views_of_another_size_and_every_step_up_front(tabletop, encoder, tmp_path, capsys):
+    model, _ = encoder
+    small, _ = write_tabletop_dataset(tmp_path / "small.h5", episodes=1, size=16)
+    renders = tmp_path / "renders"
+    refused(
+        ["render", str(model), str(small), "--out", str(renders)],
+        r"qsgf render: dataset: .*small.h5 holds 16x16 views, the model .*model.pt learnt from 32x32 views$",
+        capsys,
+    )
+    assert not renders.exists()
+    # A step beyond the episode after a valid one: refused before the valid one's PNG is drawn.
+    refused(
+        ["render", str(model), str(tabletop), "--steps", "0,99999", "--out", str(renders)],
+        r"qsgf render: steps: episode 0 has observations 0..1, got 99999$",
+        capsys,
+    )
+    assert not renders.exists()
+
+
+@pytest.mark.parametrize(
+    "flag, value, reader",
+    [
+        ("--sam-points-per-side", "8", "SAM masks only"),
+        ("--sam-model", "vit_l", "SAM masks only"),
+        ("--clip-model", "ViT-B-16", "the clip embedder only"),
+    ],
+)
+def test_semantics_refuses_a_model_flag_its_masks_or_embedder_would_not_read(tabletop, tmp_path, capsys, flag, value, reader):
+    maps = tmp_path / "m.h5"
+    refused(
+        ["semantics", str(tabletop), "--epochs", "1", flag, value, "--out", str(maps)], rf"qsgf semantics: {flag}: read by {reader}", capsys
+    )
+    assert not any(tmp_path.iterdir())
+
+
+def test_semantics_overwrite_replaces_maps_only(encoder, tabletop, tmp_path, capsys):
+    model = Path(shutil.copy(encoder[0], tmp_path / "model.pt"))
+    before = model.read_bytes()
+    refused(
+        ["semantics", str(tabletop), "--epochs", "1", "--out", str(model), "--overwrite", "--quiet"],
+        r"qsgf semantics: out: .*model.pt exists and is not a maps file of `qsgf semantics` \(it is a pretrained model\); "
+        r"--overwrite replaces maps only",
+        capsys,
+    )
+    assert model.read_bytes() == before and sorted(p.name for p in tmp_path.iterdir()) == ["model.pt"]  # no autoencoder, no preview
+
+
+def tiny_run_holding_out(dataset: Path, out: Path) -> Path:
+    """model.pt of a two-step QGFS run on `dataset` holding out its last episode (z swapped there)."""
+    from qsgf.pretraining import DataSection, PretrainConfig, TrainSection
+    from qsgf.pretraining.train import pretrain
+
+    cfg = PretrainConfig(
+        data=DataSection(dataset=str(dataset), holdout_episodes=1),
+        train=TrainSection(out=str(out), batch_size=2, max_steps=2, lr=1e-3, threads=1, eval_samples=2),
+    )
+    cfg.model.encoder.latent, cfg.model.encoder.channels = 16, 16
+    cfg.model.decoder.frequencies, cfg.model.decoder.hidden, cfg.model.decoder.head_hidden = 3, 16, 8
+    pretrain(cfg, progress=False)
+    return out / "model.pt"
+
+
+def test_probe_refuses_the_runs_own_pretraining_dataset_collected_again(tmp_path, capsys):
+    import json
+
+    dataset, maps = write_tabletop_dataset(tmp_path / "pre.h5")
+    model = tiny_run_holding_out(dataset, tmp_path / "run")
+    dataset.unlink()
+    maps.unlink()
+    write_tabletop_dataset(dataset, two_objects=True)  # collected again at its path, its maps made again
+    before = sorted(p.name for p in tmp_path.rglob("*"))
+    result = tmp_path / "p.json"
+    refused(
+        ["probe", str(model), str(dataset), "--holdout", "0.34", "--out", str(result)],
+        r"qsgf probe: data.dataset: .*pre.h5, the pretraining dataset of .*model.pt, is not the one it learnt from .*"
+        r"give --pretrain-data .*pre.h5 to z-swap on it anyway$",
+        capsys,
+    )
+    assert sorted(p.name for p in tmp_path.rglob("*")) == before
+    # Named by the user, the dataset is their choice: the section and the summary say it is not the one trained on.
+    assert main(["probe", str(model), str(dataset), "--holdout", "0.34", "--pretrain-data", str(dataset), "--out", str(result)]) == 0
+    assert json.loads(result.read_text())["zswap"]["trained_on"] is False
+    assert "(on pre.h5, not the dataset the run learnt from)" in capsys.readouterr().out
+
+
 robosuite = pytest.importorskip("robosuite")
 
 
@@ -264,3 +402,34 @@ def test_train_rl_itself_refuses_a_checkpoint_beside_the_privileged_state(lowdim
     with pytest.raises(ValueError, match=r'^encoder.checkpoint: encoder.method = "lowdim" learns from the privileged state'):
         train_rl(cfg, progress=False)
     assert not any(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize(
+    "kind, name", [("pretrained model", "model.pt"), ("maps file of qsgf semantics", "lift.semantics-text-clip_mask_part.h5")]
+)
+def test_collect_overwrite_replaces_a_dataset_only(encoder, tabletop, tmp_path, capsys, kind, name):
+    source = encoder[0] if kind == "pretrained model" else tabletop.with_name("tabletop.semantics-text-clip_mask_part.h5")
+    other = Path(shutil.copy(source, tmp_path / name))
+    before = other.read_bytes()
+    refused(
+        ["collect", "--views", "0", "--episodes", "1", "--steps", "2", "--out", str(other), "--overwrite", "--quiet"],
+        rf"qsgf collect: out: .*{re.escape(name)} exists and is a {kind}, not a qsgf dataset; --overwrite replaces a dataset only",
+        capsys,
+    )
+    assert other.read_bytes() == before and [p.name for p in tmp_path.iterdir()] == [name]
+
+
+def test_export_refuses_an_unwritable_folder_before_robosuite_is_imported(lowdim_data, tmp_path, capsys, monkeypatch):
+    from qsgf.data import robomimic_export
+
+    def imported(env_id):
+        raise AssertionError("robosuite imported before the output folder was checked")
+
+    monkeypatch.setattr(robomimic_export, "robosuite_env_kwargs", imported)
+    (tmp_path / "afile").write_text("not a folder")
+    refused(
+        ["dataset", "export-robomimic", str(lowdim_data), str(tmp_path / "afile" / "rm.hdf5")],
+        r"qsgf dataset export-robomimic: out: cannot write to .*afile: ",
+        capsys,
+    )
+    assert [p.name for p in tmp_path.iterdir()] == ["afile"]
