@@ -144,11 +144,11 @@ def robosuite_env_kwargs(env_id: str) -> dict:
     """`robosuite.make(task, **kwargs)` of the env qsgf simulated (qsgf.envs.robosuite_adapter's
     make_kwargs), with the robot's controller written out (robosuite's default for it, which
     the adapter runs) as robomimic's env_args carry it."""
-    from qsgf.envs.robosuite_adapter import ALIASES, TASKS, _import_robosuite, make_kwargs
+    from qsgf.envs.robosuite_adapter import ALIASES, TASKS, import_robosuite, make_kwargs
 
     _, _, task = env_id.partition(":")
     task = ALIASES.get(task, task)
-    _import_robosuite()  # robosuite imported with its logging quiet, as the adapter imports it
+    import_robosuite()  # robosuite imported with its logging quiet, as the adapter imports it
     from robosuite.controllers import load_composite_controller_config
 
     robot = TASKS[task] if isinstance(TASKS[task], str) else TASKS[task][0]

@@ -70,7 +70,9 @@ DEFAULT_CAMERAS = ["agentview", "frontview"]
 MUJOCO_RANGE = ((3, 3), (3, 10))  # robosuite 1.5.2 loads models with 3.3 <= mujoco < 3.10
 
 
-def _import_robosuite():
+def import_robosuite():
+    """robosuite and its controller utilities, imported with its logging quiet, after checking
+    that MuJoCo is there and of a version it runs with; a one-line error otherwise."""
     try:
         import mujoco
     except ImportError as err:
@@ -143,7 +145,7 @@ class RobosuiteAdapter:
             raise ValueError(f"unknown robosuite task {task!r}; known: {sorted(TASKS)} (aliases {sorted(ALIASES)})")
         if width < 8 or height < 8:
             raise ValueError(f"camera images must be at least 8x8, got {width}x{height}")
-        suite, self._cu = _import_robosuite()
+        suite, self._cu = import_robosuite()
         self.env_id = f"robosuite:{task}"
         if views is not None and cameras:
             raise ValueError("give either camera names or a number of ring views, not both")
