@@ -116,6 +116,10 @@ def test_an_experiments_semantics_are_bounded_as_qsgf_semantics_is(tmp_path, cap
             r"qsgf collect: --control-mode: read by ManiSkill demonstration replays only \(--policy demo\); this run's policy is 'random'",
         ),
         (
+            ["collect", "--views", "0", "--episodes", "1", "--steps", "2", "--mesh-detail", "0.5", "--out", "OUT/o.h5"],
+            r"qsgf collect: --mesh-detail: read when there are cameras; --views 0 renders none$",
+        ),
+        (
             ["eval", "OUT/rl/seed_0", "--video-episodes", "3"],
             r"qsgf eval: --video-episodes: sets the episodes in the --video GIF.*give --video",
         ),
@@ -233,6 +237,19 @@ def test_the_encoder_refuses_float_rgb_outside_0_1_and_negative_depth(tabletop, 
         enc.encode(**{**step, "depth": -step["depth"]})
 
 
+def test_the_encoder_refuses_a_focal_length_not_above_0_and_a_cam2world_that_is_no_rigid_pose(tabletop, encoder):
+    _, enc = encoder
+    step = one_step(tabletop, enc)
+    K = step["K"].copy()
+    K[0, 0, 0] = 0.0
+    with pytest.raises(ValueError, match=r"^K: fx and fy must be > 0 \(pixels\), got values down to 0$"):
+        enc.encode(**{**step, "K": K})
+    scaled = step["cam2world"].copy()
+    scaled[:, :3, :3] *= 1000
+    with pytest.raises(ValueError, match=r"^cam2world: its rotation is not orthonormal .*; give a rigid camera pose$"):
+        enc.encode(**{**step, "cam2world": scaled})
+
+
 def test_a_damaged_or_non_finite_model_file_is_refused_naming_it(tabletop, encoder, tmp_path, capsys):
     from qsgf.atomic import PRETRAINED_MODEL, atomic_save, load_checkpoint
     from qsgf.pretraining.checkpoint import load_model
@@ -342,6 +359,25 @@ def test_probe_refuses_the_runs_own_pretraining_dataset_collected_again(tmp_path
     assert "(on pre.h5, not the dataset the run learnt from)" in capsys.readouterr().out
 
 
+def test_probe_refuses_a_pretrain_data_whose_maps_are_stale(tmp_path, capsys):
+    """A z swap the user asks for on their dataset is refused in one line, not dropped with exit 0."""
+    dataset, _ = write_tabletop_dataset(tmp_path / "pre.h5")
+    model = tiny_run_holding_out(dataset, tmp_path / "run")
+    other, maps = write_tabletop_dataset(tmp_path / "other.h5")
+    stale = maps.read_bytes()
+    other.unlink()
+    maps.unlink()
+    write_tabletop_dataset(other, two_objects=True)  # collected again after its maps were made
+    maps.write_bytes(stale)
+    before = sorted(p.name for p in tmp_path.rglob("*"))
+    refused(
+        ["probe", str(model), str(dataset), "--holdout", "0.34", "--pretrain-data", str(other), "--out", str(tmp_path / "p.json")],
+        r"qsgf probe: --pretrain-data: .*other.semantics-.*h5 was made from another dataset",
+        capsys,
+    )
+    assert sorted(p.name for p in tmp_path.rglob("*")) == before
+
+
 robosuite = pytest.importorskip("robosuite")
 
 
@@ -433,3 +469,172 @@ def test_export_refuses_an_unwritable_folder_before_robosuite_is_imported(lowdim
         capsys,
     )
     assert [p.name for p in tmp_path.iterdir()] == ["afile"]
+
+
+def test_probe_out_replaces_a_probe_result_only(encoder, tabletop, tmp_path, capsys):
+    """An --out that is another run's file is refused before anything is computed, the file kept."""
+    other = Path(shutil.copy(encoder[0], tmp_path / "checkpoint.pt"))
+    notes = tmp_path / "notes.json"
+    notes.write_text('{"mine": 1}')
+    before = {p: p.read_bytes() for p in (other, notes)}
+    refused(
+        ["probe", str(encoder[0]), str(tabletop), "--out", str(other), "--device", "cpu"],
+        r"qsgf probe: --out: .*checkpoint.pt exists and is a pretrained model, not a probe result; give another --out$",
+        capsys,
+    )
+    refused(
+        ["probe", str(encoder[0]), str(tabletop), "--out", str(notes), "--device", "cpu"],
+        r"qsgf probe: --out: .*notes.json exists and is not a probe result qsgf wrote",
+        capsys,
+    )
+    assert {p: p.read_bytes() for p in (other, notes)} == before and sorted(p.name for p in tmp_path.iterdir()) == [
+        "checkpoint.pt",
+        "notes.json",
+    ]
+
+
+def test_dataset_info_png_refuses_a_file_qsgf_did_not_write(tabletop, tmp_path, capsys):
+    sheet = tmp_path / "sheet.png"
+    sheet.write_text("my notes")
+    refused(
+        ["dataset", "info", str(tabletop), "--png", str(sheet)],
+        r"qsgf dataset info: --png: .*sheet.png exists and was not written by qsgf",
+        capsys,
+    )
+    assert sheet.read_text() == "my notes" and [p.name for p in tmp_path.iterdir()] == ["sheet.png"]
+
+
+@pytest.mark.parametrize(
+    "flags, message",
+    [
+        (["--check", "--reproduce", "1", "--out", "R"], r"qsgf results: --check: writes nothing; --reproduce runs a line again: give one$"),
+        (
+            ["--out", "R"],
+            r"qsgf results: --out: the folder of --reproduce's products, and this run reproduces no line; give --reproduce N$",
+        ),
+    ],
+)
+def test_results_refuses_flags_that_contradict_or_go_unread(tmp_path, capsys, monkeypatch, flags, message):
+    monkeypatch.chdir(tmp_path)
+    shutil.copy(ROOT / "docs" / "results" / "ledger.jsonl", "led.jsonl")
+    Path("t.md").write_text("# t\n")
+    refused(["results", "t.md", "--ledger", "led.jsonl", *flags], message, capsys)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["led.jsonl", "t.md"] and Path("t.md").read_text() == "# t\n"
+
+
+def experiment_config(tmp_path: Path) -> Path:
+    """exp.toml: a one-cell low-dimensional Lift experiment "tiny" into tmp_path/results."""
+    config = tmp_path / "exp.toml"
+    config.write_text(f'name = "tiny"\nout = "{tmp_path / "results"}"\ntasks = ["robosuite:Lift"]\nmethods = ["lowdim"]\nledger = ""\n')
+    return config
+
+
+def test_experiment_refuses_a_results_folder_of_another_run(tmp_path, capsys):
+    root = tmp_path / "results" / "tiny"
+    root.mkdir(parents=True)
+    (root / "config.json").write_text('{"data": {}, "model": {}, "train": {}}')
+    refused(
+        ["experiment", str(experiment_config(tmp_path))],
+        r"qsgf experiment: out: .*tiny/config.json is a pretraining run's config, not a qsgf experiment's",
+        capsys,
+    )
+    assert [p.name for p in root.iterdir()] == ["config.json"] and "train" in (root / "config.json").read_text()
+
+
+def test_experiment_refuses_kept_data_collected_otherwise_before_writing(lowdim_data, tmp_path, capsys):
+    root = tmp_path / "results" / "tiny"
+    (root / "data").mkdir(parents=True)
+    shutil.copy(lowdim_data, root / "data" / "robosuite-Lift-rl-lowdim.h5")
+    refused(
+        ["experiment", str(experiment_config(tmp_path))],
+        r"qsgf experiment: .*robosuite-Lift-rl-lowdim.h5 was collected with episodes 2.*; this grid asks for ",
+        capsys,
+    )
+    assert [p.name for p in root.iterdir()] == ["data"]
+
+
+@pytest.mark.parametrize(
+    "options, message",
+    [
+        ({"size": 32, "width": 48}, r"^size and width: give one \(size sets width and height\), got size=32, width=48$"),
+        ({"size": 8, "views": 100000}, r"^views: an integer 0\.\.64, got 100000$"),
+        ({"size": 8, "horizon": 10**12}, r"^horizon: an integer 0\.\.100000, got 1000000000000$"),
+    ],
+)
+def test_gym_make_refuses_contradicting_sizes_and_unbounded_counts_before_the_simulator_starts(options, message, monkeypatch):
+    import gymnasium as gym
+
+    import qsgf.envs.gym_env as gym_env
+
+    def started(*args, **kwargs):
+        raise AssertionError("the simulator started before the arguments were checked")
+
+    monkeypatch.setattr(gym_env, "make_env", started)
+    with pytest.raises(ValueError, match=message):
+        gym.make("qsgf/robosuite-Lift-v0", **options)
+
+
+def test_latent_observation_refuses_a_ring_of_another_count(encoder):
+    """Ring positions [0, 1] of a 3-camera ring are other cameras than those of the encoder's ring."""
+    import gymnasium as gym
+
+    from qsgf.representation import LatentObservation
+
+    _, enc = encoder
+
+    class Ring(gym.Env):
+        observation_space = gym.spaces.Dict({"proprio": gym.spaces.Box(-1, 1, (3,))})
+        action_space = gym.spaces.Box(-1, 1, (1,))
+        ring_views, ring_positions = enc.ring_views + 1, list(enc.input_views)
+
+    with pytest.raises(ValueError, match=rf"^env: a ring of {enc.ring_views + 1} views, the encoder's is {enc.ring_views} "):
+        LatentObservation(Ring(), enc)
+
+
+def test_a_shared_folder_refuses_weights_put_in_place_of_its_own(encoder, tmp_path, capsys):
+    from safetensors.torch import load_file, save_file
+
+    import qsgf
+
+    assert main(["save-pretrained", str(encoder[0]), str(tmp_path / "sA")]) == 0
+    weights = tmp_path / "sA" / "model.safetensors"
+    save_file({k: v + 1 for k, v in load_file(str(weights)).items()}, str(weights), metadata={"format": "qsgf-pretrained-1"})
+    with pytest.raises(ValueError, match=r"^model: .*sA/model.safetensors is not the file .*sA/config.json was written with"):
+        qsgf.load_encoder(tmp_path / "sA", device="cpu")
+
+
+@pytest.mark.parametrize(
+    "edit, message",
+    [
+        ({"episodes": 7}, r"episodes 7, but 50 reset_seeds \(one per evaluation episode\)$"),
+        ({"reset_seeds": list(range(50))}, r"reset_seeds: 0 is outside the evaluation range 2147483648\.\.4294967295 \(collection draws"),
+    ],
+)
+def test_results_refuses_a_ledger_line_whose_reset_seeds_are_not_its_evaluations(tmp_path, capsys, monkeypatch, edit, message):
+    import json
+
+    monkeypatch.chdir(tmp_path)
+    lines = (ROOT / "docs" / "results" / "ledger.jsonl").read_text().splitlines()
+    lines[0] = json.dumps({**json.loads(lines[0]), **edit})
+    Path("led.jsonl").write_text("\n".join(lines) + "\n")
+    Path("t.md").write_text("# t\n<!-- ledger: rows=method columns=task -->\n<!-- /ledger -->\n")
+    refused(["results", "t.md", "--ledger", "led.jsonl"], r"qsgf results: ledger led.jsonl, line 1: " + message, capsys)
+    assert Path("t.md").read_text().startswith("# t\n<!-- ledger: rows=method columns=task -->\n<!-- /ledger -->")
+
+
+def test_eval_refuses_a_checkpoint_of_an_agent_on_another_encoder(lowdim_data, tmp_path, capsys):
+    from qsgf.atomic import RL_CHECKPOINT, atomic_save, load_checkpoint
+
+    out = tmp_path / "out"
+    assert main(train_rl_argv(lowdim_data, out, "eval.episodes=1", "env.horizon=3")) == 0
+    checkpoint = out / "seed_0" / "checkpoint.pt"
+    stored = load_checkpoint(checkpoint, "checkpoint")
+    stored["state"]["encoder.omega.fc.bias"] = torch.zeros(16)  # as an agent on a pretrained encoder's z holds
+    atomic_save(stored, checkpoint, RL_CHECKPOINT)
+    before = sorted(p.name for p in out.rglob("*"))
+    refused(
+        ["eval", str(out / "seed_0"), "--episodes", "1"],
+        r"qsgf eval: checkpoint: .*seed_0/checkpoint.pt is an agent on a pretrained encoder's z, not on this seed's encoder \(lowdim",
+        capsys,
+    )
+    assert sorted(p.name for p in out.rglob("*")) == before

@@ -145,7 +145,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--mesh-detail",
         type=float,
-        default=1.0,
+        default=None,
         help="robosuite: the share of faces the robot's visual meshes keep in the images, e.g. 0.1 (3-4x faster renders; "
         "the physics keeps every mesh; default: 1, every face)",
     )
@@ -338,7 +338,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--reproduce", type=int, default=None, metavar="LINE", help="run ledger line LINE (1-based) again from nothing and compare"
     )
-    p.add_argument("--out", default="results/reproduce", help="an empty folder for --reproduce's products (default: results/reproduce)")
+    p.add_argument("--out", help="an empty folder for --reproduce's products (default: results/reproduce)")
     p.set_defaults(run=commands.cmd_results)
 
     p = sub.add_parser("config", help="the configs that ship with qsgf: list them, or print one to copy and edit")

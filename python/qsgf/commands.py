@@ -37,6 +37,8 @@ def cmd_collect(args: argparse.Namespace) -> int:
         raise CommandError(
             f"--control-mode: read by ManiSkill demonstration replays only (--policy demo); this run's policy is {args.policy!r}"
         )
+    if args.mesh_detail is not None and args.views == 0:
+        raise CommandError("--mesh-detail: read when there are cameras; --views 0 renders none")
     cfg = CollectConfig(
         env=args.env,
         out=Path(args.out),
@@ -55,7 +57,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
         recoveries=args.recoveries,
         successes_only=not args.failures,
         workers=args.workers,
-        mesh_detail=args.mesh_detail,
+        mesh_detail=1.0 if args.mesh_detail is None else args.mesh_detail,
         **({"control_mode": args.control_mode} if args.control_mode else {}),
     )
     r = collect(cfg, progress=not args.quiet)
@@ -72,10 +74,11 @@ def cmd_dataset_info(args: argparse.Namespace) -> int:
 
     if args.png:
         check_not_an_input(args.png, {"dataset": args.file}, "--png")
+    sheet = None if args.png is None else check_sibling(args.png or Path(args.file).with_suffix(".png"), "--png")
     print(describe(args.file))
-    if args.png is None:
+    if sheet is None:
         return 0
-    png = contact_sheet(args.file, args.png or check_sibling(Path(args.file).with_suffix(".png"), "--png"))
+    png = contact_sheet(args.file, sheet)
     if png is None:
         print("  no cameras (low-dimensional state only): no contact sheet")
     else:
@@ -207,12 +210,13 @@ def cmd_render(args: argparse.Namespace) -> int:
 
 
 def cmd_probe(args: argparse.Namespace) -> int:
-    from qsgf.atomic import check_not_an_input, check_sibling
-    from qsgf.probe import probe, summary_line, write_result
+    from qsgf.atomic import check_not_an_input
+    from qsgf.probe import check_out, probe, summary_line, write_result
 
-    out = Path(args.out) if args.out else check_sibling(Path(args.checkpoint).with_name(f"probe-{Path(args.dataset).stem}.json"), "--out")
+    out = Path(args.out) if args.out else Path(args.checkpoint).with_name(f"probe-{Path(args.dataset).stem}.json")
     inputs = {"checkpoint": args.checkpoint, "dataset": args.dataset, "pretraining dataset": args.pretrain_data}
     check_not_an_input(out, inputs, "--out")
+    check_out(out)
     result = probe(
         args.checkpoint, args.dataset, holdout=args.holdout, seed=args.seed, device=device_of(args), pretrain_data=args.pretrain_data
     )
@@ -285,12 +289,17 @@ def cmd_results(args: argparse.Namespace) -> int:
 
     if not Path(args.ledger).is_file():
         raise CommandError(f"--ledger: no ledger at {args.ledger} (the tables are built from it; give the file)")
+    if args.reproduce is not None and args.check:
+        raise CommandError("--check: writes nothing; --reproduce runs a line again: give one")
+    if args.reproduce is None and args.out is not None:
+        raise CommandError("--out: the folder of --reproduce's products, and this run reproduces no line; give --reproduce N")
     if args.reproduce is not None:
-        if Path(args.out).exists() and not Path(args.out).is_dir():
-            raise CommandError(f"--out: {args.out} is a file; give a folder for the reproduced run's products")
+        out = args.out or "results/reproduce"
+        if Path(out).exists() and not Path(out).is_dir():
+            raise CommandError(f"--out: {out} is a file; give a folder for the reproduced run's products")
         from qsgf.experiments.runner import reproduce
 
-        r = reproduce(args.reproduce, args.ledger, args.out)
+        r = reproduce(args.reproduce, args.ledger, out)
         verdict = "agrees with" if r["agrees"] else "differs from"
         print(
             f"qsgf results: line {r['line']} of {args.ledger} run again in {r['root']}: success rate {r['reproduced']:.2f}, "

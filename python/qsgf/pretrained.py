@@ -15,7 +15,7 @@ import shutil
 import tempfile
 from pathlib import Path
 
-from qsgf.atomic import PRETRAINED_MODEL, WRITER, load_checkpoint, read_json
+from qsgf.atomic import PRETRAINED_MODEL, WRITER, load_checkpoint, read_json, sha256_of
 
 FORMAT = "qsgf-pretrained-1"
 WEIGHTS = "model.safetensors"
@@ -44,6 +44,7 @@ def save_pretrained(model_path: str | os.PathLike, folder: str | os.PathLike) ->
             "config": state["config"],
             "inputs": state.get("inputs", {}),
             "image_size": state.get("image_size"),
+            "weights_sha256": sha256_of(tmp / WEIGHTS),  # read_pretrained refuses other weights put in their place
         }
         (tmp / CONFIG).write_text(json.dumps(meta, indent=1))
         (tmp / CARD).write_text(model_card(state["config"], state.get("inputs", {}), folder.name))
@@ -195,6 +196,12 @@ def read_pretrained(folder: str | os.PathLike) -> dict:
     folder = Path(folder)
     meta = read_json(folder / CONFIG, "model")
     check_shared_config(meta, folder / CONFIG, "model")
+    recorded = meta.get("weights_sha256")  # folders written before it was recorded load as before
+    if recorded is not None and (folder / WEIGHTS).is_file() and sha256_of(folder / WEIGHTS) != recorded:
+        raise ValueError(
+            f"model: {folder / WEIGHTS} is not the file {folder / CONFIG} was written with (its SHA-256 differs from the recorded "
+            "weights_sha256): the folder's config and model card describe other weights"
+        )
     try:
         weights = load_file(str(folder / WEIGHTS))
     except (SafetensorError, OSError) as err:

@@ -55,7 +55,8 @@ def zswap_section(checkpoint: str | os.PathLike, model: torch.nn.Module, cfg, pr
     the run's own (its data.dataset and maps); `cfg.train.eval_samples` samples, those that
     pretraining evaluates. Adds the dataset, the maps, the episodes and `trained_on` (whether
     the dataset's content is the one the run recorded; None where it recorded none).
-    {"skipped": why} where it cannot run: not QGFS, files missing, nothing held out."""
+    {"skipped": why} where it cannot run on the run's own dataset (not QGFS, files missing,
+    nothing held out, its maps stale); a one-line error naming --pretrain-data on `pretrain_data`."""
     import dataclasses
 
     from qsgf.data.dataset import DatasetError
@@ -78,6 +79,8 @@ def zswap_section(checkpoint: str | os.PathLike, model: torch.nn.Module, cfg, pr
         samples = PretrainSamples(dataset, resolved.eval_episodes, c.data.inputs, c.data.input_views, resolved.semantics, c.model.workspace)
         result = z_swap(model, samples, cfg.train.eval_samples, cfg.method)
     except (DatasetError, FileNotFoundError, ValueError) as err:
+        if not own:  # a z swap the user asked for on a dataset they named: refused, never dropped
+            raise ValueError(f"--pretrain-data: {err}") from None
         return {"skipped": str(err)}
     recorded = recorded_dataset(checkpoint)
     return {
@@ -158,7 +161,33 @@ def summary_line(result: dict) -> str:
     )
 
 
+def check_out(path: str | os.PathLike) -> Path:
+    """`path`, where a probe result is to be written: refused in one line naming --out when a
+    file there is not a probe result qsgf wrote (another run's checkpoint, a dataset, the
+    user's file), so that a probe replaces only an earlier probe; a link is never written through."""
+    from qsgf.atomic import NO_KIND, WRITER, file_kind
+
+    path = Path(path)
+    if path.is_symlink():
+        raise FileExistsError(f"--out: {path} is a link; give the result's own name")
+    if not path.exists():
+        return path
+    if path.is_dir():
+        raise IsADirectoryError(f"--out: {path} is a folder; give a file name for the probe result")
+    kind = file_kind(path)
+    if kind != NO_KIND:
+        raise FileExistsError(f"--out: {path} exists and is a {kind}, not a probe result; give another --out")
+    try:
+        earlier = json.loads(path.read_text())
+    except (OSError, ValueError):
+        earlier = None
+    if not (isinstance(earlier, dict) and earlier.get("written_by") == WRITER and {"encoder", "zswap"} <= earlier.keys()):
+        raise FileExistsError(f"--out: {path} exists and is not a probe result qsgf wrote; give another --out, or move that file")
+    return path
+
+
 def write_result(result: dict, path: str | os.PathLike) -> Path:
+    """Writes `result` as JSON at `path` (atomically), marked as qsgf's (`check_out` knows it again)."""
     from qsgf.atomic import atomic_path
 
     with atomic_path(path) as tmp:

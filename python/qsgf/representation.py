@@ -30,6 +30,7 @@ from qsgf.devices import module_device
 from qsgf.model.views import Views
 
 # Each camera array's dimensions for one step, and its shape.
+DEFAULT_GYM_SIZE = 64  # the image side of a gymnasium id's env when neither size nor width and height is given
 _ARRAYS = (
     ("rgb", 4, "(V, H, W, 3)"),
     ("depth", 3, "(V, H, W)"),
@@ -37,6 +38,21 @@ _ARRAYS = (
     ("cam2world", 3, "(V, 4, 4)"),
     ("segmentation", 3, "(V, H, W)"),
 )
+
+
+def check_cameras(K: torch.Tensor, cam2world: torch.Tensor) -> None:
+    """Refuses, in one line naming the array, intrinsics with a focal length that is not > 0 and
+    a cam2world whose rotation is not orthonormal (not a rigid pose): the unprojection of depth
+    would put the points elsewhere without a word."""
+    if not K.numel():
+        return
+    focal = torch.stack([K[..., 0, 0], K[..., 1, 1]])
+    if not (focal > 0).all():
+        raise ValueError(f"K: fx and fy must be > 0 (pixels), got values down to {float(focal.min()):g}")
+    R = cam2world[..., :3, :3].double()
+    off = (R.transpose(-1, -2) @ R - torch.eye(3, dtype=R.dtype)).abs().max()
+    if off > 1e-3:
+        raise ValueError(f"cam2world: its rotation is not orthonormal (R^T R differs from I by {float(off):.3g}); give a rigid camera pose")
 
 
 class Encoder(nn.Module):
@@ -161,6 +177,7 @@ class Encoder(nn.Module):
                 f"rgb: {str(tensors['rgb'].dtype).removeprefix('torch.')} values must lie in [0, 1] (uint8 arrays are read as 0-255), "
                 f"got {float(views.rgb.min()):g}..{float(views.rgb.max()):g}"
             )
+        check_cameras(views.K, views.cam2world)
         if views.depth.numel() and views.depth.min() < 0:
             raise ValueError(
                 f"depth: metres along the optical axis, 0 where there is no surface; got values down to {float(views.depth.min()):g}"
@@ -239,6 +256,12 @@ class LatentObservation(gym.ObservationWrapper):
 
     def __init__(self, env: gym.Env, encoder, one_thread: bool = True):
         super().__init__(env)
+        ring = getattr(env.unwrapped, "ring_views", None)
+        if ring is not None and ring != encoder.ring_views:
+            raise ValueError(
+                f"env: a ring of {ring} views, the encoder's is {encoder.ring_views} (its positions are other cameras there; "
+                "make it with MultiViewEnv.for_encoder)"
+            )
         cameras = getattr(env.unwrapped, "ring_positions", None)
         if cameras is not None and list(cameras) != list(encoder.input_views):
             raise ValueError(
@@ -280,18 +303,23 @@ def one_torch_thread():
         torch.set_num_threads(threads)
 
 
-def make_gym_env(env_id: str, encoder=None, size: int = 64, **options) -> gym.Env:
+def make_gym_env(env_id: str, encoder=None, size: int | None = None, **options) -> gym.Env:
     """The env of a registered id: `env_id`'s camera arrays (`MultiViewEnv`, `options` its
     arguments), or with `encoder` (a pretrained model.pt, or a `qsgf.Encoder`) the latent
     env [z, proprio] of `qsgf.LatentObservation`, rendering the encoder's input cameras at
-    size x size."""
+    size x size (64 when not given). `size` sets width and height: a width or height beside
+    a size that differs from it is refused, as is either beside an encoder."""
     from qsgf.envs.gym_env import MultiViewEnv, check_image_side
 
-    check_image_side(size, "size")
+    sides = {side: options[side] for side in ("width", "height") if side in options}
+    for side, value in sides.items():
+        if encoder is not None:
+            raise ValueError(f"{side}: the encoder's env renders size x size views; give size, got {side}={value!r}")
+        if size is not None and value != size:
+            raise ValueError(f"size and {side}: give one (size sets width and height), got size={size!r}, {side}={value!r}")
+    size = check_image_side(DEFAULT_GYM_SIZE if size is None else size, "size")
     if encoder is None:
-        options.setdefault("width", size)
-        options.setdefault("height", size)
-        return MultiViewEnv(env_id, **options)
+        return MultiViewEnv(env_id, **{"width": size, "height": size, **options})
     enc = encoder if isinstance(encoder, Encoder) else load_encoder(encoder, "cpu")
     enc.check_image_size(size, size, "size")  # before the simulator starts
     return LatentObservation(MultiViewEnv.for_encoder(env_id, enc, size, **options), enc)

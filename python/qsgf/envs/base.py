@@ -16,6 +16,16 @@ import numpy as np
 # Segmentation table: id -> (object name, part name). Id 0 is always ("background", "background").
 SegmentationTable = dict[int, tuple[str, str]]
 
+MAX_VIEWS = 64  # cameras on a ring, as `qsgf collect --views` bounds them (qsgf.cli.FLAG_BOUNDS)
+MAX_HORIZON = 100_000  # steps of an episode, as the RL config's env.horizon bounds them
+
+
+def check_count(value, what: str, high: int) -> int:
+    """`value` as an integer 0..high, or a one-line ValueError naming `what`."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not 0 <= value <= high:
+        raise ValueError(f"{what}: an integer 0..{high}, got {value!r}")
+    return int(value)
+
 
 @dataclass
 class MultiViewObservation:

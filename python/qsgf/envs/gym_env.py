@@ -15,7 +15,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from qsgf.envs.base import MultiViewObservation
+from qsgf.envs.base import MAX_HORIZON, MAX_VIEWS, MultiViewObservation, check_count
 from qsgf.envs.registry import make_env
 
 MAX_IMAGE_SIDE = 2048  # as the commands' --size
@@ -51,6 +51,8 @@ class MultiViewEnv(gym.Env):
             raise ValueError(f"render_mode: {render_mode!r} is not one of {self.metadata['render_modes']} (or None)")
         for name, value in (("width", width), ("height", height)):
             check_image_side(value, name)
+        check_count(views, "views", MAX_VIEWS)
+        check_count(horizon, "horizon", MAX_HORIZON)
         if isinstance(mesh_detail, bool) or not isinstance(mesh_detail, (int, float)) or not 0.01 <= mesh_detail <= 1.0:
             raise ValueError(f"mesh_detail: the share of the visual meshes' faces kept, 0.01..1.0, got {mesh_detail!r}")
         self.render_mode = render_mode
@@ -65,6 +67,7 @@ class MultiViewEnv(gym.Env):
             options["control_mode"] = control_mode
         self.adapter = make_env(env_id, **options)
         self.env_id = env_id
+        self.ring_views = views  # cameras on the ring, of which ring_positions are rendered
         self.ring_positions = list(ring_subset) if ring_subset is not None else list(range(views))
         first = self.adapter.reset(seed=seed)
         self._last_rgb = first.rgb

@@ -39,7 +39,7 @@ from typing import Any
 
 import numpy as np
 
-from qsgf.envs.base import MultiViewObservation, SegmentationTable, ring_camera_names
+from qsgf.envs.base import MAX_HORIZON, MAX_VIEWS, MultiViewObservation, SegmentationTable, check_count, ring_camera_names
 
 LAVAPIPE_ICD = Path("/usr/share/vulkan/icd.d/lvp_icd.json")
 if LAVAPIPE_ICD.exists() and "VK_ICD_FILENAMES" not in os.environ and "VK_DRIVER_FILES" not in os.environ:
@@ -143,8 +143,9 @@ class ManiSkillAdapter:
             raise ValueError(f"unknown ManiSkill task {task!r}; known: {sorted(TASKS)} (aliases {sorted(ALIASES)})")
         if cameras:
             raise ValueError("ManiSkill tasks take `views` (ring cameras), not camera names")
-        if views < 0:
-            raise ValueError(f"views must be >= 0 (0: no cameras, the state observation only), got {views}")
+        check_count(views, "views", MAX_VIEWS)  # 0: no cameras, the state observation only
+        if horizon is not None:
+            check_count(horizon, "horizon", MAX_HORIZON)
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
         self.device = torch.device(device)

@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from qsgf.envs.base import MultiViewObservation, SegmentationTable, ring_camera_names
+from qsgf.envs.base import MAX_HORIZON, MAX_VIEWS, MultiViewObservation, SegmentationTable, check_count, ring_camera_names
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -149,9 +149,9 @@ class RobosuiteAdapter:
         self.env_id = f"robosuite:{task}"
         if views is not None and cameras:
             raise ValueError("give either camera names or a number of ring views, not both")
-        if views is not None and views < 0:
-            raise ValueError(f"views must be >= 0 (0: no cameras, low-dimensional state only), got {views}")
-        if horizon is not None and horizon < 1:
+        if views is not None:
+            check_count(views, "views", MAX_VIEWS)  # 0: no cameras, low-dimensional state only
+        if horizon is not None and check_count(horizon, "horizon", MAX_HORIZON) < 1:
             raise ValueError(f"horizon must be >= 1, got {horizon}")
         self._ring = views
         # ring_subset: render only these positions of the `views` ring (e.g. an RL agent's two

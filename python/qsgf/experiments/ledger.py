@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from qsgf.atomic import atomic_path
+from qsgf.reset_seeds import EVALUATION_START
 
 LEDGER = Path("docs/results/ledger.jsonl")
 FIELDS = (
@@ -121,6 +122,15 @@ def check_line(line: dict) -> dict:
     rate, episodes = line["success_rate"], line["episodes"]
     if not (0.0 <= rate <= 1.0 and episodes > 0 and abs(rate * episodes - round(rate * episodes)) < 1e-6):
         raise ValueError(f"success_rate {rate!r} is not a share of {episodes} episodes in [0, 1]")
+    seeds = line["reset_seeds"]
+    if len(seeds) != episodes:
+        raise ValueError(f"episodes {episodes}, but {len(seeds)} reset_seeds (one per evaluation episode)")
+    outside = [s for s in seeds if isinstance(s, bool) or not isinstance(s, int) or not EVALUATION_START <= s < 2**32]
+    if outside:
+        raise ValueError(
+            f"reset_seeds: {outside[0]!r} is outside the evaluation range {EVALUATION_START}..{2**32 - 1} "
+            "(collection draws from below it: an evaluation there may start where training started)"
+        )
     return line
 
 

@@ -25,7 +25,16 @@ from qsgf.atomic import atomic_path, check_no_links
 from qsgf.envs.registry import simulator
 from qsgf.experiments import costs, ledger
 from qsgf.experiments.grid import Cell, ExperimentConfig, Paths, algorithms_for, cells, task_name, validate
-from qsgf.experiments.stages import probed, stage_data, stage_pretrain, stage_probe, stage_rl, stage_rl_data, stage_semantics
+from qsgf.experiments.stages import (
+    check_kept_data,
+    probed,
+    stage_data,
+    stage_pretrain,
+    stage_probe,
+    stage_rl,
+    stage_rl_data,
+    stage_semantics,
+)
 from qsgf.experiments.tables import SELECTED_KEYS, write_tables
 from qsgf.rl.encoders import LOWDIM  # the privileged-state method: no pretraining
 
@@ -81,6 +90,26 @@ def _map(jobs: list[tuple[Callable, tuple]], use_ray: bool, workers: int = 1) ->
     return ray.get([remote.remote(fn, *args) for fn, args in jobs])
 
 
+def check_experiment_config(path: Path) -> None:
+    """Refuses, in one line naming `out`, a results folder whose config.json is not a qsgf
+    experiment's (a pretraining or train-rl run's, the user's): the experiment would replace it
+    and write its products among that run's files."""
+    from qsgf.atomic import read_json
+
+    if not path.exists():
+        return
+    found = read_json(path, "out")
+    if not {"name", "tasks", "methods"} <= found.keys():
+        kind = (
+            "a pretraining run's config"
+            if {"data", "model", "train"} <= found.keys()
+            else "a train-rl run's config"
+            if {"dataset", "encoder"} <= found.keys()
+            else "a JSON file of another kind"
+        )
+        raise FileExistsError(f"out: {path} is {kind}, not a qsgf experiment's; give another out or name")
+
+
 def run_experiment(
     cfg: ExperimentConfig,
     use_ray: bool = False,
@@ -103,10 +132,14 @@ def run_experiment(
     found = [n for n in ("results.md", "cells.json", "probes.json", "curves") if (paths.root / n).exists()]
     if found and not (paths.root / "config.json").exists():
         raise FileExistsError(f"out: {paths.root} holds {found} but no qsgf experiment (no config.json); give another out or name")
+    check_experiment_config(paths.root / "config.json")
+    grid = cells(cfg)
+    tasks = list(dict.fromkeys(c.task for c in grid if c.method != LOWDIM))
+    rl_data = list(dict.fromkeys((c.task, c.inputs) for c in grid))
+    check_kept_data(cfg, [(t, None) for t in tasks] + rl_data)
     paths.root.mkdir(parents=True, exist_ok=True)
     with atomic_path(paths.root / "config.json") as tmp:
         Path(tmp).write_text(json.dumps(asdict(cfg), indent=2))
-    grid = cells(cfg)
     failed: dict[str, str] = {}  # what failed, by stage product, to blame the cells that needed it
 
     def run_stage(
@@ -139,10 +172,8 @@ def run_experiment(
         log(f"  {title}: {time.perf_counter() - started:.0f} s, {time.perf_counter() - t0:.0f} s since the start")
         return values
 
-    tasks = list(dict.fromkeys(c.task for c in grid if c.method != LOWDIM))
     modes = list(dict.fromkeys((c.task, c.mode) for c in grid if c.method != LOWDIM))
     pre = list(dict.fromkeys((c.task, c.method, c.mode, c.inputs) for c in grid if c.method != LOWDIM))
-    rl_data = list(dict.fromkeys((c.task, c.inputs) for c in grid))
     by_dataset, side_by_side = collection_workers(cfg, use_ray)
 
     def encoder_cell(key: tuple) -> Cell:

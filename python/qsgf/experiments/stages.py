@@ -14,20 +14,35 @@ from qsgf.experiments.grid import Cell, ExperimentConfig, Paths, collect_for, sl
 from qsgf.rl.encoders import LOWDIM  # the privileged-state method: no pretraining
 
 
-def _collect_once(cfg: ExperimentConfig, task: str, out: Path, **options) -> None:
-    """`qsgf collect` of `task` into `out` at the grid's image size with the task's
-    demonstrator, unless `out` is there already (collected as asked: `_check_collected`);
-    `options` are the CollectConfig fields that differ between the pretraining and the RL data."""
-    from qsgf.data.collect import CollectConfig, collect
+def _collect_config(cfg: ExperimentConfig, task: str, out: Path, **options):
+    """The CollectConfig of `qsgf collect` of `task` into `out` at the grid's image size with the
+    task's demonstrator; `options` are the fields that differ between the pretraining and the RL data."""
+    from qsgf.data.collect import CollectConfig
 
     c = cfg.collect
     sim = simulator(task)
     detail = c.mesh_detail if options.get("views", 1) and sim.mesh_detail else 1.0  # nothing rendered: no detail
-    config = CollectConfig(env=task, out=out, width=c.size, height=c.size, policy=sim.demonstrator, mesh_detail=detail, **options)
-    if out.exists():
+    return CollectConfig(env=task, out=out, width=c.size, height=c.size, policy=sim.demonstrator, mesh_detail=detail, **options)
+
+
+def _collect_once(config) -> None:
+    """`qsgf collect` of `config`, unless its dataset is there already (collected as asked: `_check_collected`)."""
+    from qsgf.data.collect import collect
+
+    if config.out.exists():
         _check_collected(config)
     else:
-        collect(config, progress=slug(task))
+        collect(config, progress=slug(config.env))
+
+
+def check_kept_data(cfg: ExperimentConfig, datasets: list[tuple[str, int | None]]) -> None:
+    """Refuses, in one line naming the file, a kept dataset of the grid (`datasets`: (task,
+    None) for the pretraining views, (task, inputs) for the RL data) that was collected otherwise
+    than `cfg` asks: the experiment's up-front check, before anything is written."""
+    for task, inputs in datasets:
+        config = pretrain_collect_config(cfg, task) if inputs is None else rl_collect_config(cfg, task, inputs)
+        if config.out.exists():
+            _check_collected(config)
 
 
 def _check_collected(config) -> None:
@@ -62,11 +77,10 @@ def _check_collected(config) -> None:
         )
 
 
-def stage_data(cfg: ExperimentConfig, task: str, workers: int = 1) -> None:
-    """Pretraining views (the full ring) of one task, collected by `workers` processes; its RL
-    data comes with stage_rl_data."""
+def pretrain_collect_config(cfg: ExperimentConfig, task: str, workers: int = 1):
+    """The collection of a task's pretraining views (the full ring), by `workers` processes."""
     c = collect_for(cfg, task)
-    _collect_once(
+    return _collect_config(
         cfg,
         task,
         Paths(cfg).pretrain_data(task),
@@ -77,6 +91,12 @@ def stage_data(cfg: ExperimentConfig, task: str, workers: int = 1) -> None:
         seed=0,
         successes_only=c.pretrain_successes_only or simulator(task).demonstrator != "scripted",  # only scripted attempts can fail
     )
+
+
+def stage_data(cfg: ExperimentConfig, task: str, workers: int = 1) -> None:
+    """Pretraining views (the full ring) of one task, collected by `workers` processes; its RL
+    data comes with stage_rl_data."""
+    _collect_once(pretrain_collect_config(cfg, task, workers))
 
 
 def stage_semantics(cfg: ExperimentConfig, task: str, mode: str) -> None:
@@ -125,9 +145,9 @@ def stage_pretrain(cfg: ExperimentConfig, cell: Cell) -> Path:
     return run / "model.pt"
 
 
-def stage_rl_data(cfg: ExperimentConfig, task: str, inputs: int, workers: int = 1) -> None:
-    """Offline / demonstration data seen by the encoder's input cameras (ring positions of the
-    first group, 0..inputs-1), collected by `workers` processes."""
+def rl_collect_config(cfg: ExperimentConfig, task: str, inputs: int, workers: int = 1):
+    """The collection of a task's offline / demonstration data seen by the encoder's input
+    cameras (ring positions of the first group, 0..inputs-1), by `workers` processes."""
     paths, c = Paths(cfg), collect_for(cfg, task)
     cameras = {"views": c.views, "ring_subset": tuple(range(inputs))} if paths.rl_cameras else {"views": 0}
     demonstrator = simulator(task).demonstrator
@@ -135,7 +155,7 @@ def stage_rl_data(cfg: ExperimentConfig, task: str, inputs: int, workers: int = 
     noise = c.noise if demonstrator == "scripted" or c.demo_replays else 0.0
     if paths.recovering(task):
         options["recoveries"] = c.recoveries
-    _collect_once(
+    return _collect_config(
         cfg,
         task,
         paths.rl_data(task, inputs),
@@ -147,6 +167,11 @@ def stage_rl_data(cfg: ExperimentConfig, task: str, inputs: int, workers: int = 
         **cameras,
         **options,
     )
+
+
+def stage_rl_data(cfg: ExperimentConfig, task: str, inputs: int, workers: int = 1) -> None:
+    """Offline / demonstration data of one task seen by `inputs` cameras (`rl_collect_config`)."""
+    _collect_once(rl_collect_config(cfg, task, inputs, workers))
 
 
 def probed(cfg: ExperimentConfig, task: str, method: str) -> bool:

@@ -86,8 +86,25 @@ def _load_policy(run_dir: str | os.PathLike, device: str | torch.device, best: b
     device = resolve_device(device)
     stored = load_checkpoint(ckpt, "RUN", (RL_CHECKPOINT,))
     encoder = load_scene_encoder(cfg.encoder, cfg.env.size, cfg.env.size, dataset_object_dim(cfg.dataset), device)
-    agent = algorithm(cfg.algorithm).load_policy(stored, ObservationState(stored["obs_dim"], encoder).to(device))
+    state = ObservationState(stored["obs_dim"], encoder).to(device)
+    check_agent_state(ckpt, stored, state, cfg)
+    agent = algorithm(cfg.algorithm).load_policy(stored, state)
     return TrainedPolicy(agent, cfg, encoder, stored["obs_dim"]), cfg
+
+
+def check_agent_state(ckpt: Path, stored: dict, state, cfg: RLConfig) -> None:
+    """Refuses, in one line naming the checkpoint, one whose observation state (normalisation
+    and encoder weights) is not that of this seed's encoder: another run's agent put in its place."""
+    expected = {k: tuple(v.shape) for k, v in state.state_dict().items()}
+    found = {k: tuple(v.shape) for k, v in stored["state"].items()}
+    if found == expected:
+        return
+    on = "a pretrained encoder's z" if any(k.startswith("encoder.") for k in found) else "the state alone"
+    differ = sorted(set(found) ^ set(expected)) or sorted(k for k in found if found[k] != expected[k])
+    raise ValueError(
+        f"checkpoint: {ckpt} is an agent on {on}, not on this seed's encoder ({cfg.encoder.method}, config.json): "
+        f"its state differs at {differ[0]}; another run's checkpoint was put in its place"
+    )
 
 
 class EpisodeFrames(gym.Wrapper):
