@@ -85,24 +85,13 @@ def test_a_value_past_its_bound_is_refused_naming_the_key_and_the_bound(tmp_path
         ("collect.views=100000", r"qsgf experiment: collect.views must be <= 64, got 100000"),
         ("collect.demo_replays=1000000000", r"qsgf experiment: collect.demo_replays must be <= 1000"),
         ("collect.noise=1e300", r"qsgf experiment: collect.noise must be <= 10, got 1e\+300"),
-    ],
-)
-def test_an_experiments_collection_is_bounded_as_qsgf_collect_is(tmp_path, capsys, setting, message):
-    config = str(ROOT / "configs" / "experiment-lowdim.toml")
-    refused(["experiment", config, "--set", f"out={tmp_path / 'results'}", "--set", 'ledger=""', "--set", setting], message, capsys)
-    assert not any(tmp_path.iterdir())
-
-
-@pytest.mark.parametrize(
-    "setting, message",
-    [
         ("semantics.epochs=1000000000", r"qsgf experiment: semantics.epochs must be <= 100000, got 1000000000"),
         ("semantics.sam_points_per_side=1000000", r"qsgf experiment: semantics.sam_points_per_side must be <= 256, got 1000000"),
         ('semantics.clip_model="ViT-Z-99"', r"qsgf experiment: semantics.clip_model must be one of \['ViT-B-32', .* got 'ViT-Z-99'"),
         ('semantics.sam_model="vit_z"', r"qsgf experiment: semantics.sam_model must be one of \['vit_b', .* got 'vit_z'"),
     ],
 )
-def test_an_experiments_semantics_are_bounded_as_qsgf_semantics_is(tmp_path, capsys, setting, message):
+def test_an_experiments_collection_and_semantics_are_bounded_as_their_commands_are(tmp_path, capsys, setting, message):
     config = str(ROOT / "configs" / "experiment-lowdim.toml")
     refused(["experiment", config, "--set", f"out={tmp_path / 'results'}", "--set", 'ledger=""', "--set", setting], message, capsys)
     assert not any(tmp_path.iterdir())

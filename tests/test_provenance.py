@@ -248,6 +248,24 @@ def test_a_finished_seed_is_reused_with_its_dataset_copied_elsewhere(tmp_path):
     assert again["success_rates"] == first["success_rates"] and final.stat().st_mtime_ns == written
 
 
+def interrupt_after_one_demo(monkeypatch) -> list:
+    """Makes the next robomimic import stop with the user's Ctrl-C during its second demo (after
+    the first is saved); returns the list that records the demos rendered. `monkeypatch.undo()`
+    lifts it."""
+    from qsgf.data import robomimic_export
+
+    rendered, render = [], robomimic_export._rerender
+
+    def interrupted_after_one(*args):
+        if rendered:
+            raise KeyboardInterrupt
+        rendered.append(1)
+        return render(*args)
+
+    monkeypatch.setattr(robomimic_export, "_rerender", interrupted_after_one)
+    return rendered
+
+
 def test_an_interrupted_rerender_or_import_is_not_resumed_from_another_source(tmp_path, monkeypatch):
     """OUT.partial records its source's content: a source collected again at the same path, or
     another file of the same name, is refused in one line naming both, before anything is
@@ -281,17 +299,7 @@ def test_an_interrupted_rerender_or_import_is_not_resumed_from_another_source(tm
     first = export_robomimic(lowdim(tmp_path / "a.h5", seed=2), tmp_path / "A" / "demo.hdf5")
     second = export_robomimic(lowdim(tmp_path / "b.h5", seed=9), tmp_path / "B" / "demo.hdf5")
     back = tmp_path / "back.h5"
-    from qsgf.data import robomimic_export
-
-    rendered, render = [], robomimic_export._rerender
-
-    def interrupted_after_one(*args):  # the user's Ctrl-C during the second demo
-        if rendered:
-            raise KeyboardInterrupt
-        rendered.append(1)
-        return render(*args)
-
-    monkeypatch.setattr(robomimic_export, "_rerender", interrupted_after_one)
+    interrupt_after_one_demo(monkeypatch)
     with pytest.raises(KeyboardInterrupt):
         import_robomimic(first, back, views=2, width=16, height=16, progress=False)
     monkeypatch.undo()
@@ -307,7 +315,6 @@ def test_an_interrupted_import_resumes_from_its_source_moved_and_renamed(tmp_pat
     import h5py
     import numpy as np
 
-    from qsgf.data import robomimic_export
     from qsgf.data.collect import CollectConfig, collect
     from qsgf.data.robomimic_export import export_robomimic, import_robomimic
 
@@ -316,16 +323,8 @@ def test_an_interrupted_import_resumes_from_its_source_moved_and_renamed(tmp_pat
     source = export_robomimic(low, tmp_path / "A" / "demo.hdf5")
     whole = import_robomimic(source, tmp_path / "whole.h5", views=2, width=16, height=16, progress=False)
 
-    rendered, render = [], robomimic_export._rerender
-
-    def interrupted_after_one(*args):  # the user's Ctrl-C during the second demo
-        if rendered:
-            raise KeyboardInterrupt
-        rendered.append(1)
-        return render(*args)
-
+    rendered = interrupt_after_one_demo(monkeypatch)
     back = tmp_path / "back.h5"
-    monkeypatch.setattr(robomimic_export, "_rerender", interrupted_after_one)
     with pytest.raises(KeyboardInterrupt):
         import_robomimic(source, back, views=2, width=16, height=16, progress=False)
     monkeypatch.undo()
