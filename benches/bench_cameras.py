@@ -35,10 +35,10 @@ def child(out: str) -> None:
         env = RobosuiteAdapter(task, width=64, height=64, **options)
         env.reset(seed=3)
         data = env._env.sim.data._data
-        images += [a for c in env._cameras for a in env._camera.render(data, c, env._scene_option)]
+        images += [a for c, _ in env._cameras for a in env._camera.render(data, c, env._scene_option)]
         start = time.perf_counter()
         for _ in range(10):
-            env._camera.render(data, env._cameras[0], env._scene_option)
+            env._camera.render(data, env._cameras[0][0], env._scene_option)
         times[label] = (time.perf_counter() - start) / 10 * 1000
         env.close()
     np.savez(out, *images)

@@ -146,6 +146,10 @@ def test_toy_grid_table_failure_and_resume(tmp_path):
         ({"collect_per_task": {"Lift": {"rl_episodes": 0}}}, "collect_per_task.Lift.rl_episodes must be >= 1"),
         ({"collect_per_task": {"Lift": 5}}, "collect_per_task.Lift: expected a table, got 5"),
         ({"rl_per_task": {"Lift": {"bcq.stpes": 5}}}, "rl_config .* with rl overrides: bcq: unknown key"),
+        (
+            {"tasks": ("robosuite:Lift", "maniskill:PickCube"), "collect": CollectSection(views=4, wrist=True)},
+            r"collect.wrist: the gripper's camera is robosuite's; \['maniskill:PickCube'\] have none",
+        ),
     ],
 )
 def test_the_whole_grid_is_checked_before_anything_runs(tmp_path, change, message):
@@ -220,6 +224,30 @@ def test_rl_data_with_recoveries_is_a_file_of_its_own(tmp_path, monkeypatch):
     stage_rl_data(cfg, "robosuite:Lift", 2)
     stage_rl_data(cfg, "robosuite:Can", 2)
     assert [c.recoveries for c in seen] == [0.25, 0.0] and seen[0].out == paths.rl_data("robosuite:Lift", 2)
+
+
+def test_the_gripper_camera_is_collected_seen_and_pretrained_on_as_the_last_ring_position(tmp_path, monkeypatch):
+    """collect.wrist: the pretraining ring gets the gripper's camera after its 4 views, the RL
+    data the inputs' positions and position 4, each file named for it, and the pretraining
+    takes it as an input of every view group (data.wrist)."""
+    import qsgf.data.collect as collect_module
+    import qsgf.pretraining.train as pretrain_module
+    from qsgf.experiments.grid import Cell, Paths
+    from qsgf.experiments.stages import stage_data, stage_pretrain, stage_rl_data
+
+    cfg = toy_config(tmp_path)
+    cfg.collect = CollectSection(views=4, size=16, wrist=True)
+    paths = Paths(cfg)
+    assert paths.pretrain_data("robosuite:Can").name == "robosuite-Can-ring4w-16.h5"
+    assert paths.rl_data("robosuite:Can", 2).name == "robosuite-Can-rl-in2w-16.h5"
+    seen, pretrained = [], []
+    monkeypatch.setattr(collect_module, "collect", lambda c, progress: seen.append(c))
+    monkeypatch.setattr(pretrain_module, "pretrain", lambda config, progress: pretrained.append(config))
+    stage_data(cfg, "robosuite:Can")
+    stage_rl_data(cfg, "robosuite:Can", 2)
+    stage_pretrain(cfg, Cell("robosuite:Can", "qgfs", "", "clip+mask+part", 2))
+    assert [(c.views, c.wrist, c.ring_subset) for c in seen] == [(4, True, None), (4, False, (0, 1, 4))]
+    assert pretrained[0].data.wrist and pretrained[0].data.inputs == 2
 
 
 def test_a_task_collects_and_trains_with_its_own_settings(tmp_path, monkeypatch):

@@ -50,6 +50,9 @@ def test_view_groups_follow_the_paper():
     assert view_groups(12, 3) == [(0, 1, 2, 3), (4, 5, 6, 7), (8, 9, 10, 11)]
     assert view_groups(12, 1)[:2] == [(0, 1), (2, 3)]
     assert view_groups(4, 1, input_views=(0,)) == [(0, 1), (0, 2), (0, 3)]
+    # the gripper's camera, view 12 after a ring of 12: an input of every group, never a target
+    assert view_groups(12, 2, wrist=True) == [(0, 1, 12, 2), (3, 4, 12, 5), (6, 7, 12, 8), (9, 10, 12, 11)]
+    assert view_groups(3, 1, input_views=(0,), wrist=True) == [(0, 3, 1), (0, 3, 2)]
     with pytest.raises(ValueError, match="inputs"):
         view_groups(3, 3)
     with pytest.raises(ValueError, match="input_views"):

@@ -385,17 +385,17 @@ def test_a_robomimic_export_rebuilds_its_env_and_replays_its_states_to_its_obser
 @pytest.mark.parametrize("task,views", [("Lift", None), ("Can", 6)])
 def test_two_pass_camera_equals_mujoco_renderer(task, views):
     """The adapter's two render passes give exactly mujoco.Renderer's three images (colour,
-    depth, geom ids), on the named cameras and on a ring that sees Can's transparent bins,
-    whose depth the lit pass does not hold."""
+    depth, geom ids), on the named cameras and on a ring, with the gripper's camera, that
+    sees Can's transparent bins, whose depth the lit pass does not hold."""
     import mujoco
 
-    env = make_env(f"robosuite:{task}", width=48, height=40, views=views)
+    env = make_env(f"robosuite:{task}", width=48, height=40, views=views, **({"wrist": True} if views else {}))
     try:
         obs = env.reset(seed=2)
         sim = env._env.sim
         model, data = sim.model._model, sim.data._data
         with mujoco.Renderer(model, 40, 48) as r:
-            for v, cam in enumerate(env._cameras):
+            for v, (cam, _) in enumerate(env._cameras):
                 r.update_scene(data, camera=cam, scene_option=env._scene_option)
                 rgb = r.render()
                 r.enable_depth_rendering()
@@ -411,3 +411,103 @@ def test_two_pass_camera_equals_mujoco_renderer(task, views):
                 assert len(np.unique(seg)) > 3
     finally:
         env.close()
+
+
+def test_the_gripper_camera_follows_the_hand_and_agrees_with_the_ring():
+    """Ring position `views` is robot0_eye_in_hand: its pose moves with the end effector (read
+    from the simulator each step), its depth agrees with the ring's cameras on the scene's
+    surfaces, and a ring_subset naming it renders the full rig's column of it."""
+    from qsgf.envs.base import WRIST_CAMERA
+
+    rig = make_env("robosuite:Lift", width=48, height=48, views=4, wrist=True)
+    pair = make_env("robosuite:Lift", width=48, height=48, views=4, ring_subset=[1, 4])
+    try:
+        assert rig.camera_names == ["ring0", "ring1", "ring2", "ring3", WRIST_CAMERA] and pair.camera_names == ["ring1", WRIST_CAMERA]
+        start, alone = rig.reset(seed=7), pair.reset(seed=7)
+        np.testing.assert_array_equal(alone.rgb, start.rgb[[1, 4]])
+        np.testing.assert_array_equal(alone.cam2world, start.cam2world[[1, 4]])
+        assert_views_agree(start, tolerance=0.003, min_visible=0.2)
+        eef = rig.privileged_state()["robot0_eef_pos"]
+        assert np.linalg.norm(start.cam2world[4, :3, 3] - eef) < 0.15  # on the hand, not on the ring
+        assert start.cam2world[4, 2, 2] < -0.9  # looking down, along the gripper
+        for _ in range(8):
+            moved, *_ = rig.step(np.array([0.0, 0.6, -0.3, 0.0, 0.0, 0.0, -1.0]))
+        shift = moved.cam2world[4, :3, 3] - start.cam2world[4, :3, 3]
+        eef_shift = rig.privileged_state()["robot0_eef_pos"] - eef
+        assert np.linalg.norm(eef_shift) > 0.02 and np.linalg.norm(shift - eef_shift) < 0.005
+        np.testing.assert_allclose(moved.cam2world[:4], start.cam2world[:4])  # the ring stays where it was
+        assert_views_agree(moved, tolerance=0.003, min_visible=0.2)
+    finally:
+        rig.close()
+        pair.close()
+
+
+@pytest.mark.parametrize(
+    "options, message",
+    [
+        ({"views": 4, "ring_subset": [0, 5]}, r"ring_subset must index the 4 ring views \(positions 0..3 and 4"),
+        ({"views": 4, "wrist": True, "ring_subset": [0, 1]}, r"wrist: the gripper's camera is ring position 4; add it"),
+        ({"wrist": True}, r"wrist: the gripper's camera is rendered after a camera ring"),
+    ],
+)
+def test_the_gripper_camera_is_asked_for_as_a_ring_position(options, message):
+    with pytest.raises(ValueError, match=message):
+        make_env("robosuite:Lift", width=32, height=32, **options)
+
+
+def test_an_encoder_with_the_gripper_camera_pretrains_and_observes_the_env(tmp_path):
+    """collect --wrist -> pretraining with data.wrist -> an encoder taking ring positions 0, 1
+    and the gripper's camera (4 of a ring of 4), whose env renders exactly those and whose z is
+    the encoding of the RL data's own columns of that step."""
+    import qsgf
+    from qsgf.data.collect import CollectConfig, collect
+    from qsgf.pretraining import DataSection, PretrainConfig, TrainSection
+    from qsgf.pretraining.train import pretrain
+
+    small = {
+        "env": "robosuite:Lift",
+        "width": 32,
+        "height": 32,
+        "views": 4,
+        "steps": 3,
+        "policy": "scripted",
+        "successes_only": False,
+        "mesh_detail": 0.1,
+    }
+    ring = collect(CollectConfig(out=tmp_path / "ring.h5", episodes=2, wrist=True, **small), progress=False)["path"]
+    seen = collect(CollectConfig(out=tmp_path / "rl.h5", episodes=1, seed=1, ring_subset=(0, 1, 4), **small), progress=False)["path"]
+    with MultiViewDataset(ring) as ds, MultiViewDataset(seen) as rl:
+        assert ds.attrs["cameras"][-1] == "wrist" and ds.attrs["wrist"] and rl.attrs["wrist"]
+        assert rl.ring_columns([0, 1, 4], 4) == [0, 1, 2]
+        first = rl.episode(0)
+        reset_seed, step = int(first["reset_seed"]), {k: first[k][0] for k in ("rgb", "depth", "K", "cam2world")}
+
+    def config(out, wrist):
+        cfg = PretrainConfig(
+            data=DataSection(dataset=str(ring), holdout_episodes=0, wrist=wrist),
+            train=TrainSection(out=str(out), batch_size=2, max_steps=1, lr=1e-3, threads=1),
+        )
+        cfg.model.encoder.latent, cfg.model.encoder.channels = 16, 16
+        cfg.model.decoder.frequencies, cfg.model.decoder.hidden, cfg.model.decoder.head_hidden = 3, 16, 8
+        return cfg
+
+    pretrain(config(tmp_path / "run", wrist=True), progress=False)
+    enc = qsgf.load_encoder(tmp_path / "run" / "model.pt")
+    assert enc.ring_views == 4 and enc.input_views == [0, 1, 4]
+    env = qsgf.LatentObservation(qsgf.MultiViewEnv.for_encoder("robosuite:Lift", enc, size=32, mesh_detail=0.1), enc)
+    try:
+        obs, _ = env.reset(seed=reset_seed)
+        np.testing.assert_allclose(obs[:16], enc.encode(step["rgb"], step["depth"], step["K"], step["cam2world"]).numpy(), atol=1e-5)
+    finally:
+        env.close()
+    # The paper's setting from the same views: the ring's cameras only.
+    pretrain(config(tmp_path / "global", wrist=False), progress=False)
+    assert qsgf.load_encoder(tmp_path / "global" / "model.pt").input_views == [0, 1]
+    without = collect(CollectConfig(out=tmp_path / "plain.h5", episodes=1, **small), progress=False)["path"]
+    cfg = config(tmp_path / "refused", wrist=True)
+    cfg.data.dataset = str(without)
+    with pytest.raises(
+        ValueError, match=r"data.wrist: .* not a ring of 4 and the gripper's camera after it \(collect with --views 4 --wrist\)"
+    ):
+        pretrain(cfg, progress=False)
+    assert not (tmp_path / "refused").exists()

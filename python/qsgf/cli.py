@@ -141,7 +141,17 @@ def build_parser() -> argparse.ArgumentParser:
         help="random actions; scripted (robosuite Lift, Can, Square, Transport demonstrators); demo (ManiSkill motion planning, replayed)",
     )
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--ring-subset", default="", help="render only these ring positions, e.g. 0,1 (an encoder's input cameras)")
+    p.add_argument(
+        "--ring-subset",
+        default="",
+        help="render only these ring positions, e.g. 0,1 (an encoder's input cameras); robosuite: position N of --views N is "
+        "the gripper's camera, e.g. 0,1,12",
+    )
+    p.add_argument(
+        "--wrist",
+        action="store_true",
+        help="robosuite: render the gripper's own camera (robot0_eye_in_hand) after the ring's, as ring position N of --views N",
+    )
     p.add_argument(
         "--mesh-detail",
         type=float,

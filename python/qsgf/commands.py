@@ -52,6 +52,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
         seed=args.seed,
         overwrite=args.overwrite,
         ring_subset=integers(args.ring_subset, "--ring-subset"),
+        wrist=args.wrist,
         action_noise=args.noise,
         demo_replays=args.replays,
         recoveries=args.recoveries,

@@ -76,7 +76,9 @@ def zswap_section(checkpoint: str | os.PathLike, model: torch.nn.Module, cfg, pr
         if not resolved.eval_episodes:
             raise ValueError(f"{dataset}: no held-out episodes (data.holdout_episodes = {cfg.data.holdout_episodes})")
         c = resolved.config
-        samples = PretrainSamples(dataset, resolved.eval_episodes, c.data.inputs, c.data.input_views, resolved.semantics, c.model.workspace)
+        samples = PretrainSamples(
+            dataset, resolved.eval_episodes, c.data.inputs, c.data.input_views, resolved.semantics, c.model.workspace, wrist=c.data.wrist
+        )
         result = z_swap(model, samples, cfg.train.eval_samples, cfg.method)
     except (DatasetError, FileNotFoundError, ValueError) as err:
         if not own:  # a z swap the user asked for on a dataset they named: refused, never dropped

@@ -69,7 +69,8 @@ class CollectConfig:
     policy: str = "random"
     seed: int = 0
     overwrite: bool = False
-    ring_subset: tuple[int, ...] | None = None  # render only these positions of the ring
+    ring_subset: tuple[int, ...] | None = None  # render only these positions of the ring (position `views`: the gripper's camera)
+    wrist: bool = False  # robosuite: the gripper's own camera after the ring's, ring position `views`
     # robosuite: the share of faces its robot's visual meshes keep in the images (qsgf.envs.mesh_detail;
     # 1: every face). The physics keeps every mesh; the dataset records it, and RL evaluates with it.
     mesh_detail: float = 1.0
@@ -236,6 +237,8 @@ def _env_options(cfg: CollectConfig) -> dict:
         options["views"] = cfg.views  # robosuite: a ring instead of its named cameras (0: none)
     if cfg.ring_subset:
         options["ring_subset"] = list(cfg.ring_subset)
+    if cfg.wrist:
+        options["wrist"] = True
     if cfg.mesh_detail < 1.0:
         options["mesh_detail"] = cfg.mesh_detail
     return options
@@ -353,6 +356,13 @@ def _collect(cfg: CollectConfig, progress: bool) -> dict:
         raise ValueError(f"mesh_detail must be a share of the faces in (0, 1], got {cfg.mesh_detail}")
     if cfg.mesh_detail < 1.0 and not simulator(cfg.env).mesh_detail:
         raise ValueError(f"mesh_detail: simplified robot meshes are robosuite's, not {cfg.env}'s; give 1")
+    if cfg.wrist and not simulator(cfg.env).wrist_camera:
+        raise ValueError(f"wrist: the gripper's camera is robosuite's; {cfg.env}'s robot has none here")
+    if cfg.wrist and (cfg.cameras or cfg.views in (0, 2)):
+        raise ValueError(
+            f"wrist: the gripper's camera follows a camera ring (--views N, N other than 0 and 2), got views {cfg.views}"
+            + (f" and cameras {list(cfg.cameras)} (name robot0_eye_in_hand among them instead)" if cfg.cameras else "")
+        )
     if not 0.0 <= cfg.recoveries <= 1.0:  # also rejects NaN
         raise ValueError(f"recoveries must be a fraction in [0, 1], got {cfg.recoveries}")
     if cfg.recoveries > 0 and cfg.policy != "scripted":
@@ -410,6 +420,8 @@ def _collect(cfg: CollectConfig, progress: bool) -> dict:
             "action_noise": cfg.action_noise,
             "mesh_detail": cfg.mesh_detail,
         }
+        if cfg.wrist or (cfg.ring_subset and cfg.views in cfg.ring_subset):
+            meta["wrist"] = True  # the gripper's camera is ring position `ring_views` (qsgf.envs.base.WRIST_CAMERA)
         if cfg.recoveries > 0:
             meta["recoveries"] = cfg.recoveries
         if not cfg.successes_only:

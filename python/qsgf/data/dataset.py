@@ -214,7 +214,7 @@ class MultiViewDataset:
         ring of `ring_views`), in that order; a one-line error saying how to collect them when
         some are missing."""
         names = list(self.attrs["cameras"])
-        wanted = ring_camera_names(positions)
+        wanted = ring_camera_names(positions, ring_views)
         missing = [n for n in wanted if n not in names]
         if missing:
             raise DatasetError(

@@ -74,6 +74,22 @@ class EnvAdapter(Protocol):
     def close(self) -> None: ...
 
 
-def ring_camera_names(positions: list[int]) -> list[str]:
-    """The adapters' camera names of ring positions (both simulators): ring{i}."""
-    return [f"ring{p}" for p in positions]
+WRIST_CAMERA = "wrist"  # the name datasets give the gripper's own camera (robosuite's robot0_eye_in_hand)
+
+
+def ring_camera_names(positions: list[int], views: int | None = None) -> list[str]:
+    """The adapters' camera names of ring positions (both simulators): ring{i}; with the
+    ring's size `views`, position `views` (one past the ring) is the gripper's camera, "wrist"."""
+    return [WRIST_CAMERA if p == views else f"ring{p}" for p in positions]
+
+
+def check_ring_positions(positions: list[int], views: int, wrist: bool) -> list[int]:
+    """`positions` when they index the `views` ring, each once; `wrist`: the adapter has the
+    gripper's camera, which is position `views`. A one-line error naming ring_subset otherwise."""
+    top = views + 1 if wrist else views
+    if any(isinstance(p, bool) or not isinstance(p, (int, np.integer)) or not 0 <= p < top for p in positions) or len(
+        set(positions)
+    ) != len(positions):
+        where = f"positions 0..{views - 1}" + (f" and {views} (the gripper's camera)" if wrist else "")
+        raise ValueError(f"ring_subset must index the {views} ring views ({where}), each once, got {list(positions)}")
+    return [int(p) for p in positions]

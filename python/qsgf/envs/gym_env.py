@@ -16,7 +16,7 @@ import gymnasium as gym
 import numpy as np
 
 from qsgf.envs.base import MAX_HORIZON, MAX_VIEWS, MultiViewObservation, check_count
-from qsgf.envs.registry import make_env
+from qsgf.envs.registry import make_env, simulator
 
 MAX_IMAGE_SIDE = 2048  # as the commands' --size
 
@@ -30,7 +30,8 @@ def check_image_side(value, what: str) -> int:
 
 class MultiViewEnv(gym.Env):
     """`env_id` ("robosuite:Lift", "maniskill:PickCube") rendered by the `views`-camera ring,
-    or only its positions `ring_subset`, at width x height; `horizon` 0 keeps the task's own."""
+    or only its positions `ring_subset`, at width x height; `horizon` 0 keeps the task's own.
+    Position `views` is the gripper's camera (robosuite), which `wrist` adds to the full ring."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 20}  # robosuite's and ManiSkill's control rate
 
@@ -46,6 +47,7 @@ class MultiViewEnv(gym.Env):
         seed: int = 0,
         mesh_detail: float = 1.0,
         render_mode: str | None = None,
+        wrist: bool = False,
     ):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode: {render_mode!r} is not one of {self.metadata['render_modes']} (or None)")
@@ -61,6 +63,12 @@ class MultiViewEnv(gym.Env):
             options["mesh_detail"] = mesh_detail
         if ring_subset is not None:
             options["ring_subset"] = list(ring_subset)
+        if wrist or (ring_subset is not None and views in ring_subset):
+            if not simulator(env_id).wrist_camera:
+                raise ValueError(
+                    f"wrist: {env_id}'s robot has no camera of its own here (ring position {views} is robosuite's gripper camera)"
+                )
+            options["wrist"] = wrist
         if horizon:
             options["horizon"] = horizon
         if control_mode:
@@ -68,7 +76,7 @@ class MultiViewEnv(gym.Env):
         self.adapter = make_env(env_id, **options)
         self.env_id = env_id
         self.ring_views = views  # cameras on the ring, of which ring_positions are rendered
-        self.ring_positions = list(ring_subset) if ring_subset is not None else list(range(views))
+        self.ring_positions = list(ring_subset) if ring_subset is not None else list(range(views)) + ([views] if wrist else [])
         first = self.adapter.reset(seed=seed)
         self._last_rgb = first.rgb
         V, H, W = first.depth.shape

@@ -39,7 +39,15 @@ from typing import Any
 
 import numpy as np
 
-from qsgf.envs.base import MAX_HORIZON, MAX_VIEWS, MultiViewObservation, SegmentationTable, check_count, ring_camera_names
+from qsgf.envs.base import (
+    MAX_HORIZON,
+    MAX_VIEWS,
+    MultiViewObservation,
+    SegmentationTable,
+    check_count,
+    check_ring_positions,
+    ring_camera_names,
+)
 
 LAVAPIPE_ICD = Path("/usr/share/vulkan/icd.d/lvp_icd.json")
 if LAVAPIPE_ICD.exists() and "VK_ICD_FILENAMES" not in os.environ and "VK_DRIVER_FILES" not in os.environ:
@@ -169,9 +177,7 @@ class ManiSkillAdapter:
         from mani_skill.utils import sapien_utils
 
         # ring_subset: only these positions of the `views` ring, named as in the full ring.
-        positions = list(range(views)) if ring_subset is None else list(ring_subset)
-        if any(not 0 <= i < views for i in positions) or len(set(positions)) != len(positions):
-            raise ValueError(f"ring_subset must index the {views} ring views, each once, got {list(positions)}")
+        positions = list(range(views)) if ring_subset is None else check_ring_positions(list(ring_subset), views, wrist=False)
         poses = [ring_poses(views)[i] for i in positions]
         names = ring_camera_names(positions)
 

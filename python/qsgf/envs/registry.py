@@ -41,7 +41,8 @@ class Simulator:
     controllers: its tasks take a controller (`control_mode`) at all (robosuite's are fixed);
     mesh_detail: its robot's visual meshes can be simplified (`mesh_detail` < 1); robomimic: its
     datasets export to and re-render from robomimic's layout, and store the object pose's layout
-    the linear probe reads; batched: many envs simulate together on a GPU (DAPG, `qsgf eval`)."""
+    the linear probe reads; batched: many envs simulate together on a GPU (DAPG, `qsgf eval`);
+    wrist_camera: its robot has a camera on the gripper, ring position `views` (`wrist`)."""
 
     name: str
     make: Callable[..., EnvAdapter]
@@ -54,6 +55,7 @@ class Simulator:
     mesh_detail: bool
     robomimic: bool
     batched: bool
+    wrist_camera: bool
 
     def task(self, env_id: str) -> str:
         """The task name of an env id of this simulator ("maniskill:StackCube-v1" -> "StackCube")."""
@@ -80,6 +82,7 @@ SIMULATORS: dict[str, Simulator] = {
         mesh_detail=True,
         robomimic=True,
         batched=False,
+        wrist_camera=True,
     ),
     "maniskill": Simulator(
         "maniskill",
@@ -93,6 +96,7 @@ SIMULATORS: dict[str, Simulator] = {
         mesh_detail=False,
         robomimic=False,
         batched=True,
+        wrist_camera=False,
     ),
 }
 

@@ -28,7 +28,15 @@ from typing import Any
 
 import numpy as np
 
-from qsgf.envs.base import MAX_HORIZON, MAX_VIEWS, MultiViewObservation, SegmentationTable, check_count, ring_camera_names
+from qsgf.envs.base import (
+    MAX_HORIZON,
+    MAX_VIEWS,
+    MultiViewObservation,
+    SegmentationTable,
+    check_count,
+    check_ring_positions,
+    ring_camera_names,
+)
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -47,6 +55,8 @@ TASKS: dict[str, Any] = {
 }
 ALIASES = {"Can": "PickPlaceCan", "Square": "NutAssemblySquare", "Transport": "TwoArmTransport"}
 # robomimic's rollout horizons (its configs' experiment.rollout.horizon): the default episode length.
+# The gripper's own camera in robosuite's Panda models, ring position `views` of a ring (qsgf.envs.base.WRIST_CAMERA)
+WRIST_MODEL_CAMERA = "robot0_eye_in_hand"
 HORIZONS = {"Lift": 400, "PickPlaceCan": 400, "NutAssemblySquare": 400, "TwoArmTransport": 700}
 # robomimic's low-dimensional proprioception, per robot (robot{i}_...) and its sizes for the
 # Panda: the `proprio` of every observation, in this order.
@@ -139,6 +149,7 @@ class RobosuiteAdapter:
         ring_subset: list[int] | None = None,
         model_seed: int = 0,
         mesh_detail: float = 1.0,
+        wrist: bool = False,
     ):
         task = ALIASES.get(task, task)
         if task not in TASKS:
@@ -154,19 +165,23 @@ class RobosuiteAdapter:
         if horizon is not None and check_count(horizon, "horizon", MAX_HORIZON) < 1:
             raise ValueError(f"horizon must be >= 1, got {horizon}")
         self._ring = views
+        if wrist and not views:
+            raise ValueError(f"wrist: the gripper's camera is rendered after a camera ring: give views (--views N), got views {views}")
         # ring_subset: render only these positions of the `views` ring (e.g. an RL agent's two
-        # input cameras of a 12-view pretraining ring), named as in the full ring.
-        self._ring_positions = list(range(views)) if views else []
+        # input cameras of a 12-view pretraining ring), named as in the full ring. Position
+        # `views`, one past the ring, is the gripper's own camera (robot0_eye_in_hand), which
+        # `wrist` adds to the full ring.
+        self._ring_positions = list(range(views)) + ([views] if wrist else []) if views else []
         if ring_subset is not None:
             if not views:
                 raise ValueError(
                     "ring_subset selects positions of a camera ring: give views (--views N, N other than 2, which means "
                     f"robosuite's named cameras), got views {views}"
                 )
-            if any(not 0 <= i < views for i in ring_subset) or len(set(ring_subset)) != len(ring_subset):
-                raise ValueError(f"ring_subset must index the {views} ring views, each once, got {list(ring_subset)}")
-            self._ring_positions = list(ring_subset)
-        self.camera_names = ring_camera_names(self._ring_positions) if views is not None else list(cameras or DEFAULT_CAMERAS)
+            self._ring_positions = check_ring_positions(list(ring_subset), views, wrist=True)
+            if wrist and views not in self._ring_positions:
+                raise ValueError(f"wrist: the gripper's camera is ring position {views}; add it to ring_subset {list(ring_subset)}")
+        self.camera_names = ring_camera_names(self._ring_positions, views) if views is not None else list(cameras or DEFAULT_CAMERAS)
         self.horizon = horizon or HORIZONS[task]
         self.width, self.height = width, height
         try:
@@ -176,7 +191,8 @@ class RobosuiteAdapter:
         sim = self._env.sim
         model = sim.model._model
         known = [model.camera(i).name for i in range(model.ncam)]
-        unknown = [] if self._ring else [c for c in self.camera_names if c not in known]
+        wanted = [WRIST_MODEL_CAMERA] if views in self._ring_positions else [] if self._ring else self.camera_names
+        unknown = [c for c in wanted if c not in known]
         if unknown:
             raise ValueError(f"{self.env_id} has no camera {unknown}; its cameras: {known}")
         import mujoco
@@ -208,6 +224,7 @@ class RobosuiteAdapter:
         self._scene_option = mujoco.MjvOption()
         self._scene_option.sitegroup[:] = 0
         self._scene_option.geomgroup[0] = 0  # robosuite's collision geoms; its visual geoms are group 1
+        # (MuJoCo camera, the model's camera name) per rendered camera; a free ring camera has no name
         self._cameras = (
             [self._ring_camera(i, views) for i in self._ring_positions] if views else [self._fixed_camera(c) for c in self.camera_names]
         )
@@ -251,13 +268,16 @@ class RobosuiteAdapter:
         (ox, oy, oz), (hx, hy) = np.asarray(offset, dtype=float), np.asarray(size, dtype=float)[:2] / 2
         return (ox - hx - 0.4, oy - hy - 0.1, oz - 0.05, ox + hx + 0.1, oy + hy + 0.1, oz + 0.8)
 
-    def _ring_camera(self, i: int, views: int):
-        """A free MuJoCo camera on a ring around the table: RING_DISTANCE from its centre (1.0 m,
+    def _ring_camera(self, i: int, views: int) -> tuple[Any, str | None]:
+        """Ring position `i`: the gripper's camera when `i` is `views`, else a free MuJoCo
+        camera on a ring around the table: RING_DISTANCE from its centre (1.0 m,
         0.7 m on Lift), 40 degrees above it, facing the robot from the table's far side as
         robomimic's agentview does.
         Two views look from front-left and front-right; a larger ring starts with the pair
         either side of the front (positions 0 and 1: the encoder's input cameras) and goes round.
         MuJoCo's azimuth is the direction the camera looks in: 180 looks along -x, at the robot."""
+        if i == views:
+            return self._fixed_camera(WRIST_MODEL_CAMERA)
         import mujoco
 
         cam = mujoco.MjvCamera()
@@ -266,16 +286,16 @@ class RobosuiteAdapter:
         cam.distance = RING_DISTANCE.get(self.env_id.partition(":")[2], 1.0)
         cam.elevation = -40.0
         cam.azimuth = {1: [180.0], 2: [145.0, 215.0]}.get(views, [180.0 + 360.0 * (k - 0.5) / views for k in range(views)])[i]
-        return cam
+        return cam, None
 
-    def _fixed_camera(self, name: str):
-        """The model's camera `name` as a MuJoCo camera to render from."""
+    def _fixed_camera(self, name: str) -> tuple[Any, str]:
+        """The model's camera `name` as a MuJoCo camera to render from, with its name."""
         import mujoco
 
         cam = mujoco.MjvCamera()
         cam.type = mujoco.mjtCamera.mjCAMERA_FIXED
         cam.fixedcamid = self._env.sim.model.camera_name2id(name)
-        return cam
+        return cam, name
 
     def _free_camera_matrices(self) -> tuple[np.ndarray, np.ndarray]:
         """K and OpenCV cam2world of the camera the renderer's scene was last built for, read
@@ -302,12 +322,12 @@ class RobosuiteAdapter:
         sim = self._env.sim
         rgb, depth, seg, K, c2w = [], [], [], [], []
         data = self._twin.sync(sim.data._data) if self._twin else sim.data._data
-        for cam, name in zip(self._cameras, self.camera_names):
+        for cam, name in self._cameras:
             r, d, s = self._camera.render(data, cam, self._scene_option)
             rgb.append(r)
             depth.append(d)
             seg.append(s)
-            if self._ring:
+            if name is None:
                 k, c = self._free_camera_matrices()
             else:
                 k = self._cu.get_camera_intrinsic_matrix(sim, name, self.height, self.width)

@@ -47,6 +47,10 @@ class CollectSection:
     # robosuite: the share of faces the robot's visual meshes keep in every image of the grid
     # (qsgf.envs.mesh_detail: 0.1 renders 3-4x faster at ~1.5/255 rgb error); 1: every face.
     mesh_detail: Annotated[float, Range(gt=0, le=1)] = 1.0
+    # robosuite: the gripper's own camera (robot0_eye_in_hand) collected after the ring, and an
+    # input of every encoder after the ring's cameras (pretraining's data.wrist): a departure,
+    # the paper's cameras are global; robomimic's image agents have one.
+    wrist: bool = False
 
 
 # The [collect] fields a task may set for itself (`[collect_per_task.Can]`): how much data is
@@ -204,7 +208,7 @@ class Paths:
 
     def pretrain_data(self, task: str) -> Path:
         c = self.cfg.collect
-        return self.root / "data" / f"{slug(task)}-ring{c.views}-{c.size}.h5"
+        return self.root / "data" / f"{slug(task)}-ring{c.views}{'w' if c.wrist else ''}-{c.size}.h5"
 
     def semantics(self, task: str, mode: str) -> Path:
         from qsgf.semantics.maps import default_output
@@ -220,7 +224,8 @@ class Paths:
         recoveries = f"-rec{collect_for(self.cfg, task).recoveries:g}" if self.recovering(task) else ""
         if not self.rl_cameras:
             return self.root / "data" / f"{slug(task)}-rl-lowdim{recoveries}.h5"
-        return self.root / "data" / f"{slug(task)}-rl-in{inputs}-{self.cfg.collect.size}{recoveries}.h5"
+        wrist = "w" if self.cfg.collect.wrist else ""
+        return self.root / "data" / f"{slug(task)}-rl-in{inputs}{wrist}-{self.cfg.collect.size}{recoveries}.h5"
 
     def recovering(self, task: str) -> bool:
         """Whether `task`'s RL data holds recoveries: Lift's scripted demonstrator is the one that makes them."""
@@ -300,6 +305,9 @@ def validate(cfg: ExperimentConfig) -> None:
         raise ValueError("semantics.embedder: SAM masks have no names for the text embedder; use clip or image")
     if cfg.workers < 1:
         raise ValueError(f"workers must be >= 1, got {cfg.workers}")
+    no_wrist = [t for t in cfg.tasks if cfg.collect.wrist and not simulator(t).wrist_camera]
+    if no_wrist:
+        raise ValueError(f"collect.wrist: the gripper's camera is robosuite's; {no_wrist} have none here")
     if any(i > cfg.collect.views for i in cfg.input_views):
         raise ValueError(
             f"input_views: the encoder's inputs are ring positions of the {cfg.collect.views} collect.views, got {list(cfg.input_views)}"

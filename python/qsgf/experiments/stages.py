@@ -88,6 +88,7 @@ def pretrain_collect_config(cfg: ExperimentConfig, task: str, workers: int = 1):
         episodes=c.pretrain_episodes,
         steps=c.pretrain_steps,
         views=c.views,
+        wrist=c.wrist,
         seed=0,
         successes_only=c.pretrain_successes_only or simulator(task).demonstrator != "scripted",  # only scripted attempts can fail
     )
@@ -130,6 +131,7 @@ def stage_pretrain(cfg: ExperimentConfig, cell: Cell) -> Path:
         "data.dataset": str(paths.pretrain_data(cell.task)),
         "data.semantics": str(paths.semantics(cell.task, cell.mode)),
         "data.inputs": cell.inputs,
+        **({"data.wrist": True} if cfg.collect.wrist else {}),
         "train.out": str(run),
     }
     probe_data = paths.rl_data(cell.task, cell.inputs)
@@ -147,9 +149,11 @@ def stage_pretrain(cfg: ExperimentConfig, cell: Cell) -> Path:
 
 def rl_collect_config(cfg: ExperimentConfig, task: str, inputs: int, workers: int = 1):
     """The collection of a task's offline / demonstration data seen by the encoder's input
-    cameras (ring positions of the first group, 0..inputs-1), by `workers` processes."""
+    cameras (ring positions of the first group, 0..inputs-1, and the gripper's camera, position
+    `views`, with collect.wrist), by `workers` processes."""
     paths, c = Paths(cfg), collect_for(cfg, task)
-    cameras = {"views": c.views, "ring_subset": tuple(range(inputs))} if paths.rl_cameras else {"views": 0}
+    inputs_seen = tuple(range(inputs)) + ((c.views,) if c.wrist else ())
+    cameras = {"views": c.views, "ring_subset": inputs_seen} if paths.rl_cameras else {"views": 0}
     demonstrator = simulator(task).demonstrator
     options = {"demo_replays": c.demo_replays} if demonstrator == "demo" else {}
     noise = c.noise if demonstrator == "scripted" or c.demo_replays else 0.0

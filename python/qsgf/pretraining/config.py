@@ -15,6 +15,7 @@ from typing import Annotated, Literal
 import numpy as np
 
 from qsgf.config import Range
+from qsgf.envs.base import WRIST_CAMERA
 from qsgf.model.encoder import EncoderConfig
 from qsgf.model.losses import LossWeights
 from qsgf.model.qgfs import WORLD_LIMIT, QGFSConfig
@@ -34,7 +35,10 @@ class DataSection:
     # World box (xmin, ymin, zmin, xmax, ymax, zmax) of the scene to represent; () = the
     # dataset's "workspace" attribute (written by `qsgf collect`).
     workspace: Annotated[tuple[float, ...], Range(ge=-WORLD_LIMIT, le=WORLD_LIMIT)] = ()
-    ring_views: Annotated[int, Range(ge=0)] = 0  # set from the dataset: how many cameras each state has
+    ring_views: Annotated[int, Range(ge=0)] = 0  # set from the dataset: how many ring cameras each state has
+    # The gripper's own camera (ring position ring_views, a dataset collected with --wrist) as an
+    # input of every view group, after the ring's: a departure (the paper's cameras are global).
+    wrist: bool = False
 
 
 @dataclass
@@ -114,7 +118,7 @@ class Resolved:
 
 def input_positions(data: DataSection) -> list[int]:
     """The ring positions the encoder takes, in order (the first view group's inputs)."""
-    return [int(v) for v in view_groups(data.ring_views, data.inputs, data.input_views)[0][:-1]]
+    return [int(v) for v in view_groups(data.ring_views, data.inputs, data.input_views, data.wrist)[0][:-1]]
 
 
 # The smallest side of a workspace box, in metres: a box thinner than a millimetre holds no
@@ -217,7 +221,13 @@ def resolve(cfg: PretrainConfig) -> Resolved:
         own = METHODS[cfg.method].resolve
         if own is not None:  # the method's own settings from the dataset (its registry entry)
             own(out, ds)
-    out.data.ring_views = out.data.ring_views or len(attrs["cameras"])
+    cameras = list(attrs["cameras"])
+    out.data.ring_views = out.data.ring_views or len(cameras) - (WRIST_CAMERA in cameras)
+    if out.data.wrist and cameras[out.data.ring_views :] != [WRIST_CAMERA]:
+        raise ValueError(
+            f"data.wrist: {dataset} has cameras {cameras}, not a ring of {out.data.ring_views} and the gripper's camera "
+            f"after it (collect with --views {out.data.ring_views} --wrist)"
+        )
     if out.model.workspace:
         out.model.workspace = check_workspace(out.model.workspace, "model.workspace")
     else:

@@ -42,9 +42,10 @@ def render_novel_views(
             raise ValueError(f"episode: {dataset} has episodes 0..{len(ds) - 1}, got {episode}")
         ep = ds.episode(episode)
     num_views, H, W = ep["rgb"].shape[1:4]
-    if num_views != cfg.data.ring_views:
+    if num_views != cfg.data.ring_views + cfg.data.wrist:
         raise ValueError(
             f"dataset: {dataset} has {num_views} cameras per state, the model was pretrained on a ring of {cfg.data.ring_views}"
+            + (" and the gripper's camera" if cfg.data.wrist else "")
         )
     learnt_size = getattr(method, "image_size", None)  # (height, width); None: not recorded (an older model.pt)
     if learnt_size is not None and (H, W) != tuple(learnt_size):

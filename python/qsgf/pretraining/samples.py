@@ -20,8 +20,13 @@ from qsgf.data.dataset import MultiViewDataset
 from qsgf.geometry import inside_box, unproject_depth
 
 
-def view_groups(num_views: int, inputs: int, input_views: Sequence[int] = ()) -> list[tuple[int, ...]]:
-    """Groups (input..., target) of view indices."""
+def view_groups(num_views: int, inputs: int, input_views: Sequence[int] = (), wrist: bool = False) -> list[tuple[int, ...]]:
+    """Groups (input..., target) of the indices of a `num_views` ring: `input_views` and every
+    other view as the target, or `inputs` adjacent views and the next (the paper's groups of
+    three); `wrist`: view `num_views`, the gripper's camera, is an input of every group, after
+    the ring's, and never a target."""
+    if wrist:
+        return [(*group[:-1], num_views, group[-1]) for group in view_groups(num_views, inputs, input_views)]
     if input_views:
         bad = [v for v in input_views if not 0 <= v < num_views]
         if bad or len(set(input_views)) != len(input_views):
@@ -59,6 +64,7 @@ class PretrainSamples(torch.utils.data.Dataset):
         semantics: str | os.PathLike | None = None,
         workspace: Sequence[float] = (),
         teacher_file: str | os.PathLike | None = None,
+        wrist: bool = False,
     ):
         self.workspace = tuple(workspace)
         self.dataset_path = Path(dataset)
@@ -74,7 +80,7 @@ class PretrainSamples(torch.utils.data.Dataset):
             self.num_views, self.height, self.width = first["rgb"].shape[1:4]
             lengths = {e: ds.observations(e) for e in episodes}
             ds.check_finite(("depth", "K", "cam2world"), episodes)  # before a run writes anything
-        self.groups = view_groups(self.num_views, inputs, input_views)
+        self.groups = view_groups(self.num_views - 1 if wrist else self.num_views, inputs, input_views, wrist)
         if teacher_file:
             from qsgf.baselines.teachers import FeatureFile
 
@@ -152,5 +158,6 @@ def split_episodes(count: int, holdout: int) -> tuple[list[int], list[int]]:
 
 
 def input_count(data) -> int:
-    """How many views the encoder takes (of a pretraining config's DataSection): len(input_views) when fixed, else `inputs`."""
-    return len(data.input_views) if data.input_views else data.inputs
+    """How many views the encoder takes (of a pretraining config's DataSection): len(input_views)
+    when fixed, else `inputs`, and the gripper's camera with `wrist`."""
+    return (len(data.input_views) if data.input_views else data.inputs) + bool(data.wrist)

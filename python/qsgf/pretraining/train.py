@@ -181,10 +181,12 @@ def _pretrain(cfg: PretrainConfig, resume: bool, progress: bool) -> dict:
     own_teacher = METHODS[cfg.method].teacher
     teacher = own_teacher(cfg) if own_teacher is not None else None
     train_set = PretrainSamples(
-        dataset, resolved.train_episodes, cfg.data.inputs, cfg.data.input_views, semantics, cfg.model.workspace, teacher
+        dataset, resolved.train_episodes, cfg.data.inputs, cfg.data.input_views, semantics, cfg.model.workspace, teacher, cfg.data.wrist
     )
     eval_set = (
-        PretrainSamples(dataset, resolved.eval_episodes, cfg.data.inputs, cfg.data.input_views, semantics, cfg.model.workspace, teacher)
+        PretrainSamples(
+            dataset, resolved.eval_episodes, cfg.data.inputs, cfg.data.input_views, semantics, cfg.model.workspace, teacher, cfg.data.wrist
+        )
         if resolved.eval_episodes
         else None
     )
