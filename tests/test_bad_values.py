@@ -627,3 +627,39 @@ def test_eval_refuses_a_checkpoint_of_an_agent_on_another_encoder(lowdim_data, t
         capsys,
     )
     assert sorted(p.name for p in out.rglob("*")) == before
+
+
+def test_eval_train_rl_and_demo_say_what_to_do_for_their_own_command(lowdim_data, tmp_path, capsys):
+    """The advice fits the command refused: eval of a seed whose inputs changed says to evaluate
+    it on its own files; --best without best.pt says to leave it out; train-rl into another
+    command's run folder says so; demo --out over a file names the flag."""
+    out = tmp_path / "out"
+    assert main(train_rl_argv(lowdim_data, out, "eval.episodes=1", "env.horizon=3")) == 0
+    record = out / "seed_0" / "inputs.json"
+    inputs = record.read_text()
+    record.write_text(inputs.replace('"dataset": "', '"dataset": "0'))
+    refused(
+        ["eval", str(out / "seed_0"), "--episodes", "1"],
+        r"qsgf eval: .*seed_0 .*evaluate it with the dataset and encoder it learnt from",
+        capsys,
+    )
+    record.write_text(inputs)
+    (out / "seed_0" / "best.pt").unlink()
+    refused(
+        ["eval", str(out / "seed_0"), "--episodes", "1", "--best"], r"qsgf eval: .*seed_0 has no best.pt .*leave out best / --best", capsys
+    )
+    pre = tmp_path / "pre"
+    pre.mkdir()
+    (pre / "config.json").write_text('{"method": "qgfs", "data": {}, "train": {}}')
+    refused(
+        train_rl_argv(lowdim_data, pre),
+        r"qsgf train-rl: out: .*pre holds another command's run \(its config.json is not a train-rl config\)",
+        capsys,
+    )
+    assert sorted(p.name for p in pre.iterdir()) == ["config.json"]
+    picture = tmp_path / "picture"
+    picture.write_text("mine")
+    refused(
+        ["demo", "--out", str(picture), "--steps", "1", "--size", "16"], r"qsgf demo: --out: .*picture is a file; give a folder", capsys
+    )
+    assert picture.read_text() == "mine"

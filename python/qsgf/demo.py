@@ -91,6 +91,9 @@ def render_views(scene: dict[str, torch.Tensor], viewmats: torch.Tensor, Ks: tor
 
 
 def run(cfg: DemoConfig = DemoConfig()) -> dict[str, float]:
+    out = Path(cfg.out)
+    if out.exists() and not out.is_dir():
+        raise FileExistsError(f"--out: {out} is a file; give a folder for the pictures (scene.png, fit.png)")
     torch.manual_seed(cfg.seed)
     truth = tabletop(cfg.seed)
     viewmats = ring_cameras(cfg.views, radius=0.9, height=0.65, target=(0.0, 0.0, 0.05))

@@ -62,6 +62,10 @@ def _load_policy(run_dir: str | os.PathLike, device: str | torch.device, best: b
     run = Path(run_dir)
     cfg_file = run.parent / "config.json"
     ckpt = run / ("best.pt" if best else "checkpoint.pt")
+    if best and not ckpt.exists() and (run / "checkpoint.pt").exists() and cfg_file.exists():
+        raise FileNotFoundError(
+            f"{run} has no best.pt (the policy of an offline run's best evaluation, kept once it has evaluated); leave out best / --best"
+        )
     if not ckpt.exists() or not cfg_file.exists():
         raise FileNotFoundError(f"{run} is not a seed folder of a `qsgf train-rl` run (needs {ckpt.name} and ../config.json)")
     stored_cfg = read_json(cfg_file, "RUN: the run's config")
@@ -82,7 +86,8 @@ def _load_policy(run_dir: str | os.PathLike, device: str | torch.device, best: b
                 " (a relative path is read from the folder `qsgf train-rl` ran in: run from there)" if not Path(path).is_absolute() else ""
             )
             raise FileNotFoundError(f"RUN: the run's {what} {path} is not there{where}")
-    check_seed_inputs(run, inputs_of(cfg))  # the very files it learnt from, by content
+    # the very files it learnt from, by content
+    check_seed_inputs(run, inputs_of(cfg), "evaluate it with the dataset and encoder it learnt from, or train it again (qsgf train-rl)")
     device = resolve_device(device)
     stored = load_checkpoint(ckpt, "RUN", (RL_CHECKPOINT,))
     encoder = load_scene_encoder(cfg.encoder, cfg.env.size, cfg.env.size, dataset_object_dim(cfg.dataset), device)

@@ -205,8 +205,11 @@ def claim_run_folder(out: Path, cfg: RLConfig) -> None:
     `cfg` as its config.json."""
     stored_file = out / "config.json"
     if stored_file.exists():
+        stored = read_json(stored_file, "the run's config")
+        if not isinstance(stored, dict) or "algorithm" not in stored:
+            raise FileExistsError(f"out: {out} holds another command's run (its config.json is not a train-rl config); give another `out`")
         check_same_run(
-            run_identity(read_json(stored_file, "the run's config")),
+            run_identity(stored),
             run_identity(json.loads(json.dumps(asdict(cfg)))),
             out,
             "train-rl config",
@@ -258,14 +261,16 @@ def check_image_size(cfg: RLConfig) -> None:
         )
 
 
-def check_seed_inputs(run: Path, inputs: dict[str, str]) -> None:
+TRAIN_AGAIN = "give another `out`, or delete that seed's folder to train it again"
+
+
+def check_seed_inputs(run: Path, inputs: dict[str, str], advice: str = TRAIN_AGAIN) -> None:
     """Refuses a seed folder whose training (finished or not) learnt from another dataset or
-    encoder than `inputs` (their contents, `inputs_of`), or whose inputs were never recorded."""
+    encoder than `inputs` (their contents, `inputs_of`), or whose inputs were never recorded;
+    `advice` ends the message (train-rl's: train it again; eval's: evaluate it on its own files)."""
     record = run / "inputs.json"
     if record.exists():
-        check_made_from(
-            run, read_json(record, "the seed's inputs"), inputs, "give another `out`, or delete that seed's folder to train it again"
-        )
+        check_made_from(run, read_json(record, "the seed's inputs"), inputs, advice)
     elif (run / "final.json").exists() or (run / "checkpoint.pt").exists():
         raise ValueError(f"{run} holds a training whose inputs were not recorded: delete that seed's folder to train it again")
 
