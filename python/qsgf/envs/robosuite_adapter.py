@@ -11,6 +11,10 @@ PandaGripper0_right, cube, ... - or, for arena geoms, the top-level body) and pa
 MuJoCo body of the geom: an arm link, a finger, the nut's handle). Sites and collision geoms
 (group 0) are not rendered, as in robosuite's own cameras.
 
+A ring of `views` free cameras around the table (`views` other than 2, or any `ring_subset`)
+replaces the named ones; ring position `views`, one past the ring, is the gripper's own camera
+(`robot0_eye_in_hand`, `wrist`), whose pose is read from the simulator at every step.
+
 `views=0` renders nothing: the observation is then robomimic's low-dimensional state alone
 (`proprio`: each robot's eef position, eef quaternion and gripper joint positions;
 `extras["object"]`: the task's object state), which is what privileged-state RL needs and
