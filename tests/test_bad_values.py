@@ -71,6 +71,10 @@ def refused(argv: list[str], message: str, capsys) -> str:
         (["train-rl", RL, "--set", "encoder.lr=1e300"], r"qsgf train-rl: encoder.lr must be <= 1, got 1e\+300"),
         (["train-rl", RL, "--set", "encoder.curl.momentum=5.0"], r"qsgf train-rl: encoder.curl.momentum must be <= 1"),
         (["train-rl", RL, "--set", "eval.best_episodes=1000000000"], r"qsgf train-rl: eval.best_episodes must be <= 100000"),
+        (["train-rl", RL, "--set", "bcq.steps=9223372036854775807"], r"qsgf train-rl: bcq.steps must be <= 1000000000"),
+        (["train-rl", RL, "--set", "iql.steps=9223372036854775807"], r"qsgf train-rl: iql.steps must be <= 1000000000"),
+        (["pretrain", PRETRAIN, "--set", "train.max_steps=4611686018427387904"], r"qsgf pretrain: train.max_steps must be <= 1000000000"),
+        (["pretrain", PRETRAIN, "--set", "train.batch_size=1099511627776"], r"qsgf pretrain: train.batch_size must be <= 65536"),
     ],
 )
 def test_a_value_past_its_bound_is_refused_naming_the_key_and_the_bound(tmp_path, capsys, argv, message):
@@ -663,3 +667,54 @@ def test_eval_train_rl_and_demo_say_what_to_do_for_their_own_command(lowdim_data
         ["demo", "--out", str(picture), "--steps", "1", "--size", "16"], r"qsgf demo: --out: .*picture is a file; give a folder", capsys
     )
     assert picture.read_text() == "mine"
+
+
+def test_a_dataset_of_another_ring_or_part_of_one_is_refused_where_a_ring_is_read(tabletop, encoder, tmp_path, capsys):
+    """Cameras are matched by their ring's size, not only their names: the probe of a ring-6
+    encoder on ring0, ring1 of a ring of 8, pretraining on part of a ring or with data.ring_views
+    overridden, each one line and nothing written."""
+    model, _ = encoder
+    other = Path(shutil.copy(tabletop, tmp_path / "ring8.h5"))
+    with h5py.File(other, "a") as f:
+        f.attrs["ring_views"] = 8  # the same names, the positions of a ring of 8: other cameras
+    refused(
+        ["probe", str(model), str(other), "--out", str(tmp_path / "p.json")],
+        r"qsgf probe: dataset: .*ring8.h5 holds cameras of a ring of 8, the encoder's ring has 6 \(collect with --views 6",
+        capsys,
+    )
+    refused(
+        pretrain_argv(other, tmp_path / "run"),
+        r"qsgf pretrain: data.dataset: .*ring8.h5 holds cameras .* of a ring of 8, not the whole ring",
+        capsys,
+    )
+    refused(
+        pretrain_argv(tabletop, tmp_path / "run", "data.ring_views=3"),
+        r"qsgf pretrain: data.ring_views: .* holds a ring of 6 cameras, got 3",
+        capsys,
+    )
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ring8.h5"]
+
+
+def test_outputs_are_never_written_over_a_link_and_a_pipe_is_no_dataset(tmp_path, capsys):
+    import os
+
+    from qsgf.atomic import atomic_path
+
+    link = tmp_path / "x.h5"
+    link.symlink_to(tmp_path / "elsewhere" / "missing.h5")
+    argv = ["collect", "--env", "robosuite:Lift", "--views", "0", "--episodes", "1", "--steps", "2", "--out", str(link), "--quiet"]
+    refused(argv, r"qsgf collect: out: .*x.h5 is a link; qsgf writes no dataset over or through a link", capsys)
+    with pytest.raises(FileExistsError, match="is a link; qsgf writes no output over or through a link"):
+        with atomic_path(link):
+            pass
+    assert link.is_symlink() and not (tmp_path / "elsewhere").exists()
+    pipe = tmp_path / "pipe.h5"
+    os.mkfifo(pipe)
+    refused(["dataset", "info", str(pipe)], r"qsgf dataset info: .*pipe.h5 is not a regular file \(a pipe, socket or device\)", capsys)
+
+
+@pytest.mark.parametrize("argv, key", [(["train-rl", RL], "out"), (["pretrain", PRETRAIN], "train.out")])
+def test_an_empty_output_folder_is_refused_not_taken_for_the_current_one(tmp_path, capsys, monkeypatch, argv, key):
+    monkeypatch.chdir(tmp_path)
+    refused([*argv, "--set", f'{key}=""'], rf"qsgf {argv[0]}: {key}: give the run's folder", capsys)
+    assert not any(tmp_path.iterdir())

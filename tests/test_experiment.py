@@ -150,6 +150,10 @@ def test_toy_grid_table_failure_and_resume(tmp_path):
             {"tasks": ("robosuite:Lift", "maniskill:PickCube"), "collect": CollectSection(views=4, wrist=True)},
             r"collect.wrist: the gripper's camera is robosuite's; \['maniskill:PickCube'\] have none",
         ),
+        (
+            {"collect": CollectSection(views=2, wrist=True)},
+            r"collect.wrist: the gripper's camera follows a camera ring of collect.views other than 2",
+        ),
     ],
 )
 def test_the_whole_grid_is_checked_before_anything_runs(tmp_path, change, message):

@@ -448,6 +448,7 @@ def test_the_gripper_camera_follows_the_hand_and_agrees_with_the_ring():
         ({"views": 4, "ring_subset": [0, 5]}, r"ring_subset must index the 4 ring views \(positions 0..3 and 4"),
         ({"views": 4, "wrist": True, "ring_subset": [0, 1]}, r"wrist: the gripper's camera is ring position 4; add it"),
         ({"wrist": True}, r"wrist: the gripper's camera is rendered after a camera ring"),
+        ({"views": 4, "wrist": "false"}, r"wrist: True or False \(the gripper's camera after the ring's\), got 'false'"),
     ],
 )
 def test_the_gripper_camera_is_asked_for_as_a_ring_position(options, message):
@@ -477,7 +478,7 @@ def test_an_encoder_with_the_gripper_camera_pretrains_and_observes_the_env(tmp_p
     ring = collect(CollectConfig(out=tmp_path / "ring.h5", episodes=2, wrist=True, **small), progress=False)["path"]
     seen = collect(CollectConfig(out=tmp_path / "rl.h5", episodes=1, seed=1, ring_subset=(0, 1, 4), **small), progress=False)["path"]
     with MultiViewDataset(ring) as ds, MultiViewDataset(seen) as rl:
-        assert ds.attrs["cameras"][-1] == "wrist" and ds.attrs["wrist"] and rl.attrs["wrist"]
+        assert ds.attrs["cameras"][-1] == rl.attrs["cameras"][-1] == "wrist" and ds.full_ring() == (4, True)
         assert rl.ring_columns([0, 1, 4], 4) == [0, 1, 2]
         first = rl.episode(0)
         reset_seed, step = int(first["reset_seed"]), {k: first[k][0] for k in ("rgb", "depth", "K", "cam2world")}

@@ -18,8 +18,11 @@ from typing import Iterator
 def atomic_path(path: str | os.PathLike, suffix: str = ".tmp") -> Iterator[str]:
     """Yields a temporary path to write; renames it to `path` if the block succeeds, removes
     it otherwise. `suffix` matters to writers that choose the format by extension. Temporary
-    files of `path` left by a killed writer are removed first."""
+    files of `path` left by a killed writer are removed first. A link at `path` is refused, never
+    replaced or written through (the commands refuse it before their work; this is the last guard)."""
     path = Path(path)
+    if path.is_symlink():
+        raise FileExistsError(f"{path} is a link; qsgf writes no output over or through a link: give another path")
     path.parent.mkdir(parents=True, exist_ok=True)
     _remove_orphans(path, suffix)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f"{path.name}.{os.getpid()}.", suffix=suffix)

@@ -27,6 +27,11 @@ class ConfigError(ValueError):
     pass
 
 
+# The most gradient steps, epochs or environment steps a config may ask for: far beyond any run
+# (robomimic's longest are a few million steps), low enough that a typo is refused, not run.
+MAX_STEPS = 10**9
+
+
 @dataclasses.dataclass(frozen=True)
 class Range:
     """Bounds of a numeric field (or of each element of a tuple field)."""

@@ -47,7 +47,7 @@ from qsgf.model.losses import psnr
 
 @dataclass
 class NeRFConfig:
-    rays: Annotated[int, Range(ge=1)] = 256  # per sample and step (at most the target's pixels are drawn)
+    rays: Annotated[int, Range(ge=1, le=1_000_000)] = 256  # per sample and step (at most the target's pixels are drawn)
     # Samples along each ray: the importance sampling needs two coarse depths to draw between;
     # NeRF takes 64 and 128, and every sample is a row through the MLP per ray.
     coarse: Annotated[int, Range(ge=2, le=1024)] = 32

@@ -331,6 +331,8 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict:
 
     if Path(cfg.out).is_dir():
         raise IsADirectoryError(f"out: {cfg.out} is a directory; give the dataset's file name, e.g. {Path(cfg.out) / 'data.h5'}")
+    if Path(cfg.out).is_symlink():
+        raise FileExistsError(f"out: {cfg.out} is a link; qsgf writes no dataset over or through a link: give another out")
     with exclusive(cfg.out, "out"):
         return _collect(cfg, progress)
 
@@ -420,8 +422,6 @@ def _collect(cfg: CollectConfig, progress: bool) -> dict:
             "action_noise": cfg.action_noise,
             "mesh_detail": cfg.mesh_detail,
         }
-        if cfg.wrist or (cfg.ring_subset and cfg.views in cfg.ring_subset):
-            meta["wrist"] = True  # the gripper's camera is ring position `ring_views` (qsgf.envs.base.WRIST_CAMERA)
         if cfg.recoveries > 0:
             meta["recoveries"] = cfg.recoveries
         if not cfg.successes_only:

@@ -33,7 +33,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from qsgf.atomic import QSGF_DATASET, atomic_path, check_writable_folder, file_kind, read_json
-from qsgf.envs.base import ring_camera_names
+from qsgf.envs.base import WRIST_CAMERA, ring_camera_names
 
 FORMAT = "qsgf-multiview-1"
 OBSERVATION_KEYS = ("rgb", "depth", "K", "cam2world", "segmentation", "proprio")
@@ -85,6 +85,8 @@ class DatasetWriter:
         self.partial = self.path.with_name(self.path.name + ".partial")
         if self.path.is_dir():
             raise IsADirectoryError(f"out: {self.path} is a directory; give the dataset's file name, e.g. {self.path / 'data.h5'}")
+        if self.path.is_symlink():
+            raise FileExistsError(f"out: {self.path} is a link; qsgf writes no dataset over or through a link: give another out")
         if self.path.exists():
             kind = file_kind(self.path)
             if kind != QSGF_DATASET:  # --overwrite makes a dataset again, never replaces a file of another kind
@@ -174,6 +176,8 @@ class MultiViewDataset:
         self.path = Path(path)
         if self.path.is_dir():
             raise DatasetError(f"{self.path} is a directory, not a dataset file")
+        if self.path.exists() and not self.path.is_file():
+            raise DatasetError(f"{self.path} is not a regular file (a pipe, socket or device), not a dataset file")
         if not self.path.exists():
             partial = self.path.with_name(self.path.name + ".partial")
             hint = f" ({partial} holds an interrupted collection: re-run the same collect command to finish it)" if partial.exists() else ""
@@ -209,11 +213,40 @@ class MultiViewDataset:
             out[k] = v
         return out
 
+    def ring_size(self) -> int | None:
+        """The size of the camera ring this dataset's ring cameras belong to (`collect --views N`,
+        whatever `--ring-subset` rendered of it), None for named cameras."""
+        names = list(self.attrs["cameras"])
+        if not any(n.startswith("ring") for n in names):
+            return None
+        return int(self.attrs.get("ring_views", sum(n.startswith("ring") for n in names)))
+
+    def full_ring(self, what: str = "dataset") -> tuple[int, bool] | None:
+        """(ring size, whether the gripper's camera follows it) of a dataset holding a whole
+        camera ring in order (`collect --views N [--wrist]`, no `--ring-subset`), None for named
+        cameras; a one-line DatasetError naming `what` for part of a ring."""
+        names, size = list(self.attrs["cameras"]), self.ring_size()
+        if size is None:
+            return None
+        wrist = WRIST_CAMERA in names
+        if names != ring_camera_names(list(range(size)) + ([size] if wrist else []), size):
+            raise DatasetError(
+                f"{what}: {self.path} holds cameras {names} of a ring of {size}, not the whole ring in order "
+                f"(collect with --views {size}{' --wrist' if wrist else ''} and no --ring-subset)"
+            )
+        return size, wrist
+
     def ring_columns(self, positions: Sequence[int], ring_views: int) -> list[int]:
         """The columns of this dataset's cameras that hold ring positions `positions` (of a
         ring of `ring_views`), in that order; a one-line error saying how to collect them when
-        some are missing."""
+        some are missing, or when its cameras belong to a ring of another size."""
         names = list(self.attrs["cameras"])
+        size = self.ring_size()
+        if size is not None and size != ring_views:
+            raise DatasetError(
+                f"dataset: {self.path} holds cameras of a ring of {size}, the encoder's ring has {ring_views} (collect with "
+                f"--views {ring_views} --ring-subset {','.join(map(str, positions))})"
+            )
         wanted = ring_camera_names(positions, ring_views)
         missing = [n for n in wanted if n not in names]
         if missing:

@@ -63,6 +63,8 @@ class MultiViewEnv(gym.Env):
             options["mesh_detail"] = mesh_detail
         if ring_subset is not None:
             options["ring_subset"] = list(ring_subset)
+        if not isinstance(wrist, bool):
+            raise ValueError(f"wrist: True or False (the gripper's camera after the ring's), got {wrist!r}")
         if wrist or (ring_subset is not None and views in ring_subset):
             if not simulator(env_id).wrist_camera:
                 raise ValueError(

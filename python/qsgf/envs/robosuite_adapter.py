@@ -169,6 +169,8 @@ class RobosuiteAdapter:
         if horizon is not None and check_count(horizon, "horizon", MAX_HORIZON) < 1:
             raise ValueError(f"horizon must be >= 1, got {horizon}")
         self._ring = views
+        if not isinstance(wrist, bool):
+            raise ValueError(f"wrist: True or False (the gripper's camera after the ring's), got {wrist!r}")
         if wrist and not views:
             raise ValueError(f"wrist: the gripper's camera is rendered after a camera ring: give views (--views N), got views {views}")
         # ring_subset: render only these positions of the `views` ring (e.g. an RL agent's two

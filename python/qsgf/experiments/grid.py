@@ -137,7 +137,7 @@ class ExperimentConfig:
     collect_per_task: dict[str, dict[str, Any]] = field(default_factory=dict)
     pretrain_per_task: dict[str, dict[str, Any]] = field(default_factory=dict)
     rl_per_task: dict[str, dict[str, Any]] = field(default_factory=dict)
-    workers: Annotated[int, Range(ge=1)] = 1  # processes running a stage's independent jobs (RL cells) side by side
+    workers: Annotated[int, Range(ge=1, le=1024)] = 1  # processes running a stage's independent jobs (RL cells) side by side
     # The results ledger every finished seed's line is appended to (qsgf.experiments.ledger),
     # e.g. "docs/results/ledger.jsonl" of a checkout; "": none.
     ledger: str = ""
@@ -308,6 +308,10 @@ def validate(cfg: ExperimentConfig) -> None:
     no_wrist = [t for t in cfg.tasks if cfg.collect.wrist and not simulator(t).wrist_camera]
     if no_wrist:
         raise ValueError(f"collect.wrist: the gripper's camera is robosuite's; {no_wrist} have none here")
+    if cfg.collect.wrist and cfg.collect.views == 2:
+        raise ValueError(
+            "collect.wrist: the gripper's camera follows a camera ring of collect.views other than 2 (robosuite's 2 are its named cameras)"
+        )
     if any(i > cfg.collect.views for i in cfg.input_views):
         raise ValueError(
             f"input_views: the encoder's inputs are ring positions of the {cfg.collect.views} collect.views, got {list(cfg.input_views)}"

@@ -19,7 +19,7 @@ from typing import Annotated
 import torch
 import torch.nn.functional as F
 
-from qsgf.config import Range
+from qsgf.config import MAX_STEPS, Range
 
 MAX_WEIGHT = 1000.0  # the largest loss weight (LossWeights)
 
@@ -95,7 +95,7 @@ class LossWeights:
     beta2: Annotated[float, Range(ge=0, le=MAX_WEIGHT)] = 0.6
     eta: Annotated[float, Range(ge=0, le=1)] = 0.99
     lam: Annotated[float, Range(ge=0, le=1)] = 0.8
-    warmup_iterations: Annotated[int, Range(ge=0)] = 5000
+    warmup_iterations: Annotated[int, Range(ge=0, le=MAX_STEPS)] = 5000
     # A departure from the paper, off by default: splat the Gaussians of another scene of the
     # batch beside each scene's own, decoded with this scene's z (QGFSObjective.forward).
     distractors: bool = False

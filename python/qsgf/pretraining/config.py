@@ -14,8 +14,7 @@ from typing import Annotated, Literal
 
 import numpy as np
 
-from qsgf.config import Range
-from qsgf.envs.base import WRIST_CAMERA
+from qsgf.config import MAX_STEPS, Range
 from qsgf.model.encoder import EncoderConfig
 from qsgf.model.losses import LossWeights
 from qsgf.model.qgfs import WORLD_LIMIT, QGFSConfig
@@ -29,9 +28,9 @@ class DataSection:
     # HSE maps: "auto" = the file `qsgf semantics DATASET` writes by default, if present;
     # "" = none (RGB only); or a path.
     semantics: str = "auto"
-    inputs: Annotated[int, Range(ge=1)] = 2
+    inputs: Annotated[int, Range(ge=1, le=64)] = 2
     input_views: Annotated[tuple[int, ...], Range(ge=0)] = ()
-    holdout_episodes: Annotated[int, Range(ge=0)] = 1
+    holdout_episodes: Annotated[int, Range(ge=0, le=1_000_000)] = 1
     # World box (xmin, ymin, zmin, xmax, ymax, zmax) of the scene to represent; () = the
     # dataset's "workspace" attribute (written by `qsgf collect`).
     workspace: Annotated[tuple[float, ...], Range(ge=-WORLD_LIMIT, le=WORLD_LIMIT)] = ()
@@ -44,10 +43,10 @@ class DataSection:
 @dataclass
 class TrainSection:
     out: str = "runs/pretrain"
-    epochs: Annotated[int, Range(ge=1)] = 10
-    max_steps: Annotated[int, Range(ge=0)] = 0  # > 0: stop after this many steps (whatever epochs says)
+    epochs: Annotated[int, Range(ge=1, le=MAX_STEPS)] = 10
+    max_steps: Annotated[int, Range(ge=0, le=MAX_STEPS)] = 0  # > 0: stop after this many steps (whatever epochs says)
     lr: Annotated[float, Range(gt=0, le=1)] = 5e-5
-    batch_size: Annotated[int, Range(ge=1)] = 4
+    batch_size: Annotated[int, Range(ge=1, le=65536)] = 4
     seed: Annotated[int, Range(ge=0, le=2**32 - 1)] = 0  # 32 bits: each epoch's permutation is seeded with seed * 100_003 + epoch, in 64
     # Rasterizer and torch threads per process; 0 = torch's count in this process (all cores
     # for a command, a worker's share in `qsgf experiment`), divided among DDP processes.
@@ -62,11 +61,11 @@ class TrainSection:
     # the rendering and the losses stay in float32, and so do the weights and the optimiser).
     # bf16 pays where the CPU has AMX or AVX-512 BF16 units, or on a GPU (benches/RESULTS-pretrain.md).
     precision: Literal["fp32", "bf16"] = "fp32"
-    log_every: Annotated[int, Range(ge=1)] = 10
-    image_every: Annotated[int, Range(ge=1)] = 200
-    checkpoint_every: Annotated[int, Range(ge=1)] = 200
-    eval_every: Annotated[int, Range(ge=1)] = 200
-    eval_samples: Annotated[int, Range(ge=1)] = 16
+    log_every: Annotated[int, Range(ge=1, le=MAX_STEPS)] = 10
+    image_every: Annotated[int, Range(ge=1, le=MAX_STEPS)] = 200
+    checkpoint_every: Annotated[int, Range(ge=1, le=MAX_STEPS)] = 200
+    eval_every: Annotated[int, Range(ge=1, le=MAX_STEPS)] = 200
+    eval_samples: Annotated[int, Range(ge=1, le=100_000)] = 16
     # A dataset of the task seen by the encoder's input cameras, with the object state (e.g. the
     # RL data, episodes the pretraining never sees): at every evaluation, the linear probe's
     # held-out error of z (qsgf.probe) is logged beside the held-out PSNR (probe/position_mm,
@@ -218,15 +217,21 @@ def resolve(cfg: PretrainConfig) -> Resolved:
     out = copy.deepcopy(cfg)
     with MultiViewDataset(dataset) as ds:
         attrs, episodes = ds.attrs, len(ds)
+        ring = ds.full_ring("data.dataset")  # (size, wrist) of a camera ring; None: named cameras
         own = METHODS[cfg.method].resolve
         if own is not None:  # the method's own settings from the dataset (its registry entry)
             own(out, ds)
     cameras = list(attrs["cameras"])
-    out.data.ring_views = out.data.ring_views or len(cameras) - (WRIST_CAMERA in cameras)
-    if out.data.wrist and cameras[out.data.ring_views :] != [WRIST_CAMERA]:
+    size, wrist = ring or (len(cameras), False)
+    if cfg.data.ring_views and cfg.data.ring_views != size:
         raise ValueError(
-            f"data.wrist: {dataset} has cameras {cameras}, not a ring of {out.data.ring_views} and the gripper's camera "
-            f"after it (collect with --views {out.data.ring_views} --wrist)"
+            f"data.ring_views: {dataset} holds a ring of {size} cameras, got {cfg.data.ring_views} (leave it out: it is set from the dataset)"
+        )
+    out.data.ring_views = size
+    if out.data.wrist and not wrist:
+        raise ValueError(
+            f"data.wrist: {dataset} has cameras {cameras}, not a ring of {size} and the gripper's camera after it "
+            f"(collect with --views {size} --wrist)"
         )
     if out.model.workspace:
         out.model.workspace = check_workspace(out.model.workspace, "model.workspace")

@@ -41,8 +41,9 @@ def render_novel_views(
         if not 0 <= episode < len(ds):
             raise ValueError(f"episode: {dataset} has episodes 0..{len(ds) - 1}, got {episode}")
         ep = ds.episode(episode)
+        ring = ds.full_ring()
     num_views, H, W = ep["rgb"].shape[1:4]
-    if num_views != cfg.data.ring_views + cfg.data.wrist:
+    if num_views != cfg.data.ring_views + cfg.data.wrist or (ring is not None and ring[0] != cfg.data.ring_views):
         raise ValueError(
             f"dataset: {dataset} has {num_views} cameras per state, the model was pretrained on a ring of {cfg.data.ring_views}"
             + (" and the gripper's camera" if cfg.data.wrist else "")

@@ -148,6 +148,8 @@ def pretrain(cfg: PretrainConfig, resume: bool = True, progress: bool = True) ->
     at a time (under torchrun, rank 0 holds the folder)."""
     if cfg.method not in METHODS:  # before the dataset is opened or anything written
         raise ValueError(f"method must be one of {list(METHODS)}, got {cfg.method!r}")
+    if not str(cfg.train.out).strip():
+        raise ValueError("train.out: give the run's folder, e.g. runs/pretrain (an empty path would write into the current folder)")
     if int(os.environ.get("RANK", "0")) != 0:
         return _pretrain(cfg, resume, progress)
     with exclusive(Path(cfg.train.out), "train.out", folder=True):

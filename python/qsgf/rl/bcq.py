@@ -27,14 +27,14 @@ import numpy as np
 import torch
 from torch import nn
 
-from qsgf.config import NonEmpty, Range
+from qsgf.config import MAX_STEPS, NonEmpty, Range
 from qsgf.devices import module_device
 from qsgf.rl.nets import HIDDEN, LEARNING_RATE, LOSS_WEIGHT, adam, mlp, polyak_update
 
 
 @dataclass
 class BCQConfig:
-    steps: Annotated[int, Range(ge=1)] = 100_000
+    steps: Annotated[int, Range(ge=1, le=MAX_STEPS)] = 100_000
     batch_size: Annotated[int, Range(ge=1, le=65_536)] = 100
     lr: Annotated[float, LEARNING_RATE] = 1e-3
     gamma: Annotated[float, Range(ge=0, le=1)] = 0.99

@@ -9,7 +9,7 @@ import os
 from dataclasses import dataclass, field, make_dataclass
 from typing import Annotated
 
-from qsgf.config import NonEmpty, Range, Unique
+from qsgf.config import MAX_STEPS, NonEmpty, Range, Unique
 from qsgf.reset_seeds import SEED_STRIDE
 from qsgf.rl.algorithms import ALGORITHMS
 from qsgf.rl.encoders import LOWDIM, EncoderSection
@@ -30,7 +30,7 @@ class EnvSection:
 class EvalSection:
     # At most SEED_STRIDE episodes each: every RL seed has that many evaluation reset seeds per stream.
     episodes: Annotated[int, Range(ge=1, le=SEED_STRIDE)] = 10
-    every: Annotated[int, Range(ge=1)] = 1000  # gradient steps between evaluations of offline algorithms
+    every: Annotated[int, Range(ge=1, le=MAX_STEPS)] = 1000  # gradient steps between evaluations of offline algorithms
     # Offline algorithms keep the policy of their best evaluation (best.pt), as robomimic keeps
     # its best-rollout checkpoint. Chosen on the same episodes, its rate is optimistic; with
     # best_episodes > 0 it is evaluated again on that many episodes no evaluation used, and
@@ -47,12 +47,12 @@ class RunSection:
     # runs a gradient step about twice as fast as two on a 2-core machine (per-op overheads);
     # 0 keeps torch's default. Run seeds or cells side by side instead (qsgf experiment's workers).
     threads: Annotated[int, Range(ge=0, le=4096)] = 1
-    workers: Annotated[int, Range(ge=1)] = 1  # seeds trained side by side, each in a process of its own
+    workers: Annotated[int, Range(ge=1, le=1024)] = 1  # seeds trained side by side, each in a process of its own
     # Where the encoder and the networks run: "auto" (CUDA if torch sees a GPU, else CPU), "cpu",
     # "cuda" or "cuda:N".
     device: str = "auto"
     out: str = "runs/rl"
-    log_every: Annotated[int, Range(ge=1)] = 100  # gradient steps between the losses' TensorBoard scalars (offline)
+    log_every: Annotated[int, Range(ge=1, le=MAX_STEPS)] = 100  # gradient steps between the losses' TensorBoard scalars (offline)
     dataset: str = ""  # offline data, or DAPG's demonstrations (a qsgf collect file)
     seeds: Annotated[tuple[int, ...], NonEmpty(), Unique(), Range(ge=0)] = (0,)
     encoder: EncoderSection = field(default_factory=EncoderSection)

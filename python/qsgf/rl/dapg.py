@@ -37,7 +37,7 @@ import torch
 from torch import nn
 
 from qsgf.atomic import RL_CHECKPOINT, atomic_save, load_checkpoint
-from qsgf.config import NonEmpty, Range
+from qsgf.config import MAX_STEPS, NonEmpty, Range
 from qsgf.devices import resolve_device
 from qsgf.progress import bar as progress_bar
 from qsgf.rl.latent_env import rollout_success
@@ -48,24 +48,24 @@ from qsgf.runs import check_same_run, tensorboard, write_curve
 
 @dataclass
 class DAPGConfig:
-    total_steps: Annotated[int, Range(ge=1)] = 100_000  # environment steps, all envs together
+    total_steps: Annotated[int, Range(ge=1, le=MAX_STEPS)] = 100_000  # environment steps, all envs together
     # Envs simulated at once: ManiSkill3's batched GPU simulation runs thousands, one simulator each per-env.
     num_envs: Annotated[int, Range(ge=1, le=4096)] = 2
-    rollout_steps: Annotated[int, Range(ge=1)] = 200  # per env and iteration
+    rollout_steps: Annotated[int, Range(ge=1, le=MAX_STEPS)] = 200  # per env and iteration
     gamma: Annotated[float, Range(ge=0, le=1)] = 0.95
     gae_lambda: Annotated[float, Range(ge=0, le=1)] = 0.95
     clip: Annotated[float, Range(gt=0)] = 0.2
     lr: Annotated[float, LEARNING_RATE] = 3e-4
-    update_epochs: Annotated[int, Range(ge=1)] = 10
-    minibatches: Annotated[int, Range(ge=1)] = 4
+    update_epochs: Annotated[int, Range(ge=1, le=MAX_STEPS)] = 10
+    minibatches: Annotated[int, Range(ge=1, le=1_000_000)] = 4
     vf_coef: Annotated[float, Range(ge=0)] = 0.5
     ent_coef: Annotated[float, Range(ge=0)] = 0.0
     max_grad_norm: Annotated[float, Range(gt=0)] = 0.5
     demo_coef: Annotated[float, Range(ge=0)] = 0.1  # lambda_0
     demo_decay: Annotated[float, Range(ge=0, le=1)] = 0.995  # lambda_{k+1} = demo_decay * lambda_k
-    bc_epochs: Annotated[int, Range(ge=0)] = 50  # behaviour-cloning warm start on the demonstrations
+    bc_epochs: Annotated[int, Range(ge=0, le=MAX_STEPS)] = 50  # behaviour-cloning warm start on the demonstrations
     bc_lr: Annotated[float, LEARNING_RATE] = 1e-3
-    bc_batch: Annotated[int, Range(ge=1)] = 256
+    bc_batch: Annotated[int, Range(ge=1, le=10_000_000)] = 256
     hidden: Annotated[tuple[int, ...], NonEmpty(), HIDDEN] = (256, 256)
     # log of the policy's initial std: actions are in [-1, 1], so std e^2 = 7.4 already covers
     # them many times over, and e^-20 = 2e-9 explores nothing.

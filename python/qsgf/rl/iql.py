@@ -27,14 +27,14 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from qsgf.config import NonEmpty, Range
+from qsgf.config import MAX_STEPS, NonEmpty, Range
 from qsgf.devices import module_device
 from qsgf.rl.nets import HIDDEN, LEARNING_RATE, adam, mlp, polyak_update
 
 
 @dataclass
 class IQLConfig:
-    steps: Annotated[int, Range(ge=1)] = 100_000  # gradient steps
+    steps: Annotated[int, Range(ge=1, le=MAX_STEPS)] = 100_000  # gradient steps
     batch_size: Annotated[int, Range(ge=1, le=65_536)] = 100
     lr: Annotated[float, LEARNING_RATE] = 1e-4
     gamma: Annotated[float, Range(ge=0, le=1)] = 0.99

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from qsgf.config import NonEmpty, Range
+from qsgf.config import MAX_STEPS, NonEmpty, Range
 from qsgf.devices import module_device
 from qsgf.rl.bcq import BCQ, BCQConfig
 from qsgf.rl.nets import HIDDEN, LEARNING_RATE, adam, mlp
@@ -32,11 +32,11 @@ from qsgf.rl.offline_data import Transitions
 
 @dataclass
 class IRISConfig:
-    steps: Annotated[int, Range(ge=1)] = 100_000
+    steps: Annotated[int, Range(ge=1, le=MAX_STEPS)] = 100_000
     batch_size: Annotated[int, Range(ge=1, le=65_536)] = 100
     lr: Annotated[float, LEARNING_RATE] = 1e-3
     gamma: Annotated[float, Range(ge=0, le=1)] = 0.99
-    horizon: Annotated[int, Range(ge=1)] = 10  # subgoal horizon H
+    horizon: Annotated[int, Range(ge=1, le=10_000)] = 10  # subgoal horizon H
     proposals: Annotated[int, Range(ge=1, le=10_000)] = 100  # subgoals sampled by the planner when acting (as BCQ's rollout_samples)
     # subgoals sampled per H-step-ahead state for the critic's target (robomimic's IRIS:
     # value_planner.value.critic.num_action_samples = 10; sampling `proposals` here cost 10x)

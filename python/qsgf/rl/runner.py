@@ -307,6 +307,8 @@ def _check(cfg: RLConfig) -> tuple[torch.device, int, SceneEncoder]:
     from qsgf.envs.registry import check_control_mode, check_task
 
     algorithm(cfg.algorithm)
+    if not str(cfg.out).strip():
+        raise ValueError("out: give the run's folder, e.g. runs/rl (an empty path would write into the current folder)")
     check_run_folder(Path(cfg.out))
     if not cfg.dataset:
         raise ValueError("dataset: give the qsgf dataset to learn from (offline data, or DAPG's demonstrations)")
@@ -330,6 +332,11 @@ def _check(cfg: RLConfig) -> tuple[torch.device, int, SceneEncoder]:
     batched_simulation(cfg, device)
     object_dim = dataset_object_dim(cfg.dataset)
     encoder = load_scene_encoder(cfg.encoder, cfg.env.size, cfg.env.size, object_dim, device)  # the one load of this process
+    if encoder.input_views:  # the dataset holds the encoder's cameras: before the run folder is claimed
+        from qsgf.data.dataset import MultiViewDataset
+
+        with MultiViewDataset(cfg.dataset) as ds:
+            ds.ring_columns(encoder.input_views, encoder.ring_views)
     return device, object_dim, encoder
 
 

@@ -192,6 +192,8 @@ def compute_maps(
             )
     if out.is_dir():  # before the lock beside it is taken
         raise ValueError(f"out: {out} is a directory; give the maps file's name, e.g. {out / 'maps.h5'}")
+    if out.is_symlink():
+        raise FileExistsError(f"out: {out} is a link; qsgf writes no maps over or through a link: give another out")
     if out.exists() and (kind := file_kind(out)) != HSE_MAPS:  # --overwrite makes maps again, never replaces another kind of file
         raise ValueError(
             f"out: {out} exists and is not a maps file of `qsgf semantics` (it is a {kind}); --overwrite replaces maps only: give another out"
