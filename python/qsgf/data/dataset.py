@@ -240,6 +240,8 @@ class MultiViewDataset:
         """The columns of this dataset's cameras that hold ring positions `positions` (of a
         ring of `ring_views`), in that order; a one-line error saying how to collect them when
         some are missing, or when its cameras belong to a ring of another size."""
+        if not positions:  # an encoder of no camera (the privileged state)
+            return []
         names = list(self.attrs["cameras"])
         size = self.ring_size()
         if size is not None and size != ring_views:
