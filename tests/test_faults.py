@@ -221,7 +221,10 @@ OUT_KEYS = {"collect": "--out", "experiment": "out", "pretrain": "train.out", "t
         (["collect", "--views", "0", "--workers", "100000"], r"qsgf collect: --workers must be between 1 and 256"),
         (["collect", "--episodes", "1000000000"], r"qsgf collect: --episodes must be between 1 and 1,000,000"),
         (["collect", "--size", "100000"], r"qsgf collect: --size must be between 8 and 2,048, got 100000"),
-        (["collect", "--views", "12", "--ring-subset", "0,0"], r"qsgf collect: ring_subset must index the 12 ring views, each once"),
+        (
+            ["collect", "--views", "12", "--ring-subset", "0,0"],
+            r"qsgf collect: ring_subset must index the 12 ring views \(positions 0..11 and 12 \(the gripper's camera\)\), each once",
+        ),
         (["collect", "--ring-subset", "5"], r"qsgf collect: ring_subset selects positions of a camera ring: give views"),
         (
             ["collect", "--policy", "demo", "--env", "maniskill:PickCube", "--replays", "2"],
