@@ -212,8 +212,8 @@ def test_each_shipped_grid_runs_one_of_its_tasks_alone(path, monkeypatch):
 
 
 def test_rl_data_with_recoveries_is_a_file_of_its_own(tmp_path, monkeypatch):
-    """Lift's RL data with recoveries is named for them and collected with them; Can's, whose
-    demonstrator makes none, is the plain file."""
+    """Lift's and Can's RL data with recoveries are named for them and collected with them;
+    Square's, whose demonstrator makes none, is the plain file."""
     import qsgf.data.collect as collect_module
     from qsgf.experiments.grid import Paths
     from qsgf.experiments.stages import stage_rl_data
@@ -222,12 +222,13 @@ def test_rl_data_with_recoveries_is_a_file_of_its_own(tmp_path, monkeypatch):
     cfg.collect = CollectSection(views=4, size=16, rl_episodes=2, rl_steps=80, recoveries=0.25)
     paths = Paths(cfg)
     assert paths.rl_data("robosuite:Lift", 2).name == "robosuite-Lift-rl-in2-16-rec0.25.h5"
-    assert paths.rl_data("robosuite:Can", 2).name == "robosuite-Can-rl-in2-16.h5"
+    assert paths.rl_data("robosuite:Can", 2).name == "robosuite-Can-rl-in2-16-rec0.25.h5"
+    assert paths.rl_data("robosuite:Square", 2).name == "robosuite-Square-rl-in2-16.h5"
     seen = []
     monkeypatch.setattr(collect_module, "collect", lambda c, progress: seen.append(c))
-    stage_rl_data(cfg, "robosuite:Lift", 2)
-    stage_rl_data(cfg, "robosuite:Can", 2)
-    assert [c.recoveries for c in seen] == [0.25, 0.0] and seen[0].out == paths.rl_data("robosuite:Lift", 2)
+    for task in ("robosuite:Lift", "robosuite:Can", "robosuite:Square"):
+        stage_rl_data(cfg, task, 2)
+    assert [c.recoveries for c in seen] == [0.25, 0.25, 0.0] and seen[1].out == paths.rl_data("robosuite:Can", 2)
 
 
 def test_the_gripper_camera_is_collected_seen_and_pretrained_on_as_the_last_ring_position(tmp_path, monkeypatch):

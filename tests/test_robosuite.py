@@ -175,36 +175,43 @@ def test_lift_demonstrations_never_rest_before_success(tmp_path):
     assert noisy_dims(CanPolicy([0.0, 0.0, 0.0]), 7) == [0, 1, 2]
 
 
-def test_lift_recoveries_miss_the_first_grasp_and_then_lift(tmp_path):
-    """With recoveries = 1 every episode first closes the fingers on nothing beside the cube,
-    opens them while rising, and then grasps and lifts: the gripper command goes closed, open,
-    closed, and at the first closing the fingers shut (gap < 2 cm) with the cube where it was."""
+@pytest.mark.parametrize(
+    "task, steps, object_key, beside, commands",
+    [("Lift", 120, "cube_pos", 0.015, 4), ("Can", 300, "Can_pos", 0.04, 5)],  # commands: closed, open, closed (and Can's release)
+)
+def test_recoveries_miss_the_first_grasp_and_then_succeed(tmp_path, task, steps, object_key, beside, commands):
+    """With recoveries = 1 every episode first closes the fingers on nothing beside the object
+    (Lift's cube, Can's can: 45-60 mm from its centre, where the image policies miss), opens
+    them while rising, and then grasps and succeeds: the gripper command goes closed, open,
+    closed, and at the first closing the fingers shut (gap < 2 cm) with the object beside them."""
     from qsgf.data.collect import CollectConfig, collect
 
-    r = collect(
-        CollectConfig(env="robosuite:Lift", out=tmp_path / "rec.h5", episodes=3, steps=120, views=0, policy="scripted", recoveries=1.0),
-        progress=False,
+    config = CollectConfig(
+        env=f"robosuite:{task}", out=tmp_path / "rec.h5", episodes=3, steps=steps, views=0, policy="scripted", recoveries=1.0
     )
+    r = collect(config, progress=False)
     assert r["successes_new"] == 3
     with MultiViewDataset(r["path"]) as ds:
         assert ds.attrs["recoveries"] == 1.0
+        names = [name for name, _ in ds.attrs["object_layout"]]
+        start = sum(length for name, length in ds.attrs["object_layout"][: names.index(object_key)])
         for i in range(3):
             ep = ds.episode(i)
             grip = ep["actions"][:, 6]
             changes = np.flatnonzero(np.diff(grip) != 0)
-            assert grip[0] == -1 and len(changes) == 3, f"episode {i}: gripper commands change at {changes}"
+            assert grip[0] == -1 and len(changes) == commands - 1, f"episode {i}: gripper commands change at {changes}"
             reopened = changes[1] + 1  # the first step commanding open again
             gap = ep["proprio"][:, 7] - ep["proprio"][:, 8]
             assert gap[reopened] < 0.02, f"episode {i}: the first grasp held something (gap {gap[reopened]:.3f})"
-            eef, cube = ep["proprio"][:, :3], ep["object"][:, :3]  # robot0_eef_pos, cube_pos
-            assert np.linalg.norm((eef - cube)[changes[0] + 1, :2]) > 0.015  # closed beside the cube
+            eef, obj = ep["proprio"][:, :3], ep["object"][:, start : start + 3]  # robot0_eef_pos, the object's position
+            assert np.linalg.norm((eef - obj)[changes[0] + 1, :2]) > beside  # closed beside the object
             assert ep["success"][-1] and not ep["success"][:-1].any()
     with pytest.raises(ValueError, match="recoveries must be a fraction"):
         collect(CollectConfig(env="robosuite:Lift", out=tmp_path / "x.h5", policy="scripted", recoveries=1.5), progress=False)
     with pytest.raises(ValueError, match="recoveries needs policy 'scripted'"):
         collect(CollectConfig(env="robosuite:Lift", out=tmp_path / "x.h5", policy="random", recoveries=0.5), progress=False)
     with pytest.raises(ValueError, match="does not recover"):
-        collect(CollectConfig(env="robosuite:Can", out=tmp_path / "x.h5", views=0, policy="scripted", recoveries=0.5), progress=False)
+        collect(CollectConfig(env="robosuite:Square", out=tmp_path / "x.h5", views=0, policy="scripted", recoveries=0.5), progress=False)
     assert not (tmp_path / "x.h5").exists()
 
 

@@ -83,9 +83,6 @@ class CollectConfig:
     workers: int = 1  # processes rolling episodes side by side (scripted and random policies; module docstring)
 
 
-MISS_DISTANCE = (0.025, 0.035)  # metres beside the object that a recovery episode's first grasp is aimed
-
-
 class _DemoSlots:
     """Which demonstration fills each slot of the file, kept in the partial folder so that a
     resumed collection continues with the same ones: slot k takes demonstration k unless an
@@ -168,7 +165,7 @@ def _scripted_episode(env, scripted, cfg: CollectConfig, seed: int, bar) -> _Epi
         rng = np.random.default_rng(attempt_seed)
         episode = _Episode(env, env.reset(seed=attempt_seed), attempt_seed)
         if cfg.recoveries > 0 and rng.uniform() < cfg.recoveries:  # no draw without recoveries: the noise is as it was
-            angle, distance = rng.uniform(0.0, 2 * np.pi), rng.uniform(*MISS_DISTANCE)
+            angle, distance = rng.uniform(0.0, 2 * np.pi), rng.uniform(*scripted.miss_distance)
             scripted.reset(miss=distance * np.array([np.cos(angle), np.sin(angle)]))
         else:
             scripted.reset()
@@ -406,7 +403,9 @@ def _collect(cfg: CollectConfig, progress: bool) -> dict:
 
             scripted = make_policy(env)
         if cfg.recoveries > 0 and not getattr(scripted, "supports_recovery", False):
-            raise ValueError(f"recoveries: the scripted {env.env_id} demonstrator does not recover from a missed grasp (Lift's does)")
+            raise ValueError(
+                f"recoveries: the scripted {env.env_id} demonstrator does not recover from a missed grasp (Lift's and Can's do)"
+            )
         meta = {
             "env_id": env.env_id,
             "seed": cfg.seed,

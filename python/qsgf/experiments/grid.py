@@ -40,7 +40,7 @@ class CollectSection:
     rl_steps: Annotated[int, Range(ge=1, le=100_000)] = 60
     noise: Annotated[float, Range(ge=0, le=10)] = 0.1  # std on the demonstrators' translation commands (qsgf.data.collect)
     demo_replays: Annotated[int, Range(ge=0, le=1000)] = 6  # ManiSkill: noisy replays after each motion-planning demonstration
-    recoveries: Annotated[float, Range(ge=0, le=1)] = 0.0  # robosuite Lift: RL episodes whose first grasp misses and recovers
+    recoveries: Annotated[float, Range(ge=0, le=1)] = 0.0  # robosuite Lift, Can: RL episodes whose first grasp misses and recovers
     # robosuite: False keeps every pretraining episode as it ran for pretrain_steps, success or not
     # (qsgf.data.collect), so that short episodes can show many placements; the RL data is always successes.
     pretrain_successes_only: bool = True
@@ -228,8 +228,11 @@ class Paths:
         return self.root / "data" / f"{slug(task)}-rl-in{inputs}{wrist}-{self.cfg.collect.size}{recoveries}.h5"
 
     def recovering(self, task: str) -> bool:
-        """Whether `task`'s RL data holds recoveries: Lift's scripted demonstrator is the one that makes them."""
-        return collect_for(self.cfg, task).recoveries > 0 and task == "robosuite:Lift"
+        """Whether `task`'s RL data holds recoveries: those of a scripted demonstrator that makes
+        them (Lift's and Can's, qsgf.data.scripted.recovers)."""
+        from qsgf.data.scripted import recovers
+
+        return collect_for(self.cfg, task).recoveries > 0 and recovers(task)
 
     def pretrain_run(self, cell: Cell) -> Path:
         return self.root / "pretrain" / f"{slug(cell.task)}__{cell.method}__{cell.variant}"

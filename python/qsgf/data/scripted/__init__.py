@@ -12,8 +12,8 @@ TwoArmTransport 8/10 in 378-398 steps (in the miss looked at, robot1's grasp at 
 handover missed and the hammer fell; robot0 lets go without checking robot1's hold).
 
 Modules: `motion` (the shared motions), one per task (`lift`, `can`, `square`, `transport`);
-here the registry `POLICIES` (env id -> factory reading the task's fixed geometry from the
-adapter's `task`).
+here the registry `POLICIES` (env id -> the demonstrator's class and a factory reading the
+task's fixed geometry from the adapter's `task`).
 """
 
 from __future__ import annotations
@@ -43,11 +43,22 @@ def _can_policy(env) -> CanPolicy:
 
 
 POLICIES = {
-    "robosuite:Lift": lambda env: LiftPolicy(),
-    "robosuite:PickPlaceCan": _can_policy,
-    "robosuite:NutAssemblySquare": _square_policy,
-    "robosuite:TwoArmTransport": _transport_policy,
+    "robosuite:Lift": (LiftPolicy, lambda env: LiftPolicy()),
+    "robosuite:PickPlaceCan": (CanPolicy, _can_policy),
+    "robosuite:NutAssemblySquare": (SquarePolicy, _square_policy),
+    "robosuite:TwoArmTransport": (TransportPolicy, _transport_policy),
 }
+
+
+def recovers(env_id: str) -> bool:
+    """Whether the scripted demonstrator of `env_id` ("robosuite:Can" or "robosuite:PickPlaceCan")
+    makes recovery episodes (`supports_recovery`: a first grasp aimed beside the object, then
+    caught again)."""
+    from qsgf.envs.robosuite_adapter import ALIASES
+
+    simulator, _, task = env_id.partition(":")
+    entry = POLICIES.get(f"{simulator}:{ALIASES.get(task, task)}")
+    return entry is not None and getattr(entry[0], "supports_recovery", False)
 
 
 def noisy_dims(policy, action_dim: int) -> list[int]:
@@ -64,4 +75,4 @@ def make_policy(env):
     """The scripted demonstrator of `env`'s task (it may read fixed task geometry from `env`)."""
     if env.env_id not in POLICIES:
         raise ValueError(f"no scripted policy for {env.env_id}; scripted policies exist for {sorted(POLICIES)}")
-    return POLICIES[env.env_id](env)
+    return POLICIES[env.env_id][1](env)

@@ -32,6 +32,7 @@ class LiftPolicy:
 
     corrects_rotation = True
     supports_recovery = True
+    miss_distance = (0.025, 0.035)  # metres beside the cube's centre that a missed grasp is aimed
 
     def __init__(
         self,
