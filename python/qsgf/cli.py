@@ -176,8 +176,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--recoveries",
         type=float,
         default=0.0,
-        help="scripted Lift and Can: fraction of episodes whose first grasp misses beside the object and is recovered from "
-        "(default: 0)",
+        help="scripted Lift and Can: fraction of episodes whose first grasp misses beside the object and is recovered from (default: 0)",
     )
     p.add_argument(
         "--failures",
